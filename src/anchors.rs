@@ -1,0 +1,401 @@
+//! LiDAR anchors: the sparse metric input of Sparse Metric Anchoring (SMA).
+//!
+//! Points in the ego frame are transformed into each camera, kept when in front of it
+//! (z > `min_depth`) and inside the image, projected with the network-size intrinsics K',
+//! and reduced to at most A anchors `(u_n, v_n, d)` per camera, where
+//! `u_n = (u + 0.5) / W`, `v_n = (v + 0.5) / H` ∈ [0, 1] (pixel-centre convention) and `d`
+//! is the depth z in metres.
+//!
+//! # Selection
+//! Deterministic and even over the image, independent of point order: the image is cut
+//! into a grid of about 4·A cells and each cell keeps its *nearest* point (smallest depth,
+//! ties to the earlier point; nearest so that points seen through gaps by the LiDAR's other
+//! viewpoint lose to the occluder). When more than A cells are occupied, A of them are
+//! taken at evenly spaced ranks of the row-major order. Output anchors are in row-major
+//! cell order; slots past the count are zero with mask 0.
+//!
+//! Everything lives in fixed-capacity storage sized at compile time ([`MAX_ANCHORS`],
+//! [`MAX_CAMERAS`]): projecting a cloud of any size makes no heap allocation.
+
+use heapless::Vec as HVec;
+
+use crate::calib::{Rig, MAX_CAMERAS};
+
+/// Compile-time maximum of anchors per camera.
+pub const MAX_ANCHORS: usize = 512;
+const CELLS_PER_ANCHOR: usize = 4;
+const MAX_CELLS: usize = CELLS_PER_ANCHOR * MAX_ANCHORS;
+
+/// One anchor: normalized image coordinates and metric depth.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Anchor {
+    pub u: f32,
+    pub v: f32,
+    pub depth: f32,
+}
+
+/// Counters of one projection pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct AnchorStats {
+    /// Points offered.
+    pub points: u32,
+    /// Points skipped because a coordinate was NaN or infinite.
+    pub nonfinite: u32,
+    /// Points rejected by the prompt filter (beam subsets).
+    pub filtered: u32,
+    /// (point, camera) pairs that landed in an image.
+    pub in_view: u32,
+    /// Anchors kept over all cameras.
+    pub selected: u32,
+}
+
+/// A borrowed point cloud: `stride` f32 per point, x, y, z (ego frame, metres) first, then
+/// optionally intensity and ring.
+#[derive(Debug, Clone, Copy)]
+pub struct PointCloud<'a> {
+    pub data: &'a [f32],
+    pub stride: usize,
+}
+
+/// Why a point cloud cannot be read.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CloudError {
+    #[error("point stride {0} is below 3 floats (x, y, z)")]
+    Stride(usize),
+    #[error("point buffer of {len} floats is not a whole number of {stride}-float points")]
+    Ragged { len: usize, stride: usize },
+}
+
+impl<'a> PointCloud<'a> {
+    pub fn new(data: &'a [f32], stride: usize) -> Result<Self, CloudError> {
+        if stride < 3 {
+            return Err(CloudError::Stride(stride));
+        }
+        if data.len() % stride != 0 {
+            return Err(CloudError::Ragged { len: data.len(), stride });
+        }
+        Ok(PointCloud { data, stride })
+    }
+
+    pub fn empty() -> PointCloud<'static> {
+        PointCloud { data: &[], stride: 3 }
+    }
+
+    pub fn len(&self) -> usize {
+        self.data.len() / self.stride
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    #[inline]
+    pub fn point(&self, i: usize) -> &'a [f32] {
+        &self.data[i * self.stride..(i + 1) * self.stride]
+    }
+}
+
+/// Which LiDAR points become prompts (paper, "Prompt Depth Estimation").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum BeamFilter {
+    /// Every point.
+    All,
+    /// Keep `keep` of `total` beams, evenly spaced: ring index (5th float) with
+    /// `ring % (total / keep) == 0`. Points without a ring column are binned by elevation
+    /// over `[elev_min, elev_max]` degrees into `total` beams.
+    Beams { keep: u32, total: u32, elev_min: f32, elev_max: f32 },
+}
+
+impl BeamFilter {
+    /// The HDL-32E subsets used for evaluation: 32, 8 or 4 beams.
+    pub fn hdl32(keep: u32) -> BeamFilter {
+        BeamFilter::Beams { keep, total: 32, elev_min: -30.67, elev_max: 10.67 }
+    }
+
+    #[inline]
+    fn keeps(&self, p: &[f32], sensor_height: f32) -> bool {
+        match *self {
+            BeamFilter::All => true,
+            BeamFilter::Beams { keep, total, elev_min, elev_max } => {
+                let step = (total / keep.max(1)).max(1);
+                let ring = if p.len() >= 5 {
+                    p[4] as i64
+                } else {
+                    let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
+                    let elev = (p[2] - sensor_height).atan2(r).to_degrees();
+                    let t = (elev - elev_min) / (elev_max - elev_min);
+                    (t * (total - 1) as f32).round() as i64
+                };
+                ring >= 0 && ring % step as i64 == 0
+            }
+        }
+    }
+}
+
+/// Per-camera projection constants at the network input size, in f32.
+#[derive(Debug, Clone, Copy)]
+struct CamProj {
+    /// Rows of R_ego→cam = R_cam→egoᵀ.
+    r: [[f32; 3]; 3],
+    t: [f32; 3],
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+}
+
+/// Settings of anchor extraction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AnchorConfig {
+    /// Anchors per camera, A ≤ [`MAX_ANCHORS`].
+    pub count: usize,
+    /// Points with z at or below this (metres) are dropped.
+    pub min_depth: f32,
+    /// Points with z above this (metres) are dropped.
+    pub max_depth: f32,
+}
+
+impl Default for AnchorConfig {
+    fn default() -> Self {
+        AnchorConfig { count: 256, min_depth: 0.5, max_depth: 200.0 }
+    }
+}
+
+/// Why anchors cannot be configured.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AnchorError {
+    #[error("anchor count {0} must be in 1..={MAX_ANCHORS}")]
+    Count(usize),
+    #[error("rig has {0} cameras, more than {MAX_CAMERAS}")]
+    Cameras(usize),
+    #[error("depth range [{0}, {1}] is not a finite positive interval")]
+    Range(f32, f32),
+}
+
+/// The cell grid of one camera: nearest candidate per cell.
+struct CellGrid {
+    gx: usize,
+    gy: usize,
+    depth: [f32; MAX_CELLS],
+    uv: [[f32; 2]; MAX_CELLS],
+}
+
+impl CellGrid {
+    fn new(count: usize, width: u32, height: u32) -> CellGrid {
+        let cells = (CELLS_PER_ANCHOR * count) as f64;
+        let aspect = width as f64 / height as f64;
+        let gx = ((cells * aspect).sqrt().round() as usize).clamp(1, CELLS_PER_ANCHOR * count);
+        let gy = ((CELLS_PER_ANCHOR * count) / gx).max(1);
+        CellGrid { gx, gy, depth: [f32::INFINITY; MAX_CELLS], uv: [[0.0; 2]; MAX_CELLS] }
+    }
+
+    fn clear(&mut self) {
+        self.depth[..self.gx * self.gy].fill(f32::INFINITY);
+    }
+
+    /// Offers a candidate at normalized (un, vn) ∈ [0, 1) with depth d.
+    #[inline]
+    fn offer(&mut self, un: f32, vn: f32, d: f32) -> bool {
+        let cx = ((un * self.gx as f32) as usize).min(self.gx - 1);
+        let cy = ((vn * self.gy as f32) as usize).min(self.gy - 1);
+        let c = cy * self.gx + cx;
+        if d < self.depth[c] {
+            self.depth[c] = d;
+            self.uv[c] = [un, vn];
+        }
+        true
+    }
+
+    /// Picks at most `count` occupied cells, evenly over the row-major order.
+    fn select(&self, count: usize, out: &mut HVec<Anchor, MAX_ANCHORS>) {
+        out.clear();
+        let cells = self.gx * self.gy;
+        let occupied = self.depth[..cells].iter().filter(|d| d.is_finite()).count();
+        let take = occupied.min(count);
+        if take == 0 {
+            return;
+        }
+        // The k-th chosen occupied rank is floor(k·occupied/take): all cells when
+        // occupied ≤ count, evenly spaced ranks otherwise.
+        let mut next_k = 0usize;
+        let mut next_rank = 0usize;
+        let mut rank = 0usize;
+        for c in 0..cells {
+            if !self.depth[c].is_finite() {
+                continue;
+            }
+            if rank == next_rank {
+                let [u, v] = self.uv[c];
+                // Capacity is MAX_ANCHORS ≥ count ≥ take: push cannot fail.
+                let _ = out.push(Anchor { u, v, depth: self.depth[c] });
+                next_k += 1;
+                if next_k == take {
+                    break;
+                }
+                next_rank = next_k * occupied / take;
+            }
+            rank += 1;
+        }
+    }
+}
+
+/// Anchors of every camera of one frame, in fixed-capacity storage.
+pub struct AnchorSet {
+    pub cameras: HVec<HVec<Anchor, MAX_ANCHORS>, MAX_CAMERAS>,
+    pub stats: AnchorStats,
+}
+
+impl AnchorSet {
+    fn with_cameras(n: usize) -> Box<AnchorSet> {
+        let mut set = Box::new(AnchorSet { cameras: HVec::new(), stats: AnchorStats::default() });
+        for _ in 0..n {
+            let _ = set.cameras.push(HVec::new());
+        }
+        set
+    }
+
+    /// Writes the model inputs: `anchors` [V, A, 3] and `anchor_mask` [V, A] (1 valid).
+    pub fn write_tensors(&self, count: usize, anchors: &mut [f32], mask: &mut [f32]) {
+        let v = self.cameras.len();
+        assert_eq!(anchors.len(), v * count * 3, "anchor tensor has the wrong size");
+        assert_eq!(mask.len(), v * count, "anchor mask has the wrong size");
+        anchors.fill(0.0);
+        mask.fill(0.0);
+        for (c, list) in self.cameras.iter().enumerate() {
+            for (i, a) in list.iter().take(count).enumerate() {
+                let o = c * count + i;
+                anchors[o * 3] = a.u;
+                anchors[o * 3 + 1] = a.v;
+                anchors[o * 3 + 2] = a.depth;
+                mask[o] = 1.0;
+            }
+        }
+    }
+}
+
+/// Projects clouds into the cameras of one rig at the network size. Build once per
+/// calibration; [`AnchorProjector::project`] allocates nothing.
+pub struct AnchorProjector {
+    config: AnchorConfig,
+    cams: HVec<CamProj, MAX_CAMERAS>,
+    width: u32,
+    height: u32,
+    grids: Box<[CellGrid]>,
+    set: Box<AnchorSet>,
+}
+
+impl AnchorProjector {
+    /// `rig` is the native calibration; `width × height` the network input size.
+    pub fn new(rig: &Rig, width: u32, height: u32, config: AnchorConfig) -> Result<AnchorProjector, AnchorError> {
+        if config.count == 0 || config.count > MAX_ANCHORS {
+            return Err(AnchorError::Count(config.count));
+        }
+        if !(config.min_depth.is_finite() && config.max_depth.is_finite())
+            || config.min_depth < 0.0
+            || config.max_depth <= config.min_depth
+        {
+            return Err(AnchorError::Range(config.min_depth, config.max_depth));
+        }
+        if rig.len() > MAX_CAMERAS {
+            return Err(AnchorError::Cameras(rig.len()));
+        }
+        let mut cams = HVec::new();
+        for cam in &rig.cameras {
+            let c = cam.resized(width, height);
+            let m = c.rotation.matrix();
+            // R_ego→cam rows are the columns of R_cam→ego.
+            let r = [
+                [m[(0, 0)] as f32, m[(1, 0)] as f32, m[(2, 0)] as f32],
+                [m[(0, 1)] as f32, m[(1, 1)] as f32, m[(2, 1)] as f32],
+                [m[(0, 2)] as f32, m[(1, 2)] as f32, m[(2, 2)] as f32],
+            ];
+            let t = [c.translation.x as f32, c.translation.y as f32, c.translation.z as f32];
+            let _ = cams.push(CamProj { r, t, fx: c.fx as f32, fy: c.fy as f32, cx: c.cx as f32, cy: c.cy as f32 });
+        }
+        let grids = (0..rig.len()).map(|_| CellGrid::new(config.count, width, height)).collect();
+        Ok(AnchorProjector { config, cams, width, height, grids, set: AnchorSet::with_cameras(rig.len()) })
+    }
+
+    pub fn config(&self) -> &AnchorConfig {
+        &self.config
+    }
+
+    /// Selection grid (columns, rows) of each camera.
+    pub fn cell_grid(&self) -> (usize, usize) {
+        (self.grids[0].gx, self.grids[0].gy)
+    }
+
+    /// Projects `cloud` (after `filter`) and selects the anchors of every camera.
+    pub fn project(&mut self, cloud: PointCloud<'_>, filter: BeamFilter) -> &AnchorSet {
+        for g in self.grids.iter_mut() {
+            g.clear();
+        }
+        let mut stats = AnchorStats { points: cloud.len() as u32, ..Default::default() };
+        let (w, h) = (self.width as f32, self.height as f32);
+        let (zmin, zmax) = (self.config.min_depth, self.config.max_depth);
+        for i in 0..cloud.len() {
+            let p = cloud.point(i);
+            let (x, y, z) = (p[0], p[1], p[2]);
+            if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+                stats.nonfinite += 1;
+                continue;
+            }
+            if !filter.keeps(p, 1.84) {
+                stats.filtered += 1;
+                continue;
+            }
+            for (cam, grid) in self.cams.iter().zip(self.grids.iter_mut()) {
+                let (dx, dy, dz) = (x - cam.t[0], y - cam.t[1], z - cam.t[2]);
+                let pz = cam.r[2][0] * dx + cam.r[2][1] * dy + cam.r[2][2] * dz;
+                if pz <= zmin || pz > zmax {
+                    continue;
+                }
+                let px = cam.r[0][0] * dx + cam.r[0][1] * dy + cam.r[0][2] * dz;
+                let py = cam.r[1][0] * dx + cam.r[1][1] * dy + cam.r[1][2] * dz;
+                let un = (cam.fx * px / pz + cam.cx + 0.5) / w;
+                let vn = (cam.fy * py / pz + cam.cy + 0.5) / h;
+                if (0.0..1.0).contains(&un) && (0.0..1.0).contains(&vn) {
+                    stats.in_view += 1;
+                    grid.offer(un, vn, pz);
+                }
+            }
+        }
+        self.finish(stats)
+    }
+
+    /// Selects anchors from per-camera pixel samples `(u, v, depth)` in network-input
+    /// pixels (e.g. random ground-truth pixels for the `random0.1` / `random1` prompts).
+    pub fn from_pixels<'s>(&mut self, samples: impl Fn(usize) -> &'s [[f32; 3]]) -> &AnchorSet {
+        let mut stats = AnchorStats::default();
+        let (w, h) = (self.width as f32, self.height as f32);
+        for (c, grid) in self.grids.iter_mut().enumerate() {
+            grid.clear();
+            for &[u, v, d] in samples(c) {
+                stats.points += 1;
+                if !(u.is_finite() && v.is_finite() && d.is_finite()) {
+                    stats.nonfinite += 1;
+                    continue;
+                }
+                let (un, vn) = ((u + 0.5) / w, (v + 0.5) / h);
+                if d > self.config.min_depth
+                    && d <= self.config.max_depth
+                    && (0.0..1.0).contains(&un)
+                    && (0.0..1.0).contains(&vn)
+                {
+                    stats.in_view += 1;
+                    grid.offer(un, vn, d);
+                }
+            }
+        }
+        self.finish(stats)
+    }
+
+    fn finish(&mut self, mut stats: AnchorStats) -> &AnchorSet {
+        for (grid, out) in self.grids.iter().zip(self.set.cameras.iter_mut()) {
+            grid.select(self.config.count, out);
+            stats.selected += out.len() as u32;
+        }
+        self.set.stats = stats;
+        &self.set
+    }
+}

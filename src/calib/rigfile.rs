@@ -1,0 +1,166 @@
+//! The rig TOML format (see README "Rig files"):
+//!
+//! ```toml
+//! [[camera]]
+//! name = "CAM_FRONT"
+//! width = 1600
+//! height = 900
+//! fx = 1266.4
+//! fy = 1266.4
+//! cx = 816.3
+//! cy = 491.5
+//! rotation = [0.4998, -0.5030, 0.4997, -0.4973]   # camera->ego quaternion, w x y z
+//! translation = [1.70, 0.02, 1.51]
+//! ```
+//! `rotation_matrix = [9 numbers, row-major]` may be given instead of `rotation`.
+
+use std::fmt::Write as _;
+
+use nalgebra::Vector3;
+use toml::{Table, Value};
+
+use super::camera::{rotation_from_rows, rotation_from_wxyz};
+use super::{CalibError, Camera, Rig};
+
+/// Parses and validates a rig file.
+pub fn parse_rig_toml(text: &str) -> Result<Rig, CalibError> {
+    let table: Table = text.parse().map_err(|e: toml::de::Error| CalibError::Parse(e.to_string()))?;
+    let cams = match table.get("camera") {
+        None => return Err(CalibError::NoCameras),
+        Some(Value::Array(a)) => a,
+        Some(_) => return Err(CalibError::Parse("`camera` must be an array of tables ([[camera]])".into())),
+    };
+    let mut cameras = Vec::with_capacity(cams.len());
+    for (index, entry) in cams.iter().enumerate() {
+        let t = entry
+            .as_table()
+            .ok_or_else(|| CalibError::Parse(format!("camera #{index} is not a table")))?;
+        cameras.push(parse_camera(index, t)?);
+    }
+    if cameras.len() > super::MAX_CAMERAS {
+        return Err(CalibError::TooManyCameras { count: cameras.len(), max: super::MAX_CAMERAS });
+    }
+    Rig::new(cameras)
+}
+
+fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
+    let name = match t.get("name") {
+        Some(Value::String(s)) => s.clone(),
+        Some(_) => return Err(CalibError::Parse(format!("camera #{index}: `name` must be a string"))),
+        None => return Err(CalibError::Parse(format!("camera #{index}: missing field `name`"))),
+    };
+    let num = |field: &'static str| -> Result<f64, CalibError> {
+        match t.get(field) {
+            Some(Value::Float(f)) => Ok(*f),
+            Some(Value::Integer(i)) => Ok(*i as f64),
+            Some(_) => Err(CalibError::Parse(format!("camera {name}: `{field}` must be a number"))),
+            None => Err(CalibError::Parse(format!("camera {name}: missing field `{field}`"))),
+        }
+    };
+    let size = |field: &'static str| -> Result<u32, CalibError> {
+        match t.get(field) {
+            Some(Value::Integer(i)) if *i == 0 => Err(CalibError::ZeroSize { camera: name.clone(), field }),
+            Some(Value::Integer(i)) if *i > 0 && *i <= 65535 => Ok(*i as u32),
+            Some(Value::Integer(i)) => {
+                Err(CalibError::Parse(format!("camera {name}: `{field}` = {i} is not an image size (1..=65535)")))
+            }
+            Some(_) => Err(CalibError::Parse(format!("camera {name}: `{field}` must be an integer"))),
+            None => Err(CalibError::Parse(format!("camera {name}: missing field `{field}`"))),
+        }
+    };
+    let list = |field: &'static str| -> Result<Option<Vec<f64>>, CalibError> {
+        match t.get(field) {
+            None => Ok(None),
+            Some(Value::Array(a)) => a
+                .iter()
+                .map(|v| match v {
+                    Value::Float(f) => Ok(*f),
+                    Value::Integer(i) => Ok(*i as f64),
+                    _ => Err(CalibError::Parse(format!("camera {name}: `{field}` must hold numbers"))),
+                })
+                .collect::<Result<Vec<_>, _>>()
+                .map(Some),
+            Some(_) => Err(CalibError::Parse(format!("camera {name}: `{field}` must be an array"))),
+        }
+    };
+    let width = size("width")?;
+    let height = size("height")?;
+    let (fx, fy, cx, cy) = (num("fx")?, num("fy")?, num("cx")?, num("cy")?);
+    let rotation = match (list("rotation")?, list("rotation_matrix")?) {
+        (Some(q), None) => {
+            if q.len() != 4 {
+                return Err(CalibError::Arity { camera: name, field: "rotation", expected: 4, got: q.len() });
+            }
+            rotation_from_wxyz(&name, [q[0], q[1], q[2], q[3]])?
+        }
+        (None, Some(m)) => rotation_from_rows(&name, &m)?,
+        _ => return Err(CalibError::RotationSpec { camera: name }),
+    };
+    let tr = list("translation")?
+        .ok_or_else(|| CalibError::Parse(format!("camera {name}: missing field `translation`")))?;
+    if tr.len() != 3 {
+        return Err(CalibError::Arity { camera: name, field: "translation", expected: 3, got: tr.len() });
+    }
+    let cam = Camera {
+        name,
+        width,
+        height,
+        fx,
+        fy,
+        cx,
+        cy,
+        rotation,
+        translation: Vector3::new(tr[0], tr[1], tr[2]),
+    };
+    cam.validate()?;
+    Ok(cam)
+}
+
+/// Writes a rig as TOML in the documented format (quaternions w x y z), with numbers in
+/// shortest round-trip form so that parse(write(rig)) reproduces the rig.
+pub fn rig_to_toml(rig: &Rig) -> String {
+    let mut s = String::from("# nexo rig file: camera->ego extrinsics, OpenCV pinhole intrinsics.\n");
+    s.push_str("# ego: x forward, y left, z up; camera: x right, y down, z forward.\n");
+    for c in &rig.cameras {
+        let q = c.quaternion();
+        let q = q.quaternion();
+        let _ = write!(
+            s,
+            "\n[[camera]]\nname = {}\nwidth = {}\nheight = {}\nfx = {:?}\nfy = {:?}\ncx = {:?}\ncy = {:?}\n\
+             rotation = [{:?}, {:?}, {:?}, {:?}]   # w x y z, camera->ego\ntranslation = [{:?}, {:?}, {:?}]\n",
+            toml_string(&c.name),
+            c.width,
+            c.height,
+            c.fx,
+            c.fy,
+            c.cx,
+            c.cy,
+            q.w,
+            q.i,
+            q.j,
+            q.k,
+            c.translation.x,
+            c.translation.y,
+            c.translation.z
+        );
+    }
+    s
+}
+
+/// A TOML basic string: quotes, backslashes and control characters escaped.
+fn toml_string(s: &str) -> String {
+    let mut out = String::with_capacity(s.len() + 2);
+    out.push('"');
+    for ch in s.chars() {
+        match ch {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c if (c as u32) < 0x20 || c as u32 == 0x7f => {
+                let _ = write!(out, "\\u{:04X}", c as u32);
+            }
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
+}

@@ -1,0 +1,32 @@
+use clap::{Parser, Subcommand};
+
+mod erpe_cmd;
+mod rig_cmd;
+mod synth_cmd;
+
+/// nexo — surround-view metric depth runtime (SurroundNEXO on tract).
+#[derive(Parser, Debug)]
+#[command(name = "nexo", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Render a synthetic surround dataset (images, depth, LiDAR, anchors) for a rig.
+    Synth(synth_cmd::SynthArgs),
+    /// Write the ERPE angle table (θ, φ) [V, N, 2] of a rig as .npy.
+    Erpe(erpe_cmd::ErpeArgs),
+    /// Show, import and convert rig calibrations.
+    #[command(subcommand)]
+    Rig(rig_cmd::RigCommand),
+}
+
+pub fn run(cli: Cli) -> Result<(), String> {
+    match cli.command {
+        Command::Synth(a) => synth_cmd::run(a),
+        Command::Erpe(a) => erpe_cmd::run(a),
+        Command::Rig(c) => rig_cmd::run(c),
+    }
+}

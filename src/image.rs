@@ -1,0 +1,85 @@
+//! PNG reading/writing and depth colour maps for the CLI's visual outputs.
+
+use std::io::BufWriter;
+use std::path::Path;
+
+/// Writes an RGB u8 image.
+pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> std::io::Result<()> {
+    let file = std::fs::File::create(path)?;
+    let mut enc = png::Encoder::new(BufWriter::new(file), width, height);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut w = enc.write_header().map_err(std::io::Error::other)?;
+    w.write_image_data(rgb).map_err(std::io::Error::other)?;
+    w.finish().map_err(std::io::Error::other)
+}
+
+/// Reads a PNG as RGB u8 (grey and RGBA are converted); returns (width, height, pixels).
+pub fn read_png_rgb(path: &Path) -> std::io::Result<(u32, u32, Vec<u8>)> {
+    let file = std::fs::File::open(path)?;
+    let mut dec = png::Decoder::new(std::io::BufReader::new(file));
+    dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = dec.read_info().map_err(std::io::Error::other)?;
+    let size = reader.output_buffer_size().ok_or_else(|| std::io::Error::other("png: image too large"))?;
+    let mut buf = vec![0; size];
+    let info = reader.next_frame(&mut buf).map_err(std::io::Error::other)?;
+    buf.truncate(info.buffer_size());
+    let (w, h) = (info.width, info.height);
+    let rgb = match info.color_type {
+        png::ColorType::Rgb => buf,
+        png::ColorType::Rgba => buf.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+        png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
+        png::ColorType::GrayscaleAlpha => buf.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
+        png::ColorType::Indexed => return Err(std::io::Error::other("png: palette not expanded")),
+    };
+    Ok((w, h, rgb))
+}
+
+/// Turbo colour map (Google, polynomial approximation), t ∈ [0, 1].
+pub fn turbo(t: f32) -> [u8; 3] {
+    let t = t.clamp(0.0, 1.0) as f64;
+    let r = 0.13572138 + t * (4.61539260 + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
+    let g = 0.09140261 + t * (2.19418839 + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
+    let b = 0.10667330 + t * (12.64194608 + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
+    let c = |v: f64| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+    [c(r), c(g), c(b)]
+}
+
+/// Colour-maps metric depth on a log scale from 1 m (red) to `max_depth` (blue), so that
+/// near and far structure are both readable; 0 or non-finite → black.
+pub fn colorize_depth(depth: &[f32], max_depth: f32) -> Vec<u8> {
+    let span = max_depth.max(1.01).ln();
+    depth
+        .iter()
+        .flat_map(|&d| {
+            if d > 0.0 && d.is_finite() {
+                let t = d.max(1.0).ln() / span;
+                turbo(1.0 - t.clamp(0.0, 1.0))
+            } else {
+                [0, 0, 0]
+            }
+        })
+        .collect()
+}
+
+/// Colour-maps an error map in [0, max] (0 → dark blue, max → red).
+pub fn colorize_error(err: &[f32], max: f32) -> Vec<u8> {
+    err.iter().flat_map(|&e| if e.is_finite() { turbo(e / max) } else { [0, 0, 0] }).collect()
+}
+
+/// Tiles equally sized RGB images into a grid of `cols` columns.
+pub fn tile(images: &[&[u8]], width: u32, height: u32, cols: usize) -> (u32, u32, Vec<u8>) {
+    let cols = cols.max(1);
+    let rows = images.len().div_ceil(cols);
+    let (w, h) = (width as usize, height as usize);
+    let (tw, th) = (w * cols, h * rows);
+    let mut out = vec![0u8; tw * th * 3];
+    for (k, img) in images.iter().enumerate() {
+        let (r, c) = (k / cols, k % cols);
+        for y in 0..h {
+            let dst = ((r * h + y) * tw + c * w) * 3;
+            out[dst..dst + w * 3].copy_from_slice(&img[y * w * 3..(y + 1) * w * 3]);
+        }
+    }
+    (tw as u32, th as u32, out)
+}

@@ -1,0 +1,27 @@
+//! nexo: a runtime for SurroundNEXO, a surround-view metric depth network.
+//!
+//! The geometry layer (this crate's foundation):
+//! - [`calib`]: rigs, rig files, importers, validation;
+//! - [`erpe`]: Ego-Ray Positional Encoding tables, computed once per calibration;
+//! - [`anchors`]: LiDAR → per-camera sparse metric anchors for SMA, allocation-free;
+//! - [`synth`]: a procedural street world with a renderer and LiDAR simulator.
+
+pub mod anchors;
+pub mod calib;
+pub mod erpe;
+pub mod image;
+pub mod npy;
+pub mod synth;
+
+/// Parses `WxH` (e.g. `288x160`).
+pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("size {s:?} is not WxH (e.g. 288x160)"))?;
+    let w: u32 = w.trim().parse().map_err(|_| format!("size {s:?}: bad width"))?;
+    let h: u32 = h.trim().parse().map_err(|_| format!("size {s:?}: bad height"))?;
+    if w == 0 || h == 0 || w > 16384 || h > 16384 {
+        return Err(format!("size {s:?}: width and height must be in 1..=16384"));
+    }
+    Ok((w, h))
+}
