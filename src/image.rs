@@ -9,6 +9,7 @@ pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> std::i
     let mut enc = png::Encoder::new(BufWriter::new(file), width, height);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::Fast);
     let mut w = enc.write_header().map_err(std::io::Error::other)?;
     w.write_image_data(rgb).map_err(std::io::Error::other)?;
     w.finish().map_err(std::io::Error::other)

@@ -131,16 +131,27 @@ pub struct Bvh {
     shapes: Vec<Shape>,
 }
 
-#[inline]
-fn slab(min: V3, max: V3, o: V3, inv: V3, tmax: f32) -> Option<f32> {
-    let mut t0 = 0.0f32;
-    let mut t1 = tmax;
-    for a in 0..3 {
-        let ta = (min[a] - o[a]) * inv[a];
-        let tb = (max[a] - o[a]) * inv[a];
-        t0 = t0.max(ta.min(tb));
-        t1 = t1.min(ta.max(tb));
-    }
+#[inline(always)]
+fn fmin(a: f32, b: f32) -> f32 {
+    if a < b { a } else { b }
+}
+
+#[inline(always)]
+fn fmax(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
+}
+
+/// Entry distance of the ray into a box, if it enters before `tmax`. `oi` = origin × inv.
+#[inline(always)]
+fn slab(min: V3, max: V3, inv: V3, oi: V3, tmax: f32) -> Option<f32> {
+    let tx0 = min[0] * inv[0] - oi[0];
+    let tx1 = max[0] * inv[0] - oi[0];
+    let ty0 = min[1] * inv[1] - oi[1];
+    let ty1 = max[1] * inv[1] - oi[1];
+    let tz0 = min[2] * inv[2] - oi[2];
+    let tz1 = max[2] * inv[2] - oi[2];
+    let t0 = fmax(fmax(fmin(tx0, tx1), fmin(ty0, ty1)), fmax(fmin(tz0, tz1), 0.0));
+    let t1 = fmin(fmin(fmax(tx0, tx1), fmax(ty0, ty1)), fmin(fmax(tz0, tz1), tmax));
     (t0 <= t1).then_some(t0)
 }
 
@@ -167,17 +178,10 @@ impl Bvh {
         }
         let idx = nodes.len();
         nodes.push(Node { min, max, first: lo as u32, count: (hi - lo) as u32 });
-        if hi - lo <= 4 {
+        if hi - lo <= 2 {
             return idx;
         }
-        let ext = [max[0] - min[0], max[1] - min[1], max[2] - min[2]];
-        let axis = (0..3).max_by(|&a, &b| ext[a].total_cmp(&ext[b])).unwrap_or(0);
-        let centre = |i: u32| {
-            let (a, b) = bounds[i as usize];
-            a[axis] + b[axis]
-        };
-        order[lo..hi].sort_by(|&a, &b| centre(a).total_cmp(&centre(b)).then(a.cmp(&b)));
-        let mid = (lo + hi) / 2;
+        let Some((_axis, mid)) = Self::sah_split(bounds, order, lo, hi) else { return idx };
         Self::build_rec(bounds, order, lo, mid, nodes);
         let right = Self::build_rec(bounds, order, mid, hi, nodes);
         nodes[idx].first = right as u32;
@@ -185,34 +189,137 @@ impl Bvh {
         idx
     }
 
-    /// Nearest hit along o + t·d, t in (1e-4, tmax).
+    /// Surface-area-heuristic split over sorted centroids on each axis; sorts
+    /// `order[lo..hi]` along the chosen axis and returns (axis, split index), or `None`
+    /// when keeping a leaf is cheaper.
+    fn sah_split(bounds: &[(V3, V3)], order: &mut [u32], lo: usize, hi: usize) -> Option<(usize, usize)> {
+        fn area(min: V3, max: V3) -> f32 {
+            let e = [(max[0] - min[0]).max(0.0), (max[1] - min[1]).max(0.0), (max[2] - min[2]).max(0.0)];
+            e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
+        }
+        let n = hi - lo;
+        let mut best: Option<(f32, usize, usize)> = None;
+        let mut right_area = vec![0f32; n];
+        for axis in 0..3 {
+            let key = |i: u32| {
+                let (a, b) = bounds[i as usize];
+                a[axis] + b[axis]
+            };
+            order[lo..hi].sort_by(|&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
+            let (mut rmin, mut rmax) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+            for k in (1..n).rev() {
+                let (a, b) = bounds[order[lo + k] as usize];
+                for j in 0..3 {
+                    rmin[j] = rmin[j].min(a[j]);
+                    rmax[j] = rmax[j].max(b[j]);
+                }
+                right_area[k] = area(rmin, rmax);
+            }
+            let (mut lmin, mut lmax) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+            for k in 1..n {
+                let (a, b) = bounds[order[lo + k - 1] as usize];
+                for j in 0..3 {
+                    lmin[j] = lmin[j].min(a[j]);
+                    lmax[j] = lmax[j].max(b[j]);
+                }
+                let cost = area(lmin, lmax) * k as f32 + right_area[k] * (n - k) as f32;
+                if best.is_none_or(|b| cost < b.0) {
+                    best = Some((cost, axis, lo + k));
+                }
+            }
+        }
+        let (cost, axis, mid) = best?;
+        // Leaf cost: every primitive tested against the whole box (traversal ≈ 1 test).
+        let (mut min, mut max) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for &i in &order[lo..hi] {
+            let (a, b) = bounds[i as usize];
+            for j in 0..3 {
+                min[j] = min[j].min(a[j]);
+                max[j] = max[j].max(b[j]);
+            }
+        }
+        if n <= 4 && cost >= area(min, max) * n as f32 {
+            return None;
+        }
+        let key = |i: u32| {
+            let (a, b) = bounds[i as usize];
+            a[axis] + b[axis]
+        };
+        order[lo..hi].sort_by(|&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
+        Some((axis, mid))
+    }
+
+    /// Nearest hit along o + t·d, t in (1e-4, tmax). Children are visited near-first.
     pub fn hit(&self, o: V3, d: V3, tmax: f32) -> Option<(f32, V3, usize)> {
+        self.traverse(o, d, tmax, false)
+    }
+
+    /// Whether anything lies along o + t·d for t in (1e-4, tmax) (shadow rays: stops at
+    /// the first hit).
+    pub fn occluded(&self, o: V3, d: V3, tmax: f32) -> bool {
+        self.traverse(o, d, tmax, true).is_some()
+    }
+
+    fn traverse(&self, o: V3, d: V3, tmax: f32, any: bool) -> Option<(f32, V3, usize)> {
         if self.nodes.is_empty() {
             return None;
         }
-        let inv = [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]];
+        // Axis-parallel rays: a huge finite inverse keeps the slab arithmetic NaN-free.
+        let safe_inv = |x: f32| if x.abs() > 1e-20 { 1.0 / x } else { 1e20f32.copysign(x) };
+        let inv = [safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2])];
+        let oi = [o[0] * inv[0], o[1] * inv[1], o[2] * inv[2]];
         let mut best: Option<(f32, V3, usize)> = None;
         let mut limit = tmax;
-        let mut stack = [0u32; 64];
+        let root = &self.nodes[0];
+        if slab(root.min, root.max, inv, oi, limit).is_none() {
+            return None;
+        }
+        // Stack of (node, entry distance); every node on it was already found to be hit.
+        let mut stack = [(0u32, 0f32); 64];
         let mut sp = 1usize;
         while sp > 0 {
             sp -= 1;
-            let ni = stack[sp];
-            let node = self.nodes[ni as usize];
-            if slab(node.min, node.max, o, inv, limit).is_none() {
+            let (ni, entry) = stack[sp];
+            if entry > limit {
                 continue;
             }
+            let node = &self.nodes[ni as usize];
             if node.count > 0 {
                 for &si in &self.order[node.first as usize..(node.first + node.count) as usize] {
                     if let Some((t, n)) = self.shapes[si as usize].intersect(o, d, inv, 1e-4, limit) {
                         limit = t;
                         best = Some((t, n, si as usize));
+                        if any {
+                            return best;
+                        }
                     }
                 }
-            } else if sp + 2 <= stack.len() {
-                stack[sp] = node.first;
-                stack[sp + 1] = ni + 1;
-                sp += 2;
+                continue;
+            }
+            let (l, r) = (ni + 1, node.first);
+            let (nl, nr) = (&self.nodes[l as usize], &self.nodes[r as usize]);
+            let hl = slab(nl.min, nl.max, inv, oi, limit);
+            let hr = slab(nr.min, nr.max, inv, oi, limit);
+            if sp + 2 > stack.len() {
+                continue; // unreachable for trees of < 2^60 leaves; never overflow
+            }
+            match (hl, hr) {
+                (Some(a), Some(b)) => {
+                    // Far child below, near child on top.
+                    let ((n, tn), (f, tf)) = if a <= b { ((l, a), (r, b)) } else { ((r, b), (l, a)) };
+                    stack[sp] = (f, tf);
+                    stack[sp + 1] = (n, tn);
+                    sp += 2;
+                }
+                (Some(a), None) => {
+                    stack[sp] = (l, a);
+                    sp += 1;
+                }
+                (None, Some(b)) => {
+                    stack[sp] = (r, b);
+                    sp += 1;
+                }
+                (None, None) => {}
             }
         }
         best

@@ -133,7 +133,7 @@ pub fn shade(scene: &Scene<'_>, hit: &Hit, d: V3, shadows: bool) -> V3 {
     let ndl = dot(hit.normal, s.sun).max(0.0);
     let lit = if ndl > 0.0 && shadows {
         let o = add_scaled(hit.point, hit.normal, 0.02);
-        if scene.bvh.hit(o, s.sun, 200.0).is_some() { 0.0 } else { ndl }
+        if scene.bvh.occluded(o, s.sun, 200.0) { 0.0 } else { ndl }
     } else {
         ndl
     };

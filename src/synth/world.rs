@@ -98,6 +98,11 @@ pub struct Scene<'w> {
     pub materials: Vec<Material>,
 }
 
+impl Scene<'_> {
+    /// Street-wise radius around the ego that a scene keeps, metres.
+    pub const RADIUS: f64 = 300.0;
+}
+
 const PALETTE: [V3; 10] = [
     [0.72, 0.66, 0.58],
     [0.62, 0.36, 0.28],
@@ -348,9 +353,15 @@ impl World {
     }
 
     /// The world at time `t`, with movers placed and those too close to the ego removed.
+    /// Only what lies within [`Scene::RADIUS`] of the ego along the street is kept (rays
+    /// end at 300 m; haze hides the rest).
     pub fn scene(&self, t: f64) -> Scene<'_> {
         let ego = self.ego_pose(t);
-        let mut items: Vec<(Shape, Material)> = self.statics.clone();
+        let near = |s: &Shape| {
+            let (lo, hi) = s.bounds();
+            hi[0] as f64 > ego.x - Scene::RADIUS && (lo[0] as f64) < ego.x + Scene::RADIUS
+        };
+        let mut items: Vec<(Shape, Material)> = self.statics.iter().filter(|(s, _)| near(s)).copied().collect();
         for m in &self.movers {
             let span = (Self::X_MAX - Self::X_MIN) as f64;
             let x = Self::X_MIN as f64 + (m.x0 + m.speed * t - Self::X_MIN as f64).rem_euclid(span);

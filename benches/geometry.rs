@@ -1,0 +1,50 @@
+//! Throughput micro-benches of the geometry layer: ERPE precompute (per calibration),
+//! anchor projection of a 34k-point HDL-32E sweep (per frame) and rendering one synthetic
+//! 6-camera frame at 288×160 (data generation).
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use nexo::anchors::{AnchorConfig, AnchorProjector, BeamFilter, PointCloud};
+use nexo::calib::shipped_rig;
+use nexo::erpe::{write_features, PatchGrid, FOURIER_DIM};
+use nexo::synth::{Synth, SynthConfig};
+
+fn benches(c: &mut Criterion) {
+    let rig = shipped_rig("nuscenes").unwrap();
+    let grid = PatchGrid::new(288, 160, 16).unwrap();
+    let mut table = vec![0f32; rig.len() * grid.len() * FOURIER_DIM];
+    c.bench_function("erpe_precompute_6cam_288x160_p16", |b| b.iter(|| write_features(&rig, &grid, &mut table)));
+
+    let mut synth = Synth::new(rig.clone(), 3, SynthConfig { size: Some((288, 160)), ..Default::default() });
+    let frame = synth.frame(0);
+    let mut proj = AnchorProjector::new(&rig, 288, 160, AnchorConfig::default()).unwrap();
+    let cloud = PointCloud::new(&frame.lidar, 5).unwrap();
+    let n = cloud.len();
+    c.bench_function(&format!("anchors_project_{n}_points_6cam"), |b| {
+        b.iter(|| proj.project(cloud, BeamFilter::All).stats.selected)
+    });
+
+    let mut g = c.benchmark_group("synth");
+    g.sample_size(10);
+    let mut i = 0u64;
+    g.bench_function("render_frame_6cam_288x160_with_lidar", |b| {
+        b.iter(|| {
+            i += 1;
+            synth.frame(i % 8).images.len()
+        })
+    });
+    let mut nolidar = Synth::new(
+        rig.clone(),
+        3,
+        SynthConfig { size: Some((288, 160)), lidar: nexo::synth::lidar::LidarConfig { azimuth_steps: 1, beams: 1, ..Default::default() }, ..Default::default() },
+    );
+    g.bench_function("render_frame_6cam_288x160_cameras_only", |b| {
+        b.iter(|| {
+            i += 1;
+            nolidar.frame(i % 8).images.len()
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(geometry, benches);
+criterion_main!(geometry);

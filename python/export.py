@@ -1,0 +1,149 @@
+"""Export SurroundNEXO-small to the ONNX contract the Rust runtime loads.
+
+  python python/export.py [--ckpt models/ckpt/final.pt] [--out models]
+
+Without --ckpt the model is random-initialized with torch.manual_seed(0) (the untrained
+contract model). Writes models/nexo-small.onnx and models/erpe_mlp.onnx (opset 17, V symbolic,
+metadata_props nexo.*), then checks both load and run in onnxruntime for V = 1, 2, 6.
+"""
+import argparse
+import pathlib
+import sys
+
+import numpy as np
+import onnx
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "python"))
+from nexo_model import model as M  # noqa: E402
+from nexo_model.erpe import FOURIER_DIM  # noqa: E402
+
+OPSET = 17
+
+COMMON_META = {
+    "nexo.input_size": f"{M.IMG_W}x{M.IMG_H}",
+    "nexo.patch": str(M.PATCH),
+    "nexo.fourier_dim": str(FOURIER_DIM),
+    "nexo.channels": str(M.WIDTH),
+    "nexo.anchors": str(M.ANCHORS),
+    "nexo.norm_mean": ",".join(str(x) for x in M.MEAN),
+    "nexo.norm_std": ",".join(str(x) for x in M.STD),
+    "nexo.depth_range": "0.1,150",
+    "nexo.camera_order": "ring",
+    "nexo.precision": "f32",
+}
+
+
+def set_meta(model, meta):
+    del model.metadata_props[:]
+    for k, v in meta.items():
+        p = model.metadata_props.add()
+        p.key, p.value = k, v
+
+
+def dummy_inputs(v, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randn(v, 3, M.IMG_H, M.IMG_W, generator=g)
+    fourier = torch.rand(v, M.N_TOK, FOURIER_DIM, generator=g) * 2 - 1
+    anchors = torch.rand(v, M.ANCHORS, 3, generator=g)
+    anchors[..., 2] = anchors[..., 2] * 60 + 1
+    mask = torch.ones(v, M.ANCHORS)
+    mask[-1, 100:] = 0
+    return images, fourier, anchors, mask
+
+
+def load_full(ckpt):
+    torch.manual_seed(0)
+    full = M.Full()
+    if ckpt:
+        sd = torch.load(ckpt, map_location="cpu")
+        full.load_state_dict(sd["model"] if "model" in sd else sd)
+    return full.eval()
+
+
+def fix_output_shapes(model, shapes):
+    """The exporter leaves the head's spatial output dims symbolic; pin them."""
+    for out in model.graph.output:
+        dims = out.type.tensor_type.shape.dim
+        for d, want in zip(dims, shapes[out.name]):
+            if isinstance(want, str):
+                d.Clear()
+                d.dim_param = want
+            else:
+                d.Clear()
+                d.dim_value = want
+
+
+def export(full, out_dir, extra_meta=None):
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    images, fourier, anchors, mask = dummy_inputs(2)
+    with torch.no_grad():
+        erpe = full.erpe(fourier)
+    net_path = out_dir / "nexo-small.onnx"
+    mlp_path = out_dir / "erpe_mlp.onnx"
+    with torch.no_grad():
+        torch.onnx.export(full.net, (images, erpe, anchors, mask), str(net_path), dynamo=False,
+                          opset_version=OPSET, input_names=["images", "erpe", "anchors", "anchor_mask"],
+                          output_names=["depth", "confidence"],
+                          dynamic_axes={n: {0: "V"} for n in ["images", "erpe", "anchors", "anchor_mask",
+                                                               "depth", "confidence"]},
+                          do_constant_folding=True)
+        torch.onnx.export(full.erpe, (fourier,), str(mlp_path), dynamo=False, opset_version=OPSET,
+                          input_names=["fourier"], output_names=["erpe"],
+                          dynamic_axes={"fourier": {0: "V"}, "erpe": {0: "V"}}, do_constant_folding=True)
+    meta = dict(COMMON_META, **(extra_meta or {}))
+    out_shapes = {"depth": ("V", 1, M.IMG_H, M.IMG_W), "confidence": ("V", 1, M.IMG_H, M.IMG_W),
+                  "erpe": ("V", M.N_TOK, M.WIDTH)}
+    for path, fmt in ((net_path, "nexo-small/1"), (mlp_path, "nexo-erpe-mlp/1")):
+        m = onnx.load(str(path))
+        fix_output_shapes(m, out_shapes)
+        onnx.shape_inference.infer_shapes(m, check_type=True, strict_mode=True)
+        set_meta(m, {"nexo.format": fmt, **meta})
+        m.producer_name = "nexo python/export.py"
+        onnx.checker.check_model(m)
+        onnx.save(m, str(path))
+    return net_path, mlp_path
+
+
+def check_ort(full, net_path, mlp_path):
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    net = ort.InferenceSession(str(net_path), so, providers=["CPUExecutionProvider"])
+    mlp = ort.InferenceSession(str(mlp_path), so, providers=["CPUExecutionProvider"])
+    worst = 0.0
+    for v in (1, 2, 6):
+        images, fourier, anchors, mask = dummy_inputs(v, seed=v)
+        erpe = mlp.run(None, {"fourier": fourier.numpy()})[0]
+        d, c = net.run(None, {"images": images.numpy(), "erpe": erpe, "anchors": anchors.numpy(),
+                              "anchor_mask": mask.numpy()})
+        with torch.no_grad():
+            td, tc = full(images, fourier, anchors, mask)
+        err = float(np.abs(d - td.numpy()).max())
+        worst = max(worst, err)
+        print(f"V={v}: depth {d.shape} conf {c.shape} max|Δdepth| torch vs ort = {err:.2e} m, "
+              f"depth range [{d.min():.3f}, {d.max():.3f}]")
+        assert d.shape == (v, 1, M.IMG_H, M.IMG_W) and c.shape == d.shape
+        assert np.isfinite(d).all() and np.isfinite(c).all()
+    ops = sorted({n.op_type for n in onnx.load(str(net_path)).graph.node})
+    print("ops in nexo-small.onnx:", ", ".join(ops))
+    return worst
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--ckpt", default=None)
+    ap.add_argument("--out", default=str(ROOT / "models"))
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    full = load_full(args.ckpt)
+    net_path, mlp_path = export(full, args.out)
+    worst = check_ort(full, net_path, mlp_path)
+    assert worst <= 1e-3, worst
+    print("wrote", net_path, f"({net_path.stat().st_size / 1e6:.2f} MB)", mlp_path)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,288 @@
+"""SurroundNEXO-small: the PyTorch definition of the network shipped as models/nexo-small.onnx.
+
+Shapes (V cameras, symbolic; everything else fixed):
+  images       [V, 3, 160, 288]  (rgb/255 - mean)/std, ImageNet mean/std, RGB
+  erpe         [V, 180, 64]      MLP_ray(fourier) — produced by the separate ErpeMLP
+  anchors      [V, 256, 3]       (u/W, v/H, depth m)
+  anchor_mask  [V, 256]          1 valid, 0 invalid
+  -> depth [V, 1, 160, 288] metres in [0.1, 150], confidence [V, 1, 160, 288] = 1 + exp(c)
+
+Export-friendly by construction: reshapes use -1 for the camera axis (V stays symbolic),
+attention is MatMul -> Softmax -> MatMul, bilinear sampling of the token map at the anchors
+is a MatMul with tent weights (no GridSample), the head upsamples with ConvTranspose and
+PixelShuffle (DepthToSpace), never Resize.
+"""
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .erpe import FOURIER_DIM
+
+IMG_W, IMG_H = 288, 160
+PATCH = 16
+COLS, ROWS = IMG_W // PATCH, IMG_H // PATCH  # 18, 10
+N_TOK = COLS * ROWS  # 180
+WIDTH = 64
+HEADS = 2
+ANCHORS = 256
+DEPTH_MIN, DEPTH_MAX = 0.1, 150.0
+MEAN = (0.485, 0.456, 0.406)
+STD = (0.229, 0.224, 0.225)
+
+# PGT schedule over the 8 blocks, and where SMA is injected (before those blocks).
+SCHEDULE = ("local", "local", "local", "cross", "local", "cross", "global", "global")
+SMA_BLOCKS = (3, 7)
+HEAD_TAPS = (1, 3, 5, 7)  # tokens after these blocks feed the depth head
+
+POS_OCTAVES = 4   # φ_pos: sin/cos(2^k π u), sin/cos(2^k π v), k < 4 -> 16 features
+DEP_FREQS = (0.5, 1.0, 2.0, 4.0)  # φ_dep: [log d, sin/cos(f log d)] -> 9 features
+
+
+class ErpeMLP(nn.Module):
+    """MLP_ray: Fourier(θ, φ) [V, N, 24] -> erpe [V, N, C]. Exported separately."""
+
+    def __init__(self, fdim=FOURIER_DIM, c=WIDTH):
+        super().__init__()
+        self.fc1 = nn.Linear(fdim, c)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(c, c)
+
+    def forward(self, fourier):
+        return self.fc2(self.act(self.fc1(fourier)))
+
+
+def _ring_neighbours(t):
+    """concat(roll(t, +1), t, roll(t, -1)) over cameras, joined along tokens.
+
+    roll(t, +1)[i] = t[i-1]. Written with constant-index Slices + Concat (what
+    torch.roll exports to anyway) so V stays symbolic."""
+    prev = torch.cat([t[-1:], t[:-1]], dim=0)
+    nxt = torch.cat([t[1:], t[:1]], dim=0)
+    return torch.cat([prev, t, nxt], dim=1)
+
+
+class Attention(nn.Module):
+    def __init__(self, c=WIDTH, heads=HEADS):
+        super().__init__()
+        self.c, self.h, self.d = c, heads, c // heads
+        self.qkv = nn.Linear(c, 3 * c)
+        self.proj = nn.Linear(c, c)
+        self.scale = 1.0 / math.sqrt(self.d)
+
+    def forward(self, x, mode):
+        c, h, d = self.c, self.h, self.d
+        qkv = self.qkv(x)  # [V, N, 3C]
+        q = qkv[..., :c] * self.scale
+        k = qkv[..., c:2 * c]
+        v = qkv[..., 2 * c:]
+        if mode == "global":
+            q = q.reshape(1, -1, c)
+            k = k.reshape(1, -1, c)
+            v = v.reshape(1, -1, c)
+            lq = lk = -1
+        elif mode == "cross":
+            k = _ring_neighbours(k)
+            v = _ring_neighbours(v)
+            lq, lk = N_TOK, 3 * N_TOK
+        else:
+            lq = lk = N_TOK
+        if mode == "global":
+            q = q.reshape(1, lq, h, d).transpose(1, 2)
+            k = k.reshape(1, lk, h, d).permute(0, 2, 3, 1)
+            v = v.reshape(1, lk, h, d).transpose(1, 2)
+        else:
+            q = q.reshape(-1, lq, h, d).transpose(1, 2)       # [B, h, Lq, d]
+            k = k.reshape(-1, lk, h, d).permute(0, 2, 3, 1)   # [B, h, d, Lk]
+            v = v.reshape(-1, lk, h, d).transpose(1, 2)       # [B, h, Lk, d]
+        a = torch.softmax(torch.matmul(q, k), dim=-1)
+        o = torch.matmul(a, v).transpose(1, 2).reshape(-1, N_TOK, c)  # back to [V, N, C]
+        return self.proj(o)
+
+
+class Block(nn.Module):
+    def __init__(self, mode, c=WIDTH, heads=HEADS, mlp_ratio=4):
+        super().__init__()
+        self.mode = mode
+        self.norm1 = nn.LayerNorm(c)
+        self.attn = Attention(c, heads)
+        self.norm2 = nn.LayerNorm(c)
+        self.mlp = nn.Sequential(nn.Linear(c, mlp_ratio * c), nn.GELU(), nn.Linear(mlp_ratio * c, c))
+
+    def forward(self, x):
+        x = x + self.attn(self.norm1(x), self.mode)
+        return x + self.mlp(self.norm2(x))
+
+
+class SMA(nn.Module):
+    """Sparse Metric Anchoring (paper eq. 7-10): dense tokens query the camera's anchors."""
+
+    def __init__(self, c=WIDTH, heads=HEADS, sigma0=0.15):
+        super().__init__()
+        self.c, self.h, self.d = c, heads, c // heads
+        self.pos = nn.Linear(4 * POS_OCTAVES, c // 4)
+        self.dep = nn.Linear(1 + 2 * len(DEP_FREQS), c // 2)
+        self.vis = nn.Linear(c, c // 4)
+        self.fuse = nn.Sequential(nn.Linear(c, c), nn.GELU(), nn.Linear(c, c))
+        self.norm_x = nn.LayerNorm(c)
+        self.q = nn.Linear(c, c)
+        self.kv = nn.Linear(c, 2 * c)
+        self.o = nn.Linear(c, c)
+        self.log_sigma = nn.Parameter(torch.tensor(math.log(sigma0)))
+        self.scale = 1.0 / math.sqrt(self.d)
+        n = torch.arange(N_TOK)
+        col = (n % COLS).float()
+        row = (n // COLS).float()
+        self.register_buffer("tok_col", col.view(1, 1, N_TOK), persistent=False)
+        self.register_buffer("tok_row", row.view(1, 1, N_TOK), persistent=False)
+        self.register_buffer("pc_x", ((col + 0.5) / COLS).view(1, N_TOK, 1), persistent=False)
+        self.register_buffer("pc_y", ((row + 0.5) / ROWS).view(1, N_TOK, 1), persistent=False)
+        self.register_buffer("pos_freq", (math.pi * 2.0 ** torch.arange(POS_OCTAVES).float()).view(1, 1, -1),
+                             persistent=False)
+        self.register_buffer("dep_freq", torch.tensor(DEP_FREQS).view(1, 1, -1), persistent=False)
+
+    def inv_sigma2(self):
+        ls = self.log_sigma.clamp(math.log(0.03), math.log(2.0))
+        return torch.exp(-2.0 * ls)
+
+    def forward(self, x, anchors, mask):
+        c, h, d = self.c, self.h, self.d
+        u = anchors[..., 0:1]  # [V, A, 1]
+        v = anchors[..., 1:2]
+        dep = anchors[..., 2:3]
+        # Bilinear sampling of the (normalized) token map at (u, v) as a MatMul with tent
+        # weights; clamping the continuous coordinate gives border-replicate behaviour and
+        # weights that sum to exactly 1. relu(1-|t|) = min(relu(1-t), relu(1+t)).
+        xs = torch.clamp(u * COLS - 0.5, 0.0, COLS - 1.0) - self.tok_col  # [V, A, N]
+        ys = torch.clamp(v * ROWS - 0.5, 0.0, ROWS - 1.0) - self.tok_row
+        wx = torch.minimum(F.relu(1.0 - xs), F.relu(1.0 + xs))
+        wy = torch.minimum(F.relu(1.0 - ys), F.relu(1.0 + ys))
+        xn = self.norm_x(x)
+        sampled = torch.matmul(wx * wy, xn)  # [V, A, C]
+        pu = u * self.pos_freq
+        pv = v * self.pos_freq
+        pos_f = torch.cat([torch.sin(pu), torch.cos(pu), torch.sin(pv), torch.cos(pv)], dim=-1)
+        ld = torch.log(torch.clamp(dep, min=DEPTH_MIN))
+        lf = ld * self.dep_freq
+        dep_f = torch.cat([ld, torch.sin(lf), torch.cos(lf)], dim=-1)
+        a = torch.cat([self.pos(pos_f), self.dep(dep_f), self.vis(sampled)], dim=-1)
+        a = self.fuse(a)  # [V, A, C]
+        kv = self.kv(a)
+        k = kv[..., :c].reshape(-1, ANCHORS, h, d).permute(0, 2, 3, 1)  # [V, h, d, A]
+        val = kv[..., c:].reshape(-1, ANCHORS, h, d).transpose(1, 2)    # [V, h, A, d]
+        q = (self.q(xn) * self.scale).reshape(-1, N_TOK, h, d).transpose(1, 2)  # [V, h, N, d]
+        # Spatial decay bias between patch centres and anchors, and the finite mask bias.
+        ua = u.transpose(1, 2)  # [V, 1, A]
+        va = v.transpose(1, 2)
+        dx = self.pc_x - ua
+        dy = self.pc_y - va
+        dist2 = dx * dx + dy * dy  # [V, N, A]
+        m = ((mask - 1.0) * 1e4).unsqueeze(1)  # [V, 1, A]: 0 valid, -1e4 invalid
+        bias = (m - dist2 * self.inv_sigma2()).unsqueeze(1)  # [V, 1, N, A]
+        att = torch.softmax(torch.matmul(q, k) + bias, dim=-1)
+        o = torch.matmul(att, val).transpose(1, 2).reshape(-1, N_TOK, c)
+        gate = torch.amax(mask, dim=1, keepdim=True).unsqueeze(-1)  # [V, 1, 1]: any valid anchor
+        return self.o(o) * gate
+
+
+def conv(cin, cout, k, s=1, p=0):
+    return nn.Conv2d(cin, cout, k, stride=s, padding=p)
+
+
+class SepConv3(nn.Module):
+    """3x3 conv as depthwise 3x3 + pointwise 1x1 (keeps the 6-camera budget under 3 GFLOP)."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.dw = nn.Conv2d(c, c, 3, padding=1, groups=c)
+        self.pw = nn.Conv2d(c, c, 1)
+
+    def forward(self, x):
+        return self.pw(self.dw(x))
+
+
+class DepthHead(nn.Module):
+    def __init__(self, c=WIDTH):
+        super().__init__()
+        self.tap_norm = nn.ModuleList([nn.LayerNorm(c) for _ in HEAD_TAPS])
+        self.tap_proj = nn.ModuleList([conv(c, 64, 1) for _ in HEAD_TAPS])
+        self.up8 = nn.ConvTranspose2d(64, 48, 2, stride=2)
+        self.conv8 = SepConv3(48)
+        self.up4 = nn.ConvTranspose2d(48, 32, 2, stride=2)
+        self.skip4 = conv(32, 32, 1)
+        self.conv4 = SepConv3(32)
+        self.up2 = nn.ConvTranspose2d(32, 16, 2, stride=2)
+        self.skip2 = conv(16, 16, 1)
+        self.conv2 = conv(16, 16, 1)
+        self.out = conv(16, 8, 1)
+
+    def forward(self, taps, s2, s4):
+        f = None
+        for t, norm, proj in zip(taps, self.tap_norm, self.tap_proj):
+            g = norm(t).transpose(1, 2).reshape(-1, WIDTH, ROWS, COLS)
+            g = proj(g)
+            f = g if f is None else f + g
+        f = F.relu(self.up8(F.relu(f)))
+        f = F.relu(self.conv8(f))
+        f = F.relu(self.up4(f) + self.skip4(s4))
+        f = F.relu(self.conv4(f))
+        f = F.relu(self.up2(f) + self.skip2(s2))
+        f = F.relu(self.conv2(f))
+        return F.pixel_shuffle(self.out(f), 2)  # [V, 2, 160, 288]
+
+
+class SurroundNexoSmall(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.stem1 = conv(3, 16, 3, 2, 1)
+        self.stem2 = conv(16, 32, 3, 2, 1)
+        self.patch = conv(32, WIDTH, 4, 4)
+        self.blocks = nn.ModuleList([Block(m) for m in SCHEDULE])
+        self.sma = nn.ModuleDict({str(i): SMA() for i in SMA_BLOCKS})
+        self.head = DepthHead()
+        self.log_d0 = math.log(10.0)
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=0.02)
+            nn.init.zeros_(m.bias)
+
+    def forward_raw(self, images, erpe, anchors, anchor_mask):
+        """-> log-depth [V,1,H,W] (before clamping) and confidence logit [V,1,H,W]."""
+        s2 = F.relu(self.stem1(images))   # [V, 16, 80, 144]
+        s4 = F.relu(self.stem2(s2))       # [V, 32, 40, 72]
+        x = self.patch(s4).reshape(-1, WIDTH, N_TOK).transpose(1, 2)  # [V, N, C]
+        x = x + erpe
+        taps = []
+        for i, blk in enumerate(self.blocks):
+            if i in SMA_BLOCKS:
+                x = x + self.sma[str(i)](x, anchors, anchor_mask)
+            x = blk(x)
+            if i in HEAD_TAPS:
+                taps.append(x)
+        out = self.head(taps, s2, s4)
+        return out[:, 0:1] + self.log_d0, out[:, 1:2]
+
+    def forward(self, images, erpe, anchors, anchor_mask):
+        logd, c = self.forward_raw(images, erpe, anchors, anchor_mask)
+        depth = torch.exp(torch.clamp(logd, math.log(DEPTH_MIN), math.log(DEPTH_MAX)))
+        conf = 1.0 + torch.exp(torch.clamp(c, -10.0, 10.0))
+        return depth, conf
+
+
+class Full(nn.Module):
+    """ERPE MLP + network, for training (fourier features in, depth out)."""
+
+    def __init__(self):
+        super().__init__()
+        self.erpe = ErpeMLP()
+        self.net = SurroundNexoSmall()
+
+    def forward_raw(self, images, fourier, anchors, mask):
+        return self.net.forward_raw(images, self.erpe(fourier), anchors, mask)
+
+    def forward(self, images, fourier, anchors, mask):
+        return self.net(images, self.erpe(fourier), anchors, mask)
