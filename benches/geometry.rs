@@ -12,9 +12,18 @@ fn benches(c: &mut Criterion) {
     let rig = shipped_rig("nuscenes").unwrap();
     let grid = PatchGrid::new(288, 160, 16).unwrap();
     let mut table = vec![0f32; rig.len() * grid.len() * FOURIER_DIM];
-    c.bench_function("erpe_precompute_6cam_288x160_p16", |b| b.iter(|| write_features(&rig, &grid, &mut table)));
+    c.bench_function("erpe_precompute_6cam_288x160_p16", |b| {
+        b.iter(|| write_features(&rig, &grid, &mut table))
+    });
 
-    let mut synth = Synth::new(rig.clone(), 3, SynthConfig { size: Some((288, 160)), ..Default::default() });
+    let mut synth = Synth::new(
+        rig.clone(),
+        3,
+        SynthConfig {
+            size: Some((288, 160)),
+            ..Default::default()
+        },
+    );
     let frame = synth.frame(0);
     let mut proj = AnchorProjector::new(&rig, 288, 160, AnchorConfig::default()).unwrap();
     let cloud = PointCloud::new(&frame.lidar, 5).unwrap();
@@ -35,7 +44,15 @@ fn benches(c: &mut Criterion) {
     let mut nolidar = Synth::new(
         rig.clone(),
         3,
-        SynthConfig { size: Some((288, 160)), lidar: nexo::synth::lidar::LidarConfig { azimuth_steps: 1, beams: 1, ..Default::default() }, ..Default::default() },
+        SynthConfig {
+            size: Some((288, 160)),
+            lidar: nexo::synth::lidar::LidarConfig {
+                azimuth_steps: 1,
+                beams: 1,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
     );
     g.bench_function("render_frame_6cam_288x160_cameras_only", |b| {
         b.iter(|| {

@@ -71,14 +71,20 @@ impl<'a> PointCloud<'a> {
         if stride < 3 {
             return Err(CloudError::Stride(stride));
         }
-        if data.len() % stride != 0 {
-            return Err(CloudError::Ragged { len: data.len(), stride });
+        if !data.len().is_multiple_of(stride) {
+            return Err(CloudError::Ragged {
+                len: data.len(),
+                stride,
+            });
         }
         Ok(PointCloud { data, stride })
     }
 
     pub fn empty() -> PointCloud<'static> {
-        PointCloud { data: &[], stride: 3 }
+        PointCloud {
+            data: &[],
+            stride: 3,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -103,20 +109,35 @@ pub enum BeamFilter {
     /// Keep `keep` of `total` beams, evenly spaced: ring index (5th float) with
     /// `ring % (total / keep) == 0`. Points without a ring column are binned by elevation
     /// over `[elev_min, elev_max]` degrees into `total` beams.
-    Beams { keep: u32, total: u32, elev_min: f32, elev_max: f32 },
+    Beams {
+        keep: u32,
+        total: u32,
+        elev_min: f32,
+        elev_max: f32,
+    },
 }
 
 impl BeamFilter {
     /// The HDL-32E subsets used for evaluation: 32, 8 or 4 beams.
     pub fn hdl32(keep: u32) -> BeamFilter {
-        BeamFilter::Beams { keep, total: 32, elev_min: -30.67, elev_max: 10.67 }
+        BeamFilter::Beams {
+            keep,
+            total: 32,
+            elev_min: -30.67,
+            elev_max: 10.67,
+        }
     }
 
     #[inline]
     fn keeps(&self, p: &[f32], sensor_height: f32) -> bool {
         match *self {
             BeamFilter::All => true,
-            BeamFilter::Beams { keep, total, elev_min, elev_max } => {
+            BeamFilter::Beams {
+                keep,
+                total,
+                elev_min,
+                elev_max,
+            } => {
                 let step = (total / keep.max(1)).max(1);
                 let ring = if p.len() >= 5 {
                     p[4] as i64
@@ -157,7 +178,11 @@ pub struct AnchorConfig {
 
 impl Default for AnchorConfig {
     fn default() -> Self {
-        AnchorConfig { count: 256, min_depth: 0.5, max_depth: 200.0 }
+        AnchorConfig {
+            count: 256,
+            min_depth: 0.5,
+            max_depth: 200.0,
+        }
     }
 }
 
@@ -186,7 +211,12 @@ impl CellGrid {
         let aspect = width as f64 / height as f64;
         let gx = ((cells * aspect).sqrt().round() as usize).clamp(1, CELLS_PER_ANCHOR * count);
         let gy = ((CELLS_PER_ANCHOR * count) / gx).max(1);
-        CellGrid { gx, gy, depth: [f32::INFINITY; MAX_CELLS], uv: [[0.0; 2]; MAX_CELLS] }
+        CellGrid {
+            gx,
+            gy,
+            depth: [f32::INFINITY; MAX_CELLS],
+            uv: [[0.0; 2]; MAX_CELLS],
+        }
     }
 
     fn clear(&mut self) {
@@ -227,7 +257,11 @@ impl CellGrid {
             if rank == next_rank {
                 let [u, v] = self.uv[c];
                 // Capacity is MAX_ANCHORS ≥ count ≥ take: push cannot fail.
-                let _ = out.push(Anchor { u, v, depth: self.depth[c] });
+                let _ = out.push(Anchor {
+                    u,
+                    v,
+                    depth: self.depth[c],
+                });
                 next_k += 1;
                 if next_k == take {
                     break;
@@ -247,7 +281,10 @@ pub struct AnchorSet {
 
 impl AnchorSet {
     fn with_cameras(n: usize) -> Box<AnchorSet> {
-        let mut set = Box::new(AnchorSet { cameras: HVec::new(), stats: AnchorStats::default() });
+        let mut set = Box::new(AnchorSet {
+            cameras: HVec::new(),
+            stats: AnchorStats::default(),
+        });
         for _ in 0..n {
             let _ = set.cameras.push(HVec::new());
         }
@@ -257,7 +294,11 @@ impl AnchorSet {
     /// Writes the model inputs: `anchors` [V, A, 3] and `anchor_mask` [V, A] (1 valid).
     pub fn write_tensors(&self, count: usize, anchors: &mut [f32], mask: &mut [f32]) {
         let v = self.cameras.len();
-        assert_eq!(anchors.len(), v * count * 3, "anchor tensor has the wrong size");
+        assert_eq!(
+            anchors.len(),
+            v * count * 3,
+            "anchor tensor has the wrong size"
+        );
         assert_eq!(mask.len(), v * count, "anchor mask has the wrong size");
         anchors.fill(0.0);
         mask.fill(0.0);
@@ -286,7 +327,12 @@ pub struct AnchorProjector {
 
 impl AnchorProjector {
     /// `rig` is the native calibration; `width × height` the network input size.
-    pub fn new(rig: &Rig, width: u32, height: u32, config: AnchorConfig) -> Result<AnchorProjector, AnchorError> {
+    pub fn new(
+        rig: &Rig,
+        width: u32,
+        height: u32,
+        config: AnchorConfig,
+    ) -> Result<AnchorProjector, AnchorError> {
         if config.count == 0 || config.count > MAX_ANCHORS {
             return Err(AnchorError::Count(config.count));
         }
@@ -309,11 +355,31 @@ impl AnchorProjector {
                 [m[(0, 1)] as f32, m[(1, 1)] as f32, m[(2, 1)] as f32],
                 [m[(0, 2)] as f32, m[(1, 2)] as f32, m[(2, 2)] as f32],
             ];
-            let t = [c.translation.x as f32, c.translation.y as f32, c.translation.z as f32];
-            let _ = cams.push(CamProj { r, t, fx: c.fx as f32, fy: c.fy as f32, cx: c.cx as f32, cy: c.cy as f32 });
+            let t = [
+                c.translation.x as f32,
+                c.translation.y as f32,
+                c.translation.z as f32,
+            ];
+            let _ = cams.push(CamProj {
+                r,
+                t,
+                fx: c.fx as f32,
+                fy: c.fy as f32,
+                cx: c.cx as f32,
+                cy: c.cy as f32,
+            });
         }
-        let grids = (0..rig.len()).map(|_| CellGrid::new(config.count, width, height)).collect();
-        Ok(AnchorProjector { config, cams, width, height, grids, set: AnchorSet::with_cameras(rig.len()) })
+        let grids = (0..rig.len())
+            .map(|_| CellGrid::new(config.count, width, height))
+            .collect();
+        Ok(AnchorProjector {
+            config,
+            cams,
+            width,
+            height,
+            grids,
+            set: AnchorSet::with_cameras(rig.len()),
+        })
     }
 
     pub fn config(&self) -> &AnchorConfig {
@@ -330,7 +396,10 @@ impl AnchorProjector {
         for g in self.grids.iter_mut() {
             g.clear();
         }
-        let mut stats = AnchorStats { points: cloud.len() as u32, ..Default::default() };
+        let mut stats = AnchorStats {
+            points: cloud.len() as u32,
+            ..Default::default()
+        };
         let (w, h) = (self.width as f32, self.height as f32);
         let (zmin, zmax) = (self.config.min_depth, self.config.max_depth);
         for i in 0..cloud.len() {

@@ -68,10 +68,23 @@ pub struct GridError {
 
 impl PatchGrid {
     pub fn new(width: u32, height: u32, patch: u32) -> Result<PatchGrid, GridError> {
-        if patch == 0 || width == 0 || height == 0 || width % patch != 0 || height % patch != 0 {
-            return Err(GridError { width, height, patch });
+        if patch == 0
+            || width == 0
+            || height == 0
+            || !width.is_multiple_of(patch)
+            || !height.is_multiple_of(patch)
+        {
+            return Err(GridError {
+                width,
+                height,
+                patch,
+            });
         }
-        Ok(PatchGrid { width, height, patch })
+        Ok(PatchGrid {
+            width,
+            height,
+            patch,
+        })
     }
 
     pub fn cols(&self) -> usize {
@@ -96,7 +109,10 @@ impl PatchGrid {
     pub fn centre(&self, i: usize) -> (f64, f64) {
         let p = self.patch as f64;
         let (r, c) = (i / self.cols(), i % self.cols());
-        (c as f64 * p + (p - 1.0) / 2.0, r as f64 * p + (p - 1.0) / 2.0)
+        (
+            c as f64 * p + (p - 1.0) / 2.0,
+            r as f64 * p + (p - 1.0) / 2.0,
+        )
     }
 }
 
@@ -109,7 +125,11 @@ pub fn spherical(r: &nalgebra::Vector3<f64>) -> (f64, f64) {
 /// Writes the (θ, φ) table [V, N, 2] for `rig` (native calibration) at `grid`.
 pub fn write_angles(rig: &Rig, grid: &PatchGrid, out: &mut [f32]) {
     let n = grid.len();
-    assert_eq!(out.len(), rig.len() * n * 2, "angle table has the wrong size");
+    assert_eq!(
+        out.len(),
+        rig.len() * n * 2,
+        "angle table has the wrong size"
+    );
     for (v, cam) in rig.cameras.iter().enumerate() {
         let cam = cam.resized(grid.width, grid.height);
         for i in 0..n {
@@ -132,7 +152,11 @@ pub fn angles(rig: &Rig, grid: &PatchGrid) -> Vec<f32> {
 /// model's `MLP_ray` (`models/erpe_mlp.onnx`).
 pub fn write_features(rig: &Rig, grid: &PatchGrid, out: &mut [f32]) {
     let n = grid.len();
-    assert_eq!(out.len(), rig.len() * n * FOURIER_DIM, "feature table has the wrong size");
+    assert_eq!(
+        out.len(),
+        rig.len() * n * FOURIER_DIM,
+        "feature table has the wrong size"
+    );
     for (v, cam) in rig.cameras.iter().enumerate() {
         let cam = cam.resized(grid.width, grid.height);
         for i in 0..n {

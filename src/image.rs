@@ -21,16 +21,24 @@ pub fn read_png_rgb(path: &Path) -> std::io::Result<(u32, u32, Vec<u8>)> {
     let mut dec = png::Decoder::new(std::io::BufReader::new(file));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
     let mut reader = dec.read_info().map_err(std::io::Error::other)?;
-    let size = reader.output_buffer_size().ok_or_else(|| std::io::Error::other("png: image too large"))?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| std::io::Error::other("png: image too large"))?;
     let mut buf = vec![0; size];
     let info = reader.next_frame(&mut buf).map_err(std::io::Error::other)?;
     buf.truncate(info.buffer_size());
     let (w, h) = (info.width, info.height);
     let rgb = match info.color_type {
         png::ColorType::Rgb => buf,
-        png::ColorType::Rgba => buf.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+        png::ColorType::Rgba => buf
+            .chunks_exact(4)
+            .flat_map(|p| [p[0], p[1], p[2]])
+            .collect(),
         png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
-        png::ColorType::GrayscaleAlpha => buf.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
+        png::ColorType::GrayscaleAlpha => buf
+            .chunks_exact(2)
+            .flat_map(|p| [p[0], p[0], p[0]])
+            .collect(),
         png::ColorType::Indexed => return Err(std::io::Error::other("png: palette not expanded")),
     };
     Ok((w, h, rgb))
@@ -39,9 +47,15 @@ pub fn read_png_rgb(path: &Path) -> std::io::Result<(u32, u32, Vec<u8>)> {
 /// Turbo colour map (Google, polynomial approximation), t ∈ [0, 1].
 pub fn turbo(t: f32) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0) as f64;
-    let r = 0.13572138 + t * (4.61539260 + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
-    let g = 0.09140261 + t * (2.19418839 + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
-    let b = 0.10667330 + t * (12.64194608 + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
+    let r = 0.13572138
+        + t * (4.61539260
+            + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
+    let g = 0.09140261
+        + t * (2.19418839
+            + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
+    let b = 0.10667330
+        + t * (12.64194608
+            + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
     let c = |v: f64| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
     [c(r), c(g), c(b)]
 }
@@ -65,7 +79,15 @@ pub fn colorize_depth(depth: &[f32], max_depth: f32) -> Vec<u8> {
 
 /// Colour-maps an error map in [0, max] (0 → dark blue, max → red).
 pub fn colorize_error(err: &[f32], max: f32) -> Vec<u8> {
-    err.iter().flat_map(|&e| if e.is_finite() { turbo(e / max) } else { [0, 0, 0] }).collect()
+    err.iter()
+        .flat_map(|&e| {
+            if e.is_finite() {
+                turbo(e / max)
+            } else {
+                [0, 0, 0]
+            }
+        })
+        .collect()
 }
 
 /// Tiles equally sized RGB images into a grid of `cols` columns.

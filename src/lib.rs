@@ -18,8 +18,14 @@ pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("size {s:?} is not WxH (e.g. 288x160)"))?;
-    let w: u32 = w.trim().parse().map_err(|_| format!("size {s:?}: bad width"))?;
-    let h: u32 = h.trim().parse().map_err(|_| format!("size {s:?}: bad height"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .map_err(|_| format!("size {s:?}: bad width"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .map_err(|_| format!("size {s:?}: bad height"))?;
     if w == 0 || h == 0 || w > 16384 || h > 16384 {
         return Err(format!("size {s:?}: width and height must be in 1..=16384"));
     }

@@ -23,7 +23,10 @@ impl NpyElement for f32 {
         w.write_all(&buf)
     }
     fn read_le(bytes: &[u8]) -> Vec<f32> {
-        bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
     }
 }
 
@@ -40,7 +43,11 @@ impl NpyElement for u8 {
 
 fn header(descr: &str, shape: &[usize]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_s = if shape.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let shape_s = if shape.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
     let mut dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
     // magic(6) + version(2) + len(2) + dict + '\n' padded to a multiple of 64.
     let total = 10 + dict.len() + 1;
@@ -56,7 +63,10 @@ fn header(descr: &str, shape: &[usize]) -> Vec<u8> {
 pub fn write<T: NpyElement>(w: &mut dyn Write, shape: &[usize], data: &[T]) -> io::Result<()> {
     let n: usize = shape.iter().product();
     if n != data.len() {
-        return Err(io::Error::new(io::ErrorKind::InvalidInput, "npy: shape does not match data length"));
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            "npy: shape does not match data length",
+        ));
     }
     w.write_all(&header(T::DESCR, shape))?;
     T::write_le(data, w)
@@ -77,10 +87,16 @@ pub fn parse<T: NpyElement>(bytes: &[u8]) -> io::Result<(Vec<usize>, Vec<T>)> {
     }
     let (hlen, start): (usize, usize) = match bytes[6] {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
+        2 | 3 if bytes.len() >= 12 => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
         _ => return Err(bad("unsupported version")),
     };
-    let end = start.checked_add(hlen).filter(|e| *e <= bytes.len()).ok_or_else(|| bad("truncated header"))?;
+    let end = start
+        .checked_add(hlen)
+        .filter(|e| *e <= bytes.len())
+        .ok_or_else(|| bad("truncated header"))?;
     let h = std::str::from_utf8(&bytes[start..end]).map_err(|_| bad("header is not text"))?;
     if !h.contains(&format!("'descr': '{}'", T::DESCR)) {
         return Err(bad(&format!("expected dtype {}, header {h:?}", T::DESCR)));
@@ -96,10 +112,17 @@ pub fn parse<T: NpyElement>(bytes: &[u8]) -> io::Result<(Vec<usize>, Vec<T>)> {
         .filter(|t| !t.is_empty())
         .map(|t| t.parse().map_err(|_| bad("bad shape")))
         .collect::<Result<_, _>>()?;
-    let n = shape.iter().try_fold(1usize, |a, d| a.checked_mul(*d)).ok_or_else(|| bad("shape overflows"))?;
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, d| a.checked_mul(*d))
+        .ok_or_else(|| bad("shape overflows"))?;
     let body = &bytes[end..];
     if body.len() != n * T::SIZE {
-        return Err(bad(&format!("data has {} bytes, shape needs {}", body.len(), n * T::SIZE)));
+        return Err(bad(&format!(
+            "data has {} bytes, shape needs {}",
+            body.len(),
+            n * T::SIZE
+        )));
     }
     Ok((shape, T::read_le(body)))
 }

@@ -2,8 +2,8 @@
 
 use nalgebra::Vector3;
 use nexo::calib::{
-    nuscenes, parse_rig_toml, resolve_rig, rig_to_toml, ros, shipped_rig, CalibError, Rig, MAX_CAMERAS,
-    SHIPPED_RIGS,
+    nuscenes, parse_rig_toml, resolve_rig, rig_to_toml, ros, shipped_rig, CalibError, Rig,
+    MAX_CAMERAS, SHIPPED_RIGS,
 };
 
 const FRONT: &str = r#"
@@ -22,7 +22,13 @@ translation = [1.70, 0.02, 1.51]
 fn with(field: &str, value: &str) -> String {
     FRONT
         .lines()
-        .map(|l| if l.starts_with(&format!("{field} =")) { format!("{field} = {value}") } else { l.to_string() })
+        .map(|l| {
+            if l.starts_with(&format!("{field} =")) {
+                format!("{field} = {value}")
+            } else {
+                l.to_string()
+            }
+        })
         .collect::<Vec<_>>()
         .join("\n")
 }
@@ -32,7 +38,10 @@ fn parses_the_documented_example() {
     let rig = parse_rig_toml(FRONT).unwrap();
     assert_eq!(rig.len(), 1);
     let c = &rig.cameras[0];
-    assert_eq!((c.name.as_str(), c.width, c.height), ("CAM_FRONT", 1600, 900));
+    assert_eq!(
+        (c.name.as_str(), c.width, c.height),
+        ("CAM_FRONT", 1600, 900)
+    );
     // Optical axis points forward in the ego frame.
     let z = c.rotation * Vector3::z();
     assert!(z.x > 0.999, "{z}");
@@ -50,7 +59,10 @@ fn quaternion_sign_does_not_matter() {
 fn rotation_matrix_is_accepted_instead_of_quaternion() {
     let a = parse_rig_toml(FRONT).unwrap();
     let m = a.cameras[0].rotation.matrix();
-    let rows: Vec<String> = (0..3).flat_map(|r| (0..3).map(move |c| (r, c))).map(|(r, c)| format!("{:?}", m[(r, c)])).collect();
+    let rows: Vec<String> = (0..3)
+        .flat_map(|r| (0..3).map(move |c| (r, c)))
+        .map(|(r, c)| format!("{:?}", m[(r, c)]))
+        .collect();
     let text = FRONT.replace(
         "rotation = [0.4998, -0.5030, 0.4997, -0.4973]   # camera->ego quaternion, w x y z (nuScenes order)",
         &format!("rotation_matrix = [{}]", rows.join(", ")),
@@ -67,8 +79,15 @@ fn toml_round_trip_preserves_every_shipped_rig() {
         assert_eq!(rig.len(), back.len());
         for (a, b) in rig.cameras.iter().zip(&back.cameras) {
             assert_eq!(a.name, b.name);
-            assert_eq!((a.width, a.height, a.fx, a.fy, a.cx, a.cy), (b.width, b.height, b.fx, b.fy, b.cx, b.cy));
-            assert!((a.rotation.matrix() - b.rotation.matrix()).norm() < 1e-12, "{name}/{}", a.name);
+            assert_eq!(
+                (a.width, a.height, a.fx, a.fy, a.cx, a.cy),
+                (b.width, b.height, b.fx, b.fy, b.cx, b.cy)
+            );
+            assert!(
+                (a.rotation.matrix() - b.rotation.matrix()).norm() < 1e-12,
+                "{name}/{}",
+                a.name
+            );
             assert_eq!(a.translation, b.translation);
         }
     }
@@ -83,8 +102,14 @@ fn resolve_accepts_names_and_files() {
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join("rig.toml");
     std::fs::write(&p, FRONT).unwrap();
-    assert_eq!(resolve_rig(p.to_str().unwrap()).unwrap().cameras[0].name, "CAM_FRONT");
-    assert!(matches!(resolve_rig("/no/such/rig.toml"), Err(CalibError::Io { .. })));
+    assert_eq!(
+        resolve_rig(p.to_str().unwrap()).unwrap().cameras[0].name,
+        "CAM_FRONT"
+    );
+    assert!(matches!(
+        resolve_rig("/no/such/rig.toml"),
+        Err(CalibError::Io { .. })
+    ));
 }
 
 #[test]
@@ -100,7 +125,11 @@ fn shipped_nuscenes_matches_field_notes() {
     ];
     for (name, yaw, fx) in expect {
         let c = rig.cameras.iter().find(|c| c.name == name).unwrap();
-        assert!((c.yaw().to_degrees() - yaw).abs() < 0.6, "{name}: yaw {}", c.yaw().to_degrees());
+        assert!(
+            (c.yaw().to_degrees() - yaw).abs() < 0.6,
+            "{name}: yaw {}",
+            c.yaw().to_degrees()
+        );
         assert_eq!(c.fx, fx);
     }
     // Ring order: each camera's neighbours are adjacent in the list.
@@ -114,19 +143,61 @@ fn err(text: &str) -> CalibError {
 
 #[test]
 fn validation_errors_name_camera_and_field() {
-    assert!(matches!(err(&with("fx", "nan")), CalibError::NonFinite { field: "fx", .. }));
-    assert!(matches!(err(&with("cy", "inf")), CalibError::NonFinite { field: "cy", .. }));
-    assert!(matches!(err(&with("translation", "[1.0, nan, 0.0]")), CalibError::NonFinite { .. }));
-    assert!(matches!(err(&with("fx", "0.0")), CalibError::NonPositive { field: "fx", .. }));
-    assert!(matches!(err(&with("fy", "-3")), CalibError::NonPositive { field: "fy", .. }));
-    assert!(matches!(err(&with("width", "0")), CalibError::ZeroSize { field: "width", .. }));
-    assert!(matches!(err(&with("height", "0")), CalibError::ZeroSize { field: "height", .. }));
-    assert!(matches!(err(&with("cx", "5000.0")), CalibError::PrincipalPoint { field: "cx", .. }));
-    assert!(matches!(err(&with("cy", "-900.0")), CalibError::PrincipalPoint { field: "cy", .. }));
-    assert!(matches!(err(&with("rotation", "[0.9, 0.1, 0.0, 0.0]")), CalibError::QuaternionNorm { .. }));
-    assert!(matches!(err(&with("rotation", "[1.0, 0.0]")), CalibError::Arity { field: "rotation", .. }));
+    assert!(matches!(
+        err(&with("fx", "nan")),
+        CalibError::NonFinite { field: "fx", .. }
+    ));
+    assert!(matches!(
+        err(&with("cy", "inf")),
+        CalibError::NonFinite { field: "cy", .. }
+    ));
+    assert!(matches!(
+        err(&with("translation", "[1.0, nan, 0.0]")),
+        CalibError::NonFinite { .. }
+    ));
+    assert!(matches!(
+        err(&with("fx", "0.0")),
+        CalibError::NonPositive { field: "fx", .. }
+    ));
+    assert!(matches!(
+        err(&with("fy", "-3")),
+        CalibError::NonPositive { field: "fy", .. }
+    ));
+    assert!(matches!(
+        err(&with("width", "0")),
+        CalibError::ZeroSize { field: "width", .. }
+    ));
+    assert!(matches!(
+        err(&with("height", "0")),
+        CalibError::ZeroSize {
+            field: "height",
+            ..
+        }
+    ));
+    assert!(matches!(
+        err(&with("cx", "5000.0")),
+        CalibError::PrincipalPoint { field: "cx", .. }
+    ));
+    assert!(matches!(
+        err(&with("cy", "-900.0")),
+        CalibError::PrincipalPoint { field: "cy", .. }
+    ));
+    assert!(matches!(
+        err(&with("rotation", "[0.9, 0.1, 0.0, 0.0]")),
+        CalibError::QuaternionNorm { .. }
+    ));
+    assert!(matches!(
+        err(&with("rotation", "[1.0, 0.0]")),
+        CalibError::Arity {
+            field: "rotation",
+            ..
+        }
+    ));
     let e = err(&with("fx", "nan"));
-    assert!(e.to_string().contains("CAM_FRONT") && e.to_string().contains("fx"), "{e}");
+    assert!(
+        e.to_string().contains("CAM_FRONT") && e.to_string().contains("fx"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -143,12 +214,24 @@ fn bad_rotation_matrices_are_refused() {
             &format!("rotation_matrix = {m}"),
         )
     };
-    assert!(matches!(err(&text("[1, 0, 0, 0, 1, 0, 0, 0, 1.01]")), CalibError::NotOrthonormal { .. }));
+    assert!(matches!(
+        err(&text("[1, 0, 0, 0, 1, 0, 0, 0, 1.01]")),
+        CalibError::NotOrthonormal { .. }
+    ));
     // A reflection is orthonormal but has det −1.
-    assert!(matches!(err(&text("[1, 0, 0, 0, 1, 0, 0, 0, -1]")), CalibError::Determinant { .. }));
-    assert!(matches!(err(&text("[1, 0, 0, 0, 1, 0, 0, 0]")), CalibError::Arity { .. }));
+    assert!(matches!(
+        err(&text("[1, 0, 0, 0, 1, 0, 0, 0, -1]")),
+        CalibError::Determinant { .. }
+    ));
+    assert!(matches!(
+        err(&text("[1, 0, 0, 0, 1, 0, 0, 0]")),
+        CalibError::Arity { .. }
+    ));
     // Both or neither rotation form.
-    let both = FRONT.replace("translation =", "rotation_matrix = [1, 0, 0, 0, 1, 0, 0, 0, 1]\ntranslation =");
+    let both = FRONT.replace(
+        "translation =",
+        "rotation_matrix = [1, 0, 0, 0, 1, 0, 0, 0, 1]\ntranslation =",
+    );
     assert!(matches!(err(&both), CalibError::RotationSpec { .. }));
 }
 
@@ -156,12 +239,20 @@ fn bad_rotation_matrices_are_refused() {
 fn rig_level_validation() {
     assert!(matches!(err(""), CalibError::NoCameras));
     assert!(matches!(err("camera = []"), CalibError::NoCameras));
-    assert!(matches!(err(&format!("{FRONT}\n{FRONT}")), CalibError::DuplicateName { .. }));
-    let many: String = (0..MAX_CAMERAS + 1).map(|i| FRONT.replace("CAM_FRONT", &format!("C{i}"))).collect();
+    assert!(matches!(
+        err(&format!("{FRONT}\n{FRONT}")),
+        CalibError::DuplicateName { .. }
+    ));
+    let many: String = (0..MAX_CAMERAS + 1)
+        .map(|i| FRONT.replace("CAM_FRONT", &format!("C{i}")))
+        .collect();
     assert!(matches!(err(&many), CalibError::TooManyCameras { .. }));
     assert!(matches!(err("this is = not toml ["), CalibError::Parse(_)));
     assert!(matches!(err(&with("fx", "\"big\"")), CalibError::Parse(_)));
-    assert!(matches!(err(&with("name", "\"\"")), CalibError::BadName { .. }));
+    assert!(matches!(
+        err(&with("name", "\"\"")),
+        CalibError::BadName { .. }
+    ));
 }
 
 #[test]
@@ -177,22 +268,32 @@ fn resize_follows_the_pixel_centre_convention() {
     let p = c.cam_to_ego(&Vector3::new(2.0, -1.0, 10.0));
     let (u, v) = c.project_cam(&c.ego_to_cam(&p));
     let (u2, v2) = r.project_cam(&r.ego_to_cam(&p));
-    assert!(((u + 0.5) * sx - (u2 + 0.5)).abs() < 1e-9 && ((v + 0.5) * sy - (v2 + 0.5)).abs() < 1e-9);
+    assert!(
+        ((u + 0.5) * sx - (u2 + 0.5)).abs() < 1e-9 && ((v + 0.5) * sy - (v2 + 0.5)).abs() < 1e-9
+    );
 }
 
 #[test]
 fn project_unproject_round_trip() {
     for name in SHIPPED_RIGS {
         for c in &shipped_rig(name).unwrap().cameras {
-            for (k, &(u, v, z)) in [(0.0, 0.0, 1.0), (100.5, 300.25, 7.5), (800.0, 450.0, 80.0), (1599.0, 899.0, 0.3)]
-                .iter()
-                .enumerate()
+            for (k, &(u, v, z)) in [
+                (0.0, 0.0, 1.0),
+                (100.5, 300.25, 7.5),
+                (800.0, 450.0, 80.0),
+                (1599.0, 899.0, 0.3),
+            ]
+            .iter()
+            .enumerate()
             {
                 let p_ego = c.cam_to_ego(&c.unproject_cam(u, v, z));
                 let pc = c.ego_to_cam(&p_ego);
                 let (u2, v2) = c.project_cam(&pc);
                 assert!((pc.z - z).abs() < 1e-9, "{name} case {k}");
-                assert!((u2 - u).abs() < 1e-6 && (v2 - v).abs() < 1e-6, "{name} case {k}");
+                assert!(
+                    (u2 - u).abs() < 1e-6 && (v2 - v).abs() < 1e-6,
+                    "{name} case {k}"
+                );
                 // And metric: unproject the projection, compare in metres.
                 let back = c.cam_to_ego(&c.unproject_cam(u2, v2, pc.z));
                 assert!((back - p_ego).norm() < 1e-4, "{name} case {k}");
@@ -248,8 +349,18 @@ fn projection_matches_nuscenes_devkit_view_points() {
         for ((p, px), d) in case.points_ego.iter().zip(&case.pixels).zip(&case.depth) {
             let pc = cam.ego_to_cam(&Vector3::new(p[0], p[1], p[2]));
             let (u, v) = cam.project_cam(&pc);
-            assert!((pc.z - d).abs() < 1e-9, "{}: depth {} vs {}", case.channel, pc.z, d);
-            assert!((u - px[0]).abs() < 1e-6 && (v - px[1]).abs() < 1e-6, "{}: ({u}, {v}) vs {px:?}", case.channel);
+            assert!(
+                (pc.z - d).abs() < 1e-9,
+                "{}: depth {} vs {}",
+                case.channel,
+                pc.z,
+                d
+            );
+            assert!(
+                (u - px[0]).abs() < 1e-6 && (v - px[1]).abs() < 1e-6,
+                "{}: ({u}, {v}) vs {px:?}",
+                case.channel
+            );
             checked += 1;
         }
     }
@@ -266,8 +377,14 @@ fn nuscenes_import_round_trip_and_errors() {
         assert!((a.rotation.matrix() - b.rotation.matrix()).norm() < 1e-12);
         assert_eq!((a.fx, a.cx, a.cy), (b.fx, b.cx, b.cy));
     }
-    assert!(matches!(nuscenes::import_nuscenes("[", &sensor, 1600, 900), Err(CalibError::Import(_))));
-    assert!(matches!(nuscenes::import_nuscenes("[]", &sensor, 1600, 900), Err(CalibError::Import(_))));
+    assert!(matches!(
+        nuscenes::import_nuscenes("[", &sensor, 1600, 900),
+        Err(CalibError::Import(_))
+    ));
+    assert!(matches!(
+        nuscenes::import_nuscenes("[]", &sensor, 1600, 900),
+        Err(CalibError::Import(_))
+    ));
     let bad = calib.replacen("\"rotation\":[", "\"rotation\":[5.0,", 1);
     assert!(nuscenes::import_nuscenes(&bad, &sensor, 1600, 900).is_err());
 }
@@ -294,26 +411,47 @@ distortion_model: plumb_bob
 "#;
     // ROS order x, y, z, w of the CAM_FRONT quaternion (w x y z = 0.4998, -0.5030, 0.4997, -0.4973).
     let ext = "translation: {x: 1.70, y: 0.02, z: 1.51}\nrotation: {x: -0.5030, y: 0.4997, z: -0.4973, w: 0.4998}\n";
-    let stamped = format!("header: {{frame_id: base_link}}\ntransform:\n  translation: {{x: 1.70, y: 0.02, z: 1.51}}\n  rotation: {{x: -0.5030, y: 0.4997, z: -0.4973, w: 0.4998}}\n");
+    let stamped = "header: {frame_id: base_link}\ntransform:\n  translation: {x: 1.70, y: 0.02, z: 1.51}\n  rotation: {x: -0.5030, y: 0.4997, z: -0.4973, w: 0.4998}\n".to_string();
     let reference = &parse_rig_toml(FRONT).unwrap().cameras[0];
     for (info, ext) in [(msg, ext.to_string()), (file, stamped)] {
         let c = ros::import_ros(info, &ext, None).unwrap();
-        assert_eq!((c.width, c.height, c.fx, c.fy, c.cx, c.cy), (1600, 900, 1266.4, 1266.4, 816.3, 491.5));
+        assert_eq!(
+            (c.width, c.height, c.fx, c.fy, c.cx, c.cy),
+            (1600, 900, 1266.4, 1266.4, 816.3, 491.5)
+        );
         assert!((c.rotation.matrix() - reference.rotation.matrix()).norm() < 1e-9);
         assert_eq!(c.translation, reference.translation);
     }
-    assert_eq!(ros::import_ros(msg, ext, None).unwrap().name, "cam_front_optical");
+    assert_eq!(
+        ros::import_ros(msg, ext, None).unwrap().name,
+        "cam_front_optical"
+    );
     assert_eq!(ros::import_ros(file, ext, Some("X")).unwrap().name, "X");
     // Errors.
-    assert!(matches!(ros::import_ros("width: 3", ext, None), Err(CalibError::Import(_))));
+    assert!(matches!(
+        ros::import_ros("width: 3", ext, None),
+        Err(CalibError::Import(_))
+    ));
     assert!(ros::import_ros(msg, "translation: {x: 1}", None).is_err());
     assert!(matches!(
-        ros::import_ros(msg, "translation: {x: 0, y: 0, z: 0}\nrotation: {x: 0, y: 0, z: 0, w: 2}", None),
+        ros::import_ros(
+            msg,
+            "translation: {x: 0, y: 0, z: 0}\nrotation: {x: 0, y: 0, z: 0, w: 2}",
+            None
+        ),
         Err(CalibError::QuaternionNorm { .. })
     ));
-    let bad_k = msg.replace("k: [1266.4,", "k: [-1266.4,").replace("p: [1266.4,", "p: [0.0,");
-    assert!(matches!(ros::import_ros(&bad_k, ext, None), Err(CalibError::NonPositive { .. })));
+    let bad_k = msg
+        .replace("k: [1266.4,", "k: [-1266.4,")
+        .replace("p: [1266.4,", "p: [0.0,");
+    assert!(matches!(
+        ros::import_ros(&bad_k, ext, None),
+        Err(CalibError::NonPositive { .. })
+    ));
     // A rig of ROS cameras survives the TOML round trip.
     let rig = Rig::new(vec![ros::import_ros(msg, ext, None).unwrap()]).unwrap();
-    assert_eq!(parse_rig_toml(&rig_to_toml(&rig)).unwrap().cameras[0].name, "cam_front_optical");
+    assert_eq!(
+        parse_rig_toml(&rig_to_toml(&rig)).unwrap().cameras[0].name,
+        "cam_front_optical"
+    );
 }

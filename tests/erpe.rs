@@ -4,7 +4,9 @@ use std::f64::consts::{FRAC_PI_2, PI};
 
 use nalgebra::{Rotation3, Vector3};
 use nexo::calib::{shipped_rig, Rig};
-use nexo::erpe::{angles, features, fourier_features, spherical, PatchGrid, FOURIER_DIM, FOURIER_OCTAVES};
+use nexo::erpe::{
+    angles, features, fourier_features, spherical, PatchGrid, FOURIER_DIM, FOURIER_OCTAVES,
+};
 
 fn grid() -> PatchGrid {
     PatchGrid::new(288, 160, 16).unwrap()
@@ -27,16 +29,30 @@ fn optical_axis_gives_yaw_and_pitch() {
         let c = cam.resized(288, 160);
         let (theta, phi) = spherical(&c.ray_ego(c.cx, c.cy));
         let dyaw = (theta - cam.yaw() + PI).rem_euclid(2.0 * PI) - PI;
-        assert!(dyaw.abs() < 1e-9, "{}: θ {theta} vs yaw {}", cam.name, cam.yaw());
+        assert!(
+            dyaw.abs() < 1e-9,
+            "{}: θ {theta} vs yaw {}",
+            cam.name,
+            cam.yaw()
+        );
         assert!((phi - cam.pitch()).abs() < 1e-9);
     }
     // The front camera's central patches straddle the optical axis: within one patch angle.
     let front = &rig.cameras[0];
-    let t = angles(&Rig { cameras: vec![front.clone()] }, &grid());
+    let t = angles(
+        &Rig {
+            cameras: vec![front.clone()],
+        },
+        &grid(),
+    );
     let g = grid();
     let i = 5 * g.cols() + 9; // patch whose centre is nearest (cx', cy')
     let patch_angle = 16.0 / front.resized(288, 160).fx;
-    assert!((t[i * 2] as f64 - front.yaw()).abs() < patch_angle, "θ {}", t[i * 2]);
+    assert!(
+        (t[i * 2] as f64 - front.yaw()).abs() < patch_angle,
+        "θ {}",
+        t[i * 2]
+    );
     assert!((t[i * 2 + 1] as f64 - front.pitch()).abs() < patch_angle);
     assert!(front.yaw().to_degrees().abs() < 1.0);
 }
@@ -60,15 +76,33 @@ fn turning_a_camera_left_by_90_degrees_shifts_theta_by_half_pi() {
 #[test]
 fn rays_behind_the_car_wrap_at_pi() {
     let rig = shipped_rig("nuscenes").unwrap();
-    let back = rig.cameras.iter().find(|c| c.name == "CAM_BACK").unwrap().clone();
-    let t = angles(&Rig { cameras: vec![back] }, &grid());
+    let back = rig
+        .cameras
+        .iter()
+        .find(|c| c.name == "CAM_BACK")
+        .unwrap()
+        .clone();
+    let t = angles(
+        &Rig {
+            cameras: vec![back],
+        },
+        &grid(),
+    );
     let g = grid();
     let thetas: Vec<f32> = (0..g.len()).map(|i| t[i * 2]).collect();
-    assert!(thetas.iter().all(|th| th.abs() > 2.0), "all rays point backwards");
+    assert!(
+        thetas.iter().all(|th| th.abs() > 2.0),
+        "all rays point backwards"
+    );
     // Looking backwards, image-right is the car's left (ego +y): θ just below +π there,
     // and just above −π at image-left; the seam runs through the middle of the image.
     let row = 5 * g.cols();
-    assert!(thetas[row] < -2.3 && thetas[row + g.cols() - 1] > 2.3, "{} {}", thetas[row], thetas[row + g.cols() - 1]);
+    assert!(
+        thetas[row] < -2.3 && thetas[row + g.cols() - 1] > 2.3,
+        "{} {}",
+        thetas[row],
+        thetas[row + g.cols() - 1]
+    );
     assert!(thetas.iter().all(|th| th.abs() <= PI as f32));
     // The Fourier features are continuous across the seam.
     let mut a = [0f32; FOURIER_DIM];
@@ -98,7 +132,12 @@ fn fourier_features_match_committed_vectors() {
     for c in &f.cases {
         fourier_features(c.theta, c.phi, &mut out);
         for (k, (a, b)) in out.iter().zip(&c.features).enumerate() {
-            assert!((a - b).abs() < 1e-6, "θ {} φ {} feature {k}: {a} vs {b}", c.theta, c.phi);
+            assert!(
+                (a - b).abs() < 1e-6,
+                "θ {} φ {} feature {k}: {a} vs {b}",
+                c.theta,
+                c.phi
+            );
         }
     }
 }

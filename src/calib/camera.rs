@@ -38,7 +38,8 @@ impl Camera {
     /// Ego-frame point → camera frame.
     #[inline]
     pub fn ego_to_cam(&self, p: &Vector3<f64>) -> Vector3<f64> {
-        self.rotation.inverse_transform_vector(&(p - self.translation))
+        self.rotation
+            .inverse_transform_vector(&(p - self.translation))
     }
 
     /// Camera-frame point → ego frame.
@@ -120,32 +121,60 @@ impl Camera {
     pub fn validate(&self) -> Result<(), CalibError> {
         let cam = || self.name.clone();
         if self.width == 0 {
-            return Err(CalibError::ZeroSize { camera: cam(), field: "width" });
+            return Err(CalibError::ZeroSize {
+                camera: cam(),
+                field: "width",
+            });
         }
         if self.height == 0 {
-            return Err(CalibError::ZeroSize { camera: cam(), field: "height" });
+            return Err(CalibError::ZeroSize {
+                camera: cam(),
+                field: "height",
+            });
         }
-        for (field, value) in [("fx", self.fx), ("fy", self.fy), ("cx", self.cx), ("cy", self.cy)] {
+        for (field, value) in [
+            ("fx", self.fx),
+            ("fy", self.fy),
+            ("cx", self.cx),
+            ("cy", self.cy),
+        ] {
             if !value.is_finite() {
-                return Err(CalibError::NonFinite { camera: cam(), field, value });
+                return Err(CalibError::NonFinite {
+                    camera: cam(),
+                    field,
+                    value,
+                });
             }
         }
         for (i, value) in self.translation.iter().enumerate() {
             if !value.is_finite() {
                 let field = ["translation[0]", "translation[1]", "translation[2]"][i];
-                return Err(CalibError::NonFinite { camera: cam(), field, value: *value });
+                return Err(CalibError::NonFinite {
+                    camera: cam(),
+                    field,
+                    value: *value,
+                });
             }
         }
         for (field, value) in [("fx", self.fx), ("fy", self.fy)] {
             if value <= 0.0 {
-                return Err(CalibError::NonPositive { camera: cam(), field, value });
+                return Err(CalibError::NonPositive {
+                    camera: cam(),
+                    field,
+                    value,
+                });
             }
         }
         // "Far outside": more than half an image beyond either border.
         for (field, value, size) in [("cx", self.cx, self.width), ("cy", self.cy, self.height)] {
             let s = size as f64;
             if value < -0.5 * s || value > 1.5 * s {
-                return Err(CalibError::PrincipalPoint { camera: cam(), field, value, size });
+                return Err(CalibError::PrincipalPoint {
+                    camera: cam(),
+                    field,
+                    value,
+                    size,
+                });
             }
         }
         validate_rotation_matrix(&self.name, self.rotation.matrix())
@@ -155,15 +184,25 @@ impl Camera {
 /// Checks that `r` is a proper rotation: ‖RᵀR − I‖_F ≤ 1e-4 and det(R) = +1 (within 1e-4).
 pub(crate) fn validate_rotation_matrix(camera: &str, r: &Matrix3<f64>) -> Result<(), CalibError> {
     if let Some(v) = r.iter().find(|v| !v.is_finite()) {
-        return Err(CalibError::NonFinite { camera: camera.into(), field: "rotation", value: *v });
+        return Err(CalibError::NonFinite {
+            camera: camera.into(),
+            field: "rotation",
+            value: *v,
+        });
     }
     let error = (r.transpose() * r - Matrix3::identity()).norm();
     if error > 1e-4 {
-        return Err(CalibError::NotOrthonormal { camera: camera.into(), error });
+        return Err(CalibError::NotOrthonormal {
+            camera: camera.into(),
+            error,
+        });
     }
     let det = r.determinant();
     if (det - 1.0).abs() > 1e-4 {
-        return Err(CalibError::Determinant { camera: camera.into(), det });
+        return Err(CalibError::Determinant {
+            camera: camera.into(),
+            det,
+        });
     }
     Ok(())
 }
@@ -172,12 +211,19 @@ pub(crate) fn validate_rotation_matrix(camera: &str, r: &Matrix3<f64>) -> Result
 /// 1e-3 of 1 are renormalized; q and −q give the same rotation.
 pub(crate) fn rotation_from_wxyz(camera: &str, q: [f64; 4]) -> Result<Rotation3<f64>, CalibError> {
     if let Some(v) = q.iter().find(|v| !v.is_finite()) {
-        return Err(CalibError::NonFinite { camera: camera.into(), field: "rotation", value: *v });
+        return Err(CalibError::NonFinite {
+            camera: camera.into(),
+            field: "rotation",
+            value: *v,
+        });
     }
     let quat = nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]);
     let norm = quat.norm();
     if (norm - 1.0).abs() > 1e-3 {
-        return Err(CalibError::QuaternionNorm { camera: camera.into(), norm });
+        return Err(CalibError::QuaternionNorm {
+            camera: camera.into(),
+            norm,
+        });
     }
     Ok(UnitQuaternion::from_quaternion(quat).to_rotation_matrix())
 }
@@ -217,14 +263,23 @@ impl Rig {
             return Err(CalibError::NoCameras);
         }
         if self.cameras.len() > MAX_CAMERAS {
-            return Err(CalibError::TooManyCameras { count: self.cameras.len(), max: MAX_CAMERAS });
+            return Err(CalibError::TooManyCameras {
+                count: self.cameras.len(),
+                max: MAX_CAMERAS,
+            });
         }
         for (index, cam) in self.cameras.iter().enumerate() {
             if cam.name.is_empty() || cam.name.len() > MAX_NAME_LEN {
-                return Err(CalibError::BadName { index, name: cam.name.clone(), max: MAX_NAME_LEN });
+                return Err(CalibError::BadName {
+                    index,
+                    name: cam.name.clone(),
+                    max: MAX_NAME_LEN,
+                });
             }
             if self.cameras[..index].iter().any(|c| c.name == cam.name) {
-                return Err(CalibError::DuplicateName { camera: cam.name.clone() });
+                return Err(CalibError::DuplicateName {
+                    camera: cam.name.clone(),
+                });
             }
             cam.validate()?;
         }
@@ -241,7 +296,13 @@ impl Rig {
 
     /// Every camera resized to the same network input size.
     pub fn resized(&self, width: u32, height: u32) -> Rig {
-        Rig { cameras: self.cameras.iter().map(|c| c.resized(width, height)).collect() }
+        Rig {
+            cameras: self
+                .cameras
+                .iter()
+                .map(|c| c.resized(width, height))
+                .collect(),
+        }
     }
 
     /// Adjacent camera pairs (i, j) around the vehicle: cameras sorted by yaw, each joined

@@ -13,18 +13,37 @@ pub enum CalibError {
     #[error("rig has {count} cameras, more than the compile-time maximum of {max}")]
     TooManyCameras { count: usize, max: usize },
     #[error("camera #{index}: name {name:?} is empty or longer than {max} bytes")]
-    BadName { index: usize, name: String, max: usize },
+    BadName {
+        index: usize,
+        name: String,
+        max: usize,
+    },
     #[error("camera {camera}: duplicate camera name")]
     DuplicateName { camera: String },
     #[error("camera {camera}: field `{field}` is not finite ({value})")]
-    NonFinite { camera: String, field: &'static str, value: f64 },
+    NonFinite {
+        camera: String,
+        field: &'static str,
+        value: f64,
+    },
     #[error("camera {camera}: field `{field}` must be > 0 (got {value})")]
-    NonPositive { camera: String, field: &'static str, value: f64 },
+    NonPositive {
+        camera: String,
+        field: &'static str,
+        value: f64,
+    },
     #[error("camera {camera}: field `{field}` must be a non-zero image size")]
     ZeroSize { camera: String, field: &'static str },
     #[error("camera {camera}: principal point `{field}` = {value} lies far outside the image [0, {size}]")]
-    PrincipalPoint { camera: String, field: &'static str, value: f64, size: u32 },
-    #[error("camera {camera}: rotation matrix is not orthonormal (‖RᵀR − I‖ = {error:.3e} > 1e-4)")]
+    PrincipalPoint {
+        camera: String,
+        field: &'static str,
+        value: f64,
+        size: u32,
+    },
+    #[error(
+        "camera {camera}: rotation matrix is not orthonormal (‖RᵀR − I‖ = {error:.3e} > 1e-4)"
+    )]
     NotOrthonormal { camera: String, error: f64 },
     #[error("camera {camera}: rotation matrix has determinant {det:.6}, not +1 (a reflection)")]
     Determinant { camera: String, det: f64 },
@@ -33,7 +52,12 @@ pub enum CalibError {
     #[error("camera {camera}: give exactly one of `rotation` (quaternion w x y z) or `rotation_matrix` (9 numbers, row-major)")]
     RotationSpec { camera: String },
     #[error("camera {camera}: field `{field}` must have {expected} numbers, got {got}")]
-    Arity { camera: String, field: &'static str, expected: usize, got: usize },
+    Arity {
+        camera: String,
+        field: &'static str,
+        expected: usize,
+        got: usize,
+    },
     #[error("import: {0}")]
     Import(String),
 }

@@ -7,8 +7,8 @@
 mod camera;
 mod error;
 pub mod nuscenes;
-pub mod ros;
 mod rigfile;
+pub mod ros;
 mod shipped;
 
 pub use camera::{Camera, Rig, MAX_CAMERAS, MAX_NAME_LEN};

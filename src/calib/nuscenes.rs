@@ -27,28 +27,48 @@ struct CalibratedSensor {
     camera_intrinsic: Vec<Vec<f64>>,
 }
 
-const RING_ORDER: [&str; 6] =
-    ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"];
+const RING_ORDER: [&str; 6] = [
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK_RIGHT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_FRONT_LEFT",
+];
 
 /// Imports the camera rig from the two JSON tables; `width`/`height` is the image size
 /// (1600×900 for nuScenes).
-pub fn import_nuscenes(calibrated_sensor_json: &str, sensor_json: &str, width: u32, height: u32) -> Result<Rig, CalibError> {
+pub fn import_nuscenes(
+    calibrated_sensor_json: &str,
+    sensor_json: &str,
+    width: u32,
+    height: u32,
+) -> Result<Rig, CalibError> {
     let sensors: Vec<Sensor> = serde_json::from_str(sensor_json)
         .map_err(|e| CalibError::Import(format!("sensor.json: {e}")))?;
     let calibs: Vec<CalibratedSensor> = serde_json::from_str(calibrated_sensor_json)
         .map_err(|e| CalibError::Import(format!("calibrated_sensor.json: {e}")))?;
     let mut channels: Vec<(&str, &CalibratedSensor)> = Vec::new();
     for c in &calibs {
-        let Some(s) = sensors.iter().find(|s| s.token == c.sensor_token) else { continue };
+        let Some(s) = sensors.iter().find(|s| s.token == c.sensor_token) else {
+            continue;
+        };
         if s.modality != "camera" || channels.iter().any(|(ch, _)| *ch == s.channel) {
             continue;
         }
         channels.push((s.channel.as_str(), c));
     }
     if channels.is_empty() {
-        return Err(CalibError::Import("no camera channel found in sensor.json/calibrated_sensor.json".into()));
+        return Err(CalibError::Import(
+            "no camera channel found in sensor.json/calibrated_sensor.json".into(),
+        ));
     }
-    let rank = |ch: &str| RING_ORDER.iter().position(|r| *r == ch).unwrap_or(RING_ORDER.len());
+    let rank = |ch: &str| {
+        RING_ORDER
+            .iter()
+            .position(|r| *r == ch)
+            .unwrap_or(RING_ORDER.len())
+    };
     channels.sort_by_key(|(ch, _)| rank(ch)); // stable: unknown channels keep file order
     let mut cameras = Vec::with_capacity(channels.len());
     for (channel, c) in channels {
@@ -57,8 +77,18 @@ pub fn import_nuscenes(calibrated_sensor_json: &str, sensor_json: &str, width: u
     Rig::new(cameras)
 }
 
-fn camera_from_row(channel: &str, c: &CalibratedSensor, width: u32, height: u32) -> Result<Camera, CalibError> {
-    let arity = |field, expected, got| CalibError::Arity { camera: channel.into(), field, expected, got };
+fn camera_from_row(
+    channel: &str,
+    c: &CalibratedSensor,
+    width: u32,
+    height: u32,
+) -> Result<Camera, CalibError> {
+    let arity = |field, expected, got| CalibError::Arity {
+        camera: channel.into(),
+        field,
+        expected,
+        got,
+    };
     if c.rotation.len() != 4 {
         return Err(arity("rotation", 4, c.rotation.len()));
     }
@@ -66,7 +96,11 @@ fn camera_from_row(channel: &str, c: &CalibratedSensor, width: u32, height: u32)
         return Err(arity("translation", 3, c.translation.len()));
     }
     if c.camera_intrinsic.len() != 3 || c.camera_intrinsic.iter().any(|r| r.len() != 3) {
-        return Err(arity("camera_intrinsic", 9, c.camera_intrinsic.iter().map(Vec::len).sum()));
+        return Err(arity(
+            "camera_intrinsic",
+            9,
+            c.camera_intrinsic.iter().map(Vec::len).sum(),
+        ));
     }
     let k = &c.camera_intrinsic;
     let q = &c.rotation;
@@ -104,5 +138,8 @@ pub fn export_nuscenes(rig: &Rig) -> (String, String) {
             "token": format!("sensor{i:04}"), "channel": c.name, "modality": "camera",
         }));
     }
-    (serde_json::Value::from(calib).to_string(), serde_json::Value::from(sensors).to_string())
+    (
+        serde_json::Value::from(calib).to_string(),
+        serde_json::Value::from(sensors).to_string(),
+    )
 }

@@ -24,11 +24,17 @@ use super::{CalibError, Camera, Rig};
 
 /// Parses and validates a rig file.
 pub fn parse_rig_toml(text: &str) -> Result<Rig, CalibError> {
-    let table: Table = text.parse().map_err(|e: toml::de::Error| CalibError::Parse(e.to_string()))?;
+    let table: Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| CalibError::Parse(e.to_string()))?;
     let cams = match table.get("camera") {
         None => return Err(CalibError::NoCameras),
         Some(Value::Array(a)) => a,
-        Some(_) => return Err(CalibError::Parse("`camera` must be an array of tables ([[camera]])".into())),
+        Some(_) => {
+            return Err(CalibError::Parse(
+                "`camera` must be an array of tables ([[camera]])".into(),
+            ))
+        }
     };
     let mut cameras = Vec::with_capacity(cams.len());
     for (index, entry) in cams.iter().enumerate() {
@@ -38,7 +44,10 @@ pub fn parse_rig_toml(text: &str) -> Result<Rig, CalibError> {
         cameras.push(parse_camera(index, t)?);
     }
     if cameras.len() > super::MAX_CAMERAS {
-        return Err(CalibError::TooManyCameras { count: cameras.len(), max: super::MAX_CAMERAS });
+        return Err(CalibError::TooManyCameras {
+            count: cameras.len(),
+            max: super::MAX_CAMERAS,
+        });
     }
     Rig::new(cameras)
 }
@@ -46,26 +55,45 @@ pub fn parse_rig_toml(text: &str) -> Result<Rig, CalibError> {
 fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
     let name = match t.get("name") {
         Some(Value::String(s)) => s.clone(),
-        Some(_) => return Err(CalibError::Parse(format!("camera #{index}: `name` must be a string"))),
-        None => return Err(CalibError::Parse(format!("camera #{index}: missing field `name`"))),
+        Some(_) => {
+            return Err(CalibError::Parse(format!(
+                "camera #{index}: `name` must be a string"
+            )))
+        }
+        None => {
+            return Err(CalibError::Parse(format!(
+                "camera #{index}: missing field `name`"
+            )))
+        }
     };
     let num = |field: &'static str| -> Result<f64, CalibError> {
         match t.get(field) {
             Some(Value::Float(f)) => Ok(*f),
             Some(Value::Integer(i)) => Ok(*i as f64),
-            Some(_) => Err(CalibError::Parse(format!("camera {name}: `{field}` must be a number"))),
-            None => Err(CalibError::Parse(format!("camera {name}: missing field `{field}`"))),
+            Some(_) => Err(CalibError::Parse(format!(
+                "camera {name}: `{field}` must be a number"
+            ))),
+            None => Err(CalibError::Parse(format!(
+                "camera {name}: missing field `{field}`"
+            ))),
         }
     };
     let size = |field: &'static str| -> Result<u32, CalibError> {
         match t.get(field) {
-            Some(Value::Integer(i)) if *i == 0 => Err(CalibError::ZeroSize { camera: name.clone(), field }),
+            Some(Value::Integer(i)) if *i == 0 => Err(CalibError::ZeroSize {
+                camera: name.clone(),
+                field,
+            }),
             Some(Value::Integer(i)) if *i > 0 && *i <= 65535 => Ok(*i as u32),
-            Some(Value::Integer(i)) => {
-                Err(CalibError::Parse(format!("camera {name}: `{field}` = {i} is not an image size (1..=65535)")))
-            }
-            Some(_) => Err(CalibError::Parse(format!("camera {name}: `{field}` must be an integer"))),
-            None => Err(CalibError::Parse(format!("camera {name}: missing field `{field}`"))),
+            Some(Value::Integer(i)) => Err(CalibError::Parse(format!(
+                "camera {name}: `{field}` = {i} is not an image size (1..=65535)"
+            ))),
+            Some(_) => Err(CalibError::Parse(format!(
+                "camera {name}: `{field}` must be an integer"
+            ))),
+            None => Err(CalibError::Parse(format!(
+                "camera {name}: missing field `{field}`"
+            ))),
         }
     };
     let list = |field: &'static str| -> Result<Option<Vec<f64>>, CalibError> {
@@ -76,11 +104,15 @@ fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
                 .map(|v| match v {
                     Value::Float(f) => Ok(*f),
                     Value::Integer(i) => Ok(*i as f64),
-                    _ => Err(CalibError::Parse(format!("camera {name}: `{field}` must hold numbers"))),
+                    _ => Err(CalibError::Parse(format!(
+                        "camera {name}: `{field}` must hold numbers"
+                    ))),
                 })
                 .collect::<Result<Vec<_>, _>>()
                 .map(Some),
-            Some(_) => Err(CalibError::Parse(format!("camera {name}: `{field}` must be an array"))),
+            Some(_) => Err(CalibError::Parse(format!(
+                "camera {name}: `{field}` must be an array"
+            ))),
         }
     };
     let width = size("width")?;
@@ -89,7 +121,12 @@ fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
     let rotation = match (list("rotation")?, list("rotation_matrix")?) {
         (Some(q), None) => {
             if q.len() != 4 {
-                return Err(CalibError::Arity { camera: name, field: "rotation", expected: 4, got: q.len() });
+                return Err(CalibError::Arity {
+                    camera: name,
+                    field: "rotation",
+                    expected: 4,
+                    got: q.len(),
+                });
             }
             rotation_from_wxyz(&name, [q[0], q[1], q[2], q[3]])?
         }
@@ -99,7 +136,12 @@ fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
     let tr = list("translation")?
         .ok_or_else(|| CalibError::Parse(format!("camera {name}: missing field `translation`")))?;
     if tr.len() != 3 {
-        return Err(CalibError::Arity { camera: name, field: "translation", expected: 3, got: tr.len() });
+        return Err(CalibError::Arity {
+            camera: name,
+            field: "translation",
+            expected: 3,
+            got: tr.len(),
+        });
     }
     let cam = Camera {
         name,
@@ -119,7 +161,8 @@ fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
 /// Writes a rig as TOML in the documented format (quaternions w x y z), with numbers in
 /// shortest round-trip form so that parse(write(rig)) reproduces the rig.
 pub fn rig_to_toml(rig: &Rig) -> String {
-    let mut s = String::from("# nexo rig file: camera->ego extrinsics, OpenCV pinhole intrinsics.\n");
+    let mut s =
+        String::from("# nexo rig file: camera->ego extrinsics, OpenCV pinhole intrinsics.\n");
     s.push_str("# ego: x forward, y left, z up; camera: x right, y down, z forward.\n");
     for c in &rig.cameras {
         let q = c.quaternion();

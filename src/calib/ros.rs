@@ -22,12 +22,23 @@ fn numbers(v: &Value, what: &str) -> Result<Vec<f64>, CalibError> {
         Value::Sequence(s) => s,
         Value::Mapping(_) => match v.get("data") {
             Some(Value::Sequence(s)) => s,
-            _ => return Err(CalibError::Import(format!("{what}: expected a list or a mapping with `data`"))),
+            _ => {
+                return Err(CalibError::Import(format!(
+                    "{what}: expected a list or a mapping with `data`"
+                )))
+            }
         },
-        _ => return Err(CalibError::Import(format!("{what}: expected a list of numbers"))),
+        _ => {
+            return Err(CalibError::Import(format!(
+                "{what}: expected a list of numbers"
+            )))
+        }
     };
     seq.iter()
-        .map(|x| x.as_f64().ok_or_else(|| CalibError::Import(format!("{what}: not a number: {x:?}"))))
+        .map(|x| {
+            x.as_f64()
+                .ok_or_else(|| CalibError::Import(format!("{what}: not a number: {x:?}")))
+        })
         .collect()
 }
 
@@ -39,10 +50,15 @@ fn scalar(v: &Value, keys: &[&str], what: &str) -> Result<f64, CalibError> {
 
 /// Parses a geometry_msgs/Transform YAML into (translation, rotation camera→ego).
 pub fn parse_extrinsic(yaml: &str) -> Result<(Vector3<f64>, UnitQuaternion<f64>), CalibError> {
-    let doc: Value = serde_yaml::from_str(yaml).map_err(|e| CalibError::Import(format!("extrinsic YAML: {e}")))?;
+    let doc: Value = serde_yaml::from_str(yaml)
+        .map_err(|e| CalibError::Import(format!("extrinsic YAML: {e}")))?;
     let t = doc.get("transform").unwrap_or(&doc);
-    let tr = t.get("translation").ok_or_else(|| CalibError::Import("extrinsic: missing `translation`".into()))?;
-    let rot = t.get("rotation").ok_or_else(|| CalibError::Import("extrinsic: missing `rotation`".into()))?;
+    let tr = t
+        .get("translation")
+        .ok_or_else(|| CalibError::Import("extrinsic: missing `translation`".into()))?;
+    let rot = t
+        .get("rotation")
+        .ok_or_else(|| CalibError::Import("extrinsic: missing `rotation`".into()))?;
     let translation = Vector3::new(
         scalar(tr, &["x"], "extrinsic translation.x")?,
         scalar(tr, &["y"], "extrinsic translation.y")?,
@@ -59,25 +75,37 @@ pub fn parse_extrinsic(yaml: &str) -> Result<(Vector3<f64>, UnitQuaternion<f64>)
         return Err(CalibError::Import("extrinsic: non-finite number".into()));
     }
     if (q.norm() - 1.0).abs() > 1e-3 {
-        return Err(CalibError::QuaternionNorm { camera: "extrinsic".into(), norm: q.norm() });
+        return Err(CalibError::QuaternionNorm {
+            camera: "extrinsic".into(),
+            norm: q.norm(),
+        });
     }
     Ok((translation, UnitQuaternion::from_quaternion(q)))
 }
 
 /// Builds one camera from a CameraInfo YAML and an extrinsic YAML. `name` overrides the
 /// `camera_name` / `header.frame_id` of the file when given.
-pub fn import_ros(camera_info_yaml: &str, extrinsic_yaml: &str, name: Option<&str>) -> Result<Camera, CalibError> {
-    let doc: Value =
-        serde_yaml::from_str(camera_info_yaml).map_err(|e| CalibError::Import(format!("CameraInfo YAML: {e}")))?;
+pub fn import_ros(
+    camera_info_yaml: &str,
+    extrinsic_yaml: &str,
+    name: Option<&str>,
+) -> Result<Camera, CalibError> {
+    let doc: Value = serde_yaml::from_str(camera_info_yaml)
+        .map_err(|e| CalibError::Import(format!("CameraInfo YAML: {e}")))?;
     let file_name = get(&doc, &["camera_name"])
         .and_then(Value::as_str)
-        .or_else(|| doc.get("header").and_then(|h| h.get("frame_id")).and_then(Value::as_str));
+        .or_else(|| {
+            doc.get("header")
+                .and_then(|h| h.get("frame_id"))
+                .and_then(Value::as_str)
+        });
     let name = name.or(file_name).unwrap_or("camera").to_string();
     let size = |keys: &[&str], what: &str| -> Result<u32, CalibError> {
-        let v = get(&doc, keys)
-            .and_then(Value::as_u64)
-            .ok_or_else(|| CalibError::Import(format!("CameraInfo: missing or invalid `{what}`")))?;
-        u32::try_from(v).map_err(|_| CalibError::Import(format!("CameraInfo: `{what}` = {v} too large")))
+        let v = get(&doc, keys).and_then(Value::as_u64).ok_or_else(|| {
+            CalibError::Import(format!("CameraInfo: missing or invalid `{what}`"))
+        })?;
+        u32::try_from(v)
+            .map_err(|_| CalibError::Import(format!("CameraInfo: `{what}` = {v} too large")))
     };
     let width = size(&["width", "image_width"], "width")?;
     let height = size(&["height", "image_height"], "height")?;
@@ -92,10 +120,24 @@ pub fn import_ros(camera_info_yaml: &str, extrinsic_yaml: &str, name: Option<&st
     let (fx, fy, cx, cy) = match (&p, &k) {
         (Some(p), _) if p.len() == 12 && p[0] != 0.0 => (p[0], p[5], p[2], p[6]),
         (_, Some(k)) if k.len() == 9 => (k[0], k[4], k[2], k[5]),
-        _ => return Err(CalibError::Import("CameraInfo: need K (9 numbers) or P (12 numbers)".into())),
+        _ => {
+            return Err(CalibError::Import(
+                "CameraInfo: need K (9 numbers) or P (12 numbers)".into(),
+            ))
+        }
     };
     let (translation, q) = parse_extrinsic(extrinsic_yaml)?;
-    let cam = Camera { name, width, height, fx, fy, cx, cy, rotation: q.to_rotation_matrix(), translation };
+    let cam = Camera {
+        name,
+        width,
+        height,
+        fx,
+        fy,
+        cx,
+        cy,
+        rotation: q.to_rotation_matrix(),
+        translation,
+    };
     cam.validate()?;
     Ok(cam)
 }

@@ -28,7 +28,16 @@ pub fn look_rotation(yaw: f64, pitch: f64) -> Rotation3<f64> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn cam(name: &str, w: u32, h: u32, f: f64, cx: f64, cy: f64, rot: Rotation3<f64>, t: [f64; 3]) -> Camera {
+fn cam(
+    name: &str,
+    w: u32,
+    h: u32,
+    f: f64,
+    cx: f64,
+    cy: f64,
+    rot: Rotation3<f64>,
+    t: [f64; 3],
+) -> Camera {
     Camera {
         name: name.into(),
         width: w,
@@ -50,12 +59,66 @@ pub fn shipped_rig(name: &str) -> Option<Rig> {
             let front = rotation_from_wxyz("CAM_FRONT", [0.4998, -0.5030, 0.4997, -0.4973])
                 .expect("shipped quaternion is valid");
             vec![
-                cam("CAM_FRONT", 1600, 900, 1266.4, 816.3, 491.5, front, [1.70, 0.02, 1.51]),
-                cam("CAM_FRONT_RIGHT", 1600, 900, 1260.8, 807.4, 495.4, look_rotation(d(-56.4), 0.0), [1.55, -0.49, 1.50]),
-                cam("CAM_BACK_RIGHT", 1600, 900, 1259.5, 807.9, 501.9, look_rotation(d(-110.8), 0.0), [1.01, -0.48, 1.56]),
-                cam("CAM_BACK", 1600, 900, 809.2, 829.2, 481.8, look_rotation(d(179.9), 0.0), [0.03, 0.00, 1.58]),
-                cam("CAM_BACK_LEFT", 1600, 900, 1256.7, 792.1, 492.8, look_rotation(d(108.6), 0.0), [1.04, 0.48, 1.59]),
-                cam("CAM_FRONT_LEFT", 1600, 900, 1272.6, 826.6, 479.8, look_rotation(d(55.2), 0.0), [1.52, 0.49, 1.51]),
+                cam(
+                    "CAM_FRONT",
+                    1600,
+                    900,
+                    1266.4,
+                    816.3,
+                    491.5,
+                    front,
+                    [1.70, 0.02, 1.51],
+                ),
+                cam(
+                    "CAM_FRONT_RIGHT",
+                    1600,
+                    900,
+                    1260.8,
+                    807.4,
+                    495.4,
+                    look_rotation(d(-56.4), 0.0),
+                    [1.55, -0.49, 1.50],
+                ),
+                cam(
+                    "CAM_BACK_RIGHT",
+                    1600,
+                    900,
+                    1259.5,
+                    807.9,
+                    501.9,
+                    look_rotation(d(-110.8), 0.0),
+                    [1.01, -0.48, 1.56],
+                ),
+                cam(
+                    "CAM_BACK",
+                    1600,
+                    900,
+                    809.2,
+                    829.2,
+                    481.8,
+                    look_rotation(d(179.9), 0.0),
+                    [0.03, 0.00, 1.58],
+                ),
+                cam(
+                    "CAM_BACK_LEFT",
+                    1600,
+                    900,
+                    1256.7,
+                    792.1,
+                    492.8,
+                    look_rotation(d(108.6), 0.0),
+                    [1.04, 0.48, 1.59],
+                ),
+                cam(
+                    "CAM_FRONT_LEFT",
+                    1600,
+                    900,
+                    1272.6,
+                    826.6,
+                    479.8,
+                    look_rotation(d(55.2), 0.0),
+                    [1.52, 0.49, 1.51],
+                ),
             ]
         }
         "ddad" => (0..6)
@@ -63,15 +126,69 @@ pub fn shipped_rig(name: &str) -> Option<Rig> {
                 let yaw = d(-60.0 * i as f64);
                 let t = [1.2 + 0.9 * yaw.cos(), 0.9 * yaw.sin(), 1.6];
                 let name = format!("CAMERA_{:02}", i + 1);
-                cam(&name, 1936, 1216, 1060.0, 967.5, 607.5, look_rotation(yaw, 0.0), t)
+                cam(
+                    &name,
+                    1936,
+                    1216,
+                    1060.0,
+                    967.5,
+                    607.5,
+                    look_rotation(yaw, 0.0),
+                    t,
+                )
             })
             .collect(),
         "waymo5" => vec![
-            cam("FRONT", 1920, 1280, 2060.0, 959.5, 639.5, look_rotation(0.0, 0.0), [1.54, -0.02, 2.12]),
-            cam("FRONT_LEFT", 1920, 1280, 2060.0, 959.5, 639.5, look_rotation(d(45.0), 0.0), [1.50, 0.09, 2.12]),
-            cam("FRONT_RIGHT", 1920, 1280, 2060.0, 959.5, 639.5, look_rotation(d(-45.0), 0.0), [1.50, -0.13, 2.12]),
-            cam("SIDE_LEFT", 1920, 886, 2060.0, 959.5, 442.5, look_rotation(d(90.0), 0.0), [1.43, 0.10, 2.12]),
-            cam("SIDE_RIGHT", 1920, 886, 2060.0, 959.5, 442.5, look_rotation(d(-90.0), 0.0), [1.43, -0.15, 2.12]),
+            cam(
+                "FRONT",
+                1920,
+                1280,
+                2060.0,
+                959.5,
+                639.5,
+                look_rotation(0.0, 0.0),
+                [1.54, -0.02, 2.12],
+            ),
+            cam(
+                "FRONT_LEFT",
+                1920,
+                1280,
+                2060.0,
+                959.5,
+                639.5,
+                look_rotation(d(45.0), 0.0),
+                [1.50, 0.09, 2.12],
+            ),
+            cam(
+                "FRONT_RIGHT",
+                1920,
+                1280,
+                2060.0,
+                959.5,
+                639.5,
+                look_rotation(d(-45.0), 0.0),
+                [1.50, -0.13, 2.12],
+            ),
+            cam(
+                "SIDE_LEFT",
+                1920,
+                886,
+                2060.0,
+                959.5,
+                442.5,
+                look_rotation(d(90.0), 0.0),
+                [1.43, 0.10, 2.12],
+            ),
+            cam(
+                "SIDE_RIGHT",
+                1920,
+                886,
+                2060.0,
+                959.5,
+                442.5,
+                look_rotation(d(-90.0), 0.0),
+                [1.43, -0.15, 2.12],
+            ),
         ],
         _ => return None,
     };

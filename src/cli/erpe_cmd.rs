@@ -27,7 +27,8 @@ pub fn run(a: ErpeArgs) -> Result<(), String> {
     let t0 = std::time::Instant::now();
     let table = angles(&rig, &grid);
     let dt = t0.elapsed();
-    nexo::npy::save(&a.out, &[rig.len(), grid.len(), 2], &table).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    nexo::npy::save(&a.out, &[rig.len(), grid.len(), 2], &table)
+        .map_err(|e| format!("{}: {e}", a.out.display()))?;
     println!(
         "wrote {} [{} cameras × {} patches × 2] (θ, φ) in {:.3} ms",
         a.out.display(),

@@ -75,18 +75,32 @@ pub fn run(c: RigCommand) -> Result<(), String> {
             println!("adjacent pairs: {:?}", rig.adjacent_pairs());
             Ok(())
         }
-        RigCommand::ImportNuscenes { calibrated_sensor, sensor, width, height, out } => {
-            let rig = nuscenes::import_nuscenes(&read(&calibrated_sensor)?, &read(&sensor)?, width, height)
-                .map_err(|e| e.to_string())?;
+        RigCommand::ImportNuscenes {
+            calibrated_sensor,
+            sensor,
+            width,
+            height,
+            out,
+        } => {
+            let rig = nuscenes::import_nuscenes(
+                &read(&calibrated_sensor)?,
+                &read(&sensor)?,
+                width,
+                height,
+            )
+            .map_err(|e| e.to_string())?;
             emit(&rig, out)
         }
         RigCommand::ImportRos { cameras, out } => {
             let mut cams = Vec::new();
             for spec in cameras {
-                let (info, ext) = spec
-                    .split_once(':')
-                    .ok_or_else(|| format!("--camera {spec:?}: expected INFO.yaml:EXTRINSIC.yaml"))?;
-                cams.push(ros::import_ros(&read(info.as_ref())?, &read(ext.as_ref())?, None).map_err(|e| e.to_string())?);
+                let (info, ext) = spec.split_once(':').ok_or_else(|| {
+                    format!("--camera {spec:?}: expected INFO.yaml:EXTRINSIC.yaml")
+                })?;
+                cams.push(
+                    ros::import_ros(&read(info.as_ref())?, &read(ext.as_ref())?, None)
+                        .map_err(|e| e.to_string())?,
+                );
             }
             emit(&Rig::new(cams).map_err(|e| e.to_string())?, out)
         }

@@ -46,11 +46,20 @@ pub struct SynthArgs {
 pub fn run(a: SynthArgs) -> Result<(), String> {
     let rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
     let size = a.size.as_deref().map(nexo::parse_size).transpose()?;
-    if a.jitter && size.is_none() && rig.cameras.iter().any(|c| (c.width, c.height) != (rig.cameras[0].width, rig.cameras[0].height)) {
+    if a.jitter
+        && size.is_none()
+        && rig
+            .cameras
+            .iter()
+            .any(|c| (c.width, c.height) != (rig.cameras[0].width, rig.cameras[0].height))
+    {
         return Err("--jitter needs --size when the rig's cameras differ in size".into());
     }
     if a.anchors == 0 || a.anchors > nexo::anchors::MAX_ANCHORS {
-        return Err(format!("--anchors must be in 1..={}", nexo::anchors::MAX_ANCHORS));
+        return Err(format!(
+            "--anchors must be in 1..={}",
+            nexo::anchors::MAX_ANCHORS
+        ));
     }
     let cfg = SynthConfig {
         size,
@@ -60,7 +69,12 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
         ..SynthConfig::default()
     };
     let synth = Synth::new(rig, a.seed, cfg);
-    let opts = DatasetOptions { frames: a.frames, patch: a.patch, anchors: a.anchors, threads: a.threads };
+    let opts = DatasetOptions {
+        frames: a.frames,
+        patch: a.patch,
+        anchors: a.anchors,
+        threads: a.threads,
+    };
     let bar = ProgressBar::new(a.frames);
     bar.set_style(
         ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})")

@@ -18,10 +18,22 @@ pub fn add_scaled(a: V3, d: V3, t: f32) -> V3 {
 
 #[derive(Debug, Clone, Copy)]
 pub enum Shape {
-    Aabb { min: V3, max: V3 },
+    Aabb {
+        min: V3,
+        max: V3,
+    },
     /// Vertical cylinder with axis (x, y), radius r, from z0 to z1 (capped).
-    Cylinder { x: f32, y: f32, r: f32, z0: f32, z1: f32 },
-    Sphere { c: V3, r: f32 },
+    Cylinder {
+        x: f32,
+        y: f32,
+        r: f32,
+        z0: f32,
+        z1: f32,
+    },
+    Sphere {
+        c: V3,
+        r: f32,
+    },
 }
 
 impl Shape {
@@ -29,7 +41,10 @@ impl Shape {
         match *self {
             Shape::Aabb { min, max } => (min, max),
             Shape::Cylinder { x, y, r, z0, z1 } => ([x - r, y - r, z0], [x + r, y + r, z1]),
-            Shape::Sphere { c, r } => ([c[0] - r, c[1] - r, c[2] - r], [c[0] + r, c[1] + r, c[2] + r]),
+            Shape::Sphere { c, r } => (
+                [c[0] - r, c[1] - r, c[2] - r],
+                [c[0] + r, c[1] + r, c[2] + r],
+            ),
         }
     }
 
@@ -45,7 +60,11 @@ impl Shape {
                 for a in 0..3 {
                     let ta = (min[a] - o[a]) * inv[a];
                     let tb = (max[a] - o[a]) * inv[a];
-                    let (lo, hi, s) = if ta < tb { (ta, tb, -1.0) } else { (tb, ta, 1.0) };
+                    let (lo, hi, s) = if ta < tb {
+                        (ta, tb, -1.0)
+                    } else {
+                        (tb, ta, 1.0)
+                    };
                     if lo > t0 {
                         t0 = lo;
                         axis = a;
@@ -133,12 +152,20 @@ pub struct Bvh {
 
 #[inline(always)]
 fn fmin(a: f32, b: f32) -> f32 {
-    if a < b { a } else { b }
+    if a < b {
+        a
+    } else {
+        b
+    }
 }
 
 #[inline(always)]
 fn fmax(a: f32, b: f32) -> f32 {
-    if a > b { a } else { b }
+    if a > b {
+        a
+    } else {
+        b
+    }
 }
 
 /// Entry distance of the ray into a box, if it enters before `tmax`. `oi` = origin × inv.
@@ -150,8 +177,14 @@ fn slab(min: V3, max: V3, inv: V3, oi: V3, tmax: f32) -> Option<f32> {
     let ty1 = max[1] * inv[1] - oi[1];
     let tz0 = min[2] * inv[2] - oi[2];
     let tz1 = max[2] * inv[2] - oi[2];
-    let t0 = fmax(fmax(fmin(tx0, tx1), fmin(ty0, ty1)), fmax(fmin(tz0, tz1), 0.0));
-    let t1 = fmin(fmin(fmax(tx0, tx1), fmax(ty0, ty1)), fmin(fmax(tz0, tz1), tmax));
+    let t0 = fmax(
+        fmax(fmin(tx0, tx1), fmin(ty0, ty1)),
+        fmax(fmin(tz0, tz1), 0.0),
+    );
+    let t1 = fmin(
+        fmin(fmax(tx0, tx1), fmax(ty0, ty1)),
+        fmin(fmax(tz0, tz1), tmax),
+    );
     (t0 <= t1).then_some(t0)
 }
 
@@ -163,10 +196,20 @@ impl Bvh {
         if !shapes.is_empty() {
             Self::build_rec(&bounds, &mut order, 0, shapes.len(), &mut nodes);
         }
-        Bvh { nodes, order, shapes }
+        Bvh {
+            nodes,
+            order,
+            shapes,
+        }
     }
 
-    fn build_rec(bounds: &[(V3, V3)], order: &mut [u32], lo: usize, hi: usize, nodes: &mut Vec<Node>) -> usize {
+    fn build_rec(
+        bounds: &[(V3, V3)],
+        order: &mut [u32],
+        lo: usize,
+        hi: usize,
+        nodes: &mut Vec<Node>,
+    ) -> usize {
         let mut min = [f32::INFINITY; 3];
         let mut max = [f32::NEG_INFINITY; 3];
         for &i in &order[lo..hi] {
@@ -177,11 +220,18 @@ impl Bvh {
             }
         }
         let idx = nodes.len();
-        nodes.push(Node { min, max, first: lo as u32, count: (hi - lo) as u32 });
+        nodes.push(Node {
+            min,
+            max,
+            first: lo as u32,
+            count: (hi - lo) as u32,
+        });
         if hi - lo <= 2 {
             return idx;
         }
-        let Some((_axis, mid)) = Self::sah_split(bounds, order, lo, hi) else { return idx };
+        let Some((_axis, mid)) = Self::sah_split(bounds, order, lo, hi) else {
+            return idx;
+        };
         Self::build_rec(bounds, order, lo, mid, nodes);
         let right = Self::build_rec(bounds, order, mid, hi, nodes);
         nodes[idx].first = right as u32;
@@ -192,9 +242,18 @@ impl Bvh {
     /// Surface-area-heuristic split over sorted centroids on each axis; sorts
     /// `order[lo..hi]` along the chosen axis and returns (axis, split index), or `None`
     /// when keeping a leaf is cheaper.
-    fn sah_split(bounds: &[(V3, V3)], order: &mut [u32], lo: usize, hi: usize) -> Option<(usize, usize)> {
+    fn sah_split(
+        bounds: &[(V3, V3)],
+        order: &mut [u32],
+        lo: usize,
+        hi: usize,
+    ) -> Option<(usize, usize)> {
         fn area(min: V3, max: V3) -> f32 {
-            let e = [(max[0] - min[0]).max(0.0), (max[1] - min[1]).max(0.0), (max[2] - min[2]).max(0.0)];
+            let e = [
+                (max[0] - min[0]).max(0.0),
+                (max[1] - min[1]).max(0.0),
+                (max[2] - min[2]).max(0.0),
+            ];
             e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
         }
         let n = hi - lo;
@@ -265,15 +324,19 @@ impl Bvh {
             return None;
         }
         // Axis-parallel rays: a huge finite inverse keeps the slab arithmetic NaN-free.
-        let safe_inv = |x: f32| if x.abs() > 1e-20 { 1.0 / x } else { 1e20f32.copysign(x) };
+        let safe_inv = |x: f32| {
+            if x.abs() > 1e-20 {
+                1.0 / x
+            } else {
+                1e20f32.copysign(x)
+            }
+        };
         let inv = [safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2])];
         let oi = [o[0] * inv[0], o[1] * inv[1], o[2] * inv[2]];
         let mut best: Option<(f32, V3, usize)> = None;
         let mut limit = tmax;
         let root = &self.nodes[0];
-        if slab(root.min, root.max, inv, oi, limit).is_none() {
-            return None;
-        }
+        slab(root.min, root.max, inv, oi, limit)?;
         // Stack of (node, entry distance); every node on it was already found to be hit.
         let mut stack = [(0u32, 0f32); 64];
         let mut sp = 1usize;
@@ -286,7 +349,8 @@ impl Bvh {
             let node = &self.nodes[ni as usize];
             if node.count > 0 {
                 for &si in &self.order[node.first as usize..(node.first + node.count) as usize] {
-                    if let Some((t, n)) = self.shapes[si as usize].intersect(o, d, inv, 1e-4, limit) {
+                    if let Some((t, n)) = self.shapes[si as usize].intersect(o, d, inv, 1e-4, limit)
+                    {
                         limit = t;
                         best = Some((t, n, si as usize));
                         if any {
@@ -306,7 +370,11 @@ impl Bvh {
             match (hl, hr) {
                 (Some(a), Some(b)) => {
                     // Far child below, near child on top.
-                    let ((n, tn), (f, tf)) = if a <= b { ((l, a), (r, b)) } else { ((r, b), (l, a)) };
+                    let ((n, tn), (f, tf)) = if a <= b {
+                        ((l, a), (r, b))
+                    } else {
+                        ((r, b), (l, a))
+                    };
                     stack[sp] = (f, tf);
                     stack[sp + 1] = (n, tn);
                     sp += 2;

@@ -42,7 +42,11 @@ fn io_err(path: &Path, e: std::io::Error) -> String {
 }
 
 /// Writes one frame's files into `dir`.
-pub fn write_frame(dir: &Path, f: &SynthFrame, opts: &DatasetOptions) -> Result<serde_json::Value, String> {
+pub fn write_frame(
+    dir: &Path,
+    f: &SynthFrame,
+    opts: &DatasetOptions,
+) -> Result<serde_json::Value, String> {
     std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
     let p = dir.join("rig.toml");
     std::fs::write(&p, rig_to_toml(&f.rig)).map_err(|e| io_err(&p, e))?;
@@ -50,16 +54,28 @@ pub fn write_frame(dir: &Path, f: &SynthFrame, opts: &DatasetOptions) -> Result<
         let p = dir.join(format!("{}.png", cam.name));
         image::write_png_rgb(&p, cam.width, cam.height, &f.images[i]).map_err(|e| io_err(&p, e))?;
         let p = dir.join(format!("{}.depth.npy", cam.name));
-        npy::save(&p, &[cam.height as usize, cam.width as usize], &f.depths[i]).map_err(|e| io_err(&p, e))?;
+        npy::save(&p, &[cam.height as usize, cam.width as usize], &f.depths[i])
+            .map_err(|e| io_err(&p, e))?;
     }
     let p = dir.join("lidar.npy");
     npy::save(&p, &[f.lidar.len() / 5, 5], &f.lidar).map_err(|e| io_err(&p, e))?;
     let c0 = &f.rig.cameras[0];
-    let uniform = f.rig.cameras.iter().all(|c| c.width == c0.width && c.height == c0.height);
+    let uniform = f
+        .rig
+        .cameras
+        .iter()
+        .all(|c| c.width == c0.width && c.height == c0.height);
     if uniform {
-        let cfg = AnchorConfig { count: opts.anchors, ..Default::default() };
-        let mut proj = AnchorProjector::new(&f.rig, c0.width, c0.height, cfg).map_err(|e| e.to_string())?;
-        let set = proj.project(PointCloud::new(&f.lidar, 5).map_err(|e| e.to_string())?, BeamFilter::All);
+        let cfg = AnchorConfig {
+            count: opts.anchors,
+            ..Default::default()
+        };
+        let mut proj =
+            AnchorProjector::new(&f.rig, c0.width, c0.height, cfg).map_err(|e| e.to_string())?;
+        let set = proj.project(
+            PointCloud::new(&f.lidar, 5).map_err(|e| e.to_string())?,
+            BeamFilter::All,
+        );
         let v = f.rig.len();
         let mut a = vec![0f32; v * opts.anchors * 3];
         let mut m = vec![0f32; v * opts.anchors];
@@ -86,10 +102,18 @@ pub fn write_frame(dir: &Path, f: &SynthFrame, opts: &DatasetOptions) -> Result<
 /// A contact sheet of one frame: images on top, colour-mapped depth below.
 pub fn contact_sheet(f: &SynthFrame) -> Option<(u32, u32, Vec<u8>)> {
     let c0 = &f.rig.cameras[0];
-    if f.rig.cameras.iter().any(|c| c.width != c0.width || c.height != c0.height) {
+    if f.rig
+        .cameras
+        .iter()
+        .any(|c| c.width != c0.width || c.height != c0.height)
+    {
         return None;
     }
-    let depth_rgb: Vec<Vec<u8>> = f.depths.iter().map(|d| image::colorize_depth(d, 80.0)).collect();
+    let depth_rgb: Vec<Vec<u8>> = f
+        .depths
+        .iter()
+        .map(|d| image::colorize_depth(d, 80.0))
+        .collect();
     let mut tiles: Vec<&[u8]> = f.images.iter().map(Vec::as_slice).collect();
     tiles.extend(depth_rgb.iter().map(Vec::as_slice));
     Some(image::tile(&tiles, c0.width, c0.height, f.rig.len()))
@@ -137,7 +161,10 @@ pub fn write_dataset(
                 })
             })
             .collect();
-        workers.into_iter().map(|w| w.join().map_err(|_| "render worker panicked".to_string())?).collect::<Vec<_>>()
+        workers
+            .into_iter()
+            .map(|w| w.join().map_err(|_| "render worker panicked".to_string())?)
+            .collect::<Vec<_>>()
     });
     for r in results {
         for (i, rec) in r? {
@@ -163,6 +190,10 @@ pub fn write_dataset(
         "frame_list": records,
     });
     let p = out.join("manifest.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&manifest).map_err(|e| e.to_string())?).map_err(|e| io_err(&p, e))?;
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&manifest).map_err(|e| e.to_string())?,
+    )
+    .map_err(|e| io_err(&p, e))?;
     Ok(p)
 }

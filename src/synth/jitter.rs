@@ -10,7 +10,13 @@ use nalgebra::{Rotation3, Vector3};
 use super::rng::Rng;
 use crate::calib::{Camera, Rig};
 
-fn perturb_rotation(base: &Rotation3<f64>, r: &mut Rng, yaw: f64, pitch: f64, roll: f64) -> Rotation3<f64> {
+fn perturb_rotation(
+    base: &Rotation3<f64>,
+    r: &mut Rng,
+    yaw: f64,
+    pitch: f64,
+    roll: f64,
+) -> Rotation3<f64> {
     let d = f64::to_radians;
     let ry = Rotation3::from_axis_angle(&Vector3::z_axis(), d(r.range(-yaw, yaw)));
     // Pitch and roll about the camera's own x and z axes (right-multiplied).
@@ -30,7 +36,8 @@ pub fn jitter_rig(base: &Rig, r: &mut Rng, width: u32, height: u32) -> Rig {
                 c.fx *= s;
                 c.fy *= s;
                 c.rotation = perturb_rotation(&c.rotation, r, 5.0, 3.0, 2.0);
-                c.translation += Vector3::new(r.range(-0.1, 0.1), r.range(-0.1, 0.1), r.range(-0.1, 0.1));
+                c.translation +=
+                    Vector3::new(r.range(-0.1, 0.1), r.range(-0.1, 0.1), r.range(-0.1, 0.1));
                 c
             })
             .collect()

@@ -47,14 +47,20 @@ pub fn scan(scene: &Scene<'_>, pose: &Pose, cfg: &LidarConfig, rng: &mut Rng) ->
     let o = ego_to_world_point(pose, &mount);
     let mut out = Vec::with_capacity((cfg.beams * cfg.azimuth_steps) as usize * 5 / 2);
     for b in 0..cfg.beams {
-        let t = if cfg.beams > 1 { b as f32 / (cfg.beams - 1) as f32 } else { 0.5 };
+        let t = if cfg.beams > 1 {
+            b as f32 / (cfg.beams - 1) as f32
+        } else {
+            0.5
+        };
         let elev = (cfg.elev_min + t * (cfg.elev_max - cfg.elev_min)).to_radians() as f64;
         for a in 0..cfg.azimuth_steps {
             let az = std::f64::consts::TAU * a as f64 / cfg.azimuth_steps as f64;
             let dir = Vector3::new(elev.cos() * az.cos(), elev.cos() * az.sin(), elev.sin());
             let noise = rng.normal() as f32 * cfg.range_noise;
             let lost = rng.chance(cfg.dropout as f64);
-            let Some(hit) = trace(scene, o, ego_to_world_dir(pose, &dir)) else { continue };
+            let Some(hit) = trace(scene, o, ego_to_world_dir(pose, &dir)) else {
+                continue;
+            };
             if lost || hit.t > cfg.max_range {
                 continue;
             }

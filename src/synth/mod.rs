@@ -69,7 +69,12 @@ pub struct Synth {
 
 impl Synth {
     pub fn new(base: Rig, seed: u64, cfg: SynthConfig) -> Synth {
-        Synth { base, seed, cfg, world: None }
+        Synth {
+            base,
+            seed,
+            cfg,
+            world: None,
+        }
     }
 
     pub fn config(&self) -> &SynthConfig {
@@ -96,7 +101,10 @@ impl Synth {
         let world = &self.world.as_ref().expect("world was just generated").1;
         let mut rng = Rng::fork(self.seed, 0xF4A3E ^ index);
         let rig = if self.cfg.jitter {
-            let (w, h) = self.cfg.size.unwrap_or((self.base.cameras[0].width, self.base.cameras[0].height));
+            let (w, h) = self
+                .cfg
+                .size
+                .unwrap_or((self.base.cameras[0].width, self.base.cameras[0].height));
             jitter::jitter_rig(&self.base, &mut rng, w, h)
         } else {
             self.render_rig()
@@ -109,7 +117,14 @@ impl Synth {
             let n = (cam.width * cam.height) as usize;
             let mut rgb = vec![0u8; n * 3];
             let mut depth = vec![0f32; n];
-            render::render_camera(&scene_geo, &pose, cam, &mut rgb, &mut depth, self.cfg.shadows);
+            render::render_camera(
+                &scene_geo,
+                &pose,
+                cam,
+                &mut rgb,
+                &mut depth,
+                self.cfg.shadows,
+            );
             images.push(rgb);
             depths.push(depth);
         }

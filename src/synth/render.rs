@@ -15,7 +15,11 @@ pub const MAX_DEPTH_RANGE: f32 = 300.0;
 #[inline]
 pub fn ego_to_world_dir(pose: &Pose, v: &Vector3<f64>) -> V3 {
     let (s, c) = pose.yaw.sin_cos();
-    [(c * v.x - s * v.y) as f32, (s * v.x + c * v.y) as f32, v.z as f32]
+    [
+        (c * v.x - s * v.y) as f32,
+        (s * v.x + c * v.y) as f32,
+        v.z as f32,
+    ]
 }
 
 /// Ego-frame point → world.
@@ -45,9 +49,19 @@ pub fn trace(scene: &Scene<'_>, o: V3, d: V3) -> Option<Hit> {
         }
     }
     if let Some((t, n, i)) = scene.bvh.hit(o, d, tmax) {
-        return Some(Hit { t, normal: n, point: add_scaled(o, d, t), material: Some(scene.materials[i]) });
+        return Some(Hit {
+            t,
+            normal: n,
+            point: add_scaled(o, d, t),
+            material: Some(scene.materials[i]),
+        });
     }
-    ground.then(|| Hit { t: tmax, normal: [0.0, 0.0, 1.0], point: add_scaled(o, d, tmax), material: None })
+    ground.then(|| Hit {
+        t: tmax,
+        normal: [0.0, 0.0, 1.0],
+        point: add_scaled(o, d, tmax),
+        material: None,
+    })
 }
 
 fn albedo(scene: &Scene<'_>, hit: &Hit) -> V3 {
@@ -59,13 +73,21 @@ fn albedo(scene: &Scene<'_>, hit: &Hit) -> V3 {
             if n[2] > 0.5 {
                 let tile = 0.5 + 0.2 * tint;
                 let line = x.rem_euclid(tile) < 0.03 || y.rem_euclid(tile) < 0.03;
-                let g = 0.50 + 0.12 * tint + 0.06 * fbm(x * 2.0, y * 2.0, 9) - if line { 0.15 } else { 0.0 };
+                let g = 0.50 + 0.12 * tint + 0.06 * fbm(x * 2.0, y * 2.0, 9)
+                    - if line { 0.15 } else { 0.0 };
                 [g, g * 0.98, g * 0.95]
             } else {
                 [0.68, 0.67, 0.65] // kerb stone
             }
         }
-        Some(Material::Facade { base, window, floor, bay, seed, shop }) => {
+        Some(Material::Facade {
+            base,
+            window,
+            floor,
+            bay,
+            seed,
+            shop,
+        }) => {
             if n[2].abs() > 0.5 {
                 return [0.30, 0.29, 0.30];
             }
@@ -133,7 +155,11 @@ pub fn shade(scene: &Scene<'_>, hit: &Hit, d: V3, shadows: bool) -> V3 {
     let ndl = dot(hit.normal, s.sun).max(0.0);
     let lit = if ndl > 0.0 && shadows {
         let o = add_scaled(hit.point, hit.normal, 0.02);
-        if scene.bvh.occluded(o, s.sun, 200.0) { 0.0 } else { ndl }
+        if scene.bvh.occluded(o, s.sun, 200.0) {
+            0.0
+        } else {
+            ndl
+        }
     } else {
         ndl
     };
@@ -153,7 +179,14 @@ fn to_u8(v: f32) -> u8 {
 }
 
 /// Renders one camera: `rgb` is W·H·3 bytes (row-major, RGB), `depth` W·H metres.
-pub fn render_camera(scene: &Scene<'_>, pose: &Pose, cam: &Camera, rgb: &mut [u8], depth: &mut [f32], shadows: bool) {
+pub fn render_camera(
+    scene: &Scene<'_>,
+    pose: &Pose,
+    cam: &Camera,
+    rgb: &mut [u8],
+    depth: &mut [f32],
+    shadows: bool,
+) {
     let (w, h) = (cam.width as usize, cam.height as usize);
     assert_eq!(rgb.len(), w * h * 3);
     assert_eq!(depth.len(), w * h);

@@ -89,5 +89,6 @@ pub fn value_noise(x: f32, y: f32, seed: u64) -> f32 {
 
 /// Two octaves of value noise, in [0, 1).
 pub fn fbm(x: f32, y: f32, seed: u64) -> f32 {
-    0.65 * value_noise(x, y, seed) + 0.35 * value_noise(2.03 * x + 17.0, 2.03 * y - 5.0, seed ^ 0xABCD)
+    0.65 * value_noise(x, y, seed)
+        + 0.35 * value_noise(2.03 * x + 17.0, 2.03 * y - 5.0, seed ^ 0xABCD)
 }

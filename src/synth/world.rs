@@ -11,15 +11,33 @@ use super::rng::{fbm, hash01, Rng};
 /// Surface kinds, with the parameters their procedural texture needs.
 #[derive(Debug, Clone, Copy)]
 pub enum Material {
-    Pavement { tint: f32 },
-    Facade { base: V3, window: V3, floor: f32, bay: f32, seed: u32, shop: bool },
-    Paint { color: V3 },
+    Pavement {
+        tint: f32,
+    },
+    Facade {
+        base: V3,
+        window: V3,
+        floor: f32,
+        bay: f32,
+        seed: u32,
+        shop: bool,
+    },
+    Paint {
+        color: V3,
+    },
     Glass,
     Tyre,
-    Metal { shade: f32 },
+    Metal {
+        shade: f32,
+    },
     Trunk,
-    Foliage { tint: V3, seed: u32 },
-    Clothes { color: V3 },
+    Foliage {
+        tint: V3,
+        seed: u32,
+    },
+    Clothes {
+        color: V3,
+    },
 }
 
 impl Material {
@@ -129,7 +147,10 @@ const CAR_COLORS: [V3; 9] = [
 ];
 
 fn aabb(x0: f32, y0: f32, z0: f32, x1: f32, y1: f32, z1: f32) -> Shape {
-    Shape::Aabb { min: [x0.min(x1), y0.min(y1), z0], max: [x0.max(x1), y0.max(y1), z1] }
+    Shape::Aabb {
+        min: [x0.min(x1), y0.min(y1), z0],
+        max: [x0.max(x1), y0.max(y1), z1],
+    }
 }
 
 impl World {
@@ -154,7 +175,11 @@ impl World {
         let overcast = r.range(0.0, 1.0) as f32;
         let sky = Sky {
             sun,
-            zenith: [0.30 + 0.4 * overcast, 0.50 + 0.3 * overcast, 0.85 - 0.1 * overcast],
+            zenith: [
+                0.30 + 0.4 * overcast,
+                0.50 + 0.3 * overcast,
+                0.85 - 0.1 * overcast,
+            ],
             horizon: [0.80 + 0.05 * overcast, 0.85, 0.90],
             exposure: r.range(0.75, 1.25) as f32,
             haze: r.range(250.0, 700.0) as f32,
@@ -211,20 +236,31 @@ impl World {
             for seg in edges.chunks(2) {
                 if seg.len() == 2 && seg[1] > seg[0] {
                     let far = rh + sw + 40.0;
-                    self.statics.push((aabb(seg[0], side * rh, 0.0, seg[1], side * far, kb), Material::Pavement { tint }));
+                    self.statics.push((
+                        aabb(seg[0], side * rh, 0.0, seg[1], side * far, kb),
+                        Material::Pavement { tint },
+                    ));
                 }
             }
             // Building row.
             let mut x = Self::X_MIN;
             while x < Self::X_MAX {
                 let width = r.range(7.0, 32.0) as f32;
-                let gap = if r.chance(0.3) { r.range(1.0, 8.0) as f32 } else { 0.0 };
+                let gap = if r.chance(0.3) {
+                    r.range(1.0, 8.0) as f32
+                } else {
+                    0.0
+                };
                 let (x0, x1) = (x + gap, x + gap + width);
                 x = x1;
                 if self.in_cross(x0 - 1.0, x1 + 1.0) {
                     continue;
                 }
-                let setback = if r.chance(0.5) { 0.0 } else { r.range(0.0, 4.0) as f32 };
+                let setback = if r.chance(0.5) {
+                    0.0
+                } else {
+                    r.range(0.0, 4.0) as f32
+                };
                 let floor = r.range(2.8, 3.8) as f32;
                 let floors = r.int(1, 11) as f32;
                 let height = floor * floors + r.range(0.0, 1.5) as f32;
@@ -234,7 +270,11 @@ impl World {
                 let base = PALETTE[r.int(0, PALETTE.len() as i64 - 1) as usize];
                 let jitter = r.range(0.85, 1.1) as f32;
                 let base = [base[0] * jitter, base[1] * jitter, base[2] * jitter];
-                let window = [r.range(0.1, 0.3) as f32, r.range(0.15, 0.3) as f32, r.range(0.2, 0.4) as f32];
+                let window = [
+                    r.range(0.1, 0.3) as f32,
+                    r.range(0.15, 0.3) as f32,
+                    r.range(0.2, 0.4) as f32,
+                ];
                 let mat = Material::Facade {
                     base,
                     window,
@@ -259,7 +299,8 @@ impl World {
                     seed: r.next_u64() as u32,
                     shop: false,
                 };
-                self.statics.push((aabb(x, y0, 0.0, x + width, y0 + side * 30.0, h), mat));
+                self.statics
+                    .push((aabb(x, y0, 0.0, x + width, y0 + side * 30.0, h), mat));
                 x += width + r.range(0.0, 15.0) as f32;
             }
             // Poles with a lamp arm.
@@ -269,7 +310,16 @@ impl World {
                     let h = r.range(4.5, 9.0) as f32;
                     let rad = r.range(0.07, 0.15) as f32;
                     let y = side * (rh + 0.5);
-                    self.statics.push((Shape::Cylinder { x, y, r: rad, z0: kb, z1: h }, Material::Metal { shade: 0.45 }));
+                    self.statics.push((
+                        Shape::Cylinder {
+                            x,
+                            y,
+                            r: rad,
+                            z0: kb,
+                            z1: h,
+                        },
+                        Material::Metal { shade: 0.45 },
+                    ));
                     if r.chance(0.7) {
                         let arm = r.range(1.0, 2.5) as f32;
                         self.statics.push((
@@ -288,13 +338,29 @@ impl World {
                     let trunk_h = r.range(1.8, 3.5) as f32;
                     let crown = r.range(1.2, 3.0) as f32;
                     self.statics.push((
-                        Shape::Cylinder { x, y, r: r.range(0.12, 0.3) as f32, z0: kb, z1: trunk_h + crown * 0.5 },
+                        Shape::Cylinder {
+                            x,
+                            y,
+                            r: r.range(0.12, 0.3) as f32,
+                            z0: kb,
+                            z1: trunk_h + crown * 0.5,
+                        },
                         Material::Trunk,
                     ));
-                    let tint = [r.range(0.15, 0.35) as f32, r.range(0.35, 0.55) as f32, r.range(0.1, 0.25) as f32];
+                    let tint = [
+                        r.range(0.15, 0.35) as f32,
+                        r.range(0.35, 0.55) as f32,
+                        r.range(0.1, 0.25) as f32,
+                    ];
                     self.statics.push((
-                        Shape::Sphere { c: [x, y, trunk_h + crown], r: crown },
-                        Material::Foliage { tint, seed: r.next_u64() as u32 },
+                        Shape::Sphere {
+                            c: [x, y, trunk_h + crown],
+                            r: crown,
+                        },
+                        Material::Foliage {
+                            tint,
+                            seed: r.next_u64() as u32,
+                        },
                     ));
                 }
                 x += r.range(6.0, 20.0) as f32;
@@ -304,9 +370,30 @@ impl World {
                 let x = r.range(Self::X_MIN as f64, Self::X_MAX as f64) as f32;
                 let y = side * (rh + r.range(0.8, sw.max(1.0) as f64) as f32);
                 let h = r.range(1.5, 1.9) as f32;
-                let color = [r.range(0.1, 0.8) as f32, r.range(0.1, 0.8) as f32, r.range(0.1, 0.8) as f32];
-                self.statics.push((Shape::Cylinder { x, y, r: 0.22, z0: kb, z1: kb + h - 0.25 }, Material::Clothes { color }));
-                self.statics.push((Shape::Sphere { c: [x, y, kb + h - 0.12], r: 0.12 }, Material::Paint { color: [0.75, 0.58, 0.45] }));
+                let color = [
+                    r.range(0.1, 0.8) as f32,
+                    r.range(0.1, 0.8) as f32,
+                    r.range(0.1, 0.8) as f32,
+                ];
+                self.statics.push((
+                    Shape::Cylinder {
+                        x,
+                        y,
+                        r: 0.22,
+                        z0: kb,
+                        z1: kb + h - 0.25,
+                    },
+                    Material::Clothes { color },
+                ));
+                self.statics.push((
+                    Shape::Sphere {
+                        c: [x, y, kb + h - 0.12],
+                        r: 0.12,
+                    },
+                    Material::Paint {
+                        color: [0.75, 0.58, 0.45],
+                    },
+                ));
             }
             // Parked cars along the kerb.
             let mut x = Self::X_MIN;
@@ -316,9 +403,22 @@ impl World {
                     let wid = r.range(1.65, 1.95) as f32;
                     let yc = side * (rh - 0.25 - wid / 2.0);
                     let truck = r.chance(0.12);
-                    let h = if truck { r.range(2.2, 3.2) } else { r.range(1.35, 1.7) } as f32;
+                    let h = if truck {
+                        r.range(2.2, 3.2)
+                    } else {
+                        r.range(1.35, 1.7)
+                    } as f32;
                     let color = CAR_COLORS[r.int(0, CAR_COLORS.len() as i64 - 1) as usize];
-                    push_vehicle(&mut self.statics, x + len / 2.0, yc, len, wid, h, color, truck);
+                    push_vehicle(
+                        &mut self.statics,
+                        x + len / 2.0,
+                        yc,
+                        len,
+                        wid,
+                        h,
+                        color,
+                        truck,
+                    );
                 }
                 x += len + r.range(0.6, 4.0) as f32;
             }
@@ -336,9 +436,21 @@ impl World {
                 x0: r.range(Self::X_MIN as f64, Self::X_MAX as f64),
                 y: y as f64,
                 speed: dir * r.range(3.0, 15.0),
-                length: if truck { r.range(7.0, 12.0) } else { r.range(3.9, 5.0) } as f32,
-                width: if truck { 2.5 } else { r.range(1.7, 1.95) as f32 },
-                height: if truck { r.range(2.8, 3.6) } else { r.range(1.4, 1.7) } as f32,
+                length: if truck {
+                    r.range(7.0, 12.0)
+                } else {
+                    r.range(3.9, 5.0)
+                } as f32,
+                width: if truck {
+                    2.5
+                } else {
+                    r.range(1.7, 1.95) as f32
+                },
+                height: if truck {
+                    r.range(2.8, 3.6)
+                } else {
+                    r.range(1.4, 1.7)
+                } as f32,
                 color: CAR_COLORS[r.int(0, CAR_COLORS.len() as i64 - 1) as usize],
                 truck,
             });
@@ -349,7 +461,11 @@ impl World {
     /// wobble so that cameras are not always street-aligned.
     pub fn ego_pose(&self, t: f64) -> Pose {
         let wobble = 0.03 * (0.7 * t + self.seed as f64 % 7.0).sin();
-        Pose { x: self.ego_x0 + self.ego_speed * t, y: self.ego_y, yaw: wobble }
+        Pose {
+            x: self.ego_x0 + self.ego_speed * t,
+            y: self.ego_y,
+            yaw: wobble,
+        }
     }
 
     /// The world at time `t`, with movers placed and those too close to the ego removed.
@@ -361,7 +477,12 @@ impl World {
             let (lo, hi) = s.bounds();
             hi[0] as f64 > ego.x - Scene::RADIUS && (lo[0] as f64) < ego.x + Scene::RADIUS
         };
-        let mut items: Vec<(Shape, Material)> = self.statics.iter().filter(|(s, _)| near(s)).copied().collect();
+        let mut items: Vec<(Shape, Material)> = self
+            .statics
+            .iter()
+            .filter(|(s, _)| near(s))
+            .copied()
+            .collect();
         for m in &self.movers {
             let span = (Self::X_MAX - Self::X_MIN) as f64;
             let x = Self::X_MIN as f64 + (m.x0 + m.speed * t - Self::X_MIN as f64).rem_euclid(span);
@@ -369,10 +490,16 @@ impl World {
             if (x - ego.x).abs() < (m.length as f64) / 2.0 + 4.0 && (m.y - ego.y).abs() < 2.5 {
                 continue;
             }
-            push_vehicle(&mut items, x as f32, m.y as f32, m.length, m.width, m.height, m.color, m.truck);
+            push_vehicle(
+                &mut items, x as f32, m.y as f32, m.length, m.width, m.height, m.color, m.truck,
+            );
         }
         let (shapes, materials): (Vec<Shape>, Vec<Material>) = items.into_iter().unzip();
-        Scene { world: self, bvh: Bvh::build(shapes), materials }
+        Scene {
+            world: self,
+            bvh: Bvh::build(shapes),
+            materials,
+        }
     }
 
     /// Albedo of the ground plane (z = 0) at (x, y): asphalt with lane markings and
@@ -396,7 +523,7 @@ impl World {
             let half_w = self.lanes as f32 * self.lane_width / 2.0;
             for k in 1..self.lanes {
                 let yk = k as f32 * self.lane_width - half_w;
-                let centre = self.lanes % 2 == 0 && k == self.lanes / 2;
+                let centre = self.lanes.is_multiple_of(2) && k == self.lanes / 2;
                 if centre {
                     if ((y - yk).abs() - 0.15).abs() < 0.06 {
                         c = [0.85, 0.75, 0.25];
@@ -422,24 +549,59 @@ impl World {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn push_vehicle(out: &mut Vec<(Shape, Material)>, xc: f32, yc: f32, len: f32, wid: f32, h: f32, color: V3, truck: bool) {
+fn push_vehicle(
+    out: &mut Vec<(Shape, Material)>,
+    xc: f32,
+    yc: f32,
+    len: f32,
+    wid: f32,
+    h: f32,
+    color: V3,
+    truck: bool,
+) {
     let (x0, x1) = (xc - len / 2.0, xc + len / 2.0);
     let (y0, y1) = (yc - wid / 2.0, yc + wid / 2.0);
     let paint = Material::Paint { color };
     if truck {
         let cab = len.min(2.4);
         out.push((aabb(x0, y0, 0.45, x1 - cab - 0.1, y1, h), paint));
-        out.push((aabb(x1 - cab, y0 + 0.05, 0.45, x1, y1 - 0.05, h * 0.8), Material::Paint { color: [0.8, 0.8, 0.8] }));
-        out.push((aabb(x1 - 0.02, y0 + 0.2, h * 0.45, x1 + 0.02, y1 - 0.2, h * 0.75), Material::Glass));
+        out.push((
+            aabb(x1 - cab, y0 + 0.05, 0.45, x1, y1 - 0.05, h * 0.8),
+            Material::Paint {
+                color: [0.8, 0.8, 0.8],
+            },
+        ));
+        out.push((
+            aabb(x1 - 0.02, y0 + 0.2, h * 0.45, x1 + 0.02, y1 - 0.2, h * 0.75),
+            Material::Glass,
+        ));
     } else {
         let belt = 0.25 + 0.5 * (h - 0.25);
         out.push((aabb(x0, y0, 0.28, x1, y1, belt), paint));
         let (c0, c1) = (x0 + 0.22 * len, x1 - 0.25 * len);
         out.push((aabb(c0, y0 + 0.08, belt, c1, y1 - 0.08, h), Material::Glass));
-        out.push((aabb(c0 + 0.15, y0 + 0.12, h - 0.06, c1 - 0.15, y1 - 0.12, h + 0.001), paint));
+        out.push((
+            aabb(
+                c0 + 0.15,
+                y0 + 0.12,
+                h - 0.06,
+                c1 - 0.15,
+                y1 - 0.12,
+                h + 0.001,
+            ),
+            paint,
+        ));
     }
     let wr = 0.33f32;
-    for (wx, wy) in [(x0 + 0.8, y0 + 0.05), (x1 - 0.8, y0 + 0.05), (x0 + 0.8, y1 - 0.05), (x1 - 0.8, y1 - 0.05)] {
-        out.push((aabb(wx - wr, wy - 0.12, 0.0, wx + wr, wy + 0.12, 2.0 * wr), Material::Tyre));
+    for (wx, wy) in [
+        (x0 + 0.8, y0 + 0.05),
+        (x1 - 0.8, y0 + 0.05),
+        (x0 + 0.8, y1 - 0.05),
+        (x1 - 0.8, y1 - 0.05),
+    ] {
+        out.push((
+            aabb(wx - wr, wy - 0.12, 0.0, wx + wr, wy + 0.12, 2.0 * wr),
+            Material::Tyre,
+        ));
     }
 }

@@ -1,0 +1,317 @@
+"""Train SurroundNEXO-small on `nexo synth --jitter` frames (CPU, 2 threads).
+
+  python python/train.py --train /work/data/train_s1 --val /work/data/val_nuscenes_s1001 \
+      --steps 9000 --out models/nexo-small.pt --log models/train_log.txt
+
+Loss (paper, "Training Objective"): SILog + multi-scale log-depth gradient + cross-view
+reprojection consistency between ring-neighbour cameras (weight ramped in) + VGGT-style
+confidence loss. Sparse-anchor augmentation per camera: unchanged / light / moderate /
+extreme / removed with p = 0.50 / 0.25 / 0.15 / 0.05 / 0.05 keeping 100 / 50 / 15 / 3 / 0 %
+of the valid anchors (kept anchors stay a prefix, as the runtime writes them).
+One frame (all its 4-7 cameras, ring order) per step; AdamW, linear warm-up + cosine; EMA
+weights are the ones saved and evaluated.
+"""
+import argparse
+import copy
+import math
+import pathlib
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "python"))
+from nexo_model import model as M  # noqa: E402
+from nexo_model.data import MEAN, STD, load_dataset  # noqa: E402
+
+GT_MIN, GT_MAX = 0.1, 120.0
+AUG_P = (0.50, 0.25, 0.15, 0.05, 0.05)
+AUG_KEEP = (1.0, 0.50, 0.15, 0.03, 0.0)
+
+_MEAN_T = torch.tensor(MEAN).view(1, 3, 1, 1)
+_STD_T = torch.tensor(STD).view(1, 3, 1, 1)
+
+
+def normalize(images_u8):
+    x = torch.from_numpy(images_u8).permute(0, 3, 1, 2).float() / 255.0
+    return (x - _MEAN_T) / _STD_T
+
+
+def augment_anchors(anchors, mask, rng):
+    anchors = anchors.copy()
+    mask = mask.copy()
+    for v in range(len(mask)):
+        mode = rng.choice(len(AUG_P), p=AUG_P)
+        if mode == 0:
+            continue
+        valid = np.flatnonzero(mask[v] > 0.5)
+        keep_n = int(round(len(valid) * AUG_KEEP[mode]))
+        keep = np.sort(rng.choice(valid, size=keep_n, replace=False)) if keep_n > 0 else np.zeros(0, int)
+        a = np.zeros_like(anchors[v])
+        m = np.zeros_like(mask[v])
+        a[:keep_n] = anchors[v][keep]
+        m[:keep_n] = 1.0
+        anchors[v], mask[v] = a, m
+    return anchors, mask
+
+
+def make_batch(f, rng=None, subset_p=0.1):
+    idx = np.arange(len(f["images"]))
+    if rng is not None and rng.random() < subset_p:
+        # Dynamic view sampling: a contiguous ring segment of 2-3 cameras.
+        n = int(rng.integers(2, 4))
+        s = int(rng.integers(0, len(idx)))
+        idx = np.array([(s + i) % len(idx) for i in range(n)])
+    anchors, mask = f["anchors"][idx], f["mask"][idx]
+    if rng is not None:
+        anchors, mask = augment_anchors(anchors, mask, rng)
+    return dict(
+        images=normalize(f["images"][idx]),
+        fourier=torch.from_numpy(f["fourier"][idx]),
+        anchors=torch.from_numpy(anchors),
+        mask=torch.from_numpy(mask),
+        gt=torch.from_numpy(f["depth"][idx].astype(np.float32)).unsqueeze(1),
+        K=torch.from_numpy(f["K"][idx]), R=torch.from_numpy(f["R"][idx]), t=torch.from_numpy(f["t"][idx]),
+    )
+
+
+def silog_loss(logd, loggt, valid, lam=0.5):
+    g = (logd - loggt)[valid]
+    if g.numel() == 0:
+        return logd.sum() * 0
+    return torch.sqrt(torch.clamp((g * g).mean() - lam * g.mean() ** 2, min=1e-8))
+
+
+def grad_loss(logd, loggt, valid, scales=4):
+    r = torch.where(valid, logd - loggt, torch.zeros_like(logd))
+    vm = valid.float()
+    total = 0.0
+    for s in range(scales):
+        st = 2 ** s
+        rs, ms = r[:, :, ::st, ::st], vm[:, :, ::st, ::st]
+        mx = ms[..., 1:] * ms[..., :-1]
+        my = ms[..., 1:, :] * ms[..., :-1, :]
+        gx = (rs[..., 1:] - rs[..., :-1]).abs() * mx
+        gy = (rs[..., 1:, :] - rs[..., :-1, :]).abs() * my
+        total = total + (gx.sum() + gy.sum()) / (mx.sum() + my.sum()).clamp(min=1.0)
+    return total / scales
+
+
+def _pix_grid(h, w, step, offset):
+    ys, xs = torch.meshgrid(torch.arange(0, h, step, dtype=torch.float32),
+                            torch.arange(0, w, step, dtype=torch.float32), indexing="ij")
+    return torch.stack([xs.reshape(-1) + offset, ys.reshape(-1) + offset], dim=1)  # [M, 2]
+
+
+def _transfer(d, uv, Ki, Ri, ti, Kj, Rj, tj):
+    """Pixels uv [M,2] of cam i at z-depth d [M] -> (uv in cam j [M,2], z in cam j [M])."""
+    ones = torch.ones_like(uv[:, :1])
+    rays = torch.cat([uv, ones], 1) @ torch.linalg.inv(Ki).T  # [M, 3], z = 1
+    pe = (rays * d[:, None]) @ Ri.T + ti
+    pj = (pe - tj) @ Rj  # Rjᵀ (pe - tj) as row vectors
+    z = pj[:, 2]
+    proj = pj @ Kj.T
+    uvj = proj[:, :2] / z.clamp(min=1e-3)[:, None]
+    return uvj, z
+
+
+def _sample(img, uv, w, h, mode):
+    """img [1,1,H',W'] sampled at full-res pixel coords uv [M,2] (align_corners=False)."""
+    g = torch.stack([(uv[:, 0] + 0.5) / w * 2 - 1, (uv[:, 1] + 0.5) / h * 2 - 1], 1).view(1, 1, -1, 2)
+    return F.grid_sample(img, g, mode=mode, padding_mode="border", align_corners=False).view(-1)
+
+
+def cross_view_loss(logd, gt, K, R, t):
+    """Reprojection consistency between ring neighbours (both directions), at half res.
+
+    The overlap mask (inside the neighbour's image, in front of it, not occluded) comes
+    from the ground truth: a pixel counts where its GT point transferred into the
+    neighbour agrees with the neighbour's GT depth within 5 %."""
+    V, _, H, W = logd.shape
+    if V < 2:
+        return logd.sum() * 0, 0
+    ld_half = F.avg_pool2d(logd, 2)
+    uv_pred = _pix_grid(H, W, 2, 0.5)   # centres of the half-res pixels
+    uv_gt = _pix_grid(H, W, 2, 0.0)
+    gt_half = gt[:, :, ::2, ::2].reshape(V, -1)
+    pairs = [(i, (i + 1) % V) for i in range(V if V > 2 else 1)]
+    losses, npix = [], 0
+    for a, b in pairs:
+        for i, j in ((a, b), (b, a)):
+            with torch.no_grad():
+                gi = gt_half[i]
+                gvalid = (gi > GT_MIN) & (gi < GT_MAX)
+                if gvalid.sum() == 0:
+                    continue
+                uvj, zj = _transfer(gi.clamp(min=GT_MIN), uv_gt, K[i], R[i], t[i], K[j], R[j], t[j])
+                inside = (uvj[:, 0] >= 0) & (uvj[:, 0] <= W - 1) & (uvj[:, 1] >= 0) & (uvj[:, 1] <= H - 1)
+                gj = _sample(gt[j:j + 1], uvj, W, H, "nearest")
+                ok = gvalid & inside & (zj > GT_MIN) & (gj > GT_MIN) & (gj < GT_MAX)
+                ok &= (torch.log(zj.clamp(min=GT_MIN)) - torch.log(gj.clamp(min=GT_MIN))).abs() < 0.05
+            if ok.sum() < 16:
+                continue
+            di = torch.exp(ld_half[i].reshape(-1)[ok].clamp(math.log(M.DEPTH_MIN), math.log(M.DEPTH_MAX)))
+            uvp, zp = _transfer(di, uv_pred[ok], K[i], R[i], t[i], K[j], R[j], t[j])
+            lj = _sample(ld_half[j:j + 1], uvp, W, H, "bilinear")
+            losses.append((torch.log(zp.clamp(min=GT_MIN)) - lj).abs().mean())
+            npix += int(ok.sum())
+    if not losses:
+        return logd.sum() * 0, 0
+    return torch.stack(losses).mean(), npix
+
+
+def conf_loss(logd, cl, loggt, valid, alpha=0.2):
+    conf = 1.0 + torch.exp(torch.clamp(cl, -10.0, 10.0))
+    err = (logd - loggt).abs().detach()
+    c, e = conf[valid], err[valid]
+    if c.numel() == 0:
+        return cl.sum() * 0
+    return (c * e - alpha * torch.log(c)).mean()
+
+
+def compute_losses(model, b, w_cv):
+    logd, cl = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"])
+    gt = b["gt"]
+    valid = (gt > GT_MIN) & (gt < GT_MAX)
+    loggt = torch.log(gt.clamp(min=GT_MIN))
+    l_si = silog_loss(logd, loggt, valid)
+    l_gr = grad_loss(logd, loggt, valid)
+    l_cf = conf_loss(logd, cl, loggt, valid)
+    if w_cv > 0:
+        l_cv, npix = cross_view_loss(logd, gt, b["K"], b["R"], b["t"])
+    else:
+        l_cv, npix = logd.sum() * 0, 0
+    total = 1.0 * l_si + 0.5 * l_gr + w_cv * l_cv + 0.05 * l_cf
+    return total, dict(silog=float(l_si), grad=float(l_gr), cv=float(l_cv), conf=float(l_cf), cv_px=npix)
+
+
+@torch.no_grad()
+def quick_eval(model, frames, cap=80.0):
+    model.eval()
+    rel, d1, n = 0.0, 0.0, 0
+    for f in frames:
+        b = make_batch(f)
+        depth, _ = model(b["images"], b["fourier"], b["anchors"], b["mask"])
+        for v in range(depth.shape[0]):
+            g = b["gt"][v, 0]
+            m = (g > 0.1) & (g <= cap)
+            if m.sum() == 0:
+                continue
+            p = depth[v, 0][m].clamp(0.1, cap)
+            gg = g[m]
+            rel += float(((p - gg).abs() / gg).mean())
+            d1 += float((torch.maximum(p / gg, gg / p) < 1.25).float().mean())
+            n += 1
+    model.train()
+    return rel / max(n, 1), d1 / max(n, 1)
+
+
+def lr_at(step, steps, peak, warmup, floor=0.02):
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    p = (step - warmup) / max(1, steps - warmup)
+    return peak * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--train", nargs="+", required=True)
+    ap.add_argument("--val", default=None)
+    ap.add_argument("--val-frames", type=int, default=24)
+    ap.add_argument("--steps", type=int, default=9000)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--wd", type=float, default=0.05)
+    ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--cv-weight", type=float, default=0.2)
+    ap.add_argument("--cv-start", type=float, default=0.1, help="fraction of steps where the cv ramp starts")
+    ap.add_argument("--cv-full", type=float, default=0.4, help="fraction of steps where it reaches full weight")
+    ap.add_argument("--ema", type=float, default=0.999)
+    ap.add_argument("--eval-every", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-minutes", type=float, default=88.0, help="hard stop (saves what it has)")
+    ap.add_argument("--out", default=str(ROOT / "models" / "nexo-small.pt"))
+    ap.add_argument("--log", default=str(ROOT / "models" / "train_log.txt"))
+    args = ap.parse_args()
+
+    torch.set_num_threads(2)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    logf = open(args.log, "w")
+
+    def log(msg):
+        print(msg, flush=True)
+        logf.write(msg + "\n")
+        logf.flush()
+
+    t0 = time.time()
+    log("command: python " + " ".join(sys.argv))
+    frames = []
+    for d in args.train:
+        frames += load_dataset(d)
+    val = load_dataset(args.val)[: args.val_frames] if args.val else []
+    ncams = sum(len(f["images"]) for f in frames)
+    log(f"train frames {len(frames)} ({ncams} images) from {args.train}; val frames {len(val)}; "
+        f"loaded in {time.time() - t0:.0f} s")
+
+    model = M.Full()
+    ema = copy.deepcopy(model).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    log(f"parameters: {sum(p.numel() for p in model.parameters()):,}")
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.wd},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.999))
+    t_train = time.time()
+    order = rng.permutation(len(frames))
+    pos = 0
+    acc = {}
+    step = 0
+    for step in range(args.steps):
+        if pos >= len(order):
+            order, pos = rng.permutation(len(frames)), 0
+        f = frames[order[pos]]
+        pos += 1
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, args.steps, args.lr, args.warmup)
+        frac = step / args.steps
+        w_cv = args.cv_weight * min(1.0, max(0.0, (frac - args.cv_start) / (args.cv_full - args.cv_start)))
+        b = make_batch(f, rng)
+        loss, parts = compute_losses(model, b, w_cv)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        with torch.no_grad():
+            d = min(args.ema, (1 + step) / (10 + step))
+            for pe, pm in zip(ema.parameters(), model.parameters()):
+                pe.mul_(d).add_(pm.detach(), alpha=1 - d)
+        parts["loss"] = float(loss)
+        parts["gnorm"] = float(gn)
+        for k, v in parts.items():
+            acc[k] = acc.get(k, 0.0) + v
+        acc["n"] = acc.get("n", 0) + 1
+        if (step + 1) % 50 == 0 or step == 0:
+            el = time.time() - t_train
+            n = acc.pop("n")
+            msg = " ".join(f"{k} {v / n:.4f}" for k, v in acc.items() if k != "cv_px")
+            log(f"step {step + 1}/{args.steps} {msg} cv_px {acc.get('cv_px', 0) / n:.0f} w_cv {w_cv:.3f} "
+                f"lr {opt.param_groups[0]['lr']:.2e} | {el / (step + 1):.3f} s/step, {el / 60:.1f} min")
+            acc = {}
+        if val and ((step + 1) % args.eval_every == 0 or step + 1 == args.steps):
+            rel, d1 = quick_eval(ema, val)
+            log(f"  eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}")
+        if (time.time() - t0) / 60 > args.max_minutes:
+            log(f"stopping at step {step + 1}: --max-minutes {args.max_minutes} reached")
+            break
+    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"model": ema.state_dict(), "steps": step + 1, "args": vars(args)}, args.out)
+    log(f"saved EMA weights to {args.out}; wall time {(time.time() - t0) / 60:.1f} min "
+        f"(training {(time.time() - t_train) / 60:.1f} min)")
+
+
+if __name__ == "__main__":
+    main()
