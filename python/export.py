@@ -111,6 +111,7 @@ def check_ort(full, net_path, mlp_path):
     import onnxruntime as ort
     so = ort.SessionOptions()
     so.intra_op_num_threads = 2
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     net = ort.InferenceSession(str(net_path), so, providers=["CPUExecutionProvider"])
     mlp = ort.InferenceSession(str(mlp_path), so, providers=["CPUExecutionProvider"])
     worst = 0.0

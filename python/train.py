@@ -14,9 +14,14 @@ weights are the ones saved and evaluated.
 import argparse
 import copy
 import math
+import os
 import pathlib
 import sys
 import time
+
+# Sleep (not spin) in OpenMP barriers: on 2 cores shared with other work (cargo builds) the
+# default busy-wait made steps 3-5x slower.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import torch
@@ -185,7 +190,8 @@ def compute_losses(model, b, w_cv):
     else:
         l_cv, npix = logd.sum() * 0, 0
     total = 1.0 * l_si + 0.5 * l_gr + w_cv * l_cv + 0.05 * l_cf
-    return total, dict(silog=float(l_si), grad=float(l_gr), cv=float(l_cv), conf=float(l_cf), cv_px=npix)
+    f = lambda x: float(x.detach())  # noqa: E731
+    return total, dict(silog=f(l_si), grad=f(l_gr), cv=f(l_cv), conf=f(l_cf), cv_px=npix)
 
 
 @torch.no_grad()
@@ -209,10 +215,11 @@ def quick_eval(model, frames, cap=80.0):
     return rel / max(n, 1), d1 / max(n, 1)
 
 
-def lr_at(step, steps, peak, warmup, floor=0.02):
-    if step < warmup:
-        return peak * (step + 1) / warmup
-    p = (step - warmup) / max(1, steps - warmup)
+def lr_at(frac, peak, warmup, floor=0.02):
+    """Linear warm-up over the first `warmup` fraction of training, then cosine to floor·peak."""
+    if frac < warmup:
+        return peak * max(frac, 1e-3) / warmup
+    p = (frac - warmup) / max(1e-9, 1 - warmup)
     return peak * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
@@ -224,14 +231,16 @@ def main():
     ap.add_argument("--steps", type=int, default=9000)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--wd", type=float, default=0.05)
-    ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--warmup", type=float, default=0.04, help="warm-up fraction of the schedule")
     ap.add_argument("--cv-weight", type=float, default=0.2)
     ap.add_argument("--cv-start", type=float, default=0.1, help="fraction of steps where the cv ramp starts")
     ap.add_argument("--cv-full", type=float, default=0.4, help="fraction of steps where it reaches full weight")
     ap.add_argument("--ema", type=float, default=0.999)
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-minutes", type=float, default=88.0, help="hard stop (saves what it has)")
+    ap.add_argument("--budget-minutes", type=float, default=None,
+                    help="time-budgeted schedule: progress = max(step/steps, elapsed/budget); the cosine "
+                         "schedule and the cv ramp follow progress and training stops when it reaches 1")
     ap.add_argument("--out", default=str(ROOT / "models" / "nexo-small.pt"))
     ap.add_argument("--log", default=str(ROOT / "models" / "train_log.txt"))
     args = ap.parse_args()
@@ -275,9 +284,14 @@ def main():
             order, pos = rng.permutation(len(frames)), 0
         f = frames[order[pos]]
         pos += 1
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step, args.steps, args.lr, args.warmup)
         frac = step / args.steps
+        if args.budget_minutes:
+            frac = max(frac, (time.time() - t_train) / 60 / args.budget_minutes)
+        if frac >= 1.0:
+            log(f"stopping at step {step}: schedule complete (budget {args.budget_minutes} min)")
+            break
+        for g in opt.param_groups:
+            g["lr"] = lr_at(frac, args.lr, args.warmup)
         w_cv = args.cv_weight * min(1.0, max(0.0, (frac - args.cv_start) / (args.cv_full - args.cv_start)))
         b = make_batch(f, rng)
         loss, parts = compute_losses(model, b, w_cv)
@@ -301,14 +315,15 @@ def main():
             log(f"step {step + 1}/{args.steps} {msg} cv_px {acc.get('cv_px', 0) / n:.0f} w_cv {w_cv:.3f} "
                 f"lr {opt.param_groups[0]['lr']:.2e} | {el / (step + 1):.3f} s/step, {el / 60:.1f} min")
             acc = {}
-        if val and ((step + 1) % args.eval_every == 0 or step + 1 == args.steps):
+        if val and (step + 1) % args.eval_every == 0:
             rel, d1 = quick_eval(ema, val)
             log(f"  eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}")
-        if (time.time() - t0) / 60 > args.max_minutes:
-            log(f"stopping at step {step + 1}: --max-minutes {args.max_minutes} reached")
-            break
+    steps_done = step + 1 if step + 1 == args.steps else step
+    if val:
+        rel, d1 = quick_eval(ema, val)
+        log(f"  final eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}")
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"model": ema.state_dict(), "steps": step + 1, "args": vars(args)}, args.out)
+    torch.save({"model": ema.state_dict(), "steps": steps_done, "args": vars(args)}, args.out)
     log(f"saved EMA weights to {args.out}; wall time {(time.time() - t0) / 60:.1f} min "
         f"(training {(time.time() - t_train) / 60:.1f} min)")
 

@@ -5,16 +5,36 @@
 //! - [`erpe`]: Ego-Ray Positional Encoding tables, computed once per calibration;
 //! - [`anchors`]: LiDAR → per-camera sparse metric anchors for SMA, allocation-free;
 //! - [`synth`]: a procedural street world with a renderer and LiDAR simulator.
+//!
+//! The runtime:
+//! - [`model`]: the shipped ONNX networks, their contract, tract plans;
+//! - [`runtime`]: [`Runtime`] — calibration-time preparation, then frames → depth;
+//! - [`alloc`]: the global allocator that counts and serves the frame loop from a pool.
 
+pub mod alloc;
 pub mod anchors;
 pub mod calib;
 pub mod erpe;
+mod error;
 pub mod image;
+pub mod kernels;
+pub mod model;
 pub mod npy;
+pub mod runtime;
 pub mod synth;
 
+pub use error::{Error, Result};
+pub use model::{ModelSource, Precision};
+pub use runtime::{
+    CameraImage, DepthOut, FrameStats, FrameView, PixelFormat, Runtime, RuntimeConfig,
+};
+
+#[cfg(feature = "pool-allocator")]
+#[global_allocator]
+static GLOBAL: alloc::NexoAllocator = alloc::NexoAllocator;
+
 /// Parses `WxH` (e.g. `288x160`).
-pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
+pub fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("size {s:?} is not WxH (e.g. 288x160)"))?;

@@ -88,11 +88,8 @@ def load_dataset(root, limit=None, cache_dir="/work/data/cache"):
     if cache.exists():
         z = np.load(cache, allow_pickle=False)
         off = z["offsets"]
-        frames = []
-        for i in range(len(off) - 1):
-            a, b = off[i], off[i + 1]
-            frames.append({k: z[k][a:b] for k in keys})
-        return frames
+        arrs = {k: z[k] for k in keys}  # read each array once; frames are views
+        return [{k: arrs[k][off[i]:off[i + 1]] for k in keys} for i in range(len(off) - 1)]
     dirs = frame_dirs(root)
     if limit:
         dirs = dirs[:limit]

@@ -41,9 +41,9 @@ def idw_densify(anchors, mask, width, height, k=8, power=2.0, fill=10.0):
     valid = mask > 0.5
     if valid.sum() == 0:
         return np.full((height, width), fill, dtype=np.float32)
-    a = torch.from_numpy(anchors[valid].astype(np.float64))
+    a = torch.from_numpy(anchors[valid].astype(np.float32))
     apx = torch.stack([a[:, 0] * width, a[:, 1] * height], dim=1)
-    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32),
                             indexing="ij")
     pix = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
     d = torch.cdist(pix, apx)  # [HW, Av]

@@ -202,6 +202,56 @@ class SepConv3(nn.Module):
         return self.pw(self.dw(x))
 
 
+PRIOR_SIGMA = 0.3  # tokens (~5 px)
+Q_COLS, Q_ROWS = IMG_W // 4, IMG_H // 4  # 72, 40
+
+
+class AnchorPrior(nn.Module):
+    """Dense anchor prior at 1/4 resolution (a nexo addition, not in the paper).
+
+    At every 1/4-res cell, a softmax over the camera's anchors of −d²/(2σ²) (d = distance in
+    token units, σ = 0.3 token ≈ 5 px; invalid anchors get the same finite −1e4 bias as SMA)
+    weights the anchors' log depths: a normalized-Gaussian interpolation that degrades to the
+    nearest anchor far from all anchors. One MatMul [V, 2880, A] x [V, A, 1]. Output
+    [V, 2, 40, 72]: (prior log-depth − log 10)·has_any, and exp(0.1·max logit) (closeness of
+    the nearest valid anchor; exactly 0 when none). The network predicts a residual on top
+    of the upsampled prior (the final conv is zero-initialized). Also the exact x4 bilinear
+    upsampling (border replicate) of a 1/4-res map as a fixed ConvTranspose2d — no Resize."""
+
+    def __init__(self, log_d0):
+        super().__init__()
+        self.log_d0 = log_d0
+        n = torch.arange(Q_COLS * Q_ROWS)
+        self.register_buffer("qx", ((n % Q_COLS).float() + 0.5).view(1, -1, 1) / Q_COLS, persistent=False)
+        self.register_buffer("qy", ((n // Q_COLS).float() + 0.5).view(1, -1, 1) / Q_ROWS, persistent=False)
+        up = nn.ConvTranspose2d(1, 1, 8, stride=4, padding=6, bias=False)
+        k1 = torch.tensor([0.125, 0.375, 0.625, 0.875, 0.875, 0.625, 0.375, 0.125])
+        with torch.no_grad():
+            up.weight.copy_((k1[:, None] * k1[None, :]).view(1, 1, 8, 8))
+        up.weight.requires_grad_(False)
+        self.up = up
+
+    def forward(self, anchors, mask):
+        u = anchors[..., 0].unsqueeze(1)  # [V, 1, A]
+        v = anchors[..., 1].unsqueeze(1)
+        du = (self.qx - u) * COLS  # token units
+        dv = (self.qy - v) * ROWS
+        m = ((mask - 1.0) * 1e4).unsqueeze(1)  # [V, 1, A]
+        logit = (du * du + dv * dv) * (-0.5 / (PRIOR_SIGMA * PRIOR_SIGMA)) + m  # [V, 2880, A]
+        w = torch.softmax(logit, dim=-1)
+        ld = torch.log(torch.clamp(anchors[..., 2:3], min=DEPTH_MIN)) - self.log_d0  # [V, A, 1]
+        gate = torch.amax(mask, dim=1, keepdim=True).unsqueeze(-1)  # [V, 1, 1]
+        prior = torch.matmul(w, ld) * gate  # [V, 2880, 1]
+        near = torch.exp(0.1 * torch.amax(logit, dim=-1, keepdim=True))
+        return torch.cat([prior, near], dim=-1).transpose(1, 2).reshape(-1, 2, Q_ROWS, Q_COLS)
+
+    def upsample4(self, x):
+        """[V, 1, 40, 72] -> [V, 1, 160, 288] bilinear (align_corners=False, border replicate)."""
+        x = torch.cat([x[:, :, :1], x, x[:, :, -1:]], dim=2)
+        x = torch.cat([x[:, :, :, :1], x, x[:, :, :, -1:]], dim=3)
+        return self.up(x)
+
+
 class DepthHead(nn.Module):
     def __init__(self, c=WIDTH):
         super().__init__()
@@ -211,13 +261,16 @@ class DepthHead(nn.Module):
         self.conv8 = SepConv3(48)
         self.up4 = nn.ConvTranspose2d(48, 32, 2, stride=2)
         self.skip4 = conv(32, 32, 1)
+        self.prior4 = conv(2, 32, 1)
         self.conv4 = SepConv3(32)
         self.up2 = nn.ConvTranspose2d(32, 16, 2, stride=2)
         self.skip2 = conv(16, 16, 1)
         self.conv2 = conv(16, 16, 1)
         self.out = conv(16, 8, 1)
+        nn.init.zeros_(self.out.weight)  # start as the anchor prior exactly (residual = 0)
+        nn.init.zeros_(self.out.bias)
 
-    def forward(self, taps, s2, s4):
+    def forward(self, taps, s2, s4, pf):
         f = None
         for t, norm, proj in zip(taps, self.tap_norm, self.tap_proj):
             g = norm(t).transpose(1, 2).reshape(-1, WIDTH, ROWS, COLS)
@@ -225,7 +278,7 @@ class DepthHead(nn.Module):
             f = g if f is None else f + g
         f = F.relu(self.up8(F.relu(f)))
         f = F.relu(self.conv8(f))
-        f = F.relu(self.up4(f) + self.skip4(s4))
+        f = F.relu(self.up4(f) + self.skip4(s4) + self.prior4(pf))
         f = F.relu(self.conv4(f))
         f = F.relu(self.up2(f) + self.skip2(s2))
         f = F.relu(self.conv2(f))
@@ -242,6 +295,7 @@ class SurroundNexoSmall(nn.Module):
         self.sma = nn.ModuleDict({str(i): SMA() for i in SMA_BLOCKS})
         self.head = DepthHead()
         self.log_d0 = math.log(10.0)
+        self.prior = AnchorPrior(self.log_d0)
         self.apply(self._init)
 
     @staticmethod
@@ -263,8 +317,10 @@ class SurroundNexoSmall(nn.Module):
             x = blk(x)
             if i in HEAD_TAPS:
                 taps.append(x)
-        out = self.head(taps, s2, s4)
-        return out[:, 0:1] + self.log_d0, out[:, 1:2]
+        pf = self.prior(anchors, anchor_mask)  # [V, 2, 40, 72]
+        out = self.head(taps, s2, s4, pf)
+        # log-depth = log 10 + upsampled anchor prior + the head's residual
+        return out[:, 0:1] + self.prior.upsample4(pf[:, 0:1]) + self.log_d0, out[:, 1:2]
 
     def forward(self, images, erpe, anchors, anchor_mask):
         logd, c = self.forward_raw(images, erpe, anchors, anchor_mask)

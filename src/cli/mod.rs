@@ -1,6 +1,7 @@
 use clap::{Parser, Subcommand};
 
 mod erpe_cmd;
+mod infer_cmd;
 mod rig_cmd;
 mod synth_cmd;
 
@@ -18,6 +19,8 @@ pub enum Command {
     Synth(synth_cmd::SynthArgs),
     /// Write the ERPE angle table (θ, φ) [V, N, 2] of a rig as .npy.
     Erpe(erpe_cmd::ErpeArgs),
+    /// Run the runtime on synthetic frames; print latency percentiles, write depth PNGs.
+    Infer(infer_cmd::InferArgs),
     /// Show, import and convert rig calibrations.
     #[command(subcommand)]
     Rig(rig_cmd::RigCommand),
@@ -28,5 +31,6 @@ pub fn run(cli: Cli) -> Result<(), String> {
         Command::Synth(a) => synth_cmd::run(a),
         Command::Erpe(a) => erpe_cmd::run(a),
         Command::Rig(c) => rig_cmd::run(c),
+        Command::Infer(a) => infer_cmd::run(a),
     }
 }

@@ -6,6 +6,7 @@ pub mod bvh;
 pub mod dataset;
 pub mod jitter;
 pub mod lidar;
+pub mod native;
 pub mod render;
 pub mod rng;
 pub mod world;

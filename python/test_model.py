@@ -1,0 +1,81 @@
+"""Unit checks of the model's building blocks (no data needed).
+
+  python python/test_model.py
+"""
+import pathlib
+import sys
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "python"))
+from nexo_model import model as M  # noqa: E402
+
+
+def test_tent_sampling_is_bilinear():
+    """The tent-weight MatMul equals grid_sample(bilinear, align_corners=False, border)."""
+    torch.manual_seed(0)
+    V, A = 3, M.ANCHORS
+    x = torch.randn(V, M.N_TOK, M.WIDTH)
+    uv = torch.rand(V, A, 2) * 1.2 - 0.1  # include points outside [0, 1] (border clamp)
+    sma = M.SMA()
+    xs = torch.clamp(uv[..., :1] * M.COLS - 0.5, 0.0, M.COLS - 1.0) - sma.tok_col
+    ys = torch.clamp(uv[..., 1:] * M.ROWS - 0.5, 0.0, M.ROWS - 1.0) - sma.tok_row
+    w = torch.minimum(F.relu(1 - xs), F.relu(1 + xs)) * torch.minimum(F.relu(1 - ys), F.relu(1 + ys))
+    ours = w @ x
+    grid = (uv * 2 - 1).view(V, 1, A, 2)
+    fmap = x.transpose(1, 2).reshape(V, M.WIDTH, M.ROWS, M.COLS)
+    ref = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    ref = ref.view(V, M.WIDTH, A).transpose(1, 2)
+    assert torch.allclose(ours, ref, atol=1e-5), (ours - ref).abs().max()
+    assert torch.allclose(w.sum(-1), torch.ones(V, A), atol=1e-6)
+
+
+def test_all_masked_is_finite_and_zero_residual():
+    torch.manual_seed(1)
+    sma = M.SMA().eval()
+    x = torch.randn(2, M.N_TOK, M.WIDTH) * 3
+    anchors = torch.rand(2, M.ANCHORS, 3)
+    mask = torch.zeros(2, M.ANCHORS)
+    mask[0, :10] = 1
+    with torch.no_grad():
+        r = sma(x, anchors, mask)
+    assert torch.isfinite(r).all()
+    assert (r[1] == 0).all() and r[0].abs().sum() > 0
+    net = M.Full().eval()
+    imgs = torch.randn(2, 3, M.IMG_H, M.IMG_W)
+    with torch.no_grad():
+        d, c = net(imgs, torch.rand(2, M.N_TOK, 24), torch.zeros(2, M.ANCHORS, 3), torch.zeros(2, M.ANCHORS))
+    assert torch.isfinite(d).all() and torch.isfinite(c).all()
+    assert (d >= M.DEPTH_MIN).all() and (d <= M.DEPTH_MAX).all() and (c >= 1).all()
+
+
+def test_prior_upsample_is_bilinear():
+    p = M.AnchorPrior(0.0)
+    x = torch.randn(2, 1, M.Q_ROWS, M.Q_COLS)
+    with torch.no_grad():
+        ours = p.upsample4(x)
+    ref = F.interpolate(x, scale_factor=4, mode="bilinear", align_corners=False)
+    assert ours.shape == (2, 1, M.IMG_H, M.IMG_W)
+    assert torch.allclose(ours, ref, atol=1e-5), (ours - ref).abs().max()
+
+
+def test_camera_count_independent():
+    """V = 1, 2, 6 run; a camera's output does not depend on the batch in local-only parts."""
+    net = M.Full().eval()
+    for v in (1, 2, 6):
+        with torch.no_grad():
+            d, _ = net(torch.randn(v, 3, M.IMG_H, M.IMG_W), torch.rand(v, M.N_TOK, 24),
+                       torch.rand(v, M.ANCHORS, 3) * 10, torch.ones(v, M.ANCHORS))
+        assert d.shape == (v, 1, M.IMG_H, M.IMG_W) and torch.isfinite(d).all()
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(2)
+    for name, fn in list(globals().items()):
+        if name.startswith("test_"):
+            fn()
+            print("ok", name)
+    np.random.seed(0)

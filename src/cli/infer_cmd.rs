@@ -1,0 +1,194 @@
+use std::path::PathBuf;
+
+use clap::Args;
+use hdrhistogram::Histogram;
+use nexo::calib::resolve_rig;
+use nexo::runtime::ErpeMode;
+use nexo::synth::native::native_frames;
+use nexo::{CameraImage, DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
+
+#[derive(Args, Debug)]
+pub struct InferArgs {
+    /// Shipped rig name (nuscenes, ddad, waymo5) or rig TOML file.
+    #[arg(long, default_value = "nuscenes")]
+    pub rig: String,
+    /// `f32` or `int8` (the embedded models) or a path to a network ONNX file (its
+    /// erpe_mlp.onnx beside it).
+    #[arg(long, default_value = "f32")]
+    pub model: String,
+    /// Frames to run.
+    #[arg(long, default_value_t = 20)]
+    pub frames: usize,
+    /// Distinct synthetic frames to render and cycle through.
+    #[arg(long, default_value_t = 4)]
+    pub distinct: usize,
+    /// World seed of the synthetic frames.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    /// Write colour-mapped depth PNGs (first distinct frames) here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// `input` (ERPE fed per frame) or `baked` (folded into the graph per calibration).
+    #[arg(long, default_value = "input")]
+    pub erpe: String,
+    /// Pin the inference thread to this core.
+    #[arg(long)]
+    pub pin: Option<usize>,
+    /// After the frames, print tract's time per operator kind (averaged over 3 runs).
+    #[arg(long)]
+    pub profile: bool,
+}
+
+pub fn parse_erpe(s: &str) -> Result<ErpeMode, String> {
+    match s {
+        "input" => Ok(ErpeMode::Input),
+        "baked" => Ok(ErpeMode::Baked),
+        _ => Err(format!("--erpe {s:?}: expected input or baked")),
+    }
+}
+
+fn pct(h: &Histogram<u64>, q: f64) -> f64 {
+    h.value_at_quantile(q) as f64 / 1e3
+}
+
+pub fn run(a: InferArgs) -> Result<(), String> {
+    let rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
+    let config = RuntimeConfig {
+        threads: a.threads,
+        erpe_mode: parse_erpe(&a.erpe)?,
+        pin_core: a.pin,
+        ..Default::default()
+    };
+    let source = ModelSource::parse(&a.model);
+    eprintln!(
+        "loading {} for {} cameras ...",
+        source.describe(),
+        rig.len()
+    );
+    let mut rt = Runtime::new(&source, &rig, config).map_err(|e| e.to_string())?;
+    let info = rt.info().clone();
+    let (w, h) = (info.input_width, info.input_height);
+    eprintln!(
+        "ready in {:.0} ms: {} {}x{}, {} anchors/camera, {} thread(s), ERPE {:?}, pool {} MiB",
+        info.prepare_ms,
+        info.precision.name(),
+        w,
+        h,
+        info.anchors,
+        info.threads,
+        info.erpe_mode,
+        info.pool_reserved >> 20
+    );
+    let distinct = a.distinct.clamp(1, a.frames.max(1));
+    eprintln!("rendering {distinct} synthetic frame(s) ...");
+    let frames = native_frames(&rig, a.seed, distinct, (w * 2, h * 2));
+    let n = rt.output_len();
+    let mut depth = vec![0f32; n];
+    let mut conf = vec![0f32; n];
+    let mut native = vec![0f32; rt.native_output_len()];
+    let mut hist =
+        Histogram::<u64>::new_with_bounds(1, 60_000_000, 3).map_err(|e| e.to_string())?;
+    let mut allocs = 0u64;
+    let mut stages = [0u64; 4];
+    let mut faults = 0u64;
+    if let Some(dir) = &a.out {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    for i in 0..a.frames {
+        let f = &frames[i % frames.len()];
+        let cams: Vec<CameraImage<'_>> = f
+            .images
+            .iter()
+            .zip(&rig.cameras)
+            .map(|(img, c)| CameraImage::rgb(img, c.width, c.height))
+            .collect();
+        let view = FrameView {
+            cameras: &cams,
+            lidar: &f.lidar,
+            lidar_stride: 5,
+            timestamp_us: f.timestamp_us,
+        };
+        let out = DepthOut {
+            depth: &mut depth,
+            confidence: Some(&mut conf),
+            native_depth: Some(&mut native),
+        };
+        let st = rt.infer(&view, out).map_err(|e| e.to_string())?;
+        hist.record(st.total_ns / 1000).map_err(|e| e.to_string())?;
+        allocs += st.allocations.own;
+        for (acc, ns) in stages.iter_mut().zip([
+            st.preprocess_ns,
+            st.anchors_ns,
+            st.inference_ns,
+            st.postprocess_ns,
+        ]) {
+            *acc += ns;
+        }
+        faults += st.minor_faults;
+        if let Some(dir) = &a.out {
+            if i < frames.len() {
+                let plane = (w * h) as usize;
+                let tiles: Vec<Vec<u8>> = (0..rig.len())
+                    .map(|c| nexo::image::colorize_depth(&depth[c * plane..(c + 1) * plane], 80.0))
+                    .collect();
+                let refs: Vec<&[u8]> = tiles.iter().map(Vec::as_slice).collect();
+                let (tw, th, rgb) = nexo::image::tile(&refs, w, h, rig.len());
+                let p = dir.join(format!("depth_{i:03}.png"));
+                nexo::image::write_png_rgb(&p, tw, th, &rgb)
+                    .map_err(|e| format!("{}: {e}", p.display()))?;
+                for (c, cam) in rig.cameras.iter().enumerate() {
+                    let p = dir.join(format!("depth_{i:03}_{}.png", cam.name));
+                    let rgb = nexo::image::colorize_depth(&depth[c * plane..(c + 1) * plane], 80.0);
+                    nexo::image::write_png_rgb(&p, w, h, &rgb)
+                        .map_err(|e| format!("{}: {e}", p.display()))?;
+                }
+            }
+        }
+    }
+    let mean_depth = depth.iter().sum::<f32>() / depth.len() as f32;
+    println!(
+        "{} frames, {} cameras: latency p50 {:.2} ms  p99 {:.2} ms  p99.9 {:.2} ms  max {:.2} ms; \
+         nexo allocations/frame {:.2}, minor faults/frame {:.2}; last frame mean depth {:.2} m",
+        a.frames,
+        rig.len(),
+        pct(&hist, 0.5),
+        pct(&hist, 0.99),
+        pct(&hist, 0.999),
+        hist.max() as f64 / 1e3,
+        allocs as f64 / a.frames.max(1) as f64,
+        faults as f64 / a.frames.max(1) as f64,
+        mean_depth
+    );
+    let per = |ns: u64| ns as f64 / a.frames.max(1) as f64 / 1e6;
+    println!(
+        "mean per stage: preprocess {:.2} ms, anchors {:.2} ms, inference {:.2} ms, postprocess {:.2} ms",
+        per(stages[0]),
+        per(stages[1]),
+        per(stages[2]),
+        per(stages[3])
+    );
+    if let Some(dir) = &a.out {
+        println!("depth PNGs in {}", dir.display());
+    }
+    if a.profile {
+        let prof = rt.profile_last_frame(3).map_err(|e| e.to_string())?;
+        let total: u64 = prof.iter().map(|p| p.total_ns).sum();
+        println!(
+            "tract profile (per run, {:.1} ms in all):",
+            total as f64 / 1e6
+        );
+        for p in prof.iter().take(25) {
+            println!(
+                "  {:<32} {:>4} nodes {:>9.2} ms {:>5.1} %",
+                p.op,
+                p.nodes,
+                p.total_ns as f64 / 1e6,
+                100.0 * p.total_ns as f64 / total.max(1) as f64
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,4 @@
+//! Low-level CPU control and kernels (the only place besides the allocator, FFI and IPC
+//! where `unsafe` appears).
+
+pub mod cpu;

@@ -1,0 +1,339 @@
+//! The nexo model contract (what `python/export.py` writes and the runtime relies on).
+//!
+//! Network: inputs `images` [V,3,H,W], `erpe` [V,N,C], `anchors` [V,A,3], `anchor_mask`
+//! [V,A]; outputs `depth` [V,1,H,W] (metres), `confidence` [V,1,H,W]; all f32; V symbolic.
+//! `metadata_props` carry `nexo.format`, `nexo.input_size` (`WxH`), `nexo.patch`,
+//! `nexo.fourier_dim`, `nexo.channels`, `nexo.anchors`, `nexo.norm_mean`, `nexo.norm_std`,
+//! `nexo.depth_range`, `nexo.camera_order` and `nexo.precision`.
+//! ERPE MLP: input `fourier` [V,N,F] → output `erpe` [V,N,C].
+
+use std::collections::HashMap;
+
+use tract_onnx::pb;
+
+use crate::error::{Error, Result};
+
+/// Numeric form of the network's weights and matmuls.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Precision {
+    F32,
+    Int8,
+}
+
+impl Precision {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Int8 => "int8",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Precision> {
+        match s {
+            "f32" => Some(Precision::F32),
+            "int8" => Some(Precision::Int8),
+            _ => None,
+        }
+    }
+}
+
+/// What the metadata of a network says, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelContract {
+    pub format: String,
+    pub width: u32,
+    pub height: u32,
+    pub patch: u32,
+    pub fourier_dim: usize,
+    pub channels: usize,
+    pub anchors: usize,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub depth_min: f32,
+    pub depth_max: f32,
+    /// Cameras must be fed in ring order (sorted by yaw).
+    pub ring_order: bool,
+    pub precision: Precision,
+}
+
+impl ModelContract {
+    /// Tokens per camera.
+    pub fn tokens(&self) -> usize {
+        ((self.width / self.patch) * (self.height / self.patch)) as usize
+    }
+}
+
+const ONNX_FLOAT: i32 = 1;
+
+struct Io {
+    name: String,
+    elem: i32,
+    /// Dimensions: Some(n) fixed, None symbolic.
+    dims: Vec<Option<i64>>,
+}
+
+fn ios(list: &[pb::ValueInfoProto], initializers: &[String]) -> Vec<Io> {
+    list.iter()
+        .filter(|v| !initializers.contains(&v.name))
+        .map(|v| {
+            let (elem, dims) = match v.r#type.as_ref().and_then(|t| t.value.as_ref()) {
+                Some(pb::type_proto::Value::TensorType(t)) => (
+                    t.elem_type,
+                    t.shape
+                        .as_ref()
+                        .map(|s| {
+                            s.dim
+                                .iter()
+                                .map(|d| match d.value {
+                                    Some(pb::tensor_shape_proto::dimension::Value::DimValue(n)) => {
+                                        Some(n)
+                                    }
+                                    _ => None,
+                                })
+                                .collect()
+                        })
+                        .unwrap_or_default(),
+                ),
+                None => (0, Vec::new()),
+            };
+            Io {
+                name: v.name.clone(),
+                elem,
+                dims,
+            }
+        })
+        .collect()
+}
+
+fn fmt_dims(d: &[Option<i64>]) -> String {
+    let parts: Vec<String> = d
+        .iter()
+        .map(|x| x.map_or("?".into(), |n| n.to_string()))
+        .collect();
+    format!("[{}]", parts.join(", "))
+}
+
+/// Checks that `list` holds exactly the expected tensors: (name, dims with `None` = symbolic).
+fn expect_ios(
+    path: &str,
+    kind: &str,
+    list: &[Io],
+    expected: &[(&str, Vec<Option<i64>>)],
+) -> Result<()> {
+    let bad = |what: String| Error::Contract {
+        path: path.into(),
+        what,
+    };
+    let names: Vec<&str> = list.iter().map(|i| i.name.as_str()).collect();
+    let want: Vec<&str> = expected.iter().map(|e| e.0).collect();
+    if names != want {
+        return Err(bad(format!("{kind} are {names:?}, expected {want:?}")));
+    }
+    for (io, (name, dims)) in list.iter().zip(expected) {
+        if io.elem != ONNX_FLOAT {
+            return Err(bad(format!(
+                "{kind} `{name}` has ONNX element type {}, expected float32 (1)",
+                io.elem
+            )));
+        }
+        if io.dims.len() != dims.len() {
+            return Err(bad(format!(
+                "{kind} `{name}` has rank {} {}, expected rank {} {}",
+                io.dims.len(),
+                fmt_dims(&io.dims),
+                dims.len(),
+                fmt_dims(dims)
+            )));
+        }
+        for (k, (got, want)) in io.dims.iter().zip(dims).enumerate() {
+            if let Some(w) = want {
+                if *got != Some(*w) {
+                    return Err(bad(format!(
+                        "{kind} `{name}` dimension {k} is {}, expected {w} (shape {} vs {})",
+                        got.map_or("symbolic".into(), |n| n.to_string()),
+                        fmt_dims(&io.dims),
+                        fmt_dims(dims)
+                    )));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn metadata(proto: &pb::ModelProto) -> HashMap<String, String> {
+    proto
+        .metadata_props
+        .iter()
+        .map(|e| (e.key.clone(), e.value.clone()))
+        .collect()
+}
+
+fn initializers(proto: &pb::ModelProto) -> Vec<String> {
+    proto
+        .graph
+        .as_ref()
+        .map(|g| g.initializer.iter().map(|t| t.name.clone()).collect())
+        .unwrap_or_default()
+}
+
+fn graph<'a>(path: &str, proto: &'a pb::ModelProto) -> Result<&'a pb::GraphProto> {
+    proto.graph.as_ref().ok_or_else(|| Error::Contract {
+        path: path.into(),
+        what: "the file has no graph".into(),
+    })
+}
+
+/// Reads and validates the network's contract from its ONNX proto.
+pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContract> {
+    let bad = |what: String| Error::Contract {
+        path: path.into(),
+        what,
+    };
+    let md = metadata(proto);
+    let get = |k: &str| {
+        md.get(k)
+            .cloned()
+            .ok_or_else(|| bad(format!("metadata `{k}` is missing")))
+    };
+    let num = |k: &str| -> Result<usize> {
+        let v = get(k)?;
+        v.trim()
+            .parse::<usize>()
+            .map_err(|_| bad(format!("metadata `{k}` = {v:?} is not a positive integer")))
+    };
+    let floats = |k: &str, n: usize| -> Result<Vec<f32>> {
+        let v = get(k)?;
+        let xs: Vec<f32> = v
+            .split(',')
+            .map(|s| s.trim().parse::<f32>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| bad(format!("metadata `{k}` = {v:?} is not {n} numbers")))?;
+        if xs.len() != n || xs.iter().any(|x| !x.is_finite()) {
+            return Err(bad(format!(
+                "metadata `{k}` = {v:?} is not {n} finite numbers"
+            )));
+        }
+        Ok(xs)
+    };
+    let format = get("nexo.format")?;
+    if format != "nexo-small/1" {
+        return Err(bad(format!(
+            "metadata `nexo.format` is {format:?}, expected \"nexo-small/1\""
+        )));
+    }
+    let (width, height) = crate::parse_size(&get("nexo.input_size")?)
+        .map_err(|e| bad(format!("metadata `nexo.input_size`: {e}")))?;
+    let patch = num("nexo.patch")? as u32;
+    if patch == 0 || width % patch != 0 || height % patch != 0 {
+        return Err(bad(format!(
+            "input size {width}x{height} is not a multiple of patch {patch}"
+        )));
+    }
+    let mean = floats("nexo.norm_mean", 3)?;
+    let std = floats("nexo.norm_std", 3)?;
+    if std.iter().any(|s| *s <= 0.0) {
+        return Err(bad("metadata `nexo.norm_std` must be positive".into()));
+    }
+    let range = floats("nexo.depth_range", 2)?;
+    let precision_s = get("nexo.precision")?;
+    let precision = Precision::parse(&precision_s).ok_or_else(|| {
+        bad(format!(
+            "metadata `nexo.precision` = {precision_s:?}, expected f32 or int8"
+        ))
+    })?;
+    let c = ModelContract {
+        format,
+        width,
+        height,
+        patch,
+        fourier_dim: num("nexo.fourier_dim")?,
+        channels: num("nexo.channels")?,
+        anchors: num("nexo.anchors")?,
+        mean: [mean[0], mean[1], mean[2]],
+        std: [std[0], std[1], std[2]],
+        depth_min: range[0],
+        depth_max: range[1],
+        ring_order: md.get("nexo.camera_order").map(String::as_str) == Some("ring"),
+        precision,
+    };
+    if c.fourier_dim != crate::erpe::FOURIER_DIM {
+        return Err(bad(format!(
+            "metadata `nexo.fourier_dim` = {}, but this nexo computes {} Fourier features",
+            c.fourier_dim,
+            crate::erpe::FOURIER_DIM
+        )));
+    }
+    if c.anchors == 0 || c.anchors > crate::anchors::MAX_ANCHORS {
+        return Err(bad(format!(
+            "metadata `nexo.anchors` = {} is outside 1..={}",
+            c.anchors,
+            crate::anchors::MAX_ANCHORS
+        )));
+    }
+    let g = graph(path, proto)?;
+    let init = initializers(proto);
+    let (h, w, n, ch, a) = (
+        c.height as i64,
+        c.width as i64,
+        c.tokens() as i64,
+        c.channels as i64,
+        c.anchors as i64,
+    );
+    expect_ios(
+        path,
+        "inputs",
+        &ios(&g.input, &init),
+        &[
+            ("images", vec![None, Some(3), Some(h), Some(w)]),
+            ("erpe", vec![None, Some(n), Some(ch)]),
+            ("anchors", vec![None, Some(a), Some(3)]),
+            ("anchor_mask", vec![None, Some(a)]),
+        ],
+    )?;
+    expect_ios(
+        path,
+        "outputs",
+        &ios(&g.output, &[]),
+        &[
+            ("depth", vec![None, Some(1), Some(h), Some(w)]),
+            ("confidence", vec![None, Some(1), Some(h), Some(w)]),
+        ],
+    )?;
+    Ok(c)
+}
+
+/// Validates the ERPE MLP against the network's contract.
+pub fn erpe_mlp_contract(path: &str, proto: &pb::ModelProto, net: &ModelContract) -> Result<()> {
+    let bad = |what: String| Error::Contract {
+        path: path.into(),
+        what,
+    };
+    let md = metadata(proto);
+    match md.get("nexo.format").map(String::as_str) {
+        Some("nexo-erpe-mlp/1") => {}
+        other => {
+            return Err(bad(format!(
+                "metadata `nexo.format` is {other:?}, expected \"nexo-erpe-mlp/1\""
+            )))
+        }
+    }
+    let g = graph(path, proto)?;
+    let (n, f, c) = (
+        net.tokens() as i64,
+        net.fourier_dim as i64,
+        net.channels as i64,
+    );
+    expect_ios(
+        path,
+        "inputs",
+        &ios(&g.input, &initializers(proto)),
+        &[("fourier", vec![None, Some(n), Some(f)])],
+    )?;
+    expect_ios(
+        path,
+        "outputs",
+        &ios(&g.output, &[]),
+        &[("erpe", vec![None, Some(n), Some(c)])],
+    )
+}

@@ -1,0 +1,226 @@
+//! Loading the ONNX files with tract and preparing runnable plans.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use tract_onnx::pb;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::konst::Const;
+
+use super::contract::{erpe_mlp_contract, network_contract, ModelContract};
+use crate::error::{Error, Result};
+
+fn decode(name: &str, bytes: &[u8]) -> Result<pb::ModelProto> {
+    if bytes.is_empty() {
+        return Err(Error::Model {
+            path: name.into(),
+            reason: "file is empty".into(),
+        });
+    }
+    let mut r: &[u8] = bytes;
+    tract_onnx::onnx()
+        .proto_model_for_read(&mut r)
+        .map_err(|e| Error::Model {
+            path: name.into(),
+            reason: format!("not a readable ONNX model ({e})"),
+        })
+}
+
+fn tract_err(name: &str, stage: &str) -> impl Fn(anyhow::Error) -> Error {
+    let (name, stage) = (name.to_string(), stage.to_string());
+    move |e| Error::Model {
+        path: name.clone(),
+        reason: format!("{stage}: {e:#}"),
+    }
+}
+
+fn run_options(threads: usize) -> RunOptions {
+    let executor = (threads > 1)
+        .then(|| tract_onnx::tract_core::tract_linalg::multithread::Executor::multithread(threads));
+    RunOptions {
+        executor,
+        ..Default::default()
+    }
+}
+
+/// A decoded, contract-checked network, ready to be planned for a camera count.
+pub struct Network {
+    pub name: String,
+    pub contract: ModelContract,
+    proto: pb::ModelProto,
+}
+
+/// An optimized tract plan with its reusable state.
+pub struct NetworkPlan {
+    pub plan: Arc<TypedSimplePlan>,
+    pub state: TypedSimpleState,
+    /// Whether the ERPE table is a constant of this plan (not an input).
+    pub baked_erpe: bool,
+    /// Softmax nodes moved to a trailing axis by [`super::passes::trailing_softmax`].
+    pub softmax_rewrites: usize,
+    /// Load + optimize time.
+    pub prepare_ms: f64,
+}
+
+/// Time spent in one kind of tract operator over a profiled run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OpProfile {
+    pub op: String,
+    pub nodes: usize,
+    pub total_ns: u64,
+}
+
+impl NetworkPlan {
+    /// Runs the plan `runs` times on `inputs`, timing every node; returns the time per
+    /// operator kind (averaged per run), slowest first. Allocates: a diagnostic, not for
+    /// the frame loop.
+    pub fn profile(&mut self, inputs: &TVec<TValue>, runs: usize) -> Result<Vec<OpProfile>> {
+        let n = self.plan.model().nodes().len();
+        let mut times = vec![0u64; n];
+        for _ in 0..runs.max(1) {
+            self.state
+                .run_plan_with_eval(inputs.clone(), |ctx, st, node, inp| {
+                    let t = Instant::now();
+                    let r = tract_onnx::tract_core::plan::eval(ctx, st, node, inp);
+                    times[node.id] += t.elapsed().as_nanos() as u64;
+                    r
+                })
+                .map_err(|e| Error::Inference(format!("{e:#}")))?;
+        }
+        let mut by_op: Vec<OpProfile> = Vec::new();
+        for node in self.plan.model().nodes() {
+            let op = node.op().name().to_string();
+            let t = times[node.id] / runs.max(1) as u64;
+            match by_op.iter_mut().find(|p| p.op == op) {
+                Some(p) => {
+                    p.nodes += 1;
+                    p.total_ns += t;
+                }
+                None => by_op.push(OpProfile {
+                    op,
+                    nodes: 1,
+                    total_ns: t,
+                }),
+            }
+        }
+        by_op.sort_by_key(|p| std::cmp::Reverse(p.total_ns));
+        Ok(by_op)
+    }
+}
+
+impl Network {
+    pub fn decode(name: &str, bytes: &[u8]) -> Result<Network> {
+        let proto = decode(name, bytes)?;
+        let contract = network_contract(name, &proto)?;
+        Ok(Network {
+            name: name.into(),
+            contract,
+            proto,
+        })
+    }
+
+    /// Plans the network for `v` cameras. With `erpe` given, the table becomes a constant
+    /// of the graph (folded before optimization) and the plan has three inputs.
+    pub fn plan(&self, v: usize, threads: usize, erpe: Option<Arc<Tensor>>) -> Result<NetworkPlan> {
+        let t0 = Instant::now();
+        let name = self.name.as_str();
+        let c = &self.contract;
+        let mut model = tract_onnx::onnx()
+            .model_for_proto_model(&self.proto)
+            .map_err(tract_err(name, "loading"))?;
+        let (h, w, n, ch, a) = (
+            c.height as usize,
+            c.width as usize,
+            c.tokens(),
+            c.channels,
+            c.anchors,
+        );
+        let facts: [&[usize]; 4] = [&[v, 3, h, w], &[v, n, ch], &[v, a, 3], &[v, a]];
+        for (i, shape) in facts.iter().enumerate() {
+            model
+                .set_input_fact(i, f32::fact(shape.to_vec()).into())
+                .map_err(tract_err(name, "setting input shapes"))?;
+        }
+        let mut typed = model.into_typed().map_err(tract_err(name, "typing"))?;
+        let baked = erpe.is_some();
+        if let Some(table) = erpe {
+            if table.shape() != [v, n, ch] {
+                return Err(Error::Shape(format!(
+                    "ERPE table {:?}, expected [{v}, {n}, {ch}]",
+                    table.shape()
+                )));
+            }
+            let outlet = typed.input_outlets().map_err(tract_err(name, "inputs"))?[1];
+            typed.node_mut(outlet.node).op =
+                Box::new(Const::new(table.clone()).map_err(tract_err(name, "baking ERPE"))?);
+            typed.inputs.retain(|o| *o != outlet);
+            let fact = TypedFact::try_from(table).map_err(tract_err(name, "baking ERPE"))?;
+            typed
+                .set_outlet_fact(outlet, fact)
+                .map_err(tract_err(name, "baking ERPE"))?;
+        }
+        let mut optimized = typed
+            .into_optimized()
+            .map_err(tract_err(name, "optimizing"))?;
+        let rewritten = super::passes::trailing_softmax(&mut optimized)
+            .map_err(tract_err(name, "softmax pass"))?;
+        let plan = optimized
+            .into_runnable_with_options(&run_options(threads))
+            .map_err(tract_err(name, "planning"))?;
+        let state = plan.spawn().map_err(tract_err(name, "spawning state"))?;
+        Ok(NetworkPlan {
+            plan,
+            state,
+            baked_erpe: baked,
+            softmax_rewrites: rewritten,
+            prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+}
+
+/// The ERPE MLP, planned for a camera count: Fourier features → ERPE embedding.
+pub struct ErpeMlp {
+    pub name: String,
+    plan: Arc<TypedSimplePlan>,
+    v: usize,
+    n: usize,
+    f: usize,
+}
+
+impl ErpeMlp {
+    pub fn load(name: &str, bytes: &[u8], net: &ModelContract, v: usize) -> Result<ErpeMlp> {
+        let proto = decode(name, bytes)?;
+        erpe_mlp_contract(name, &proto, net)?;
+        let mut model = tract_onnx::onnx()
+            .model_for_proto_model(&proto)
+            .map_err(tract_err(name, "loading"))?;
+        let (n, f) = (net.tokens(), net.fourier_dim);
+        model
+            .set_input_fact(0, f32::fact([v, n, f]).into())
+            .map_err(tract_err(name, "setting input shape"))?;
+        let plan = model
+            .into_optimized()
+            .and_then(|m| m.into_runnable())
+            .map_err(tract_err(name, "optimizing"))?;
+        Ok(ErpeMlp {
+            name: name.into(),
+            plan,
+            v,
+            n,
+            f,
+        })
+    }
+
+    /// Runs the MLP once on a [V, N, F] table; returns the [V, N, C] embedding tensor.
+    /// Calibration-time work: allocates.
+    pub fn run(&self, fourier: &[f32]) -> Result<Arc<Tensor>> {
+        let input = Tensor::from_shape(&[self.v, self.n, self.f], fourier)
+            .map_err(tract_err(&self.name, "input"))?;
+        let mut out = self
+            .plan
+            .run(tvec![input.into_tvalue()])
+            .map_err(tract_err(&self.name, "running"))?;
+        let t = out.remove(0).into_tensor();
+        Ok(t.into_arc_tensor())
+    }
+}

@@ -1,0 +1,92 @@
+//! The network as nexo loads it: the shipped ONNX files, the contract they must meet, and
+//! their preparation with tract.
+
+mod contract;
+mod load;
+pub mod passes;
+
+pub use contract::{ModelContract, Precision};
+pub use load::{ErpeMlp, Network, NetworkPlan, OpProfile};
+
+use std::path::{Path, PathBuf};
+
+/// Where the two ONNX files come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ModelSource {
+    /// The models compiled into nexo (`models/` at build time).
+    Embedded(Precision),
+    /// Files on disk: the network and the ERPE MLP.
+    Files { network: PathBuf, erpe_mlp: PathBuf },
+}
+
+/// The shipped f32 network.
+pub static EMBEDDED_F32: &[u8] = include_bytes!("../../models/nexo-small.onnx");
+/// The shipped int8 network (empty when the build had none).
+#[cfg(nexo_int8)]
+pub static EMBEDDED_INT8: &[u8] = include_bytes!("../../models/nexo-small-int8.onnx");
+#[cfg(not(nexo_int8))]
+pub static EMBEDDED_INT8: &[u8] = &[];
+/// The shipped ERPE MLP.
+pub static EMBEDDED_ERPE_MLP: &[u8] = include_bytes!("../../models/erpe_mlp.onnx");
+
+/// A model file's display name and contents.
+pub type NamedBytes = (String, Vec<u8>);
+
+impl ModelSource {
+    /// A network file; the ERPE MLP is looked for beside it (`erpe_mlp.onnx`).
+    pub fn file(network: impl AsRef<Path>) -> ModelSource {
+        let network = network.as_ref().to_path_buf();
+        let erpe_mlp = network.with_file_name("erpe_mlp.onnx");
+        ModelSource::Files { network, erpe_mlp }
+    }
+
+    /// Parses a CLI model argument: `f32`, `int8` (embedded) or a path.
+    pub fn parse(spec: &str) -> ModelSource {
+        match spec {
+            "f32" | "embedded" => ModelSource::Embedded(Precision::F32),
+            "int8" => ModelSource::Embedded(Precision::Int8),
+            path => ModelSource::file(path),
+        }
+    }
+
+    pub fn describe(&self) -> String {
+        match self {
+            ModelSource::Embedded(p) => format!("embedded nexo-small ({})", p.name()),
+            ModelSource::Files { network, .. } => network.display().to_string(),
+        }
+    }
+
+    /// (name, bytes) of the network and of the ERPE MLP.
+    pub fn read(&self) -> crate::Result<(NamedBytes, NamedBytes)> {
+        let read = |p: &Path| {
+            std::fs::read(p)
+                .map(|b| (p.display().to_string(), b))
+                .map_err(|e| crate::Error::Model {
+                    path: p.display().to_string(),
+                    reason: e.to_string(),
+                })
+        };
+        match self {
+            ModelSource::Embedded(p) => {
+                let net = match p {
+                    Precision::F32 => EMBEDDED_F32,
+                    Precision::Int8 => EMBEDDED_INT8,
+                };
+                if net.is_empty() {
+                    return Err(crate::Error::Model {
+                        path: format!("<embedded {}>", p.name()),
+                        reason: "this build ships no int8 model (models/nexo-small-int8.onnx was absent)".into(),
+                    });
+                }
+                Ok((
+                    (format!("<embedded {}>", p.name()), net.to_vec()),
+                    (
+                        "<embedded erpe_mlp>".to_string(),
+                        EMBEDDED_ERPE_MLP.to_vec(),
+                    ),
+                ))
+            }
+            ModelSource::Files { network, erpe_mlp } => Ok((read(network)?, read(erpe_mlp)?)),
+        }
+    }
+}

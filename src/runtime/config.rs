@@ -1,0 +1,49 @@
+use super::calibration::ErpeMode;
+use crate::anchors::AnchorConfig;
+
+/// Runtime settings. `Default` is what `nexo infer` uses.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RuntimeConfig {
+    /// Intra-op threads for tract (1 = single-threaded, bitwise deterministic either way).
+    pub threads: usize,
+    /// Pin the inference thread (the one that runs the first frame) to this core.
+    pub pin_core: Option<usize>,
+    pub erpe_mode: ErpeMode,
+    /// Bytes of prefaulted pool memory to reserve for the frame loop (0 = none, use the
+    /// system allocator; page faults and memory syscalls then happen per frame).
+    pub pool_bytes: usize,
+    /// `mlock` the pool (needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK; failure is reported,
+    /// not fatal).
+    pub lock_memory: bool,
+    /// Frames run at start-up on a blank frame, so that lazy allocations inside tract
+    /// happen before the first real frame.
+    pub warmup_frames: usize,
+    /// Depth range of LiDAR points accepted as anchors (metres); the count comes from the
+    /// model's contract.
+    pub anchor_min_depth: f32,
+    pub anchor_max_depth: f32,
+    /// LiDAR points beyond this are subsampled (every k-th point) and counted.
+    pub max_lidar_points: usize,
+    /// Prepare the resamplers for native-size depth output.
+    pub native_output: bool,
+    /// Measure minor page faults per frame (one getrusage call per frame).
+    pub measure_faults: bool,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        RuntimeConfig {
+            threads: 1,
+            pin_core: None,
+            erpe_mode: ErpeMode::Input,
+            pool_bytes: 1 << 30,
+            lock_memory: false,
+            warmup_frames: 2,
+            anchor_min_depth: AnchorConfig::default().min_depth,
+            anchor_max_depth: AnchorConfig::default().max_depth,
+            max_lidar_points: 300_000,
+            native_output: true,
+            measure_faults: true,
+        }
+    }
+}

@@ -1,0 +1,496 @@
+//! The runtime: calibration-time preparation, then frames → depth with no heap allocation
+//! in nexo's code and tract's intermediates served from a prefaulted pool.
+
+mod calibration;
+mod config;
+mod frame;
+mod resample;
+mod stats;
+
+pub use calibration::{ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode};
+pub use config::RuntimeConfig;
+pub use frame::{CameraImage, DepthOut, FrameView, PixelFormat};
+pub use resample::{ImageResampler, MapResampler, Taps};
+pub use stats::FrameStats;
+
+use std::sync::atomic::AtomicU64;
+use std::sync::Arc;
+use std::time::Instant;
+
+use crossbeam::queue::ArrayQueue;
+use tract_onnx::prelude::*;
+
+use crate::alloc;
+use crate::anchors::{AnchorConfig, BeamFilter, PointCloud};
+use crate::calib::Rig;
+use crate::erpe::PatchGrid;
+use crate::error::{Error, Result};
+use crate::kernels::cpu;
+use crate::model::{ErpeMlp, ModelContract, ModelSource, Network, NetworkPlan, Precision};
+
+/// Where the runtime stands after start-up.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RuntimeInfo {
+    pub model: String,
+    pub precision: Precision,
+    pub cameras: usize,
+    pub input_width: u32,
+    pub input_height: u32,
+    pub anchors: usize,
+    pub threads: usize,
+    pub erpe_mode: ErpeMode,
+    pub pool_reserved: usize,
+    pub pool_locked: bool,
+    pub prepare_ms: f64,
+}
+
+/// SurroundNEXO on tract for one rig layout.
+pub struct Runtime {
+    contract: ModelContract,
+    config: RuntimeConfig,
+    info: RuntimeInfo,
+    /// Network planned with `erpe` as an input (absent in baked mode).
+    engine: Option<NetworkPlan>,
+    calib: Box<Calibration>,
+    updater: CalibrationUpdater,
+    /// Input tensors, written in place each frame: tract holds a reference only while it
+    /// runs, so `Arc::get_mut` succeeds between runs (checked, never a copy).
+    images: Arc<Tensor>,
+    anchors: Arc<Tensor>,
+    mask: Arc<Tensor>,
+    /// Per rig camera (sizes are fixed by the layout).
+    resamplers: Vec<ImageResampler>,
+    upsamplers: Vec<MapResampler>,
+    sequence: u64,
+    thread_ready: bool,
+}
+
+fn zeros(shape: &[usize]) -> Result<Arc<Tensor>> {
+    let mut t = Tensor::zero::<f32>(shape).map_err(|e| Error::Inference(e.to_string()))?;
+    // Prefault: write every element (calloc'ed memory may be lazily mapped).
+    with_slice_mut(&mut t, |s| s.fill(0.0))?;
+    Ok(Arc::new(t))
+}
+
+/// Exclusive access to an input tensor between runs (tract released its reference when
+/// the last run ended); an error, never a copy, if it did not.
+fn writable(t: &mut Arc<Tensor>) -> Result<&mut Tensor> {
+    Arc::get_mut(t).ok_or_else(|| {
+        Error::Inference("input tensor is still shared with tract after a run".into())
+    })
+}
+
+/// Runs `f` on the f32 elements of `t`.
+fn with_slice_mut<R>(t: &mut Tensor, f: impl FnOnce(&mut [f32]) -> R) -> Result<R> {
+    let mut view = t
+        .try_as_plain_ram_mut()
+        .map_err(|e| Error::Inference(e.to_string()))?;
+    let s = view
+        .as_slice_mut::<f32>()
+        .map_err(|e| Error::Inference(e.to_string()))?;
+    Ok(f(s))
+}
+
+fn as_slice(t: &Tensor) -> Result<&[f32]> {
+    t.try_as_plain_ram()
+        .and_then(|v| v.as_slice::<f32>())
+        .map_err(|e| Error::Inference(e.to_string()))
+}
+
+impl Runtime {
+    /// Loads the model, validates its contract, fixes shapes for `rig`, optimizes, reserves
+    /// and prefaults memory, precomputes the calibration, and warms up.
+    pub fn new(source: &ModelSource, rig: &Rig, config: RuntimeConfig) -> Result<Runtime> {
+        let t0 = Instant::now();
+        rig.validate()?;
+        if config.threads == 0 || config.threads > 64 {
+            return Err(Error::InvalidArgument(format!(
+                "threads = {} must be in 1..=64",
+                config.threads
+            )));
+        }
+        let ((net_name, net_bytes), (mlp_name, mlp_bytes)) = source.read()?;
+        let network = Arc::new(Network::decode(&net_name, &net_bytes)?);
+        drop(net_bytes);
+        let contract = network.contract.clone();
+        if let ModelSource::Embedded(p) = source {
+            if *p != contract.precision {
+                return Err(Error::Contract {
+                    path: net_name,
+                    what: format!(
+                        "expected a {} model, metadata says {}",
+                        p.name(),
+                        contract.precision.name()
+                    ),
+                });
+            }
+        }
+        let v = rig.len();
+        let grid = PatchGrid::new(contract.width, contract.height, contract.patch)
+            .map_err(|e| Error::Shape(e.to_string()))?;
+        let erpe_mlp = ErpeMlp::load(&mlp_name, &mlp_bytes, &contract, v)?;
+        let anchors = AnchorConfig {
+            count: contract.anchors,
+            min_depth: config.anchor_min_depth,
+            max_depth: config.anchor_max_depth,
+        };
+        let preparer = Arc::new(CalibrationPreparer {
+            layout: rig.clone(),
+            grid,
+            anchors,
+            erpe_mlp,
+            network: network.clone(),
+            mode: config.erpe_mode,
+            threads: config.threads,
+            generation: AtomicU64::new(0),
+            ring: contract.ring_order,
+        });
+        let calib = preparer.prepare(rig)?;
+        let engine = match config.erpe_mode {
+            ErpeMode::Input => Some(network.plan(v, config.threads, None)?),
+            ErpeMode::Baked => None,
+        };
+        let (h, w, a) = (
+            contract.height as usize,
+            contract.width as usize,
+            contract.anchors,
+        );
+        let resamplers = rig
+            .cameras
+            .iter()
+            .map(|c| ImageResampler::new(c.width, c.height, contract.width, contract.height))
+            .collect();
+        let upsamplers = if config.native_output {
+            rig.cameras
+                .iter()
+                .map(|c| MapResampler::new(contract.width, contract.height, c.width, c.height))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let (pool_reserved, pool_locked) = if config.pool_bytes > 0 && alloc::installed() {
+            let r = alloc::reserve_pool(config.pool_bytes, config.lock_memory)
+                .map_err(|e| Error::InvalidArgument(e.to_string()))?;
+            (r.reserved, r.locked)
+        } else {
+            (0, false)
+        };
+        let info = RuntimeInfo {
+            model: net_name,
+            precision: contract.precision,
+            cameras: v,
+            input_width: contract.width,
+            input_height: contract.height,
+            anchors: a,
+            threads: config.threads,
+            erpe_mode: config.erpe_mode,
+            pool_reserved,
+            pool_locked,
+            prepare_ms: 0.0,
+        };
+        let updater = CalibrationUpdater {
+            preparer,
+            pending: Arc::new(ArrayQueue::new(1)),
+            retired: Arc::new(ArrayQueue::new(4)),
+        };
+        let mut rt = Runtime {
+            contract,
+            info,
+            engine,
+            calib,
+            updater,
+            images: zeros(&[v, 3, h, w])?,
+            anchors: zeros(&[v, a, 3])?,
+            mask: zeros(&[v, a])?,
+            resamplers,
+            upsamplers,
+            sequence: 0,
+            thread_ready: false,
+            config,
+        };
+        rt.warm_up()?;
+        rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
+        Ok(rt)
+    }
+
+    fn warm_up(&mut self) -> Result<()> {
+        if self.config.warmup_frames == 0 {
+            return Ok(());
+        }
+        let rig = self.calib.rig.clone();
+        let bufs: Vec<Vec<u8>> = rig
+            .cameras
+            .iter()
+            .map(|c| vec![96u8; (c.width * c.height * 3) as usize])
+            .collect();
+        let cams: Vec<CameraImage<'_>> = rig
+            .cameras
+            .iter()
+            .zip(&bufs)
+            .map(|(c, b)| CameraImage::rgb(b, c.width, c.height))
+            .collect();
+        let lidar = [5.0f32, 0.0, 1.0, 10.0, -3.0, 1.0];
+        let frame = FrameView {
+            cameras: &cams,
+            lidar: &lidar,
+            lidar_stride: 3,
+            timestamp_us: 0,
+        };
+        let n = self.output_len();
+        let mut depth = vec![0f32; n];
+        let mut conf = vec![0f32; n];
+        let mut native = vec![0f32; self.native_output_len()];
+        for _ in 0..self.config.warmup_frames {
+            let out = DepthOut {
+                depth: &mut depth,
+                confidence: Some(&mut conf),
+                native_depth: if native.is_empty() {
+                    None
+                } else {
+                    Some(&mut native)
+                },
+            };
+            self.infer(&frame, out)?;
+        }
+        self.sequence = 0;
+        Ok(())
+    }
+
+    pub fn info(&self) -> &RuntimeInfo {
+        &self.info
+    }
+
+    pub fn contract(&self) -> &ModelContract {
+        &self.contract
+    }
+
+    pub fn config(&self) -> &RuntimeConfig {
+        &self.config
+    }
+
+    /// The calibration frames are currently inferred with.
+    pub fn calibration(&self) -> &Calibration {
+        &self.calib
+    }
+
+    /// Elements of `DepthOut::depth` (and `confidence`): V·H·W.
+    pub fn output_len(&self) -> usize {
+        self.calib.rig.len() * (self.contract.width * self.contract.height) as usize
+    }
+
+    /// Elements of `DepthOut::native_depth`: Σ native W·H (0 without `native_output`).
+    pub fn native_output_len(&self) -> usize {
+        self.upsamplers.iter().map(MapResampler::output_len).sum()
+    }
+
+    /// A handle to prepare calibrations on another thread (hot swap).
+    pub fn calibration_updater(&self) -> CalibrationUpdater {
+        self.updater.clone()
+    }
+
+    /// Prepares `rig` on this thread and applies it before the next frame.
+    pub fn set_calibration(&mut self, rig: &Rig) -> Result<u64> {
+        let g = self.updater.submit(rig)?;
+        self.apply_pending();
+        Ok(g)
+    }
+
+    fn apply_pending(&mut self) {
+        if let Some(new) = self.updater.pending.pop() {
+            let old = std::mem::replace(&mut self.calib, new);
+            // Freed by the updater's next submit (or when the runtime drops), not here.
+            if let Err(old) = self.updater.retired.push(old) {
+                drop(old);
+            }
+        }
+    }
+
+    /// Profiles tract on the inputs of the last frame: time per operator kind, averaged
+    /// over `runs` runs. A diagnostic that allocates; call it outside the frame loop.
+    pub fn profile_last_frame(&mut self, runs: usize) -> Result<Vec<crate::model::OpProfile>> {
+        let img = TValue::from_const(self.images.clone());
+        let anc = TValue::from_const(self.anchors.clone());
+        let msk = TValue::from_const(self.mask.clone());
+        match (&mut self.calib.baked, &mut self.engine) {
+            (Some(plan), _) => plan.profile(&tvec![img, anc, msk], runs),
+            (None, Some(plan)) => plan.profile(
+                &tvec![img, TValue::from_const(self.calib.erpe.clone()), anc, msk],
+                runs,
+            ),
+            (None, None) => Err(Error::Inference("no network plan".into())),
+        }
+    }
+
+    /// Applies FTZ/DAZ and the optional pinning to the calling thread. `infer` does this on
+    /// its first call; call it explicitly to choose the moment.
+    pub fn prepare_inference_thread(&mut self) -> Result<()> {
+        cpu::set_ftz_daz();
+        if let Some(core) = self.config.pin_core {
+            cpu::pin_current_thread(core)
+                .map_err(|e| Error::InvalidArgument(format!("pinning to core {core}: {e}")))?;
+        }
+        self.thread_ready = true;
+        Ok(())
+    }
+
+    fn check_outputs(&self, out: &DepthOut<'_>) -> Result<()> {
+        let n = self.output_len();
+        if out.depth.len() < n {
+            return Err(Error::Capacity {
+                what: "depth output",
+                needed: n,
+                got: out.depth.len(),
+            });
+        }
+        if let Some(c) = &out.confidence {
+            if c.len() < n {
+                return Err(Error::Capacity {
+                    what: "confidence output",
+                    needed: n,
+                    got: c.len(),
+                });
+            }
+        }
+        if let Some(nd) = &out.native_depth {
+            if self.upsamplers.is_empty() {
+                return Err(Error::InvalidArgument(
+                    "native depth output was not enabled (RuntimeConfig::native_output)".into(),
+                ));
+            }
+            let m = self.native_output_len();
+            if nd.len() < m {
+                return Err(Error::Capacity {
+                    what: "native depth output",
+                    needed: m,
+                    got: nd.len(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Turns one frame into depth. Validates everything before touching any state, so a
+    /// rejected frame leaves the runtime as it was.
+    pub fn infer(&mut self, frame: &FrameView<'_>, out: DepthOut<'_>) -> Result<FrameStats> {
+        if !self.thread_ready {
+            self.prepare_inference_thread()?;
+        }
+        self.apply_pending();
+        frame.validate(&self.calib.rig)?;
+        self.check_outputs(&out)?;
+        let faults0 = if self.config.measure_faults {
+            alloc::thread_minor_faults()
+        } else {
+            0
+        };
+        let counters0 = alloc::thread_counters();
+        let t0 = Instant::now();
+        let (h, w) = (self.contract.height as usize, self.contract.width as usize);
+        let plane = h * w;
+        let mut stats = FrameStats {
+            timestamp_us: frame.timestamp_us,
+            calibration_generation: self.calib.generation,
+            ..Default::default()
+        };
+
+        // Preprocess: resize + normalize each camera into its ring slot.
+        let images = writable(&mut self.images)?;
+        let (mean, std) = (self.contract.mean, self.contract.std);
+        let (order, resamplers) = (&self.calib.order, &mut self.resamplers);
+        with_slice_mut(images, |dst| {
+            for (slot, &cam) in order.iter().enumerate() {
+                let out = &mut dst[slot * 3 * plane..(slot + 1) * 3 * plane];
+                resamplers[cam].run(&frame.cameras[cam], mean, std, out);
+            }
+        })?;
+        let t1 = Instant::now();
+
+        // Anchors: subsample an oversized sweep evenly (a longer stride over the same
+        // buffer: deterministic, no copy), project, select, write the tensors.
+        let n_points = frame.lidar.len() / frame.lidar_stride;
+        let cap = self.config.max_lidar_points.max(1);
+        let k = n_points.div_ceil(cap).max(1);
+        let used = n_points / k;
+        stats.lidar_dropped = (n_points - used) as u32;
+        let cloud = PointCloud {
+            data: &frame.lidar[..used * k * frame.lidar_stride],
+            stride: frame.lidar_stride * k,
+        };
+        let set = self.calib.projector.project(cloud, BeamFilter::All);
+        stats.anchors = set.stats;
+        let count = self.contract.anchors;
+        let (anchors, mask) = (writable(&mut self.anchors)?, writable(&mut self.mask)?);
+        with_slice_mut(anchors, |a| {
+            with_slice_mut(mask, |m| set.write_tensors(count, a, m))
+        })??;
+        let t2 = Instant::now();
+
+        // Inference.
+        let (img, anc, msk) = (
+            TValue::from_const(self.images.clone()),
+            TValue::from_const(self.anchors.clone()),
+            TValue::from_const(self.mask.clone()),
+        );
+        let outputs = match (&mut self.calib.baked, &mut self.engine) {
+            (Some(plan), _) => alloc::tract_scope(|| plan.state.run(tvec![img, anc, msk])),
+            (None, Some(plan)) => {
+                let erpe = TValue::from_const(self.calib.erpe.clone());
+                alloc::tract_scope(|| plan.state.run(tvec![img, erpe, anc, msk]))
+            }
+            (None, None) => return Err(Error::Inference("no network plan".into())),
+        }
+        .map_err(|e| Error::Inference(format!("{e:#}")))?;
+        let t3 = Instant::now();
+
+        // Postprocess: slot order back to rig order, optional native-size depth.
+        let depth = as_slice(&outputs[0])?;
+        let conf = as_slice(&outputs[1])?;
+        if depth.len() != self.calib.rig.len() * plane || conf.len() != depth.len() {
+            return Err(Error::Inference(format!(
+                "network returned {} depth values, expected {}",
+                depth.len(),
+                self.calib.rig.len() * plane
+            )));
+        }
+        let DepthOut {
+            depth: out_depth,
+            confidence: mut out_conf,
+            native_depth,
+        } = out;
+        let mut native = native_depth;
+        let mut native_off = 0;
+        let mut native_offsets = [0usize; crate::calib::MAX_CAMERAS + 1];
+        for (cam, up) in self.upsamplers.iter().enumerate() {
+            native_offsets[cam] = native_off;
+            native_off += up.output_len();
+        }
+        for (slot, &cam) in self.calib.order.iter().enumerate() {
+            let src = &depth[slot * plane..(slot + 1) * plane];
+            out_depth[cam * plane..(cam + 1) * plane].copy_from_slice(src);
+            if let Some(c) = out_conf.as_deref_mut() {
+                c[cam * plane..(cam + 1) * plane]
+                    .copy_from_slice(&conf[slot * plane..(slot + 1) * plane]);
+            }
+            if let Some(nd) = native.as_deref_mut() {
+                let up = &mut self.upsamplers[cam];
+                let o = native_offsets[cam];
+                up.run(src, &mut nd[o..o + up.output_len()]);
+            }
+        }
+        drop(outputs);
+        let t4 = Instant::now();
+
+        self.sequence += 1;
+        stats.sequence = self.sequence;
+        stats.preprocess_ns = (t1 - t0).as_nanos() as u64;
+        stats.anchors_ns = (t2 - t1).as_nanos() as u64;
+        stats.inference_ns = (t3 - t2).as_nanos() as u64;
+        stats.postprocess_ns = (t4 - t3).as_nanos() as u64;
+        stats.total_ns = (t4 - t0).as_nanos() as u64;
+        stats.allocations = alloc::thread_counters().since(&counters0);
+        if self.config.measure_faults {
+            stats.minor_faults = alloc::thread_minor_faults() - faults0;
+        }
+        Ok(stats)
+    }
+}

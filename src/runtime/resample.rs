@@ -1,0 +1,199 @@
+//! Separable resampling with taps precomputed once per camera size.
+//!
+//! Filter: a triangle (tent) kernel whose half-width is the scale factor when shrinking and
+//! one pixel when enlarging — i.e. antialiased bilinear, as PIL's `BILINEAR` resize. Source
+//! and destination use the pixel-centre convention (centre of output pixel i maps to
+//! `(i + 0.5)·src/dst − 0.5`), matching the intrinsics rescaling in `calib`. Taps are
+//! normalized to sum to 1, clamped at the borders.
+
+use super::frame::{CameraImage, PixelFormat};
+
+/// Per output index: first source index and a fixed number of weights (zero-padded).
+#[derive(Debug, Clone)]
+pub struct Taps {
+    pub per_output: usize,
+    pub first: Vec<u32>,
+    pub weights: Vec<f32>,
+}
+
+impl Taps {
+    pub fn new(src: usize, dst: usize) -> Taps {
+        let scale = src as f64 / dst as f64;
+        let support = scale.max(1.0);
+        let per_output = (2.0 * support).ceil() as usize + 1;
+        let mut first = Vec::with_capacity(dst);
+        let mut weights = vec![0f32; dst * per_output];
+        for i in 0..dst {
+            let centre = (i as f64 + 0.5) * scale - 0.5;
+            let lo = ((centre - support).ceil() as i64).max(0);
+            let hi = ((centre + support).floor() as i64).min(src as i64 - 1);
+            let lo = lo.min(hi.max(0));
+            let mut ws = Vec::with_capacity(per_output);
+            for j in lo..=hi {
+                ws.push((1.0 - (j as f64 - centre).abs() / support).max(0.0));
+            }
+            let sum: f64 = ws.iter().sum();
+            let ws: Vec<f64> = if sum > 0.0 {
+                ws.iter().map(|w| w / sum).collect()
+            } else {
+                vec![1.0]
+            };
+            first.push(lo as u32);
+            for (k, w) in ws.iter().take(per_output).enumerate() {
+                weights[i * per_output + k] = *w as f32;
+            }
+        }
+        Taps {
+            per_output,
+            first,
+            weights,
+        }
+    }
+
+    /// Number of source indices an output reads (the last may exceed the source: clamped
+    /// by the caller through zero weights).
+    #[inline]
+    fn span(&self, i: usize, src: usize) -> (usize, &[f32]) {
+        let f = self.first[i] as usize;
+        let n = self.per_output.min(src - f);
+        (
+            f,
+            &self.weights[i * self.per_output..i * self.per_output + n],
+        )
+    }
+}
+
+/// Resizes a camera image to the network size and normalizes it into a planar [3, H, W]
+/// slice: `out[c] = (x/255 − mean[c]) / std[c]` in RGB order.
+pub struct ImageResampler {
+    src_w: usize,
+    src_h: usize,
+    dst_w: usize,
+    dst_h: usize,
+    tx: Taps,
+    ty: Taps,
+    row: Vec<f32>,
+}
+
+impl ImageResampler {
+    pub fn new(src_w: u32, src_h: u32, dst_w: u32, dst_h: u32) -> ImageResampler {
+        let (sw, sh, dw, dh) = (
+            src_w as usize,
+            src_h as usize,
+            dst_w as usize,
+            dst_h as usize,
+        );
+        let mut row = vec![0f32; sw * 3];
+        row.fill(0.0); // prefault
+        ImageResampler {
+            src_w: sw,
+            src_h: sh,
+            dst_w: dw,
+            dst_h: dh,
+            tx: Taps::new(sw, dw),
+            ty: Taps::new(sh, dh),
+            row,
+        }
+    }
+
+    /// `img` must have been validated for this resampler's source size.
+    pub fn run(&mut self, img: &CameraImage<'_>, mean: [f32; 3], std: [f32; 3], out: &mut [f32]) {
+        let plane = self.dst_w * self.dst_h;
+        debug_assert_eq!(out.len(), 3 * plane);
+        // RGB channel c reads byte `ch[c]` of each pixel.
+        let ch = match img.format {
+            PixelFormat::Rgb8 => [0usize, 1, 2],
+            PixelFormat::Bgr8 => [2usize, 1, 0],
+        };
+        let scale = [
+            1.0 / (255.0 * std[0]),
+            1.0 / (255.0 * std[1]),
+            1.0 / (255.0 * std[2]),
+        ];
+        let bias = [-mean[0] / std[0], -mean[1] / std[1], -mean[2] / std[2]];
+        let row_len = self.src_w * 3;
+        for y in 0..self.dst_h {
+            let (fy, wy) = self.ty.span(y, self.src_h);
+            let acc = &mut self.row[..row_len];
+            acc.fill(0.0);
+            for (k, &w) in wy.iter().enumerate() {
+                let off = (fy + k) * img.stride;
+                let src = &img.data[off..off + row_len];
+                for (a, &p) in acc.iter_mut().zip(src) {
+                    *a += w * p as f32;
+                }
+            }
+            for x in 0..self.dst_w {
+                let (fx, wx) = self.tx.span(x, self.src_w);
+                let mut s = [0f32; 3];
+                for (k, &w) in wx.iter().enumerate() {
+                    let p = &acc[(fx + k) * 3..(fx + k) * 3 + 3];
+                    s[0] += w * p[ch[0]];
+                    s[1] += w * p[ch[1]];
+                    s[2] += w * p[ch[2]];
+                }
+                let o = y * self.dst_w + x;
+                out[o] = s[0] * scale[0] + bias[0];
+                out[plane + o] = s[1] * scale[1] + bias[1];
+                out[2 * plane + o] = s[2] * scale[2] + bias[2];
+            }
+        }
+    }
+}
+
+/// Resamples a single-channel map (depth) from the network size to a camera's native size.
+pub struct MapResampler {
+    src_w: usize,
+    src_h: usize,
+    dst_w: usize,
+    dst_h: usize,
+    tx: Taps,
+    ty: Taps,
+    row: Vec<f32>,
+}
+
+impl MapResampler {
+    pub fn new(src_w: u32, src_h: u32, dst_w: u32, dst_h: u32) -> MapResampler {
+        let (sw, sh, dw, dh) = (
+            src_w as usize,
+            src_h as usize,
+            dst_w as usize,
+            dst_h as usize,
+        );
+        let mut row = vec![0f32; sw];
+        row.fill(0.0);
+        MapResampler {
+            src_w: sw,
+            src_h: sh,
+            dst_w: dw,
+            dst_h: dh,
+            tx: Taps::new(sw, dw),
+            ty: Taps::new(sh, dh),
+            row,
+        }
+    }
+
+    pub fn output_len(&self) -> usize {
+        self.dst_w * self.dst_h
+    }
+
+    pub fn run(&mut self, src: &[f32], out: &mut [f32]) {
+        debug_assert_eq!(src.len(), self.src_w * self.src_h);
+        for y in 0..self.dst_h {
+            let (fy, wy) = self.ty.span(y, self.src_h);
+            let acc = &mut self.row[..];
+            acc.fill(0.0);
+            for (k, &w) in wy.iter().enumerate() {
+                let s = &src[(fy + k) * self.src_w..(fy + k + 1) * self.src_w];
+                for (a, &p) in acc.iter_mut().zip(s) {
+                    *a += w * p;
+                }
+            }
+            let o = &mut out[y * self.dst_w..(y + 1) * self.dst_w];
+            for (x, dst) in o.iter_mut().enumerate() {
+                let (fx, wx) = self.tx.span(x, self.src_w);
+                *dst = wx.iter().enumerate().map(|(k, &w)| w * acc[fx + k]).sum();
+            }
+        }
+    }
+}
