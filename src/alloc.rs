@@ -27,7 +27,8 @@ use std::cell::{Cell, UnsafeCell};
 use std::ptr::NonNull;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
-type Tlsf = rlsf::Tlsf<'static, u32, u32, 28, 32>;
+/// The pool's TLSF instance (FLLEN 28, SLLEN 32: blocks up to 8 GiB, 32 sub-classes).
+struct Tlsf(rlsf::Tlsf<'static, u32, u32, 28, 32>);
 
 const MAX_REGIONS: usize = 8;
 
@@ -41,7 +42,7 @@ unsafe impl Sync for PoolCell {}
 
 static POOL: PoolCell = PoolCell {
     lock: AtomicBool::new(false),
-    tlsf: UnsafeCell::new(Tlsf::new()),
+    tlsf: UnsafeCell::new(Tlsf(rlsf::Tlsf::new())),
 };
 static REGION_START: [AtomicUsize; MAX_REGIONS] = [const { AtomicUsize::new(0) }; MAX_REGIONS];
 static REGION_END: [AtomicUsize; MAX_REGIONS] = [const { AtomicUsize::new(0) }; MAX_REGIONS];
@@ -150,7 +151,7 @@ pub const fn installed() -> bool {
 }
 
 #[inline]
-fn with_pool<R>(f: impl FnOnce(&mut Tlsf) -> R) -> R {
+fn with_pool<R>(f: impl FnOnce(&mut rlsf::Tlsf<'static, u32, u32, 28, 32>) -> R) -> R {
     while POOL
         .lock
         .compare_exchange_weak(false, true, Ordering::Acquire, Ordering::Relaxed)
@@ -160,7 +161,7 @@ fn with_pool<R>(f: impl FnOnce(&mut Tlsf) -> R) -> R {
     }
     // SAFETY: the lock above gives this thread exclusive access until it is released below;
     // `f` never re-enters the allocator (TLSF does not allocate).
-    let r = f(unsafe { &mut *POOL.tlsf.get() });
+    let r = f(unsafe { &mut (*POOL.tlsf.get()).0 });
     POOL.lock.store(false, Ordering::Release);
     r
 }

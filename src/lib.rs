@@ -16,6 +16,7 @@ pub mod anchors;
 pub mod calib;
 pub mod erpe;
 mod error;
+pub mod ffi;
 pub mod image;
 pub mod kernels;
 pub mod model;

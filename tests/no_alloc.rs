@@ -71,3 +71,101 @@ fn a_thousand_frames_without_allocation_page_faults_or_memory_syscalls() {
         "tract's allocations are counted (the counter works)"
     );
 }
+
+/// The same guarantee through the C ABI, counting around the whole `nexo_runtime_infer`
+/// call (argument checks and slice building included), not just inside the runtime.
+#[test]
+fn the_c_abi_frame_path_does_not_allocate_either() {
+    use nexo::ffi::*;
+    let front = shipped_rig("nuscenes").unwrap().cameras[0].resized(400, 225);
+    let frames = native_frames(&Rig::new(vec![front.clone()]).unwrap(), 10, 2, (288, 160));
+    let mut cam = nexo_camera {
+        name: [0; NEXO_CAMERA_NAME_LEN],
+        width: front.width,
+        height: front.height,
+        fx: front.fx,
+        fy: front.fy,
+        cx: front.cx,
+        cy: front.cy,
+        rotation: {
+            let q = front.quaternion();
+            [q.w, q.i, q.j, q.k]
+        },
+        translation: [
+            front.translation.x,
+            front.translation.y,
+            front.translation.z,
+        ],
+    };
+    for (d, s) in cam.name.iter_mut().zip(b"CAM_FRONT") {
+        *d = *s as std::ffi::c_char;
+    }
+    let mut cfg = std::mem::MaybeUninit::<nexo_runtime_config>::uninit();
+    // SAFETY: a valid out-pointer; config_init writes the whole struct.
+    assert_eq!(
+        unsafe { nexo_runtime_config_init(cfg.as_mut_ptr()) },
+        nexo_status::Ok
+    );
+    // SAFETY: initialized just above.
+    let mut cfg = unsafe { cfg.assume_init() };
+    cfg.cameras = &cam;
+    cfg.camera_count = 1;
+    cfg.pool_bytes = 256 << 20;
+    cfg.warmup_frames = 3;
+    let mut rt: *mut nexo_runtime = std::ptr::null_mut();
+    // SAFETY: valid config and out-pointer.
+    assert_eq!(unsafe { nexo_runtime_new(&cfg, &mut rt) }, nexo_status::Ok);
+    let mut info = nexo_runtime_info::default();
+    // SAFETY: live handle, valid out-pointer.
+    assert_eq!(
+        unsafe { nexo_runtime_get_info(rt, &mut info) },
+        nexo_status::Ok
+    );
+    let mut depth = vec![0f32; info.output_len];
+    let mut native = vec![0f32; info.native_output_len];
+    let images: Vec<nexo_image> = frames
+        .iter()
+        .map(|f| nexo_image {
+            data: f.images[0].as_ptr(),
+            width: 400,
+            height: 225,
+            stride: 1200,
+            format: 0,
+        })
+        .collect();
+    let out = nexo_depth_out {
+        depth: depth.as_mut_ptr(),
+        depth_capacity: depth.len(),
+        confidence: std::ptr::null_mut(),
+        confidence_capacity: 0,
+        native_depth: native.as_mut_ptr(),
+        native_capacity: native.len(),
+    };
+    let before = nexo::alloc::thread_counters();
+    let mut stats = nexo_frame_stats::default();
+    for i in 0..1000 {
+        let f = &frames[i % 2];
+        let frame = nexo_frame {
+            images: &images[i % 2],
+            image_count: 1,
+            lidar: f.lidar.as_ptr(),
+            lidar_count: f.lidar.len() / 5,
+            lidar_stride: 5,
+            timestamp_us: i as u64,
+        };
+        // SAFETY: all pointers describe live buffers of the stated sizes.
+        let s = unsafe { nexo_runtime_infer(rt, &frame, &out, &mut stats) };
+        assert_eq!(s, nexo_status::Ok);
+    }
+    let d = nexo::alloc::thread_counters().since(&before);
+    // SAFETY: handle from nexo_runtime_new, freed once.
+    unsafe { nexo_runtime_free(rt) };
+    assert_eq!(
+        d.own, 0,
+        "the C ABI frame path allocated {} times in 1000 frames",
+        d.own
+    );
+    assert_eq!(d.system, 0);
+    assert!(d.tract > 0);
+    assert!(depth.iter().all(|x| x.is_finite() && *x > 0.0));
+}

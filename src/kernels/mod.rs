@@ -2,3 +2,4 @@
 //! where `unsafe` appears).
 
 pub mod cpu;
+pub mod rows;

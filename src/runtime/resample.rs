@@ -7,6 +7,7 @@
 //! normalized to sum to 1, clamped at the borders.
 
 use super::frame::{CameraImage, PixelFormat};
+use crate::kernels::rows::{axpy_f32, axpy_u8};
 
 /// Per output index: first source index and a fixed number of weights (zero-padded).
 #[derive(Debug, Clone)]
@@ -118,10 +119,7 @@ impl ImageResampler {
             acc.fill(0.0);
             for (k, &w) in wy.iter().enumerate() {
                 let off = (fy + k) * img.stride;
-                let src = &img.data[off..off + row_len];
-                for (a, &p) in acc.iter_mut().zip(src) {
-                    *a += w * p as f32;
-                }
+                axpy_u8(acc, &img.data[off..off + row_len], w);
             }
             for x in 0..self.dst_w {
                 let (fx, wx) = self.tx.span(x, self.src_w);
@@ -142,6 +140,8 @@ impl ImageResampler {
 }
 
 /// Resamples a single-channel map (depth) from the network size to a camera's native size.
+/// Horizontal pass first (each of the few source rows is widened once), then each output
+/// row is a weighted sum of widened rows — the wide loop vectorizes.
 pub struct MapResampler {
     src_w: usize,
     src_h: usize,
@@ -149,7 +149,8 @@ pub struct MapResampler {
     dst_h: usize,
     tx: Taps,
     ty: Taps,
-    row: Vec<f32>,
+    /// Source rows widened to `dst_w`: [src_h, dst_w].
+    wide: Vec<f32>,
 }
 
 impl MapResampler {
@@ -160,8 +161,8 @@ impl MapResampler {
             dst_w as usize,
             dst_h as usize,
         );
-        let mut row = vec![0f32; sw];
-        row.fill(0.0);
+        let mut wide = vec![0f32; sh * dw];
+        wide.fill(0.0); // prefault
         MapResampler {
             src_w: sw,
             src_h: sh,
@@ -169,7 +170,7 @@ impl MapResampler {
             dst_h: dh,
             tx: Taps::new(sw, dw),
             ty: Taps::new(sh, dh),
-            row,
+            wide,
         }
     }
 
@@ -179,20 +180,30 @@ impl MapResampler {
 
     pub fn run(&mut self, src: &[f32], out: &mut [f32]) {
         debug_assert_eq!(src.len(), self.src_w * self.src_h);
+        for sy in 0..self.src_h {
+            let row = &src[sy * self.src_w..(sy + 1) * self.src_w];
+            let dst = &mut self.wide[sy * self.dst_w..(sy + 1) * self.dst_w];
+            for (x, d) in dst.iter_mut().enumerate() {
+                let (fx, wx) = self.tx.span(x, self.src_w);
+                let mut s = 0.0;
+                for (k, &w) in wx.iter().enumerate() {
+                    s += w * row[fx + k];
+                }
+                *d = s;
+            }
+        }
         for y in 0..self.dst_h {
             let (fy, wy) = self.ty.span(y, self.src_h);
-            let acc = &mut self.row[..];
-            acc.fill(0.0);
-            for (k, &w) in wy.iter().enumerate() {
-                let s = &src[(fy + k) * self.src_w..(fy + k + 1) * self.src_w];
-                for (a, &p) in acc.iter_mut().zip(s) {
-                    *a += w * p;
-                }
-            }
             let o = &mut out[y * self.dst_w..(y + 1) * self.dst_w];
-            for (x, dst) in o.iter_mut().enumerate() {
-                let (fx, wx) = self.tx.span(x, self.src_w);
-                *dst = wx.iter().enumerate().map(|(k, &w)| w * acc[fx + k]).sum();
+            o.fill(0.0);
+            for (k, &w) in wy.iter().enumerate() {
+                if w != 0.0 {
+                    axpy_f32(
+                        o,
+                        &self.wide[(fy + k) * self.dst_w..(fy + k + 1) * self.dst_w],
+                        w,
+                    );
+                }
             }
         }
     }

@@ -118,7 +118,7 @@ pub struct Scene<'w> {
 
 impl Scene<'_> {
     /// Street-wise radius around the ego that a scene keeps, metres.
-    pub const RADIUS: f64 = 300.0;
+    pub(crate) const RADIUS: f64 = 300.0;
 }
 
 const PALETTE: [V3; 10] = [
@@ -155,8 +155,8 @@ fn aabb(x0: f32, y0: f32, z0: f32, x1: f32, y1: f32, z1: f32) -> Shape {
 
 impl World {
     /// Street extent along x that worlds populate.
-    pub const X_MIN: f32 = -160.0;
-    pub const X_MAX: f32 = 480.0;
+    pub(crate) const X_MIN: f32 = -160.0;
+    pub(crate) const X_MAX: f32 = 480.0;
 
     pub fn generate(seed: u64) -> World {
         let mut r = Rng::fork(seed, 1);

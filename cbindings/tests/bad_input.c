@@ -1,0 +1,292 @@
+/* Bad input through the C ABI: every status is checked, outputs stay untouched on
+ * failure, and the runtime keeps working afterwards.
+ *   usage: bad_input MODEL.onnx ERPE_MLP.onnx RIG.toml   (the rig: 2 cameras, any size) */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "nexo.h"
+
+static int failures = 0, checks = 0;
+
+#define EXPECT(call, want)                                                                     \
+  do {                                                                                         \
+    nexo_status got_ = (call);                                                                 \
+    checks++;                                                                                  \
+    if (got_ != (want)) {                                                                      \
+      char m_[256];                                                                            \
+      (void)nexo_last_error(m_, sizeof m_, NULL);                                              \
+      fprintf(stderr, "FAIL line %d: %s -> %s, expected %s (%s)\n", __LINE__, #call,           \
+              nexo_status_name(got_), nexo_status_name(want), m_);                             \
+      failures++;                                                                              \
+    }                                                                                          \
+  } while (0)
+
+#define CHECK(cond)                                                                            \
+  do {                                                                                         \
+    checks++;                                                                                  \
+    if (!(cond)) {                                                                             \
+      fprintf(stderr, "FAIL line %d: %s\n", __LINE__, #cond);                                  \
+      failures++;                                                                              \
+    }                                                                                          \
+  } while (0)
+
+static nexo_runtime_config base_config(const char *rig) {
+  nexo_runtime_config c;
+  (void)nexo_runtime_config_init(&c);
+  c.rig = rig;
+  c.pool_bytes = (size_t)128 << 20;
+  c.warmup_frames = 1;
+  c.native_output = 0;
+  return c;
+}
+
+int main(int argc, char **argv) {
+  if (argc < 4) {
+    fprintf(stderr, "usage: %s MODEL.onnx ERPE_MLP.onnx RIG.toml\n", argv[0]);
+    return 2;
+  }
+  const char *model = argv[1], *mlp = argv[2], *rig = argv[3];
+  nexo_runtime *rt = NULL, *sentinel = (nexo_runtime *)(uintptr_t)0x1;
+
+  /* Version and error plumbing. */
+  CHECK(strlen(nexo_version()) >= 5);
+  CHECK(NEXO_VERSION_NUMBER == ((NEXO_VERSION_MAJOR << 16) | (NEXO_VERSION_MINOR << 8) | NEXO_VERSION_PATCH));
+  CHECK(strcmp(nexo_status_name(NEXO_STATUS_SHAPE), "NEXO_STATUS_SHAPE") == 0);
+  CHECK(strcmp(nexo_status_name(9999), "NEXO_STATUS_UNKNOWN") == 0);
+  EXPECT(nexo_runtime_config_init(NULL), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_last_error(NULL, 0, NULL), NEXO_STATUS_OK);
+  EXPECT(nexo_last_error(NULL, 5, NULL), NEXO_STATUS_NULL_PARAMETER);
+  nexo_runtime_free(NULL);
+
+  /* Creation. */
+  nexo_runtime_config cfg = base_config(rig);
+  EXPECT(nexo_runtime_new(NULL, &rt), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_runtime_new(&cfg, NULL), NEXO_STATUS_NULL_PARAMETER);
+  {
+    char tiny[8];
+    size_t n = 0;
+    EXPECT(nexo_last_error(tiny, sizeof tiny, &n), NEXO_STATUS_OK);
+    CHECK(n == 7 && tiny[7] == '\0'); /* "out is NULL" truncated to fit */
+  }
+  nexo_runtime_config c = cfg;
+  c.struct_size = 0;
+  rt = sentinel;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  CHECK(rt == sentinel); /* outputs written only on success */
+  c = cfg;
+  c.rig = NULL;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_NULL_PARAMETER);
+  c = cfg;
+  c.rig = "/no/such/rig.toml";
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_CALIBRATION);
+  c = cfg;
+  c.threads = 0;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  c = cfg;
+  c.precision = 77;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  c = cfg;
+  c.model_path = "/no/such/model.onnx";
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_MODEL);
+  {
+    /* A truncated copy of the model. */
+    FILE *in = fopen(model, "rb"), *out = fopen("/tmp/nexo_truncated.onnx", "wb");
+    CHECK(in && out);
+    if (in && out) {
+      char buf[4096];
+      size_t n = fread(buf, 1, sizeof buf, in);
+      fwrite(buf, 1, n, out);
+    }
+    if (in) fclose(in);
+    if (out) fclose(out);
+    c = cfg;
+    c.model_path = "/tmp/nexo_truncated.onnx";
+    c.erpe_mlp_path = mlp;
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_MODEL);
+    remove("/tmp/nexo_truncated.onnx");
+  }
+  CHECK(rt == sentinel);
+
+  /* Cameras as structs: NaN intrinsics, a non-unit quaternion, zero size. */
+  nexo_camera cams[2];
+  memset(cams, 0, sizeof cams);
+  for (int i = 0; i < 2; i++) {
+    snprintf(cams[i].name, sizeof cams[i].name, "CAM_%d", i);
+    cams[i].width = 200;
+    cams[i].height = 100;
+    cams[i].fx = cams[i].fy = 150.0;
+    cams[i].cx = 99.5;
+    cams[i].cy = 49.5;
+    /* Optical axis forward (i = 0) or left (i = 1). */
+    double s = sqrt(0.5);
+    double qa[4] = {0.5, -0.5, 0.5, -0.5}, qb[4] = {0.0, 0.0, s, -s};
+    memcpy(cams[i].rotation, i == 0 ? qa : qb, sizeof qa);
+    cams[i].translation[0] = 1.5;
+    cams[i].translation[2] = 1.6;
+  }
+  c = cfg;
+  c.cameras = cams;
+  c.camera_count = 2;
+  cams[1].fx = NAN;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_CALIBRATION);
+  cams[1].fx = 150.0;
+  cams[0].rotation[0] = 2.0;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_CALIBRATION);
+  cams[0].rotation[0] = 0.5;
+  cams[0].width = 0;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_CALIBRATION);
+  cams[0].width = 200;
+  c.camera_count = 0;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  c.camera_count = 2;
+  memcpy(cams[1].name, cams[0].name, sizeof cams[0].name);
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_CALIBRATION);
+  snprintf(cams[1].name, sizeof cams[1].name, "CAM_1");
+
+  /* A good runtime from the camera structs. */
+  rt = NULL;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_OK);
+  if (!rt) {
+    fprintf(stderr, "cannot continue without a runtime\n");
+    return 1;
+  }
+  nexo_runtime_info info;
+  EXPECT(nexo_runtime_get_info(rt, &info), NEXO_STATUS_OK);
+  EXPECT(nexo_runtime_get_info(NULL, &info), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_runtime_get_info(rt, NULL), NEXO_STATUS_NULL_PARAMETER);
+  CHECK(info.camera_count == 2 && info.output_len == 2 * (size_t)info.input_width * info.input_height);
+  nexo_camera back;
+  EXPECT(nexo_runtime_camera(rt, 1, &back), NEXO_STATUS_OK);
+  CHECK(strcmp(back.name, "CAM_1") == 0 && back.width == 200);
+  EXPECT(nexo_runtime_camera(rt, 2, &back), NEXO_STATUS_INVALID_ARGUMENT);
+
+  size_t px = 200 * 100 * 3;
+  uint8_t *img = malloc(px);
+  for (size_t i = 0; i < px; i++) img[i] = (uint8_t)(i * 7 % 251);
+  nexo_image images[2] = {{img, 200, 100, 600, NEXO_PIXEL_FORMAT_RGB8}, {img, 200, 100, 600, NEXO_PIXEL_FORMAT_BGR8}};
+  float lidar[3 * 64];
+  for (int i = 0; i < 64; i++) {
+    lidar[3 * i] = 4.0f + (float)(i % 8);
+    lidar[3 * i + 1] = -3.0f + 0.1f * (float)i;
+    lidar[3 * i + 2] = 0.2f;
+  }
+  float *depth = malloc(info.output_len * sizeof(float));
+  float *first = malloc(info.output_len * sizeof(float));
+  float *conf = malloc(info.output_len * sizeof(float));
+  nexo_frame frame = {images, 2, lidar, 64, 3, 1};
+  nexo_depth_out out = {depth, info.output_len, conf, info.output_len, NULL, 0};
+  nexo_frame_stats st;
+  EXPECT(nexo_runtime_infer(rt, &frame, &out, &st), NEXO_STATUS_OK);
+  CHECK(st.allocations_nexo == 0);
+  memcpy(first, depth, info.output_len * sizeof(float));
+
+  /* Bad frames: each refused, the output buffer left as it was. */
+  for (size_t i = 0; i < info.output_len; i++) depth[i] = -7.0f;
+  nexo_frame f;
+  nexo_depth_out o;
+  nexo_image bad[2];
+  EXPECT(nexo_runtime_infer(NULL, &frame, &out, NULL), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_runtime_infer(rt, NULL, &out, NULL), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_runtime_infer(rt, &frame, NULL, NULL), NEXO_STATUS_NULL_PARAMETER);
+  f = frame;
+  f.images = NULL;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_NULL_PARAMETER);
+  f = frame;
+  f.image_count = 1;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_SHAPE);
+  f.image_count = 1000;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_SHAPE);
+  memcpy(bad, images, sizeof bad);
+  f = frame;
+  f.images = bad;
+  bad[1].data = NULL;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_NULL_PARAMETER);
+  memcpy(bad, images, sizeof bad);
+  bad[1].width = 199;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_SHAPE);
+  memcpy(bad, images, sizeof bad);
+  bad[0].width = 0;
+  bad[0].height = 0;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_SHAPE);
+  memcpy(bad, images, sizeof bad);
+  bad[0].stride = 599;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_SHAPE);
+  memcpy(bad, images, sizeof bad);
+  bad[0].format = 5;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_INVALID_ARGUMENT);
+  memcpy(bad, images, sizeof bad);
+  bad[0].stride = (size_t)-1;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_INVALID_ARGUMENT);
+  f = frame;
+  f.lidar = NULL;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_NULL_PARAMETER);
+  f = frame;
+  f.lidar_stride = 2;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_SHAPE);
+  f = frame;
+  f.lidar_count = (size_t)-1 / 2;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, NULL), NEXO_STATUS_INVALID_ARGUMENT);
+  o = out;
+  o.depth = NULL;
+  EXPECT(nexo_runtime_infer(rt, &frame, &o, NULL), NEXO_STATUS_NULL_PARAMETER);
+  o = out;
+  o.depth_capacity = info.output_len - 1;
+  EXPECT(nexo_runtime_infer(rt, &frame, &o, NULL), NEXO_STATUS_CAPACITY);
+  o = out;
+  o.confidence_capacity = 0;
+  EXPECT(nexo_runtime_infer(rt, &frame, &o, NULL), NEXO_STATUS_CAPACITY);
+  o = out;
+  o.native_depth = depth;
+  o.native_capacity = 10;
+  EXPECT(nexo_runtime_infer(rt, &frame, &o, NULL), NEXO_STATUS_INVALID_ARGUMENT); /* not prepared */
+  int untouched = 1;
+  for (size_t i = 0; i < info.output_len; i++) untouched &= depth[i] == -7.0f;
+  CHECK(untouched);
+
+  /* All-NaN and empty LiDAR are frames, not errors. */
+  float nan_lidar[3 * 16];
+  for (int i = 0; i < 48; i++) nan_lidar[i] = NAN;
+  f = frame;
+  f.lidar = nan_lidar;
+  f.lidar_count = 16;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, &st), NEXO_STATUS_OK);
+  CHECK(st.lidar_nonfinite == 16 && st.anchors_selected == 0);
+  f.lidar = NULL;
+  f.lidar_count = 0;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, &st), NEXO_STATUS_OK);
+
+  /* Calibration changes. */
+  EXPECT(nexo_runtime_set_calibration(NULL, cams, 2), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_runtime_set_calibration(rt, NULL, 2), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_runtime_set_calibration(rt, cams, 1), NEXO_STATUS_SHAPE); /* other camera count */
+  cams[0].cx = NAN;
+  EXPECT(nexo_runtime_set_calibration(rt, cams, 2), NEXO_STATUS_CALIBRATION);
+  cams[0].cx = 99.5;
+  cams[0].rotation[1] = 0.9; /* not a unit quaternion */
+  EXPECT(nexo_runtime_set_calibration(rt, cams, 2), NEXO_STATUS_CALIBRATION);
+  cams[0].rotation[1] = -0.5;
+  EXPECT(nexo_runtime_set_calibration_file(rt, "/no/such.toml"), NEXO_STATUS_CALIBRATION);
+  EXPECT(nexo_runtime_set_calibration_file(rt, NULL), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_runtime_get_info(rt, &info), NEXO_STATUS_OK);
+  CHECK(info.calibration_generation == 1);
+
+  /* After all of that, the same frame gives the same depth as the first time. */
+  EXPECT(nexo_runtime_infer(rt, &frame, &out, &st), NEXO_STATUS_OK);
+  CHECK(memcmp(depth, first, info.output_len * sizeof(float)) == 0);
+  CHECK(st.allocations_nexo == 0 && st.allocations_system == 0);
+  /* A valid new calibration is applied. */
+  EXPECT(nexo_runtime_set_calibration(rt, cams, 2), NEXO_STATUS_OK);
+  EXPECT(nexo_runtime_get_info(rt, &info), NEXO_STATUS_OK);
+  CHECK(info.calibration_generation == 2);
+
+  nexo_runtime_free(rt);
+  free(img);
+  free(depth);
+  free(first);
+  free(conf);
+  (void)model;
+  printf("bad_input: %d checks, %d failures\n", checks, failures);
+  return failures == 0 ? 0 : 1;
+}

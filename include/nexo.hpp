@@ -1,0 +1,86 @@
+// nexo.hpp — C++17 RAII wrapper over the C ABI in nexo.h (hand-written).
+//
+// Move-only handles owning a nexo_runtime through std::unique_ptr with a deleter; every
+// call is noexcept and returns a [[nodiscard]] nexo_status; no exceptions and no
+// std::string on the frame path. Error text is copied into a caller buffer.
+#ifndef NEXO_HPP
+#define NEXO_HPP
+
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+
+#include "nexo.h"
+
+namespace nexo {
+
+/// Whether a status is NEXO_STATUS_OK.
+[[nodiscard]] inline bool ok(nexo_status s) noexcept { return s == NEXO_STATUS_OK; }
+
+/// Static name of a status ("NEXO_STATUS_SHAPE").
+[[nodiscard]] inline const char *status_name(nexo_status s) noexcept { return nexo_status_name(s); }
+
+/// Copies the calling thread's last error into `buf` (NUL-terminated, truncated); returns
+/// `buf`.
+inline const char *last_error(char *buf, std::size_t len) noexcept {
+  std::size_t written = 0;
+  if (nexo_last_error(buf, len, &written) != NEXO_STATUS_OK && len > 0) buf[0] = '\0';
+  return buf;
+}
+
+/// A runtime configuration with the library defaults.
+[[nodiscard]] inline nexo_runtime_config default_config() noexcept {
+  nexo_runtime_config c{};
+  (void)nexo_runtime_config_init(&c);
+  return c;
+}
+
+namespace detail {
+struct RuntimeDeleter {
+  void operator()(nexo_runtime *p) const noexcept { nexo_runtime_free(p); }
+};
+}  // namespace detail
+
+/// Owns a nexo_runtime. Empty after a move or a failed create().
+class Runtime {
+ public:
+  Runtime() noexcept = default;
+  Runtime(Runtime &&) noexcept = default;
+  Runtime &operator=(Runtime &&) noexcept = default;
+  Runtime(const Runtime &) = delete;
+  Runtime &operator=(const Runtime &) = delete;
+  ~Runtime() = default;
+
+  /// Creates a runtime into `out` (left unchanged on failure).
+  [[nodiscard]] static nexo_status create(const nexo_runtime_config &config, Runtime &out) noexcept {
+    nexo_runtime *raw = nullptr;
+    nexo_status s = nexo_runtime_new(&config, &raw);
+    if (s == NEXO_STATUS_OK) out.ptr_.reset(raw);
+    return s;
+  }
+
+  [[nodiscard]] explicit operator bool() const noexcept { return ptr_ != nullptr; }
+  [[nodiscard]] nexo_runtime *get() const noexcept { return ptr_.get(); }
+
+  [[nodiscard]] nexo_status info(nexo_runtime_info &out) const noexcept { return nexo_runtime_get_info(ptr_.get(), &out); }
+
+  [[nodiscard]] nexo_status infer(const nexo_frame &frame, const nexo_depth_out &out,
+                                  nexo_frame_stats *stats = nullptr) noexcept {
+    return nexo_runtime_infer(ptr_.get(), &frame, &out, stats);
+  }
+
+  [[nodiscard]] nexo_status set_calibration(const nexo_camera *cameras, std::size_t count) noexcept {
+    return nexo_runtime_set_calibration(ptr_.get(), cameras, count);
+  }
+
+  [[nodiscard]] nexo_status set_calibration_file(const char *rig) noexcept {
+    return nexo_runtime_set_calibration_file(ptr_.get(), rig);
+  }
+
+ private:
+  std::unique_ptr<nexo_runtime, detail::RuntimeDeleter> ptr_;
+};
+
+}  // namespace nexo
+
+#endif  // NEXO_HPP

@@ -1,0 +1,547 @@
+//! `nexo_runtime_*`: the runtime behind an opaque handle.
+
+use std::ffi::{c_char, CStr};
+use std::path::PathBuf;
+
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+use super::types::*;
+use super::{boundary, nexo_status, Fail};
+use crate::calib::{resolve_rig, Camera, Rig, MAX_CAMERAS};
+use crate::model::{ModelSource, Precision};
+use crate::runtime::{
+    CameraImage, DepthOut, ErpeMode, FrameView, PixelFormat, Runtime, RuntimeConfig,
+};
+
+/// An opaque runtime.
+pub struct nexo_runtime {
+    inner: Runtime,
+}
+
+fn cstr<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, Fail> {
+    if p.is_null() {
+        return Ok(None);
+    }
+    // SAFETY: non-null; the caller guarantees a NUL-terminated string that outlives the call.
+    let s = unsafe { CStr::from_ptr(p) };
+    s.to_str()
+        .map(Some)
+        .map_err(|_| Fail::Invalid(format!("{what} is not valid UTF-8")))
+}
+
+fn camera_from_c(i: usize, c: &nexo_camera) -> Result<Camera, Fail> {
+    let bytes: Vec<u8> = c.name.iter().map(|&b| b as u8).collect();
+    let end = bytes
+        .iter()
+        .position(|&b| b == 0)
+        .ok_or_else(|| Fail::Invalid(format!("camera {i}: name is not NUL-terminated")))?;
+    let name = std::str::from_utf8(&bytes[..end])
+        .map_err(|_| Fail::Invalid(format!("camera {i}: name is not UTF-8")))?;
+    let q = Quaternion::new(c.rotation[0], c.rotation[1], c.rotation[2], c.rotation[3]);
+    let (qn, finite) = (q.norm(), q.coords.iter().all(|v| v.is_finite()));
+    if !finite || (qn - 1.0).abs() > 1e-3 {
+        return Err(Fail::Nexo(crate::Error::Calibration(if finite {
+            crate::calib::CalibError::QuaternionNorm {
+                camera: name.into(),
+                norm: qn,
+            }
+        } else {
+            crate::calib::CalibError::NonFinite {
+                camera: name.into(),
+                field: "rotation",
+                value: f64::NAN,
+            }
+        })));
+    }
+    Ok(Camera {
+        name: name.to_string(),
+        width: c.width,
+        height: c.height,
+        fx: c.fx,
+        fy: c.fy,
+        cx: c.cx,
+        cy: c.cy,
+        rotation: UnitQuaternion::from_quaternion(q).to_rotation_matrix(),
+        translation: Vector3::from(c.translation),
+    })
+}
+
+fn rig_from_c(cameras: *const nexo_camera, count: usize) -> Result<Rig, Fail> {
+    if cameras.is_null() {
+        return Err(Fail::Null("cameras"));
+    }
+    if count == 0 || count > MAX_CAMERAS {
+        return Err(Fail::Invalid(format!(
+            "camera_count {count} must be in 1..={MAX_CAMERAS}"
+        )));
+    }
+    // SAFETY: non-null; the caller guarantees `count` cameras; count ≤ MAX_CAMERAS.
+    let cams = unsafe { std::slice::from_raw_parts(cameras, count) };
+    let cams = cams
+        .iter()
+        .enumerate()
+        .map(|(i, c)| camera_from_c(i, c))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Rig::new(cams).map_err(crate::Error::from)?)
+}
+
+fn defaults() -> nexo_runtime_config {
+    let d = RuntimeConfig::default();
+    nexo_runtime_config {
+        struct_size: std::mem::size_of::<nexo_runtime_config>(),
+        model_path: std::ptr::null(),
+        erpe_mlp_path: std::ptr::null(),
+        rig: std::ptr::null(),
+        cameras: std::ptr::null(),
+        camera_count: 0,
+        precision: nexo_precision::F32 as u32,
+        threads: d.threads as u32,
+        pin_core: -1,
+        erpe_mode: nexo_erpe_mode::Input as u32,
+        pool_bytes: d.pool_bytes,
+        native_output: d.native_output as u32,
+        warmup_frames: d.warmup_frames as u32,
+    }
+}
+
+/// Fills `config` with the defaults (embedded f32 model, 1 thread, input ERPE, 1 GiB pool,
+/// native output, 2 warm-up frames) and sets `struct_size`.
+///
+/// # Safety
+/// `config` must be NULL or point to a writable `nexo_runtime_config`.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_config_init(config: *mut nexo_runtime_config) -> nexo_status {
+    boundary(|| {
+        if config.is_null() {
+            return Err(Fail::Null("config"));
+        }
+        // SAFETY: non-null and writable (caller contract).
+        unsafe { config.write(defaults()) };
+        Ok(())
+    })
+}
+
+/// Reads the caller's config honouring its `struct_size`: fields it does not have keep
+/// their defaults.
+fn read_config(config: *const nexo_runtime_config) -> Result<nexo_runtime_config, Fail> {
+    // SAFETY: non-null (checked by the caller of this function); reading the leading
+    // `struct_size` field is valid for every version of the struct.
+    let size = unsafe { std::ptr::addr_of!((*config).struct_size).read_unaligned() };
+    let full = std::mem::size_of::<nexo_runtime_config>();
+    if size < std::mem::size_of::<usize>() {
+        return Err(Fail::Invalid(format!(
+            "config.struct_size {size} is too small: call nexo_runtime_config_init"
+        )));
+    }
+    let mut out = defaults();
+    let n = size.min(full);
+    // SAFETY: the caller's struct has at least `n` readable bytes (its struct_size, capped
+    // at ours); `out` is a valid destination of `full ≥ n` bytes; field layout is a common
+    // prefix across versions.
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            config.cast::<u8>(),
+            (&mut out as *mut nexo_runtime_config).cast::<u8>(),
+            n,
+        )
+    };
+    out.struct_size = full;
+    Ok(out)
+}
+
+/// Creates a runtime: loads and validates the model, prepares the rig's calibration,
+/// reserves and prefaults memory, warms up. `*out` is written only on success.
+///
+/// # Safety
+/// `config` must point to an initialized `nexo_runtime_config` whose pointers are valid
+/// for the call; `out` must point to a writable pointer.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_new(
+    config: *const nexo_runtime_config,
+    out: *mut *mut nexo_runtime,
+) -> nexo_status {
+    boundary(|| {
+        if config.is_null() {
+            return Err(Fail::Null("config"));
+        }
+        if out.is_null() {
+            return Err(Fail::Null("out"));
+        }
+        let c = read_config(config)?;
+        let precision = match c.precision {
+            x if x == nexo_precision::F32 as u32 => Precision::F32,
+            x if x == nexo_precision::Int8 as u32 => Precision::Int8,
+            x => {
+                return Err(Fail::Invalid(format!(
+                    "precision {x} is not a nexo_precision"
+                )))
+            }
+        };
+        let source = match cstr(c.model_path, "model_path")? {
+            None => ModelSource::Embedded(precision),
+            Some(p) => {
+                let network = PathBuf::from(p);
+                let erpe_mlp = match cstr(c.erpe_mlp_path, "erpe_mlp_path")? {
+                    Some(m) => PathBuf::from(m),
+                    None => network.with_file_name("erpe_mlp.onnx"),
+                };
+                ModelSource::Files { network, erpe_mlp }
+            }
+        };
+        let rig = if !c.cameras.is_null() {
+            rig_from_c(c.cameras, c.camera_count)?
+        } else {
+            match cstr(c.rig, "rig")? {
+                Some(spec) => resolve_rig(spec).map_err(crate::Error::from)?,
+                None => return Err(Fail::Null("config.cameras and config.rig")),
+            }
+        };
+        if c.threads == 0 || c.threads > 64 {
+            return Err(Fail::Invalid(format!(
+                "threads {} must be in 1..=64",
+                c.threads
+            )));
+        }
+        let d = RuntimeConfig::default();
+        let cfg = RuntimeConfig {
+            threads: c.threads as usize,
+            pin_core: (c.pin_core >= 0).then_some(c.pin_core as usize),
+            erpe_mode: match c.erpe_mode {
+                x if x == nexo_erpe_mode::Input as u32 => ErpeMode::Input,
+                x if x == nexo_erpe_mode::Baked as u32 => ErpeMode::Baked,
+                x => {
+                    return Err(Fail::Invalid(format!(
+                        "erpe_mode {x} is not a nexo_erpe_mode"
+                    )))
+                }
+            },
+            pool_bytes: if c.pool_bytes == 0 {
+                d.pool_bytes
+            } else {
+                c.pool_bytes
+            },
+            native_output: c.native_output != 0,
+            warmup_frames: c.warmup_frames as usize,
+            ..d
+        };
+        let rt = Runtime::new(&source, &rig, cfg)?;
+        let handle = Box::into_raw(Box::new(nexo_runtime { inner: rt }));
+        // SAFETY: `out` is non-null and writable (caller contract).
+        unsafe { *out = handle };
+        Ok(())
+    })
+}
+
+/// Frees a runtime; NULL is accepted and ignored.
+///
+/// # Safety
+/// `runtime` must be NULL or a pointer from `nexo_runtime_new` not yet freed.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_free(runtime: *mut nexo_runtime) {
+    let _ = boundary(|| {
+        if !runtime.is_null() {
+            // SAFETY: created by Box::into_raw in nexo_runtime_new, freed once (contract).
+            drop(unsafe { Box::from_raw(runtime) });
+        }
+        Ok(())
+    });
+}
+
+fn runtime_mut<'a>(rt: *mut nexo_runtime) -> Result<&'a mut Runtime, Fail> {
+    if rt.is_null() {
+        return Err(Fail::Null("runtime"));
+    }
+    // SAFETY: non-null handle from nexo_runtime_new, not used concurrently (contract).
+    Ok(unsafe { &mut (*rt).inner })
+}
+
+/// Static information: camera count, input size, output lengths.
+///
+/// # Safety
+/// `runtime` must be a live handle; `info` must point to a writable `nexo_runtime_info`.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_get_info(
+    runtime: *const nexo_runtime,
+    info: *mut nexo_runtime_info,
+) -> nexo_status {
+    boundary(|| {
+        if runtime.is_null() {
+            return Err(Fail::Null("runtime"));
+        }
+        if info.is_null() {
+            return Err(Fail::Null("info"));
+        }
+        // SAFETY: live handle (contract), only read.
+        let rt = unsafe { &(*runtime).inner };
+        let i = rt.info();
+        let v = nexo_runtime_info {
+            camera_count: i.cameras,
+            input_width: i.input_width,
+            input_height: i.input_height,
+            output_len: rt.output_len(),
+            native_output_len: rt.native_output_len(),
+            anchors_per_camera: i.anchors as u32,
+            calibration_generation: rt.calibration().generation,
+        };
+        // SAFETY: non-null and writable (contract).
+        unsafe { info.write(v) };
+        Ok(())
+    })
+}
+
+/// The calibration of camera `index` (rig order) in use: name, native size, intrinsics,
+/// extrinsic.
+///
+/// # Safety
+/// `runtime` must be a live handle; `camera` must point to a writable `nexo_camera`.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_camera(
+    runtime: *const nexo_runtime,
+    index: usize,
+    camera: *mut nexo_camera,
+) -> nexo_status {
+    boundary(|| {
+        if runtime.is_null() {
+            return Err(Fail::Null("runtime"));
+        }
+        if camera.is_null() {
+            return Err(Fail::Null("camera"));
+        }
+        // SAFETY: live handle (contract), only read.
+        let rig = &unsafe { &(*runtime).inner }.calibration().rig;
+        let c = rig.cameras.get(index).ok_or_else(|| {
+            Fail::Invalid(format!("camera index {index} out of 0..{}", rig.len()))
+        })?;
+        let mut name = [0 as c_char; NEXO_CAMERA_NAME_LEN];
+        for (d, s) in name
+            .iter_mut()
+            .zip(c.name.bytes().take(NEXO_CAMERA_NAME_LEN - 1))
+        {
+            *d = s as c_char;
+        }
+        let q = c.quaternion();
+        let q = q.quaternion();
+        let v = nexo_camera {
+            name,
+            width: c.width,
+            height: c.height,
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            rotation: [q.w, q.i, q.j, q.k],
+            translation: [c.translation.x, c.translation.y, c.translation.z],
+        };
+        // SAFETY: non-null and writable (contract).
+        unsafe { camera.write(v) };
+        Ok(())
+    })
+}
+
+/// Replaces the calibration (same camera count and image sizes) before the next frame.
+/// A refused calibration leaves the current one in place.
+///
+/// # Safety
+/// `runtime` must be a live handle; `cameras` must point to `count` cameras.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_set_calibration(
+    runtime: *mut nexo_runtime,
+    cameras: *const nexo_camera,
+    count: usize,
+) -> nexo_status {
+    boundary(|| {
+        let rt = runtime_mut(runtime)?;
+        let rig = rig_from_c(cameras, count)?;
+        rt.set_calibration(&rig)?;
+        Ok(())
+    })
+}
+
+/// Like `nexo_runtime_set_calibration`, from a rig TOML file or shipped rig name.
+///
+/// # Safety
+/// `runtime` must be a live handle; `rig` a NUL-terminated string.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_set_calibration_file(
+    runtime: *mut nexo_runtime,
+    rig: *const c_char,
+) -> nexo_status {
+    boundary(|| {
+        let rt = runtime_mut(runtime)?;
+        let spec = cstr(rig, "rig")?.ok_or(Fail::Null("rig"))?;
+        let rig = resolve_rig(spec).map_err(crate::Error::from)?;
+        rt.set_calibration(&rig)?;
+        Ok(())
+    })
+}
+
+fn image_view<'a>(i: usize, img: &nexo_image) -> Result<CameraImage<'a>, Fail> {
+    if img.data.is_null() {
+        return Err(Fail::Null("frame image data"));
+    }
+    let row = (img.width as usize)
+        .checked_mul(3)
+        .ok_or_else(|| Fail::Invalid(format!("image {i}: width overflows")))?;
+    if img.width == 0 || img.height == 0 {
+        return Err(Fail::Nexo(crate::Error::Shape(format!(
+            "image {i}: zero size {}x{}",
+            img.width, img.height
+        ))));
+    }
+    if img.stride < row {
+        return Err(Fail::Nexo(crate::Error::Shape(format!(
+            "image {i}: stride {} below 3·width = {row}",
+            img.stride
+        ))));
+    }
+    let len = img
+        .stride
+        .checked_mul(img.height as usize - 1)
+        .and_then(|x| x.checked_add(row))
+        .filter(|&n| n <= isize::MAX as usize)
+        .ok_or_else(|| Fail::Invalid(format!("image {i}: stride × height overflows")))?;
+    // SAFETY: non-null; the caller guarantees `stride·(height−1) + 3·width` readable bytes
+    // that stay valid and unmodified for the call; len ≤ isize::MAX.
+    let data = unsafe { std::slice::from_raw_parts(img.data, len) };
+    let format = match img.format {
+        x if x == nexo_pixel_format::Rgb8 as u32 => PixelFormat::Rgb8,
+        x if x == nexo_pixel_format::Bgr8 as u32 => PixelFormat::Bgr8,
+        x => {
+            return Err(Fail::Invalid(format!(
+                "image {i}: format {x} is not a nexo_pixel_format"
+            )))
+        }
+    };
+    Ok(CameraImage {
+        data,
+        width: img.width,
+        height: img.height,
+        stride: img.stride,
+        format,
+    })
+}
+
+fn out_slice<'a>(
+    p: *mut f32,
+    cap: usize,
+    what: &'static str,
+) -> Result<Option<&'a mut [f32]>, Fail> {
+    if p.is_null() {
+        return Ok(None);
+    }
+    if cap > isize::MAX as usize / 4 {
+        return Err(Fail::Invalid(format!("{what} capacity {cap} is too large")));
+    }
+    // SAFETY: non-null; the caller guarantees `cap` writable floats not aliased during the
+    // call.
+    Ok(Some(unsafe { std::slice::from_raw_parts_mut(p, cap) }))
+}
+
+/// Infers one frame into the caller's buffers; `stats` (may be NULL) receives the frame's
+/// figures. Outputs are written only on success; a rejected frame changes nothing and
+/// the runtime stays usable. Makes no heap allocation after warm-up.
+///
+/// # Safety
+/// `runtime` must be a live handle; `frame` and `out` must point to valid structs whose
+/// pointers and sizes describe readable (inputs) and writable (outputs) memory; `stats`
+/// must be NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_infer(
+    runtime: *mut nexo_runtime,
+    frame: *const nexo_frame,
+    out: *const nexo_depth_out,
+    stats: *mut nexo_frame_stats,
+) -> nexo_status {
+    boundary(|| {
+        let rt = runtime_mut(runtime)?;
+        if frame.is_null() {
+            return Err(Fail::Null("frame"));
+        }
+        if out.is_null() {
+            return Err(Fail::Null("out"));
+        }
+        // SAFETY: non-null structs (contract).
+        let (f, o) = unsafe { (&*frame, &*out) };
+        if f.image_count > MAX_CAMERAS {
+            return Err(Fail::Nexo(crate::Error::Shape(format!(
+                "frame has {} images, more than {MAX_CAMERAS}",
+                f.image_count
+            ))));
+        }
+        if f.images.is_null() && f.image_count > 0 {
+            return Err(Fail::Null("frame.images"));
+        }
+        let mut cams: heapless::Vec<CameraImage<'_>, MAX_CAMERAS> = heapless::Vec::new();
+        if f.image_count > 0 {
+            // SAFETY: non-null; the caller guarantees `image_count` (≤ MAX_CAMERAS) images.
+            let imgs = unsafe { std::slice::from_raw_parts(f.images, f.image_count) };
+            for (i, img) in imgs.iter().enumerate() {
+                let _ = cams.push(image_view(i, img)?);
+            }
+        }
+        if f.lidar_stride < 3 {
+            return Err(Fail::Nexo(crate::Error::Shape(format!(
+                "lidar_stride {} is below 3",
+                f.lidar_stride
+            ))));
+        }
+        let lidar: &[f32] = if f.lidar_count == 0 {
+            &[]
+        } else {
+            if f.lidar.is_null() {
+                return Err(Fail::Null("frame.lidar"));
+            }
+            let n = f
+                .lidar_count
+                .checked_mul(f.lidar_stride)
+                .filter(|&n| n <= isize::MAX as usize / 4)
+                .ok_or_else(|| Fail::Invalid("lidar_count × lidar_stride overflows".into()))?;
+            // SAFETY: non-null; the caller guarantees `lidar_count · lidar_stride` floats.
+            unsafe { std::slice::from_raw_parts(f.lidar, n) }
+        };
+        if o.depth.is_null() {
+            return Err(Fail::Null("out.depth"));
+        }
+        let depth =
+            out_slice(o.depth, o.depth_capacity, "depth")?.ok_or(Fail::Null("out.depth"))?;
+        let confidence = out_slice(o.confidence, o.confidence_capacity, "confidence")?;
+        let native_depth = out_slice(o.native_depth, o.native_capacity, "native_depth")?;
+        let view = FrameView {
+            cameras: &cams,
+            lidar,
+            lidar_stride: f.lidar_stride,
+            timestamp_us: f.timestamp_us,
+        };
+        let st = rt.infer(
+            &view,
+            DepthOut {
+                depth,
+                confidence,
+                native_depth,
+            },
+        )?;
+        if !stats.is_null() {
+            let s = nexo_frame_stats {
+                sequence: st.sequence,
+                timestamp_us: st.timestamp_us,
+                calibration_generation: st.calibration_generation,
+                preprocess_ns: st.preprocess_ns,
+                anchors_ns: st.anchors_ns,
+                inference_ns: st.inference_ns,
+                postprocess_ns: st.postprocess_ns,
+                total_ns: st.total_ns,
+                lidar_points: st.anchors.points,
+                lidar_nonfinite: st.anchors.nonfinite,
+                lidar_dropped: st.lidar_dropped,
+                anchors_selected: st.anchors.selected,
+                allocations_nexo: st.allocations.own,
+                allocations_tract: st.allocations.tract,
+                allocations_system: st.allocations.system,
+                minor_faults: st.minor_faults,
+            };
+            // SAFETY: non-null and writable (contract).
+            unsafe { stats.write(s) };
+        }
+        Ok(())
+    })
+}

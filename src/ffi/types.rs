@@ -1,0 +1,176 @@
+//! `#[repr(C)]` structs of the C ABI.
+
+use std::ffi::c_char;
+
+/// Most cameras a rig may have.
+pub const NEXO_MAX_CAMERAS: usize = 12;
+const _: () = assert!(NEXO_MAX_CAMERAS == crate::calib::MAX_CAMERAS);
+
+/// Maximum camera name length in `nexo_camera::name`, NUL included.
+pub const NEXO_CAMERA_NAME_LEN: usize = 64;
+
+/// One camera: pinhole intrinsics (OpenCV convention, pixel centres at integers) and the
+/// camera→ego extrinsic. Ego frame: x forward, y left, z up; camera: x right, y down,
+/// z forward.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct nexo_camera {
+    /// NUL-terminated UTF-8 name, unique in the rig.
+    pub name: [c_char; NEXO_CAMERA_NAME_LEN],
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    /// Camera→ego rotation quaternion, w x y z (nuScenes order).
+    pub rotation: [f64; 4],
+    /// Camera centre in the ego frame, metres.
+    pub translation: [f64; 3],
+}
+
+/// Network precision of the embedded models.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum nexo_precision {
+    F32 = 0,
+    Int8 = 1,
+}
+
+/// How the ERPE table reaches the network.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum nexo_erpe_mode {
+    /// Fed as an input each frame.
+    Input = 0,
+    /// Folded into the graph per calibration (re-optimized on every calibration change).
+    Baked = 1,
+}
+
+/// Byte order of 8-bit 3-channel images.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum nexo_pixel_format {
+    Rgb8 = 0,
+    Bgr8 = 1,
+}
+
+/// Runtime configuration. Initialize with `nexo_runtime_config_init`, which sets
+/// `struct_size`; fields past the `struct_size` a caller was built with take their
+/// defaults, so the struct can grow.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct nexo_runtime_config {
+    /// `sizeof(nexo_runtime_config)` as the caller knows it.
+    pub struct_size: usize,
+    /// Network ONNX file, or NULL for the embedded model of `precision`.
+    pub model_path: *const c_char,
+    /// ERPE MLP ONNX file, or NULL for `erpe_mlp.onnx` beside `model_path` (or the
+    /// embedded one when `model_path` is NULL).
+    pub erpe_mlp_path: *const c_char,
+    /// Rig TOML file or shipped rig name ("nuscenes", "ddad", "waymo5"); used when
+    /// `cameras` is NULL.
+    pub rig: *const c_char,
+    /// The rig as an array of cameras (takes precedence over `rig`).
+    pub cameras: *const nexo_camera,
+    pub camera_count: usize,
+    /// A `nexo_precision` value (carried as an integer: an out-of-range value from C is
+    /// rejected, never trusted as an enum).
+    pub precision: u32,
+    /// Intra-op threads (1 = single-threaded).
+    pub threads: u32,
+    /// Core to pin the inference thread to, or -1.
+    pub pin_core: i32,
+    /// A `nexo_erpe_mode` value.
+    pub erpe_mode: u32,
+    /// Prefaulted pool for the frame loop, bytes (0 = the default, 1 GiB).
+    pub pool_bytes: usize,
+    /// Non-zero: prepare native-size depth output.
+    pub native_output: u32,
+    /// Warm-up frames at start-up.
+    pub warmup_frames: u32,
+}
+
+/// Static information about a runtime.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct nexo_runtime_info {
+    pub camera_count: usize,
+    /// Network input size; depth and confidence outputs are [camera_count, height, width].
+    pub input_width: u32,
+    pub input_height: u32,
+    /// Elements needed in `nexo_depth_out::depth` (and `confidence`).
+    pub output_len: usize,
+    /// Elements needed in `nexo_depth_out::native_depth` (0 when not prepared).
+    pub native_output_len: usize,
+    pub anchors_per_camera: u32,
+    /// Calibration generation in use (1 at creation, +1 per applied calibration).
+    pub calibration_generation: u64,
+}
+
+/// One camera image, borrowed for the duration of a call.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct nexo_image {
+    /// At least `stride * (height - 1) + 3 * width` readable bytes.
+    pub data: *const u8,
+    pub width: u32,
+    pub height: u32,
+    /// Bytes between rows (≥ 3·width).
+    pub stride: usize,
+    /// A `nexo_pixel_format` value.
+    pub format: u32,
+}
+
+/// A frame: one image per rig camera (rig order) and the LiDAR sweep in the ego frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct nexo_frame {
+    pub images: *const nexo_image,
+    pub image_count: usize,
+    /// `lidar_count` points of `lidar_stride` floats (x, y, z first); may be NULL when
+    /// `lidar_count` is 0.
+    pub lidar: *const f32,
+    pub lidar_count: usize,
+    pub lidar_stride: usize,
+    pub timestamp_us: u64,
+}
+
+/// Caller-owned outputs. `depth` is required; `confidence` and `native_depth` may be NULL.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct nexo_depth_out {
+    /// [camera, height, width] metres at the network size, rig camera order.
+    pub depth: *mut f32,
+    pub depth_capacity: usize,
+    pub confidence: *mut f32,
+    pub confidence_capacity: usize,
+    /// Every camera's depth at its native size, concatenated in rig order.
+    pub native_depth: *mut f32,
+    pub native_capacity: usize,
+}
+
+/// Per-frame figures.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct nexo_frame_stats {
+    pub sequence: u64,
+    pub timestamp_us: u64,
+    pub calibration_generation: u64,
+    pub preprocess_ns: u64,
+    pub anchors_ns: u64,
+    pub inference_ns: u64,
+    pub postprocess_ns: u64,
+    pub total_ns: u64,
+    pub lidar_points: u32,
+    pub lidar_nonfinite: u32,
+    pub lidar_dropped: u32,
+    pub anchors_selected: u32,
+    /// Heap allocations of nexo's own code during the frame (0 after warm-up).
+    pub allocations_nexo: u64,
+    /// tract's allocations, served by the prefaulted pool.
+    pub allocations_tract: u64,
+    /// Allocations that reached the system allocator (0 when the pool suffices).
+    pub allocations_system: u64,
+    pub minor_faults: u64,
+}
