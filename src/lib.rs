@@ -13,6 +13,7 @@
 
 pub mod alloc;
 pub mod anchors;
+pub mod bench;
 pub mod calib;
 pub mod erpe;
 mod error;

@@ -1,5 +1,6 @@
 use clap::{Parser, Subcommand};
 
+mod bench_cmd;
 mod erpe_cmd;
 mod infer_cmd;
 mod rig_cmd;
@@ -21,6 +22,12 @@ pub enum Command {
     Erpe(erpe_cmd::ErpeArgs),
     /// Run the runtime on synthetic frames; print latency percentiles, write depth PNGs.
     Infer(infer_cmd::InferArgs),
+    /// Latency per stage and end to end, allocations, page faults, onnxruntime side by
+    /// side, roofline, instruction counts.
+    Bench(bench_cmd::BenchArgs),
+    /// (internal) Run frames for instruction counting under callgrind.
+    #[command(hide = true)]
+    Frames(bench_cmd::FramesArgs),
     /// Show, import and convert rig calibrations.
     #[command(subcommand)]
     Rig(rig_cmd::RigCommand),
@@ -32,5 +39,7 @@ pub fn run(cli: Cli) -> Result<(), String> {
         Command::Erpe(a) => erpe_cmd::run(a),
         Command::Rig(c) => rig_cmd::run(c),
         Command::Infer(a) => infer_cmd::run(a),
+        Command::Bench(a) => bench_cmd::run(a),
+        Command::Frames(a) => bench_cmd::run_frames(a),
     }
 }

@@ -119,6 +119,48 @@ impl Network {
         })
     }
 
+    /// Floating-point (or integer) operations of one run for `v` cameras, from tract's cost
+    /// model of the decluttered graph: 2 per multiply-accumulate.
+    pub fn flops(&self, v: usize) -> Result<f64> {
+        let name = self.name.as_str();
+        let c = &self.contract;
+        let mut model = tract_onnx::onnx()
+            .model_for_proto_model(&self.proto)
+            .map_err(tract_err(name, "loading"))?;
+        let (h, w, n, ch, a) = (
+            c.height as usize,
+            c.width as usize,
+            c.tokens(),
+            c.channels,
+            c.anchors,
+        );
+        let facts: [&[usize]; 4] = [&[v, 3, h, w], &[v, n, ch], &[v, a, 3], &[v, a]];
+        for (i, shape) in facts.iter().enumerate() {
+            model
+                .set_input_fact(i, f32::fact(shape.to_vec()).into())
+                .map_err(tract_err(name, "setting input shapes"))?;
+        }
+        let typed = model
+            .into_typed()
+            .and_then(|m| m.into_decluttered())
+            .map_err(tract_err(name, "typing"))?;
+        let mut fma = 0f64;
+        for node in typed.nodes() {
+            let inputs: Vec<&TypedFact> = node
+                .inputs
+                .iter()
+                .map(|o| typed.outlet_fact(*o))
+                .collect::<TractResult<_>>()
+                .map_err(tract_err(name, "facts"))?;
+            for (cost, count) in node.op.cost(&inputs).map_err(tract_err(name, "cost"))? {
+                if let tract_onnx::tract_core::ops::Cost::FMA(_) = cost {
+                    fma += count.to_i64().unwrap_or(0) as f64;
+                }
+            }
+        }
+        Ok(2.0 * fma)
+    }
+
     /// Plans the network for `v` cameras. With `erpe` given, the table becomes a constant
     /// of the graph (folded before optimization) and the plan has three inputs.
     pub fn plan(&self, v: usize, threads: usize, erpe: Option<Arc<Tensor>>) -> Result<NetworkPlan> {

@@ -305,6 +305,23 @@ impl Runtime {
         }
     }
 
+    /// The network inputs of the last frame, as fed to tract (ring slot order): images
+    /// [V,3,H,W], erpe [V,N,C], anchors [V,A,3], anchor_mask [V,A]. For peers and tools
+    /// that run the same ONNX file on the same inputs.
+    pub fn network_inputs(&self) -> [(&'static str, Arc<Tensor>); 4] {
+        [
+            ("images", self.images.clone()),
+            ("erpe", self.calib.erpe.clone()),
+            ("anchors", self.anchors.clone()),
+            ("anchor_mask", self.mask.clone()),
+        ]
+    }
+
+    /// The network as decoded (for FLOP counts and re-planning).
+    pub fn network(&self) -> &Arc<Network> {
+        &self.updater.preparer.network
+    }
+
     /// Profiles tract on the inputs of the last frame: time per operator kind, averaged
     /// over `runs` runs. A diagnostic that allocates; call it outside the frame loop.
     pub fn profile_last_frame(&mut self, runs: usize) -> Result<Vec<crate::model::OpProfile>> {

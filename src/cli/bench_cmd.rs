@@ -1,0 +1,574 @@
+//! `nexo bench`: latency per stage and end to end (HdrHistogram), allocations and page
+//! faults per frame, onnxruntime side by side on the same file/inputs/threads, the matmul
+//! roofline, and (with `--instructions`) instruction counts per frame across LiDAR
+//! densities under callgrind.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use clap::Args;
+use nexo::bench::{histogram, peer, plot, record, roofline, summary, Summary};
+use nexo::calib::{resolve_rig, Rig};
+use nexo::synth::native::native_frames;
+use nexo::{CameraImage, DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
+use serde_json::{json, Value};
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// `f32`, `int8` (embedded) or a network ONNX path.
+    #[arg(long, default_value = "f32")]
+    model: String,
+    #[arg(long, default_value = "nuscenes")]
+    rig: String,
+    /// Measured frames (after warm-up).
+    #[arg(long, default_value_t = 200)]
+    frames: usize,
+    #[arg(long, default_value_t = 10)]
+    warmup: usize,
+    /// Intra-op threads (nexo and onnxruntime alike).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Write a latency CDF (PNG).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Skip the onnxruntime peer.
+    #[arg(long)]
+    no_peer: bool,
+    /// Also resample depth to every camera's native size (part of postprocess).
+    #[arg(long)]
+    native: bool,
+    /// `input` or `baked` ERPE.
+    #[arg(long, default_value = "input")]
+    erpe: String,
+    /// Print tract's time per operator kind.
+    #[arg(long)]
+    profile: bool,
+    /// Count instructions per frame under callgrind for 0, 1k, 34k and 300k LiDAR points
+    /// (slow: minutes), on the first `--instructions-cameras` cameras of the rig.
+    #[arg(long)]
+    instructions: bool,
+    #[arg(long, default_value_t = 1)]
+    instructions_cameras: usize,
+    /// Pin the inference thread to this core.
+    #[arg(long)]
+    pin: Option<usize>,
+}
+
+/// Hidden helper run under callgrind: K frames with P synthetic LiDAR points.
+#[derive(Args, Debug)]
+pub struct FramesArgs {
+    #[arg(long, default_value = "f32")]
+    model: String,
+    #[arg(long, default_value = "nuscenes")]
+    rig: String,
+    #[arg(long, default_value_t = 1)]
+    cameras: usize,
+    #[arg(long, default_value_t = 1)]
+    frames: usize,
+    #[arg(long, default_value_t = 34_000)]
+    points: usize,
+}
+
+fn sub_rig(rig: &Rig, n: usize) -> Result<Rig, String> {
+    Rig::new(
+        rig.cameras
+            .iter()
+            .take(n.clamp(1, rig.len()))
+            .cloned()
+            .collect(),
+    )
+    .map_err(|e| e.to_string())
+}
+
+/// A deterministic LiDAR-like cloud of `n` points (rings around the car), stride 5.
+fn synthetic_cloud(n: usize) -> Vec<f32> {
+    let mut r = nexo::synth::rng::Rng::new(n as u64);
+    let mut v = Vec::with_capacity(n * 5);
+    for i in 0..n {
+        let az = r.range(-std::f64::consts::PI, std::f64::consts::PI);
+        let d = r.range(2.0, 80.0);
+        v.extend_from_slice(&[
+            (d * az.cos()) as f32,
+            (d * az.sin()) as f32,
+            r.range(-1.5, 3.0) as f32,
+            50.0,
+            (i % 32) as f32,
+        ]);
+    }
+    v
+}
+
+pub fn run_frames(a: FramesArgs) -> Result<(), String> {
+    let rig = sub_rig(&resolve_rig(&a.rig).map_err(|e| e.to_string())?, a.cameras)?;
+    let cfg = RuntimeConfig {
+        warmup_frames: 0,
+        pool_bytes: 256 << 20,
+        measure_faults: false,
+        native_output: false,
+        ..Default::default()
+    };
+    let mut rt =
+        Runtime::new(&ModelSource::parse(&a.model), &rig, cfg).map_err(|e| e.to_string())?;
+    let frames = native_frames(&rig, 1, 1, (rt.info().input_width, rt.info().input_height));
+    let cloud = synthetic_cloud(a.points);
+    let cams: Vec<CameraImage<'_>> = frames[0]
+        .images
+        .iter()
+        .zip(&rig.cameras)
+        .map(|(i, c)| CameraImage::rgb(i, c.width, c.height))
+        .collect();
+    let mut depth = vec![0f32; rt.output_len()];
+    for k in 0..a.frames {
+        let view = FrameView {
+            cameras: &cams,
+            lidar: &cloud,
+            lidar_stride: 5,
+            timestamp_us: k as u64,
+        };
+        rt.infer(
+            &view,
+            DepthOut {
+                depth: &mut depth,
+                confidence: None,
+                native_depth: None,
+            },
+        )
+        .map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+/// Instructions inside `Runtime::infer` for `frames` frames (callgrind, collection toggled
+/// on that function only).
+fn callgrind_ir(a: &BenchArgs, points: usize, frames: usize) -> Result<u64, String> {
+    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    let out = std::env::temp_dir().join(format!(
+        "nexo-cg-{}-{points}-{frames}.out",
+        std::process::id()
+    ));
+    let st = Command::new("valgrind")
+        .arg("--tool=callgrind")
+        .arg("--toggle-collect=*Runtime*infer*")
+        .arg(format!("--callgrind-out-file={}", out.display()))
+        .arg(&exe)
+        .args(["frames", "--model", &a.model, "--rig", &a.rig])
+        .args([
+            "--cameras",
+            &a.instructions_cameras.to_string(),
+            "--frames",
+            &frames.to_string(),
+            "--points",
+            &points.to_string(),
+        ])
+        .output()
+        .map_err(|e| format!("valgrind: {e}"))?;
+    if !st.status.success() {
+        return Err(format!(
+            "callgrind run failed: {}",
+            String::from_utf8_lossy(&st.stderr)
+        ));
+    }
+    let text = std::fs::read_to_string(&out).map_err(|e| e.to_string())?;
+    let _ = std::fs::remove_file(&out);
+    text.lines()
+        .find_map(|l| {
+            l.strip_prefix("totals:")
+                .or_else(|| l.strip_prefix("summary:"))
+        })
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .ok_or_else(|| "no totals in the callgrind output".into())
+}
+
+fn s_json(s: &Summary) -> Value {
+    json!({"p50_ms": s.p50_ms, "p99_ms": s.p99_ms, "p999_ms": s.p999_ms, "max_ms": s.max_ms, "mean_ms": s.mean_ms})
+}
+
+pub fn run(a: BenchArgs) -> Result<(), String> {
+    let rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
+    let config = RuntimeConfig {
+        threads: a.threads,
+        erpe_mode: super::infer_cmd::parse_erpe(&a.erpe)?,
+        native_output: a.native,
+        pin_core: a.pin,
+        ..Default::default()
+    };
+    let source = ModelSource::parse(&a.model);
+    let say = |m: &str| {
+        if !a.json {
+            eprintln!("{m}");
+        }
+    };
+    say(&format!(
+        "loading {} for {} cameras, {} thread(s) ...",
+        source.describe(),
+        rig.len(),
+        a.threads
+    ));
+    let mut rt = Runtime::new(&source, &rig, config).map_err(|e| e.to_string())?;
+    let info = rt.info().clone();
+    let (w, h) = (info.input_width, info.input_height);
+    let frames = native_frames(&rig, 11, 4, (w * 2, h * 2));
+    let views: Vec<Vec<CameraImage<'_>>> = frames
+        .iter()
+        .map(|f| {
+            f.images
+                .iter()
+                .zip(&rig.cameras)
+                .map(|(i, c)| CameraImage::rgb(i, c.width, c.height))
+                .collect()
+        })
+        .collect();
+    let n = rt.output_len();
+    let mut depth = vec![0f32; n];
+    let mut conf = vec![0f32; n];
+    let mut native = vec![0f32; rt.native_output_len()];
+    let mut infer = |rt: &mut Runtime, i: usize| {
+        let f = &frames[i % frames.len()];
+        let view = FrameView {
+            cameras: &views[i % frames.len()],
+            lidar: &f.lidar,
+            lidar_stride: 5,
+            timestamp_us: i as u64,
+        };
+        let out = DepthOut {
+            depth: &mut depth,
+            confidence: Some(&mut conf),
+            native_depth: if a.native { Some(&mut native) } else { None },
+        };
+        rt.infer(&view, out).map_err(|e| e.to_string())
+    };
+    for i in 0..a.warmup.max(1) {
+        infer(&mut rt, i)?;
+    }
+
+    say("probing the matmul peak ...");
+    let peak_f32 = roofline::f32_peak_gflops(a.threads);
+    let peak_i8 = roofline::int8_peak_gops(a.threads);
+    let gflop = rt.network().flops(rig.len()).map_err(|e| e.to_string())? / 1e9;
+
+    // The onnxruntime peer on the same file and the same input tensors.
+    let mut peer_note = None;
+    let mut ort = None;
+    if a.no_peer {
+        peer_note = Some("skipped (--no-peer)".to_string());
+    } else {
+        match peer::available() {
+            Err(e) => peer_note = Some(e),
+            Ok(ver) => {
+                let model_file = match &source {
+                    ModelSource::Files { network, .. } => network.clone(),
+                    ModelSource::Embedded(_) => {
+                        let ((_, bytes), _) = source.read().map_err(|e| e.to_string())?;
+                        let p = std::env::temp_dir().join(format!(
+                            "nexo-bench-{}-{}.onnx",
+                            std::process::id(),
+                            info.precision.name()
+                        ));
+                        std::fs::write(&p, bytes).map_err(|e| e.to_string())?;
+                        p
+                    }
+                };
+                let inputs: Vec<(&str, Vec<usize>, Vec<f32>)> = rt
+                    .network_inputs()
+                    .iter()
+                    .map(|(name, t)| {
+                        let data = t
+                            .try_as_plain_ram()
+                            .and_then(|v| v.as_slice::<f32>().map(|s| s.to_vec()))
+                            .unwrap_or_default();
+                        (*name, t.shape().to_vec(), data)
+                    })
+                    .collect();
+                say(&format!(
+                    "starting onnxruntime {ver} on {} ...",
+                    model_file.display()
+                ));
+                ort = Some(peer::OrtPeer::start(&model_file, &inputs, a.threads)?);
+            }
+        }
+    }
+
+    let mut stage_h = [histogram(), histogram(), histogram(), histogram()];
+    let mut e2e = histogram();
+    let mut ort_h = histogram();
+    let (mut e2e_ms, mut ort_ms) = (Vec::new(), Vec::new());
+    let (mut allocs, mut tract_allocs, mut system, mut faults) = (0u64, 0u64, 0u64, 0u64);
+    let block = 10;
+    let t0 = std::time::Instant::now();
+    let mut nexo_time = 0f64;
+    let mut done = 0;
+    say(&format!(
+        "running {} frames{} ...",
+        a.frames,
+        if ort.is_some() {
+            " interleaved with onnxruntime in blocks of 10"
+        } else {
+            ""
+        }
+    ));
+    while done < a.frames {
+        let k = block.min(a.frames - done);
+        for i in 0..k {
+            let st = infer(&mut rt, done + i)?;
+            for (hh, ns) in stage_h.iter_mut().zip([
+                st.preprocess_ns,
+                st.anchors_ns,
+                st.inference_ns,
+                st.postprocess_ns,
+            ]) {
+                record(hh, ns);
+            }
+            record(&mut e2e, st.total_ns);
+            e2e_ms.push(st.total_ns as f64 / 1e6);
+            nexo_time += st.total_ns as f64 / 1e9;
+            allocs += st.allocations.own;
+            tract_allocs += st.allocations.tract;
+            system += st.allocations.system;
+            faults += st.minor_faults;
+        }
+        if let Some(p) = ort.as_mut() {
+            for ns in p.run(k)? {
+                record(&mut ort_h, ns);
+                ort_ms.push(ns as f64 / 1e6);
+            }
+        }
+        done += k;
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let frames_n = a.frames.max(1) as f64;
+    let stages: Vec<Summary> = stage_h.iter().map(summary).collect();
+    let total = summary(&e2e);
+    let inference = stages[2];
+    let achieved = gflop / (inference.p50_ms / 1e3);
+    let peak = if info.precision == nexo::Precision::Int8 {
+        peak_i8
+    } else {
+        peak_f32
+    };
+    let mut j = json!({
+        "model": source.describe(),
+        "precision": info.precision.name(),
+        "rig": a.rig,
+        "cameras": rig.len(),
+        "input_size": format!("{w}x{h}"),
+        "threads": a.threads,
+        "erpe_mode": format!("{:?}", info.erpe_mode).to_lowercase(),
+        "frames": a.frames,
+        "p50_ms": total.p50_ms, "p99_ms": total.p99_ms, "p999_ms": total.p999_ms, "max_ms": total.max_ms, "mean_ms": total.mean_ms,
+        "fps": frames_n / nexo_time,
+        "tail_ratio_p999_p50": total.p999_ms / total.p50_ms,
+        "allocs_per_frame": allocs as f64 / frames_n,
+        "tract_allocs_per_frame": tract_allocs as f64 / frames_n,
+        "system_allocs_per_frame": system as f64 / frames_n,
+        "minor_faults_per_frame": faults as f64 / frames_n,
+        "stages": {
+            "preprocess": s_json(&stages[0]), "anchors": s_json(&stages[1]),
+            "inference": s_json(&stages[2]), "postprocess": s_json(&stages[3]),
+        },
+        "model_gflop": gflop,
+        "achieved_gflops": achieved,
+        "peak_f32_gflops": peak_f32,
+        "peak_int8_gops": peak_i8,
+        "roofline_fraction": peak.map(|p| achieved / p),
+        "row_kernels_avx2": nexo::kernels::rows::uses_avx2(),
+        "pool_reserved_mib": info.pool_reserved >> 20,
+        "wall_s": wall,
+    });
+    if ort.is_some() {
+        let o = summary(&ort_h);
+        j["ort_p50_ms"] = json!(o.p50_ms);
+        j["ort_p99_ms"] = json!(o.p99_ms);
+        j["ort_p999_ms"] = json!(o.p999_ms);
+        j["ort_max_ms"] = json!(o.max_ms);
+        j["ort_providers"] = json!(ort.as_ref().map(|p| p.providers.clone()));
+        // Model execution against model execution: nexo's inference stage vs one
+        // onnxruntime run on the same tensors.
+        j["vs_onnxruntime_p50"] = json!(inference.p50_ms / o.p50_ms);
+        j["vs_onnxruntime_p99"] = json!(inference.p99_ms / o.p99_ms);
+        j["vs_onnxruntime_p999"] = json!(inference.p999_ms / o.p999_ms);
+        j["vs_onnxruntime_e2e_p50"] = json!(total.p50_ms / o.p50_ms);
+    } else {
+        j["onnxruntime"] = json!(peer_note.clone().unwrap_or_default());
+    }
+    drop(ort);
+
+    if a.instructions {
+        say("counting instructions per frame under callgrind (slow) ...");
+        let mut per = serde_json::Map::new();
+        let mut counts = Vec::new();
+        for points in [0usize, 1_000, 34_000, 300_000] {
+            let one = callgrind_ir(&a, points, 1)?;
+            let two = callgrind_ir(&a, points, 2)?;
+            let f = two.saturating_sub(one);
+            counts.push(f as f64);
+            per.insert(points.to_string(), json!(f));
+            say(&format!("  {points:>7} points: {f} instructions per frame"));
+        }
+        let (lo, hi) = counts
+            .iter()
+            .fold((f64::INFINITY, 0f64), |(l, h), &c| (l.min(c), h.max(c)));
+        j["instructions_per_frame"] = Value::Object(per);
+        j["instructions_cameras"] = json!(a.instructions_cameras.min(rig.len()));
+        j["instructions_spread"] = json!((hi - lo) / lo);
+    }
+
+    // Goals (issue: latency benches) and how far off each is.
+    let mut goals = serde_json::Map::new();
+    if let Some(r) = j["vs_onnxruntime_p50"].as_f64() {
+        goals.insert(
+            "vs_onnxruntime_p50_le_1".into(),
+            json!({"met": r <= 1.0, "value": r}),
+        );
+        if let Some(r999) = j["vs_onnxruntime_p999"].as_f64() {
+            goals.insert(
+                "p999_ratio_below_p50_ratio".into(),
+                json!({"met": r999 < r, "value": r999}),
+            );
+        }
+    }
+    let tail = total.p999_ms / total.p50_ms;
+    goals.insert(
+        "tail_p999_over_p50_le_1.10".into(),
+        json!({"met": tail <= 1.10, "value": tail}),
+    );
+    goals.insert(
+        "zero_allocations".into(),
+        json!({"met": allocs == 0, "value": allocs as f64 / frames_n}),
+    );
+    goals.insert(
+        "zero_page_faults".into(),
+        json!({"met": faults == 0, "value": faults as f64 / frames_n}),
+    );
+    if let Some(sp) = j["instructions_spread"].as_f64() {
+        goals.insert(
+            "instructions_spread_le_0.001".into(),
+            json!({"met": sp <= 0.001, "value": sp}),
+        );
+    }
+    j["goals"] = Value::Object(goals);
+
+    if let Some(p) = &a.plot {
+        let mut series = vec![("nexo end-to-end", [200u8, 40, 40], e2e_ms.clone())];
+        if !ort_ms.is_empty() {
+            series.push(("onnxruntime run", [40, 80, 200], ort_ms.clone()));
+        }
+        plot::write_cdf(p, &series).map_err(|e| format!("{}: {e}", p.display()))?;
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&j).map_err(|e| e.to_string())?
+        );
+    } else {
+        print_table(&j, &stages, &total);
+        if let Some(note) = peer_note {
+            println!("onnxruntime peer: {note}");
+        }
+        if let Some(p) = &a.plot {
+            println!(
+                "latency CDF (red: nexo end-to-end, blue: onnxruntime run): {}",
+                p.display()
+            );
+        }
+    }
+    if a.profile {
+        let prof = rt.profile_last_frame(3).map_err(|e| e.to_string())?;
+        let total: u64 = prof.iter().map(|p| p.total_ns).sum();
+        println!(
+            "tract profile (per run, {:.1} ms in all):",
+            total as f64 / 1e6
+        );
+        for p in prof.iter().take(20) {
+            println!(
+                "  {:<32} {:>4} nodes {:>9.2} ms {:>5.1} %",
+                p.op,
+                p.nodes,
+                p.total_ns as f64 / 1e6,
+                100.0 * p.total_ns as f64 / total.max(1) as f64
+            );
+        }
+    }
+    Ok(())
+}
+
+fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
+    println!(
+        "{} ({}), {} cameras at {}, {} thread(s), {} frames",
+        j["model"].as_str().unwrap_or(""),
+        j["precision"].as_str().unwrap_or(""),
+        j["cameras"],
+        j["input_size"].as_str().unwrap_or(""),
+        j["threads"],
+        j["frames"]
+    );
+    println!(
+        "{:<12} {:>9} {:>9} {:>9} {:>9}",
+        "stage", "p50 ms", "p99 ms", "p99.9 ms", "max ms"
+    );
+    for (name, s) in ["preprocess", "anchors", "inference", "postprocess"]
+        .iter()
+        .zip(stages)
+        .chain([(&"end-to-end", total)])
+    {
+        println!(
+            "{:<12} {:>9.2} {:>9.2} {:>9.2} {:>9.2}",
+            name, s.p50_ms, s.p99_ms, s.p999_ms, s.max_ms
+        );
+    }
+    if let Some(o) = j["ort_p50_ms"].as_f64() {
+        println!(
+            "{:<12} {:>9.2} {:>9.2} {:>9.2} {:>9.2}   (same file, inputs, threads; interleaved)",
+            "onnxruntime",
+            o,
+            j["ort_p99_ms"].as_f64().unwrap_or(0.0),
+            j["ort_p999_ms"].as_f64().unwrap_or(0.0),
+            j["ort_max_ms"].as_f64().unwrap_or(0.0)
+        );
+        println!(
+            "nexo inference / onnxruntime: p50 {:.2}×, p99 {:.2}×, p99.9 {:.2}×",
+            j["vs_onnxruntime_p50"].as_f64().unwrap_or(0.0),
+            j["vs_onnxruntime_p99"].as_f64().unwrap_or(0.0),
+            j["vs_onnxruntime_p999"].as_f64().unwrap_or(0.0)
+        );
+    }
+    println!(
+        "{:.1} frames/s; allocations/frame {} (tract {:.0}, from the pool; system {}); minor faults/frame {}",
+        j["fps"].as_f64().unwrap_or(0.0),
+        j["allocs_per_frame"],
+        j["tract_allocs_per_frame"].as_f64().unwrap_or(0.0),
+        j["system_allocs_per_frame"],
+        j["minor_faults_per_frame"]
+    );
+    println!(
+        "model {:.2} GFLOP; achieved {:.1} GFLOP/s; tract matmul peak f32 {:.1} GFLOP/s, int8 {} GOP/s; roofline fraction {}",
+        j["model_gflop"].as_f64().unwrap_or(0.0),
+        j["achieved_gflops"].as_f64().unwrap_or(0.0),
+        j["peak_f32_gflops"].as_f64().unwrap_or(0.0),
+        j["peak_int8_gops"].as_f64().map_or("n/a".into(), |v| format!("{v:.1}")),
+        j["roofline_fraction"].as_f64().map_or("n/a".into(), |v| format!("{v:.3}"))
+    );
+    if let Some(sp) = j["instructions_spread"].as_f64() {
+        println!(
+            "instructions per frame across LiDAR densities: {} (spread {:.4} %)",
+            j["instructions_per_frame"],
+            sp * 100.0
+        );
+    }
+    if let Some(g) = j["goals"].as_object() {
+        for (k, v) in g {
+            println!(
+                "goal {k}: {} ({:.4})",
+                if v["met"].as_bool() == Some(true) {
+                    "met"
+                } else {
+                    "NOT met"
+                },
+                v["value"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+}
