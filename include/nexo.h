@@ -21,6 +21,16 @@
 #include <stdint.h>
 
 /**
+ * Floats per prompt point: x, y, z (ego, metres), intensity, ring — the sweep layout.
+ */
+#define STRIDE 5
+
+/**
+ * AbsRel at which the error map saturates (red).
+ */
+#define ERROR_SCALE 0.3
+
+/**
  * Version of this library, as in Cargo.toml.
  */
 #define NEXO_VERSION_MAJOR 0
@@ -43,6 +53,39 @@
  * Maximum camera name length in `nexo_camera::name`, NUL included.
  */
 #define NEXO_CAMERA_NAME_LEN 64
+
+#define NEXO_FRAME_MAGIC 1314410310
+
+#define NEXO_DEPTH_MAGIC 1314410308
+
+#define NEXO_CALIBRATION_MAGIC 1314410307
+
+#define NEXO_LAYOUT_VERSION 1
+
+/**
+ * Query rows per block (the register tile height of both micro-kernels).
+ */
+#define ROWS 6
+
+/**
+ * Keys per online-softmax block.
+ */
+#define BLOCK_K 128
+
+/**
+ * Keys per packed Kᵀ panel (two AVX registers).
+ */
+#define PANEL 16
+
+/**
+ * Most batch axes the op handles (the model has one or two: cameras, heads).
+ */
+#define MAX_BATCH_AXES 6
+
+/**
+ * The built-in default of [`RuntimeConfig::fused_attention`].
+ */
+#define FUSED_ATTENTION_DEFAULT true
 
 /**
  * Result of every nexo C function. Values are stable and never reused.
@@ -93,6 +136,14 @@ enum nexo_status
    * The network failed while running.
    */
   NEXO_STATUS_INFERENCE = 10,
+  /**
+   * Nothing arrived within the timeout.
+   */
+  NEXO_STATUS_TIMEOUT = 11,
+  /**
+   * The shared-memory transport failed (service, port, loan).
+   */
+  NEXO_STATUS_IPC = 12,
 };
 #ifndef __cplusplus
 #if __STDC_VERSION__ >= 202311L
@@ -166,9 +217,163 @@ typedef uint32_t nexo_pixel_format;
 #endif // __cplusplus
 
 /**
+ * Outcome of a frame, in the `depth` sample's header. Values are stable.
+ */
+enum nexo_depth_status
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * Depth follows in the payload.
+   */
+  NEXO_DEPTH_STATUS_OK = 0,
+  /**
+   * A newer frame arrived before inference started.
+   */
+  NEXO_DEPTH_STATUS_DROPPED_SUPERSEDED = 1,
+  /**
+   * Older than the sidecar's deadline when inference would start.
+   */
+  NEXO_DEPTH_STATUS_DROPPED_DEADLINE = 2,
+  /**
+   * The header did not fit the slice or the rig.
+   */
+  NEXO_DEPTH_STATUS_REJECTED_MALFORMED = 3,
+  /**
+   * The frame named a calibration generation the sidecar does not have.
+   */
+  NEXO_DEPTH_STATUS_REJECTED_CALIBRATION = 4,
+  /**
+   * The runtime refused or failed the frame.
+   */
+  NEXO_DEPTH_STATUS_FAILED = 5,
+  /**
+   * Overwritten in the transport queue before the sidecar read it (sequence gap).
+   */
+  NEXO_DEPTH_STATUS_LOST_IN_TRANSPORT = 6,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum nexo_depth_status nexo_depth_status;
+#else
+typedef uint32_t nexo_depth_status;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
+/**
+ * An opaque sidecar client.
+ */
+typedef struct nexo_client nexo_client;
+
+/**
  * An opaque runtime.
  */
 typedef struct nexo_runtime nexo_runtime;
+
+/**
+ * Client configuration; initialize with `nexo_client_config_init`.
+ */
+typedef struct nexo_client_config {
+  size_t struct_size;
+  /**
+   * Base service name, e.g. "nexo/nuscenes".
+   */
+  const char *service;
+  /**
+   * Rig TOML file or shipped rig name: the camera sizes of the frames.
+   */
+  const char *rig;
+  /**
+   * LiDAR capacity per frame, points.
+   */
+  size_t max_lidar_points;
+  /**
+   * Floats per LiDAR point (≥ 3).
+   */
+  uint32_t lidar_stride;
+} nexo_client_config;
+
+/**
+ * One camera image to fill in a loaned frame.
+ */
+typedef struct nexo_loan_image {
+  uint8_t *data;
+  uint32_t width;
+  uint32_t height;
+  size_t stride;
+} nexo_loan_image;
+
+/**
+ * A frame loaned in shared memory: write the images and LiDAR, then publish.
+ */
+typedef struct nexo_frame_loan {
+  size_t camera_count;
+  struct nexo_loan_image images[NEXO_MAX_CAMERAS];
+  float *lidar;
+  /**
+   * Points that fit.
+   */
+  size_t lidar_capacity;
+  size_t lidar_stride;
+} nexo_frame_loan;
+
+/**
+ * User header of a `depth` sample; the payload is f32: depth [V,H,W] then confidence
+ * [V,H,W] (empty for drop records).
+ */
+typedef struct nexo_depth_header {
+  uint32_t magic;
+  /**
+   * A `nexo_depth_status` value.
+   */
+  uint32_t status;
+  uint64_t sequence;
+  uint64_t capture_us;
+  uint64_t frame_publish_us;
+  /**
+   * When the sidecar took the frame from shared memory.
+   */
+  uint64_t received_us;
+  /**
+   * When inference finished.
+   */
+  uint64_t inferred_us;
+  /**
+   * When this sample was sent.
+   */
+  uint64_t published_us;
+  uint64_t calibration_generation;
+  uint32_t camera_count;
+  uint32_t width;
+  uint32_t height;
+  uint32_t reserved;
+  /**
+   * Element offsets (f32) of depth and confidence in the payload.
+   */
+  uint64_t depth_offset;
+  uint64_t confidence_offset;
+  uint64_t preprocess_ns;
+  uint64_t anchors_ns;
+  uint64_t inference_ns;
+  uint64_t postprocess_ns;
+} nexo_depth_header;
+
+/**
+ * A received depth sample, valid until `nexo_client_release` or the next receive.
+ */
+typedef struct nexo_depth_view {
+  struct nexo_depth_header header;
+  /**
+   * [camera, height, width] metres (NULL for drop records).
+   */
+  const float *depth;
+  const float *confidence;
+  /**
+   * Elements in each of `depth` and `confidence`.
+   */
+  size_t len;
+} nexo_depth_view;
 
 /**
  * One camera: pinhole intrinsics (OpenCV convention, pixel centres at integers) and the
@@ -366,6 +571,132 @@ typedef struct nexo_frame_stats {
   uint64_t minor_faults;
 } nexo_frame_stats;
 
+/**
+ * Where one camera's image lies in a frame slice.
+ */
+typedef struct nexo_camera_slot {
+  uint32_t width;
+  uint32_t height;
+  /**
+   * Bytes between rows.
+   */
+  uint64_t stride;
+  /**
+   * Byte offset of the first row in the slice.
+   */
+  uint64_t offset;
+  /**
+   * A `nexo_pixel_format` value.
+   */
+  uint32_t format;
+  uint32_t reserved;
+} nexo_camera_slot;
+
+/**
+ * User header of a `frames` sample.
+ */
+typedef struct nexo_frame_header {
+  uint32_t magic;
+  uint32_t version;
+  /**
+   * Increasing per publisher stream; a smaller number than the last starts a new stream.
+   */
+  uint64_t sequence;
+  /**
+   * Capture time, CLOCK_MONOTONIC microseconds.
+   */
+  uint64_t capture_us;
+  /**
+   * When the client published it, CLOCK_MONOTONIC microseconds.
+   */
+  uint64_t publish_us;
+  /**
+   * Calibration generation the frame was captured with (0 = whatever is current).
+   */
+  uint64_t calibration_generation;
+  uint32_t camera_count;
+  /**
+   * Floats per LiDAR point (≥ 3).
+   */
+  uint32_t lidar_stride;
+  uint64_t lidar_count;
+  /**
+   * Byte offset of the LiDAR floats in the slice (4-byte aligned).
+   */
+  uint64_t lidar_offset;
+  struct nexo_camera_slot cameras[NEXO_MAX_CAMERAS];
+} nexo_frame_header;
+
+/**
+ * One camera of a `calibration` message.
+ */
+typedef struct nexo_calibration_camera {
+  /**
+   * NUL-terminated UTF-8.
+   */
+  uint8_t name[64];
+  uint32_t width;
+  uint32_t height;
+  double fx;
+  double fy;
+  double cx;
+  double cy;
+  /**
+   * Camera→ego quaternion w x y z.
+   */
+  double rotation[4];
+  double translation[3];
+} nexo_calibration_camera;
+
+/**
+ * Payload of a `calibration` sample: a new rig for the sidecar's hot swap.
+ */
+typedef struct nexo_calibration_msg {
+  uint32_t magic;
+  uint32_t camera_count;
+  struct nexo_calibration_camera cameras[NEXO_MAX_CAMERAS];
+} nexo_calibration_msg;
+
+/**
+ * Payload of a `stats` sample, published about once a second.
+ */
+typedef struct nexo_sidecar_stats {
+  uint64_t uptime_us;
+  uint64_t calibration_generation;
+  uint64_t received;
+  uint64_t inferred;
+  uint64_t dropped_superseded;
+  uint64_t dropped_deadline;
+  uint64_t rejected_malformed;
+  uint64_t rejected_calibration;
+  uint64_t failed;
+  uint64_t lost_in_transport;
+  uint64_t stream_restarts;
+  uint64_t calibration_swaps;
+  uint64_t calibration_rejected;
+  /**
+   * Heap allocations of nexo's own code in the sidecar loop since the first frame
+   * (0 expected).
+   */
+  uint64_t loop_allocations;
+  /**
+   * iceoryx2's allocations in the loop (one small `Arc` per loaned depth sample in
+   * 0.10), served by the prefaulted pool.
+   */
+  uint64_t ipc_allocations;
+  /**
+   * Allocations that reached the system allocator in the loop (0 expected).
+   */
+  uint64_t system_allocations;
+  /**
+   * Receive → depth published, microseconds.
+   */
+  double latency_p50_us;
+  double latency_p99_us;
+  double latency_p999_us;
+  double latency_max_us;
+} nexo_sidecar_stats;
+
 
 
 #ifdef __cplusplus
@@ -393,6 +724,84 @@ const char *nexo_status_name(uint32_t status);
  * NULL or point to a writable `size_t`.
  */
 nexo_status nexo_last_error(char *buf, size_t len, size_t *written);
+
+/**
+ * Monotonic clock (CLOCK_MONOTONIC) in microseconds, the clock of all header timestamps.
+ */
+uint64_t nexo_clock_us(void);
+
+/**
+ * Fills `config` with defaults (service "nexo/nuscenes", rig "nuscenes", 300k points of 4
+ * floats).
+ *
+ * # Safety
+ * `config` must be NULL or writable.
+ */
+nexo_status nexo_client_config_init(struct nexo_client_config *config);
+
+/**
+ * Opens the services of a sidecar. `*out` is written only on success.
+ *
+ * # Safety
+ * `config` must point to an initialized config with valid strings; `out` writable.
+ */
+nexo_status nexo_client_open(const struct nexo_client_config *config, struct nexo_client **out);
+
+/**
+ * Frees a client (NULL accepted); an outstanding loan is discarded.
+ *
+ * # Safety
+ * `client` must be NULL or from `nexo_client_open`, not yet freed.
+ */
+void nexo_client_free(struct nexo_client *client);
+
+/**
+ * Loans a frame in shared memory and describes where to write it. One loan at a time.
+ *
+ * # Safety
+ * `client` must be a live handle; `loan` writable.
+ */
+nexo_status nexo_client_loan_frame(struct nexo_client *client, struct nexo_frame_loan *loan);
+
+/**
+ * Publishes the loaned frame; `*sequence` (may be NULL) receives its sequence number.
+ *
+ * # Safety
+ * `client` must be a live handle; `sequence` NULL or writable.
+ */
+nexo_status nexo_client_publish(struct nexo_client *client,
+                                uint64_t capture_us,
+                                size_t lidar_count,
+                                uint64_t *sequence);
+
+/**
+ * Receives the next depth sample (a previous one is released first). `timeout_us`: < 0
+ * waits forever, 0 does not wait. Returns NEXO_STATUS_TIMEOUT when nothing arrived.
+ *
+ * # Safety
+ * `client` must be a live handle; `view` writable.
+ */
+nexo_status nexo_client_receive_depth(struct nexo_client *client,
+                                      int64_t timeout_us,
+                                      struct nexo_depth_view *view);
+
+/**
+ * Releases the depth sample of the last receive (its pointers become invalid).
+ *
+ * # Safety
+ * `client` must be a live handle.
+ */
+nexo_status nexo_client_release(struct nexo_client *client);
+
+/**
+ * Sends a new calibration to the sidecar (applied before its next frame).
+ *
+ * # Safety
+ * `client` must be a live handle; `cameras` must point to `count` cameras.
+ */
+nexo_status nexo_client_send_calibration(struct nexo_client *client,
+                                         const struct nexo_camera *cameras,
+                                         size_t count);
 
 /**
  * Fills `config` with the defaults (embedded f32 model, 1 thread, input ERPE, 1 GiB pool,

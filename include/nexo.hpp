@@ -81,6 +81,67 @@ class Runtime {
   std::unique_ptr<nexo_runtime, detail::RuntimeDeleter> ptr_;
 };
 
+namespace detail {
+struct ClientDeleter {
+  void operator()(nexo_client *p) const noexcept { nexo_client_free(p); }
+};
+}  // namespace detail
+
+/// A client of a running `nexo sidecar` (shared memory over iceoryx2). Move-only; one
+/// thread at a time. Frames are written in place into loaned shared memory; depth is read
+/// in place until release() or the next receive().
+class Client {
+ public:
+  Client() noexcept = default;
+  Client(Client &&) noexcept = default;
+  Client &operator=(Client &&) noexcept = default;
+  Client(const Client &) = delete;
+  Client &operator=(const Client &) = delete;
+  ~Client() = default;
+
+  /// A client configuration with the library defaults.
+  [[nodiscard]] static nexo_client_config default_config() noexcept {
+    nexo_client_config c{};
+    (void)nexo_client_config_init(&c);
+    return c;
+  }
+
+  /// Opens the sidecar's services into `out` (left unchanged on failure).
+  [[nodiscard]] static nexo_status open(const nexo_client_config &config, Client &out) noexcept {
+    nexo_client *raw = nullptr;
+    nexo_status s = nexo_client_open(&config, &raw);
+    if (s == NEXO_STATUS_OK) out.ptr_.reset(raw);
+    return s;
+  }
+
+  [[nodiscard]] explicit operator bool() const noexcept { return ptr_ != nullptr; }
+  [[nodiscard]] nexo_client *get() const noexcept { return ptr_.get(); }
+
+  /// Loans the next frame in shared memory; `loan` says where to write images and LiDAR.
+  [[nodiscard]] nexo_status loan_frame(nexo_frame_loan &loan) noexcept { return nexo_client_loan_frame(ptr_.get(), &loan); }
+
+  /// Publishes the loaned frame.
+  [[nodiscard]] nexo_status publish(std::uint64_t capture_us, std::size_t lidar_count,
+                                    std::uint64_t *sequence = nullptr) noexcept {
+    return nexo_client_publish(ptr_.get(), capture_us, lidar_count, sequence);
+  }
+
+  /// Receives the next depth sample or drop record; timeout_us < 0 waits forever, 0 polls.
+  [[nodiscard]] nexo_status receive_depth(std::int64_t timeout_us, nexo_depth_view &view) noexcept {
+    return nexo_client_receive_depth(ptr_.get(), timeout_us, &view);
+  }
+
+  /// Releases the last received sample (its pointers become invalid).
+  [[nodiscard]] nexo_status release() noexcept { return nexo_client_release(ptr_.get()); }
+
+  [[nodiscard]] nexo_status send_calibration(const nexo_camera *cameras, std::size_t count) noexcept {
+    return nexo_client_send_calibration(ptr_.get(), cameras, count);
+  }
+
+ private:
+  std::unique_ptr<nexo_client, detail::ClientDeleter> ptr_;
+};
+
 }  // namespace nexo
 
 #endif  // NEXO_HPP

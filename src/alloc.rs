@@ -62,6 +62,9 @@ pub struct ThreadCounters {
     pub own: u64,
     /// Allocations made inside [`tract_scope`]: tract's intermediates.
     pub tract: u64,
+    /// Allocations made inside [`ipc_scope`]: iceoryx2's per-sample bookkeeping (one
+    /// small `Arc` per loaned sample in 0.10).
+    pub ipc: u64,
     /// Allocations served by the system allocator while the pool was active (pool full
     /// or unsuitable): each may be a memory system call.
     pub system: u64,
@@ -73,6 +76,7 @@ impl ThreadCounters {
     pub const ZERO: ThreadCounters = ThreadCounters {
         own: 0,
         tract: 0,
+        ipc: 0,
         system: 0,
         bytes: 0,
     };
@@ -82,6 +86,7 @@ impl ThreadCounters {
         ThreadCounters {
             own: self.own - earlier.own,
             tract: self.tract - earlier.tract,
+            ipc: self.ipc - earlier.ipc,
             system: self.system - earlier.system,
             bytes: self.bytes - earlier.bytes,
         }
@@ -90,7 +95,8 @@ impl ThreadCounters {
 
 thread_local! {
     static COUNTERS: Cell<ThreadCounters> = const { Cell::new(ThreadCounters::ZERO) };
-    static IN_TRACT: Cell<bool> = const { Cell::new(false) };
+    /// 0: nexo's own code, 1: tract, 2: iceoryx2.
+    static SCOPE: Cell<u8> = const { Cell::new(0) };
 }
 
 /// The calling thread's counters.
@@ -98,22 +104,31 @@ pub fn thread_counters() -> ThreadCounters {
     COUNTERS.try_with(Cell::get).unwrap_or_default()
 }
 
+fn scoped<R>(scope: u8, f: impl FnOnce() -> R) -> R {
+    let prev = SCOPE.try_with(|c| c.replace(scope)).unwrap_or(0);
+    let r = f();
+    let _ = SCOPE.try_with(|c| c.set(prev));
+    r
+}
+
 /// Runs `f` with this thread's allocations attributed to tract.
 pub fn tract_scope<R>(f: impl FnOnce() -> R) -> R {
-    let prev = IN_TRACT.try_with(|c| c.replace(true)).unwrap_or(false);
-    let r = f();
-    let _ = IN_TRACT.try_with(|c| c.set(prev));
-    r
+    scoped(1, f)
+}
+
+/// Runs `f` with this thread's allocations attributed to iceoryx2.
+pub fn ipc_scope<R>(f: impl FnOnce() -> R) -> R {
+    scoped(2, f)
 }
 
 #[inline]
 fn count(bytes: usize, system_while_active: bool) {
     let _ = COUNTERS.try_with(|c| {
         let mut v = c.get();
-        if IN_TRACT.try_with(Cell::get).unwrap_or(false) {
-            v.tract += 1;
-        } else {
-            v.own += 1;
+        match SCOPE.try_with(Cell::get).unwrap_or(0) {
+            1 => v.tract += 1,
+            2 => v.ipc += 1,
+            _ => v.own += 1,
         }
         v.system += system_while_active as u64;
         v.bytes += bytes as u64;

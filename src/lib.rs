@@ -19,6 +19,7 @@ pub mod erpe;
 mod error;
 pub mod ffi;
 pub mod image;
+pub mod ipc;
 pub mod kernels;
 pub mod model;
 pub mod npy;

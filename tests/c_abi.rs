@@ -156,6 +156,8 @@ fn examples_and_bad_input_build_warning_free_and_pass() {
             );
         }
     }
+    // The binaries link the static library with debug info: hundreds of MB each.
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -180,6 +182,8 @@ fn under_address_and_undefined_behaviour_sanitizers() {
             "{out}"
         );
     }
+    // The binaries link the static library with debug info: hundreds of MB each.
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn valgrind(index: usize) {
@@ -208,6 +212,8 @@ fn valgrind(index: usize) {
         out.contains("definitely lost: 0 bytes") || out.contains("no leaks are possible"),
         "{out}"
     );
+    // The binaries link the static library with debug info: hundreds of MB each.
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -328,4 +334,67 @@ fn cmake_package_is_found_by_a_consumer_project() {
         "infer_c_shared",
     );
     assert!(out.contains("depth min"), "{out}");
+    // The binaries link the static library with debug info: hundreds of MB each.
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The C++ sidecar client example against a real `nexo sidecar` process: frames written in
+/// place into shared memory, depth read in place, built warning-free and under ASan/UBSan.
+#[test]
+fn cpp_sidecar_client_gets_depth_from_a_real_sidecar() {
+    use std::io::{BufRead, BufReader};
+    let dir = workdir("sidecar");
+    let rig = small_rig(&dir).display().to_string();
+    let service = format!("nexo/test-cabi-{}", std::process::id());
+    /// Kills the sidecar if the test fails before stopping it.
+    struct Guard(std::process::Child);
+    impl Drop for Guard {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut sidecar = Guard(
+        Command::new(env!("CARGO_BIN_EXE_nexo"))
+            .args(["sidecar", "--rig", &rig, "--service", &service])
+            .args(["--pool-mib", "128"])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let mut out = BufReader::new(sidecar.0.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    assert!(line.starts_with("sidecar ready"), "{line:?}");
+    for (name, extra) in [("plain", &[][..]), ("asan", &SANITIZE[..])] {
+        let bin = compile(
+            "cbindings/examples/sidecar_client.cpp",
+            &dir.join(format!("sidecar_client_{name}")),
+            extra,
+        );
+        let text = run(
+            Command::new(&bin)
+                .args([service.as_str(), rig.as_str(), "3", "20"])
+                .env("ASAN_OPTIONS", "detect_leaks=1:abort_on_error=1")
+                .env("UBSAN_OPTIONS", "halt_on_error=1:print_stacktrace=1"),
+            &format!("sidecar_client ({name})"),
+        );
+        assert!(text.contains("3 frames: 3 answered, 0 dropped"), "{text}");
+        assert!(
+            text.contains("depth ") && text.contains("transport in"),
+            "{text}"
+        );
+    }
+    assert!(Command::new("kill")
+        .args(["-TERM", &sidecar.0.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let rest: Vec<String> = out.lines().map_while(Result::ok).collect();
+    assert!(sidecar.0.wait().unwrap().success());
+    let stats: serde_json::Value = serde_json::from_str(rest.last().unwrap()).unwrap();
+    assert_eq!(stats["inferred"], 6, "{stats}");
+    assert_eq!(stats["loop_allocations"], 0, "{stats}");
+    // The binaries link the static library with debug info: hundreds of MB each.
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -2,9 +2,12 @@ use clap::{Parser, Subcommand};
 
 mod bench_cmd;
 mod erpe_cmd;
+mod gate_cmd;
 mod infer_cmd;
 mod rig_cmd;
+mod sidecar_cmd;
 mod synth_cmd;
+mod transport_cmd;
 
 /// nexo — surround-view metric depth runtime (SurroundNEXO on tract).
 #[derive(Parser, Debug)]
@@ -25,6 +28,18 @@ pub enum Command {
     /// Latency per stage and end to end, allocations, page faults, onnxruntime side by
     /// side, roofline, instruction counts.
     Bench(bench_cmd::BenchArgs),
+    /// Instruction-count regression gate (callgrind) against a committed baseline.
+    Gate(gate_cmd::GateArgs),
+    /// Run as a shared-memory sidecar (iceoryx2): frames in, depth out.
+    Sidecar(sidecar_cmd::SidecarArgs),
+    /// Transport cost of a full frame and its depth between two processes: iceoryx2
+    /// against a Unix domain socket, side by side.
+    Transport(transport_cmd::TransportArgs),
+    /// Start a sidecar and a synthetic camera publisher; print throughput and latency.
+    Demo(sidecar_cmd::DemoArgs),
+    /// (internal) Publish synthetic frames to a sidecar and collect depth.
+    #[command(hide = true)]
+    Publish(sidecar_cmd::PublishArgs),
     /// (internal) Run frames for instruction counting under callgrind.
     #[command(hide = true)]
     Frames(bench_cmd::FramesArgs),
@@ -40,6 +55,11 @@ pub fn run(cli: Cli) -> Result<(), String> {
         Command::Rig(c) => rig_cmd::run(c),
         Command::Infer(a) => infer_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::Gate(a) => gate_cmd::run(a),
+        Command::Sidecar(a) => sidecar_cmd::run_sidecar(a),
+        Command::Transport(a) => transport_cmd::run(a),
+        Command::Demo(a) => sidecar_cmd::run_demo(a),
+        Command::Publish(a) => sidecar_cmd::publish_cmd(a),
         Command::Frames(a) => bench_cmd::run_frames(a),
     }
 }

@@ -12,9 +12,11 @@
 
 #![allow(non_camel_case_types)]
 
+mod client;
 mod runtime;
 mod types;
 
+pub use client::*;
 pub use runtime::*;
 pub use types::*;
 
@@ -49,6 +51,10 @@ pub enum nexo_status {
     Contract = 9,
     /// The network failed while running.
     Inference = 10,
+    /// Nothing arrived within the timeout.
+    Timeout = 11,
+    /// The shared-memory transport failed (service, port, loan).
+    Ipc = 12,
 }
 
 /// Version of this library, as in Cargo.toml.
@@ -100,6 +106,8 @@ pub(crate) enum Fail {
     Null(&'static str),
     Invalid(String),
     Nexo(Error),
+    Ipc(String),
+    Timeout,
 }
 
 impl From<Error> for Fail {
@@ -124,6 +132,14 @@ pub(crate) fn boundary(f: impl FnOnce() -> Result<(), Fail>) -> nexo_status {
         Ok(Err(Fail::Invalid(msg))) => {
             set_last_error(&msg);
             nexo_status::InvalidArgument
+        }
+        Ok(Err(Fail::Ipc(msg))) => {
+            set_last_error(&msg);
+            nexo_status::Ipc
+        }
+        Ok(Err(Fail::Timeout)) => {
+            set_last_error("timed out");
+            nexo_status::Timeout
         }
         Ok(Err(Fail::Nexo(e))) => {
             set_last_error(&e.to_string());
@@ -151,7 +167,7 @@ pub extern "C" fn nexo_version() -> *const c_char {
 /// integer so that any value from C is safe; unknown values give "NEXO_STATUS_UNKNOWN").
 #[no_mangle]
 pub extern "C" fn nexo_status_name(status: u32) -> *const c_char {
-    const NAMES: [&str; 11] = [
+    const NAMES: [&str; 13] = [
         "NEXO_STATUS_OK\0",
         "NEXO_STATUS_NULL_PARAMETER\0",
         "NEXO_STATUS_INVALID_ARGUMENT\0",
@@ -163,6 +179,8 @@ pub extern "C" fn nexo_status_name(status: u32) -> *const c_char {
         "NEXO_STATUS_PANIC\0",
         "NEXO_STATUS_CONTRACT\0",
         "NEXO_STATUS_INFERENCE\0",
+        "NEXO_STATUS_TIMEOUT\0",
+        "NEXO_STATUS_IPC\0",
     ];
     NAMES
         .get(status as usize)

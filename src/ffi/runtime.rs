@@ -18,7 +18,7 @@ pub struct nexo_runtime {
     inner: Runtime,
 }
 
-fn cstr<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, Fail> {
+pub(crate) fn cstr<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, Fail> {
     if p.is_null() {
         return Ok(None);
     }
@@ -66,7 +66,7 @@ fn camera_from_c(i: usize, c: &nexo_camera) -> Result<Camera, Fail> {
     })
 }
 
-fn rig_from_c(cameras: *const nexo_camera, count: usize) -> Result<Rig, Fail> {
+pub(crate) fn rig_from_c(cameras: *const nexo_camera, count: usize) -> Result<Rig, Fail> {
     if cameras.is_null() {
         return Err(Fail::Null("cameras"));
     }

@@ -1,0 +1,301 @@
+//! `nexo sidecar`, `nexo demo` and the synthetic camera publisher they share.
+
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use nexo::calib::{resolve_rig, Rig};
+use nexo::ipc::client::Client;
+use nexo::ipc::sidecar::{Sidecar, SidecarConfig};
+use nexo::ipc::{default_service, nexo_depth_status, now_us};
+use nexo::synth::native::native_frames;
+use nexo::{ModelSource, Runtime, RuntimeConfig};
+use serde_json::json;
+
+#[derive(Args, Debug)]
+pub struct SidecarArgs {
+    #[arg(long, default_value = "nuscenes")]
+    rig: String,
+    /// `f32`, `int8` or a network ONNX path.
+    #[arg(long, default_value = "f32")]
+    model: String,
+    /// Base service name (default `nexo/<rig>`).
+    #[arg(long)]
+    service: Option<String>,
+    /// Drop frames older than this when inference would start.
+    #[arg(long, default_value_t = 500)]
+    deadline_ms: u64,
+    /// Spin on the queue instead of sleeping on the wake-up event (lowest latency, one core).
+    #[arg(long)]
+    busy_poll: bool,
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Exit after answering this many frames.
+    #[arg(long)]
+    max_frames: Option<u64>,
+    /// Prefaulted pool (MiB).
+    #[arg(long, default_value_t = 512)]
+    pool_mib: usize,
+}
+
+pub fn run_sidecar(a: SidecarArgs) -> Result<(), String> {
+    let rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
+    let service = a.service.clone().unwrap_or_else(|| default_service(&a.rig));
+    let cfg = RuntimeConfig {
+        threads: a.threads,
+        native_output: false,
+        pool_bytes: a.pool_mib << 20,
+        ..Default::default()
+    };
+    let rt = Runtime::new(&ModelSource::parse(&a.model), &rig, cfg).map_err(|e| e.to_string())?;
+    let sc = SidecarConfig {
+        service: service.clone(),
+        deadline_us: a.deadline_ms * 1000,
+        busy_poll: a.busy_poll,
+        max_frames: a.max_frames,
+        ..Default::default()
+    };
+    let mut sidecar = Sidecar::new(rt, sc).map_err(|e| e.to_string())?;
+    println!("sidecar ready on {service} ({} cameras)", rig.len());
+    let _ = std::io::stdout().flush();
+    let st = sidecar.run().map_err(|e| e.to_string())?;
+    println!(
+        "{}",
+        json!({"received": st.received, "inferred": st.inferred, "dropped_superseded": st.dropped_superseded,
+            "dropped_deadline": st.dropped_deadline, "rejected_malformed": st.rejected_malformed,
+            "rejected_calibration": st.rejected_calibration, "failed": st.failed, "lost_in_transport": st.lost_in_transport,
+            "stream_restarts": st.stream_restarts, "calibration_swaps": st.calibration_swaps,
+            "loop_allocations": st.loop_allocations, "ipc_allocations": st.ipc_allocations, "system_allocations": st.system_allocations, "latency_p50_us": st.latency_p50_us, "latency_p99_us": st.latency_p99_us})
+    );
+    Ok(())
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct PublishArgs {
+    #[arg(long, default_value = "nuscenes")]
+    pub rig: String,
+    #[arg(long)]
+    pub service: Option<String>,
+    #[arg(long, default_value_t = 50)]
+    pub frames: u64,
+    /// Frames per second.
+    #[arg(long, default_value_t = 10.0)]
+    pub hz: f64,
+    /// Every k-th frame gets a header that does not fit its slice (0 = never).
+    #[arg(long, default_value_t = 0)]
+    pub malformed_every: u64,
+    /// Do not read depth (a dead consumer).
+    #[arg(long)]
+    pub no_receive: bool,
+    /// Print one JSON object at the end.
+    #[arg(long)]
+    pub json: bool,
+    /// Print a live line per second.
+    #[arg(long)]
+    pub live: bool,
+}
+
+#[derive(Default)]
+struct Tally {
+    sent: u64,
+    ok: u64,
+    dropped: u64,
+    transport_us: Vec<f64>,
+    back_us: Vec<f64>,
+    e2e_ms: Vec<f64>,
+}
+
+fn pct(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+fn take_depth(client: &mut Client, t: &mut Tally, wait: Option<Duration>) -> Result<bool, String> {
+    match client.receive_depth(wait).map_err(|e| e.to_string())? {
+        None => Ok(false),
+        Some(d) => {
+            let h = *d.header();
+            let now = now_us();
+            if h.status == nexo_depth_status::Ok as u32 {
+                t.ok += 1;
+                t.transport_us
+                    .push(h.received_us.saturating_sub(h.frame_publish_us) as f64);
+                t.back_us.push(now.saturating_sub(h.published_us) as f64);
+                t.e2e_ms.push(now.saturating_sub(h.capture_us) as f64 / 1e3);
+            } else {
+                t.dropped += 1;
+            }
+            Ok(true)
+        }
+    }
+}
+
+/// Publishes synthetic frames at `hz` and collects the depth that comes back.
+pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
+    let rig: Rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
+    let service = a.service.clone().unwrap_or_else(|| default_service(&a.rig));
+    let mut client = Client::open(&service, &rig, 60_000, 5).map_err(|e| e.to_string())?;
+    let frames = native_frames(&rig, 5, 2, (288, 160));
+    let period = Duration::from_secs_f64(1.0 / a.hz.max(0.01));
+    let mut t = Tally::default();
+    let start = Instant::now();
+    let mut last_live = Instant::now();
+    for i in 0..a.frames {
+        let f = &frames[(i % 2) as usize];
+        let mut loan = client.loan_frame().map_err(|e| e.to_string())?;
+        for (c, img) in f.images.iter().enumerate() {
+            loan.image_mut(c).copy_from_slice(img);
+        }
+        let n = (f.lidar.len() / 5).min(60_000);
+        loan.lidar_mut()[..n * 5].copy_from_slice(&f.lidar[..n * 5]);
+        if a.malformed_every > 0 && (i + 1) % a.malformed_every == 0 {
+            loan.header_mut().lidar_offset = u64::MAX / 2; // does not fit the slice
+        }
+        client
+            .publish(loan, now_us(), n)
+            .map_err(|e| e.to_string())?;
+        t.sent += 1;
+        let due = start + period * (i as u32 + 1);
+        while !a.no_receive && Instant::now() < due {
+            let left = due.saturating_duration_since(Instant::now());
+            take_depth(
+                &mut client,
+                &mut t,
+                Some(left.min(Duration::from_millis(20))),
+            )?;
+        }
+        std::thread::sleep(due.saturating_duration_since(Instant::now()));
+        if a.live && last_live.elapsed() > Duration::from_secs(1) {
+            last_live = Instant::now();
+            eprintln!(
+                "sent {} depth {} dropped {} | transport p50 {:.0} µs | end-to-end p50 {:.1} ms",
+                t.sent,
+                t.ok,
+                t.dropped,
+                pct(&mut t.transport_us.clone(), 0.5),
+                pct(&mut t.e2e_ms.clone(), 0.5)
+            );
+        }
+    }
+    // Collect what is still in flight.
+    let end = Instant::now() + Duration::from_secs(20);
+    while !a.no_receive && t.ok + t.dropped < t.sent && Instant::now() < end {
+        take_depth(&mut client, &mut t, Some(Duration::from_millis(200)))?;
+    }
+    let stats = client.latest_stats();
+    Ok(json!({
+        "frames_sent": t.sent,
+        "depth_received": t.ok,
+        "dropped": t.dropped,
+        "unanswered": t.sent.saturating_sub(t.ok + t.dropped),
+        "transport_p50_us": pct(&mut t.transport_us, 0.5),
+        "transport_p99_us": pct(&mut t.transport_us, 0.99),
+        "depth_transport_p50_us": pct(&mut t.back_us, 0.5),
+        "depth_transport_p99_us": pct(&mut t.back_us, 0.99),
+        "e2e_p50_ms": pct(&mut t.e2e_ms, 0.5),
+        "e2e_p99_ms": pct(&mut t.e2e_ms, 0.99),
+        "sidecar_inferred": stats.map(|s| s.inferred),
+        "sidecar_loop_allocations": stats.map(|s| s.loop_allocations),
+    }))
+}
+
+pub fn publish_cmd(a: PublishArgs) -> Result<(), String> {
+    let json_out = a.json;
+    let r = run_publish(a)?;
+    if json_out {
+        println!("{r}");
+    } else {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    #[arg(long, default_value_t = 50)]
+    frames: u64,
+    #[arg(long, default_value_t = 10.0)]
+    hz: f64,
+    #[arg(long)]
+    json: bool,
+    #[arg(long, default_value = "nuscenes")]
+    rig: String,
+    #[arg(long, default_value = "f32")]
+    model: String,
+}
+
+/// A sidecar process and a synthetic camera publisher, in one command.
+pub fn run_demo(a: DemoArgs) -> Result<(), String> {
+    let service = format!("nexo/demo-{}", std::process::id());
+    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    let mut child = Command::new(exe)
+        .args([
+            "sidecar",
+            "--rig",
+            &a.rig,
+            "--model",
+            &a.model,
+            "--service",
+            &service,
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .map_err(|e| format!("starting the sidecar: {e}"))?;
+    let mut out = BufReader::new(child.stdout.take().ok_or("no sidecar stdout")?);
+    let mut line = String::new();
+    out.read_line(&mut line).map_err(|e| e.to_string())?;
+    if !line.starts_with("sidecar ready") {
+        let _ = child.kill();
+        return Err(format!("sidecar did not start: {line:?}"));
+    }
+    if !a.json {
+        eprintln!(
+            "{} — publishing {} frames at {} Hz",
+            line.trim(),
+            a.frames,
+            a.hz
+        );
+    }
+    let r = run_publish(PublishArgs {
+        rig: a.rig.clone(),
+        service: Some(service),
+        frames: a.frames,
+        hz: a.hz,
+        malformed_every: 0,
+        no_receive: false,
+        json: a.json,
+        live: !a.json,
+    });
+    // SIGTERM: the sidecar shuts down cleanly and prints its statistics.
+    // std cannot send SIGTERM (only SIGKILL); the kill(1) command can, without unsafe.
+    let _ = Command::new("kill")
+        .arg("-TERM")
+        .arg(child.id().to_string())
+        .status();
+    let mut last = String::new();
+    for l in out.lines().map_while(Result::ok) {
+        last = l;
+    }
+    let _ = child.wait();
+    let mut r = r?;
+    if let Ok(sc) = serde_json::from_str::<serde_json::Value>(&last) {
+        r["sidecar"] = sc;
+    }
+    if a.json {
+        println!("{r}");
+    } else {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?
+        );
+    }
+    Ok(())
+}

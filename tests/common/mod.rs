@@ -1,0 +1,62 @@
+//! Shared by the integration tests that run the shipped network on the committed parity
+//! vectors (`tests/data/model_parity/`, written by `python/parity.py --write`).
+#![allow(dead_code)] // each test binary uses its own subset
+
+use std::path::PathBuf;
+
+use nexo::model::Network;
+use tract_onnx::prelude::*;
+
+fn parity_path(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/model_parity")
+        .join(name)
+}
+
+/// An f32 parity array: (shape, data).
+pub fn vectors(name: &str) -> (Vec<usize>, Vec<f32>) {
+    let p = parity_path(name);
+    nexo::npy::load::<f32>(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+pub fn tensor(name: &str) -> Tensor {
+    let (shape, data) = vectors(name);
+    Tensor::from_shape(&shape, &data).unwrap()
+}
+
+/// The model's `images` input from `images_u8.npy`: ((x/255) − mean)/std, HWC → CHW.
+pub fn normalized_images(net: &Network) -> Tensor {
+    let p = parity_path("images_u8.npy");
+    let (shape, px) = nexo::npy::load::<u8>(&p).unwrap();
+    let (v, h, w) = (shape[0], shape[1], shape[2]);
+    let (mean, std) = (net.contract.mean, net.contract.std);
+    let mut out = vec![0f32; v * 3 * h * w];
+    for cam in 0..v {
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    let s = px[((cam * h + y) * w + x) * 3 + c] as f32 / 255.0;
+                    out[((cam * 3 + c) * h + y) * w + x] = (s - mean[c]) / std[c];
+                }
+            }
+        }
+    }
+    Tensor::from_shape(&[v, 3, h, w], &out).unwrap()
+}
+
+/// The four network inputs of the parity frame, `erpe` from onnxruntime's table.
+pub fn network_inputs(net: &Network) -> TVec<TValue> {
+    tvec![
+        normalized_images(net).into(),
+        tensor("erpe.npy").into(),
+        tensor("anchors.npy").into(),
+        tensor("anchor_mask.npy").into(),
+    ]
+}
+
+/// A tensor's f32 contents.
+pub fn f32s(t: &Tensor) -> Vec<f32> {
+    t.try_as_plain_ram()
+        .and_then(|v| v.as_slice::<f32>().map(|s| s.to_vec()))
+        .unwrap()
+}
