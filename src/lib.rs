@@ -17,6 +17,7 @@ pub mod bench;
 pub mod calib;
 pub mod erpe;
 mod error;
+pub mod eval;
 pub mod ffi;
 pub mod image;
 pub mod ipc;

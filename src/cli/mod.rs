@@ -2,6 +2,7 @@ use clap::{Parser, Subcommand};
 
 mod bench_cmd;
 mod erpe_cmd;
+mod eval_cmd;
 mod gate_cmd;
 mod infer_cmd;
 mod rig_cmd;
@@ -25,6 +26,9 @@ pub enum Command {
     Erpe(erpe_cmd::ErpeArgs),
     /// Run the runtime on synthetic frames; print latency percentiles, write depth PNGs.
     Infer(infer_cmd::InferArgs),
+    /// Evaluate depth accuracy, cross-view consistency and 3-D reconstruction on a dataset
+    /// (nexo synth or nuScenes format), beside the IDW baseline and optionally a second model.
+    Eval(eval_cmd::EvalArgs),
     /// Latency per stage and end to end, allocations, page faults, onnxruntime side by
     /// side, roofline, instruction counts.
     Bench(bench_cmd::BenchArgs),
@@ -54,6 +58,7 @@ pub fn run(cli: Cli) -> Result<(), String> {
         Command::Erpe(a) => erpe_cmd::run(a),
         Command::Rig(c) => rig_cmd::run(c),
         Command::Infer(a) => infer_cmd::run(a),
+        Command::Eval(a) => eval_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),
         Command::Gate(a) => gate_cmd::run(a),
         Command::Sidecar(a) => sidecar_cmd::run_sidecar(a),

@@ -1,0 +1,127 @@
+use std::path::PathBuf;
+
+use clap::Args;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use nexo::eval::{evaluate, Caps, EvalOptions, Prompt};
+use nexo::ModelSource;
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Dataset folder: `nexo synth` output (manifest.json) or nuScenes format (samples/,
+    /// v1.0-*/).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// `f32` or `int8` (the embedded models) or a network ONNX file (erpe_mlp.onnx beside
+    /// it). Default: the embedded model of --precision.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Precision of the embedded model when --model is not given.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "int8"])]
+    pub precision: String,
+    /// A second model evaluated side by side (same forms as --model).
+    #[arg(long)]
+    pub compare: Option<String>,
+    /// Sparse depth given to the runtime: lidar32 (the whole sweep), lidar8, lidar4 (beam
+    /// subsets), random0.1, random1 (that percentage of each camera's pixels, drawn among
+    /// those with ground truth).
+    #[arg(long, default_value = "lidar32")]
+    pub prompt: String,
+    /// Ground truth at or below this (metres) is ignored; predictions are clamped to it.
+    #[arg(long, default_value_t = 0.1)]
+    pub min_depth: f32,
+    /// Ground truth beyond this (metres) is ignored; predictions are clamped to it.
+    #[arg(long, default_value_t = 80.0)]
+    pub max_depth: f32,
+    /// Evaluate only the first N frames.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Print one JSON object instead of Markdown tables.
+    #[arg(long)]
+    pub json: bool,
+    /// Write colour-mapped depth, ground-truth and error PNGs per camera here.
+    #[arg(long)]
+    pub vis: Option<PathBuf>,
+    /// Write the fused predicted point cloud of each frame here (PLY, coloured).
+    #[arg(long)]
+    pub ply: Option<PathBuf>,
+    /// Intra-op threads of each runtime.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Seed of the random prompts.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(a: EvalArgs) -> Result<(), String> {
+    if !(a.min_depth.is_finite() && a.max_depth.is_finite())
+        || a.min_depth < 0.0
+        || a.max_depth <= a.min_depth
+    {
+        return Err(format!(
+            "--min-depth {} / --max-depth {}: need 0 <= min < max, both finite",
+            a.min_depth, a.max_depth
+        ));
+    }
+    let prompt = Prompt::parse(&a.prompt).map_err(|e| format!("--prompt: {e}"))?;
+    let model = ModelSource::parse(a.model.as_deref().unwrap_or(&a.precision));
+    let compare = a.compare.as_deref().map(ModelSource::parse);
+    let opts = EvalOptions {
+        caps: Caps {
+            min: a.min_depth,
+            max: a.max_depth,
+        },
+        prompt,
+        frames: a.frames,
+        vis: a.vis.clone(),
+        ply: a.ply.clone(),
+        threads: a.threads,
+        seed: a.seed,
+        ..Default::default()
+    };
+    eprintln!(
+        "evaluating {}{} on {} (prompt {}) ...",
+        model.describe(),
+        compare
+            .as_ref()
+            .map(|c| format!(" and {}", c.describe()))
+            .unwrap_or_default(),
+        a.data.display(),
+        prompt.name()
+    );
+    let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());
+    bar.set_style(
+        ProgressStyle::with_template("eval [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})")
+            .map_err(|e| e.to_string())?
+            .progress_chars("=> "),
+    );
+    let t0 = std::time::Instant::now();
+    let report = evaluate(
+        &a.data,
+        &model,
+        compare.as_ref(),
+        &opts,
+        &mut |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        },
+    )
+    .map_err(|e| e.to_string())?;
+    bar.finish_and_clear();
+    for s in &report.skipped {
+        eprintln!("skipped {}: {}", s.frame, s.reason);
+    }
+    eprintln!(
+        "{} frames in {:.1} s",
+        report.frames,
+        t0.elapsed().as_secs_f64()
+    );
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report.to_json()).map_err(|e| e.to_string())?
+        );
+    } else {
+        print!("{}", report.to_markdown());
+    }
+    Ok(())
+}

@@ -1,0 +1,32 @@
+//! `nexo eval`: depth accuracy, cross-view consistency, 3-D reconstruction and prompt
+//! robustness of the runtime on a dataset, side by side with the IDW densification
+//! baseline and optionally a second model.
+//!
+//! - [`dataset`], [`nuscenes`]: frames from `nexo synth` output and nuScenes-format folders;
+//! - [`prompt`]: which sparse depth the runtime is given (LiDAR beam subsets, random pixels);
+//! - [`metrics`]: AbsRel, SqRel, RMSE, RMSElog, δ < 1.25ᵏ;
+//! - [`consistency`]: cross-view consistency between adjacent cameras;
+//! - [`recon`], [`kdtree`]: ICP alignment and accuracy/completeness of the fused cloud;
+//! - [`baseline`]: inverse-distance-weighted densification of the anchors;
+//! - [`vis`]: depth/error PNGs and PLY clouds;
+//! - [`run`], [`report`]: the loop and its JSON/Markdown report.
+
+pub mod baseline;
+pub mod consistency;
+pub mod dataset;
+mod error;
+pub mod kdtree;
+pub mod metrics;
+pub mod nuscenes;
+pub mod prompt;
+pub mod recon;
+pub mod report;
+pub mod run;
+pub mod vis;
+
+pub use dataset::{Dataset, Frame};
+pub use error::EvalError;
+pub use metrics::{Caps, DepthMetrics};
+pub use prompt::Prompt;
+pub use report::Report;
+pub use run::{evaluate, EvalOptions};

@@ -1,0 +1,134 @@
+//! Prompt subsampling (paper, "Prompt Depth Estimation"): which sparse depth the runtime is
+//! given. The runtime takes a LiDAR sweep and extracts its anchors itself, so every prompt
+//! is expressed as a point cloud in the ego frame:
+//!
+//! - `lidar32`: the whole sweep (a 32-beam sensor);
+//! - `lidar8`, `lidar4`: every 4th / 8th beam, by the ring column (ring % (32/k) == 0), as
+//!   [`crate::anchors::BeamFilter::hdl32`] selects;
+//! - `random0.1`, `random1`: 0.1 % / 1 % of each camera's pixels, drawn uniformly (seeded)
+//!   among the pixels that have ground truth, unprojected into the ego frame at their
+//!   ground-truth depth.
+
+use crate::calib::Rig;
+use crate::synth::rng::Rng;
+
+use super::metrics::Caps;
+
+/// Floats per prompt point: x, y, z (ego, metres), intensity, ring — the sweep layout.
+pub const STRIDE: usize = 5;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Prompt {
+    /// Keep this many of 32 beams.
+    Lidar(u32),
+    /// This percentage of each camera's pixels, from the ground truth.
+    Random(f32),
+}
+
+impl Prompt {
+    pub const NAMES: [&'static str; 5] = ["lidar32", "lidar8", "lidar4", "random0.1", "random1"];
+
+    pub fn parse(s: &str) -> Result<Prompt, String> {
+        match s {
+            "lidar32" => Ok(Prompt::Lidar(32)),
+            "lidar8" => Ok(Prompt::Lidar(8)),
+            "lidar4" => Ok(Prompt::Lidar(4)),
+            "random0.1" => Ok(Prompt::Random(0.1)),
+            "random1" => Ok(Prompt::Random(1.0)),
+            _ => Err(format!(
+                "prompt {s:?}: expected one of {}",
+                Prompt::NAMES.join(", ")
+            )),
+        }
+    }
+
+    pub fn name(&self) -> String {
+        match self {
+            Prompt::Lidar(k) => format!("lidar{k}"),
+            Prompt::Random(p) => format!("random{p}"),
+        }
+    }
+}
+
+/// HDL-32E elevations (degrees) and mounting height (metres), for sweeps without a ring
+/// column, as in [`crate::anchors::BeamFilter::hdl32`].
+const ELEV_MIN: f32 = -30.67;
+const ELEV_MAX: f32 = 10.67;
+const SENSOR_HEIGHT: f32 = 1.84;
+
+/// The beam of a point: its ring column when there is one (finite), else its elevation
+/// binned into 32 beams.
+fn ring(p: &[f32]) -> i64 {
+    match p.get(4) {
+        Some(r) if r.is_finite() => *r as i64,
+        _ => {
+            let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
+            let elev = (p[2] - SENSOR_HEIGHT).atan2(r).to_degrees();
+            ((elev - ELEV_MIN) / (ELEV_MAX - ELEV_MIN) * 31.0).round() as i64
+        }
+    }
+}
+
+/// Keeps the points of `lidar` (`stride` ≥ 3 floats each) whose beam is a multiple of
+/// `32 / keep`; the result has [`STRIDE`] floats per point.
+pub fn beam_subset(lidar: &[f32], stride: usize, keep: u32) -> Vec<f32> {
+    let step = (32 / keep.max(1)).max(1) as i64;
+    let mut out = Vec::with_capacity(lidar.len() / stride.max(1) * STRIDE);
+    for p in lidar.chunks_exact(stride.max(3)) {
+        let b = ring(p);
+        if keep < 32 && (b < 0 || b % step != 0) {
+            continue;
+        }
+        out.extend_from_slice(&[
+            p[0],
+            p[1],
+            p[2],
+            p.get(3).copied().unwrap_or(0.0),
+            p.get(4).copied().unwrap_or(0.0),
+        ]);
+    }
+    out
+}
+
+/// Draws `fraction` of each camera's pixels among those with ground truth in the caps
+/// (partial Fisher–Yates, seeded per frame and camera) and unprojects them to ego points.
+/// `gt[c]` is camera `c`'s native-size map, 0 = none.
+pub fn random_pixels(rig: &Rig, gt: &[Vec<f32>], percent: f32, caps: &Caps, seed: u64) -> Vec<f32> {
+    let mut out = Vec::new();
+    for (c, (cam, map)) in rig.cameras.iter().zip(gt).enumerate() {
+        let mut valid: Vec<u32> = (0..map.len() as u32)
+            .filter(|&i| caps.valid(map[i as usize]))
+            .collect();
+        let want = ((percent as f64 / 100.0) * (cam.width * cam.height) as f64).round() as usize;
+        let take = want.min(valid.len());
+        let mut rng = Rng::fork(seed, c as u64);
+        for k in 0..take {
+            let j = k + (rng.next_u64() % (valid.len() - k) as u64) as usize;
+            valid.swap(k, j);
+            let i = valid[k] as usize;
+            let (u, v) = (
+                (i % cam.width as usize) as f64,
+                (i / cam.width as usize) as f64,
+            );
+            let p = cam.cam_to_ego(&cam.unproject_cam(u, v, map[i] as f64));
+            out.extend_from_slice(&[p.x as f32, p.y as f32, p.z as f32, 0.0, 0.0]);
+        }
+    }
+    out
+}
+
+/// The prompt cloud of one frame.
+pub fn prompt_cloud(
+    prompt: &Prompt,
+    rig: &Rig,
+    lidar: &[f32],
+    stride: usize,
+    gt: &[Vec<f32>],
+    caps: &Caps,
+    seed: u64,
+) -> Vec<f32> {
+    match *prompt {
+        Prompt::Lidar(keep) => beam_subset(lidar, stride, keep),
+        Prompt::Random(p) => random_pixels(rig, gt, p, caps, seed),
+    }
+}
