@@ -1,5 +1,6 @@
 //! Low-level CPU control and kernels (the only place besides the allocator, FFI and IPC
 //! where `unsafe` appears).
 
+pub mod attention;
 pub mod cpu;
 pub mod rows;

@@ -43,6 +43,25 @@ fn run_options(threads: usize) -> RunOptions {
     }
 }
 
+/// How [`Network::plan_with`] prepares a plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlanOptions {
+    /// Intra-op threads.
+    pub threads: usize,
+    /// Replace attention subgraphs by nexo's fused operator
+    /// ([`super::passes::fused_attention`]).
+    pub fused_attention: bool,
+}
+
+impl Default for PlanOptions {
+    fn default() -> Self {
+        PlanOptions {
+            threads: 1,
+            fused_attention: crate::runtime::RuntimeConfig::default().fused_attention,
+        }
+    }
+}
+
 /// A decoded, contract-checked network, ready to be planned for a camera count.
 pub struct Network {
     pub name: String,
@@ -58,6 +77,8 @@ pub struct NetworkPlan {
     pub baked_erpe: bool,
     /// Softmax nodes moved to a trailing axis by [`super::passes::trailing_softmax`].
     pub softmax_rewrites: usize,
+    /// Attention subgraphs replaced by [`super::attention::NexoAttention`].
+    pub fused_attention: usize,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -162,8 +183,24 @@ impl Network {
     }
 
     /// Plans the network for `v` cameras. With `erpe` given, the table becomes a constant
-    /// of the graph (folded before optimization) and the plan has three inputs.
+    /// of the graph (folded before optimization) and the plan has three inputs. The other
+    /// options are the defaults ([`PlanOptions`]).
     pub fn plan(&self, v: usize, threads: usize, erpe: Option<Arc<Tensor>>) -> Result<NetworkPlan> {
+        let options = PlanOptions {
+            threads,
+            ..Default::default()
+        };
+        self.plan_with(v, erpe, &options)
+    }
+
+    /// [`Network::plan`] with every option given.
+    pub fn plan_with(
+        &self,
+        v: usize,
+        erpe: Option<Arc<Tensor>>,
+        options: &PlanOptions,
+    ) -> Result<NetworkPlan> {
+        let threads = options.threads;
         let t0 = Instant::now();
         let name = self.name.as_str();
         let c = &self.contract;
@@ -201,6 +238,14 @@ impl Network {
                 .set_outlet_fact(outlet, fact)
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
+        let mut fused = 0;
+        if options.fused_attention {
+            // The pattern is matched on the decluttered graph, where tract has folded the
+            // transposes around the attention MatMuls into EinSum axes.
+            typed.declutter().map_err(tract_err(name, "decluttering"))?;
+            fused = super::passes::fused_attention(&mut typed)
+                .map_err(tract_err(name, "attention pass"))?;
+        }
         let mut optimized = typed
             .into_optimized()
             .map_err(tract_err(name, "optimizing"))?;
@@ -215,6 +260,7 @@ impl Network {
             state,
             baked_erpe: baked,
             softmax_rewrites: rewritten,
+            fused_attention: fused,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

@@ -1,12 +1,13 @@
 //! The network as nexo loads it: the shipped ONNX files, the contract they must meet, and
 //! their preparation with tract.
 
+pub mod attention;
 mod contract;
 mod load;
 pub mod passes;
 
 pub use contract::{ModelContract, Precision};
-pub use load::{ErpeMlp, Network, NetworkPlan, OpProfile};
+pub use load::{ErpeMlp, Network, NetworkPlan, OpProfile, PlanOptions};
 
 use std::path::{Path, PathBuf};
 

@@ -52,6 +52,7 @@ pub struct CalibrationPreparer {
     pub(crate) network: Arc<Network>,
     pub(crate) mode: ErpeMode,
     pub(crate) threads: usize,
+    pub(crate) fused_attention: bool,
     pub(crate) generation: AtomicU64,
     pub(crate) ring: bool,
 }
@@ -69,6 +70,14 @@ pub fn ring_order(rig: &Rig) -> Vec<usize> {
 }
 
 impl CalibrationPreparer {
+    /// How network plans are made for this runtime.
+    pub(crate) fn plan_options(&self) -> crate::model::PlanOptions {
+        crate::model::PlanOptions {
+            threads: self.threads,
+            fused_attention: self.fused_attention,
+        }
+    }
+
     /// Validates `rig` against the layout and prepares everything calibration-dependent.
     pub fn prepare(&self, rig: &Rig) -> Result<Box<Calibration>> {
         let t0 = std::time::Instant::now();
@@ -103,10 +112,10 @@ impl CalibrationPreparer {
         let table = self.erpe_mlp.run(&fourier)?;
         let baked = match self.mode {
             ErpeMode::Input => None,
-            ErpeMode::Baked => Some(self.network.plan(
+            ErpeMode::Baked => Some(self.network.plan_with(
                 rig.len(),
-                self.threads,
                 Some(table.clone()),
+                &self.plan_options(),
             )?),
         };
         Ok(Box::new(Calibration {

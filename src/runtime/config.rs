@@ -28,6 +28,22 @@ pub struct RuntimeConfig {
     pub native_output: bool,
     /// Measure minor page faults per frame (one getrusage call per frame).
     pub measure_faults: bool,
+    /// Run attention with nexo's fused operator instead of tract's
+    /// MatMul → Softmax → MatMul (see `docs/performance.md`). The default can be overridden
+    /// with the environment variable `NEXO_FUSED_ATTENTION=0|1`, so that one binary can be
+    /// measured both ways.
+    pub fused_attention: bool,
+}
+
+/// The built-in default of [`RuntimeConfig::fused_attention`].
+pub const FUSED_ATTENTION_DEFAULT: bool = true;
+
+fn fused_attention_default() -> bool {
+    match std::env::var("NEXO_FUSED_ATTENTION").as_deref() {
+        Ok("0") | Ok("false") | Ok("off") => false,
+        Ok("1") | Ok("true") | Ok("on") => true,
+        _ => FUSED_ATTENTION_DEFAULT,
+    }
 }
 
 impl Default for RuntimeConfig {
@@ -44,6 +60,7 @@ impl Default for RuntimeConfig {
             max_lidar_points: 300_000,
             native_output: true,
             measure_faults: true,
+            fused_attention: fused_attention_default(),
         }
     }
 }

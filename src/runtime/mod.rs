@@ -41,6 +41,9 @@ pub struct RuntimeInfo {
     pub erpe_mode: ErpeMode,
     pub pool_reserved: usize,
     pub pool_locked: bool,
+    /// Attention subgraphs running as nexo's fused operator (0 when
+    /// `RuntimeConfig::fused_attention` is off).
+    pub fused_attention_nodes: usize,
     pub prepare_ms: f64,
 }
 
@@ -142,12 +145,13 @@ impl Runtime {
             network: network.clone(),
             mode: config.erpe_mode,
             threads: config.threads,
+            fused_attention: config.fused_attention,
             generation: AtomicU64::new(0),
             ring: contract.ring_order,
         });
         let calib = preparer.prepare(rig)?;
         let engine = match config.erpe_mode {
-            ErpeMode::Input => Some(network.plan(v, config.threads, None)?),
+            ErpeMode::Input => Some(network.plan_with(v, None, &preparer.plan_options())?),
             ErpeMode::Baked => None,
         };
         let (h, w, a) = (
@@ -186,6 +190,7 @@ impl Runtime {
             erpe_mode: config.erpe_mode,
             pool_reserved,
             pool_locked,
+            fused_attention_nodes: 0,
             prepare_ms: 0.0,
         };
         let updater = CalibrationUpdater {
@@ -209,6 +214,10 @@ impl Runtime {
             config,
         };
         rt.warm_up()?;
+        rt.info.fused_attention_nodes = match (&rt.calib.baked, &rt.engine) {
+            (Some(p), _) | (None, Some(p)) => p.fused_attention,
+            (None, None) => 0,
+        };
         rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(rt)
     }

@@ -1,0 +1,269 @@
+//! nexo's fused attention vs tract's EinSum → Softmax → EinSum, side by side in one process
+//! (interleaved, so that the noise of a shared machine hits both alike):
+//!
+//! 1. per attention kind of the shipped model, at its shapes for 6 cameras: one node, each
+//!    way, as a one-node tract plan;
+//! 2. the whole network (tract inference only, 6 cameras, fixed inputs), with the fused op
+//!    and without.
+//!
+//! `cargo bench --bench attention [-- --rounds N]`. Prints medians and the min, in ms.
+
+use std::time::Instant;
+
+use nexo::model::passes::fused_attention;
+use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::math::add;
+use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
+
+struct Kind {
+    name: &'static str,
+    q: Vec<usize>,
+    k: Vec<usize>,
+    bias: Option<Vec<usize>>,
+    qk: &'static str,
+    pv: &'static str,
+    axis: usize,
+    nodes: usize,
+}
+
+fn model(p: &Kind) -> TractResult<TypedModel> {
+    let mut m = TypedModel::default();
+    let q = m.add_source("q", f32::fact(&p.q))?;
+    let k = m.add_source("k", f32::fact(&p.k))?;
+    let v = m.add_source("v", f32::fact(&p.k))?;
+    let mut s = m.wire_node("qk", EinSum::new(p.qk.parse()?, f32::datum_type()), &[q, k])?[0];
+    if let Some(b) = &p.bias {
+        let b = m.add_source("bias", f32::fact(b))?;
+        s = m.wire_node("add", add(), &[s, b])?[0];
+    }
+    let a = m.wire_node(
+        "softmax",
+        Softmax::new(tvec![p.axis], None, SoftmaxKind::Softmax),
+        &[s],
+    )?[0];
+    let o = m.wire_node("pv", EinSum::new(p.pv.parse()?, f32::datum_type()), &[a, v])?[0];
+    m.select_output_outlets(&[o])?;
+    Ok(m)
+}
+
+fn rand(n: usize, seed: &mut u64, scale: f32) -> Vec<f32> {
+    (0..n)
+        .map(|_| {
+            *seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((*seed >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
+        })
+        .collect()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn time<F: FnMut()>(mut f: F) -> f64 {
+    let t = Instant::now();
+    f();
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let rounds = args
+        .iter()
+        .position(|a| a == "--rounds")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(15usize);
+    nexo::kernels::cpu::set_ftz_daz();
+    println!(
+        "AVX2+FMA kernels: {}; {rounds} interleaved rounds; median (min) ms",
+        nexo::kernels::attention::uses_avx2()
+    );
+    let kinds = [
+        Kind {
+            name: "local  (6x2 heads, Lq=Lk=180)",
+            q: vec![6, 180, 2, 32],
+            k: vec![6, 180, 2, 32],
+            bias: None,
+            qk: "ambk,anbk->abmn",
+            pv: "abmk,akbn->ambn",
+            axis: 3,
+            nodes: 4,
+        },
+        Kind {
+            name: "cross  (6x2 heads, Lq=180, Lk=540)",
+            q: vec![6, 180, 2, 32],
+            k: vec![6, 540, 2, 32],
+            bias: None,
+            qk: "ambk,anbk->abmn",
+            pv: "abmk,akbn->ambn",
+            axis: 3,
+            nodes: 2,
+        },
+        Kind {
+            name: "SMA    (6x2 heads, Lq=180, Lk=256, bias)",
+            q: vec![6, 180, 2, 32],
+            k: vec![6, 256, 2, 32],
+            bias: Some(vec![6, 1, 180, 256]),
+            qk: "ambk,anbk->abmn",
+            pv: "abmk,akbn->ambn",
+            axis: 3,
+            nodes: 2,
+        },
+        Kind {
+            name: "global (2 heads, Lq=Lk=1080)",
+            q: vec![1080, 2, 32],
+            k: vec![1080, 2, 32],
+            bias: None,
+            qk: "mbk,nbk->bmn",
+            pv: "bmk,kbn->mbn",
+            axis: 2,
+            nodes: 2,
+        },
+    ];
+    let (mut sum_t, mut sum_f) = (0.0, 0.0);
+    for kind in &kinds {
+        let m = model(kind).unwrap();
+        let tract = m.clone().into_optimized().unwrap().into_runnable().unwrap();
+        let mut fm = m.into_decluttered().unwrap();
+        assert_eq!(fused_attention(&mut fm).unwrap(), 1);
+        let fused = fm.into_optimized().unwrap().into_runnable().unwrap();
+        let mut seed = 1u64;
+        let mut x: TVec<TValue> = tvec![];
+        for shape in [&kind.q, &kind.k, &kind.k] {
+            let n = shape.iter().product();
+            x.push(
+                Tensor::from_shape(shape, &rand(n, &mut seed, 1.5))
+                    .unwrap()
+                    .into(),
+            );
+        }
+        if let Some(b) = &kind.bias {
+            let n = b.iter().product();
+            x.push(
+                Tensor::from_shape(b, &rand(n, &mut seed, 3.0))
+                    .unwrap()
+                    .into(),
+            );
+        }
+        let mut st = tract.spawn().unwrap();
+        let mut sf = fused.spawn().unwrap();
+        let (mut tt, mut tf) = (vec![], vec![]);
+        for _ in 0..rounds.max(3) * 4 {
+            tt.push(time(|| drop(st.run(x.clone()).unwrap())));
+            tf.push(time(|| drop(sf.run(x.clone()).unwrap())));
+        }
+        let (mt, mf) = (median(&mut tt), median(&mut tf));
+        sum_t += mt * kind.nodes as f64;
+        sum_f += mf * kind.nodes as f64;
+        println!(
+            "{:<42} tract {:7.3} ({:7.3})  fused {:7.3} ({:7.3})  x{:.2}  [{} nodes in the model]",
+            kind.name,
+            mt,
+            tt[0],
+            mf,
+            tf[0],
+            mt / mf,
+            kind.nodes
+        );
+    }
+    println!(
+        "attention nodes of one 6-camera frame: tract {sum_t:.2} ms, fused {sum_f:.2} ms (x{:.2})",
+        sum_t / sum_f
+    );
+
+    // The whole network, tract inference only.
+    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let c = &net.contract;
+    let (h, w, n, ch, a) = (
+        c.height as usize,
+        c.width as usize,
+        c.tokens(),
+        c.channels,
+        c.anchors,
+    );
+    let v = 6;
+    let mut seed = 7u64;
+    let mask: Vec<f32> = (0..v * a).map(|i| ((i % 3) != 0) as u8 as f32).collect();
+    let anchors: Vec<f32> = rand(v * a * 3, &mut seed, 1.0)
+        .chunks(3)
+        .flat_map(|p| [p[0].abs(), p[1].abs(), 2.0 + 30.0 * p[2].abs()])
+        .collect();
+    let inputs: TVec<TValue> = tvec![
+        Tensor::from_shape(&[v, 3, h, w], &rand(v * 3 * h * w, &mut seed, 1.0))
+            .unwrap()
+            .into(),
+        Tensor::from_shape(&[v, n, ch], &rand(v * n * ch, &mut seed, 0.5))
+            .unwrap()
+            .into(),
+        Tensor::from_shape(&[v, a, 3], &anchors).unwrap().into(),
+        Tensor::from_shape(&[v, a], &mask).unwrap().into(),
+    ];
+    let mut plans: Vec<_> = [false, true]
+        .iter()
+        .map(|&f| {
+            net.plan_with(
+                v,
+                None,
+                &PlanOptions {
+                    threads: 1,
+                    fused_attention: f,
+                },
+            )
+            .unwrap()
+        })
+        .collect();
+    let mut times = [vec![], vec![]];
+    for _ in 0..2 {
+        for p in plans.iter_mut() {
+            drop(p.state.run(inputs.clone()).unwrap());
+        }
+    }
+    for _ in 0..rounds {
+        for (p, t) in plans.iter_mut().zip(times.iter_mut()) {
+            t.push(time(|| drop(p.state.run(inputs.clone()).unwrap())));
+        }
+    }
+    let m0 = median(&mut times[0]);
+    let m1 = median(&mut times[1]);
+    println!(
+        "whole network, {v} cameras, 1 thread: tract {m0:.1} ({:.1})  fused {m1:.1} ({:.1})  x{:.2}  [{} nodes fused]",
+        times[0][0],
+        times[1][0],
+        m0 / m1,
+        plans[1].fused_attention
+    );
+
+    // tract's time per operator kind, both plans, interleaved.
+    let mut profiles: [Vec<nexo::model::OpProfile>; 2] = [vec![], vec![]];
+    for _ in 0..3 {
+        for (p, acc) in plans.iter_mut().zip(profiles.iter_mut()) {
+            for op in p.profile(&inputs, 1).unwrap() {
+                match acc.iter_mut().find(|a| a.op == op.op) {
+                    Some(a) => a.total_ns += op.total_ns,
+                    None => acc.push(op),
+                }
+            }
+        }
+    }
+    for (name, prof) in ["tract", "fused"].iter().zip(profiles.iter_mut()) {
+        prof.sort_by_key(|p| std::cmp::Reverse(p.total_ns));
+        let total: u64 = prof.iter().map(|p| p.total_ns).sum();
+        println!(
+            "profile, {name} plan ({:.1} ms per run):",
+            total as f64 / 3e6
+        );
+        for p in prof.iter().take(8) {
+            println!(
+                "  {:<24} {:>4} nodes {:8.2} ms",
+                p.op,
+                p.nodes,
+                p.total_ns as f64 / 3e6
+            );
+        }
+    }
+}

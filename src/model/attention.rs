@@ -1,0 +1,306 @@
+//! `NexoAttention`: nexo's fused attention operator inside tract. It replaces the
+//! `EinSum(q, k) [+ bias] → Softmax(key axis) → EinSum(·, v)` subgraph that tract makes of
+//! the model's `MatMul → Softmax → MatMul` (see [`super::passes::fused_attention`]) and runs
+//! [`crate::kernels::attention`] on the tensors as they are laid out: every input axis has a
+//! role (a batch axis, the query axis, the key axis, the head dim or the value dim), so no
+//! transpose is needed around it. Scratch comes from the op's state, reserved when tract
+//! spawns the plan's state; a run allocates only the output tensor (like every tract op).
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+
+use crate::kernels::attention::{attention, AttentionScratch, Mat, MatMut};
+
+/// What an axis of one of the op's tensors stands for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Role {
+    /// The i-th batch axis (in the order of the scores tensor).
+    Batch(u8),
+    /// Lq.
+    Query,
+    /// Lk.
+    Key,
+    /// The q·k contraction dim.
+    Dim,
+    /// The value (output feature) dim.
+    ValueDim,
+}
+
+/// Most batch axes the op handles (the model has one or two: cameras, heads).
+pub const MAX_BATCH_AXES: usize = 6;
+
+/// `out = softmax(q·kᵀ + bias) · v` with the softmax over the key axis.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct NexoAttention {
+    /// Sizes of the batch axes.
+    pub batch: TVec<usize>,
+    pub lq: usize,
+    pub lk: usize,
+    pub d: usize,
+    pub dv: usize,
+    /// Axis roles of q, k, v, the optional bias and the output (size-1 axes broadcast).
+    pub q: TVec<Role>,
+    pub k: TVec<Role>,
+    pub v: TVec<Role>,
+    pub bias: Option<TVec<Role>>,
+    pub out: TVec<Role>,
+}
+
+impl NexoAttention {
+    fn size(&self, role: Role) -> usize {
+        match role {
+            Role::Batch(i) => self.batch[i as usize],
+            Role::Query => self.lq,
+            Role::Key => self.lk,
+            Role::Dim => self.d,
+            Role::ValueDim => self.dv,
+        }
+    }
+
+    /// The output shape.
+    pub fn output_shape(&self) -> TVec<usize> {
+        self.out.iter().map(|r| self.size(*r)).collect()
+    }
+
+    /// Checks a tensor shape against the roles; returns its stride per role (0 where
+    /// absent or broadcast), indexed by [`role_index`].
+    fn strides(&self, roles: &[Role], shape: &[usize]) -> TractResult<[usize; MAX_BATCH_AXES + 4]> {
+        ensure!(
+            roles.len() == shape.len(),
+            "rank {} for roles {:?}",
+            shape.len(),
+            roles
+        );
+        let mut strides = [0usize; MAX_BATCH_AXES + 4];
+        let mut s = 1usize;
+        for (role, &dim) in roles.iter().zip(shape).rev() {
+            let want = self.size(*role);
+            ensure!(
+                dim == want || dim == 1,
+                "axis {role:?} has {dim} elements, expected {want}"
+            );
+            if dim != 1 {
+                strides[role_index(*role)] = s;
+            }
+            s *= dim;
+        }
+        Ok(strides)
+    }
+
+    fn check_facts(&self, inputs: &[&TypedFact]) -> TractResult<()> {
+        ensure!(
+            inputs.len() == 3 + self.bias.is_some() as usize,
+            "{} inputs",
+            inputs.len()
+        );
+        ensure!(self.batch.len() <= MAX_BATCH_AXES);
+        let mut roles: TVec<&[Role]> = tvec![&self.q[..], &self.k[..], &self.v[..]];
+        if let Some(b) = &self.bias {
+            roles.push(b);
+        }
+        for (fact, roles) in inputs.iter().zip(roles) {
+            ensure!(fact.datum_type == f32::datum_type(), "not f32: {fact:?}");
+            let shape = fact
+                .shape
+                .as_concrete()
+                .with_context(|| format!("symbolic shape {fact:?}"))?;
+            self.strides(roles, shape)?;
+        }
+        Ok(())
+    }
+
+    /// Runs the op with `scratch` (no allocation besides the output tensor).
+    pub fn run(
+        &self,
+        inputs: &[TValue],
+        scratch: &mut AttentionScratch,
+    ) -> TractResult<TVec<TValue>> {
+        ensure!(
+            inputs.len() == 3 + self.bias.is_some() as usize,
+            "{} inputs",
+            inputs.len()
+        );
+        let views = inputs
+            .iter()
+            .map(|t| t.try_as_plain_ram().and_then(|v| v.as_slice::<f32>()));
+        let mut slices: [&[f32]; 4] = [&[]; 4];
+        for (dst, s) in slices.iter_mut().zip(views) {
+            *dst = s?;
+        }
+        let sq = self.strides(&self.q, inputs[0].shape())?;
+        let sk = self.strides(&self.k, inputs[1].shape())?;
+        let sv = self.strides(&self.v, inputs[2].shape())?;
+        let sb = match &self.bias {
+            Some(b) => Some(self.strides(b, inputs[3].shape())?),
+            None => None,
+        };
+        let shape = self.output_shape();
+        let mut output = Tensor::zero::<f32>(&shape)?;
+        let so = self.strides(&self.out, &shape)?;
+        {
+            let mut plain = output.try_as_plain_ram_mut()?;
+            let out = plain.as_slice_mut::<f32>()?;
+            let nb: usize = self.batch.iter().product();
+            let (q, k, d, e) = (
+                role_index(Role::Query),
+                role_index(Role::Key),
+                role_index(Role::Dim),
+                role_index(Role::ValueDim),
+            );
+            for bi in 0..nb {
+                // Row-major decomposition of bi over the batch axes.
+                let (mut oq, mut ok, mut ov, mut ob, mut oo) = (0, 0, 0, 0, 0);
+                let mut rest = bi;
+                for (i, &n) in self.batch.iter().enumerate().rev() {
+                    let idx = rest % n;
+                    rest /= n;
+                    oq += idx * sq[i];
+                    ok += idx * sk[i];
+                    ov += idx * sv[i];
+                    oo += idx * so[i];
+                    if let Some(sb) = &sb {
+                        ob += idx * sb[i];
+                    }
+                }
+                let bias = sb.as_ref().map(|sb| Mat {
+                    data: slices[3],
+                    offset: ob,
+                    rows: self.lq,
+                    cols: self.lk,
+                    row_stride: sb[q],
+                    col_stride: sb[k],
+                });
+                let mut o = MatMut {
+                    data: &mut *out,
+                    offset: oo,
+                    rows: self.lq,
+                    cols: self.dv,
+                    row_stride: so[q],
+                    col_stride: so[e],
+                };
+                attention(
+                    Mat {
+                        data: slices[0],
+                        offset: oq,
+                        rows: self.lq,
+                        cols: self.d,
+                        row_stride: sq[q],
+                        col_stride: sq[d],
+                    },
+                    Mat {
+                        data: slices[1],
+                        offset: ok,
+                        rows: self.lk,
+                        cols: self.d,
+                        row_stride: sk[k],
+                        col_stride: sk[d],
+                    },
+                    Mat {
+                        data: slices[2],
+                        offset: ov,
+                        rows: self.lk,
+                        cols: self.dv,
+                        row_stride: sv[k],
+                        col_stride: sv[e],
+                    },
+                    bias,
+                    &mut o,
+                    scratch,
+                )
+                .map_err(|e| format_err!("{}: {e}", self.name()))?;
+            }
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+
+    /// Scratch for this op's shapes.
+    pub fn scratch(&self) -> AttentionScratch {
+        AttentionScratch::new(self.lk, self.d, self.dv)
+    }
+}
+
+/// Index of a role in the per-role stride arrays: batch axes first, then the four others.
+pub fn role_index(r: Role) -> usize {
+    match r {
+        Role::Batch(i) => i as usize,
+        Role::Query => MAX_BATCH_AXES,
+        Role::Key => MAX_BATCH_AXES + 1,
+        Role::Dim => MAX_BATCH_AXES + 2,
+        Role::ValueDim => MAX_BATCH_AXES + 3,
+    }
+}
+
+impl Op for NexoAttention {
+    fn name(&self) -> StaticName {
+        "NexoAttention".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "batch {:?}, Lq {}, Lk {}, d {}, dv {}, bias {}",
+            self.batch,
+            self.lq,
+            self.lk,
+            self.d,
+            self.dv,
+            self.bias.is_some()
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl TypedOp for NexoAttention {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        self.check_facts(inputs)?;
+        Ok(tvec!(f32::fact(self.output_shape())))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let nb: usize = self.batch.iter().product();
+        let fma = nb * self.lq * self.lk * (self.d + self.dv);
+        Ok(tvec!((Cost::FMA(f32::datum_type()), fma.into())))
+    }
+
+    as_op!();
+}
+
+/// The op's per-state scratch, reserved when tract spawns the state.
+#[derive(Debug, Clone)]
+pub struct NexoAttentionState {
+    scratch: AttentionScratch,
+}
+
+impl OpState for NexoAttentionState {
+    fn eval(
+        &mut self,
+        _ctx: &EvalContext,
+        op: &dyn Op,
+        inputs: TVec<TValue>,
+    ) -> TractResult<TVec<TValue>> {
+        let op = op
+            .downcast_ref::<NexoAttention>()
+            .context("NexoAttentionState with another op")?;
+        op.run(&inputs, &mut self.scratch)
+    }
+
+    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
+        // Scratch only: nothing is carried from one turn to the next.
+        Ok(())
+    }
+}
+
+impl EvalOp for NexoAttention {
+    op_out_of_plan!();
+
+    /// Out of a plan (constant folding, tests): scratch for this one call.
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        self.run(&inputs, &mut self.scratch())
+    }
+
+    fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
+        Ok(Some(Box::new(NexoAttentionState {
+            scratch: self.scratch(),
+        })))
+    }
+}

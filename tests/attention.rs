@@ -1,0 +1,571 @@
+//! nexo's fused attention: the kernel against a straightforward f64 reference, the tract op
+//! (found by the pass) against tract's own EinSum → Softmax → EinSum subgraph, allocations
+//! per call, and the whole shipped network with and without the fused op on the parity
+//! vectors.
+
+mod common;
+
+use nexo::kernels::attention::{attention, AttentionScratch, Mat, MatMut, BLOCK_K, PANEL, ROWS};
+use nexo::model::attention::NexoAttention;
+use nexo::model::passes::fused_attention;
+use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::math::add;
+use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
+
+/// xorshift64*: deterministic test data without a dependency.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        let x = self.0.wrapping_mul(0x2545_f491_4f6c_dd1d);
+        (x >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    }
+
+    fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| self.next() * scale).collect()
+    }
+}
+
+fn f32s(t: &TValue) -> &[f32] {
+    t.try_as_plain_ram()
+        .and_then(|v| v.as_slice::<f32>())
+        .unwrap()
+}
+
+/// max |a − b| / max |b|: the error relative to the output's scale.
+fn rel_err(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let scale = b
+        .iter()
+        .fold(0f32, |m, x| m.max(x.abs()))
+        .max(f32::MIN_POSITIVE);
+    let d = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(d.is_finite(), "non-finite difference");
+    d / scale
+}
+
+/// Straightforward attention on dense row-major inputs: the scores rounded to f32 and the
+/// bias added in f32, as the graph does, the rest in f64. With a −1e4 bias the f32 sum
+/// keeps only ~1e-3 of the score (one ulp of 1e4), for every f32 implementation alike, so
+/// a last-bit difference in a dot product can move a weight by ~1e-3: `fused_dots` then
+/// forms the dots as the AVX2 kernel does (sequential fused multiply-adds) so that the
+/// comparison measures the softmax and PV parts, not that rounding.
+fn reference(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    bias: Option<&[f32]>,
+    (lq, lk, d, dv): (usize, usize, usize, usize),
+    fused_dots: bool,
+) -> Vec<f32> {
+    let mut out = vec![0f32; lq * dv];
+    for i in 0..lq {
+        let s: Vec<f64> = (0..lk)
+            .map(|j| {
+                let dot = if fused_dots {
+                    (0..d).fold(0f32, |acc, t| q[i * d + t].mul_add(k[j * d + t], acc))
+                } else {
+                    (0..d)
+                        .map(|t| q[i * d + t] as f64 * k[j * d + t] as f64)
+                        .sum::<f64>() as f32
+                };
+                (dot + bias.map_or(0.0, |b| b[i * lk + j])) as f64
+            })
+            .collect();
+        let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+        let sum: f64 = e.iter().sum();
+        for c in 0..dv {
+            let o: f64 = (0..lk).map(|j| e[j] * v[j * dv + c] as f64).sum();
+            out[i * dv + c] = (o / sum) as f32;
+        }
+    }
+    out
+}
+
+fn kernel_case(rng: &mut Rng, lq: usize, lk: usize, d: usize, dv: usize, bias: Option<f32>) {
+    let fused_dots = bias.is_some_and(|b| b.abs() > 100.0)
+        && nexo::kernels::attention::uses_avx2()
+        && dv.is_multiple_of(8);
+    let q = rng.vec(lq * d, 1.5);
+    let k = rng.vec(lk * d, 1.5);
+    let v = rng.vec(lk * dv, 1.0);
+    let b = bias.map(|level| {
+        let mut b = rng.vec(lq * lk, 3.0);
+        b.iter_mut().for_each(|x| *x += level);
+        b
+    });
+    let want = reference(&q, &k, &v, b.as_deref(), (lq, lk, d, dv), fused_dots);
+    let mut scratch = AttentionScratch::new(lk, d, dv);
+    let mut out = vec![f32::NAN; lq * dv];
+    attention(
+        Mat::dense(&q, lq, d),
+        Mat::dense(&k, lk, d),
+        Mat::dense(&v, lk, dv),
+        b.as_deref().map(|b| Mat::dense(b, lq, lk)),
+        &mut MatMut::dense(&mut out, lq, dv),
+        &mut scratch,
+    )
+    .unwrap();
+    let e = rel_err(&out, &want);
+    assert!(
+        e <= 1e-5,
+        "Lq {lq} Lk {lk} d {d} dv {dv} bias {bias:?}: relative error {e:e}"
+    );
+}
+
+#[test]
+fn kernel_matches_an_f64_reference_on_random_shapes() {
+    let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+    // The model's shapes, then shapes that are not multiples of ROWS, PANEL or BLOCK_K,
+    // a value dim of 8·odd (the 8-wide tail) and one that is not a multiple of 8 (scalar).
+    for (lq, lk, d, dv) in [
+        (180, 180, 32, 32),
+        (180, 540, 32, 32),
+        (180, 256, 32, 32),
+        (1, 1, 32, 32),
+        (7, 17, 32, 32),
+        (37, 149, 24, 40),
+        (ROWS + 1, BLOCK_K + 1, 16, 8),
+        (13, BLOCK_K * 2 + PANEL - 3, 5, 20),
+    ] {
+        kernel_case(&mut rng, lq, lk, d, dv, None);
+        kernel_case(&mut rng, lq, lk, d, dv, Some(0.0));
+    }
+}
+
+#[test]
+fn kernel_handles_an_all_masked_row_block() {
+    // Every bias −1e4 (a camera with no valid anchor): the softmax is still the one of the
+    // scores, shifted — not zeros or NaN.
+    let mut rng = Rng(7);
+    kernel_case(&mut rng, 180, 256, 32, 32, Some(-1e4));
+    kernel_case(&mut rng, 11, 37, 32, 16, Some(-1e4));
+}
+
+#[test]
+fn kernel_reads_strided_views() {
+    // K given as [d, Lk] (what the ONNX graph's MatMul sees), q and out with padded rows,
+    // a bias broadcast over the query axis (row stride 0).
+    let (lq, lk, d, dv) = (19, 45, 32, 32);
+    let mut rng = Rng(3);
+    let q = rng.vec(lq * d, 1.0);
+    let k = rng.vec(lk * d, 1.0);
+    let v = rng.vec(lk * dv, 1.0);
+    let brow = rng.vec(lk, 2.0);
+    let bias: Vec<f32> = (0..lq).flat_map(|_| brow.iter().copied()).collect();
+    let want = reference(&q, &k, &v, Some(&bias), (lq, lk, d, dv), false);
+    let mut kt = vec![0f32; d * lk];
+    for j in 0..lk {
+        for t in 0..d {
+            kt[t * lk + j] = k[j * d + t];
+        }
+    }
+    let pad = 3;
+    let mut qp = vec![0f32; lq * (d + pad)];
+    for i in 0..lq {
+        qp[i * (d + pad)..i * (d + pad) + d].copy_from_slice(&q[i * d..(i + 1) * d]);
+    }
+    let mut out = vec![0f32; lq * (dv + pad)];
+    let mut scratch = AttentionScratch::new(lk, d, dv);
+    attention(
+        Mat {
+            data: &qp,
+            offset: 0,
+            rows: lq,
+            cols: d,
+            row_stride: d + pad,
+            col_stride: 1,
+        },
+        Mat {
+            data: &kt,
+            offset: 0,
+            rows: lk,
+            cols: d,
+            row_stride: 1,
+            col_stride: lk,
+        },
+        Mat::dense(&v, lk, dv),
+        Some(Mat {
+            data: &brow,
+            offset: 0,
+            rows: lq,
+            cols: lk,
+            row_stride: 0,
+            col_stride: 1,
+        }),
+        &mut MatMut {
+            data: &mut out,
+            offset: 0,
+            rows: lq,
+            cols: dv,
+            row_stride: dv + pad,
+            col_stride: 1,
+        },
+        &mut scratch,
+    )
+    .unwrap();
+    let got: Vec<f32> = (0..lq)
+        .flat_map(|i| out[i * (dv + pad)..i * (dv + pad) + dv].to_vec())
+        .collect();
+    assert!(rel_err(&got, &want) <= 1e-5);
+}
+
+#[test]
+fn kernel_refuses_bad_views_and_small_scratch() {
+    let x = vec![0f32; 64];
+    let mut o = vec![0f32; 64];
+    let mut small = AttentionScratch::new(1, 8, 8);
+    let r = attention(
+        Mat::dense(&x, 2, 8),
+        Mat::dense(&x, 2, 8),
+        Mat::dense(&x, 2, 8),
+        None,
+        &mut MatMut::dense(&mut o, 2, 8),
+        &mut small,
+    );
+    assert!(r.is_err(), "scratch for 1 key accepted 2");
+    let mut s = AttentionScratch::new(16, 8, 8);
+    let r = attention(
+        Mat::dense(&x, 2, 8),
+        Mat::dense(&x, 9, 8),
+        Mat::dense(&x, 9, 8),
+        None,
+        &mut MatMut::dense(&mut o, 2, 8),
+        &mut s,
+    );
+    assert!(r.is_err(), "a 9 × 8 view of 64 floats was accepted");
+}
+
+#[test]
+fn kernel_allocates_nothing_and_is_deterministic() {
+    let (lq, lk, d, dv) = (180, 540, 32, 32);
+    let mut rng = Rng(11);
+    let q = rng.vec(lq * d, 1.0);
+    let k = rng.vec(lk * d, 1.0);
+    let v = rng.vec(lk * dv, 1.0);
+    let b = rng.vec(lq * lk, 1.0);
+    let mut scratch = AttentionScratch::new(lk, d, dv);
+    let mut first = vec![0f32; lq * dv];
+    let mut out = vec![0f32; lq * dv];
+    let call = |out: &mut [f32], scratch: &mut AttentionScratch| {
+        attention(
+            Mat::dense(&q, lq, d),
+            Mat::dense(&k, lk, d),
+            Mat::dense(&v, lk, dv),
+            Some(Mat::dense(&b, lq, lk)),
+            &mut MatMut::dense(out, lq, dv),
+            scratch,
+        )
+        .unwrap()
+    };
+    call(&mut first, &mut scratch);
+    let before = nexo::alloc::thread_counters();
+    for _ in 0..20 {
+        call(&mut out, &mut scratch);
+    }
+    let d = nexo::alloc::thread_counters().since(&before);
+    assert_eq!(
+        (d.own, d.tract, d.system),
+        (0, 0, 0),
+        "the kernel allocated: {d:?}"
+    );
+    assert!(
+        out.iter()
+            .zip(&first)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "not bitwise deterministic"
+    );
+}
+
+/// One attention problem as a tract model: `EinSum(q, k) [+ bias] → Softmax → EinSum(·, v)`.
+struct Problem {
+    q: Vec<usize>,
+    k: Vec<usize>,
+    v: Vec<usize>,
+    bias: Option<Vec<usize>>,
+    qk: &'static str,
+    pv: &'static str,
+    axis: usize,
+}
+
+fn model(p: &Problem) -> TractResult<TypedModel> {
+    let mut m = TypedModel::default();
+    let q = m.add_source("q", f32::fact(&p.q))?;
+    let k = m.add_source("k", f32::fact(&p.k))?;
+    let v = m.add_source("v", f32::fact(&p.v))?;
+    let mut s = m.wire_node("qk", EinSum::new(p.qk.parse()?, f32::datum_type()), &[q, k])?[0];
+    if let Some(b) = &p.bias {
+        let b = m.add_source("bias", f32::fact(b))?;
+        s = m.wire_node("add", add(), &[s, b])?[0];
+    }
+    let a = m.wire_node(
+        "softmax",
+        Softmax::new(tvec![p.axis], None, SoftmaxKind::Softmax),
+        &[s],
+    )?[0];
+    let o = m.wire_node("pv", EinSum::new(p.pv.parse()?, f32::datum_type()), &[a, v])?[0];
+    m.select_output_outlets(&[o])?;
+    Ok(m)
+}
+
+fn inputs(p: &Problem, rng: &mut Rng, masked_camera: Option<usize>) -> TVec<TValue> {
+    let t = |shape: &[usize], data: Vec<f32>| Tensor::from_shape(shape, &data).unwrap().into();
+    let n = |s: &[usize]| s.iter().product::<usize>();
+    let mut v = tvec![
+        t(&p.q, rng.vec(n(&p.q), 1.5)),
+        t(&p.k, rng.vec(n(&p.k), 1.5)),
+        t(&p.v, rng.vec(n(&p.v), 1.0)),
+    ];
+    if let Some(b) = &p.bias {
+        let mut data = rng.vec(n(b), 3.0);
+        if let Some(cam) = masked_camera {
+            let per = n(&b[1..]);
+            data[cam * per..(cam + 1) * per]
+                .iter_mut()
+                .for_each(|x| *x -= 1e4);
+        }
+        v.push(t(b, data));
+    }
+    v
+}
+
+fn check_problem(p: &Problem, seed: u64, masked_camera: Option<usize>) {
+    let m = model(p).unwrap();
+    let reference = m.clone().into_optimized().unwrap().into_runnable().unwrap();
+    let mut fused = m.into_decluttered().unwrap();
+    assert_eq!(fused_attention(&mut fused).unwrap(), 1, "pattern not found");
+    let fused = fused.into_optimized().unwrap();
+    assert!(
+        fused.nodes().iter().any(|n| n.op_is::<NexoAttention>()),
+        "NexoAttention did not survive optimization"
+    );
+    assert!(
+        !fused.nodes().iter().any(|n| n.op_is::<Softmax>()),
+        "a Softmax is left"
+    );
+    let fused = fused.into_runnable().unwrap();
+    let x = inputs(p, &mut Rng(seed), masked_camera);
+    let want = reference.run(x.clone()).unwrap();
+    let got = fused.run(x.clone()).unwrap();
+    assert_eq!(got[0].shape(), want[0].shape());
+    let (g, w) = (f32s(&got[0]), f32s(&want[0]));
+    let e = rel_err(g, w);
+    assert!(
+        e <= 1e-5,
+        "{} / {}: relative error {e:e} against tract",
+        p.qk,
+        p.pv
+    );
+    // Same bits on a second run through a fresh state.
+    let again = fused.run(x).unwrap();
+    assert_eq!(f32s(&again[0]), g);
+}
+
+#[test]
+fn op_matches_tract_on_the_model_layouts() {
+    // Local and cross attention as tract declutters them: q [V, Lq, h, d], k [V, Lk, h, d].
+    for lk in [180, 540] {
+        check_problem(
+            &Problem {
+                q: vec![6, 180, 2, 32],
+                k: vec![6, lk, 2, 32],
+                v: vec![6, lk, 2, 32],
+                bias: None,
+                qk: "ambk,anbk->abmn",
+                pv: "abmk,akbn->ambn",
+                axis: 3,
+            },
+            lk as u64,
+            None,
+        );
+    }
+    // Global attention: all cameras' tokens in one sequence.
+    check_problem(
+        &Problem {
+            q: vec![1080, 2, 32],
+            k: vec![1080, 2, 32],
+            v: vec![1080, 2, 32],
+            bias: None,
+            qk: "mbk,nbk->bmn",
+            pv: "bmk,kbn->mbn",
+            axis: 2,
+        },
+        1,
+        None,
+    );
+}
+
+#[test]
+fn op_matches_tract_on_sma_with_a_masked_camera() {
+    // SMA: 180 tokens query 256 anchors, bias [V, 1, N, A] broadcast over heads; camera 2
+    // has no valid anchor (every bias −1e4).
+    check_problem(
+        &Problem {
+            q: vec![6, 180, 2, 32],
+            k: vec![6, 256, 2, 32],
+            v: vec![6, 256, 2, 32],
+            bias: Some(vec![6, 1, 180, 256]),
+            qk: "ambk,anbk->abmn",
+            pv: "abmk,akbn->ambn",
+            axis: 3,
+        },
+        2,
+        Some(2),
+    );
+}
+
+#[test]
+fn op_matches_tract_on_odd_shapes_and_layouts() {
+    // K as [B, h, d, Lk] (the ONNX MatMul layout), Lk not a multiple of the block sizes,
+    // bias broadcast over the batch, dv not a multiple of 16.
+    check_problem(
+        &Problem {
+            q: vec![3, 2, 37, 24],
+            k: vec![3, 2, 24, 149],
+            v: vec![3, 2, 149, 40],
+            bias: Some(vec![1, 2, 37, 149]),
+            qk: "abmk,abkn->abmn",
+            pv: "abmk,abkn->abmn",
+            axis: 3,
+        },
+        5,
+        None,
+    );
+    // No batch axis, bias on both axes, dv not a multiple of 8 (the scalar path).
+    check_problem(
+        &Problem {
+            q: vec![29, 16],
+            k: vec![131, 16],
+            v: vec![131, 20],
+            bias: Some(vec![29, 131]),
+            qk: "mk,nk->mn",
+            pv: "mk,kn->mn",
+            axis: 1,
+        },
+        6,
+        None,
+    );
+}
+
+#[test]
+fn op_run_allocates_only_its_output() {
+    let p = Problem {
+        q: vec![6, 180, 2, 32],
+        k: vec![6, 256, 2, 32],
+        v: vec![6, 256, 2, 32],
+        bias: Some(vec![6, 1, 180, 256]),
+        qk: "ambk,anbk->abmn",
+        pv: "abmk,akbn->ambn",
+        axis: 3,
+    };
+    let mut m = model(&p).unwrap().into_decluttered().unwrap();
+    fused_attention(&mut m).unwrap();
+    let op = m
+        .nodes()
+        .iter()
+        .find_map(|n| n.op_as::<NexoAttention>())
+        .unwrap()
+        .clone();
+    let x = inputs(&p, &mut Rng(9), None);
+    let mut scratch = op.scratch();
+    drop(op.run(&x, &mut scratch).unwrap());
+    let before = nexo::alloc::thread_counters();
+    for _ in 0..10 {
+        drop(op.run(&x, &mut scratch).unwrap());
+    }
+    let d = nexo::alloc::thread_counters().since(&before);
+    // Two allocations per call, both the output: its buffer and the `Arc` of the `TValue`
+    // (tract's ops each return a fresh tensor; in the runtime both come from the prefaulted
+    // pool). No scratch, nothing per head.
+    assert_eq!(d.own + d.tract, 20, "{d:?}");
+    assert_eq!(d.system, 0);
+}
+
+// ---------------------------------------------------------------------------------------
+// The shipped network with and without the fused op.
+
+#[test]
+fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
+    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let inputs = common::network_inputs(&net);
+    let run = |fused: bool| {
+        let options = PlanOptions {
+            threads: 1,
+            fused_attention: fused,
+        };
+        let mut plan = net.plan_with(2, None, &options).unwrap();
+        let out = plan.state.run(inputs.clone()).unwrap();
+        let depth = f32s(&out[0]).to_vec();
+        let conf = f32s(&out[1]).to_vec();
+        (plan.fused_attention, depth, conf)
+    };
+    let (n0, d0, c0) = run(false);
+    let (n1, d1, c1) = run(true);
+    assert_eq!(n0, 0);
+    // 8 transformer blocks (local, cross, global) and the 2 SMA cross-attentions.
+    assert_eq!(n1, 10, "fused attention nodes");
+    let dd = d0
+        .iter()
+        .zip(&d1)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    let dc = c0
+        .iter()
+        .zip(&c1)
+        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+        .fold(0f32, f32::max);
+    eprintln!("fused vs tract: max |Δdepth| {dd:e} m, max relative Δconfidence {dc:e}");
+    assert!(dd <= 1e-4, "max |Δdepth| = {dd} m");
+    assert!(dc <= 1e-4, "max relative Δconfidence = {dc}");
+    let (_, want) = common::vectors("depth.npy");
+    let vs_ort = d1
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(vs_ort <= 1e-3, "fused vs onnxruntime: {vs_ort} m");
+}
+
+/// `cargo test --test attention -- --ignored --nocapture dump_nodes` (STAGE=opt for the
+/// optimized graph, FUSED=1 to apply the pass): the network's node list as tract sees it.
+#[test]
+#[ignore]
+fn dump_nodes() {
+    let mut r: &[u8] = EMBEDDED_F32;
+    let mut model = tract_onnx::onnx().model_for_read(&mut r).unwrap();
+    let facts: [&[usize]; 4] = [&[6, 3, 160, 288], &[6, 180, 64], &[6, 256, 3], &[6, 256]];
+    for (i, s) in facts.iter().enumerate() {
+        model
+            .set_input_fact(i, f32::fact(s.to_vec()).into())
+            .unwrap();
+    }
+    let mut m = model.into_typed().unwrap().into_decluttered().unwrap();
+    if std::env::var("FUSED").is_ok() {
+        eprintln!("fused {}", fused_attention(&mut m).unwrap());
+    }
+    if std::env::var("STAGE").as_deref() == Ok("opt") {
+        m = m.into_optimized().unwrap();
+    }
+    for id in m.eval_order().unwrap() {
+        let n = m.node(id);
+        let f: Vec<String> = n.outputs.iter().map(|o| format!("{:?}", o.fact)).collect();
+        println!(
+            "{id} {} [{}] {:?} in={:?} -> {}",
+            n.name,
+            n.op().name(),
+            n.op().info().unwrap_or_default(),
+            n.inputs,
+            f.join(" ")
+        );
+    }
+}
