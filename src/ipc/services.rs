@@ -1,5 +1,9 @@
 //! Opening the services with identical settings on both sides.
 
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -138,4 +142,43 @@ pub fn wake(
         .max_listeners(8)
         .open_or_create()
         .map_err(iox("event service"))
+}
+
+/// The ports of the serving side of a sidecar service: frames in (with their wake-up
+/// listener), depth out (with its notifier). Opened the same way by the sidecar and by the
+/// transport echo of `nexo transport`.
+pub struct ServerPorts {
+    pub frames: Subscriber<Svc, [u8], nexo_frame_header>,
+    pub wake: Listener<Svc>,
+    pub depth: Publisher<Svc, [f32], nexo_depth_header>,
+    pub depth_wake: Notifier<Svc>,
+}
+
+/// Opens the server ports; depth samples hold up to `2 · depth_len` floats (depth then
+/// confidence).
+pub fn server_ports(
+    node: &Node<Svc>,
+    names: &ServiceNames,
+    depth_len: usize,
+) -> Result<ServerPorts, IpcError> {
+    Ok(ServerPorts {
+        frames: frames(node, names)?
+            .subscriber_builder()
+            .create()
+            .map_err(iox("frames subscriber"))?,
+        wake: wake(node, names, "frames")?
+            .listener_builder()
+            .create()
+            .map_err(iox("frames listener"))?,
+        depth: depth(node, names)?
+            .publisher_builder()
+            .initial_max_slice_len(2 * depth_len)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(iox("depth publisher"))?,
+        depth_wake: wake(node, names, "depth")?
+            .notifier_builder()
+            .create()
+            .map_err(iox("depth notifier"))?,
+    })
 }

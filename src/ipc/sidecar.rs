@@ -159,25 +159,13 @@ impl Sidecar {
         services::clean_dead_nodes();
         let names = ServiceNames::new(&cfg.service);
         let node = services::node("nexo-sidecar")?;
-        let frames = services::frames(&node, &names)?
-            .subscriber_builder()
-            .create()
-            .map_err(iox("frames subscriber"))?;
-        let wake = services::wake(&node, &names, "frames")?
-            .listener_builder()
-            .create()
-            .map_err(iox("frames listener"))?;
         let n = runtime.output_len();
-        let depth = services::depth(&node, &names)?
-            .publisher_builder()
-            .initial_max_slice_len(2 * n)
-            .max_loaned_samples(2)
-            .create()
-            .map_err(iox("depth publisher"))?;
-        let depth_wake = services::wake(&node, &names, "depth")?
-            .notifier_builder()
-            .create()
-            .map_err(iox("depth notifier"))?;
+        let services::ServerPorts {
+            frames,
+            wake,
+            depth,
+            depth_wake,
+        } = services::server_ports(&node, &names, n)?;
         let calibration = services::calibration(&node, &names)?
             .subscriber_builder()
             .create()
