@@ -140,9 +140,9 @@ impl Network {
         })
     }
 
-    /// Floating-point (or integer) operations of one run for `v` cameras, from tract's cost
-    /// model of the decluttered graph: 2 per multiply-accumulate.
-    pub fn flops(&self, v: usize) -> Result<f64> {
+    /// The ONNX graph loaded by tract with every input shape fixed for `v` cameras (the
+    /// contract's H, W, N, C, A): the common start of planning and of FLOP counting.
+    fn inference_model(&self, v: usize) -> Result<InferenceModel> {
         let name = self.name.as_str();
         let c = &self.contract;
         let mut model = tract_onnx::onnx()
@@ -161,7 +161,15 @@ impl Network {
                 .set_input_fact(i, f32::fact(shape.to_vec()).into())
                 .map_err(tract_err(name, "setting input shapes"))?;
         }
-        let typed = model
+        Ok(model)
+    }
+
+    /// Floating-point (or integer) operations of one run for `v` cameras, from tract's cost
+    /// model of the decluttered graph: 2 per multiply-accumulate.
+    pub fn flops(&self, v: usize) -> Result<f64> {
+        let name = self.name.as_str();
+        let typed = self
+            .inference_model(v)?
             .into_typed()
             .and_then(|m| m.into_decluttered())
             .map_err(tract_err(name, "typing"))?;
@@ -203,23 +211,8 @@ impl Network {
         let threads = options.threads;
         let t0 = Instant::now();
         let name = self.name.as_str();
-        let c = &self.contract;
-        let mut model = tract_onnx::onnx()
-            .model_for_proto_model(&self.proto)
-            .map_err(tract_err(name, "loading"))?;
-        let (h, w, n, ch, a) = (
-            c.height as usize,
-            c.width as usize,
-            c.tokens(),
-            c.channels,
-            c.anchors,
-        );
-        let facts: [&[usize]; 4] = [&[v, 3, h, w], &[v, n, ch], &[v, a, 3], &[v, a]];
-        for (i, shape) in facts.iter().enumerate() {
-            model
-                .set_input_fact(i, f32::fact(shape.to_vec()).into())
-                .map_err(tract_err(name, "setting input shapes"))?;
-        }
+        let (n, ch) = (self.contract.tokens(), self.contract.channels);
+        let model = self.inference_model(v)?;
         let mut typed = model.into_typed().map_err(tract_err(name, "typing"))?;
         let baked = erpe.is_some();
         if let Some(table) = erpe {
