@@ -6,13 +6,12 @@
 mod common;
 
 use nexo::kernels::attention::{attention, AttentionScratch, Mat, MatMut, BLOCK_K, PANEL, ROWS};
+use nexo::model::attention::reference_subgraph;
 use nexo::model::attention::NexoAttention;
 use nexo::model::passes::fused_attention;
 use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
 use tract_onnx::prelude::*;
-use tract_onnx::tract_core::ops::einsum::EinSum;
-use tract_onnx::tract_core::ops::math::add;
-use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
+use tract_onnx::tract_core::ops::nn::Softmax;
 
 /// xorshift64*: deterministic test data without a dependency.
 struct Rng(u64);
@@ -299,23 +298,7 @@ struct Problem {
 }
 
 fn model(p: &Problem) -> TractResult<TypedModel> {
-    let mut m = TypedModel::default();
-    let q = m.add_source("q", f32::fact(&p.q))?;
-    let k = m.add_source("k", f32::fact(&p.k))?;
-    let v = m.add_source("v", f32::fact(&p.v))?;
-    let mut s = m.wire_node("qk", EinSum::new(p.qk.parse()?, f32::datum_type()), &[q, k])?[0];
-    if let Some(b) = &p.bias {
-        let b = m.add_source("bias", f32::fact(b))?;
-        s = m.wire_node("add", add(), &[s, b])?[0];
-    }
-    let a = m.wire_node(
-        "softmax",
-        Softmax::new(tvec![p.axis], None, SoftmaxKind::Softmax),
-        &[s],
-    )?[0];
-    let o = m.wire_node("pv", EinSum::new(p.pv.parse()?, f32::datum_type()), &[a, v])?[0];
-    m.select_output_outlets(&[o])?;
-    Ok(m)
+    reference_subgraph([&p.q, &p.k, &p.v], p.bias.as_deref(), p.qk, p.pv, p.axis)
 }
 
 fn inputs(p: &Problem, rng: &mut Rng, masked_camera: Option<usize>) -> TVec<TValue> {

@@ -304,3 +304,36 @@ impl EvalOp for NexoAttention {
         })))
     }
 }
+
+/// One attention problem as tract's unfused subgraph, `EinSum(q, k) [+ bias] →
+/// Softmax(axis) → EinSum(·, v)` with the given einsum expressions and input shapes: what
+/// [`super::passes::fused_attention`] matches, and the reference the fused op is tested and
+/// benchmarked against.
+pub fn reference_subgraph(
+    shapes: [&[usize]; 3],
+    bias: Option<&[usize]>,
+    qk: &str,
+    pv: &str,
+    axis: usize,
+) -> TractResult<TypedModel> {
+    use tract_onnx::tract_core::ops::einsum::EinSum;
+    use tract_onnx::tract_core::ops::math::add;
+    use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
+    let mut m = TypedModel::default();
+    let q = m.add_source("q", f32::fact(shapes[0]))?;
+    let k = m.add_source("k", f32::fact(shapes[1]))?;
+    let v = m.add_source("v", f32::fact(shapes[2]))?;
+    let mut s = m.wire_node("qk", EinSum::new(qk.parse()?, f32::datum_type()), &[q, k])?[0];
+    if let Some(b) = bias {
+        let b = m.add_source("bias", f32::fact(b))?;
+        s = m.wire_node("add", add(), &[s, b])?[0];
+    }
+    let a = m.wire_node(
+        "softmax",
+        Softmax::new(tvec![axis], None, SoftmaxKind::Softmax),
+        &[s],
+    )?[0];
+    let o = m.wire_node("pv", EinSum::new(pv.parse()?, f32::datum_type()), &[a, v])?[0];
+    m.select_output_outlets(&[o])?;
+    Ok(m)
+}
