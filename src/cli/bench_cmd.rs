@@ -480,21 +480,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         }
     }
     if a.profile {
-        let prof = rt.profile_last_frame(3).map_err(|e| e.to_string())?;
-        let total: u64 = prof.iter().map(|p| p.total_ns).sum();
-        println!(
-            "tract profile (per run, {:.1} ms in all):",
-            total as f64 / 1e6
-        );
-        for p in prof.iter().take(20) {
-            println!(
-                "  {:<32} {:>4} nodes {:>9.2} ms {:>5.1} %",
-                p.op,
-                p.nodes,
-                p.total_ns as f64 / 1e6,
-                100.0 * p.total_ns as f64 / total.max(1) as f64
-            );
-        }
+        super::infer_cmd::print_profile(&mut rt, 20)?;
     }
     Ok(())
 }

@@ -174,21 +174,28 @@ pub fn run(a: InferArgs) -> Result<(), String> {
         println!("depth PNGs in {}", dir.display());
     }
     if a.profile {
-        let prof = rt.profile_last_frame(3).map_err(|e| e.to_string())?;
-        let total: u64 = prof.iter().map(|p| p.total_ns).sum();
+        print_profile(&mut rt, 25)?;
+    }
+    Ok(())
+}
+
+/// Prints tract's time per operator kind of the runtime's last frame (3 profiled runs), the
+/// `top` slowest kinds.
+pub(crate) fn print_profile(rt: &mut nexo::Runtime, top: usize) -> Result<(), String> {
+    let prof = rt.profile_last_frame(3).map_err(|e| e.to_string())?;
+    let total: u64 = prof.iter().map(|p| p.total_ns).sum();
+    println!(
+        "tract profile (per run, {:.1} ms in all):",
+        total as f64 / 1e6
+    );
+    for p in prof.iter().take(top) {
         println!(
-            "tract profile (per run, {:.1} ms in all):",
-            total as f64 / 1e6
+            "  {:<32} {:>4} nodes {:>9.2} ms {:>5.1} %",
+            p.op,
+            p.nodes,
+            p.total_ns as f64 / 1e6,
+            100.0 * p.total_ns as f64 / total.max(1) as f64
         );
-        for p in prof.iter().take(25) {
-            println!(
-                "  {:<32} {:>4} nodes {:>9.2} ms {:>5.1} %",
-                p.op,
-                p.nodes,
-                p.total_ns as f64 / 1e6,
-                100.0 * p.total_ns as f64 / total.max(1) as f64
-            );
-        }
     }
     Ok(())
 }
