@@ -368,9 +368,12 @@ impl Sidecar {
             self.stats.failed += 1;
             return self.record(&h, nexo_depth_status::Failed, received);
         };
-        // Zero-filled in place (a memset of the loaned shared memory, not a copy), then
-        // written by the runtime directly.
-        let mut out = sample.write_from_fn(|_| 0.0);
+        // Written by the runtime directly; no 2.2 MB zero-fill per frame first.
+        // SAFETY: shared-memory segments are zero-filled by the kernel when created and only
+        // ever written with whole f32 values, so every element of a loaned slice is an
+        // initialized f32 (any bit pattern is a valid f32); `infer` overwrites all of depth
+        // and confidence before the sample is sent, and a failed frame is never sent.
+        let mut out = unsafe { sample.assume_init() };
         let (depth, conf) = out.payload_mut().split_at_mut(n);
         let result = self.runtime.infer(
             &view,
