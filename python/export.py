@@ -1,6 +1,7 @@
 """Export SurroundNEXO-small to the ONNX contract the Rust runtime loads.
 
   python python/export.py [--ckpt models/ckpt/final.pt] [--out models]
+  NEXO_MODEL_SIZE=tiny python python/export.py --out models/tiny   (the tiny contract model)
 
 Without --ckpt the model is random-initialized with torch.manual_seed(0) (the untrained
 contract model). Writes models/nexo-small.onnx and models/erpe_mlp.onnx (opset 17, V symbolic,
@@ -81,7 +82,7 @@ def export(full, out_dir, extra_meta=None):
     images, fourier, anchors, mask = dummy_inputs(2)
     with torch.no_grad():
         erpe = full.erpe(fourier)
-    net_path = out_dir / "nexo-small.onnx"
+    net_path = out_dir / f"nexo-{M.SIZE}.onnx"
     mlp_path = out_dir / "erpe_mlp.onnx"
     with torch.no_grad():
         torch.onnx.export(full.net, (images, erpe, anchors, mask), str(net_path), dynamo=False,
@@ -129,7 +130,7 @@ def check_ort(full, net_path, mlp_path):
         assert d.shape == (v, 1, M.IMG_H, M.IMG_W) and c.shape == d.shape
         assert np.isfinite(d).all() and np.isfinite(c).all()
     ops = sorted({n.op_type for n in onnx.load(str(net_path)).graph.node})
-    print("ops in nexo-small.onnx:", ", ".join(ops))
+    print(f"ops in {net_path.name}:", ", ".join(ops))
     return worst
 
 

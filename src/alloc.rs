@@ -253,7 +253,12 @@ pub fn reserve_pool(bytes: usize, lock_memory: bool) -> Result<Reservation, Pool
             std::ptr::null_mut(),
             len,
             libc::PROT_READ | libc::PROT_WRITE,
-            libc::MAP_PRIVATE | libc::MAP_ANONYMOUS | libc::MAP_POPULATE,
+            // (Miri's mmap knows no MAP_POPULATE; the loop below prefaults anyway.)
+            if cfg!(miri) {
+                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS
+            } else {
+                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS | libc::MAP_POPULATE
+            },
             -1,
             0,
         )
@@ -336,10 +341,10 @@ unsafe impl GlobalAlloc for NexoAllocator {
         // rounded to the alignment.
         let new_layout = unsafe { Layout::from_size_align_unchecked(new_size, layout.align()) };
         if in_pool(ptr) {
-            // SAFETY: pool pointer with this alignment (see dealloc).
-            if let Some(p) =
-                with_pool(|t| unsafe { t.reallocate(NonNull::new_unchecked(ptr), new_layout) })
-            {
+            if let Some(p) = with_pool(|t| {
+                // SAFETY: pool pointer with this alignment (see dealloc).
+                unsafe { t.reallocate(NonNull::new_unchecked(ptr), new_layout) }
+            }) {
                 IN_USE.fetch_sub(layout.size(), Ordering::Relaxed);
                 note_alloc(new_size);
                 count(new_size, false);

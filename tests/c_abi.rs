@@ -115,13 +115,29 @@ fn run(cmd: &mut Command, what: &str) -> String {
     text
 }
 
-fn programs(dir: &Path, extra: &[&str]) -> Vec<(PathBuf, Vec<String>)> {
+/// The examples and the bad-input test, with their arguments. `tiny`: run them on the tiny
+/// contract model (`models/tiny/`) — what the sanitizer and valgrind runs check is the
+/// handling of memory and arguments, not depth, and the shipped network costs minutes under
+/// valgrind; the plain run keeps the embedded network.
+fn programs(dir: &Path, extra: &[&str], tiny: bool) -> Vec<(PathBuf, Vec<String>)> {
     let rig = small_rig(dir).display().to_string();
-    let models = root().join("models");
+    let models = root().join(if tiny { "models/tiny" } else { "models" });
+    let net = models
+        .join(if tiny {
+            "nexo-tiny.onnx"
+        } else {
+            "nexo-small.onnx"
+        })
+        .display()
+        .to_string();
+    let mut example_args = vec!["2".to_string(), rig.clone()];
+    if tiny {
+        example_args.push(net.clone());
+    }
     vec![
         (
             compile("cbindings/examples/infer.c", &dir.join("infer_c"), extra),
-            vec!["2".into(), rig.clone()],
+            example_args.clone(),
         ),
         (
             compile(
@@ -129,15 +145,11 @@ fn programs(dir: &Path, extra: &[&str]) -> Vec<(PathBuf, Vec<String>)> {
                 &dir.join("infer_cpp"),
                 extra,
             ),
-            vec!["2".into(), rig.clone()],
+            example_args,
         ),
         (
             compile("cbindings/tests/bad_input.c", &dir.join("bad_input"), extra),
-            vec![
-                models.join("nexo-small.onnx").display().to_string(),
-                models.join("erpe_mlp.onnx").display().to_string(),
-                rig,
-            ],
+            vec![net, models.join("erpe_mlp.onnx").display().to_string(), rig],
         ),
     ]
 }
@@ -145,7 +157,7 @@ fn programs(dir: &Path, extra: &[&str]) -> Vec<(PathBuf, Vec<String>)> {
 #[test]
 fn examples_and_bad_input_build_warning_free_and_pass() {
     let dir = workdir("plain");
-    for (bin, args) in programs(&dir, &[]) {
+    for (bin, args) in programs(&dir, &[], false) {
         let out = run(Command::new(&bin).args(&args), &bin.display().to_string());
         if bin.ends_with("bad_input") {
             assert!(out.contains("0 failures"), "{out}");
@@ -163,7 +175,7 @@ fn examples_and_bad_input_build_warning_free_and_pass() {
 #[test]
 fn under_address_and_undefined_behaviour_sanitizers() {
     let dir = workdir("asan");
-    for (bin, args) in programs(&dir, &SANITIZE) {
+    for (bin, args) in programs(&dir, &SANITIZE, true) {
         let out = run(
             Command::new(&bin)
                 .args(&args)
@@ -191,7 +203,7 @@ fn valgrind(index: usize) {
         panic!("valgrind is not installed (apt-get install valgrind)");
     }
     let dir = workdir(&format!("valgrind{index}"));
-    let (bin, mut args) = programs(&dir, &[]).swap_remove(index);
+    let (bin, mut args) = programs(&dir, &[], true).swap_remove(index);
     if index < 2 {
         args[0] = "1".into(); // one frame is enough under valgrind
     }

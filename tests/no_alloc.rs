@@ -102,10 +102,8 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
     }
     let mut cfg = std::mem::MaybeUninit::<nexo_runtime_config>::uninit();
     // SAFETY: a valid out-pointer; config_init writes the whole struct.
-    assert_eq!(
-        unsafe { nexo_runtime_config_init(cfg.as_mut_ptr()) },
-        nexo_status::Ok
-    );
+    let st = unsafe { nexo_runtime_config_init(cfg.as_mut_ptr()) };
+    assert_eq!(st, nexo_status::Ok);
     // SAFETY: initialized just above.
     let mut cfg = unsafe { cfg.assume_init() };
     cfg.cameras = &cam;
@@ -117,10 +115,8 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
     assert_eq!(unsafe { nexo_runtime_new(&cfg, &mut rt) }, nexo_status::Ok);
     let mut info = nexo_runtime_info::default();
     // SAFETY: live handle, valid out-pointer.
-    assert_eq!(
-        unsafe { nexo_runtime_get_info(rt, &mut info) },
-        nexo_status::Ok
-    );
+    let st = unsafe { nexo_runtime_get_info(rt, &mut info) };
+    assert_eq!(st, nexo_status::Ok);
     let mut depth = vec![0f32; info.output_len];
     let mut native = vec![0f32; info.native_output_len];
     let images: Vec<nexo_image> = frames

@@ -19,12 +19,14 @@ static void fail(const char *what, nexo_status s) {
 int main(int argc, char **argv) {
   int frames = argc > 1 ? atoi(argv[1]) : 3;
   const char *rig = argc > 2 ? argv[2] : "nuscenes";
+  const char *model = argc > 3 ? argv[3] : NULL; /* NULL: the embedded f32 network */
   printf("nexo %s (ABI %u.%u.%u)\n", nexo_version(), NEXO_VERSION_MAJOR, NEXO_VERSION_MINOR, NEXO_VERSION_PATCH);
 
   nexo_runtime_config cfg;
   nexo_status s = nexo_runtime_config_init(&cfg);
   if (s != NEXO_STATUS_OK) fail("nexo_runtime_config_init", s);
   cfg.rig = rig;
+  cfg.model_path = model;
   cfg.pool_bytes = (size_t)256 << 20;
   cfg.warmup_frames = 1;
   nexo_runtime *rt = NULL;

@@ -11,10 +11,12 @@
 int main(int argc, char **argv) {
   int frames = argc > 1 ? std::atoi(argv[1]) : 3;
   const char *rig = argc > 2 ? argv[2] : "nuscenes";
+  const char *model = argc > 3 ? argv[3] : nullptr;  // nullptr: the embedded f32 network
   char err[512];
 
   nexo_runtime_config cfg = nexo::default_config();
   cfg.rig = rig;
+  cfg.model_path = model;
   cfg.pool_bytes = std::size_t{256} << 20;
   cfg.warmup_frames = 1;
   nexo::Runtime rt;

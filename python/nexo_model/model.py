@@ -13,6 +13,7 @@ is a MatMul with tent weights (no GridSample), the head upsamples with ConvTrans
 PixelShuffle (DepthToSpace), never Resize.
 """
 import math
+import os
 
 import torch
 import torch.nn as nn
@@ -20,13 +21,19 @@ import torch.nn.functional as F
 
 from .erpe import FOURIER_DIM
 
-IMG_W, IMG_H = 288, 160
+# NEXO_MODEL_SIZE=tiny (read at import) builds the same architecture at 64x32 input, 16
+# channels and 32 anchors: models/tiny/, the contract model the soak, the fuzz target of the
+# C ABI and the slow-instrumented tests run (untrained; its depth means nothing).
+SIZE = os.environ.get("NEXO_MODEL_SIZE", "small")
+if SIZE not in ("small", "tiny"):
+    raise ValueError(f"NEXO_MODEL_SIZE={SIZE!r}: expected small or tiny")
+IMG_W, IMG_H = (288, 160) if SIZE == "small" else (64, 32)
 PATCH = 16
-COLS, ROWS = IMG_W // PATCH, IMG_H // PATCH  # 18, 10
-N_TOK = COLS * ROWS  # 180
-WIDTH = 64
+COLS, ROWS = IMG_W // PATCH, IMG_H // PATCH  # 18, 10 (tiny: 4, 2)
+N_TOK = COLS * ROWS  # 180 (tiny: 8)
+WIDTH = 64 if SIZE == "small" else 16
 HEADS = 2
-ANCHORS = 256
+ANCHORS = 256 if SIZE == "small" else 32
 DEPTH_MIN, DEPTH_MAX = 0.1, 150.0
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)

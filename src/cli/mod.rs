@@ -7,6 +7,7 @@ mod gate_cmd;
 mod infer_cmd;
 mod rig_cmd;
 mod sidecar_cmd;
+mod soak_cmd;
 mod synth_cmd;
 mod transport_cmd;
 
@@ -41,6 +42,9 @@ pub enum Command {
     Transport(transport_cmd::TransportArgs),
     /// Start a sidecar and a synthetic camera publisher; print throughput and latency.
     Demo(sidecar_cmd::DemoArgs),
+    /// Soak a sidecar process: many frames, calibration swaps, publisher restarts; report
+    /// resident memory, /dev/shm, loop allocations and unanswered frames.
+    Soak(soak_cmd::SoakArgs),
     /// (internal) Publish synthetic frames to a sidecar and collect depth.
     #[command(hide = true)]
     Publish(sidecar_cmd::PublishArgs),
@@ -64,6 +68,7 @@ pub fn run(cli: Cli) -> Result<(), String> {
         Command::Sidecar(a) => sidecar_cmd::run_sidecar(a),
         Command::Transport(a) => transport_cmd::run(a),
         Command::Demo(a) => sidecar_cmd::run_demo(a),
+        Command::Soak(a) => soak_cmd::soak_cmd(a),
         Command::Publish(a) => sidecar_cmd::publish_cmd(a),
         Command::Frames(a) => bench_cmd::run_frames(a),
     }

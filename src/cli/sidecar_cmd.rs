@@ -94,11 +94,20 @@ pub struct PublishArgs {
     /// Print a live line per second.
     #[arg(long)]
     pub live: bool,
+    /// After each frame, wait for its answer (depth or drop record) instead of pacing at
+    /// `hz`: as fast as the sidecar goes, every frame accounted for (the soak).
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Every k frames, send a new calibration (the rig, then the rig with every camera
+    /// turned 1° to the left, alternating); 0 = never.
+    #[arg(long, default_value_t = 0)]
+    pub swap_every: u64,
 }
 
 #[derive(Default)]
 struct Tally {
     sent: u64,
+    swaps: u64,
     ok: u64,
     dropped: u64,
     transport_us: Vec<f64>,
@@ -114,9 +123,14 @@ fn pct(v: &mut [f64], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
-fn take_depth(client: &mut Client, t: &mut Tally, wait: Option<Duration>) -> Result<bool, String> {
+/// Takes one depth sample if there is one within `wait`: `Some(its sequence)`.
+fn take_depth(
+    client: &mut Client,
+    t: &mut Tally,
+    wait: Option<Duration>,
+) -> Result<Option<u64>, String> {
     match client.receive_depth(wait).map_err(|e| e.to_string())? {
-        None => Ok(false),
+        None => Ok(None),
         Some(d) => {
             let h = *d.header();
             let now = now_us();
@@ -129,9 +143,20 @@ fn take_depth(client: &mut Client, t: &mut Tally, wait: Option<Duration>) -> Res
             } else {
                 t.dropped += 1;
             }
-            Ok(true)
+            Ok(Some(h.sequence))
         }
     }
+}
+
+/// The rig with every camera turned `deg` degrees to the left about the ego z axis.
+pub fn yawed(rig: &Rig, deg: f64) -> Rig {
+    let turn = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), deg.to_radians());
+    let mut r = rig.clone();
+    for c in r.cameras.iter_mut() {
+        c.rotation = turn * c.rotation;
+        c.translation = turn * c.translation;
+    }
+    r
 }
 
 /// Publishes synthetic frames at `hz` and collects the depth that comes back.
@@ -144,7 +169,13 @@ pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
     let mut t = Tally::default();
     let start = Instant::now();
     let mut last_live = Instant::now();
+    let turned = yawed(&rig, 1.0);
     for i in 0..a.frames {
+        if a.swap_every > 0 && i > 0 && i % a.swap_every == 0 {
+            t.swaps += 1;
+            let next = if t.swaps % 2 == 1 { &turned } else { &rig };
+            client.send_calibration(next).map_err(|e| e.to_string())?;
+        }
         let f = &frames[(i % 2) as usize];
         let mut loan = client.loan_frame().map_err(|e| e.to_string())?;
         for (c, img) in f.images.iter().enumerate() {
@@ -155,10 +186,19 @@ pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
         if a.malformed_every > 0 && (i + 1) % a.malformed_every == 0 {
             loan.header_mut().lidar_offset = u64::MAX / 2; // does not fit the slice
         }
-        client
+        let seq = client
             .publish(loan, now_us(), n)
             .map_err(|e| e.to_string())?;
         t.sent += 1;
+        if a.lockstep {
+            let give_up = Instant::now() + Duration::from_secs(10);
+            while Instant::now() < give_up {
+                if take_depth(&mut client, &mut t, Some(Duration::from_millis(100)))? == Some(seq) {
+                    break;
+                }
+            }
+            continue;
+        }
         let due = start + period * (i as u32 + 1);
         while !a.no_receive && Instant::now() < due {
             let left = due.saturating_duration_since(Instant::now());
@@ -198,6 +238,7 @@ pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
         "depth_transport_p99_us": pct(&mut t.back_us, 0.99),
         "e2e_p50_ms": pct(&mut t.e2e_ms, 0.5),
         "e2e_p99_ms": pct(&mut t.e2e_ms, 0.99),
+        "calibrations_sent": t.swaps,
         "sidecar_inferred": stats.map(|s| s.inferred),
         "sidecar_loop_allocations": stats.map(|s| s.loop_allocations),
     }))
@@ -273,6 +314,8 @@ pub fn run_demo(a: DemoArgs) -> Result<(), String> {
         no_receive: false,
         json: a.json,
         live: !a.json,
+        lockstep: false,
+        swap_every: 0,
     });
     // SIGTERM: the sidecar shuts down cleanly and prints its statistics.
     // std cannot send SIGTERM (only SIGKILL); the kill(1) command can, without unsafe.

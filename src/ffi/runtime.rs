@@ -453,7 +453,8 @@ pub unsafe extern "C" fn nexo_runtime_infer(
     stats: *mut nexo_frame_stats,
 ) -> nexo_status {
     boundary(|| {
-        let rt = runtime_mut(runtime)?;
+        // The frame's pointers and sizes are checked before the handle is touched, so
+        // the checks can run (under Miri too) without a model.
         if frame.is_null() {
             return Err(Fail::Null("frame"));
         }
@@ -506,6 +507,7 @@ pub unsafe extern "C" fn nexo_runtime_infer(
             out_slice(o.depth, o.depth_capacity, "depth")?.ok_or(Fail::Null("out.depth"))?;
         let confidence = out_slice(o.confidence, o.confidence_capacity, "confidence")?;
         let native_depth = out_slice(o.native_depth, o.native_capacity, "native_depth")?;
+        let rt = runtime_mut(runtime)?;
         let view = FrameView {
             cameras: &cams,
             lidar,

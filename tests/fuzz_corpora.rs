@@ -1,0 +1,166 @@
+//! Replays the cargo-fuzz corpora (`fuzz/corpus/<target>/`) and crash reproducers
+//! (`fuzz/regressions/<target>/`) through the same checks the fuzz targets run
+//! (`fuzz/checks.rs`), so that what fuzzing found stays fixed in the README's test command.
+//! Fuzzing itself needs nightly and cargo-fuzz: see README "Reliability".
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::PathBuf;
+
+#[path = "../fuzz/checks.rs"]
+mod checks;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Every input of a target: corpus then reproducers, sorted by name (stable order).
+fn inputs(target: &str) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    for dir in ["fuzz/corpus", "fuzz/regressions"] {
+        let d = root().join(dir).join(target);
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        let mut files: Vec<PathBuf> = rd.map(|e| e.unwrap().path()).collect();
+        files.sort();
+        for f in files {
+            let bytes = std::fs::read(&f).unwrap();
+            out.push((f, bytes));
+        }
+    }
+    out
+}
+
+/// Replays every input; at least one must be accepted, so that the corpus keeps reaching
+/// past the first rejection.
+fn replay(target: &str, min_inputs: usize, check: impl Fn(&[u8]) -> bool) {
+    let all = inputs(target);
+    assert!(
+        all.len() >= min_inputs,
+        "{target}: {} inputs in fuzz/corpus and fuzz/regressions, expected at least {min_inputs}",
+        all.len()
+    );
+    let mut failed = Vec::new();
+    let mut accepted = 0;
+    for (path, data) in &all {
+        match catch_unwind(AssertUnwindSafe(|| check(data))) {
+            Ok(ok) => accepted += ok as usize,
+            Err(_) => failed.push(path.display().to_string()),
+        }
+    }
+    assert!(failed.is_empty(), "{target}: failing inputs {failed:#?}");
+    assert!(accepted > 0, "{target}: no input of {} accepted", all.len());
+}
+
+#[test]
+fn rig_toml_corpus() {
+    replay("rig_toml", 2, checks::rig_toml);
+}
+
+#[test]
+fn nuscenes_tables_corpus() {
+    replay("nuscenes_tables", 2, checks::nuscenes_tables);
+}
+
+#[test]
+fn ros_yaml_corpus() {
+    replay("ros_yaml", 2, checks::ros_yaml);
+}
+
+#[test]
+fn frame_header_corpus() {
+    replay("frame_header", 2, checks::frame_header);
+}
+
+#[test]
+fn c_abi_infer_corpus() {
+    let h = checks::AbiHarness::new(&root().join("models/tiny"));
+    replay("c_abi_infer", 2, |d| checks::c_abi_infer(&h, d));
+}
+
+/// The seeds the corpora started from (valid inputs of each kind):
+/// `cargo test --test fuzz_corpora -- --ignored write_seeds`.
+#[test]
+#[ignore]
+fn write_seeds() {
+    use nexo::calib::{rig_to_toml, shipped_rig};
+    use nexo::ipc::pack;
+    let put = |target: &str, name: &str, bytes: &[u8]| {
+        let d = root().join("fuzz/corpus").join(target);
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join(format!("seed-{name}")), bytes).unwrap();
+    };
+    for name in ["nuscenes", "ddad", "waymo5"] {
+        let rig = shipped_rig(name).unwrap();
+        put("rig_toml", name, rig_to_toml(&rig).as_bytes());
+        let calib: Vec<_> = rig
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                let q = c.quaternion();
+                serde_json::json!({"token": format!("c{i}"), "sensor_token": format!("s{i}"),
+                    "translation": [c.translation.x, c.translation.y, c.translation.z],
+                    "rotation": [q.w, q.i, q.j, q.k],
+                    "camera_intrinsic": [[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]]})
+            })
+            .collect();
+        let sensors: Vec<_> = rig
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| serde_json::json!({"token": format!("s{i}"), "channel": c.name, "modality": "camera"}))
+            .collect();
+        let mut t = serde_json::Value::from(calib).to_string().into_bytes();
+        t.push(0);
+        t.extend(serde_json::Value::from(sensors).to_string().bytes());
+        put("nuscenes_tables", name, &t);
+        let sizes: Vec<(u32, u32)> = rig.cameras.iter().map(|c| (c.width, c.height)).collect();
+        let (h, len) = pack(&sizes, 34_000, 4);
+        let mut b = checks::header_bytes(&h);
+        b.push(0);
+        b.extend((len as u64).to_le_bytes());
+        b.push(sizes.len() as u8);
+        for (w, hh) in &sizes {
+            b.extend(w.to_le_bytes());
+            b.extend(hh.to_le_bytes());
+        }
+        put("frame_header", name, &b);
+    }
+    put(
+        "rig_toml",
+        "matrix",
+        b"[[camera]]\nname = \"front\"\nwidth = 640\nheight = 480\nfx = 500.0\nfy = 500.0\n\
+          cx = 319.5\ncy = 239.5\nrotation_matrix = [0, 0, 1, -1, 0, 0, 0, -1, 0]\n\
+          translation = [1.5, 0.0, 1.6]\n",
+    );
+    let info = "image_width: 1600\nimage_height: 900\ncamera_name: front\n\
+        camera_matrix:\n  rows: 3\n  cols: 3\n  data: [1266.4, 0.0, 816.3, 0.0, 1266.4, 491.5, 0.0, 0.0, 1.0]\n";
+    let info2 =
+        "height: 900\nwidth: 1600\nk: [1266.4, 0.0, 816.3, 0.0, 1266.4, 491.5, 0.0, 0.0, 1.0]\n";
+    let ext = "translation: {x: 1.70, y: 0.02, z: 1.51}\nrotation: {x: -0.5030, y: 0.4997, z: -0.4973, w: 0.4998}\n";
+    for (i, inf) in [info, info2].iter().enumerate() {
+        let mut t = inf.as_bytes().to_vec();
+        t.push(0);
+        t.extend(ext.bytes());
+        put("ros_yaml", &format!("{i}"), &t);
+    }
+    // C ABI: valid frames (flags: only "native_depth NULL", as the harness's runtime has no
+    // native output; the rig's camera count, native sizes, packed strides, RGB), with no
+    // LiDAR, 1e6 points, and 300 points; exact capacities; some content.
+    for (i, lidar) in [vec![4u8, 0], vec![4, 1], vec![4, 3, 44, 1]]
+        .iter()
+        .enumerate()
+    {
+        let mut b = (1u32 << 23).to_le_bytes().to_vec();
+        b.push(1);
+        for _ in 0..6 {
+            b.extend([4, 4, 3, 0]);
+        }
+        b.extend(lidar);
+        b.extend([0u8; 8]);
+        b.extend([4, 4, 4]);
+        b.extend(b"nexo fuzz seed");
+        put("c_abi_infer", &format!("{i}"), &b);
+    }
+}
