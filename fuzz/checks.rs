@@ -3,7 +3,8 @@
 //! the README's test command. A check returns whether the input was accepted, or panics; libFuzzer reports a panic
 //! (and AddressSanitizer an out-of-bounds access) as a crash.
 //!
-//! Only `std` and `nexo` are used here, so both crates can `#[path]`-include this file.
+//! Only `std`, `nexo` and `serde_json` are used here, so both crates can `#[path]`-include
+//! this file.
 
 #![allow(dead_code)]
 
@@ -52,6 +53,33 @@ impl<'a> Bytes<'a> {
     pub fn rest(&self) -> &'a [u8] {
         &self.data[self.pos.min(self.data.len())..]
     }
+}
+
+/// A rig as nuScenes `calibrated_sensor.json` and `sensor.json` texts (one camera per
+/// channel): the seeds of `nuscenes_tables` and the mutation test's starting point.
+pub fn nuscenes_json(rig: &nexo::calib::Rig) -> (String, String) {
+    let calib: Vec<_> = rig
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let q = c.quaternion();
+            serde_json::json!({"token": format!("c{i}"), "sensor_token": format!("s{i}"),
+                "translation": [c.translation.x, c.translation.y, c.translation.z],
+                "rotation": [q.w, q.i, q.j, q.k],
+                "camera_intrinsic": [[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]]})
+        })
+        .collect();
+    let sensors: Vec<_> = rig
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| serde_json::json!({"token": format!("s{i}"), "channel": c.name, "modality": "camera"}))
+        .collect();
+    (
+        serde_json::Value::from(calib).to_string(),
+        serde_json::Value::from(sensors).to_string(),
+    )
 }
 
 /// Splits at the first NUL byte: two texts for the importers that take two files.
@@ -252,28 +280,7 @@ impl AbiHarness {
         let rig = nexo::calib::shipped_rig("nuscenes")
             .unwrap()
             .resized(width, height);
-        let cams: Vec<nexo_camera> = rig
-            .cameras
-            .iter()
-            .map(|c| {
-                let q = c.quaternion();
-                let mut name = [0 as std::ffi::c_char; NEXO_CAMERA_NAME_LEN];
-                for (d, s) in name.iter_mut().zip(c.name.bytes()) {
-                    *d = s as std::ffi::c_char;
-                }
-                nexo_camera {
-                    name,
-                    width: c.width,
-                    height: c.height,
-                    fx: c.fx,
-                    fy: c.fy,
-                    cx: c.cx,
-                    cy: c.cy,
-                    rotation: [q.w, q.i, q.j, q.k],
-                    translation: [c.translation.x, c.translation.y, c.translation.z],
-                }
-            })
-            .collect();
+        let cams: Vec<nexo_camera> = rig.cameras.iter().map(nexo_camera::from).collect();
         let net = std::ffi::CString::new(
             model_dir
                 .join("nexo-tiny.onnx")

@@ -93,27 +93,10 @@ fn write_seeds() {
     for name in ["nuscenes", "ddad", "waymo5"] {
         let rig = shipped_rig(name).unwrap();
         put("rig_toml", name, rig_to_toml(&rig).as_bytes());
-        let calib: Vec<_> = rig
-            .cameras
-            .iter()
-            .enumerate()
-            .map(|(i, c)| {
-                let q = c.quaternion();
-                serde_json::json!({"token": format!("c{i}"), "sensor_token": format!("s{i}"),
-                    "translation": [c.translation.x, c.translation.y, c.translation.z],
-                    "rotation": [q.w, q.i, q.j, q.k],
-                    "camera_intrinsic": [[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]]})
-            })
-            .collect();
-        let sensors: Vec<_> = rig
-            .cameras
-            .iter()
-            .enumerate()
-            .map(|(i, c)| serde_json::json!({"token": format!("s{i}"), "channel": c.name, "modality": "camera"}))
-            .collect();
-        let mut t = serde_json::Value::from(calib).to_string().into_bytes();
+        let (calib, sensors) = checks::nuscenes_json(&rig);
+        let mut t = calib.into_bytes();
         t.push(0);
-        t.extend(serde_json::Value::from(sensors).to_string().bytes());
+        t.extend(sensors.bytes());
         put("nuscenes_tables", name, &t);
         let sizes: Vec<(u32, u32)> = rig.cameras.iter().map(|c| (c.width, c.height)).collect();
         let (h, len) = pack(&sizes, 34_000, 4);

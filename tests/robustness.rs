@@ -10,6 +10,9 @@ use nexo::calib::{nuscenes, parse_rig_toml, rig_to_toml, ros, shipped_rig};
 use nexo::ipc::{nexo_frame_header, pack};
 use nexo::synth::rng::Rng;
 
+#[path = "../fuzz/checks.rs"]
+mod checks;
+
 /// Values that break arithmetic: 0, 1, boundaries and their neighbours, huge.
 fn nasty(r: &mut Rng) -> u64 {
     const V: [u64; 12] = [
@@ -163,26 +166,7 @@ fn corrupted_rig_files_give_typed_errors_or_valid_rigs() {
 #[test]
 fn corrupted_nuscenes_and_ros_tables_never_panic() {
     let rig = shipped_rig("nuscenes").unwrap();
-    let calib: Vec<_> = rig
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(i, c)| {
-            let q = c.quaternion();
-            serde_json::json!({"token": format!("c{i}"), "sensor_token": format!("s{i}"),
-                "translation": [c.translation.x, c.translation.y, c.translation.z],
-                "rotation": [q.w, q.i, q.j, q.k],
-                "camera_intrinsic": [[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]]})
-        })
-        .collect();
-    let sensors: Vec<_> = rig
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(i, c)| serde_json::json!({"token": format!("s{i}"), "channel": c.name, "modality": "camera"}))
-        .collect();
-    let calib = serde_json::Value::from(calib).to_string();
-    let sensors = serde_json::Value::from(sensors).to_string();
+    let (calib, sensors) = checks::nuscenes_json(&rig);
     nuscenes::import_nuscenes(&calib, &sensors, 1600, 900).unwrap();
     let info =
         "height: 900\nwidth: 1600\nk: [1266.4, 0.0, 816.3, 0.0, 1266.4, 491.5, 0.0, 0.0, 1.0]\n";

@@ -312,28 +312,8 @@ pub unsafe extern "C" fn nexo_runtime_camera(
         let c = rig.cameras.get(index).ok_or_else(|| {
             Fail::Invalid(format!("camera index {index} out of 0..{}", rig.len()))
         })?;
-        let mut name = [0 as c_char; NEXO_CAMERA_NAME_LEN];
-        for (d, s) in name
-            .iter_mut()
-            .zip(c.name.bytes().take(NEXO_CAMERA_NAME_LEN - 1))
-        {
-            *d = s as c_char;
-        }
-        let q = c.quaternion();
-        let q = q.quaternion();
-        let v = nexo_camera {
-            name,
-            width: c.width,
-            height: c.height,
-            fx: c.fx,
-            fy: c.fy,
-            cx: c.cx,
-            cy: c.cy,
-            rotation: [q.w, q.i, q.j, q.k],
-            translation: [c.translation.x, c.translation.y, c.translation.z],
-        };
         // SAFETY: non-null and writable (contract).
-        unsafe { camera.write(v) };
+        unsafe { camera.write(nexo_camera::from(c)) };
         Ok(())
     })
 }

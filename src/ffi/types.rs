@@ -29,6 +29,32 @@ pub struct nexo_camera {
     pub translation: [f64; 3],
 }
 
+impl From<&crate::calib::Camera> for nexo_camera {
+    /// The C struct of a camera (name truncated to `NEXO_CAMERA_NAME_LEN − 1` bytes).
+    fn from(c: &crate::calib::Camera) -> nexo_camera {
+        let mut name = [0 as c_char; NEXO_CAMERA_NAME_LEN];
+        for (d, s) in name
+            .iter_mut()
+            .zip(c.name.bytes().take(NEXO_CAMERA_NAME_LEN - 1))
+        {
+            *d = s as c_char;
+        }
+        let q = c.quaternion();
+        let q = q.quaternion();
+        nexo_camera {
+            name,
+            width: c.width,
+            height: c.height,
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            rotation: [q.w, q.i, q.j, q.k],
+            translation: [c.translation.x, c.translation.y, c.translation.z],
+        }
+    }
+}
+
 /// Network precision of the embedded models.
 #[repr(u32)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
