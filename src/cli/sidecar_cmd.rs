@@ -247,15 +247,7 @@ pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
 pub fn publish_cmd(a: PublishArgs) -> Result<(), String> {
     let json_out = a.json;
     let r = run_publish(a)?;
-    if json_out {
-        println!("{r}");
-    } else {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?
-        );
-    }
-    Ok(())
+    print_result(&r, json_out)
 }
 
 #[derive(Args, Debug)]
@@ -272,35 +264,79 @@ pub struct DemoArgs {
     model: String,
 }
 
+/// A `nexo sidecar` child process of this executable, started and ready.
+pub struct SidecarProcess {
+    child: std::process::Child,
+    out: BufReader<std::process::ChildStdout>,
+    /// The sidecar's "ready" line.
+    pub ready: String,
+}
+
+impl SidecarProcess {
+    /// Starts `nexo sidecar <args>` and waits for its ready line.
+    pub fn start(args: &[&str]) -> Result<SidecarProcess, String> {
+        let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+        let mut child = Command::new(exe)
+            .arg("sidecar")
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(|e| format!("starting the sidecar: {e}"))?;
+        let mut out = BufReader::new(child.stdout.take().ok_or("no sidecar stdout")?);
+        let mut ready = String::new();
+        let _ = out.read_line(&mut ready);
+        if !ready.starts_with("sidecar ready") {
+            let _ = child.kill();
+            let _ = child.wait();
+            return Err(format!("sidecar did not start: {ready:?}"));
+        }
+        Ok(SidecarProcess { child, out, ready })
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// SIGTERM: the sidecar shuts down cleanly; returns the statistics it prints last
+    /// (`Null` if it printed none). std can only SIGKILL; kill(1) sends SIGTERM without
+    /// unsafe code.
+    pub fn stop(mut self) -> serde_json::Value {
+        let _ = Command::new("kill")
+            .arg("-TERM")
+            .arg(self.child.id().to_string())
+            .status();
+        let mut last = String::new();
+        for l in self.out.by_ref().lines().map_while(Result::ok) {
+            last = l;
+        }
+        let _ = self.child.wait();
+        serde_json::from_str(&last).unwrap_or(serde_json::Value::Null)
+    }
+}
+
+/// Prints a command's JSON result: one line with `--json`, pretty otherwise.
+pub fn print_result(r: &serde_json::Value, one_line: bool) -> Result<(), String> {
+    if one_line {
+        println!("{r}");
+    } else {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(r).map_err(|e| e.to_string())?
+        );
+    }
+    Ok(())
+}
+
 /// A sidecar process and a synthetic camera publisher, in one command.
 pub fn run_demo(a: DemoArgs) -> Result<(), String> {
     let service = format!("nexo/demo-{}", std::process::id());
-    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-    let mut child = Command::new(exe)
-        .args([
-            "sidecar",
-            "--rig",
-            &a.rig,
-            "--model",
-            &a.model,
-            "--service",
-            &service,
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .map_err(|e| format!("starting the sidecar: {e}"))?;
-    let mut out = BufReader::new(child.stdout.take().ok_or("no sidecar stdout")?);
-    let mut line = String::new();
-    out.read_line(&mut line).map_err(|e| e.to_string())?;
-    if !line.starts_with("sidecar ready") {
-        let _ = child.kill();
-        return Err(format!("sidecar did not start: {line:?}"));
-    }
+    let sidecar =
+        SidecarProcess::start(&["--rig", &a.rig, "--model", &a.model, "--service", &service])?;
     if !a.json {
         eprintln!(
             "{} — publishing {} frames at {} Hz",
-            line.trim(),
+            sidecar.ready.trim(),
             a.frames,
             a.hz
         );
@@ -317,28 +353,10 @@ pub fn run_demo(a: DemoArgs) -> Result<(), String> {
         lockstep: false,
         swap_every: 0,
     });
-    // SIGTERM: the sidecar shuts down cleanly and prints its statistics.
-    // std cannot send SIGTERM (only SIGKILL); the kill(1) command can, without unsafe.
-    let _ = Command::new("kill")
-        .arg("-TERM")
-        .arg(child.id().to_string())
-        .status();
-    let mut last = String::new();
-    for l in out.lines().map_while(Result::ok) {
-        last = l;
-    }
-    let _ = child.wait();
+    let stats = sidecar.stop();
     let mut r = r?;
-    if let Ok(sc) = serde_json::from_str::<serde_json::Value>(&last) {
-        r["sidecar"] = sc;
+    if !stats.is_null() {
+        r["sidecar"] = stats;
     }
-    if a.json {
-        println!("{r}");
-    } else {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?
-        );
-    }
-    Ok(())
+    print_result(&r, a.json)
 }

@@ -2,13 +2,14 @@
 //! publisher restarts, watching what a leak would show — the sidecar's resident memory, the
 //! files in /dev/shm, allocations in its frame loop, frames that go unanswered.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 
 use clap::Args;
 use nexo::calib::{resolve_rig, rig_to_toml};
 use serde_json::{json, Value};
+
+use super::sidecar_cmd::{print_result, SidecarProcess};
 
 #[derive(Args, Debug)]
 pub struct SoakArgs {
@@ -63,40 +64,23 @@ fn shm_usage() -> (u64, u64) {
         })
 }
 
-fn sigterm(child: &Child) {
-    // std can only SIGKILL; kill(1) sends SIGTERM without unsafe code.
-    let _ = Command::new("kill")
-        .arg("-TERM")
-        .arg(child.id().to_string())
-        .status();
-}
-
 fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> {
     let service = format!("nexo/soak-{}", std::process::id());
     let rig = rig_file.to_string_lossy().into_owned();
     let shm_before = shm_usage();
-    let mut sidecar = Command::new(exe)
-        .args(["sidecar", "--rig", &rig, "--model", &a.model])
-        .args([
-            "--service",
-            &service,
-            "--pool-mib",
-            "256",
-            "--deadline-ms",
-            "60000",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .map_err(|e| format!("starting the sidecar: {e}"))?;
-    let mut out = BufReader::new(sidecar.stdout.take().ok_or("no sidecar stdout")?);
-    let mut line = String::new();
-    let _ = out.read_line(&mut line);
-    if !line.starts_with("sidecar ready") {
-        let _ = sidecar.kill();
-        return Err(format!("sidecar did not start: {line:?}"));
-    }
-    let pid = sidecar.id();
+    let sidecar = SidecarProcess::start(&[
+        "--rig",
+        &rig,
+        "--model",
+        &a.model,
+        "--service",
+        &service,
+        "--pool-mib",
+        "256",
+        "--deadline-ms",
+        "60000",
+    ])?;
+    let pid = sidecar.pid();
     let (mut sent, mut answered, mut dropped, mut unanswered, mut swaps) = (0u64, 0, 0, 0, 0);
     let mut segments = Vec::new();
     let mut warm: Option<((u64, u64), (u64, u64))> = None;
@@ -155,17 +139,11 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
     }
     let end_rss = rss_kib(pid);
     let end_shm = shm_usage();
-    sigterm(&sidecar);
-    let mut last = String::new();
-    for l in out.lines().map_while(Result::ok) {
-        last = l;
-    }
-    let _ = sidecar.wait();
+    let sc = sidecar.stop();
     let shm_after = shm_usage();
     if let Some(f) = failure {
         return Err(f);
     }
-    let sc: Value = serde_json::from_str(&last).unwrap_or(Value::Null);
     let ((warm_rss, _), (warm_shm_files, warm_shm_bytes)) = warm.unwrap_or(((0, 0), (0, 0)));
     Ok(json!({
         "frames_sent": sent,
@@ -200,14 +178,5 @@ pub fn soak_cmd(a: SoakArgs) -> Result<(), String> {
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
     let r = run_soak(&a, &rig_file, &exe);
     let _ = std::fs::remove_file(&rig_file);
-    let r = r?;
-    if a.json {
-        println!("{r}");
-    } else {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?
-        );
-    }
-    Ok(())
+    print_result(&r?, a.json)
 }
