@@ -307,7 +307,7 @@ impl SidecarProcess {
             .arg(self.child.id().to_string())
             .status();
         let mut last = String::new();
-        for l in self.out.by_ref().lines().map_while(Result::ok) {
+        for l in (&mut self.out).lines().map_while(Result::ok) {
             last = l;
         }
         let _ = self.child.wait();
