@@ -1,7 +1,8 @@
-//! The pool allocator's bookkeeping on its own, without a model: so that Miri can run it
-//! (`MIRIFLAGS=-Zmiri-disable-stacked-borrows cargo +nightly miri test --test pool`, README
-//! "Reliability": with borrow tracking on, Miri is too slow on the pool's 2 MiB region) over every pointer the TLSF
-//! pool hands out, grows, shrinks, moves to the system allocator and takes back.
+//! The pool allocator's bookkeeping on its own, without a model: so that Miri can run it over
+//! every pointer the TLSF pool hands out, grows, shrinks, moves to the system allocator and
+//! takes back (`MIRIFLAGS=-Zmiri-disable-stacked-borrows cargo +nightly miri test --test
+//! pool`; with borrow tracking on, Miri is too slow on the pool's 2 MiB region: README
+//! "Reliability").
 //! One test: the pool is process-wide.
 
 use nexo::alloc::{pool_stats, reserve_pool, thread_counters, tract_scope};
