@@ -1,6 +1,7 @@
 //! Throughput micro-benches of the geometry layer: ERPE precompute (per calibration),
 //! anchor projection of a 34k-point HDL-32E sweep (per frame) and rendering one synthetic
-//! 6-camera frame at 288×160 (data generation).
+//! 6-camera frame at 288×160 (data generation; the tiled renderer and the per-ray reference
+//! side by side).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nexo::anchors::{AnchorConfig, AnchorProjector, BeamFilter, PointCloud};
@@ -60,6 +61,31 @@ fn benches(c: &mut Criterion) {
             nolidar.frame(i % 8).images.len()
         })
     });
+    // The renderer alone (no LiDAR, no world rebuild): tiles of 64 rays walking the BVH
+    // together against one ray at a time, on the same scene.
+    let world = nexo::synth::world::World::generate(3);
+    let scene = world.scene(0.0);
+    let pose = world.ego_pose(0.0);
+    let cams = rig.resized(288, 160).cameras;
+    let mut rgb = vec![0u8; 288 * 160 * 3];
+    let mut depth = vec![0f32; 288 * 160];
+    use nexo::synth::render::{render_camera, render_camera_per_ray};
+    use nexo::synth::world::{Pose, Scene};
+    type Render = fn(&Scene<'_>, &Pose, &nexo::calib::Camera, &mut [u8], &mut [f32], bool);
+    let renderers: [(&str, Render); 2] = [
+        ("render_6cam_288x160_tiled", render_camera),
+        ("render_6cam_288x160_per_ray", render_camera_per_ray),
+    ];
+    for (name, render) in renderers {
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                for cam in &cams {
+                    render(&scene, &pose, cam, &mut rgb, &mut depth, true);
+                }
+                depth[1000]
+            })
+        });
+    }
     g.finish();
 }
 

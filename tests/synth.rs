@@ -111,3 +111,65 @@ fn jitter_draws_valid_rigs_of_four_to_seven_cameras() {
     assert!(counts.iter().all(|n| (4..=7).contains(n)), "{counts:?}");
     assert!(counts.len() >= 3, "{counts:?}");
 }
+
+/// The tiled renderer (rays walking the BVH 64 at a time) against the one-ray-at-a-time
+/// reference on whole frames of two worlds, with shadows: depth must be identical (the same
+/// nearest distance per ray); colour may differ only where two surfaces lie at exactly the
+/// same distance (which one wins is traversal order), so nearly every pixel is identical.
+#[test]
+fn tiled_renderer_matches_the_per_ray_reference() {
+    use nexo::synth::render::{render_camera, render_camera_per_ray};
+    use nexo::synth::world::World;
+    let rig = shipped_rig("nuscenes").unwrap().resized(150, 86); // tiles cut at the edges
+    let (mut same, mut total) = (0usize, 0usize);
+    for (seed, t) in [(3u64, 0.0), (11, 2.5)] {
+        let world = World::generate(seed);
+        let scene = world.scene(t);
+        let pose = world.ego_pose(t);
+        for cam in &rig.cameras {
+            let n = (cam.width * cam.height) as usize;
+            let (mut rgb_a, mut depth_a) = (vec![0u8; 3 * n], vec![0f32; n]);
+            let (mut rgb_b, mut depth_b) = (vec![1u8; 3 * n], vec![1f32; n]);
+            render_camera(&scene, &pose, cam, &mut rgb_a, &mut depth_a, true);
+            render_camera_per_ray(&scene, &pose, cam, &mut rgb_b, &mut depth_b, true);
+            assert_eq!(depth_a, depth_b, "{}: depth differs", cam.name);
+            same += rgb_a
+                .chunks(3)
+                .zip(rgb_b.chunks(3))
+                .filter(|(a, b)| a == b)
+                .count();
+            total += n;
+        }
+    }
+    assert!(
+        same as f64 >= 0.999 * total as f64,
+        "{same} of {total} pixels equal"
+    );
+}
+
+/// The tiled LiDAR sweep against the one-ray-at-a-time reference: the same points.
+#[test]
+fn tiled_lidar_matches_the_per_ray_reference() {
+    use nexo::synth::lidar::{scan, scan_per_ray, LidarConfig};
+    use nexo::synth::rng::Rng;
+    use nexo::synth::world::World;
+    for (seed, t) in [(3u64, 0.0), (11, 2.5)] {
+        let world = World::generate(seed);
+        let scene = world.scene(t);
+        let pose = world.ego_pose(t);
+        let cfg = LidarConfig::default();
+        let a = scan(&scene, &pose, &cfg, &mut Rng::new(5));
+        let b = scan_per_ray(&scene, &pose, &cfg, &mut Rng::new(5));
+        assert_eq!(a.len(), b.len());
+        // Positions and rings identical; the intensity may differ only at exact ties.
+        let same = a.chunks(5).zip(b.chunks(5)).filter(|(p, q)| p == q).count();
+        for (p, q) in a.chunks(5).zip(b.chunks(5)) {
+            assert_eq!((p[0], p[1], p[2], p[4]), (q[0], q[1], q[2], q[4]));
+        }
+        assert!(
+            same as f64 >= 0.999 * (a.len() / 5) as f64,
+            "{same} of {}",
+            a.len() / 5
+        );
+    }
+}

@@ -1,6 +1,9 @@
 //! Ray-casting geometry: axis-aligned boxes, vertical cylinders and spheres in a binary
 //! bounding-volume hierarchy, plus the ground plane z = 0.
 
+mod tile;
+pub use tile::{pyramid_planes, RayTile, TILE_RAYS};
+
 pub type V3 = [f32; 3];
 
 #[inline]
@@ -323,15 +326,7 @@ impl Bvh {
         if self.nodes.is_empty() {
             return None;
         }
-        // Axis-parallel rays: a huge finite inverse keeps the slab arithmetic NaN-free.
-        let safe_inv = |x: f32| {
-            if x.abs() > 1e-20 {
-                1.0 / x
-            } else {
-                1e20f32.copysign(x)
-            }
-        };
-        let inv = [safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2])];
+        let inv = tile::safe_inv(d);
         let oi = [o[0] * inv[0], o[1] * inv[1], o[2] * inv[2]];
         let mut best: Option<(f32, V3, usize)> = None;
         let mut limit = tmax;

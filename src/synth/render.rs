@@ -3,7 +3,7 @@
 
 use nalgebra::Vector3;
 
-use super::bvh::{add_scaled, dot, V3};
+use super::bvh::{add_scaled, dot, pyramid_planes, RayTile, TILE_RAYS, V3};
 use super::rng::{fbm, hash01};
 use super::world::{Material, Pose, Scene};
 use crate::calib::Camera;
@@ -14,7 +14,12 @@ pub const MAX_DEPTH_RANGE: f32 = 300.0;
 /// Rotates an ego-frame vector into the world frame for `pose`.
 #[inline]
 pub fn ego_to_world_dir(pose: &Pose, v: &Vector3<f64>) -> V3 {
-    let (s, c) = pose.yaw.sin_cos();
+    yaw_rotate(pose.yaw.sin_cos(), v)
+}
+
+/// Rotates by the yaw whose (sin, cos) is `sc` (hoisted out of per-pixel loops).
+#[inline]
+fn yaw_rotate((s, c): (f64, f64), v: &Vector3<f64>) -> V3 {
     [
         (c * v.x - s * v.y) as f32,
         (s * v.x + c * v.y) as f32,
@@ -37,17 +42,22 @@ pub struct Hit {
     pub material: Option<Material>,
 }
 
-/// Nearest hit along a world-frame ray, or `None` (sky).
-pub fn trace(scene: &Scene<'_>, o: V3, d: V3) -> Option<Hit> {
-    let mut tmax = MAX_DEPTH_RANGE;
-    let mut ground = false;
+/// Where a ray stops if it meets no object: the ground (true) or the sky at
+/// [`MAX_DEPTH_RANGE`] (false).
+#[inline]
+pub(super) fn ground_limit(o: V3, d: V3) -> (f32, bool) {
     if d[2] < -1e-6 {
         let t = -o[2] / d[2];
-        if t > 0.0 && t < tmax {
-            tmax = t;
-            ground = true;
+        if t > 0.0 && t < MAX_DEPTH_RANGE {
+            return (t, true);
         }
     }
+    (MAX_DEPTH_RANGE, false)
+}
+
+/// Nearest hit along a world-frame ray, or `None` (sky).
+pub fn trace(scene: &Scene<'_>, o: V3, d: V3) -> Option<Hit> {
+    let (tmax, ground) = ground_limit(o, d);
     if let Some((t, n, i)) = scene.bvh.hit(o, d, tmax) {
         return Some(Hit {
             t,
@@ -62,6 +72,38 @@ pub fn trace(scene: &Scene<'_>, o: V3, d: V3) -> Option<Hit> {
         point: add_scaled(o, d, tmax),
         material: None,
     })
+}
+
+/// [`trace`] for a tile of rays from `o` inside the pyramid `planes`, pushed with the
+/// limits of [`ground_limit`] (`ground[k]`: ray k stops at the ground): `hits[k]` is what
+/// `trace` gives for ray k (the same distance; at an exact tie of two surfaces either).
+pub(super) fn trace_tile(
+    scene: &Scene<'_>,
+    o: V3,
+    planes: &[V3; 4],
+    tile: &mut RayTile,
+    ground: &[bool],
+    hits: &mut [Option<Hit>],
+) {
+    scene.bvh.hit_tile(o, planes, tile);
+    for k in 0..tile.len {
+        let (d, t) = (tile.dir[k], tile.tmax[k]);
+        hits[k] = if tile.shape[k] != u32::MAX {
+            Some(Hit {
+                t,
+                normal: tile.normal[k],
+                point: add_scaled(o, d, t),
+                material: Some(scene.materials[tile.shape[k] as usize]),
+            })
+        } else {
+            ground[k].then(|| Hit {
+                t,
+                normal: [0.0, 0.0, 1.0],
+                point: add_scaled(o, d, t),
+                material: None,
+            })
+        };
+    }
 }
 
 fn albedo(scene: &Scene<'_>, hit: &Hit) -> V3 {
@@ -148,28 +190,31 @@ pub fn sky_color(scene: &Scene<'_>, d: V3) -> V3 {
     c
 }
 
-/// Shaded colour of a hit: ambient + sun with a shadow ray, then haze.
-pub fn shade(scene: &Scene<'_>, hit: &Hit, d: V3, shadows: bool) -> V3 {
+/// Shadow rays leave a surface this far along its normal (no self-hit) towards the sun,
+/// and look this far.
+const SHADOW_OFFSET: f32 = 0.02;
+const SHADOW_RANGE: f32 = 200.0;
+
+/// Where the shadow ray of a hit starts, when the surface faces the sun (else it is unlit
+/// by the sun anyway).
+#[inline]
+fn shadow_origin(scene: &Scene<'_>, hit: &Hit) -> Option<V3> {
+    (dot(hit.normal, scene.world.sky.sun) > 0.0)
+        .then(|| add_scaled(hit.point, hit.normal, SHADOW_OFFSET))
+}
+
+/// Shaded colour of a hit: ambient + sun (none when `in_shadow`), then haze.
+pub fn shade(scene: &Scene<'_>, hit: &Hit, in_shadow: bool) -> V3 {
     let s = &scene.world.sky;
     let a = albedo(scene, hit);
     let ndl = dot(hit.normal, s.sun).max(0.0);
-    let lit = if ndl > 0.0 && shadows {
-        let o = add_scaled(hit.point, hit.normal, 0.02);
-        if scene.bvh.occluded(o, s.sun, 200.0) {
-            0.0
-        } else {
-            ndl
-        }
-    } else {
-        ndl
-    };
+    let lit = if in_shadow { 0.0 } else { ndl };
     let light = 0.42 + 0.68 * lit;
     let fog = 1.0 - (-hit.t / s.haze).exp();
     let mut c = [0.0; 3];
     for i in 0..3 {
         c[i] = (a[i] * light) * (1.0 - fog) + s.horizon[i] * fog;
     }
-    let _ = d;
     c
 }
 
@@ -178,7 +223,26 @@ fn to_u8(v: f32) -> u8 {
     (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
 }
 
+/// Colour of one pixel from its shaded radiance: exposure and per-pixel sensor noise,
+/// deterministic in the pixel and the scene seed.
+#[inline]
+fn write_pixel(scene: &Scene<'_>, u: usize, v: usize, w: usize, c: V3, rgb: &mut [u8]) {
+    let i = v * w + u;
+    let exposure = scene.world.sky.exposure;
+    let noise = (hash01(u as i64, v as i64, i as i64, scene.world.seed) - 0.5) * 0.02;
+    for k in 0..3 {
+        rgb[i * 3 + k] = to_u8(c[k] * exposure + noise);
+    }
+}
+
+/// Tile edge in pixels (tiles of [`TILE_RAYS`] rays).
+const TILE: usize = 8;
+
 /// Renders one camera: `rgb` is W·H·3 bytes (row-major, RGB), `depth` W·H metres.
+///
+/// Rays are cast in 8×8 tiles that walk the BVH together ([`crate::synth::bvh::RayTile`]):
+/// the same nearest hits and shadows as [`render_camera_per_ray`], a node tested once per
+/// tile instead of once per ray.
 pub fn render_camera(
     scene: &Scene<'_>,
     pose: &Pose,
@@ -191,7 +255,95 @@ pub fn render_camera(
     assert_eq!(rgb.len(), w * h * 3);
     assert_eq!(depth.len(), w * h);
     let o = ego_to_world_point(pose, &cam.translation);
-    let exposure = scene.world.sky.exposure;
+    let yaw = pose.yaw.sin_cos();
+    let dir = |u: f64, v: f64| yaw_rotate(yaw, &(cam.rotation * cam.ray_cam(u, v)));
+    let mut tile = RayTile::default();
+    let mut z = [0f32; TILE_RAYS];
+    let mut ground = [false; TILE_RAYS];
+    let mut hits: [Option<Hit>; TILE_RAYS] = std::array::from_fn(|_| None);
+    let mut origins = [[0f32; 3]; TILE_RAYS];
+    let mut shadowed_of = [usize::MAX; TILE_RAYS];
+    let mut occluded = [false; TILE_RAYS];
+    for ty in (0..h).step_by(TILE) {
+        let v1 = (ty + TILE).min(h);
+        for tx in (0..w).step_by(TILE) {
+            let u1 = (tx + TILE).min(w);
+            tile.clear();
+            for v in ty..v1 {
+                for u in tx..u1 {
+                    let rc = cam.ray_cam(u as f64, v as f64);
+                    let d = yaw_rotate(yaw, &(cam.rotation * rc));
+                    let (tmax, g) = ground_limit(o, d);
+                    z[tile.len] = rc.z as f32;
+                    ground[tile.len] = g;
+                    tile.push(d, tmax);
+                }
+            }
+            // The pyramid through the tile's outer pixel edges (half a pixel beyond the
+            // outermost pixel centres) holds every ray of the tile with room to spare.
+            let (a, b) = (tx as f64 - 0.5, u1 as f64 - 0.5);
+            let (c, e) = (ty as f64 - 0.5, v1 as f64 - 0.5);
+            let planes = pyramid_planes(
+                [dir(a, c), dir(b, c), dir(b, e), dir(a, e)],
+                dir(0.5 * (a + b), 0.5 * (c + e)),
+            );
+            trace_tile(scene, o, &planes, &mut tile, &ground, &mut hits);
+            let mut n_shadow = 0;
+            for k in 0..tile.len {
+                shadowed_of[k] = usize::MAX;
+                if let Some(p) = hits[k]
+                    .as_ref()
+                    .filter(|_| shadows)
+                    .and_then(|hit| shadow_origin(scene, hit))
+                {
+                    origins[n_shadow] = p;
+                    shadowed_of[k] = n_shadow;
+                    n_shadow += 1;
+                }
+            }
+            let sun = scene.world.sky.sun;
+            scene
+                .bvh
+                .occluded_tile(&origins[..n_shadow], sun, SHADOW_RANGE, &mut occluded);
+            let mut k = 0;
+            for v in ty..v1 {
+                for u in tx..u1 {
+                    let i = v * w + u;
+                    let c = match &hits[k] {
+                        Some(hit) => {
+                            depth[i] = hit.t * z[k];
+                            let j = shadowed_of[k];
+                            shade(scene, hit, j != usize::MAX && occluded[j])
+                        }
+                        None => {
+                            depth[i] = 0.0;
+                            sky_color(scene, tile.dir[k])
+                        }
+                    };
+                    write_pixel(scene, u, v, w, c, rgb);
+                    k += 1;
+                }
+            }
+        }
+    }
+}
+
+/// [`render_camera`] one ray at a time ([`trace`] and [`Bvh::occluded`] per pixel): the
+/// reference the tiled renderer is tested and benchmarked against.
+///
+/// [`Bvh::occluded`]: crate::synth::bvh::Bvh::occluded
+pub fn render_camera_per_ray(
+    scene: &Scene<'_>,
+    pose: &Pose,
+    cam: &Camera,
+    rgb: &mut [u8],
+    depth: &mut [f32],
+    shadows: bool,
+) {
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    assert_eq!(rgb.len(), w * h * 3);
+    assert_eq!(depth.len(), w * h);
+    let o = ego_to_world_point(pose, &cam.translation);
     for v in 0..h {
         for u in 0..w {
             let rc = cam.ray_cam(u as f64, v as f64);
@@ -200,18 +352,18 @@ pub fn render_camera(
             let c = match trace(scene, o, d) {
                 Some(hit) => {
                     depth[i] = hit.t * rc.z as f32;
-                    shade(scene, &hit, d, shadows)
+                    let in_shadow = shadows
+                        && shadow_origin(scene, &hit).is_some_and(|p| {
+                            scene.bvh.occluded(p, scene.world.sky.sun, SHADOW_RANGE)
+                        });
+                    shade(scene, &hit, in_shadow)
                 }
                 None => {
                     depth[i] = 0.0;
                     sky_color(scene, d)
                 }
             };
-            // Per-pixel sensor noise, deterministic in the pixel and the scene seed.
-            let noise = (hash01(u as i64, v as i64, i as i64, scene.world.seed) - 0.5) * 0.02;
-            for k in 0..3 {
-                rgb[i * 3 + k] = to_u8(c[k] * exposure + noise);
-            }
+            write_pixel(scene, u, v, w, c, rgb);
         }
     }
 }
