@@ -194,6 +194,7 @@ fn main() {
                 &PlanOptions {
                     threads: 1,
                     fused_attention: f,
+                    fused_prior: false,
                 },
             )
             .unwrap()

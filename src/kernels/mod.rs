@@ -1,6 +1,7 @@
 //! Low-level CPU control and kernels (the only place besides the allocator, FFI and IPC
 //! where `unsafe` appears).
 
+pub mod anchor_prior;
 pub mod attention;
 pub mod cpu;
 pub mod rows;

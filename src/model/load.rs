@@ -51,6 +51,9 @@ pub struct PlanOptions {
     /// Replace attention subgraphs by nexo's fused operator
     /// ([`super::passes::fused_attention`]).
     pub fused_attention: bool,
+    /// Replace the depth head's anchor prior by nexo's fused operator
+    /// ([`super::anchor_prior::fused_anchor_prior`]).
+    pub fused_prior: bool,
 }
 
 impl Default for PlanOptions {
@@ -58,6 +61,7 @@ impl Default for PlanOptions {
         PlanOptions {
             threads: 1,
             fused_attention: crate::runtime::RuntimeConfig::default().fused_attention,
+            fused_prior: crate::runtime::RuntimeConfig::default().fused_prior,
         }
     }
 }
@@ -79,6 +83,11 @@ pub struct NetworkPlan {
     pub softmax_rewrites: usize,
     /// Attention subgraphs replaced by [`super::attention::NexoAttention`].
     pub fused_attention: usize,
+    /// Anchor-prior subgraphs replaced by [`super::anchor_prior::NexoAnchorPrior`] (0 or 1).
+    pub fused_prior: usize,
+    /// How far the fused prior was from tract's subgraph in the load-time check (relative),
+    /// when the pass found one.
+    pub fused_prior_difference: Option<f32>,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -231,13 +240,19 @@ impl Network {
                 .set_outlet_fact(outlet, fact)
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
-        let mut fused = 0;
-        if options.fused_attention {
-            // The pattern is matched on the decluttered graph, where tract has folded the
+        let (mut fused, mut prior) = (0, (0, None));
+        if options.fused_attention || options.fused_prior {
+            // The patterns are matched on the decluttered graph, where tract has folded the
             // transposes around the attention MatMuls into EinSum axes.
             typed.declutter().map_err(tract_err(name, "decluttering"))?;
+        }
+        if options.fused_attention {
             fused = super::passes::fused_attention(&mut typed)
                 .map_err(tract_err(name, "attention pass"))?;
+        }
+        if options.fused_prior {
+            prior = super::anchor_prior::fused_anchor_prior(&mut typed, &self.contract)
+                .map_err(tract_err(name, "anchor prior pass"))?;
         }
         let mut optimized = typed
             .into_optimized()
@@ -254,6 +269,8 @@ impl Network {
             baked_erpe: baked,
             softmax_rewrites: rewritten,
             fused_attention: fused,
+            fused_prior: prior.0,
+            fused_prior_difference: prior.1,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

@@ -53,6 +53,7 @@ pub struct CalibrationPreparer {
     pub(crate) mode: ErpeMode,
     pub(crate) threads: usize,
     pub(crate) fused_attention: bool,
+    pub(crate) fused_prior: bool,
     pub(crate) generation: AtomicU64,
     pub(crate) ring: bool,
 }
@@ -75,6 +76,7 @@ impl CalibrationPreparer {
         crate::model::PlanOptions {
             threads: self.threads,
             fused_attention: self.fused_attention,
+            fused_prior: self.fused_prior,
         }
     }
 

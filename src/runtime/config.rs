@@ -33,16 +33,29 @@ pub struct RuntimeConfig {
     /// with the environment variable `NEXO_FUSED_ATTENTION=0|1`, so that one binary can be
     /// measured both ways.
     pub fused_attention: bool,
+    /// Run the depth head's anchor prior as nexo's fused operator instead of tract's
+    /// `[V, Q, A]` subgraph (see `docs/performance.md`); checked against that subgraph at load
+    /// time. Overridable with `NEXO_FUSED_PRIOR=0|1`.
+    pub fused_prior: bool,
 }
 
 /// The built-in default of [`RuntimeConfig::fused_attention`].
 pub const FUSED_ATTENTION_DEFAULT: bool = true;
 
 fn fused_attention_default() -> bool {
-    match std::env::var("NEXO_FUSED_ATTENTION").as_deref() {
+    env_switch("NEXO_FUSED_ATTENTION", FUSED_ATTENTION_DEFAULT)
+}
+
+/// The built-in default of [`RuntimeConfig::fused_prior`].
+pub const FUSED_PRIOR_DEFAULT: bool = true;
+
+/// A boolean default that an environment variable can override (so that one binary can
+/// be measured both ways).
+fn env_switch(name: &str, default: bool) -> bool {
+    match std::env::var(name).as_deref() {
         Ok("0") | Ok("false") | Ok("off") => false,
         Ok("1") | Ok("true") | Ok("on") => true,
-        _ => FUSED_ATTENTION_DEFAULT,
+        _ => default,
     }
 }
 
@@ -61,6 +74,7 @@ impl Default for RuntimeConfig {
             native_output: true,
             measure_faults: true,
             fused_attention: fused_attention_default(),
+            fused_prior: env_switch("NEXO_FUSED_PRIOR", FUSED_PRIOR_DEFAULT),
         }
     }
 }

@@ -44,6 +44,9 @@ pub struct RuntimeInfo {
     /// Attention subgraphs running as nexo's fused operator (0 when
     /// `RuntimeConfig::fused_attention` is off).
     pub fused_attention_nodes: usize,
+    /// Whether the anchor prior runs as nexo's fused operator (0 or 1 node; 0 when
+    /// `RuntimeConfig::fused_prior` is off or the load-time check refused it).
+    pub fused_prior_nodes: usize,
     pub prepare_ms: f64,
 }
 
@@ -146,6 +149,7 @@ impl Runtime {
             mode: config.erpe_mode,
             threads: config.threads,
             fused_attention: config.fused_attention,
+            fused_prior: config.fused_prior,
             generation: AtomicU64::new(0),
             ring: contract.ring_order,
         });
@@ -191,6 +195,7 @@ impl Runtime {
             pool_reserved,
             pool_locked,
             fused_attention_nodes: 0,
+            fused_prior_nodes: 0,
             prepare_ms: 0.0,
         };
         let updater = CalibrationUpdater {
@@ -214,10 +219,11 @@ impl Runtime {
             config,
         };
         rt.warm_up()?;
-        rt.info.fused_attention_nodes = match (&rt.calib.baked, &rt.engine) {
-            (Some(p), _) | (None, Some(p)) => p.fused_attention,
-            (None, None) => 0,
-        };
+        (rt.info.fused_attention_nodes, rt.info.fused_prior_nodes) =
+            match (&rt.calib.baked, &rt.engine) {
+                (Some(p), _) | (None, Some(p)) => (p.fused_attention, p.fused_prior),
+                (None, None) => (0, 0),
+            };
         rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(rt)
     }
