@@ -163,8 +163,12 @@ fn prior_body(
         s.v[i] = 0.0;
         s.bias[i] = f32::NEG_INFINITY;
     }
-    let (u, v, bias) = (&s.u[..n], &s.v[..n], &s.bias[..n]);
-    let logits = &mut s.logits[..n];
+    // Fixed-size chunks, so that the compiler maps each to one vector register.
+    let (u, _) = s.u[..n].as_chunks::<LANES>();
+    let (v, _) = s.v[..n].as_chunks::<LANES>();
+    let (bias, _) = s.bias[..n].as_chunks::<LANES>();
+    let (log_depth, _) = s.log_depth[..n].as_chunks::<LANES>();
+    let (logits, _) = s.logits[..n].as_chunks_mut::<LANES>();
     for row in 0..g.rows {
         let qy = (row as f32 + 0.5) / g.rows as f32;
         for col in 0..g.cols {
@@ -172,29 +176,39 @@ fn prior_body(
             // Pass 1: logits and their maximum, LANES at a time. The same expression
             // order as the exported graph: ((qx − u)·C)² + ((qy − v)·R)², × −1/2σ², + bias.
             let mut lane_max = [f32::NEG_INFINITY; LANES];
-            for (((l, u), v), b) in logits
-                .chunks_exact_mut(LANES)
-                .zip(u.chunks_exact(LANES))
-                .zip(v.chunks_exact(LANES))
-                .zip(bias.chunks_exact(LANES))
-            {
+            for (((l, u), v), b) in logits.iter_mut().zip(u).zip(v).zip(bias) {
+                // Computed in a local array (no aliasing with the inputs), then stored.
+                let mut x = [0f32; LANES];
                 for k in 0..LANES {
                     let du = (qx - u[k]) * g.token_cols;
                     let dv = (qy - v[k]) * g.token_rows;
-                    let x = (du * du + dv * dv) * g.neg_inv_two_sigma2 + b[k];
-                    l[k] = x;
-                    lane_max[k] = if x > lane_max[k] { x } else { lane_max[k] };
+                    x[k] = (du * du + dv * dv) * g.neg_inv_two_sigma2 + b[k];
                 }
+                for k in 0..LANES {
+                    lane_max[k] = if x[k] > lane_max[k] {
+                        x[k]
+                    } else {
+                        lane_max[k]
+                    };
+                }
+                *l = x;
             }
             let max = lane_max.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-            // Pass 2: the softmax-weighted log depth over the anchors near the maximum.
+            // Pass 2: the softmax-weighted log depth over the anchors near the maximum; a
+            // chunk with none of them is skipped after one vector compare. Padding lanes
+            // are −inf and never pass.
             let floor = max - SKIP_BELOW_MAX;
             let (mut sum, mut weighted) = (0.0f32, 0.0f32);
-            for (&l, &d) in logits[..a].iter().zip(&s.log_depth[..a]) {
-                if l > floor {
-                    let e = (l - max).exp();
-                    sum += e;
-                    weighted += e * d;
+            for (l, d) in logits.iter().zip(log_depth) {
+                if !l.iter().fold(false, |any, &x| any | (x > floor)) {
+                    continue;
+                }
+                for k in 0..LANES {
+                    if l[k] > floor {
+                        let e = (l[k] - max).exp();
+                        sum += e;
+                        weighted += e * d[k];
+                    }
                 }
             }
             let cell = row * g.cols + col;

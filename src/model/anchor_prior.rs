@@ -257,9 +257,9 @@ fn prior_output(
             Kind::FromSources
         } else if node.op_is::<tract_onnx::tract_core::ops::konst::Const>() {
             Kind::Constant
-        } else if node.inputs.is_empty() {
-            Kind::Other
-        } else if node.inputs.iter().any(|i| kind[i.node] == Kind::Other) {
+        } else if node.inputs.is_empty() || node.inputs.iter().any(|i| kind[i.node] == Kind::Other)
+        {
+            // Another source (images, ERPE), or computed from one.
             Kind::Other
         } else if node
             .inputs
