@@ -194,6 +194,15 @@ fn prior_body(
                 *l = x;
             }
             let max = lane_max.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            let cell = row * g.cols + col;
+            near[cell] = (0.1 * max).exp();
+            if gate == 0.0 {
+                // No valid anchor: the prior is gated to 0 whatever the weights (all
+                // logits are then within a few units of each other, so pass 2 would
+                // exponentiate every anchor for nothing).
+                prior[cell] = 0.0;
+                continue;
+            }
             // Pass 2: the softmax-weighted log depth over the anchors near the maximum; a
             // chunk with none of them is skipped after one vector compare. Padding lanes
             // are −inf and never pass.
@@ -211,10 +220,8 @@ fn prior_body(
                     }
                 }
             }
-            let cell = row * g.cols + col;
             // sum ≥ 1 (the maximum's own term), so the quotient is finite.
             prior[cell] = weighted / sum * gate;
-            near[cell] = (0.1 * max).exp();
         }
     }
 }
