@@ -142,12 +142,7 @@ fn op_run_allocates_only_its_output() {
     let mask = Tensor::zero::<f32>(&[6, 256]).unwrap().into_tvalue();
     let x = [anchors, mask];
     let mut scratch = nexo::kernels::anchor_prior::PriorScratch::new(256);
-    drop(op.run(&x, &mut scratch).unwrap());
-    let before = nexo::alloc::thread_counters();
-    for _ in 0..10 {
-        drop(op.run(&x, &mut scratch).unwrap());
-    }
-    let d = nexo::alloc::thread_counters().since(&before);
+    let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut scratch).unwrap()));
     // The output's buffer and its `Arc`, as for every tract op; nothing per camera.
     assert_eq!(d.own + d.tract, 20, "{d:?}");
     assert_eq!(d.system, 0);

@@ -461,12 +461,7 @@ fn op_run_allocates_only_its_output() {
         .clone();
     let x = inputs(&p, &mut Rng(9), None);
     let mut scratch = op.scratch();
-    drop(op.run(&x, &mut scratch).unwrap());
-    let before = nexo::alloc::thread_counters();
-    for _ in 0..10 {
-        drop(op.run(&x, &mut scratch).unwrap());
-    }
-    let d = nexo::alloc::thread_counters().since(&before);
+    let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut scratch).unwrap()));
     // Two allocations per call, both the output: its buffer and the `Arc` of the `TValue`
     // (tract's ops each return a fresh tensor; in the runtime both come from the prefaulted
     // pool). No scratch, nothing per head.

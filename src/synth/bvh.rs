@@ -1,6 +1,8 @@
 //! Ray-casting geometry: axis-aligned boxes, vertical cylinders and spheres in a binary
 //! bounding-volume hierarchy, plus the ground plane z = 0.
 
+use std::cell::Cell;
+
 mod tile;
 pub use tile::{pyramid_planes, RayTile, TILE_RAYS};
 
@@ -323,55 +325,77 @@ impl Bvh {
     }
 
     fn traverse(&self, o: V3, d: V3, tmax: f32, any: bool) -> Option<(f32, V3, usize)> {
-        if self.nodes.is_empty() {
-            return None;
-        }
         let inv = tile::safe_inv(d);
         let oi = [o[0] * inv[0], o[1] * inv[1], o[2] * inv[2]];
+        let limit = Cell::new(tmax);
         let mut best: Option<(f32, V3, usize)> = None;
-        let mut limit = tmax;
-        let root = &self.nodes[0];
-        slab(root.min, root.max, inv, oi, limit)?;
-        // Stack of (node, entry distance); every node on it was already found to be hit.
-        let mut stack = [(0u32, 0f32); 64];
+        self.walk(
+            |node| slab(node.min, node.max, inv, oi, limit.get()),
+            |entry| entry <= limit.get(),
+            |bvh, shapes| {
+                for &si in shapes {
+                    let shape = &bvh.shapes[si as usize];
+                    if let Some((t, n)) = shape.intersect(o, d, inv, 1e-4, limit.get()) {
+                        limit.set(t);
+                        best = Some((t, n, si as usize));
+                        if any {
+                            return false;
+                        }
+                    }
+                }
+                true
+            },
+        );
+        best
+    }
+
+    /// Front-to-back walk: `visit(node)` gives a node's sort key (smaller first) or `None`
+    /// to skip it; `keep(key)` re-checks a node when it is popped (leaves met meanwhile may
+    /// have ruled it out); `leaf(bvh, shapes)` handles a leaf and returns whether to go on.
+    fn walk(
+        &self,
+        visit: impl Fn(&Node) -> Option<f32>,
+        keep: impl Fn(f32) -> bool,
+        mut leaf: impl FnMut(&Bvh, &[u32]) -> bool,
+    ) {
+        let Some(root) = self.nodes.first() else {
+            return;
+        };
+        let Some(key) = visit(root) else {
+            return;
+        };
+        let mut stack = [(0u32, key); 64];
         let mut sp = 1usize;
         while sp > 0 {
             sp -= 1;
-            let (ni, entry) = stack[sp];
-            if entry > limit {
+            let (ni, key) = stack[sp];
+            if !keep(key) {
                 continue;
             }
             let node = &self.nodes[ni as usize];
             if node.count > 0 {
-                for &si in &self.order[node.first as usize..(node.first + node.count) as usize] {
-                    if let Some((t, n)) = self.shapes[si as usize].intersect(o, d, inv, 1e-4, limit)
-                    {
-                        limit = t;
-                        best = Some((t, n, si as usize));
-                        if any {
-                            return best;
-                        }
-                    }
+                let shapes = &self.order[node.first as usize..(node.first + node.count) as usize];
+                if !leaf(self, shapes) {
+                    return;
                 }
                 continue;
             }
             let (l, r) = (ni + 1, node.first);
-            let (nl, nr) = (&self.nodes[l as usize], &self.nodes[r as usize]);
-            let hl = slab(nl.min, nl.max, inv, oi, limit);
-            let hr = slab(nr.min, nr.max, inv, oi, limit);
+            let kl = visit(&self.nodes[l as usize]);
+            let kr = visit(&self.nodes[r as usize]);
             if sp + 2 > stack.len() {
                 continue; // unreachable for trees of < 2^60 leaves; never overflow
             }
-            match (hl, hr) {
+            // Far child below, near child on top.
+            match (kl, kr) {
                 (Some(a), Some(b)) => {
-                    // Far child below, near child on top.
-                    let ((n, tn), (f, tf)) = if a <= b {
+                    let (near, far) = if a <= b {
                         ((l, a), (r, b))
                     } else {
                         ((r, b), (l, a))
                     };
-                    stack[sp] = (f, tf);
-                    stack[sp + 1] = (n, tn);
+                    stack[sp] = far;
+                    stack[sp + 1] = near;
                     sp += 2;
                 }
                 (Some(a), None) => {
@@ -385,6 +409,5 @@ impl Bvh {
                 (None, None) => {}
             }
         }
-        best
     }
 }

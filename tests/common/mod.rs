@@ -60,3 +60,14 @@ pub fn f32s(t: &Tensor) -> Vec<f32> {
         .and_then(|v| v.as_slice::<f32>().map(|s| s.to_vec()))
         .unwrap()
 }
+
+/// Allocations of `f` on this thread over 10 calls, after one warm-up call: for checking
+/// that an operator allocates only its output.
+pub fn allocations_in_ten_calls(mut f: impl FnMut()) -> nexo::alloc::ThreadCounters {
+    f();
+    let before = nexo::alloc::thread_counters();
+    for _ in 0..10 {
+        f();
+    }
+    nexo::alloc::thread_counters().since(&before)
+}

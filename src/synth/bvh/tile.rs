@@ -195,68 +195,6 @@ impl Bvh {
             },
         );
     }
-
-    /// Front-to-back walk: `visit(node)` gives a node's sort key (smaller first) or `None`
-    /// to skip it; `keep(key)` re-checks a node when it is popped (leaves met meanwhile may
-    /// have ruled it out); `leaf(bvh, shapes)` handles a leaf and returns whether to go on.
-    fn walk(
-        &self,
-        visit: impl Fn(&Node) -> Option<f32>,
-        keep: impl Fn(f32) -> bool,
-        mut leaf: impl FnMut(&Bvh, &[u32]) -> bool,
-    ) {
-        let Some(root) = self.nodes.first() else {
-            return;
-        };
-        let Some(key) = visit(root) else {
-            return;
-        };
-        let mut stack = [(0u32, key); 64];
-        let mut sp = 1usize;
-        while sp > 0 {
-            sp -= 1;
-            let (ni, key) = stack[sp];
-            if !keep(key) {
-                continue;
-            }
-            let node = &self.nodes[ni as usize];
-            if node.count > 0 {
-                let shapes = &self.order[node.first as usize..(node.first + node.count) as usize];
-                if !leaf(self, shapes) {
-                    return;
-                }
-                continue;
-            }
-            let (l, r) = (ni + 1, node.first);
-            let kl = visit(&self.nodes[l as usize]);
-            let kr = visit(&self.nodes[r as usize]);
-            if sp + 2 > stack.len() {
-                continue; // unreachable for trees of < 2^60 leaves; never overflow
-            }
-            // Far child below, near child on top.
-            match (kl, kr) {
-                (Some(a), Some(b)) => {
-                    let (near, far) = if a <= b {
-                        ((l, a), (r, b))
-                    } else {
-                        ((r, b), (l, a))
-                    };
-                    stack[sp] = far;
-                    stack[sp + 1] = near;
-                    sp += 2;
-                }
-                (Some(a), None) => {
-                    stack[sp] = (l, a);
-                    sp += 1;
-                }
-                (None, Some(b)) => {
-                    stack[sp] = (r, b);
-                    sp += 1;
-                }
-                (None, None) => {}
-            }
-        }
-    }
 }
 
 /// Squared distance from `o` to the node's box (0 inside).
