@@ -138,8 +138,17 @@ fn pass_refuses_a_prior_with_other_constants() {
 #[test]
 fn op_run_allocates_only_its_output() {
     let op = NexoAnchorPrior::for_network(6, 256, 288, 160, 16, 0.1);
-    let anchors = Tensor::zero::<f32>(&[6, 256, 3]).unwrap().into_tvalue();
-    let mask = Tensor::zero::<f32>(&[6, 256]).unwrap().into_tvalue();
+    // Valid anchors spread over the image, so that both passes of the kernel run (an
+    // all-masked camera skips the second).
+    let spread: Vec<f32> = (0..6 * 256)
+        .flat_map(|i| [(i % 16) as f32 / 16.0, (i / 16 % 16) as f32 / 16.0, 5.0])
+        .collect();
+    let anchors = Tensor::from_shape(&[6, 256, 3], &spread)
+        .unwrap()
+        .into_tvalue();
+    let mask = Tensor::from_shape(&[6, 256], &vec![1f32; 6 * 256])
+        .unwrap()
+        .into_tvalue();
     let x = [anchors, mask];
     let mut scratch = nexo::kernels::anchor_prior::PriorScratch::new(256);
     let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut scratch).unwrap()));

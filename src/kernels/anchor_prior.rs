@@ -308,6 +308,28 @@ mod tests {
         }
     }
 
+    /// The AVX2 build of the body and the baseline one give the same bits (no FMA
+    /// contraction; the max is order-independent), as the module promises.
+    #[test]
+    fn dispatch_paths_agree_bitwise() {
+        let g = geometry();
+        let anchors: Vec<f32> = (0..50)
+            .flat_map(|i| {
+                [
+                    (i as f32 * 0.37) % 1.0,
+                    (i as f32 * 0.61) % 1.0,
+                    1.0 + i as f32,
+                ]
+            })
+            .collect();
+        let mask: Vec<f32> = (0..50).map(|i| (i % 3 != 0) as u8 as f32).collect();
+        let (mut s, mut p0, mut n0) = (PriorScratch::new(50), vec![0.0; 45], vec![0.0; 45]);
+        prior_body(&g, &anchors, &mask, &mut s, &mut p0, &mut n0);
+        let (mut p1, mut n1) = (vec![0.0; 45], vec![0.0; 45]);
+        anchor_prior(&g, &anchors, &mask, &mut s, &mut p1, &mut n1).unwrap();
+        assert_eq!((p0, n0), (p1, n1));
+    }
+
     #[test]
     fn refuses_wrong_lengths_without_writing() {
         let g = geometry();

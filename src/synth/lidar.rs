@@ -70,14 +70,6 @@ fn sweep(
     let mount = Vector3::from(cfg.mount);
     let o = ego_to_world_point(pose, &mount);
     let (beams, steps) = (cfg.beams as usize, cfg.azimuth_steps as usize);
-    let elevation = |b: f64| {
-        let t = if beams > 1 {
-            b / (beams - 1) as f64
-        } else {
-            0.5
-        };
-        (cfg.elev_min as f64 + t * (cfg.elev_max - cfg.elev_min) as f64).to_radians()
-    };
     // Per beam, the elevation exactly as the points use it (f32 arithmetic, as before tiles).
     let elev: Vec<f64> = (0..beams)
         .map(|b| {
@@ -102,11 +94,11 @@ fn sweep(
     // margin around them: the bow is ≤ δ²/4 rad for a tile of half-width δ.
     let half_az = azimuth((TILE as f64 + 1.0) / 2.0);
     let margin = if beams > 1 {
-        (elevation(1.0) - elevation(0.0)).abs() / 2.0
+        (elev[1] - elev[0]).abs() / 2.0
     } else {
         0.0
     };
-    let tiled = allow_tiles && beams > 1 && half_az < 0.2 && half_az * half_az / 4.0 < margin / 4.0;
+    let tiled = allow_tiles && beams > 1 && half_az < 0.2 && half_az * half_az < margin;
     let mut hits: Vec<Option<(f32, Option<super::world::Material>)>> = vec![None; beams * steps];
     let mut tile = RayTile::default();
     let mut ground = [false; TILE_RAYS];
