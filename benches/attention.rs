@@ -195,6 +195,7 @@ fn main() {
                     threads: 1,
                     fused_attention: f,
                     fused_prior: false,
+                    fused_pointwise: false,
                 },
             )
             .unwrap()

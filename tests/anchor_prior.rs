@@ -11,26 +11,6 @@ use tract_onnx::prelude::*;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny.onnx");
 
-/// The network's decluttered typed graph for `v` cameras (what the load-time passes see).
-fn decluttered(bytes: &[u8], v: usize) -> (Network, TypedModel) {
-    let net = Network::decode("model.onnx", bytes).unwrap();
-    let c = &net.contract;
-    let (w, h, a) = (c.width as usize, c.height as usize, c.anchors);
-    let facts: [Vec<usize>; 4] = [
-        vec![v, 3, h, w],
-        vec![v, c.tokens(), c.channels],
-        vec![v, a, 3],
-        vec![v, a],
-    ];
-    let mut r = bytes;
-    let mut model = tract_onnx::onnx().model_for_read(&mut r).unwrap();
-    for (i, s) in facts.iter().enumerate() {
-        model.set_input_fact(i, f32::fact(s).into()).unwrap();
-    }
-    let typed = model.into_typed().unwrap().into_decluttered().unwrap();
-    (net, typed)
-}
-
 /// Runs `model` truncated to the node the pass replaced, and the op, on the same random
 /// anchors; returns the largest relative difference.
 fn op_vs_tract(model: &TypedModel, op: &NexoAnchorPrior, seed: u64, masked: &[usize]) -> f32 {
@@ -104,7 +84,7 @@ fn pass_finds_the_prior_and_the_op_matches_tract_on_random_anchors() {
         (EMBEDDED_F32.to_vec(), 1, vec![]),
         (std::fs::read(TINY).unwrap(), 5, vec![1, 4]),
     ] {
-        let (net, original) = decluttered(&bytes, v);
+        let (net, original) = common::decluttered(&bytes, v);
         let mut fused = original.clone();
         let (n, diff) = fused_anchor_prior(&mut fused, &net.contract).unwrap();
         assert_eq!(n, 1, "pass did not fuse (difference {diff:?})");
@@ -124,7 +104,7 @@ fn pass_finds_the_prior_and_the_op_matches_tract_on_random_anchors() {
 
 #[test]
 fn pass_refuses_a_prior_with_other_constants() {
-    let (net, original) = decluttered(EMBEDDED_F32, 2);
+    let (net, original) = common::decluttered(EMBEDDED_F32, 2);
     let mut contract = net.contract.clone();
     contract.patch *= 2; // a coarser token grid: other distances, another prior
     let mut m = original.clone();
@@ -166,6 +146,7 @@ fn whole_network_with_the_fused_prior_matches_tract() {
             threads: 1,
             fused_attention: true,
             fused_prior,
+            fused_pointwise: false,
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

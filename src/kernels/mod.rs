@@ -4,4 +4,5 @@
 pub mod anchor_prior;
 pub mod attention;
 pub mod cpu;
+pub mod pointwise;
 pub mod rows;

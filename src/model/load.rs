@@ -54,6 +54,9 @@ pub struct PlanOptions {
     /// Replace the depth head's anchor prior by nexo's fused operator
     /// ([`super::anchor_prior::fused_anchor_prior`]).
     pub fused_prior: bool,
+    /// Replace 1×1 convolutions (and their bias) by nexo's operator
+    /// ([`super::pointwise::fused_pointwise`]).
+    pub fused_pointwise: bool,
 }
 
 impl Default for PlanOptions {
@@ -62,6 +65,7 @@ impl Default for PlanOptions {
             threads: 1,
             fused_attention: crate::runtime::RuntimeConfig::default().fused_attention,
             fused_prior: crate::runtime::RuntimeConfig::default().fused_prior,
+            fused_pointwise: crate::runtime::RuntimeConfig::default().fused_pointwise,
         }
     }
 }
@@ -88,6 +92,8 @@ pub struct NetworkPlan {
     /// How far the fused prior was from tract's subgraph in the load-time check (relative),
     /// when the pass found one.
     pub fused_prior_difference: Option<f32>,
+    /// 1×1 convolutions replaced by [`super::pointwise::NexoPointwiseConv`].
+    pub fused_pointwise: usize,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -240,8 +246,8 @@ impl Network {
                 .set_outlet_fact(outlet, fact)
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
-        let (mut fused, mut prior) = (0, (0, None));
-        if options.fused_attention || options.fused_prior {
+        let (mut fused, mut prior, mut pointwise) = (0, (0, None), 0);
+        if options.fused_attention || options.fused_prior || options.fused_pointwise {
             // The patterns are matched on the decluttered graph, where tract has folded the
             // transposes around the attention MatMuls into EinSum axes.
             typed.declutter().map_err(tract_err(name, "decluttering"))?;
@@ -253,6 +259,10 @@ impl Network {
         if options.fused_prior {
             prior = super::anchor_prior::fused_anchor_prior(&mut typed, &self.contract)
                 .map_err(tract_err(name, "anchor prior pass"))?;
+        }
+        if options.fused_pointwise {
+            pointwise = super::pointwise::fused_pointwise(&mut typed)
+                .map_err(tract_err(name, "pointwise convolution pass"))?;
         }
         let mut optimized = typed
             .into_optimized()
@@ -271,6 +281,7 @@ impl Network {
             fused_attention: fused,
             fused_prior: prior.0,
             fused_prior_difference: prior.1,
+            fused_pointwise: pointwise,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

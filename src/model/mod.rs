@@ -6,6 +6,7 @@ pub mod attention;
 mod contract;
 mod load;
 pub mod passes;
+pub mod pointwise;
 
 pub use contract::{ModelContract, Precision};
 pub use load::{ErpeMlp, Network, NetworkPlan, OpProfile, PlanOptions};

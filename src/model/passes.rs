@@ -92,7 +92,7 @@ struct Found {
 }
 
 /// A plain two-input f32 EinSum.
-fn plain_einsum(node: &TypedNode) -> Option<&EinSum> {
+pub(super) fn plain_einsum(node: &TypedNode) -> Option<&EinSum> {
     let e = node.op_as::<EinSum>()?;
     (e.q_params.is_none()
         && e.operating_dt == f32::datum_type()
@@ -103,14 +103,14 @@ fn plain_einsum(node: &TypedNode) -> Option<&EinSum> {
 }
 
 /// The single consumer of `outlet` (and it is not a model output).
-fn sole_consumer(model: &TypedModel, outlet: OutletId) -> Option<InletId> {
+pub(super) fn sole_consumer(model: &TypedModel, outlet: OutletId) -> Option<InletId> {
     let succ = model.outlet_successors(outlet);
     (succ.len() == 1 && !model.outputs.contains(&outlet)).then(|| succ[0])
 }
 
 /// Position of `axis` in slot `io` when it occurs exactly once there (None when absent;
 /// Err(()) when repeated).
-fn pos(axis: &Axis, io: InOut) -> Result<Option<usize>, ()> {
+pub(super) fn pos(axis: &Axis, io: InOut) -> Result<Option<usize>, ()> {
     let p = match io {
         InOut::In(i) => &axis.inputs[i],
         InOut::Out(o) => &axis.outputs[o],
@@ -122,7 +122,7 @@ fn pos(axis: &Axis, io: InOut) -> Result<Option<usize>, ()> {
     }
 }
 
-fn concrete(model: &TypedModel, outlet: OutletId) -> TractResult<Option<TVec<usize>>> {
+pub(super) fn concrete(model: &TypedModel, outlet: OutletId) -> TractResult<Option<TVec<usize>>> {
     let fact = model.outlet_fact(outlet)?;
     if fact.datum_type != f32::datum_type() {
         return Ok(None);

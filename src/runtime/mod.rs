@@ -47,6 +47,9 @@ pub struct RuntimeInfo {
     /// Whether the anchor prior runs as nexo's fused operator (0 or 1 node; 0 when
     /// `RuntimeConfig::fused_prior` is off or the load-time check refused it).
     pub fused_prior_nodes: usize,
+    /// 1×1 convolutions running as nexo's operator (0 when
+    /// `RuntimeConfig::fused_pointwise` is off).
+    pub fused_pointwise_nodes: usize,
     pub prepare_ms: f64,
 }
 
@@ -150,6 +153,7 @@ impl Runtime {
             threads: config.threads,
             fused_attention: config.fused_attention,
             fused_prior: config.fused_prior,
+            fused_pointwise: config.fused_pointwise,
             generation: AtomicU64::new(0),
             ring: contract.ring_order,
         });
@@ -196,6 +200,7 @@ impl Runtime {
             pool_locked,
             fused_attention_nodes: 0,
             fused_prior_nodes: 0,
+            fused_pointwise_nodes: 0,
             prepare_ms: 0.0,
         };
         let updater = CalibrationUpdater {
@@ -219,11 +224,14 @@ impl Runtime {
             config,
         };
         rt.warm_up()?;
-        (rt.info.fused_attention_nodes, rt.info.fused_prior_nodes) =
-            match (&rt.calib.baked, &rt.engine) {
-                (Some(p), _) | (None, Some(p)) => (p.fused_attention, p.fused_prior),
-                (None, None) => (0, 0),
-            };
+        (
+            rt.info.fused_attention_nodes,
+            rt.info.fused_prior_nodes,
+            rt.info.fused_pointwise_nodes,
+        ) = match (&rt.calib.baked, &rt.engine) {
+            (Some(p), _) | (None, Some(p)) => (p.fused_attention, p.fused_prior, p.fused_pointwise),
+            (None, None) => (0, 0, 0),
+        };
         rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(rt)
     }

@@ -71,3 +71,23 @@ pub fn allocations_in_ten_calls(mut f: impl FnMut()) -> nexo::alloc::ThreadCount
     }
     nexo::alloc::thread_counters().since(&before)
 }
+
+/// The network's decluttered typed graph for `v` cameras (what the load-time passes see).
+pub fn decluttered(bytes: &[u8], v: usize) -> (Network, TypedModel) {
+    let net = Network::decode("model.onnx", bytes).unwrap();
+    let c = &net.contract;
+    let (w, h, a) = (c.width as usize, c.height as usize, c.anchors);
+    let facts: [Vec<usize>; 4] = [
+        vec![v, 3, h, w],
+        vec![v, c.tokens(), c.channels],
+        vec![v, a, 3],
+        vec![v, a],
+    ];
+    let mut r = bytes;
+    let mut model = tract_onnx::onnx().model_for_read(&mut r).unwrap();
+    for (i, s) in facts.iter().enumerate() {
+        model.set_input_fact(i, f32::fact(s).into()).unwrap();
+    }
+    let typed = model.into_typed().unwrap().into_decluttered().unwrap();
+    (net, typed)
+}

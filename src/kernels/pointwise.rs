@@ -1,0 +1,330 @@
+//! Pointwise (1×1) convolution of one image: `out[o, p] = Σ_i w[o, i] · x[i, p] + b[o]` with
+//! x laid out I × P and out O × P (NCHW, pixels contiguous), which is how the depth head's
+//! tensors already are.
+//!
+//! Why a kernel of our own: tract lowers these convolutions to a matmul with the *pixels* as
+//! its packed side, so each one moved the activations to NHWC, packed them, multiplied,
+//! moved the result back and added the bias in a separate broadcasting pass — 5–7 ms for a
+//! 16→16 convolution of six 144×80 maps that is ~35 MFLOP and a few MB of memory traffic.
+//! Here the weights are packed once (at load time) and the activations are read in place.
+//!
+//! * Register tile: [`ROWS`] output channels × [`TILE`] pixels (three AVX registers), the
+//!   sum over input channels in ascending order, the bias added last (as tract's separate
+//!   Add does). Pixels past the last whole tile go through the same sum one at a time with
+//!   a fused multiply-add, so every pixel of the AVX2 path has the same bits whatever its
+//!   position.
+//! * The AVX2+FMA version is chosen at run time when the CPU has it, else a scalar version
+//!   of the same order runs (a multiply and an add: not the same bits as the FMA path, but
+//!   fixed on a given machine).
+
+/// Output channels per register tile.
+const ROWS: usize = 4;
+/// Pixels per register tile of the AVX2 path.
+const TILE: usize = 24;
+
+/// Why a call or a weight set was refused (checked before anything is written).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PointwiseError(pub &'static str);
+
+impl std::fmt::Display for PointwiseError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.0)
+    }
+}
+
+impl std::error::Error for PointwiseError {}
+
+/// An O × I weight matrix packed for the register tile, and the bias.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointwiseWeights {
+    outputs: usize,
+    inputs: usize,
+    /// Block `b` holds, for each input channel i, the weights of outputs `b·ROWS..` (zero
+    /// past O): `packed[(b·I + i)·ROWS + r] = w[b·ROWS + r, i]`.
+    packed: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl PointwiseWeights {
+    /// Packs row-major O × I `weights` and an optional bias of O values.
+    pub fn new(
+        weights: &[f32],
+        outputs: usize,
+        inputs: usize,
+        bias: Option<&[f32]>,
+    ) -> Result<PointwiseWeights, PointwiseError> {
+        if outputs == 0 || inputs == 0 {
+            return Err(PointwiseError("no channels"));
+        }
+        if outputs.checked_mul(inputs) != Some(weights.len()) {
+            return Err(PointwiseError("weights are not O × I"));
+        }
+        if bias.is_some_and(|b| b.len() != outputs) {
+            return Err(PointwiseError("bias is not O values"));
+        }
+        let blocks = outputs.div_ceil(ROWS);
+        let mut packed = vec![0f32; blocks * inputs * ROWS];
+        for o in 0..outputs {
+            let (b, r) = (o / ROWS, o % ROWS);
+            for i in 0..inputs {
+                packed[(b * inputs + i) * ROWS + r] = weights[o * inputs + i];
+            }
+        }
+        Ok(PointwiseWeights {
+            outputs,
+            inputs,
+            packed,
+            bias: bias.map_or_else(|| vec![0.0; outputs], <[f32]>::to_vec),
+        })
+    }
+
+    /// Output channels.
+    pub fn outputs(&self) -> usize {
+        self.outputs
+    }
+
+    /// Input channels.
+    pub fn inputs(&self) -> usize {
+        self.inputs
+    }
+
+    #[inline(always)]
+    fn w(&self, o: usize, i: usize) -> f32 {
+        self.packed[((o / ROWS) * self.inputs + i) * ROWS + o % ROWS]
+    }
+}
+
+/// Whether the AVX2+FMA kernel runs on this machine.
+#[inline]
+pub fn uses_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `out = w · x + b` for one image: `x` is I × `pixels`, `out` O × `pixels`, both dense.
+/// Allocates nothing.
+pub fn pointwise(
+    w: &PointwiseWeights,
+    x: &[f32],
+    pixels: usize,
+    out: &mut [f32],
+) -> Result<(), PointwiseError> {
+    if w.inputs.checked_mul(pixels) != Some(x.len()) {
+        return Err(PointwiseError("input is not I × pixels"));
+    }
+    if w.outputs.checked_mul(pixels) != Some(out.len()) {
+        return Err(PointwiseError("output is not O × pixels"));
+    }
+    if pixels == 0 {
+        return Ok(());
+    }
+    #[cfg(target_arch = "x86_64")]
+    if uses_avx2() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked just above); x and out were
+        // checked to be I × pixels and O × pixels, which is all the kernel relies on.
+        unsafe { avx2::run(w, x, pixels, out) };
+        return Ok(());
+    }
+    scalar_run(w, x, pixels, out);
+    Ok(())
+}
+
+fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
+    for o in 0..w.outputs {
+        let row = &mut out[o * pixels..(o + 1) * pixels];
+        row.fill(0.0);
+        for i in 0..w.inputs {
+            let wi = w.w(o, i);
+            for (y, xi) in row.iter_mut().zip(&x[i * pixels..(i + 1) * pixels]) {
+                *y += wi * *xi;
+            }
+        }
+        for y in row.iter_mut() {
+            *y += w.bias[o];
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// One ROWS × TILE tile: outputs `o0..o0+rows`, pixels `p0..p0+TILE`.
+    ///
+    /// # Safety
+    /// AVX2+FMA present; `x` holds I × pixels floats and `out` O × pixels; p0 + TILE ≤
+    /// pixels; o0 + rows ≤ O with rows ≤ ROWS; `packed` is block o0/ROWS (I·ROWS floats).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile(
+        packed: *const f32,
+        bias: &[f32],
+        inputs: usize,
+        x: *const f32,
+        pixels: usize,
+        p0: usize,
+        out: *mut f32,
+        o0: usize,
+        rows: usize,
+    ) {
+        // SAFETY: every pointer below stays inside the buffers described in the contract.
+        unsafe {
+            let mut acc = [[_mm256_setzero_ps(); 3]; ROWS];
+            for i in 0..inputs {
+                let xr = x.add(i * pixels + p0);
+                let x0 = _mm256_loadu_ps(xr);
+                let x1 = _mm256_loadu_ps(xr.add(8));
+                let x2 = _mm256_loadu_ps(xr.add(16));
+                let wr = packed.add(i * ROWS);
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let wv = _mm256_broadcast_ss(&*wr.add(r));
+                    a[0] = _mm256_fmadd_ps(wv, x0, a[0]);
+                    a[1] = _mm256_fmadd_ps(wv, x1, a[1]);
+                    a[2] = _mm256_fmadd_ps(wv, x2, a[2]);
+                }
+            }
+            for (r, a) in acc.iter().enumerate().take(rows) {
+                let b = _mm256_set1_ps(bias[o0 + r]);
+                let dst = out.add((o0 + r) * pixels + p0);
+                _mm256_storeu_ps(dst, _mm256_add_ps(a[0], b));
+                _mm256_storeu_ps(dst.add(8), _mm256_add_ps(a[1], b));
+                _mm256_storeu_ps(dst.add(16), _mm256_add_ps(a[2], b));
+            }
+        }
+    }
+
+    /// The loop over pixel tiles (outer, so a tile of x stays in L1 across the output
+    /// blocks) and output blocks; the last partial tile one pixel at a time.
+    ///
+    /// # Safety
+    /// AVX2+FMA present; `x` is I × pixels and `out` O × pixels (checked by `pointwise`).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
+        let (outputs, inputs) = (w.outputs, w.inputs);
+        let whole = pixels / TILE * TILE;
+        for p0 in (0..whole).step_by(TILE) {
+            for o0 in (0..outputs).step_by(ROWS) {
+                // SAFETY: p0 + TILE ≤ whole ≤ pixels; o0 < O and rows = min(ROWS, O − o0);
+                // block o0/ROWS of `packed` holds I·ROWS floats.
+                unsafe {
+                    tile(
+                        w.packed.as_ptr().add(o0 * inputs),
+                        &w.bias,
+                        inputs,
+                        x.as_ptr(),
+                        pixels,
+                        p0,
+                        out.as_mut_ptr(),
+                        o0,
+                        ROWS.min(outputs - o0),
+                    )
+                };
+            }
+        }
+        for p in whole..pixels {
+            for o in 0..outputs {
+                let mut acc = 0f32;
+                for i in 0..inputs {
+                    acc = w.w(o, i).mul_add(x[i * pixels + p], acc);
+                }
+                out[o * pixels + p] = acc + w.bias[o];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(w: &[f32], b: &[f32], o: usize, i: usize, x: &[f32], p: usize) -> Vec<f64> {
+        let mut out = vec![0f64; o * p];
+        for oo in 0..o {
+            for pp in 0..p {
+                let mut s = b[oo] as f64;
+                for ii in 0..i {
+                    s += w[oo * i + ii] as f64 * x[ii * p + pp] as f64;
+                }
+                out[oo * p + pp] = s;
+            }
+        }
+        out
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s as f32 / u32::MAX as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_an_f64_reference_on_odd_shapes() {
+        for &(o, i, p) in &[
+            (16, 16, 240),
+            (8, 16, 49),
+            (3, 5, 24),
+            (48, 48, 1),
+            (7, 256, 180),
+        ] {
+            let w = values(o * i, 1);
+            let b = values(o, 2);
+            let x = values(i * p, 3);
+            let packed = PointwiseWeights::new(&w, o, i, Some(&b)).unwrap();
+            let mut out = vec![f32::NAN; o * p];
+            pointwise(&packed, &x, p, &mut out).unwrap();
+            let want = reference(&w, &b, o, i, &x, p);
+            for (k, (&got, &want)) in out.iter().zip(&want).enumerate() {
+                let tol = 1e-5 * (1.0 + want.abs()) * (i as f64).sqrt();
+                assert!(
+                    (got as f64 - want).abs() <= tol,
+                    "O {o} I {i} P {p} at {k}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_mismatched_buffers_without_writing() {
+        let packed = PointwiseWeights::new(&[1.0; 6], 2, 3, None).unwrap();
+        let mut out = vec![7.0f32; 8];
+        assert!(pointwise(&packed, &[0.0; 11], 4, &mut out).is_err());
+        assert!(pointwise(&packed, &[0.0; 12], 4, &mut out[..7]).is_err());
+        assert!(out.iter().all(|&v| v == 7.0));
+        assert!(PointwiseWeights::new(&[1.0; 5], 2, 3, None).is_err());
+        assert!(PointwiseWeights::new(&[1.0; 6], 2, 3, Some(&[0.0; 3])).is_err());
+    }
+
+    #[test]
+    fn tail_pixels_have_the_bits_of_the_tiles() {
+        // The same pixel column placed inside a whole tile and in the tail.
+        let (o, i) = (5, 9);
+        let w = values(o * i, 4);
+        let b = values(o, 5);
+        let packed = PointwiseWeights::new(&w, o, i, Some(&b)).unwrap();
+        let p = TILE + 3;
+        let col = values(i, 6);
+        let mut x = vec![0f32; i * p];
+        for ii in 0..i {
+            x[ii * p] = col[ii];
+            x[ii * p + TILE + 1] = col[ii];
+        }
+        let mut out = vec![0f32; o * p];
+        pointwise(&packed, &x, p, &mut out).unwrap();
+        for oo in 0..o {
+            assert_eq!(out[oo * p].to_bits(), out[oo * p + TILE + 1].to_bits());
+        }
+    }
+}

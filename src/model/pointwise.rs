@@ -1,0 +1,242 @@
+//! `NexoPointwiseConv`: a 1×1 convolution (with its bias) as one tract op over
+//! [`crate::kernels::pointwise`]. tract declutters an ONNX 1×1 `Conv` into
+//! `EinSum(x, W) "NIHW,OI->NOHW"` followed by `Add(·, bias[1,O,1,1])`, and then plans that
+//! EinSum with the pixels as the matmul's packed side: an NCHW→NHWC move, a packing pass,
+//! the matmul, a move back, and the broadcasting Add — five nodes and five passes over the
+//! activations (see `docs/performance.md`, lever 2c). [`fused_pointwise`] replaces the
+//! EinSum and its bias Add by this op, which reads x in place and writes the result once.
+//! The ONNX file is unchanged.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::math::Add;
+
+use super::passes::{concrete, plain_einsum, pos, sole_consumer};
+use crate::kernels::pointwise::{pointwise, PointwiseWeights};
+
+/// `[N, I, spatial…]` → `[N, O, spatial…]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NexoPointwiseConv {
+    /// The input shape (rank ≥ 3, channels on axis 1).
+    pub input_shape: TVec<usize>,
+    pub weights: Arc<PointwiseWeights>,
+}
+
+// The weights are finite model constants (never NaN), so equality is an equivalence.
+impl Eq for NexoPointwiseConv {}
+
+impl NexoPointwiseConv {
+    /// The output shape.
+    pub fn output_shape(&self) -> TVec<usize> {
+        let mut s = self.input_shape.clone();
+        s[1] = self.weights.outputs();
+        s
+    }
+
+    fn pixels(&self) -> usize {
+        self.input_shape[2..].iter().product()
+    }
+
+    /// Runs the op (no allocation besides the output tensor).
+    pub fn run(&self, input: &TValue) -> TractResult<TVec<TValue>> {
+        ensure!(
+            input.datum_type() == f32::datum_type() && input.shape() == &self.input_shape[..],
+            "NexoPointwiseConv: input {:?} {:?}, expected f32 {:?}",
+            input.datum_type(),
+            input.shape(),
+            self.input_shape
+        );
+        let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
+        let (i, o, p) = (self.weights.inputs(), self.weights.outputs(), self.pixels());
+        let mut output = Tensor::zero::<f32>(&self.output_shape())?;
+        {
+            let mut plain = output.try_as_plain_ram_mut()?;
+            let out = plain.as_slice_mut::<f32>()?;
+            for (xs, ys) in x.chunks_exact(i * p).zip(out.chunks_exact_mut(o * p)) {
+                pointwise(&self.weights, xs, p, ys)
+                    .map_err(|e| format_err!("NexoPointwiseConv: {e}"))?;
+            }
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl Op for NexoPointwiseConv {
+    fn name(&self) -> StaticName {
+        "NexoPointwiseConv".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "{} → {} channels over {:?}",
+            self.weights.inputs(),
+            self.weights.outputs(),
+            &self.input_shape[2..]
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl TypedOp for NexoPointwiseConv {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        let fact = inputs[0];
+        ensure!(fact.datum_type == f32::datum_type(), "not f32: {fact:?}");
+        let shape = fact
+            .shape
+            .as_concrete()
+            .with_context(|| format!("symbolic shape {fact:?}"))?;
+        ensure!(
+            shape == &self.input_shape[..],
+            "shape {shape:?}, expected {:?}",
+            self.input_shape
+        );
+        Ok(tvec!(f32::fact(self.output_shape())))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let fma =
+            self.input_shape[0] * self.pixels() * self.weights.inputs() * self.weights.outputs();
+        Ok(tvec!((Cost::FMA(f32::datum_type()), fma.into())))
+    }
+
+    as_op!();
+}
+
+impl EvalOp for NexoPointwiseConv {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        self.run(&inputs[0])
+    }
+}
+
+/// A matched 1×1 convolution: the EinSum, its input, and the bias Add it feeds (if any).
+struct Found {
+    x: OutletId,
+    /// The outlet the op replaces: the bias Add's output, or the EinSum's.
+    out: OutletId,
+    op: NexoPointwiseConv,
+}
+
+/// Replaces each `EinSum(x[N,I,…], W[O,I]) → [N,O,…]` with a constant `W` of a
+/// **decluttered** model — with the following `Add` of a constant per-channel bias when the
+/// EinSum's only consumer is one — by [`NexoPointwiseConv`]. Returns the number of nodes
+/// fused.
+pub fn fused_pointwise(model: &mut TypedModel) -> TractResult<usize> {
+    let mut fused = 0;
+    for id in model.eval_order()? {
+        let Some(found) = match_pointwise(model, id)? else {
+            continue;
+        };
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, found.x)?;
+        let name = format!("{}.nexo_pointwise", model.node(found.out.node).name);
+        let out = patch.wire_node(name, found.op, &[x])?;
+        patch.shunt_outside(model, found.out, out[0])?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}
+
+fn match_pointwise(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
+    let node = model.node(id);
+    let Some(einsum) = plain_einsum(node) else {
+        return Ok(None);
+    };
+    // Which input is the constant O × I weight matrix.
+    let konst = |slot: usize| -> TractResult<Option<Arc<Tensor>>> {
+        let fact = model.outlet_fact(node.inputs[slot])?;
+        Ok(fact
+            .konst
+            .clone()
+            .filter(|k| k.rank() == 2 && k.datum_type() == f32::datum_type()))
+    };
+    let (w_slot, w) = match (konst(0)?, konst(1)?) {
+        (None, Some(w)) => (1, w),
+        (Some(w), None) => (0, w),
+        _ => return Ok(None),
+    };
+    let x_slot = 1 - w_slot;
+    let (Some(x_shape), Some(y_shape)) = (
+        concrete(model, node.inputs[x_slot])?,
+        concrete(model, OutletId::new(id, 0))?,
+    ) else {
+        return Ok(None);
+    };
+    let rank = x_shape.len();
+    if rank < 3 || y_shape.len() != rank {
+        return Ok(None);
+    }
+    let (o, i) = (w.shape()[0], w.shape()[1]);
+    // Axis roles: W's axis 0 is the output's channel axis 1, W's axis 1 is contracted with
+    // x's channel axis 1, and every other axis of x goes to the same place in the output.
+    for axis in einsum.axes.iter_all_axes() {
+        let (Ok(px), Ok(pw), Ok(py)) = (
+            pos(axis, InOut::In(x_slot)),
+            pos(axis, InOut::In(w_slot)),
+            pos(axis, InOut::Out(0)),
+        ) else {
+            return Ok(None);
+        };
+        let ok = match (px, pw, py) {
+            (None, Some(0), Some(1)) => true,
+            (Some(1), Some(1), None) => true,
+            (Some(a), None, Some(b)) => a == b && a != 1,
+            _ => false,
+        };
+        if !ok {
+            return Ok(None);
+        }
+    }
+    if x_shape[1] != i || y_shape[1] != o {
+        return Ok(None);
+    }
+    let w_plain = w.try_as_plain_ram()?;
+    let w_values = w_plain.as_slice::<f32>()?;
+    // The bias: a following Add of a constant [1, O, 1, …] (after broadcasting to rank).
+    let mut out = OutletId::new(id, 0);
+    let mut bias = None;
+    if let Some(inlet) = sole_consumer(model, out) {
+        let add = model.node(inlet.node);
+        let is_add = add
+            .op_as::<TypedBinOp>()
+            .is_some_and(|b| b.0.is::<Add>() && b.1.is_none());
+        if is_add && add.inputs.len() == 2 {
+            let other = model.outlet_fact(add.inputs[1 - inlet.slot])?;
+            let per_channel = |k: &Tensor| {
+                let s = k.shape();
+                s.len() <= rank
+                    && (0..rank).all(|a| {
+                        let d = (a + s.len()).checked_sub(rank).map_or(1, |j| s[j]);
+                        d == if a == 1 { o } else { 1 }
+                    })
+            };
+            if let Some(k) = other
+                .konst
+                .as_ref()
+                .filter(|k| k.datum_type() == f32::datum_type() && k.len() == o && per_channel(k))
+            {
+                if concrete(model, OutletId::new(add.id, 0))?.as_deref() == Some(&y_shape[..]) {
+                    bias = Some(k.try_as_plain_ram()?.as_slice::<f32>()?.to_vec());
+                    out = OutletId::new(add.id, 0);
+                }
+            }
+        }
+    }
+    let Ok(weights) = PointwiseWeights::new(w_values, o, i, bias.as_deref()) else {
+        return Ok(None);
+    };
+    Ok(Some(Found {
+        x: node.inputs[x_slot],
+        out,
+        op: NexoPointwiseConv {
+            input_shape: x_shape,
+            weights: Arc::new(weights),
+        },
+    }))
+}
