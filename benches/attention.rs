@@ -52,6 +52,66 @@ fn time<F: FnMut()>(mut f: F) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
+/// The kernel alone on its AVX2 and AVX-512 paths, interleaved, on each kind's (batch, head)
+/// problems as dense matrices.
+fn kernel_paths(kinds: &[Kind], rounds: usize) {
+    use nexo::kernels::attention::{attention_on, AttentionScratch, KernelPath, Mat, MatMut};
+    if !KernelPath::Avx512.supported() {
+        println!("kernel paths: this CPU has no AVX-512; skipped");
+        return;
+    }
+    let (mut sum2, mut sum5) = (0.0, 0.0);
+    for kind in kinds {
+        let rank = kind.q.len();
+        let (lq, lk, d) = (kind.q[rank - 3], kind.k[rank - 3], kind.q[rank - 1]);
+        let problems: usize = kind.q.iter().product::<usize>() / (lq * d);
+        let mut seed = 3u64;
+        let q = rand(lq * d, &mut seed, 1.5);
+        let k = rand(lk * d, &mut seed, 1.5);
+        let v = rand(lk * d, &mut seed, 1.0);
+        let b = kind.bias.as_ref().map(|_| rand(lq * lk, &mut seed, 3.0));
+        let mut out = vec![0f32; lq * d];
+        let mut scratch = AttentionScratch::new(lk, d, d);
+        let mut run = |path: KernelPath| {
+            time(|| {
+                for _ in 0..problems {
+                    attention_on(
+                        path,
+                        Mat::dense(&q, lq, d),
+                        Mat::dense(&k, lk, d),
+                        Mat::dense(&v, lk, d),
+                        b.as_deref().map(|b| Mat::dense(b, lq, lk)),
+                        &mut MatMut::dense(&mut out, lq, d),
+                        &mut scratch,
+                    )
+                    .unwrap();
+                }
+            })
+        };
+        let (mut t2, mut t5) = (vec![], vec![]);
+        for _ in 0..rounds.max(3) * 4 {
+            t2.push(run(KernelPath::Avx2));
+            t5.push(run(KernelPath::Avx512));
+        }
+        let (m2, m5) = (median(&mut t2), median(&mut t5));
+        sum2 += m2 * kind.nodes as f64;
+        sum5 += m5 * kind.nodes as f64;
+        println!(
+            "{:<42} kernel AVX2 {:7.3} ({:7.3})  AVX-512 {:7.3} ({:7.3})  x{:.2}",
+            kind.name,
+            m2,
+            t2[0],
+            m5,
+            t5[0],
+            m2 / m5
+        );
+    }
+    println!(
+        "kernel, all attention nodes of a frame: AVX2 {sum2:.2} ms, AVX-512 {sum5:.2} ms (x{:.2})",
+        sum2 / sum5
+    );
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let rounds = args
@@ -157,6 +217,8 @@ fn main() {
         "attention nodes of one 6-camera frame: tract {sum_t:.2} ms, fused {sum_f:.2} ms (x{:.2})",
         sum_t / sum_f
     );
+
+    kernel_paths(&kinds, rounds);
 
     // The whole network, tract inference only.
     let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();

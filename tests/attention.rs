@@ -5,7 +5,9 @@
 
 mod common;
 
-use nexo::kernels::attention::{attention, AttentionScratch, Mat, MatMut, BLOCK_K, PANEL, ROWS};
+use nexo::kernels::attention::{
+    attention, attention_on, AttentionScratch, KernelPath, Mat, MatMut, BLOCK_K, PANEL, ROWS,
+};
 use nexo::model::attention::reference_subgraph;
 use nexo::model::attention::NexoAttention;
 use nexo::model::passes::fused_attention;
@@ -52,30 +54,40 @@ fn rel_err(a: &[f32], b: &[f32]) -> f32 {
     d / scale
 }
 
+/// How the reference forms the q·k dots.
+#[derive(Clone, Copy)]
+enum Dots {
+    /// In f64, rounded once.
+    Exact,
+    /// f32 fused multiply-adds in order of d (the SIMD paths).
+    Fused,
+    /// f32 multiply then add in order of d (the scalar path).
+    Sequential,
+}
+
 /// Straightforward attention on dense row-major inputs: the scores rounded to f32 and the
 /// bias added in f32, as the graph does, the rest in f64. With a −1e4 bias the f32 sum
 /// keeps only ~1e-3 of the score (one ulp of 1e4), for every f32 implementation alike, so
-/// a last-bit difference in a dot product can move a weight by ~1e-3: `fused_dots` then
-/// forms the dots as the AVX2 kernel does (sequential fused multiply-adds) so that the
-/// comparison measures the softmax and PV parts, not that rounding.
+/// a last-bit difference in a dot product can move a weight by ~1e-3: `dots` then forms
+/// the dots as the kernel path does (sequential f32 multiply-adds, fused or not) so that
+/// the comparison measures the softmax and PV parts, not that rounding.
 fn reference(
     q: &[f32],
     k: &[f32],
     v: &[f32],
     bias: Option<&[f32]>,
     (lq, lk, d, dv): (usize, usize, usize, usize),
-    fused_dots: bool,
+    dots: Dots,
 ) -> Vec<f32> {
     let mut out = vec![0f32; lq * dv];
     for i in 0..lq {
         let s: Vec<f64> = (0..lk)
             .map(|j| {
-                let dot = if fused_dots {
-                    (0..d).fold(0f32, |acc, t| q[i * d + t].mul_add(k[j * d + t], acc))
-                } else {
-                    (0..d)
-                        .map(|t| q[i * d + t] as f64 * k[j * d + t] as f64)
-                        .sum::<f64>() as f32
+                let (qi, kj) = (&q[i * d..(i + 1) * d], &k[j * d..(j + 1) * d]);
+                let dot = match dots {
+                    Dots::Fused => (0..d).fold(0f32, |acc, t| qi[t].mul_add(kj[t], acc)),
+                    Dots::Sequential => (0..d).fold(0f32, |acc, t| acc + qi[t] * kj[t]),
+                    Dots::Exact => (0..d).map(|t| qi[t] as f64 * kj[t] as f64).sum::<f64>() as f32,
                 };
                 (dot + bias.map_or(0.0, |b| b[i * lk + j])) as f64
             })
@@ -91,10 +103,16 @@ fn reference(
     out
 }
 
+/// Every kernel path this CPU runs.
+fn paths() -> Vec<KernelPath> {
+    [KernelPath::Scalar, KernelPath::Avx2, KernelPath::Avx512]
+        .into_iter()
+        .filter(|p| p.supported())
+        .collect()
+}
+
+/// The kernel on every path against the f64 reference.
 fn kernel_case(rng: &mut Rng, lq: usize, lk: usize, d: usize, dv: usize, bias: Option<f32>) {
-    let fused_dots = bias.is_some_and(|b| b.abs() > 100.0)
-        && nexo::kernels::attention::uses_avx2()
-        && dv.is_multiple_of(8);
     let q = rng.vec(lq * d, 1.5);
     let k = rng.vec(lk * d, 1.5);
     let v = rng.vec(lk * dv, 1.0);
@@ -103,23 +121,74 @@ fn kernel_case(rng: &mut Rng, lq: usize, lk: usize, d: usize, dv: usize, bias: O
         b.iter_mut().for_each(|x| *x += level);
         b
     });
-    let want = reference(&q, &k, &v, b.as_deref(), (lq, lk, d, dv), fused_dots);
+    for path in paths() {
+        // The SIMD paths form the dots with sequential fused multiply-adds (a path falls
+        // back to the scalar loop when dv is not a multiple of 8).
+        let dots = match bias.is_some_and(|b| b.abs() > 100.0) {
+            false => Dots::Exact,
+            true if path != KernelPath::Scalar && dv.is_multiple_of(8) => Dots::Fused,
+            true => Dots::Sequential,
+        };
+        let want = reference(&q, &k, &v, b.as_deref(), (lq, lk, d, dv), dots);
+        let out = run_path(path, &q, &k, &v, b.as_deref(), (lq, lk, d, dv));
+        let e = rel_err(&out, &want);
+        assert!(
+            e <= 1e-5,
+            "{path:?}: Lq {lq} Lk {lk} d {d} dv {dv} bias {bias:?}: relative error {e:e}"
+        );
+    }
+}
+
+fn run_path(
+    path: KernelPath,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    b: Option<&[f32]>,
+    (lq, lk, d, dv): (usize, usize, usize, usize),
+) -> Vec<f32> {
     let mut scratch = AttentionScratch::new(lk, d, dv);
     let mut out = vec![f32::NAN; lq * dv];
-    attention(
-        Mat::dense(&q, lq, d),
-        Mat::dense(&k, lk, d),
-        Mat::dense(&v, lk, dv),
-        b.as_deref().map(|b| Mat::dense(b, lq, lk)),
+    attention_on(
+        path,
+        Mat::dense(q, lq, d),
+        Mat::dense(k, lk, d),
+        Mat::dense(v, lk, dv),
+        b.map(|b| Mat::dense(b, lq, lk)),
         &mut MatMut::dense(&mut out, lq, dv),
         &mut scratch,
     )
     .unwrap();
-    let e = rel_err(&out, &want);
-    assert!(
-        e <= 1e-5,
-        "Lq {lq} Lk {lk} d {d} dv {dv} bias {bias:?}: relative error {e:e}"
-    );
+    out
+}
+
+#[test]
+fn avx512_and_avx2_paths_agree_to_rounding() {
+    if !KernelPath::Avx512.supported() {
+        eprintln!("no AVX-512 on this CPU: nothing to compare");
+        return;
+    }
+    // The same scores (same fused multiply-adds over d); the row sums reduced in another
+    // order: a few ulps apart, on the model's shapes and a 16-wide value dim.
+    let mut rng = Rng(11);
+    for (lq, lk, d, dv, bias) in [
+        (180, 540, 32, 32, false),
+        (180, 256, 32, 32, true),
+        (1080, 1080, 32, 32, false),
+        (37, 149, 24, 48, true),
+        (13, 17, 32, 16, false),
+    ] {
+        let q = rng.vec(lq * d, 1.5);
+        let k = rng.vec(lk * d, 1.5);
+        let v = rng.vec(lk * dv, 1.0);
+        let b = bias.then(|| rng.vec(lq * lk, 3.0));
+        let shape = (lq, lk, d, dv);
+        let a2 = run_path(KernelPath::Avx2, &q, &k, &v, b.as_deref(), shape);
+        let a5 = run_path(KernelPath::Avx512, &q, &k, &v, b.as_deref(), shape);
+        let e = rel_err(&a5, &a2);
+        eprintln!("Lq {lq} Lk {lk} d {d} dv {dv}: AVX-512 vs AVX2 {e:e}");
+        assert!(e <= 1e-6, "Lq {lq} Lk {lk} dv {dv}: {e:e}");
+    }
 }
 
 #[test]
@@ -162,7 +231,7 @@ fn kernel_reads_strided_views() {
     let v = rng.vec(lk * dv, 1.0);
     let brow = rng.vec(lk, 2.0);
     let bias: Vec<f32> = (0..lq).flat_map(|_| brow.iter().copied()).collect();
-    let want = reference(&q, &k, &v, Some(&bias), (lq, lk, d, dv), false);
+    let want = reference(&q, &k, &v, Some(&bias), (lq, lk, d, dv), Dots::Exact);
     let mut kt = vec![0f32; d * lk];
     for j in 0..lk {
         for t in 0..d {

@@ -375,6 +375,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "peak_int8_gops": peak_i8,
         "roofline_fraction": peak.map(|p| achieved / p),
         "row_kernels_avx2": nexo::kernels::rows::uses_avx2(),
+        "attention_kernel": format!("{:?}", nexo::kernels::attention::KernelPath::detect()),
         // Kernel choice (issue 8, levers 2 and 4): nexo's fused attention nodes in the plan,
         // and the CPU kind tract's matmul cost model was told to assume (auto = CPUID).
         "fused_attention_nodes": info.fused_attention_nodes,

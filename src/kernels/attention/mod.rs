@@ -9,9 +9,12 @@
 //! * Per problem K is packed once into column panels of Kᵀ ([`PANEL`] keys × d) and V into
 //!   a dense Lk × dv block; per row block Q is gathered into ROWS × d. All of it lives in an
 //!   [`AttentionScratch`] reserved (and prefaulted) up front: a call allocates nothing.
-//! * The AVX2+FMA version is chosen at run time when the CPU has it, else a scalar version
-//!   of the same algorithm runs. Both sum in a fixed order, so a given machine gives the
-//!   same bits on every run (not necessarily the same bits as the other version).
+//! * Three builds of the same loop: AVX-512 (`avx512.rs`, 16 lanes, value dims that are a
+//!   multiple of 16), AVX2+FMA (`avx2.rs`, 8 lanes) and scalar. The widest one the CPU runs
+//!   is chosen at run time ([`KernelPath::detect`]; `NEXO_AVX512=0` rules AVX-512 out).
+//!   Each sums in a fixed order, so a given machine gives the same bits on every run (not
+//!   necessarily the same bits as another path: AVX-512 and AVX2 differ by rounding in the
+//!   row sums only).
 //! * Online softmax per row: running max `m` and sum `l`; for each key block
 //!   `m' = max(m, max_j s_j)`, `p_j = exp(s_j − m')`, `l = l·exp(m − m') + Σ p_j`,
 //!   `o = o·exp(m − m') + Σ p_j v_j`; at the end `O = o · (1/l)`. `exp` is a Cephes-style
@@ -174,6 +177,68 @@ impl AttentionScratch {
     }
 }
 
+/// Which build of the blocked loop runs a call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum KernelPath {
+    Scalar,
+    Avx2,
+    Avx512,
+}
+
+impl KernelPath {
+    /// The widest path this CPU runs. AVX-512 can be ruled out for a whole process with the
+    /// environment variable `NEXO_AVX512=0` (read once), so that one binary can be measured
+    /// both ways.
+    pub fn detect() -> KernelPath {
+        static WIDEST: std::sync::OnceLock<KernelPath> = std::sync::OnceLock::new();
+        *WIDEST.get_or_init(|| {
+            let off = matches!(
+                std::env::var("NEXO_AVX512").as_deref(),
+                Ok("0" | "off" | "false")
+            );
+            if uses_avx512() && !off {
+                KernelPath::Avx512
+            } else if uses_avx2() {
+                KernelPath::Avx2
+            } else {
+                KernelPath::Scalar
+            }
+        })
+    }
+
+    /// The path a problem with value dim `dv` takes when at most `self` is allowed: AVX-512
+    /// needs dv a multiple of 16, AVX2 a multiple of 8.
+    fn for_value_dim(self, dv: usize) -> KernelPath {
+        match self {
+            KernelPath::Avx512 if dv.is_multiple_of(16) => KernelPath::Avx512,
+            KernelPath::Avx512 | KernelPath::Avx2 if dv.is_multiple_of(8) => KernelPath::Avx2,
+            _ => KernelPath::Scalar,
+        }
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn supported(self) -> bool {
+        match self {
+            KernelPath::Scalar => true,
+            KernelPath::Avx2 => uses_avx2(),
+            KernelPath::Avx512 => uses_avx512(),
+        }
+    }
+}
+
+/// Whether the AVX-512 kernels can run on this machine (AVX-512F besides AVX2+FMA).
+#[inline]
+pub fn uses_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        uses_avx2() && std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Whether the AVX2+FMA kernels run on this machine.
 #[inline]
 pub fn uses_avx2() -> bool {
@@ -189,6 +254,7 @@ pub fn uses_avx2() -> bool {
 
 /// `out = softmax(q·kᵀ + bias) · v` over the last (key) axis, for one (batch, head).
 /// Shapes: q Lq × d, k Lk × d, v Lk × dv, bias Lq × Lk, out Lq × dv. Allocates nothing.
+/// Runs the widest path of [`KernelPath::detect`].
 pub fn attention(
     q: Mat<'_>,
     k: Mat<'_>,
@@ -197,6 +263,23 @@ pub fn attention(
     out: &mut MatMut<'_>,
     scratch: &mut AttentionScratch,
 ) -> Result<(), AttentionError> {
+    attention_on(KernelPath::detect(), q, k, v, bias, out, scratch)
+}
+
+/// [`attention`] on at most `path` (narrower when the value dim needs it). Refuses a path
+/// this CPU does not run.
+pub fn attention_on(
+    path: KernelPath,
+    q: Mat<'_>,
+    k: Mat<'_>,
+    v: Mat<'_>,
+    bias: Option<Mat<'_>>,
+    out: &mut MatMut<'_>,
+    scratch: &mut AttentionScratch,
+) -> Result<(), AttentionError> {
+    if !path.supported() {
+        return Err(AttentionError("this CPU does not run that kernel path"));
+    }
     let (lq, d, lk, dv) = (q.rows, q.cols, k.rows, v.cols);
     if k.cols != d {
         return Err(AttentionError("k has another head dim than q"));
@@ -228,14 +311,22 @@ pub fn attention(
         return Ok(());
     }
     pack(&k, &v, scratch);
-    #[cfg(target_arch = "x86_64")]
-    if uses_avx2() && dv.is_multiple_of(8) {
-        // SAFETY: the CPU supports AVX2 and FMA (checked just above); every view was checked
-        // in bounds and the scratch fits the problem, which is all the kernel relies on.
-        unsafe { avx2::run(&q, bias.as_ref(), out, scratch, lk) };
-        return Ok(());
+    match path.for_value_dim(dv) {
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx512 => {
+            // SAFETY: the CPU supports AVX-512F (`path.supported()` above) and dv is a
+            // multiple of 16; every view was checked in bounds and the scratch fits the
+            // problem, which is all the kernel relies on.
+            unsafe { avx512::run(&q, bias.as_ref(), out, scratch, lk) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx2 => {
+            // SAFETY: the CPU supports AVX2 and FMA (`path.supported()` above; AVX-512 CPUs
+            // have both) and dv is a multiple of 8; views and scratch as above.
+            unsafe { avx2::run(&q, bias.as_ref(), out, scratch, lk) }
+        }
+        _ => scalar_run(&q, bias.as_ref(), out, scratch, lk),
     }
-    scalar_run(&q, bias.as_ref(), out, scratch, lk);
     Ok(())
 }
 
@@ -447,271 +538,6 @@ fn scalar_run(
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
-    use super::*;
-    use std::arch::x86_64::*;
-
-    /// exp of 8 lanes (Cephes polynomial; exactly 0 below ln(FLT_MIN)).
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn exp8(x: __m256) -> __m256 {
-        let keep = _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_set1_ps(EXP_LO));
-        let x = _mm256_min_ps(
-            _mm256_max_ps(x, _mm256_set1_ps(EXP_LO)),
-            _mm256_set1_ps(EXP_HI),
-        );
-        let fx = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-            _mm256_mul_ps(x, _mm256_set1_ps(LOG2E)),
-        );
-        let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(LN2_HI), x);
-        let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(LN2_LO), r);
-        let r2 = _mm256_mul_ps(r, r);
-        let mut y = _mm256_set1_ps(P0);
-        y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P1));
-        y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P2));
-        y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P3));
-        y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P4));
-        y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P5));
-        y = _mm256_fmadd_ps(y, r2, _mm256_add_ps(r, _mm256_set1_ps(1.0)));
-        let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(
-            _mm256_cvtps_epi32(fx),
-            _mm256_set1_epi32(127),
-        ));
-        _mm256_and_ps(_mm256_mul_ps(y, _mm256_castsi256_ps(e)), keep)
-    }
-
-    /// Horizontal sum in a fixed order.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn hsum(v: __m256) -> f32 {
-        let lo = _mm256_castps256_ps128(v);
-        let hi = _mm256_extractf128_ps::<1>(v);
-        let s = _mm_add_ps(lo, hi);
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        let s = _mm_add_ss(s, _mm_movehdup_ps(s));
-        _mm_cvtss_f32(s)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn hmax(v: __m256) -> f32 {
-        let lo = _mm256_castps256_ps128(v);
-        let hi = _mm256_extractf128_ps::<1>(v);
-        let s = _mm_max_ps(lo, hi);
-        let s = _mm_max_ps(s, _mm_movehl_ps(s, s));
-        let s = _mm_max_ss(s, _mm_movehdup_ps(s));
-        _mm_cvtss_f32(s)
-    }
-
-    /// S[ROWS × 16·panels] = Q[ROWS × d] · Kᵀ panels, stored with row stride BLOCK_K.
-    ///
-    /// # Safety
-    /// AVX2+FMA present; `q` holds ROWS·d floats, `kt` panels·d·PANEL, `s` ROWS·BLOCK_K
-    /// with 16·panels ≤ BLOCK_K.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn qk(q: *const f32, kt: *const f32, d: usize, panels: usize, s: *mut f32) {
-        for p in 0..panels {
-            // SAFETY: pointer arithmetic stays inside the buffers described in the contract.
-            unsafe {
-                let b = kt.add(p * d * PANEL);
-                let mut acc = [[_mm256_setzero_ps(); 2]; ROWS];
-                for kk in 0..d {
-                    let b0 = _mm256_loadu_ps(b.add(kk * PANEL));
-                    let b1 = _mm256_loadu_ps(b.add(kk * PANEL + 8));
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        let x = _mm256_broadcast_ss(&*q.add(r * d + kk));
-                        a[0] = _mm256_fmadd_ps(x, b0, a[0]);
-                        a[1] = _mm256_fmadd_ps(x, b1, a[1]);
-                    }
-                }
-                for (r, a) in acc.iter().enumerate() {
-                    let dst = s.add(r * BLOCK_K + p * PANEL);
-                    _mm256_storeu_ps(dst, a[0]);
-                    _mm256_storeu_ps(dst.add(8), a[1]);
-                }
-            }
-        }
-    }
-
-    /// Online-softmax update for one score block (see `softmax_block_scalar`).
-    ///
-    /// # Safety
-    /// AVX2+FMA present; `s` holds ROWS·BLOCK_K floats; cols ≤ BLOCK_K.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn softmax_block(
-        s: *mut f32,
-        cols: usize,
-        m: &mut [f32; ROWS],
-        l: &mut [f32; ROWS],
-    ) -> [f32; ROWS] {
-        let mut alpha = [0f32; ROWS];
-        let full = cols / 8 * 8;
-        for r in 0..ROWS {
-            // SAFETY: row r spans s[r·BLOCK_K .. r·BLOCK_K + cols], inside the buffer.
-            unsafe {
-                let row = s.add(r * BLOCK_K);
-                let mut vm = _mm256_set1_ps(f32::NEG_INFINITY);
-                let mut j = 0;
-                while j < full {
-                    vm = _mm256_max_ps(vm, _mm256_loadu_ps(row.add(j)));
-                    j += 8;
-                }
-                let mut bm = hmax(vm);
-                for j in full..cols {
-                    bm = bm.max(*row.add(j));
-                }
-                let mn = m[r].max(bm);
-                alpha[r] = exp_scalar(m[r] - mn);
-                let vmn = _mm256_set1_ps(mn);
-                let mut vs = _mm256_setzero_ps();
-                let mut j = 0;
-                while j < full {
-                    let e = exp8(_mm256_sub_ps(_mm256_loadu_ps(row.add(j)), vmn));
-                    _mm256_storeu_ps(row.add(j), e);
-                    vs = _mm256_add_ps(vs, e);
-                    j += 8;
-                }
-                let mut sum = hsum(vs);
-                for j in full..cols {
-                    let e = exp_scalar(*row.add(j) - mn);
-                    *row.add(j) = e;
-                    sum += e;
-                }
-                l[r] = l[r] * alpha[r] + sum;
-                m[r] = mn;
-            }
-        }
-        alpha
-    }
-
-    /// O[ROWS × dv] = O·alpha + P[ROWS × cols] · V[cols × dv] (dv a multiple of 8).
-    ///
-    /// # Safety
-    /// AVX2+FMA present; `p` holds ROWS·BLOCK_K floats, `v` cols·dv, `o` ROWS·dv.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn pv(
-        p: *const f32,
-        v: *const f32,
-        cols: usize,
-        dv: usize,
-        o: *mut f32,
-        alpha: &[f32; ROWS],
-    ) {
-        let mut e0 = 0;
-        while e0 + 16 <= dv {
-            // SAFETY: columns e0..e0+16 of o and v are inside their buffers (e0 + 16 ≤ dv).
-            unsafe {
-                let mut acc = [[_mm256_setzero_ps(); 2]; ROWS];
-                for (r, a) in acc.iter_mut().enumerate() {
-                    let al = _mm256_set1_ps(alpha[r]);
-                    a[0] = _mm256_mul_ps(_mm256_loadu_ps(o.add(r * dv + e0)), al);
-                    a[1] = _mm256_mul_ps(_mm256_loadu_ps(o.add(r * dv + e0 + 8)), al);
-                }
-                for j in 0..cols {
-                    let v0 = _mm256_loadu_ps(v.add(j * dv + e0));
-                    let v1 = _mm256_loadu_ps(v.add(j * dv + e0 + 8));
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        let x = _mm256_broadcast_ss(&*p.add(r * BLOCK_K + j));
-                        a[0] = _mm256_fmadd_ps(x, v0, a[0]);
-                        a[1] = _mm256_fmadd_ps(x, v1, a[1]);
-                    }
-                }
-                for (r, a) in acc.iter().enumerate() {
-                    _mm256_storeu_ps(o.add(r * dv + e0), a[0]);
-                    _mm256_storeu_ps(o.add(r * dv + e0 + 8), a[1]);
-                }
-            }
-            e0 += 16;
-        }
-        if e0 < dv {
-            // SAFETY: dv is a multiple of 8, so columns e0..e0+8 are inside the buffers.
-            unsafe {
-                let mut acc = [_mm256_setzero_ps(); ROWS];
-                for (r, a) in acc.iter_mut().enumerate() {
-                    *a = _mm256_mul_ps(
-                        _mm256_loadu_ps(o.add(r * dv + e0)),
-                        _mm256_set1_ps(alpha[r]),
-                    );
-                }
-                for j in 0..cols {
-                    let v0 = _mm256_loadu_ps(v.add(j * dv + e0));
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        let x = _mm256_broadcast_ss(&*p.add(r * BLOCK_K + j));
-                        *a = _mm256_fmadd_ps(x, v0, *a);
-                    }
-                }
-                for (r, a) in acc.iter().enumerate() {
-                    _mm256_storeu_ps(o.add(r * dv + e0), *a);
-                }
-            }
-        }
-    }
-
-    /// The blocked loop over query rows and key blocks.
-    ///
-    /// # Safety
-    /// AVX2+FMA present; K and V packed into `s` for `lk` keys; dv a multiple of 8; the
-    /// views in bounds and the scratch fitting (checked by `attention`).
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn run(
-        q: &Mat<'_>,
-        bias: Option<&Mat<'_>>,
-        out: &mut MatMut<'_>,
-        s: &mut AttentionScratch,
-        lk: usize,
-    ) {
-        let (lq, d, dv) = (q.rows, q.cols, out.cols);
-        let AttentionScratch {
-            kt,
-            v,
-            q: qb,
-            s: sc,
-            o,
-            ..
-        } = s;
-        for r0 in (0..lq).step_by(ROWS) {
-            let rows = ROWS.min(lq - r0);
-            gather_q(q, r0, qb);
-            let mut m = [f32::NEG_INFINITY; ROWS];
-            let mut l = [0f32; ROWS];
-            o.fill(0.0);
-            for c0 in (0..lk).step_by(BLOCK_K) {
-                let cols = BLOCK_K.min(lk - c0);
-                let panels = cols.div_ceil(PANEL);
-                // SAFETY: qb is ROWS·d, kt holds ceil(lk/PANEL) panels of d·PANEL (so the
-                // panels of this block exist: c0 is a multiple of PANEL), sc is
-                // ROWS·BLOCK_K and 16·panels ≤ BLOCK_K.
-                unsafe {
-                    qk(
-                        qb.as_ptr(),
-                        kt.as_ptr().add(c0 * d),
-                        d,
-                        panels,
-                        sc.as_mut_ptr(),
-                    )
-                };
-                if let Some(b) = bias {
-                    add_bias(b, r0, c0, rows, cols, sc);
-                }
-                // SAFETY: sc is ROWS·BLOCK_K, cols ≤ BLOCK_K.
-                let alpha = unsafe { softmax_block(sc.as_mut_ptr(), cols, &mut m, &mut l) };
-                // SAFETY: v holds lk·dv packed floats, so keys c0..c0+cols exist; o is
-                // ROWS·dv; dv is a multiple of 8.
-                unsafe {
-                    pv(
-                        sc.as_ptr(),
-                        v.as_ptr().add(c0 * dv),
-                        cols,
-                        dv,
-                        o.as_mut_ptr(),
-                        &alpha,
-                    )
-                };
-            }
-            write_out(o, &l, r0, rows, out);
-        }
-    }
-}
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;

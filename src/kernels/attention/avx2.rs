@@ -1,0 +1,269 @@
+//! The AVX2+FMA version of the blocked attention loop (see the parent module).
+
+use super::*;
+use std::arch::x86_64::*;
+
+/// exp of 8 lanes (Cephes polynomial; exactly 0 below ln(FLT_MIN)).
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn exp8(x: __m256) -> __m256 {
+    let keep = _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_set1_ps(EXP_LO));
+    let x = _mm256_min_ps(
+        _mm256_max_ps(x, _mm256_set1_ps(EXP_LO)),
+        _mm256_set1_ps(EXP_HI),
+    );
+    let fx = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(
+        x,
+        _mm256_set1_ps(LOG2E),
+    ));
+    let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(LN2_HI), x);
+    let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(LN2_LO), r);
+    let r2 = _mm256_mul_ps(r, r);
+    let mut y = _mm256_set1_ps(P0);
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P1));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P2));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P3));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P4));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(P5));
+    y = _mm256_fmadd_ps(y, r2, _mm256_add_ps(r, _mm256_set1_ps(1.0)));
+    let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(
+        _mm256_cvtps_epi32(fx),
+        _mm256_set1_epi32(127),
+    ));
+    _mm256_and_ps(_mm256_mul_ps(y, _mm256_castsi256_ps(e)), keep)
+}
+
+/// Horizontal sum in a fixed order.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn hsum(v: __m256) -> f32 {
+    let lo = _mm256_castps256_ps128(v);
+    let hi = _mm256_extractf128_ps::<1>(v);
+    let s = _mm_add_ps(lo, hi);
+    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    let s = _mm_add_ss(s, _mm_movehdup_ps(s));
+    _mm_cvtss_f32(s)
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn hmax(v: __m256) -> f32 {
+    let lo = _mm256_castps256_ps128(v);
+    let hi = _mm256_extractf128_ps::<1>(v);
+    let s = _mm_max_ps(lo, hi);
+    let s = _mm_max_ps(s, _mm_movehl_ps(s, s));
+    let s = _mm_max_ss(s, _mm_movehdup_ps(s));
+    _mm_cvtss_f32(s)
+}
+
+/// S[ROWS × 16·panels] = Q[ROWS × d] · Kᵀ panels, stored with row stride BLOCK_K.
+///
+/// # Safety
+/// AVX2+FMA present; `q` holds ROWS·d floats, `kt` panels·d·PANEL, `s` ROWS·BLOCK_K
+/// with 16·panels ≤ BLOCK_K.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn qk(q: *const f32, kt: *const f32, d: usize, panels: usize, s: *mut f32) {
+    for p in 0..panels {
+        // SAFETY: pointer arithmetic stays inside the buffers described in the contract.
+        unsafe {
+            let b = kt.add(p * d * PANEL);
+            let mut acc = [[_mm256_setzero_ps(); 2]; ROWS];
+            for kk in 0..d {
+                let b0 = _mm256_loadu_ps(b.add(kk * PANEL));
+                let b1 = _mm256_loadu_ps(b.add(kk * PANEL + 8));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let x = _mm256_broadcast_ss(&*q.add(r * d + kk));
+                    a[0] = _mm256_fmadd_ps(x, b0, a[0]);
+                    a[1] = _mm256_fmadd_ps(x, b1, a[1]);
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                let dst = s.add(r * BLOCK_K + p * PANEL);
+                _mm256_storeu_ps(dst, a[0]);
+                _mm256_storeu_ps(dst.add(8), a[1]);
+            }
+        }
+    }
+}
+
+/// Online-softmax update for one score block (see `softmax_block_scalar`).
+///
+/// # Safety
+/// AVX2+FMA present; `s` holds ROWS·BLOCK_K floats; cols ≤ BLOCK_K.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softmax_block(
+    s: *mut f32,
+    cols: usize,
+    m: &mut [f32; ROWS],
+    l: &mut [f32; ROWS],
+) -> [f32; ROWS] {
+    let mut alpha = [0f32; ROWS];
+    let full = cols / 8 * 8;
+    for r in 0..ROWS {
+        // SAFETY: row r spans s[r·BLOCK_K .. r·BLOCK_K + cols], inside the buffer.
+        unsafe {
+            let row = s.add(r * BLOCK_K);
+            let mut vm = _mm256_set1_ps(f32::NEG_INFINITY);
+            let mut j = 0;
+            while j < full {
+                vm = _mm256_max_ps(vm, _mm256_loadu_ps(row.add(j)));
+                j += 8;
+            }
+            let mut bm = hmax(vm);
+            for j in full..cols {
+                bm = bm.max(*row.add(j));
+            }
+            let mn = m[r].max(bm);
+            alpha[r] = exp_scalar(m[r] - mn);
+            let vmn = _mm256_set1_ps(mn);
+            let mut vs = _mm256_setzero_ps();
+            let mut j = 0;
+            while j < full {
+                let e = exp8(_mm256_sub_ps(_mm256_loadu_ps(row.add(j)), vmn));
+                _mm256_storeu_ps(row.add(j), e);
+                vs = _mm256_add_ps(vs, e);
+                j += 8;
+            }
+            let mut sum = hsum(vs);
+            for j in full..cols {
+                let e = exp_scalar(*row.add(j) - mn);
+                *row.add(j) = e;
+                sum += e;
+            }
+            l[r] = l[r] * alpha[r] + sum;
+            m[r] = mn;
+        }
+    }
+    alpha
+}
+
+/// O[ROWS × dv] = O·alpha + P[ROWS × cols] · V[cols × dv] (dv a multiple of 8).
+///
+/// # Safety
+/// AVX2+FMA present; `p` holds ROWS·BLOCK_K floats, `v` cols·dv, `o` ROWS·dv.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pv(
+    p: *const f32,
+    v: *const f32,
+    cols: usize,
+    dv: usize,
+    o: *mut f32,
+    alpha: &[f32; ROWS],
+) {
+    let mut e0 = 0;
+    while e0 + 16 <= dv {
+        // SAFETY: columns e0..e0+16 of o and v are inside their buffers (e0 + 16 ≤ dv).
+        unsafe {
+            let mut acc = [[_mm256_setzero_ps(); 2]; ROWS];
+            for (r, a) in acc.iter_mut().enumerate() {
+                let al = _mm256_set1_ps(alpha[r]);
+                a[0] = _mm256_mul_ps(_mm256_loadu_ps(o.add(r * dv + e0)), al);
+                a[1] = _mm256_mul_ps(_mm256_loadu_ps(o.add(r * dv + e0 + 8)), al);
+            }
+            for j in 0..cols {
+                let v0 = _mm256_loadu_ps(v.add(j * dv + e0));
+                let v1 = _mm256_loadu_ps(v.add(j * dv + e0 + 8));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let x = _mm256_broadcast_ss(&*p.add(r * BLOCK_K + j));
+                    a[0] = _mm256_fmadd_ps(x, v0, a[0]);
+                    a[1] = _mm256_fmadd_ps(x, v1, a[1]);
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                _mm256_storeu_ps(o.add(r * dv + e0), a[0]);
+                _mm256_storeu_ps(o.add(r * dv + e0 + 8), a[1]);
+            }
+        }
+        e0 += 16;
+    }
+    if e0 < dv {
+        // SAFETY: dv is a multiple of 8, so columns e0..e0+8 are inside the buffers.
+        unsafe {
+            let mut acc = [_mm256_setzero_ps(); ROWS];
+            for (r, a) in acc.iter_mut().enumerate() {
+                *a = _mm256_mul_ps(
+                    _mm256_loadu_ps(o.add(r * dv + e0)),
+                    _mm256_set1_ps(alpha[r]),
+                );
+            }
+            for j in 0..cols {
+                let v0 = _mm256_loadu_ps(v.add(j * dv + e0));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let x = _mm256_broadcast_ss(&*p.add(r * BLOCK_K + j));
+                    *a = _mm256_fmadd_ps(x, v0, *a);
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                _mm256_storeu_ps(o.add(r * dv + e0), *a);
+            }
+        }
+    }
+}
+
+/// The blocked loop over query rows and key blocks.
+///
+/// # Safety
+/// AVX2+FMA present; K and V packed into `s` for `lk` keys; dv a multiple of 8; the
+/// views in bounds and the scratch fitting (checked by `attention`).
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn run(
+    q: &Mat<'_>,
+    bias: Option<&Mat<'_>>,
+    out: &mut MatMut<'_>,
+    s: &mut AttentionScratch,
+    lk: usize,
+) {
+    let (lq, d, dv) = (q.rows, q.cols, out.cols);
+    let AttentionScratch {
+        kt,
+        v,
+        q: qb,
+        s: sc,
+        o,
+        ..
+    } = s;
+    for r0 in (0..lq).step_by(ROWS) {
+        let rows = ROWS.min(lq - r0);
+        gather_q(q, r0, qb);
+        let mut m = [f32::NEG_INFINITY; ROWS];
+        let mut l = [0f32; ROWS];
+        o.fill(0.0);
+        for c0 in (0..lk).step_by(BLOCK_K) {
+            let cols = BLOCK_K.min(lk - c0);
+            let panels = cols.div_ceil(PANEL);
+            // SAFETY: qb is ROWS·d, kt holds ceil(lk/PANEL) panels of d·PANEL (so the
+            // panels of this block exist: c0 is a multiple of PANEL), sc is
+            // ROWS·BLOCK_K and 16·panels ≤ BLOCK_K.
+            unsafe {
+                qk(
+                    qb.as_ptr(),
+                    kt.as_ptr().add(c0 * d),
+                    d,
+                    panels,
+                    sc.as_mut_ptr(),
+                )
+            };
+            if let Some(b) = bias {
+                add_bias(b, r0, c0, rows, cols, sc);
+            }
+            // SAFETY: sc is ROWS·BLOCK_K, cols ≤ BLOCK_K.
+            let alpha = unsafe { softmax_block(sc.as_mut_ptr(), cols, &mut m, &mut l) };
+            // SAFETY: v holds lk·dv packed floats, so keys c0..c0+cols exist; o is
+            // ROWS·dv; dv is a multiple of 8.
+            unsafe {
+                pv(
+                    sc.as_ptr(),
+                    v.as_ptr().add(c0 * dv),
+                    cols,
+                    dv,
+                    o.as_mut_ptr(),
+                    &alpha,
+                )
+            };
+        }
+        write_out(o, &l, r0, rows, out);
+    }
+}
