@@ -257,7 +257,7 @@ fn main() {
                     threads: 1,
                     fused_attention: f,
                     fused_prior: false,
-                    fused_pointwise: false,
+                    fused_conv: false,
                 },
             )
             .unwrap()

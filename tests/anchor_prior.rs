@@ -146,7 +146,7 @@ fn whole_network_with_the_fused_prior_matches_tract() {
             threads: 1,
             fused_attention: true,
             fused_prior,
-            fused_pointwise: false,
+            fused_conv: false,
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

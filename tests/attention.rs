@@ -550,7 +550,7 @@ fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
             threads: 1,
             fused_attention: fused,
             fused_prior: false,
-            fused_pointwise: false,
+            fused_conv: false,
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

@@ -380,7 +380,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         // and the CPU kind tract's matmul cost model was told to assume (auto = CPUID).
         "fused_attention_nodes": info.fused_attention_nodes,
         "fused_prior_nodes": info.fused_prior_nodes,
-        "fused_pointwise_nodes": info.fused_pointwise_nodes,
+        "fused_conv_nodes": info.fused_conv_nodes,
         "tract_x86_kind": std::env::var("TRACT_X86_KIND").unwrap_or_else(|_| "auto".into()),
         "pool_reserved_mib": info.pool_reserved >> 20,
         "wall_s": wall,

@@ -54,9 +54,9 @@ pub struct PlanOptions {
     /// Replace the depth head's anchor prior by nexo's fused operator
     /// ([`super::anchor_prior::fused_anchor_prior`]).
     pub fused_prior: bool,
-    /// Replace 1×1 convolutions (and their bias) by nexo's operator
-    /// ([`super::pointwise::fused_pointwise`]).
-    pub fused_pointwise: bool,
+    /// Replace 1×1 convolutions (and their bias) and overlapping-window convolutions by
+    /// nexo's operators ([`super::pointwise::fused_pointwise`], [`super::conv::fused_conv`]).
+    pub fused_conv: bool,
 }
 
 impl Default for PlanOptions {
@@ -65,7 +65,7 @@ impl Default for PlanOptions {
             threads: 1,
             fused_attention: crate::runtime::RuntimeConfig::default().fused_attention,
             fused_prior: crate::runtime::RuntimeConfig::default().fused_prior,
-            fused_pointwise: crate::runtime::RuntimeConfig::default().fused_pointwise,
+            fused_conv: crate::runtime::RuntimeConfig::default().fused_conv,
         }
     }
 }
@@ -92,8 +92,9 @@ pub struct NetworkPlan {
     /// How far the fused prior was from tract's subgraph in the load-time check (relative),
     /// when the pass found one.
     pub fused_prior_difference: Option<f32>,
-    /// 1×1 convolutions replaced by [`super::pointwise::NexoPointwiseConv`].
-    pub fused_pointwise: usize,
+    /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1) and
+    /// [`super::conv::NexoConv`] (overlapping windows).
+    pub fused_conv: usize,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -247,7 +248,7 @@ impl Network {
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
         let (mut fused, mut prior, mut pointwise) = (0, (0, None), 0);
-        if options.fused_attention || options.fused_prior || options.fused_pointwise {
+        if options.fused_attention || options.fused_prior || options.fused_conv {
             // The patterns are matched on the decluttered graph, where tract has folded the
             // transposes around the attention MatMuls into EinSum axes.
             typed.declutter().map_err(tract_err(name, "decluttering"))?;
@@ -260,9 +261,11 @@ impl Network {
             prior = super::anchor_prior::fused_anchor_prior(&mut typed, &self.contract)
                 .map_err(tract_err(name, "anchor prior pass"))?;
         }
-        if options.fused_pointwise {
+        if options.fused_conv {
             pointwise = super::pointwise::fused_pointwise(&mut typed)
-                .map_err(tract_err(name, "pointwise convolution pass"))?;
+                .map_err(tract_err(name, "pointwise convolution pass"))?
+                + super::conv::fused_conv(&mut typed)
+                    .map_err(tract_err(name, "convolution pass"))?;
         }
         let mut optimized = typed
             .into_optimized()
@@ -281,7 +284,7 @@ impl Network {
             fused_attention: fused,
             fused_prior: prior.0,
             fused_prior_difference: prior.1,
-            fused_pointwise: pointwise,
+            fused_conv: pointwise,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

@@ -4,6 +4,7 @@
 pub mod anchor_prior;
 pub mod attention;
 mod contract;
+pub mod conv;
 mod load;
 pub mod passes;
 pub mod pointwise;

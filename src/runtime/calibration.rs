@@ -54,7 +54,7 @@ pub struct CalibrationPreparer {
     pub(crate) threads: usize,
     pub(crate) fused_attention: bool,
     pub(crate) fused_prior: bool,
-    pub(crate) fused_pointwise: bool,
+    pub(crate) fused_conv: bool,
     pub(crate) generation: AtomicU64,
     pub(crate) ring: bool,
 }
@@ -78,7 +78,7 @@ impl CalibrationPreparer {
             threads: self.threads,
             fused_attention: self.fused_attention,
             fused_prior: self.fused_prior,
-            fused_pointwise: self.fused_pointwise,
+            fused_conv: self.fused_conv,
         }
     }
 

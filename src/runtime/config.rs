@@ -38,9 +38,10 @@ pub struct RuntimeConfig {
     /// time. Overridable with `NEXO_FUSED_PRIOR=0|1`.
     pub fused_prior: bool,
     /// Run 1×1 convolutions with their bias as nexo's operator instead of tract's
-    /// move → pack → matmul → move → add (see `docs/performance.md`). Overridable with
-    /// `NEXO_FUSED_POINTWISE=0|1`.
-    pub fused_pointwise: bool,
+    /// move → pack → matmul → move → add, and overlapping-window convolutions (`stem2`) as
+    /// an unfold into plain memory and the same kernel instead of tract's Im2col + matmul
+    /// (see `docs/performance.md`). Overridable with `NEXO_FUSED_CONV=0|1`.
+    pub fused_conv: bool,
 }
 
 /// The built-in default of [`RuntimeConfig::fused_attention`].
@@ -53,8 +54,8 @@ fn fused_attention_default() -> bool {
 /// The built-in default of [`RuntimeConfig::fused_prior`].
 pub const FUSED_PRIOR_DEFAULT: bool = true;
 
-/// The built-in default of [`RuntimeConfig::fused_pointwise`].
-pub const FUSED_POINTWISE_DEFAULT: bool = true;
+/// The built-in default of [`RuntimeConfig::fused_conv`].
+pub const FUSED_CONV_DEFAULT: bool = true;
 
 /// A boolean default that an environment variable can override (so that one binary can
 /// be measured both ways).
@@ -82,7 +83,7 @@ impl Default for RuntimeConfig {
             measure_faults: true,
             fused_attention: fused_attention_default(),
             fused_prior: env_switch("NEXO_FUSED_PRIOR", FUSED_PRIOR_DEFAULT),
-            fused_pointwise: env_switch("NEXO_FUSED_POINTWISE", FUSED_POINTWISE_DEFAULT),
+            fused_conv: env_switch("NEXO_FUSED_CONV", FUSED_CONV_DEFAULT),
         }
     }
 }

@@ -47,9 +47,9 @@ pub struct RuntimeInfo {
     /// Whether the anchor prior runs as nexo's fused operator (0 or 1 node; 0 when
     /// `RuntimeConfig::fused_prior` is off or the load-time check refused it).
     pub fused_prior_nodes: usize,
-    /// 1×1 convolutions running as nexo's operator (0 when
-    /// `RuntimeConfig::fused_pointwise` is off).
-    pub fused_pointwise_nodes: usize,
+    /// Convolutions running as nexo's operators (0 when `RuntimeConfig::fused_conv` is
+    /// off).
+    pub fused_conv_nodes: usize,
     pub prepare_ms: f64,
 }
 
@@ -153,7 +153,7 @@ impl Runtime {
             threads: config.threads,
             fused_attention: config.fused_attention,
             fused_prior: config.fused_prior,
-            fused_pointwise: config.fused_pointwise,
+            fused_conv: config.fused_conv,
             generation: AtomicU64::new(0),
             ring: contract.ring_order,
         });
@@ -200,7 +200,7 @@ impl Runtime {
             pool_locked,
             fused_attention_nodes: 0,
             fused_prior_nodes: 0,
-            fused_pointwise_nodes: 0,
+            fused_conv_nodes: 0,
             prepare_ms: 0.0,
         };
         let updater = CalibrationUpdater {
@@ -227,9 +227,9 @@ impl Runtime {
         (
             rt.info.fused_attention_nodes,
             rt.info.fused_prior_nodes,
-            rt.info.fused_pointwise_nodes,
+            rt.info.fused_conv_nodes,
         ) = match (&rt.calib.baked, &rt.engine) {
-            (Some(p), _) | (None, Some(p)) => (p.fused_attention, p.fused_prior, p.fused_pointwise),
+            (Some(p), _) | (None, Some(p)) => (p.fused_attention, p.fused_prior, p.fused_conv),
             (None, None) => (0, 0, 0),
         };
         rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;

@@ -1,17 +1,22 @@
-//! nexo's 1×1 convolution operator (`NexoPointwiseConv`, issue 8): the pass fuses the
-//! depth head's 1×1 convolutions of the shipped and the tiny network, the op equals tract's
-//! own EinSum + bias Add on random shapes (odd pixel counts, channel counts that are not a
+//! nexo's convolution operators (issue 8). `NexoPointwiseConv`: the pass fuses the depth
+//! head's 1×1 convolutions of the shipped and the tiny network, the op equals tract's own
+//! EinSum + bias Add on random shapes (odd pixel counts, channel counts that are not a
 //! multiple of the register tile, rank 3, no bias), the pass leaves alone what is not a
-//! 1×1 convolution, the op allocates only its output, and the whole network is unchanged
-//! within rounding.
+//! 1×1 convolution, the op allocates only its output. `NexoConv`: equals tract's Conv on
+//! random windows (kernel, stride, padding, odd sizes), takes `stem2` and leaves `stem1`
+//! and the patch embedding to tract. The whole network is unchanged within rounding.
 
 mod common;
 
+use nexo::model::conv::{fused_conv, NexoConv};
 use nexo::model::pointwise::{fused_pointwise, NexoPointwiseConv};
 use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
+use tract_onnx::tract_core::ops::cnn::{Conv, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::add;
+use tract_onnx::tract_core::ops::nn::DataFormat;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny.onnx");
 
@@ -167,24 +172,25 @@ fn op_run_allocates_only_its_output() {
 fn whole_network_with_the_fused_convolutions_matches_tract() {
     let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
-    let run = |fused_pointwise: bool| {
+    let run = |fused_conv: bool| {
         let options = PlanOptions {
             threads: 1,
             fused_attention: true,
             fused_prior: true,
-            fused_pointwise,
+            fused_conv,
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();
         (
-            plan.fused_pointwise,
+            plan.fused_conv,
             common::f32s(&out[0]),
             common::f32s(&out[1]),
         )
     };
     let (n0, d0, c0) = run(false);
     let (n1, d1, c1) = run(true);
-    assert_eq!((n0, n1), (0, 7));
+    // The seven 1×1 convolutions of the head and stem2.
+    assert_eq!((n0, n1), (0, 8));
     let rel = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
@@ -195,4 +201,118 @@ fn whole_network_with_the_fused_convolutions_matches_tract() {
     eprintln!("fused 1×1 convolutions vs tract: max relative Δdepth {rd:e}, Δconfidence {rc:e}");
     assert!(rd <= 1e-5, "max relative Δdepth = {rd}");
     assert!(rc <= 1e-5, "max relative Δconfidence = {rc}");
+}
+
+/// One tract `Conv` (NCHW, OIHW) with constant weights and bias: what the decluttered ONNX
+/// Conv is.
+fn window_model(
+    x: [usize; 4],
+    o: usize,
+    k: [usize; 2],
+    s: [usize; 2],
+    pad: [usize; 4],
+    seed: u64,
+) -> TypedModel {
+    let c = x[1];
+    let mut m = TypedModel::default();
+    let src = m.add_source("x", f32::fact(x)).unwrap();
+    let w = Tensor::from_shape(&[o, c, k[0], k[1]], &values(o * c * k[0] * k[1], seed)).unwrap();
+    let w = m.add_const("w", w).unwrap();
+    let b = m
+        .add_const("b", Tensor::from_shape(&[o], &values(o, seed + 1)).unwrap())
+        .unwrap();
+    let op = Conv {
+        pool_spec: PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: k.into_iter().collect(),
+            padding: PaddingSpec::Explicit(tvec![pad[0], pad[1]], tvec![pad[2], pad[3]]),
+            dilations: None,
+            strides: Some(s.into_iter().collect()),
+            input_channels: c,
+            output_channels: o,
+        },
+        kernel_fmt: KernelFormat::OIHW,
+        group: 1,
+        q_params: None,
+    };
+    let y = m.wire_node("conv", op, &[src, w, b]).unwrap();
+    m.select_output_outlets(&y).unwrap();
+    m
+}
+
+#[test]
+fn unfolded_conv_matches_tract_on_random_windows() {
+    // (input, outputs, kernel, stride, padding before/after (rows, cols, rows, cols)).
+    type Case = ([usize; 4], usize, [usize; 2], [usize; 2], [usize; 4]);
+    let cases: [Case; 5] = [
+        ([2, 16, 80, 144], 32, [3, 3], [2, 2], [1, 1, 1, 1]), // stem2
+        ([1, 16, 9, 13], 7, [3, 3], [2, 2], [1, 1, 1, 1]),    // odd sizes
+        ([3, 8, 10, 11], 5, [3, 3], [1, 1], [1, 1, 1, 1]),    // stride 1
+        ([1, 9, 12, 7], 6, [5, 3], [2, 1], [2, 0, 1, 1]),     // asymmetric
+        ([2, 16, 8, 8], 4, [3, 3], [2, 2], [0, 0, 0, 0]),     // no padding
+    ];
+    for (k, &(x, o, kernel, stride, pad)) in cases.iter().enumerate() {
+        let model = window_model(x, o, kernel, stride, pad, 10 + k as u64);
+        let n: usize = x.iter().product();
+        let input = Tensor::from_shape(&x, &values(n, 200 + k as u64)).unwrap();
+        let want = run(model.clone(), &input);
+        let mut fused = model.into_decluttered().unwrap();
+        assert_eq!(
+            fused_conv(&mut fused).unwrap(),
+            1,
+            "{x:?} {kernel:?}/{stride:?}"
+        );
+        assert!(fused.nodes().iter().any(|n| n.op_is::<NexoConv>()));
+        let got = run(fused, &input);
+        assert_eq!(got.len(), want.len());
+        let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+        let d = got
+            .iter()
+            .zip(&want)
+            .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+        eprintln!("{x:?} → {o}, kernel {kernel:?} stride {stride:?} pad {pad:?}: max difference {d:e} of scale {scale}");
+        assert!(d <= 1e-5 * scale, "{x:?}: difference {d}");
+    }
+}
+
+#[test]
+fn unfolded_conv_pass_leaves_shallow_and_non_overlapping_windows_to_tract() {
+    // stem1's 3 channels × 3×3 = 27 < MIN_DEPTH; a 4×4 stride-4 patch embedding does not
+    // overlap.
+    for model in [
+        window_model([1, 3, 16, 16], 16, [3, 3], [2, 2], [1, 1, 1, 1], 1),
+        window_model([1, 32, 16, 16], 64, [4, 4], [4, 4], [0, 0, 0, 0], 2),
+    ] {
+        let mut d = model.into_decluttered().unwrap();
+        assert_eq!(fused_conv(&mut d).unwrap(), 0);
+    }
+    let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+    assert_eq!(fused_conv(&mut net).unwrap(), 1);
+    let names: Vec<&str> = net
+        .nodes()
+        .iter()
+        .filter(|n| n.op_is::<NexoConv>())
+        .map(|n| n.name.as_str())
+        .collect();
+    assert_eq!(names, ["/stem2/Conv.nexo_conv"]);
+}
+
+#[test]
+fn unfolded_conv_allocates_only_its_output() {
+    let model = window_model([6, 16, 80, 144], 32, [3, 3], [2, 2], [1, 1, 1, 1], 3);
+    let mut fused = model.into_decluttered().unwrap();
+    fused_conv(&mut fused).unwrap();
+    let op = fused
+        .nodes()
+        .iter()
+        .find_map(|n| n.op_as::<NexoConv>())
+        .unwrap()
+        .clone();
+    let x = Tensor::from_shape(&[6, 16, 80, 144], &values(6 * 16 * 11520, 5))
+        .unwrap()
+        .into_tvalue();
+    let mut cols = vec![0f32; op.scratch_len()];
+    let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut cols).unwrap()));
+    assert_eq!(d.own + d.tract, 20, "{d:?}");
+    assert_eq!(d.system, 0);
 }

@@ -1,0 +1,264 @@
+//! `NexoConv`: a 2-D convolution with overlapping windows (kernel larger than its stride)
+//! as one tract op: each image is unfolded into a plain (C·kh·kw) × pixels matrix in the
+//! op's scratch ([`crate::kernels::pointwise::unfold`]) and multiplied by the O × (C·kh·kw)
+//! weights with the 1×1 kernel, bias included. tract ran the network's `stem2` (3×3,
+//! stride 2, 16 → 32 channels) as `Im2col` into its matmul's packed layout, then the
+//! matmul: 8.5 ms of a ~90 ms network, 5.9 of them in `Im2col` (`docs/performance.md`,
+//! lever 2e). The ONNX file is unchanged.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
+use tract_onnx::tract_core::ops::cnn::Conv;
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+use crate::kernels::pointwise::{pointwise, unfold, PointwiseWeights, Window};
+
+/// The smallest unfolded depth (C·kh·kw) the pass takes: below it tract's direct
+/// convolution (`stem1`: 3 channels × 3×3 = 27) has too little work per pixel for a
+/// matmul-shaped kernel to pay.
+pub const MIN_DEPTH: usize = 64;
+
+/// `[N, C, H, W]` → `[N, O, OH, OW]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NexoConv {
+    pub batch: usize,
+    pub channels: usize,
+    pub window: Window,
+    pub weights: Arc<PointwiseWeights>,
+}
+
+// The weights are finite model constants (never NaN), so equality is an equivalence.
+impl Eq for NexoConv {}
+
+impl NexoConv {
+    fn input_shape(&self) -> [usize; 4] {
+        let [h, w] = self.window.input;
+        [self.batch, self.channels, h, w]
+    }
+
+    /// The output shape.
+    pub fn output_shape(&self) -> [usize; 4] {
+        let [oh, ow] = self.window.output;
+        [self.batch, self.weights.outputs(), oh, ow]
+    }
+
+    /// Floats of the unfolded matrix of one image.
+    pub fn scratch_len(&self) -> usize {
+        self.channels * self.window.taps() * self.window.pixels()
+    }
+
+    /// Runs the op with `cols` as the unfolded matrix (no allocation besides the output).
+    pub fn run(&self, input: &TValue, cols: &mut [f32]) -> TractResult<TVec<TValue>> {
+        ensure!(
+            input.datum_type() == f32::datum_type() && input.shape() == self.input_shape(),
+            "NexoConv: input {:?} {:?}, expected f32 {:?}",
+            input.datum_type(),
+            input.shape(),
+            self.input_shape()
+        );
+        ensure!(
+            cols.len() == self.scratch_len(),
+            "NexoConv: scratch of {} floats",
+            cols.len()
+        );
+        let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
+        let [h, w] = self.window.input;
+        let (c, p, o) = (self.channels, self.window.pixels(), self.weights.outputs());
+        let mut output = Tensor::zero::<f32>(&self.output_shape())?;
+        {
+            let mut plain = output.try_as_plain_ram_mut()?;
+            let out = plain.as_slice_mut::<f32>()?;
+            for (xs, ys) in x.chunks_exact(c * h * w).zip(out.chunks_exact_mut(o * p)) {
+                unfold(xs, c, &self.window, cols).map_err(|e| format_err!("NexoConv: {e}"))?;
+                pointwise(&self.weights, cols, p, ys).map_err(|e| format_err!("NexoConv: {e}"))?;
+            }
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl Op for NexoConv {
+    fn name(&self) -> StaticName {
+        "NexoConv".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let w = &self.window;
+        Ok(vec![format!(
+            "{} → {} channels, kernel {:?}, stride {:?}, pad {:?}, {:?} → {:?}",
+            self.channels,
+            self.weights.outputs(),
+            w.kernel,
+            w.stride,
+            w.pad,
+            w.input,
+            w.output
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl TypedOp for NexoConv {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        let fact = inputs[0];
+        ensure!(fact.datum_type == f32::datum_type(), "not f32: {fact:?}");
+        let shape = fact
+            .shape
+            .as_concrete()
+            .with_context(|| format!("symbolic shape {fact:?}"))?;
+        ensure!(
+            shape == self.input_shape(),
+            "shape {shape:?}, expected {:?}",
+            self.input_shape()
+        );
+        Ok(tvec!(f32::fact(self.output_shape())))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let fma =
+            self.batch * self.weights.outputs() * self.weights.inputs() * self.window.pixels();
+        Ok(tvec!((Cost::FMA(f32::datum_type()), fma.into())))
+    }
+
+    as_op!();
+}
+
+/// The op's unfolded-matrix scratch, reserved when tract spawns the state.
+#[derive(Debug, Clone)]
+pub struct NexoConvState {
+    cols: Vec<f32>,
+}
+
+impl OpState for NexoConvState {
+    fn eval(
+        &mut self,
+        _ctx: &EvalContext,
+        op: &dyn Op,
+        inputs: TVec<TValue>,
+    ) -> TractResult<TVec<TValue>> {
+        let op = op
+            .downcast_ref::<NexoConv>()
+            .context("NexoConvState with another op")?;
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        op.run(&inputs[0], &mut self.cols)
+    }
+
+    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
+        // Scratch only: nothing is carried from one turn to the next.
+        Ok(())
+    }
+}
+
+impl EvalOp for NexoConv {
+    op_out_of_plan!();
+
+    /// Out of a plan (constant folding, tests): scratch for this one call.
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        self.run(&inputs[0], &mut vec![0.0; self.scratch_len()])
+    }
+
+    fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
+        Ok(Some(Box::new(NexoConvState {
+            cols: vec![0.0; self.scratch_len()],
+        })))
+    }
+}
+
+/// Replaces each f32 `Conv` of a **decluttered** model that is 2-D, NCHW, OIHW, of one
+/// group, without dilation, with constant weights and bias, overlapping windows and an
+/// unfolded depth of at least [`MIN_DEPTH`] by [`NexoConv`]. Returns the number replaced.
+pub fn fused_conv(model: &mut TypedModel) -> TractResult<usize> {
+    let mut fused = 0;
+    for id in model.eval_order()? {
+        let Some(op) = match_conv(model, id)? else {
+            continue;
+        };
+        let node = model.node(id);
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, node.inputs[0])?;
+        let name = format!("{}.nexo_conv", node.name);
+        let out = patch.wire_node(name, op, &[x])?;
+        patch.shunt_outside(model, OutletId::new(id, 0), out[0])?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}
+
+fn match_conv(model: &TypedModel, id: usize) -> TractResult<Option<NexoConv>> {
+    let node = model.node(id);
+    let Some(conv) = node.op_as::<Conv>() else {
+        return Ok(None);
+    };
+    let spec = &conv.pool_spec;
+    if conv.q_params.is_some()
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || spec.data_format != DataFormat::NCHW
+        || spec.kernel_shape.len() != 2
+        || spec.dilations().iter().any(|&d| d != 1)
+        || node.inputs.len() != 3
+    {
+        return Ok(None);
+    }
+    let Some(x) = super::passes::concrete(model, node.inputs[0])? else {
+        return Ok(None);
+    };
+    let (w, b) = (
+        model.outlet_fact(node.inputs[1])?.konst.clone(),
+        model.outlet_fact(node.inputs[2])?.konst.clone(),
+    );
+    let (Some(w), Some(b)) = (w, b) else {
+        return Ok(None);
+    };
+    let [n, c, h, wd] = x[..] else {
+        return Ok(None);
+    };
+    let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
+    let o = spec.output_channels;
+    let (sh, sw) = (spec.stride(0), spec.stride(1));
+    if w.datum_type() != f32::datum_type()
+        || w.shape() != [o, c, kh, kw]
+        || b.datum_type() != f32::datum_type()
+        || b.len() != o
+        || spec.input_channels != c
+        || (kh <= sh && kw <= sw)
+        || c * kh * kw < MIN_DEPTH
+    {
+        return Ok(None);
+    }
+    let pads = spec.computed_padding(&[h, wd]);
+    let window = Window {
+        kernel: [kh, kw],
+        stride: [sh, sw],
+        pad: [pads[0].pad_before, pads[1].pad_before],
+        input: [h, wd],
+        output: [pads[0].convoluted, pads[1].convoluted],
+    };
+    let Some(y) = super::passes::concrete(model, OutletId::new(id, 0))? else {
+        return Ok(None);
+    };
+    if y[..] != [n, o, window.output[0], window.output[1]] {
+        return Ok(None);
+    }
+    let w_plain = w.try_as_plain_ram()?;
+    let b_plain = b.try_as_plain_ram()?;
+    let Ok(weights) = PointwiseWeights::new(
+        w_plain.as_slice::<f32>()?,
+        o,
+        c * kh * kw,
+        Some(b_plain.as_slice::<f32>()?),
+    ) else {
+        return Ok(None);
+    };
+    Ok(Some(NexoConv {
+        batch: n,
+        channels: c,
+        window,
+        weights: Arc::new(weights),
+    }))
+}
