@@ -8,15 +8,11 @@
 
 mod common;
 
-use nexo::model::conv::{fused_conv, NexoConv};
-use nexo::model::pointwise::{fused_pointwise, NexoPointwiseConv};
+use nexo::model::conv::{self, fused_conv, NexoConv};
+use nexo::model::pointwise::{self, fused_pointwise, NexoPointwiseConv};
 use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
 use tract_onnx::prelude::*;
-use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
-use tract_onnx::tract_core::ops::cnn::{Conv, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::einsum::EinSum;
-use tract_onnx::tract_core::ops::math::add;
-use tract_onnx::tract_core::ops::nn::DataFormat;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny.onnx");
 
@@ -32,28 +28,10 @@ fn values(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// `EinSum(x, W)` [+ bias] as tract declutters a 1×1 Conv: x `[N, I, spatial…]`, W `[O, I]`,
-/// bias `[1, O, 1, …]`.
 fn conv_model(shape: &[usize], o: usize, bias: bool, seed: u64) -> TypedModel {
-    let (rank, i) = (shape.len(), shape[1]);
-    let letters = ["NIL", "NIHW"][rank - 3];
-    let out = letters.replace('I', "O");
-    let expr = format!("{letters},OI->{out}");
-    let mut m = TypedModel::default();
-    let x = m.add_source("x", f32::fact(shape)).unwrap();
-    let w = Tensor::from_shape(&[o, i], &values(o * i, seed)).unwrap();
-    let w = m.add_const("w", w).unwrap();
-    let op = EinSum::new(expr.parse().unwrap(), f32::datum_type());
-    let mut y = m.wire_node("conv.einsum", op, &[x, w]).unwrap();
-    if bias {
-        let mut bshape = vec![1; rank];
-        bshape[1] = o;
-        let b = Tensor::from_shape(&bshape, &values(o, seed + 1)).unwrap();
-        let b = m.add_const("bias", b).unwrap();
-        y = m.wire_node("conv", add(), &[y[0], b]).unwrap();
-    }
-    m.select_output_outlets(&y).unwrap();
-    m
+    let w = values(o * shape[1], seed);
+    let b = bias.then(|| values(o, seed + 1));
+    pointwise::reference_subgraph(shape, &w, b.as_deref()).unwrap()
 }
 
 fn run(model: TypedModel, x: &Tensor) -> Vec<f32> {
@@ -203,8 +181,6 @@ fn whole_network_with_the_fused_convolutions_matches_tract() {
     assert!(rc <= 1e-5, "max relative Δconfidence = {rc}");
 }
 
-/// One tract `Conv` (NCHW, OIHW) with constant weights and bias: what the decluttered ONNX
-/// Conv is.
 fn window_model(
     x: [usize; 4],
     o: usize,
@@ -213,31 +189,9 @@ fn window_model(
     pad: [usize; 4],
     seed: u64,
 ) -> TypedModel {
-    let c = x[1];
-    let mut m = TypedModel::default();
-    let src = m.add_source("x", f32::fact(x)).unwrap();
-    let w = Tensor::from_shape(&[o, c, k[0], k[1]], &values(o * c * k[0] * k[1], seed)).unwrap();
-    let w = m.add_const("w", w).unwrap();
-    let b = m
-        .add_const("b", Tensor::from_shape(&[o], &values(o, seed + 1)).unwrap())
-        .unwrap();
-    let op = Conv {
-        pool_spec: PoolSpec {
-            data_format: DataFormat::NCHW,
-            kernel_shape: k.into_iter().collect(),
-            padding: PaddingSpec::Explicit(tvec![pad[0], pad[1]], tvec![pad[2], pad[3]]),
-            dilations: None,
-            strides: Some(s.into_iter().collect()),
-            input_channels: c,
-            output_channels: o,
-        },
-        kernel_fmt: KernelFormat::OIHW,
-        group: 1,
-        q_params: None,
-    };
-    let y = m.wire_node("conv", op, &[src, w, b]).unwrap();
-    m.select_output_outlets(&y).unwrap();
-    m
+    let shape = [o, x[1], k[0], k[1]];
+    let w = Tensor::from_shape(&shape, &values(shape.iter().product(), seed)).unwrap();
+    conv::reference_subgraph(x, &w, &values(o, seed + 1), s, pad).unwrap()
 }
 
 #[test]

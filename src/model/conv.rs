@@ -262,3 +262,46 @@ fn match_conv(model: &TypedModel, id: usize) -> TractResult<Option<NexoConv>> {
         weights: Arc::new(weights),
     }))
 }
+
+/// One tract `Conv` (NCHW input `x`, OIHW weights, bias of O values, the given stride and
+/// padding before/after as (rows, cols, rows, cols)): what a decluttered ONNX Conv is, what
+/// [`fused_conv`] matches, and the reference the op is tested and benchmarked against.
+pub fn reference_subgraph(
+    x: [usize; 4],
+    weights: &Tensor,
+    bias: &[f32],
+    stride: [usize; 2],
+    pad: [usize; 4],
+) -> TractResult<TypedModel> {
+    use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
+    let &[o, c, kh, kw] = weights.shape() else {
+        bail!("weights {:?} are not OIHW", weights.shape());
+    };
+    ensure!(
+        c == x[1] && bias.len() == o,
+        "weights {:?}, bias {}",
+        weights.shape(),
+        bias.len()
+    );
+    let mut m = TypedModel::default();
+    let src = m.add_source("x", f32::fact(x))?;
+    let w = m.add_const("w", weights.clone())?;
+    let b = m.add_const("b", Tensor::from_shape(&[o], bias)?)?;
+    let op = Conv {
+        pool_spec: PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![kh, kw],
+            padding: PaddingSpec::Explicit(tvec![pad[0], pad[1]], tvec![pad[2], pad[3]]),
+            dilations: None,
+            strides: Some(tvec![stride[0], stride[1]]),
+            input_channels: c,
+            output_channels: o,
+        },
+        kernel_fmt: KernelFormat::OIHW,
+        group: 1,
+        q_params: None,
+    };
+    let y = m.wire_node("conv", op, &[src, w, b])?;
+    m.select_output_outlets(&y)?;
+    Ok(m)
+}

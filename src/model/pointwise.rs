@@ -240,3 +240,40 @@ fn match_pointwise(model: &TypedModel, id: usize) -> TractResult<Option<Found>> 
         },
     }))
 }
+
+/// A 1×1 convolution as tract declutters an ONNX one: `EinSum(x, W)` with x `[N, I, …]`
+/// (rank 3 or 4) and constant W `[O, I]` (row-major `weights`), then, with `bias` given,
+/// `Add(·, bias[1, O, 1, …])`. What [`fused_pointwise`] matches, and the reference the op is
+/// tested and benchmarked against.
+pub fn reference_subgraph(
+    shape: &[usize],
+    weights: &[f32],
+    bias: Option<&[f32]>,
+) -> TractResult<TypedModel> {
+    use tract_onnx::tract_core::ops::einsum::EinSum;
+    use tract_onnx::tract_core::ops::math::add;
+    let rank = shape.len();
+    ensure!((3..=4).contains(&rank), "rank {rank}");
+    let i = shape[1];
+    ensure!(
+        weights.len() % i == 0,
+        "{} weights for {i} inputs",
+        weights.len()
+    );
+    let o = weights.len() / i;
+    let letters = ["NIL", "NIHW"][rank - 3];
+    let expr = format!("{letters},OI->{}", letters.replace('I', "O"));
+    let mut m = TypedModel::default();
+    let x = m.add_source("x", f32::fact(shape))?;
+    let w = m.add_const("w", Tensor::from_shape(&[o, i], weights)?)?;
+    let op = EinSum::new(expr.parse()?, f32::datum_type());
+    let mut y = m.wire_node("conv.einsum", op, &[x, w])?;
+    if let Some(b) = bias {
+        let mut bshape = vec![1; rank];
+        bshape[1] = o;
+        let b = m.add_const("bias", Tensor::from_shape(&bshape, b)?)?;
+        y = m.wire_node("conv", add(), &[y[0], b])?;
+    }
+    m.select_output_outlets(&y)?;
+    Ok(m)
+}
