@@ -256,7 +256,7 @@ pub fn reference_subgraph(
     ensure!((3..=4).contains(&rank), "rank {rank}");
     let i = shape[1];
     ensure!(
-        weights.len() % i == 0,
+        weights.len().is_multiple_of(i),
         "{} weights for {i} inputs",
         weights.len()
     );
