@@ -187,18 +187,40 @@ pub fn unfold(
 ) -> Result<(), PointwiseError> {
     let [h, w] = win.input;
     let [oh, ow] = win.output;
-    let [kh, kw] = win.kernel;
-    let [sh, sw] = win.stride;
-    let [ph, pw] = win.pad;
     if channels.checked_mul(h * w) != Some(x.len()) {
         return Err(PointwiseError("input is not C × H × W"));
     }
     if channels.checked_mul(win.taps() * oh * ow) != Some(cols.len()) {
         return Err(PointwiseError("unfolded buffer is not C·taps × pixels"));
     }
-    if sh == 0 || sw == 0 {
+    if win.stride.contains(&0) {
         return Err(PointwiseError("zero stride"));
     }
+    #[cfg(target_arch = "x86_64")]
+    if uses_avx2() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked just above); the body is safe code.
+        unsafe { unfold_avx2(x, channels, win, cols) };
+        return Ok(());
+    }
+    unfold_body(x, channels, win, cols);
+    Ok(())
+}
+
+/// [`unfold_body`] compiled with AVX2, so that the stride-2 gathers can become vector
+/// shuffles (the crate is built for baseline x86-64).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn unfold_avx2(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
+    unfold_body(x, channels, win, cols)
+}
+
+#[inline(always)]
+fn unfold_body(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
+    let [h, w] = win.input;
+    let [oh, ow] = win.output;
+    let [kh, kw] = win.kernel;
+    let [sh, sw] = win.stride;
+    let [ph, pw] = win.pad;
     for c in 0..channels {
         let plane = &x[c * h * w..(c + 1) * h * w];
         for ky in 0..kh {
@@ -221,6 +243,18 @@ pub fn unfold(
                     let x0 = lo * sw + kx - pw;
                     if sw == 1 {
                         out[lo..hi].copy_from_slice(&src[x0..x0 + (hi - lo)]);
+                    } else if sw == 2 {
+                        // Pairs, so that the compiler sees a fixed-stride gather.
+                        let n = hi - lo;
+                        let (pairs, _) = src[x0..].as_chunks::<2>();
+                        let full = n.min(pairs.len());
+                        for (o, pair) in out[lo..lo + full].iter_mut().zip(pairs) {
+                            *o = pair[0];
+                        }
+                        if full < n {
+                            // The last element has no partner inside the row.
+                            out[lo + full] = src[x0 + 2 * full];
+                        }
                     } else {
                         for (o, s) in out[lo..hi].iter_mut().zip(src[x0..].iter().step_by(sw)) {
                             *o = *s;
@@ -230,7 +264,6 @@ pub fn unfold(
             }
         }
     }
-    Ok(())
 }
 
 #[cfg(target_arch = "x86_64")]
