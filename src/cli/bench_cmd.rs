@@ -46,6 +46,9 @@ pub struct BenchArgs {
     /// Print tract's time per operator kind.
     #[arg(long)]
     profile: bool,
+    /// With `--profile`, also print the N slowest nodes (name and operator).
+    #[arg(long, default_value_t = 0)]
+    profile_nodes: usize,
     /// Count instructions per frame under callgrind for 0, 1k, 34k and 300k LiDAR points
     /// (slow: minutes), on the first `--instructions-cameras` cameras of the rig.
     #[arg(long)]
@@ -483,7 +486,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         }
     }
     if a.profile {
-        super::infer_cmd::print_profile(&mut rt, 20)?;
+        super::infer_cmd::print_profile(&mut rt, 20, a.profile_nodes)?;
     }
     Ok(())
 }

@@ -174,15 +174,20 @@ pub fn run(a: InferArgs) -> Result<(), String> {
         println!("depth PNGs in {}", dir.display());
     }
     if a.profile {
-        print_profile(&mut rt, 25)?;
+        print_profile(&mut rt, 25, 0)?;
     }
     Ok(())
 }
 
 /// Prints tract's time per operator kind of the runtime's last frame (3 profiled runs), the
-/// `top` slowest kinds.
-pub(crate) fn print_profile(rt: &mut nexo::Runtime, top: usize) -> Result<(), String> {
-    let prof = rt.profile_last_frame(3).map_err(|e| e.to_string())?;
+/// `top` slowest kinds, then the `top_nodes` slowest nodes.
+pub(crate) fn print_profile(
+    rt: &mut nexo::Runtime,
+    top: usize,
+    top_nodes: usize,
+) -> Result<(), String> {
+    let nodes = rt.profile_last_frame(3).map_err(|e| e.to_string())?;
+    let prof = nexo::model::by_op(&nodes);
     let total: u64 = prof.iter().map(|p| p.total_ns).sum();
     println!(
         "tract profile (per run, {:.1} ms in all):",
@@ -196,6 +201,12 @@ pub(crate) fn print_profile(rt: &mut nexo::Runtime, top: usize) -> Result<(), St
             p.total_ns as f64 / 1e6,
             100.0 * p.total_ns as f64 / total.max(1) as f64
         );
+    }
+    if top_nodes > 0 {
+        println!("slowest nodes:");
+        for n in nodes.iter().take(top_nodes) {
+            println!("  {:>9.3} ms  {:<28} {}", n.ns as f64 / 1e6, n.op, n.node);
+        }
     }
     Ok(())
 }

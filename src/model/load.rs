@@ -107,11 +107,42 @@ pub struct OpProfile {
     pub total_ns: u64,
 }
 
+/// Time spent in one node over a profiled run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NodeProfile {
+    pub node: String,
+    pub op: String,
+    pub ns: u64,
+}
+
+/// Node times summed per operator kind, slowest first.
+pub fn by_op(nodes: &[NodeProfile]) -> Vec<OpProfile> {
+    let mut by_op: Vec<OpProfile> = Vec::new();
+    for n in nodes {
+        match by_op.iter_mut().find(|p| p.op == n.op) {
+            Some(p) => {
+                p.nodes += 1;
+                p.total_ns += n.ns;
+            }
+            None => by_op.push(OpProfile {
+                op: n.op.clone(),
+                nodes: 1,
+                total_ns: n.ns,
+            }),
+        }
+    }
+    by_op.sort_by_key(|p| std::cmp::Reverse(p.total_ns));
+    by_op
+}
+
 impl NetworkPlan {
-    /// Runs the plan `runs` times on `inputs`, timing every node; returns the time per
-    /// operator kind (averaged per run), slowest first. Allocates: a diagnostic, not for
-    /// the frame loop.
-    pub fn profile(&mut self, inputs: &TVec<TValue>, runs: usize) -> Result<Vec<OpProfile>> {
+    /// Runs the plan `runs` times on `inputs`, timing every node; returns each node's time
+    /// (averaged per run), slowest first. Allocates: a diagnostic, not for the frame loop.
+    pub fn profile_nodes(
+        &mut self,
+        inputs: &TVec<TValue>,
+        runs: usize,
+    ) -> Result<Vec<NodeProfile>> {
         let n = self.plan.model().nodes().len();
         let mut times = vec![0u64; n];
         for _ in 0..runs.max(1) {
@@ -124,24 +155,24 @@ impl NetworkPlan {
                 })
                 .map_err(|e| Error::Inference(format!("{e:#}")))?;
         }
-        let mut by_op: Vec<OpProfile> = Vec::new();
-        for node in self.plan.model().nodes() {
-            let op = node.op().name().to_string();
-            let t = times[node.id] / runs.max(1) as u64;
-            match by_op.iter_mut().find(|p| p.op == op) {
-                Some(p) => {
-                    p.nodes += 1;
-                    p.total_ns += t;
-                }
-                None => by_op.push(OpProfile {
-                    op,
-                    nodes: 1,
-                    total_ns: t,
-                }),
-            }
-        }
-        by_op.sort_by_key(|p| std::cmp::Reverse(p.total_ns));
-        Ok(by_op)
+        let mut nodes: Vec<NodeProfile> = self
+            .plan
+            .model()
+            .nodes()
+            .iter()
+            .map(|node| NodeProfile {
+                node: node.name.clone(),
+                op: node.op().name().to_string(),
+                ns: times[node.id] / runs.max(1) as u64,
+            })
+            .collect();
+        nodes.sort_by_key(|p| std::cmp::Reverse(p.ns));
+        Ok(nodes)
+    }
+
+    /// [`NetworkPlan::profile_nodes`] summed per operator kind, slowest first.
+    pub fn profile(&mut self, inputs: &TVec<TValue>, runs: usize) -> Result<Vec<OpProfile>> {
+        Ok(by_op(&self.profile_nodes(inputs, runs)?))
     }
 }
 

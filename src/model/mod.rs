@@ -10,7 +10,7 @@ pub mod passes;
 pub mod pointwise;
 
 pub use contract::{ModelContract, Precision};
-pub use load::{ErpeMlp, Network, NetworkPlan, OpProfile, PlanOptions};
+pub use load::{by_op, ErpeMlp, Network, NetworkPlan, NodeProfile, OpProfile, PlanOptions};
 
 use std::path::{Path, PathBuf};
 

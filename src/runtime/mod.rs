@@ -345,15 +345,16 @@ impl Runtime {
         &self.updater.preparer.network
     }
 
-    /// Profiles tract on the inputs of the last frame: time per operator kind, averaged
-    /// over `runs` runs. A diagnostic that allocates; call it outside the frame loop.
-    pub fn profile_last_frame(&mut self, runs: usize) -> Result<Vec<crate::model::OpProfile>> {
+    /// Profiles tract on the inputs of the last frame: time per node, averaged over `runs`
+    /// runs, slowest first ([`crate::model::by_op`] sums them per operator kind). A
+    /// diagnostic that allocates; call it outside the frame loop.
+    pub fn profile_last_frame(&mut self, runs: usize) -> Result<Vec<crate::model::NodeProfile>> {
         let img = TValue::from_const(self.images.clone());
         let anc = TValue::from_const(self.anchors.clone());
         let msk = TValue::from_const(self.mask.clone());
         match (&mut self.calib.baked, &mut self.engine) {
-            (Some(plan), _) => plan.profile(&tvec![img, anc, msk], runs),
-            (None, Some(plan)) => plan.profile(
+            (Some(plan), _) => plan.profile_nodes(&tvec![img, anc, msk], runs),
+            (None, Some(plan)) => plan.profile_nodes(
                 &tvec![img, TValue::from_const(self.calib.erpe.clone()), anc, msk],
                 runs,
             ),
