@@ -60,3 +60,68 @@ pub fn pin_current_thread(core: usize) -> std::io::Result<()> {
         Err(std::io::Error::last_os_error())
     }
 }
+
+/// Which build of a SIMD kernel runs (attention, convolutions).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum KernelPath {
+    Scalar,
+    Avx2,
+    Avx512,
+}
+
+impl KernelPath {
+    /// The widest path this CPU runs. AVX-512 can be ruled out for a whole process with the
+    /// environment variable `NEXO_AVX512=0` (read once), so that one binary can be measured
+    /// both ways.
+    pub fn detect() -> KernelPath {
+        static WIDEST: std::sync::OnceLock<KernelPath> = std::sync::OnceLock::new();
+        *WIDEST.get_or_init(|| {
+            let off = matches!(
+                std::env::var("NEXO_AVX512").as_deref(),
+                Ok("0" | "off" | "false")
+            );
+            if uses_avx512() && !off {
+                KernelPath::Avx512
+            } else if uses_avx2() {
+                KernelPath::Avx2
+            } else {
+                KernelPath::Scalar
+            }
+        })
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn supported(self) -> bool {
+        match self {
+            KernelPath::Scalar => true,
+            KernelPath::Avx2 => uses_avx2(),
+            KernelPath::Avx512 => uses_avx512(),
+        }
+    }
+}
+
+/// Whether the AVX-512 kernels can run on this machine (AVX-512F besides AVX2+FMA).
+#[inline]
+pub fn uses_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        uses_avx2() && std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether the AVX2+FMA kernels run on this machine.
+#[inline]
+pub fn uses_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}

@@ -94,18 +94,7 @@ impl PointwiseWeights {
     }
 }
 
-/// Whether the AVX2+FMA kernel runs on this machine.
-#[inline]
-pub fn uses_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
+use super::cpu::{uses_avx2, KernelPath};
 
 /// `out = w · x + b` for one image: `x` is I × `pixels`, `out` O × `pixels`, both dense.
 /// Allocates nothing.
@@ -124,14 +113,20 @@ pub fn pointwise(
     if pixels == 0 {
         return Ok(());
     }
-    #[cfg(target_arch = "x86_64")]
-    if uses_avx2() {
-        // SAFETY: the CPU supports AVX2 and FMA (checked just above); x and out were
-        // checked to be I × pixels and O × pixels, which is all the kernel relies on.
-        unsafe { avx2::run(w, x, pixels, out) };
-        return Ok(());
+    match KernelPath::detect() {
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx512 => {
+            // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (what `detect` found); x and
+            // out were checked to be I × pixels and O × pixels, all the kernel relies on.
+            unsafe { avx512::run(w, x, pixels, out) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx2 => {
+            // SAFETY: the CPU supports AVX2 and FMA (what `detect` found); shapes as above.
+            unsafe { avx2::run(w, x, pixels, out, 0) }
+        }
+        _ => scalar_run(w, x, pixels, out),
     }
-    scalar_run(w, x, pixels, out);
     Ok(())
 }
 
@@ -315,16 +310,23 @@ mod avx2 {
         }
     }
 
-    /// The loop over pixel tiles (outer, so a tile of x stays in L1 across the output
-    /// blocks) and output blocks; the last partial tile one pixel at a time.
+    /// The loop over pixel tiles from pixel `from` on (outer, so a tile of x stays in L1
+    /// across the output blocks) and output blocks; the last partial tile one pixel at a
+    /// time.
     ///
     /// # Safety
     /// AVX2+FMA present; `x` is I × pixels and `out` O × pixels (checked by `pointwise`).
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
+    pub(super) unsafe fn run(
+        w: &PointwiseWeights,
+        x: &[f32],
+        pixels: usize,
+        out: &mut [f32],
+        from: usize,
+    ) {
         let (outputs, inputs) = (w.outputs, w.inputs);
-        let whole = pixels / TILE * TILE;
-        for p0 in (0..whole).step_by(TILE) {
+        let whole = from + (pixels - from) / TILE * TILE;
+        for p0 in (from..whole).step_by(TILE) {
             for o0 in (0..outputs).step_by(ROWS) {
                 // SAFETY: p0 + TILE ≤ whole ≤ pixels; o0 < O and rows = min(ROWS, O − o0);
                 // block o0/ROWS of `packed` holds I·ROWS floats.
@@ -352,6 +354,91 @@ mod avx2 {
                 out[o * pixels + p] = acc + w.bias[o];
             }
         }
+    }
+}
+
+/// The AVX-512 register tile: ROWS output channels × 48 pixels (three 16-lane registers),
+/// the same fused multiply-adds per pixel in the same order as the AVX2 tile, so every
+/// pixel has the same bits on either path.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    const WIDE: usize = 48;
+
+    /// One ROWS × WIDE tile (see `avx2::tile`).
+    ///
+    /// # Safety
+    /// AVX-512F present; as `avx2::tile` with WIDE for TILE.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile(
+        packed: *const f32,
+        bias: &[f32],
+        inputs: usize,
+        x: *const f32,
+        pixels: usize,
+        p0: usize,
+        out: *mut f32,
+        o0: usize,
+        rows: usize,
+    ) {
+        // SAFETY: every pointer below stays inside the buffers described in the contract.
+        unsafe {
+            let mut acc = [[_mm512_setzero_ps(); 3]; ROWS];
+            for i in 0..inputs {
+                let xr = x.add(i * pixels + p0);
+                let x0 = _mm512_loadu_ps(xr);
+                let x1 = _mm512_loadu_ps(xr.add(16));
+                let x2 = _mm512_loadu_ps(xr.add(32));
+                let wr = packed.add(i * ROWS);
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let wv = _mm512_set1_ps(*wr.add(r));
+                    a[0] = _mm512_fmadd_ps(wv, x0, a[0]);
+                    a[1] = _mm512_fmadd_ps(wv, x1, a[1]);
+                    a[2] = _mm512_fmadd_ps(wv, x2, a[2]);
+                }
+            }
+            for (r, a) in acc.iter().enumerate().take(rows) {
+                let b = _mm512_set1_ps(bias[o0 + r]);
+                let dst = out.add((o0 + r) * pixels + p0);
+                _mm512_storeu_ps(dst, _mm512_add_ps(a[0], b));
+                _mm512_storeu_ps(dst.add(16), _mm512_add_ps(a[1], b));
+                _mm512_storeu_ps(dst.add(32), _mm512_add_ps(a[2], b));
+            }
+        }
+    }
+
+    /// Whole WIDE tiles, then the AVX2 loop for the rest.
+    ///
+    /// # Safety
+    /// AVX-512F, AVX2 and FMA present; `x` is I × pixels and `out` O × pixels.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
+        let (outputs, inputs) = (w.outputs, w.inputs);
+        let whole = pixels / WIDE * WIDE;
+        for p0 in (0..whole).step_by(WIDE) {
+            for o0 in (0..outputs).step_by(ROWS) {
+                // SAFETY: p0 + WIDE ≤ whole ≤ pixels; o0 < O and rows = min(ROWS, O − o0);
+                // block o0/ROWS of `packed` holds I·ROWS floats.
+                unsafe {
+                    tile(
+                        w.packed.as_ptr().add(o0 * inputs),
+                        &w.bias,
+                        inputs,
+                        x.as_ptr(),
+                        pixels,
+                        p0,
+                        out.as_mut_ptr(),
+                        o0,
+                        ROWS.min(outputs - o0),
+                    )
+                };
+            }
+        }
+        // SAFETY: AVX2 and FMA present (this function's features); shapes as above.
+        unsafe { avx2::run(w, x, pixels, out, whole) };
     }
 }
 
@@ -420,6 +507,27 @@ mod tests {
         assert!(out.iter().all(|&v| v == 7.0));
         assert!(PointwiseWeights::new(&[1.0; 5], 2, 3, None).is_err());
         assert!(PointwiseWeights::new(&[1.0; 6], 2, 3, Some(&[0.0; 3])).is_err());
+    }
+
+    /// The AVX-512 and AVX2 tiles form each pixel with the same fused multiply-adds in the
+    /// same order: the same bits (the module promises it).
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx512_and_avx2_paths_agree_bitwise() {
+        if !crate::kernels::cpu::uses_avx512() {
+            return;
+        }
+        let (o, i, p) = (9, 37, 48 * 2 + 24 + 5);
+        let packed = PointwiseWeights::new(&values(o * i, 7), o, i, Some(&values(o, 8))).unwrap();
+        let x = values(i * p, 9);
+        let (mut a, mut b) = (vec![0f32; o * p], vec![0f32; o * p]);
+        // SAFETY: the CPU has AVX-512F (checked above), hence AVX2 and FMA; x is I × P and
+        // the outputs O × P.
+        unsafe {
+            avx512::run(&packed, &x, p, &mut a);
+            avx2::run(&packed, &x, p, &mut b, 0);
+        }
+        assert!(a.iter().zip(&b).all(|(u, v)| u.to_bits() == v.to_bits()));
     }
 
     #[test]

@@ -177,78 +177,15 @@ impl AttentionScratch {
     }
 }
 
-/// Which build of the blocked loop runs a call.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub enum KernelPath {
-    Scalar,
-    Avx2,
-    Avx512,
-}
+pub use super::cpu::{uses_avx2, uses_avx512, KernelPath};
 
-impl KernelPath {
-    /// The widest path this CPU runs. AVX-512 can be ruled out for a whole process with the
-    /// environment variable `NEXO_AVX512=0` (read once), so that one binary can be measured
-    /// both ways.
-    pub fn detect() -> KernelPath {
-        static WIDEST: std::sync::OnceLock<KernelPath> = std::sync::OnceLock::new();
-        *WIDEST.get_or_init(|| {
-            let off = matches!(
-                std::env::var("NEXO_AVX512").as_deref(),
-                Ok("0" | "off" | "false")
-            );
-            if uses_avx512() && !off {
-                KernelPath::Avx512
-            } else if uses_avx2() {
-                KernelPath::Avx2
-            } else {
-                KernelPath::Scalar
-            }
-        })
-    }
-
-    /// The path a problem with value dim `dv` takes when at most `self` is allowed: AVX-512
-    /// needs dv a multiple of 16, AVX2 a multiple of 8.
-    fn for_value_dim(self, dv: usize) -> KernelPath {
-        match self {
-            KernelPath::Avx512 if dv.is_multiple_of(16) => KernelPath::Avx512,
-            KernelPath::Avx512 | KernelPath::Avx2 if dv.is_multiple_of(8) => KernelPath::Avx2,
-            _ => KernelPath::Scalar,
-        }
-    }
-
-    /// Whether this CPU can run the path.
-    pub fn supported(self) -> bool {
-        match self {
-            KernelPath::Scalar => true,
-            KernelPath::Avx2 => uses_avx2(),
-            KernelPath::Avx512 => uses_avx512(),
-        }
-    }
-}
-
-/// Whether the AVX-512 kernels can run on this machine (AVX-512F besides AVX2+FMA).
-#[inline]
-pub fn uses_avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        uses_avx2() && std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// Whether the AVX2+FMA kernels run on this machine.
-#[inline]
-pub fn uses_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+/// The path a problem with value dim `dv` takes when at most `path` is allowed: AVX-512
+/// needs dv a multiple of 16, AVX2 a multiple of 8.
+fn for_value_dim(path: KernelPath, dv: usize) -> KernelPath {
+    match path {
+        KernelPath::Avx512 if dv.is_multiple_of(16) => KernelPath::Avx512,
+        KernelPath::Avx512 | KernelPath::Avx2 if dv.is_multiple_of(8) => KernelPath::Avx2,
+        _ => KernelPath::Scalar,
     }
 }
 
@@ -311,7 +248,7 @@ pub fn attention_on(
         return Ok(());
     }
     pack(&k, &v, scratch);
-    match path.for_value_dim(dv) {
+    match for_value_dim(path, dv) {
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 => {
             // SAFETY: the CPU supports AVX-512F (`path.supported()` above) and dv is a
