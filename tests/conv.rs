@@ -34,6 +34,17 @@ fn conv_model(shape: &[usize], o: usize, bias: bool, seed: u64) -> TypedModel {
     pointwise::reference_subgraph(shape, &w, b.as_deref()).unwrap()
 }
 
+/// Largest |got − want| and the reference's scale (max |want|, at least 1).
+fn max_difference(got: &[f32], want: &[f32]) -> (f32, f32) {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+    let d = got
+        .iter()
+        .zip(want)
+        .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+    (d, scale)
+}
+
 fn run(model: TypedModel, x: &Tensor) -> Vec<f32> {
     let plan = model.into_optimized().unwrap().into_runnable().unwrap();
     let out = plan.run(tvec![x.clone().into_tvalue()]).unwrap();
@@ -73,12 +84,7 @@ fn op_matches_tract_on_random_shapes() {
                 .any(|n| n.op.name() == "Add" || n.op.name().contains("MatMul")),
             "{shape:?}: tract nodes left"
         );
-        assert_eq!(got.len(), want.len());
-        let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
-        let d = got
-            .iter()
-            .zip(&want)
-            .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+        let (d, scale) = max_difference(&got, &want);
         eprintln!("{shape:?} → {o} (bias {bias}): max difference {d:e} of scale {scale}");
         assert!(d <= 1e-5 * scale, "{shape:?}: difference {d}");
     }
@@ -218,12 +224,7 @@ fn unfolded_conv_matches_tract_on_random_windows() {
         );
         assert!(fused.nodes().iter().any(|n| n.op_is::<NexoConv>()));
         let got = run(fused, &input);
-        assert_eq!(got.len(), want.len());
-        let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
-        let d = got
-            .iter()
-            .zip(&want)
-            .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+        let (d, scale) = max_difference(&got, &want);
         eprintln!("{x:?} → {o}, kernel {kernel:?} stride {stride:?} pad {pad:?}: max difference {d:e} of scale {scale}");
         assert!(d <= 1e-5 * scale, "{x:?}: difference {d}");
     }

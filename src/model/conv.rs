@@ -102,18 +102,7 @@ impl Op for NexoConv {
 
 impl TypedOp for NexoConv {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
-        let fact = inputs[0];
-        ensure!(fact.datum_type == f32::datum_type(), "not f32: {fact:?}");
-        let shape = fact
-            .shape
-            .as_concrete()
-            .with_context(|| format!("symbolic shape {fact:?}"))?;
-        ensure!(
-            shape == self.input_shape(),
-            "shape {shape:?}, expected {:?}",
-            self.input_shape()
-        );
+        super::pointwise::check_single_input(inputs, &self.input_shape())?;
         Ok(tvec!(f32::fact(self.output_shape())))
     }
 

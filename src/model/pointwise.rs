@@ -79,20 +79,22 @@ impl Op for NexoPointwiseConv {
     op_as_typed_op!();
 }
 
+/// Checks that the convolution ops' one input is f32 of exactly `shape`.
+pub(super) fn check_single_input(inputs: &[&TypedFact], shape: &[usize]) -> TractResult<()> {
+    ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+    let fact = inputs[0];
+    ensure!(fact.datum_type == f32::datum_type(), "not f32: {fact:?}");
+    let got = fact
+        .shape
+        .as_concrete()
+        .with_context(|| format!("symbolic shape {fact:?}"))?;
+    ensure!(got == shape, "shape {got:?}, expected {shape:?}");
+    Ok(())
+}
+
 impl TypedOp for NexoPointwiseConv {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
-        let fact = inputs[0];
-        ensure!(fact.datum_type == f32::datum_type(), "not f32: {fact:?}");
-        let shape = fact
-            .shape
-            .as_concrete()
-            .with_context(|| format!("symbolic shape {fact:?}"))?;
-        ensure!(
-            shape == &self.input_shape[..],
-            "shape {shape:?}, expected {:?}",
-            self.input_shape
-        );
+        check_single_input(inputs, &self.input_shape)?;
         Ok(tvec!(f32::fact(self.output_shape())))
     }
 

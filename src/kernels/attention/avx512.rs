@@ -217,53 +217,5 @@ pub(super) unsafe fn run(
     s: &mut AttentionScratch,
     lk: usize,
 ) {
-    let (lq, d, dv) = (q.rows, q.cols, out.cols);
-    let AttentionScratch {
-        kt,
-        v,
-        q: qb,
-        s: sc,
-        o,
-        ..
-    } = s;
-    for r0 in (0..lq).step_by(ROWS) {
-        let rows = ROWS.min(lq - r0);
-        gather_q(q, r0, qb);
-        let mut m = [f32::NEG_INFINITY; ROWS];
-        let mut l = [0f32; ROWS];
-        o.fill(0.0);
-        for c0 in (0..lk).step_by(BLOCK_K) {
-            let cols = BLOCK_K.min(lk - c0);
-            let panels = cols.div_ceil(PANEL);
-            // SAFETY: as in the AVX2 loop: qb is ROWS·d, the panels of this block exist in
-            // kt (c0 is a multiple of PANEL), sc is ROWS·BLOCK_K and 16·panels ≤ BLOCK_K.
-            unsafe {
-                qk(
-                    qb.as_ptr(),
-                    kt.as_ptr().add(c0 * d),
-                    d,
-                    panels,
-                    sc.as_mut_ptr(),
-                )
-            };
-            if let Some(b) = bias {
-                add_bias(b, r0, c0, rows, cols, sc);
-            }
-            // SAFETY: sc is ROWS·BLOCK_K, cols ≤ BLOCK_K.
-            let alpha = unsafe { softmax_block(sc.as_mut_ptr(), cols, &mut m, &mut l) };
-            // SAFETY: v holds lk·dv packed floats, so keys c0..c0+cols exist; o is ROWS·dv;
-            // dv is a multiple of 16.
-            unsafe {
-                pv(
-                    sc.as_ptr(),
-                    v.as_ptr().add(c0 * dv),
-                    cols,
-                    dv,
-                    o.as_mut_ptr(),
-                    &alpha,
-                )
-            };
-        }
-        write_out(o, &l, r0, rows, out);
-    }
+    blocked_loop!(q, bias, out, s, lk)
 }

@@ -474,6 +474,69 @@ fn scalar_run(
     }
 }
 
+/// The blocked loop over query rows and key blocks, written once for the SIMD builds: it
+/// calls the `qk`, `softmax_block` and `pv` of the module it expands in, inside that
+/// module's `run` (so with its target features).
+///
+/// Its unsafe blocks rely on the contract of the `run` it expands in: the CPU has the
+/// module's features; K and V are packed into the scratch for `lk` keys; dv is a multiple of
+/// the module's width; the views are in bounds and the scratch fits (what `attention`
+/// checks).
+macro_rules! blocked_loop {
+    ($q:ident, $bias:ident, $out:ident, $s:ident, $lk:ident) => {{
+        let (lq, d, dv) = ($q.rows, $q.cols, $out.cols);
+        let AttentionScratch {
+            kt,
+            v,
+            q: qb,
+            s: sc,
+            o,
+            ..
+        } = $s;
+        for r0 in (0..lq).step_by(ROWS) {
+            let rows = ROWS.min(lq - r0);
+            gather_q($q, r0, qb);
+            let mut m = [f32::NEG_INFINITY; ROWS];
+            let mut l = [0f32; ROWS];
+            o.fill(0.0);
+            for c0 in (0..$lk).step_by(BLOCK_K) {
+                let cols = BLOCK_K.min($lk - c0);
+                let panels = cols.div_ceil(PANEL);
+                // SAFETY: qb is ROWS·d, kt holds ceil(lk/PANEL) panels of d·PANEL (so the
+                // panels of this block exist: c0 is a multiple of PANEL), sc is
+                // ROWS·BLOCK_K and 16·panels ≤ BLOCK_K.
+                unsafe {
+                    qk(
+                        qb.as_ptr(),
+                        kt.as_ptr().add(c0 * d),
+                        d,
+                        panels,
+                        sc.as_mut_ptr(),
+                    )
+                };
+                if let Some(b) = $bias {
+                    add_bias(b, r0, c0, rows, cols, sc);
+                }
+                // SAFETY: sc is ROWS·BLOCK_K, cols ≤ BLOCK_K.
+                let alpha = unsafe { softmax_block(sc.as_mut_ptr(), cols, &mut m, &mut l) };
+                // SAFETY: v holds lk·dv packed floats, so keys c0..c0+cols exist; o is
+                // ROWS·dv; dv is a multiple of the module's width (the `run` contract).
+                unsafe {
+                    pv(
+                        sc.as_ptr(),
+                        v.as_ptr().add(c0 * dv),
+                        cols,
+                        dv,
+                        o.as_mut_ptr(),
+                        &alpha,
+                    )
+                };
+            }
+            write_out(o, &l, r0, rows, $out);
+        }
+    }};
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
