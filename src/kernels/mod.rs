@@ -6,3 +6,4 @@ pub mod attention;
 pub mod cpu;
 pub mod pointwise;
 pub mod rows;
+pub mod unfold;

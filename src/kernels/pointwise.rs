@@ -94,7 +94,7 @@ impl PointwiseWeights {
     }
 }
 
-use super::cpu::{uses_avx2, KernelPath};
+use super::cpu::KernelPath;
 
 /// `out = w · x + b` for one image: `x` is I × `pixels`, `out` O × `pixels`, both dense.
 /// Allocates nothing.
@@ -142,121 +142,6 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
         }
         for y in row.iter_mut() {
             *y += w.bias[o];
-        }
-    }
-}
-
-/// The window of a 2-D convolution over an NCHW image: kernel, stride and leading padding
-/// per axis (rows, columns), and the output size.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Window {
-    pub kernel: [usize; 2],
-    pub stride: [usize; 2],
-    pub pad: [usize; 2],
-    pub input: [usize; 2],
-    pub output: [usize; 2],
-}
-
-impl Window {
-    /// Rows of the unfolded matrix per input channel (kernel rows × kernel columns).
-    pub fn taps(&self) -> usize {
-        self.kernel[0] * self.kernel[1]
-    }
-
-    /// Output pixels.
-    pub fn pixels(&self) -> usize {
-        self.output[0] * self.output[1]
-    }
-}
-
-/// Unfolds one C × H × W image for a convolution as a matrix of C·taps rows × output
-/// pixels: row `(c·kh + ky)·kw + kx`, column `oy·OW + ox` holds
-/// `x[c, oy·sh + ky − ph, ox·sw + kx − pw]`, 0 in the padding. That row order is the
-/// OIHW weight tensor's, so the weights are its O × (C·kh·kw) reshape and the convolution
-/// is [`pointwise`] over this matrix.
-pub fn unfold(
-    x: &[f32],
-    channels: usize,
-    win: &Window,
-    cols: &mut [f32],
-) -> Result<(), PointwiseError> {
-    let [h, w] = win.input;
-    let [oh, ow] = win.output;
-    if channels.checked_mul(h * w) != Some(x.len()) {
-        return Err(PointwiseError("input is not C × H × W"));
-    }
-    if channels.checked_mul(win.taps() * oh * ow) != Some(cols.len()) {
-        return Err(PointwiseError("unfolded buffer is not C·taps × pixels"));
-    }
-    if win.stride.contains(&0) {
-        return Err(PointwiseError("zero stride"));
-    }
-    #[cfg(target_arch = "x86_64")]
-    if uses_avx2() {
-        // SAFETY: the CPU supports AVX2 and FMA (checked just above); the body is safe code.
-        unsafe { unfold_avx2(x, channels, win, cols) };
-        return Ok(());
-    }
-    unfold_body(x, channels, win, cols);
-    Ok(())
-}
-
-/// [`unfold_body`] compiled with AVX2, so that the stride-2 gathers can become vector
-/// shuffles (the crate is built for baseline x86-64).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn unfold_avx2(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
-    unfold_body(x, channels, win, cols)
-}
-
-#[inline(always)]
-fn unfold_body(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
-    let [h, w] = win.input;
-    let [oh, ow] = win.output;
-    let [kh, kw] = win.kernel;
-    let [sh, sw] = win.stride;
-    let [ph, pw] = win.pad;
-    for c in 0..channels {
-        let plane = &x[c * h * w..(c + 1) * h * w];
-        for ky in 0..kh {
-            for kx in 0..kw {
-                let row = (c * kh + ky) * kw + kx;
-                let dst = &mut cols[row * oh * ow..(row + 1) * oh * ow];
-                // Output columns whose input column is inside the image: ox·sw + kx ≥ pw
-                // and ox·sw + kx − pw < w.
-                let lo = pw.saturating_sub(kx).div_ceil(sw).min(ow);
-                let hi = (w + pw).saturating_sub(kx).div_ceil(sw).clamp(lo, ow);
-                for (oy, out) in dst.chunks_exact_mut(ow).enumerate() {
-                    let iy = (oy * sh + ky).wrapping_sub(ph);
-                    if iy >= h {
-                        out.fill(0.0);
-                        continue;
-                    }
-                    let src = &plane[iy * w..(iy + 1) * w];
-                    out[..lo].fill(0.0);
-                    out[hi..].fill(0.0);
-                    let x0 = lo * sw + kx - pw;
-                    if sw == 1 {
-                        out[lo..hi].copy_from_slice(&src[x0..x0 + (hi - lo)]);
-                    } else if sw == 2 {
-                        // Pairs, so that the compiler sees a fixed-stride gather.
-                        let n = hi - lo;
-                        let (pairs, _) = src[x0..].as_chunks::<2>();
-                        let full = n.min(pairs.len());
-                        for (o, pair) in out[lo..lo + full].iter_mut().zip(pairs) {
-                            *o = pair[0];
-                        }
-                        if full < n {
-                            // The last element has no partner inside the row.
-                            out[lo + full] = src[x0 + 2 * full];
-                        }
-                    } else {
-                        for (o, s) in out[lo..hi].iter_mut().zip(src[x0..].iter().step_by(sw)) {
-                            *o = *s;
-                        }
-                    }
-                }
-            }
         }
     }
 }

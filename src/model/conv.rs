@@ -1,6 +1,6 @@
 //! `NexoConv`: a 2-D convolution with overlapping windows (kernel larger than its stride)
 //! as one tract op: each image is unfolded into a plain (C·kh·kw) × pixels matrix in the
-//! op's scratch ([`crate::kernels::pointwise::unfold`]) and multiplied by the O × (C·kh·kw)
+//! op's scratch ([`crate::kernels::unfold::unfold`]) and multiplied by the O × (C·kh·kw)
 //! weights with the 1×1 kernel, bias included. tract ran the network's `stem2` (3×3,
 //! stride 2, 16 → 32 channels) as `Im2col` into its matmul's packed layout, then the
 //! matmul: 8.5 ms of a ~90 ms network, 5.9 of them in `Im2col` (`docs/performance.md`,
@@ -12,7 +12,8 @@ use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
 use tract_onnx::tract_core::ops::cnn::Conv;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::kernels::pointwise::{pointwise, unfold, PointwiseWeights, Window};
+use crate::kernels::pointwise::{pointwise, PointwiseWeights};
+use crate::kernels::unfold::{unfold, Window};
 
 /// The smallest unfolded depth (C·kh·kw) the pass takes: below it tract's direct
 /// convolution (`stem1`: 3 channels × 3×3 = 27) has too little work per pixel for a

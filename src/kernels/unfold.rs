@@ -1,0 +1,191 @@
+//! Unfolding an NCHW image for a convolution with overlapping windows: the plain
+//! (C·kh·kw) × pixels matrix that turns the convolution into the 1×1 kernel's matrix
+//! product ([`super::pointwise::pointwise`]). Used by `model::conv` for `stem2`.
+
+use super::cpu::uses_avx2;
+use super::pointwise::PointwiseError;
+
+/// The window of a 2-D convolution over an NCHW image: kernel, stride and leading padding
+/// per axis (rows, columns), and the output size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    pub kernel: [usize; 2],
+    pub stride: [usize; 2],
+    pub pad: [usize; 2],
+    pub input: [usize; 2],
+    pub output: [usize; 2],
+}
+
+impl Window {
+    /// Rows of the unfolded matrix per input channel (kernel rows × kernel columns).
+    pub fn taps(&self) -> usize {
+        self.kernel[0] * self.kernel[1]
+    }
+
+    /// Output pixels.
+    pub fn pixels(&self) -> usize {
+        self.output[0] * self.output[1]
+    }
+}
+
+/// Unfolds one C × H × W image for a convolution as a matrix of C·taps rows × output
+/// pixels: row `(c·kh + ky)·kw + kx`, column `oy·OW + ox` holds
+/// `x[c, oy·sh + ky − ph, ox·sw + kx − pw]`, 0 in the padding. That row order is the
+/// OIHW weight tensor's, so the weights are its O × (C·kh·kw) reshape and the convolution
+/// is [`super::pointwise::pointwise`] over this matrix.
+pub fn unfold(
+    x: &[f32],
+    channels: usize,
+    win: &Window,
+    cols: &mut [f32],
+) -> Result<(), PointwiseError> {
+    let [h, w] = win.input;
+    let [oh, ow] = win.output;
+    if channels.checked_mul(h * w) != Some(x.len()) {
+        return Err(PointwiseError("input is not C × H × W"));
+    }
+    if channels.checked_mul(win.taps() * oh * ow) != Some(cols.len()) {
+        return Err(PointwiseError("unfolded buffer is not C·taps × pixels"));
+    }
+    if win.stride.contains(&0) {
+        return Err(PointwiseError("zero stride"));
+    }
+    #[cfg(target_arch = "x86_64")]
+    if uses_avx2() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked just above); the body is safe code.
+        unsafe { unfold_avx2(x, channels, win, cols) };
+        return Ok(());
+    }
+    unfold_body(x, channels, win, cols);
+    Ok(())
+}
+
+/// [`unfold_body`] compiled with AVX2, so that the stride-2 gathers can become vector
+/// shuffles (the crate is built for baseline x86-64).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn unfold_avx2(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
+    unfold_body(x, channels, win, cols)
+}
+
+#[inline(always)]
+fn unfold_body(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
+    let [h, w] = win.input;
+    let [oh, ow] = win.output;
+    let [kh, kw] = win.kernel;
+    let [sh, sw] = win.stride;
+    let [ph, pw] = win.pad;
+    for c in 0..channels {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        for ky in 0..kh {
+            for kx in 0..kw {
+                let row = (c * kh + ky) * kw + kx;
+                let dst = &mut cols[row * oh * ow..(row + 1) * oh * ow];
+                // Output columns whose input column is inside the image: ox·sw + kx ≥ pw
+                // and ox·sw + kx − pw < w.
+                let lo = pw.saturating_sub(kx).div_ceil(sw).min(ow);
+                let hi = (w + pw).saturating_sub(kx).div_ceil(sw).clamp(lo, ow);
+                for (oy, out) in dst.chunks_exact_mut(ow).enumerate() {
+                    let iy = (oy * sh + ky).wrapping_sub(ph);
+                    if iy >= h {
+                        out.fill(0.0);
+                        continue;
+                    }
+                    let src = &plane[iy * w..(iy + 1) * w];
+                    out[..lo].fill(0.0);
+                    out[hi..].fill(0.0);
+                    let x0 = lo * sw + kx - pw;
+                    if sw == 1 {
+                        out[lo..hi].copy_from_slice(&src[x0..x0 + (hi - lo)]);
+                    } else if sw == 2 {
+                        // Pairs, so that the compiler sees a fixed-stride gather.
+                        let n = hi - lo;
+                        let (pairs, _) = src[x0..].as_chunks::<2>();
+                        let full = n.min(pairs.len());
+                        for (o, pair) in out[lo..lo + full].iter_mut().zip(pairs) {
+                            *o = pair[0];
+                        }
+                        if full < n {
+                            // The last element has no partner inside the row.
+                            out[lo + full] = src[x0 + 2 * full];
+                        }
+                    } else {
+                        for (o, s) in out[lo..hi].iter_mut().zip(src[x0..].iter().step_by(sw)) {
+                            *o = *s;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against the definition, element by element, for strides 1–3, odd widths (the
+    /// stride-2 gather's last element without a partner) and padding on every side.
+    #[test]
+    fn matches_the_definition() {
+        for (c, h, w, k, s, p) in [
+            (2, 7, 9, [3, 3], [2, 2], [1, 1]),
+            (1, 5, 8, [3, 3], [2, 2], [1, 1]),
+            (3, 6, 5, [2, 3], [1, 1], [0, 1]),
+            (1, 9, 11, [5, 3], [3, 2], [2, 1]),
+        ] {
+            let oh = (h + 2 * p[0] - k[0]) / s[0] + 1;
+            let ow = (w + 2 * p[1] - k[1]) / s[1] + 1;
+            let win = Window {
+                kernel: k,
+                stride: s,
+                pad: p,
+                input: [h, w],
+                output: [oh, ow],
+            };
+            let x: Vec<f32> = (0..c * h * w).map(|i| i as f32 + 1.0).collect();
+            let mut cols = vec![f32::NAN; c * win.taps() * oh * ow];
+            unfold(&x, c, &win, &mut cols).unwrap();
+            for ci in 0..c {
+                for ky in 0..k[0] {
+                    for kx in 0..k[1] {
+                        let row = (ci * k[0] + ky) * k[1] + kx;
+                        for oy in 0..oh {
+                            for ox in 0..ow {
+                                let iy = (oy * s[0] + ky) as isize - p[0] as isize;
+                                let ix = (ox * s[1] + kx) as isize - p[1] as isize;
+                                let inside =
+                                    (0..h as isize).contains(&iy) && (0..w as isize).contains(&ix);
+                                let want = if inside {
+                                    x[ci * h * w + iy as usize * w + ix as usize]
+                                } else {
+                                    0.0
+                                };
+                                assert_eq!(cols[row * oh * ow + oy * ow + ox], want);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_mismatched_buffers() {
+        let win = Window {
+            kernel: [3, 3],
+            stride: [2, 2],
+            pad: [1, 1],
+            input: [4, 4],
+            output: [2, 2],
+        };
+        let mut cols = vec![0f32; 9 * 4];
+        assert!(unfold(&[0.0; 15], 1, &win, &mut cols).is_err());
+        assert!(unfold(&[0.0; 16], 1, &win, &mut cols[..35]).is_err());
+        let zero = Window {
+            stride: [0, 2],
+            ..win
+        };
+        assert!(unfold(&[0.0; 16], 1, &zero, &mut cols).is_err());
+    }
+}
