@@ -8,14 +8,15 @@
 //! 16→16 convolution of six 144×80 maps that is ~35 MFLOP and a few MB of memory traffic.
 //! Here the weights are packed once (at load time) and the activations are read in place.
 //!
-//! * Register tile: [`ROWS`] output channels × [`TILE`] pixels (three AVX registers), the
+//! * Register tile: `ROWS` output channels × `TILE` pixels (three AVX registers), the
 //!   sum over input channels in ascending order, the bias added last (as tract's separate
 //!   Add does). Pixels past the last whole tile go through the same sum one at a time with
 //!   a fused multiply-add, so every pixel of the AVX2 path has the same bits whatever its
 //!   position.
-//! * The AVX2+FMA version is chosen at run time when the CPU has it, else a scalar version
-//!   of the same order runs (a multiply and an add: not the same bits as the FMA path, but
-//!   fixed on a given machine).
+//! * Three builds, the widest the CPU runs chosen at run time ([`KernelPath::detect`]):
+//!   AVX-512 (ROWS × 48 pixels, then the AVX2 tiles and the tail for the rest), AVX2+FMA,
+//!   and a scalar loop of the same order (a multiply and an add: not the same bits as the
+//!   FMA paths, but fixed on a given machine). The two SIMD paths give the same bits.
 
 /// Output channels per register tile.
 const ROWS: usize = 4;
@@ -146,6 +147,37 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
     }
 }
 
+/// The loop over whole pixel tiles of `$width` from pixel `$from` on (outer, so a tile of x
+/// stays in L1 across the output blocks) and output blocks, calling the `tile` of the module
+/// it expands in; evaluates to the end of the last whole tile. Its unsafe block relies on
+/// that module's `run` contract (x is I × pixels, out O × pixels, the CPU has the features).
+macro_rules! tile_loop {
+    ($w:ident, $x:ident, $pixels:ident, $out:ident, $from:expr, $width:expr) => {{
+        let (outputs, inputs) = ($w.outputs, $w.inputs);
+        let whole = $from + ($pixels - $from) / $width * $width;
+        for p0 in ($from..whole).step_by($width) {
+            for o0 in (0..outputs).step_by(ROWS) {
+                // SAFETY: p0 + width ≤ whole ≤ pixels; o0 < O and rows = min(ROWS, O − o0);
+                // block o0/ROWS of `packed` holds I·ROWS floats.
+                unsafe {
+                    tile(
+                        $w.packed.as_ptr().add(o0 * inputs),
+                        &$w.bias,
+                        inputs,
+                        $x.as_ptr(),
+                        $pixels,
+                        p0,
+                        $out.as_mut_ptr(),
+                        o0,
+                        ROWS.min(outputs - o0),
+                    )
+                };
+            }
+        }
+        whole
+    }};
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::*;
@@ -210,26 +242,7 @@ mod avx2 {
         from: usize,
     ) {
         let (outputs, inputs) = (w.outputs, w.inputs);
-        let whole = from + (pixels - from) / TILE * TILE;
-        for p0 in (from..whole).step_by(TILE) {
-            for o0 in (0..outputs).step_by(ROWS) {
-                // SAFETY: p0 + TILE ≤ whole ≤ pixels; o0 < O and rows = min(ROWS, O − o0);
-                // block o0/ROWS of `packed` holds I·ROWS floats.
-                unsafe {
-                    tile(
-                        w.packed.as_ptr().add(o0 * inputs),
-                        &w.bias,
-                        inputs,
-                        x.as_ptr(),
-                        pixels,
-                        p0,
-                        out.as_mut_ptr(),
-                        o0,
-                        ROWS.min(outputs - o0),
-                    )
-                };
-            }
-        }
+        let whole = tile_loop!(w, x, pixels, out, from, TILE);
         for p in whole..pixels {
             for o in 0..outputs {
                 let mut acc = 0f32;
@@ -301,27 +314,7 @@ mod avx512 {
     /// AVX-512F, AVX2 and FMA present; `x` is I × pixels and `out` O × pixels.
     #[target_feature(enable = "avx512f,avx2,fma")]
     pub(super) unsafe fn run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
-        let (outputs, inputs) = (w.outputs, w.inputs);
-        let whole = pixels / WIDE * WIDE;
-        for p0 in (0..whole).step_by(WIDE) {
-            for o0 in (0..outputs).step_by(ROWS) {
-                // SAFETY: p0 + WIDE ≤ whole ≤ pixels; o0 < O and rows = min(ROWS, O − o0);
-                // block o0/ROWS of `packed` holds I·ROWS floats.
-                unsafe {
-                    tile(
-                        w.packed.as_ptr().add(o0 * inputs),
-                        &w.bias,
-                        inputs,
-                        x.as_ptr(),
-                        pixels,
-                        p0,
-                        out.as_mut_ptr(),
-                        o0,
-                        ROWS.min(outputs - o0),
-                    )
-                };
-            }
-        }
+        let whole = tile_loop!(w, x, pixels, out, 0, WIDE);
         // SAFETY: AVX2 and FMA present (this function's features); shapes as above.
         unsafe { avx2::run(w, x, pixels, out, whole) };
     }

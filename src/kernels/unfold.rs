@@ -2,7 +2,6 @@
 //! (C·kh·kw) × pixels matrix that turns the convolution into the 1×1 kernel's matrix
 //! product ([`super::pointwise::pointwise`]). Used by `model::conv` for `stem2`.
 
-use super::cpu::uses_avx2;
 use super::pointwise::PointwiseError;
 
 /// The window of a 2-D convolution over an NCHW image: kernel, stride and leading padding
@@ -51,7 +50,7 @@ pub fn unfold(
         return Err(PointwiseError("zero stride"));
     }
     #[cfg(target_arch = "x86_64")]
-    if uses_avx2() {
+    if super::cpu::uses_avx2() {
         // SAFETY: the CPU supports AVX2 and FMA (checked just above); the body is safe code.
         unsafe { unfold_avx2(x, channels, win, cols) };
         return Ok(());
