@@ -258,6 +258,7 @@ fn main() {
                     fused_attention: f,
                     fused_prior: false,
                     fused_conv: false,
+                    fused_linear: false,
                 },
             )
             .unwrap()

@@ -21,16 +21,6 @@
 #include <stdint.h>
 
 /**
- * Floats per prompt point: x, y, z (ego, metres), intensity, ring — the sweep layout.
- */
-#define STRIDE 5
-
-/**
- * AbsRel at which the error map saturates (red).
- */
-#define ERROR_SCALE 0.3
-
-/**
  * Version of this library, as in Cargo.toml.
  */
 #define NEXO_VERSION_MAJOR 0
@@ -61,31 +51,6 @@
 #define NEXO_CALIBRATION_MAGIC 1314410307
 
 #define NEXO_LAYOUT_VERSION 1
-
-/**
- * Query rows per block (the register tile height of both micro-kernels).
- */
-#define ROWS 6
-
-/**
- * Keys per online-softmax block.
- */
-#define BLOCK_K 128
-
-/**
- * Keys per packed Kᵀ panel (two AVX registers).
- */
-#define PANEL 16
-
-/**
- * Most batch axes the op handles (the model has one or two: cameras, heads).
- */
-#define MAX_BATCH_AXES 6
-
-/**
- * The built-in default of [`RuntimeConfig::fused_attention`].
- */
-#define FUSED_ATTENTION_DEFAULT true
 
 /**
  * Result of every nexo C function. Values are stable and never reused.
@@ -459,6 +424,19 @@ typedef struct nexo_runtime_config {
    * Warm-up frames at start-up.
    */
   uint32_t warmup_frames;
+  /**
+   * The network ONNX in memory (e.g. a blob whose signature the caller has checked),
+   * `model_len` bytes, read during `nexo_runtime_new` only; NULL to use `model_path` or
+   * the embedded model. Setting both this and `model_path` is refused.
+   */
+  const uint8_t *model_data;
+  size_t model_len;
+  /**
+   * The ERPE MLP ONNX in memory, `erpe_mlp_len` bytes; NULL for the embedded one (with
+   * `model_data`) or the file rule of `erpe_mlp_path`. Setting both is refused.
+   */
+  const uint8_t *erpe_mlp_data;
+  size_t erpe_mlp_len;
 } nexo_runtime_config;
 
 /**

@@ -8,7 +8,10 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <iterator>
 #include <memory>
+#include <type_traits>
+#include <utility>
 
 #include "nexo.h"
 
@@ -33,6 +36,38 @@ inline const char *last_error(char *buf, std::size_t len) noexcept {
   nexo_runtime_config c{};
   (void)nexo_runtime_config_init(&c);
   return c;
+}
+
+/// A read-only view of bytes (what std::span<const std::uint8_t> is in C++20), e.g. a model
+/// blob whose signature the caller has checked.
+class ByteView {
+ public:
+  constexpr ByteView() noexcept = default;
+  constexpr ByteView(const std::uint8_t *data, std::size_t size) noexcept : data_(data), size_(size) {}
+  /// Any contiguous container of bytes (std::vector<std::uint8_t>, std::array, std::string…).
+  template <class C, class = decltype(std::data(std::declval<const C &>())),
+            class = std::enable_if_t<sizeof(*std::data(std::declval<const C &>())) == 1>>
+  ByteView(const C &c) noexcept  // NOLINT(google-explicit-constructor): a view, like span
+      : data_(reinterpret_cast<const std::uint8_t *>(std::data(c))), size_(std::size(c)) {}
+
+  [[nodiscard]] constexpr const std::uint8_t *data() const noexcept { return data_; }
+  [[nodiscard]] constexpr std::size_t size() const noexcept { return size_; }
+  [[nodiscard]] constexpr bool empty() const noexcept { return size_ == 0; }
+
+ private:
+  const std::uint8_t *data_ = nullptr;
+  std::size_t size_ = 0;
+};
+
+/// Makes `config` load the network (and the ERPE MLP, or the embedded one when `erpe_mlp` is
+/// empty) from memory instead of files. The bytes are read during Runtime::create only.
+inline void set_model(nexo_runtime_config &config, ByteView network, ByteView erpe_mlp = {}) noexcept {
+  config.model_path = nullptr;
+  config.model_data = network.data();
+  config.model_len = network.size();
+  config.erpe_mlp_path = nullptr;
+  config.erpe_mlp_data = erpe_mlp.empty() ? nullptr : erpe_mlp.data();
+  config.erpe_mlp_len = erpe_mlp.empty() ? 0 : erpe_mlp.size();
 }
 
 namespace detail {

@@ -1,6 +1,6 @@
 """Held-out evaluation of the shipped ONNX models (onnxruntime, CPU, 2 threads).
 
-  python python/evaluate.py --data /work/data/val_nuscenes_s1001 /work/data/val_waymo5_s2001 \
+  python python/evaluate.py --data $DATA/val_nuscenes_s1001 $DATA/val_waymo5_s2001 \
       --out models/eval.json
 
 Methods: f32 (models/nexo-small.onnx), int8 (models/nexo-small-int8.onnx), idw (the LiDAR

@@ -39,7 +39,7 @@ def parity_inputs(data):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", default="/work/data/val_nuscenes_s1001")
+    ap.add_argument("--data", required=True, help="a held-out synth folder, e.g. $DATA/val_nuscenes_s1001")
     ap.add_argument("--ckpt", default=str(ROOT / "models" / "nexo-small.pt"))
     ap.add_argument("--models", default=str(ROOT / "models"), help="folder with the ONNX files")
     ap.add_argument("--write", action="store_true")

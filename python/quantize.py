@@ -1,6 +1,6 @@
-"""Static int8 quantization "for tract" (see /work/shared/FIELD-NOTES.md).
+"""Static int8 quantization "for tract" (the field notes on tract: static scales, standard int8 ops only).
 
-  python python/quantize.py --calib /work/data/calib_s901 --frames 32
+  python python/quantize.py --calib $DATA/calib_s901 --frames 32
 
 Every MatMul whose B input is a constant weight [K, N] becomes
     xq  = QuantizeLinear(x, sx, int8 0)              (static per-tensor activation scale)
@@ -120,7 +120,7 @@ def quantize(f32_path, mlp_path, out_path, frames, percentile=None):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--calib", default="/work/data/calib_s901")
+    ap.add_argument("--calib", required=True, help="calibration frames of another seed, e.g. $DATA/calib_s901")
     ap.add_argument("--frames", type=int, default=32)
     ap.add_argument("--percentile", type=float, default=None, help="e.g. 99.99 instead of max-abs")
     ap.add_argument("--model", default=str(ROOT / "models" / "nexo-small.onnx"))

@@ -1,6 +1,6 @@
 """Train SurroundNEXO-small on `nexo synth --jitter` frames (CPU, 2 threads).
 
-  python python/train.py --train /work/data/train_s1 --val /work/data/val_nuscenes_s1001 \
+  python python/train.py --train $DATA/train_s1 --val $DATA/val_nuscenes_s1001 \
       --steps 9000 --out models/nexo-small.pt --log models/train_log.txt
 
 Loss (paper, "Training Objective"): SILog + multi-scale log-depth gradient + cross-view

@@ -1,4 +1,4 @@
-//! nexo's fused anchor prior (`NexoAnchorPrior`, issue 8): the pass finds the prior in the
+//! nexo's fused anchor prior (`NexoAnchorPrior`): the pass finds the prior in the
 //! shipped and the tiny network, the op equals tract's own subgraph on random anchors and
 //! masks (one camera all masked), the pass refuses a prior with other constants, the op
 //! allocates only its output, and the whole network is unchanged within rounding.
@@ -147,6 +147,7 @@ fn whole_network_with_the_fused_prior_matches_tract() {
             fused_attention: true,
             fused_prior,
             fused_conv: false,
+            fused_linear: false,
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

@@ -3,7 +3,7 @@
 use nalgebra::Vector3;
 use nexo::anchors::{AnchorConfig, AnchorProjector, BeamFilter, PointCloud, MAX_ANCHORS};
 use nexo::calib::shipped_rig;
-use nexo::synth::rng::Rng;
+use nexo::rng::Rng;
 
 const W: u32 = 288;
 const H: u32 = 160;

@@ -5,6 +5,8 @@
 
 mod common;
 
+use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
+
 use nexo::kernels::attention::{
     attention, attention_on, AttentionScratch, KernelPath, Mat, MatMut, BLOCK_K, PANEL, ROWS,
 };
@@ -271,14 +273,7 @@ fn kernel_reads_strided_views() {
             row_stride: 0,
             col_stride: 1,
         }),
-        &mut MatMut {
-            data: &mut out,
-            offset: 0,
-            rows: lq,
-            cols: dv,
-            row_stride: dv + pad,
-            col_stride: 1,
-        },
+        &mut MatMut::strided(&mut out, 0, lq, dv, dv + pad, 1),
         &mut scratch,
     )
     .unwrap();
@@ -419,8 +414,22 @@ fn check_problem(p: &Problem, seed: u64, masked_camera: Option<usize>) {
         p.pv
     );
     // Same bits on a second run through a fresh state.
-    let again = fused.run(x).unwrap();
+    let again = fused.run(x.clone()).unwrap();
     assert_eq!(f32s(&again[0]), g);
+    // And with the problems split across worker threads (three: an uneven partition).
+    for threads in [2, 3] {
+        let pool = Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap();
+        let par = pool.enter(|| fused.run(x.clone())).unwrap();
+        let same = f32s(&par[0])
+            .iter()
+            .zip(g)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(
+            same,
+            "{} / {}: {threads} threads changed the bits",
+            p.qk, p.pv
+        );
+    }
 }
 
 #[test]
@@ -529,7 +538,7 @@ fn op_run_allocates_only_its_output() {
         .unwrap()
         .clone();
     let x = inputs(&p, &mut Rng(9), None);
-    let mut scratch = op.scratch();
+    let mut scratch = vec![op.scratch()];
     let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut scratch).unwrap()));
     // Two allocations per call, both the output: its buffer and the `Arc` of the `TValue`
     // (tract's ops each return a fresh tensor; in the runtime both come from the prefaulted
@@ -551,6 +560,7 @@ fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
             fused_attention: fused,
             fused_prior: false,
             fused_conv: false,
+            fused_linear: false,
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

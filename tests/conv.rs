@@ -1,4 +1,4 @@
-//! nexo's convolution operators (issue 8). `NexoPointwiseConv`: the pass fuses the depth
+//! nexo's convolution operators. `NexoPointwiseConv`: the pass fuses the depth
 //! head's 1×1 convolutions of the shipped and the tiny network, the op equals tract's own
 //! EinSum + bias Add on random shapes (odd pixel counts, channel counts that are not a
 //! multiple of the register tile, rank 3, no bias), the pass leaves alone what is not a
@@ -162,6 +162,7 @@ fn whole_network_with_the_fused_convolutions_matches_tract() {
             fused_attention: true,
             fused_prior: true,
             fused_conv,
+            fused_linear: false,
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

@@ -15,7 +15,7 @@ use nexo::eval::metrics::{image_metrics, Caps, MeanMetrics};
 use nexo::eval::prompt::{beam_subset, random_pixels, Prompt};
 use nexo::eval::recon::{icp, kabsch, reconstruct, IcpConfig, Rigid};
 use nexo::eval::{evaluate, Dataset, EvalError, EvalOptions};
-use nexo::synth::rng::Rng;
+use nexo::rng::Rng;
 use nexo::{ModelSource, Precision};
 
 fn nexo() -> Command {

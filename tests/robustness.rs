@@ -8,7 +8,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use nexo::calib::{nuscenes, parse_rig_toml, rig_to_toml, ros, shipped_rig};
 use nexo::ipc::{nexo_frame_header, pack};
-use nexo::synth::rng::Rng;
+use nexo::rng::Rng;
 
 #[path = "../fuzz/checks.rs"]
 mod checks;

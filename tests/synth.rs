@@ -150,8 +150,8 @@ fn tiled_renderer_matches_the_per_ray_reference() {
 /// The tiled LiDAR sweep against the one-ray-at-a-time reference: the same points.
 #[test]
 fn tiled_lidar_matches_the_per_ray_reference() {
+    use nexo::rng::Rng;
     use nexo::synth::lidar::{scan, scan_per_ray, LidarConfig};
-    use nexo::synth::rng::Rng;
     use nexo::synth::world::World;
     for (seed, t) in [(3u64, 0.0), (11, 2.5)] {
         let world = World::generate(seed);

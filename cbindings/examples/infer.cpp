@@ -1,12 +1,21 @@
-// C++ consumer through the RAII header: creates a runtime on the shipped model and rig,
-// runs synthetic frames, prints depth statistics and latency.
-//   usage: infer_cpp [frames] [rig]
+// C++ consumer through the RAII header: creates a runtime on the shipped model and rig (or
+// on a model file read into memory first, as a vehicle loads a verified blob), runs
+// synthetic frames, prints depth statistics and latency.
+//   usage: infer_cpp [frames] [rig] [MODEL.onnx (erpe_mlp.onnx beside it)]
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <fstream>
+#include <iterator>
+#include <string>
 #include <vector>
 
 #include "nexo.hpp"
+
+static std::vector<std::uint8_t> read_file(const std::string &path) {
+  std::ifstream in(path, std::ios::binary);
+  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
+}
 
 int main(int argc, char **argv) {
   int frames = argc > 1 ? std::atoi(argv[1]) : 3;
@@ -16,7 +25,17 @@ int main(int argc, char **argv) {
 
   nexo_runtime_config cfg = nexo::default_config();
   cfg.rig = rig;
-  cfg.model_path = model;
+  std::vector<std::uint8_t> network, erpe_mlp;
+  if (model) {
+    const std::string path(model);
+    network = read_file(path);
+    erpe_mlp = read_file(path.substr(0, path.find_last_of('/') + 1) + "erpe_mlp.onnx");
+    if (network.empty() || erpe_mlp.empty()) {
+      std::fprintf(stderr, "cannot read %s or the erpe_mlp.onnx beside it\n", model);
+      return 1;
+    }
+    nexo::set_model(cfg, network, erpe_mlp);
+  }
   cfg.pool_bytes = std::size_t{256} << 20;
   cfg.warmup_frames = 1;
   nexo::Runtime rt;
@@ -24,6 +43,8 @@ int main(int argc, char **argv) {
     std::fprintf(stderr, "create: %s: %s\n", nexo::status_name(s), nexo::last_error(err, sizeof err));
     return 1;
   }
+  network.clear();  // the runtime keeps no reference to the bytes
+  erpe_mlp.clear();
   nexo::Runtime moved = std::move(rt);  // handles are move-only
   if (rt || !moved) return 1;
   nexo_runtime_info info{};

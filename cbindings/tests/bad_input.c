@@ -2,6 +2,7 @@
  * failure, and the runtime keeps working afterwards.
  *   usage: bad_input MODEL.onnx ERPE_MLP.onnx RIG.toml   (the rig: 2 cameras, any size) */
 #include <math.h>
+#include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -31,6 +32,26 @@ static int failures = 0, checks = 0;
       failures++;                                                                              \
     }                                                                                          \
   } while (0)
+
+/* The whole file in a malloc'ed buffer (NULL if it cannot be read). */
+static uint8_t *read_file(const char *path, size_t *len) {
+  FILE *f = fopen(path, "rb");
+  if (!f) return NULL;
+  uint8_t *buf = NULL;
+  if (fseek(f, 0, SEEK_END) == 0) {
+    long n = ftell(f);
+    if (n > 0 && fseek(f, 0, SEEK_SET) == 0 && (buf = malloc((size_t)n)) != NULL) {
+      if (fread(buf, 1, (size_t)n, f) == (size_t)n) {
+        *len = (size_t)n;
+      } else {
+        free(buf);
+        buf = NULL;
+      }
+    }
+  }
+  fclose(f);
+  return buf;
+}
 
 static nexo_runtime_config base_config(const char *rig) {
   nexo_runtime_config c;
@@ -108,6 +129,96 @@ int main(int argc, char **argv) {
     remove("/tmp/nexo_truncated.onnx");
   }
   CHECK(rt == sentinel);
+
+  /* Models from memory: NULL with a length, zero length, truncated bytes, bytes that are
+   * not ONNX, and ambiguous combinations; each refused, `rt` untouched. */
+  {
+    size_t model_len = 0, mlp_len = 0;
+    uint8_t *model_bytes = read_file(model, &model_len), *mlp_bytes = read_file(mlp, &mlp_len);
+    CHECK(model_bytes && mlp_bytes && model_len > 4096);
+    static const uint8_t not_onnx[] = "this is not an ONNX model";
+    c = cfg;
+    c.model_len = 100;
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_MODEL);
+    c = cfg;
+    c.model_data = not_onnx;
+    c.model_len = 0;
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_MODEL);
+    c.model_len = sizeof not_onnx;
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_MODEL);
+    c.model_data = model_bytes;
+    c.model_len = 4096; /* truncated */
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_MODEL);
+    c.model_len = model_len;
+    c.erpe_mlp_data = mlp_bytes;
+    c.erpe_mlp_len = mlp_len / 2; /* truncated ERPE MLP */
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_MODEL);
+    c.erpe_mlp_data = NULL;
+    c.erpe_mlp_len = 7;
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_MODEL);
+    c.erpe_mlp_len = 0;
+    c.model_path = model; /* both a path and bytes */
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+    c = cfg;
+    c.erpe_mlp_path = mlp; /* an ERPE MLP without a network */
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+    CHECK(rt == sentinel);
+
+    /* The same model from memory and from files gives the same depth; the bytes may be
+     * freed once the runtime exists. A caller built before the model_data fields existed
+     * (a smaller struct_size) still gets the file model. */
+    nexo_runtime *from_memory = NULL, *from_files = NULL, *old_caller = NULL;
+    c = cfg;
+    c.model_data = model_bytes;
+    c.model_len = model_len;
+    c.erpe_mlp_data = mlp_bytes;
+    c.erpe_mlp_len = mlp_len;
+    EXPECT(nexo_runtime_new(&c, &from_memory), NEXO_STATUS_OK);
+    free(model_bytes);
+    free(mlp_bytes);
+    c = cfg;
+    c.model_path = model;
+    c.erpe_mlp_path = mlp;
+    EXPECT(nexo_runtime_new(&c, &from_files), NEXO_STATUS_OK);
+    c.struct_size = offsetof(nexo_runtime_config, model_data);
+    c.model_data = not_onnx; /* past the caller's struct: never read */
+    c.model_len = sizeof not_onnx;
+    EXPECT(nexo_runtime_new(&c, &old_caller), NEXO_STATUS_OK);
+    if (from_memory && from_files && old_caller) {
+      nexo_runtime_info mi;
+      EXPECT(nexo_runtime_get_info(from_memory, &mi), NEXO_STATUS_OK);
+      size_t cw = 0, ch = 0;
+      nexo_camera cam;
+      EXPECT(nexo_runtime_camera(from_memory, 0, &cam), NEXO_STATUS_OK);
+      cw = cam.width;
+      ch = cam.height;
+      uint8_t *pix = calloc(cw * ch * 3, 1);
+      float *d1 = calloc(mi.output_len, sizeof(float)), *d2 = calloc(mi.output_len, sizeof(float));
+      float *d3 = calloc(mi.output_len, sizeof(float));
+      nexo_image im[NEXO_MAX_CAMERAS];
+      for (size_t i = 0; i < mi.camera_count; i++) {
+        nexo_image one = {pix, (uint32_t)cw, (uint32_t)ch, cw * 3, NEXO_PIXEL_FORMAT_RGB8};
+        im[i] = one;
+      }
+      float pts[6] = {6.0f, 0.5f, 0.3f, 9.0f, -1.0f, 0.1f};
+      nexo_frame fr = {im, mi.camera_count, pts, 2, 3, 1};
+      nexo_depth_out o1 = {d1, mi.output_len, NULL, 0, NULL, 0};
+      nexo_depth_out o2 = {d2, mi.output_len, NULL, 0, NULL, 0};
+      nexo_depth_out o3 = {d3, mi.output_len, NULL, 0, NULL, 0};
+      EXPECT(nexo_runtime_infer(from_memory, &fr, &o1, NULL), NEXO_STATUS_OK);
+      EXPECT(nexo_runtime_infer(from_files, &fr, &o2, NULL), NEXO_STATUS_OK);
+      EXPECT(nexo_runtime_infer(old_caller, &fr, &o3, NULL), NEXO_STATUS_OK);
+      CHECK(memcmp(d1, d2, mi.output_len * sizeof(float)) == 0);
+      CHECK(memcmp(d1, d3, mi.output_len * sizeof(float)) == 0);
+      free(pix);
+      free(d1);
+      free(d2);
+      free(d3);
+    }
+    nexo_runtime_free(from_memory);
+    nexo_runtime_free(from_files);
+    nexo_runtime_free(old_caller);
+  }
 
   /* Cameras as structs: NaN intrinsics, a non-unit quaternion, zero size. */
   nexo_camera cams[2];

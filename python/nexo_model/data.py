@@ -80,9 +80,12 @@ def frame_dirs(root):
     return [root / f["dir"] for f in man["frame_list"]]
 
 
-def load_dataset(root, limit=None, cache_dir="/work/data/cache"):
-    """All frames of a dataset as a list of dicts; cached as one .npz per dataset."""
+def load_dataset(root, limit=None, cache_dir=None):
+    """All frames of a dataset as a list of dicts; cached as one .npz per dataset, by default
+    in a `cache/` folder beside the dataset's own."""
     root = pathlib.Path(root)
+    if cache_dir is None:
+        cache_dir = root.resolve().parent / "cache"
     cache = pathlib.Path(cache_dir) / (root.name + (f"_{limit}" if limit else "") + ".npz")
     keys = ("images", "depth", "anchors", "mask", "fourier", "K", "R", "t")
     if cache.exists():

@@ -1,6 +1,7 @@
 //! Measurement helpers behind `nexo bench`: latency summaries, the onnxruntime peer, the
 //! matmul roofline probe and the latency plot.
 
+pub mod host;
 pub mod peer;
 pub mod plot;
 pub mod roofline;

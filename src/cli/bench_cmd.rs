@@ -25,7 +25,8 @@ pub struct BenchArgs {
     frames: usize,
     #[arg(long, default_value_t = 10)]
     warmup: usize,
-    /// Intra-op threads (nexo and onnxruntime alike).
+    /// Threads per frame (nexo's inference thread and workers; onnxruntime's intra-op
+    /// threads alike).
     #[arg(long, default_value_t = 1)]
     threads: usize,
     /// Print one JSON object instead of a table.
@@ -55,9 +56,10 @@ pub struct BenchArgs {
     instructions: bool,
     #[arg(long, default_value_t = 1)]
     instructions_cameras: usize,
-    /// Pin the inference thread to this core.
-    #[arg(long)]
-    pin: Option<usize>,
+    /// Cores to pin the frame's threads to, comma-separated (the first: the inference
+    /// thread).
+    #[arg(long, value_delimiter = ',')]
+    pin: Vec<usize>,
 }
 
 /// Hidden helper run under callgrind: K frames with P synthetic LiDAR points.
@@ -88,7 +90,7 @@ fn sub_rig(rig: &Rig, n: usize) -> Result<Rig, String> {
 
 /// A deterministic LiDAR-like cloud of `n` points (rings around the car), stride 5.
 fn synthetic_cloud(n: usize) -> Vec<f32> {
-    let mut r = nexo::synth::rng::Rng::new(n as u64);
+    let mut r = nexo::rng::Rng::new(n as u64);
     let mut v = Vec::with_capacity(n * 5);
     for i in 0..n {
         let az = r.range(-std::f64::consts::PI, std::f64::consts::PI);
@@ -196,7 +198,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         threads: a.threads,
         erpe_mode: super::infer_cmd::parse_erpe(&a.erpe)?,
         native_output: a.native,
-        pin_core: a.pin,
+        pin: a.pin.clone(),
         ..Default::default()
     };
     let source = ModelSource::parse(&a.model);
@@ -264,7 +266,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             Ok(ver) => {
                 let model_file = match &source {
                     ModelSource::Files { network, .. } => network.clone(),
-                    ModelSource::Embedded(_) => {
+                    ModelSource::Embedded(_) | ModelSource::Bytes { .. } => {
                         let ((_, bytes), _) = source.read().map_err(|e| e.to_string())?;
                         let p = std::env::temp_dir().join(format!(
                             "nexo-bench-{}-{}.onnx",
@@ -296,7 +298,9 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     }
 
     let mut stage_h = [histogram(), histogram(), histogram(), histogram()];
+    let mut stage_cpu = [histogram(), histogram(), histogram(), histogram()];
     let mut e2e = histogram();
+    let mut e2e_cpu = histogram();
     let mut ort_h = histogram();
     let (mut e2e_ms, mut ort_ms) = (Vec::new(), Vec::new());
     let (mut allocs, mut tract_allocs, mut system, mut faults) = (0u64, 0u64, 0u64, 0u64);
@@ -325,7 +329,16 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             ]) {
                 record(hh, ns);
             }
+            for (hh, ns) in stage_cpu.iter_mut().zip([
+                st.cpu.preprocess_ns,
+                st.cpu.anchors_ns,
+                st.cpu.inference_ns,
+                st.cpu.postprocess_ns,
+            ]) {
+                record(hh, ns);
+            }
             record(&mut e2e, st.total_ns);
+            record(&mut e2e_cpu, st.cpu.total_ns);
             e2e_ms.push(st.total_ns as f64 / 1e6);
             nexo_time += st.total_ns as f64 / 1e9;
             allocs += st.allocations.own;
@@ -344,7 +357,14 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let wall = t0.elapsed().as_secs_f64();
     let frames_n = a.frames.max(1) as f64;
     let stages: Vec<Summary> = stage_h.iter().map(summary).collect();
+    let stages_cpu: Vec<Summary> = stage_cpu.iter().map(summary).collect();
     let total = summary(&e2e);
+    let total_cpu = summary(&e2e_cpu);
+    let stage_json = |i: usize| {
+        let mut v = s_json(&stages[i]);
+        v["cpu_time"] = s_json(&stages_cpu[i]);
+        v
+    };
     let inference = stages[2];
     let achieved = gflop / (inference.p50_ms / 1e3);
     let peak = if info.precision == nexo::Precision::Int8 {
@@ -358,7 +378,10 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "rig": a.rig,
         "cameras": rig.len(),
         "input_size": format!("{w}x{h}"),
+        "host": nexo::bench::host::describe(),
         "threads": a.threads,
+        "pin": info.pin,
+        "tract_threads": std::env::var("NEXO_TRACT_MULTITHREAD").map_or("1 (tract's executor single-threaded)".to_string(), |v| v),
         "erpe_mode": format!("{:?}", info.erpe_mode).to_lowercase(),
         "frames": a.frames,
         "p50_ms": total.p50_ms, "p99_ms": total.p99_ms, "p999_ms": total.p999_ms, "max_ms": total.max_ms, "mean_ms": total.mean_ms,
@@ -368,9 +391,11 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "tract_allocs_per_frame": tract_allocs as f64 / frames_n,
         "system_allocs_per_frame": system as f64 / frames_n,
         "minor_faults_per_frame": faults as f64 / frames_n,
+        "cpu_time": s_json(&total_cpu),
+        "cpu_tail_ratio_p999_p50": total_cpu.p999_ms / total_cpu.p50_ms,
         "stages": {
-            "preprocess": s_json(&stages[0]), "anchors": s_json(&stages[1]),
-            "inference": s_json(&stages[2]), "postprocess": s_json(&stages[3]),
+            "preprocess": stage_json(0), "anchors": stage_json(1),
+            "inference": stage_json(2), "postprocess": stage_json(3),
         },
         "model_gflop": gflop,
         "achieved_gflops": achieved,
@@ -378,12 +403,17 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "peak_int8_gops": peak_i8,
         "roofline_fraction": peak.map(|p| achieved / p),
         "row_kernels_avx2": nexo::kernels::rows::uses_avx2(),
+        // The SIMD build of nexo's kernels (attention, anchor prior, convolutions, linear),
+        // chosen at run time for this CPU.
+        "kernel_path": format!("{:?}", info.kernel_path).to_lowercase(),
         "attention_kernel": format!("{:?}", nexo::kernels::attention::KernelPath::detect()),
-        // Kernel choice (issue 8, levers 2 and 4): nexo's fused attention nodes in the plan,
+        // Kernel choice (docs/performance.md, levers 2 and 4): nexo's fused attention nodes in the plan,
         // and the CPU kind tract's matmul cost model was told to assume (auto = CPUID).
         "fused_attention_nodes": info.fused_attention_nodes,
         "fused_prior_nodes": info.fused_prior_nodes,
         "fused_conv_nodes": info.fused_conv_nodes,
+        "fused_linear_nodes": info.fused_linear_nodes,
+        "fused_layer_norm_nodes": info.fused_layer_norm_nodes,
         "tract_x86_kind": std::env::var("TRACT_X86_KIND").unwrap_or_else(|_| "auto".into()),
         "pool_reserved_mib": info.pool_reserved >> 20,
         "wall_s": wall,
@@ -430,8 +460,8 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let mut goals = serde_json::Map::new();
     if let Some(r) = j["vs_onnxruntime_p50"].as_f64() {
         goals.insert(
-            "vs_onnxruntime_p50_le_1".into(),
-            json!({"met": r <= 1.0, "value": r}),
+            "vs_onnxruntime_p50_le_0.8".into(),
+            json!({"met": r <= 0.8, "value": r}),
         );
         if let Some(r999) = j["vs_onnxruntime_p999"].as_f64() {
             goals.insert(
@@ -444,6 +474,11 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     goals.insert(
         "tail_p999_over_p50_le_1.10".into(),
         json!({"met": tail <= 1.10, "value": tail}),
+    );
+    let cpu_tail = total_cpu.p999_ms / total_cpu.p50_ms;
+    goals.insert(
+        "cpu_time_p999_over_p50_le_1.05".into(),
+        json!({"met": cpu_tail <= 1.05, "value": cpu_tail}),
     );
     goals.insert(
         "zero_allocations".into(),

@@ -28,15 +28,16 @@ pub struct InferArgs {
     /// Write colour-mapped depth PNGs (first distinct frames) here.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Intra-op threads.
+    /// Threads per frame (the inference thread and its workers).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// `input` (ERPE fed per frame) or `baked` (folded into the graph per calibration).
     #[arg(long, default_value = "input")]
     pub erpe: String,
-    /// Pin the inference thread to this core.
-    #[arg(long)]
-    pub pin: Option<usize>,
+    /// Cores to pin the frame's threads to, comma-separated (the first: the inference
+    /// thread).
+    #[arg(long, value_delimiter = ',')]
+    pub pin: Vec<usize>,
     /// After the frames, print tract's time per operator kind (averaged over 3 runs).
     #[arg(long)]
     pub profile: bool,
@@ -59,7 +60,7 @@ pub fn run(a: InferArgs) -> Result<(), String> {
     let config = RuntimeConfig {
         threads: a.threads,
         erpe_mode: parse_erpe(&a.erpe)?,
-        pin_core: a.pin,
+        pin: a.pin.clone(),
         ..Default::default()
     };
     let source = ModelSource::parse(&a.model);

@@ -8,7 +8,7 @@ use clap::Args;
 use nexo::calib::{resolve_rig, Rig};
 use nexo::ipc::client::Client;
 use nexo::ipc::sidecar::{Sidecar, SidecarConfig};
-use nexo::ipc::{default_service, nexo_depth_status, now_us};
+use nexo::ipc::{default_service, nexo_depth_status, nexo_sidecar_stats, now_us};
 use nexo::synth::native::native_frames;
 use nexo::{ModelSource, Runtime, RuntimeConfig};
 use serde_json::json;
@@ -159,6 +159,34 @@ pub fn yawed(rig: &Rig, deg: f64) -> Rig {
     r
 }
 
+/// Every sequence the sidecar has accounted for: inferred, dropped or rejected.
+fn accounted(s: &nexo_sidecar_stats) -> u64 {
+    s.inferred
+        + s.dropped_superseded
+        + s.dropped_deadline
+        + s.rejected_malformed
+        + s.rejected_calibration
+        + s.failed
+        + s.lost_in_transport
+}
+
+/// The sidecar's statistics once they account for all `sent` frames (the stats service
+/// publishes on an interval, so the sample in hand may predate the last answers); the
+/// latest sample if none does within a few intervals.
+fn settled_stats(client: &Client, sent: u64) -> Option<nexo_sidecar_stats> {
+    let give_up = Instant::now() + Duration::from_secs(4);
+    let mut last = None;
+    loop {
+        if let Some(s) = client.latest_stats() {
+            last = Some(s);
+        }
+        if last.is_some_and(|s| accounted(&s) >= sent) || Instant::now() >= give_up {
+            return last;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 /// Publishes synthetic frames at `hz` and collects the depth that comes back.
 pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
     let rig: Rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
@@ -226,7 +254,11 @@ pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
     while !a.no_receive && t.ok + t.dropped < t.sent && Instant::now() < end {
         take_depth(&mut client, &mut t, Some(Duration::from_millis(200)))?;
     }
-    let stats = client.latest_stats();
+    let stats = if a.no_receive {
+        client.latest_stats()
+    } else {
+        settled_stats(&client, t.sent)
+    };
     Ok(json!({
         "frames_sent": t.sent,
         "depth_received": t.ok,
@@ -356,6 +388,12 @@ pub fn run_demo(a: DemoArgs) -> Result<(), String> {
     let stats = sidecar.stop();
     let mut r = r?;
     if !stats.is_null() {
+        // The sidecar's own final figures replace the publisher's view of them: one
+        // figure per quantity, taken after the last frame was answered.
+        if let Some(o) = r.as_object_mut() {
+            o.remove("sidecar_inferred");
+            o.remove("sidecar_loop_allocations");
+        }
         r["sidecar"] = stats;
     }
     print_result(&r, a.json)

@@ -10,12 +10,12 @@
 //!   ground-truth depth.
 
 use crate::calib::Rig;
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 
 use super::metrics::Caps;
 
 /// Floats per prompt point: x, y, z (ego, metres), intensity, ring — the sweep layout.
-pub const STRIDE: usize = 5;
+pub(crate) const STRIDE: usize = 5;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Prompt {

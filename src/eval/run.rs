@@ -416,7 +416,7 @@ fn write_outputs(
 fn label(s: &ModelSource) -> String {
     match s {
         ModelSource::Embedded(p) => p.name().to_string(),
-        ModelSource::Files { network, .. } => network.display().to_string(),
+        other => other.describe(),
     }
 }
 

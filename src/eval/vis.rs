@@ -17,7 +17,7 @@ fn out_err(path: &Path, e: impl std::fmt::Display) -> EvalError {
 }
 
 /// AbsRel at which the error map saturates (red).
-pub const ERROR_SCALE: f32 = 0.3;
+pub(crate) const ERROR_SCALE: f32 = 0.3;
 
 /// Writes `<stem>_depth.png`, `<stem>_gt.png` and `<stem>_error.png` (|pred − gt| / gt,
 /// 0 → blue, ≥ [`ERROR_SCALE`] → red, black without ground truth).

@@ -2,6 +2,7 @@
 
 use std::ffi::{c_char, CStr};
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
@@ -101,6 +102,72 @@ fn defaults() -> nexo_runtime_config {
         pool_bytes: d.pool_bytes,
         native_output: d.native_output as u32,
         warmup_frames: d.warmup_frames as u32,
+        model_data: std::ptr::null(),
+        model_len: 0,
+        erpe_mlp_data: std::ptr::null(),
+        erpe_mlp_len: 0,
+        pin_cores: std::ptr::null(),
+        pin_core_count: 0,
+    }
+}
+
+/// The pin list of a config: `pin_core` or `pin_cores`, never both.
+fn pin_list(c: &nexo_runtime_config) -> Result<Vec<usize>, Fail> {
+    if c.pin_core < -1 {
+        return Err(Fail::Invalid(format!(
+            "pin_core {} must be a core number or -1",
+            c.pin_core
+        )));
+    }
+    if c.pin_core_count == 0 {
+        return Ok((c.pin_core >= 0)
+            .then_some(c.pin_core as usize)
+            .into_iter()
+            .collect());
+    }
+    if c.pin_cores.is_null() {
+        return Err(Fail::Null("pin_cores"));
+    }
+    if c.pin_core >= 0 {
+        return Err(Fail::Invalid(
+            "both pin_core and pin_cores are set: give one".into(),
+        ));
+    }
+    if c.pin_core_count > MAX_PIN_CORES {
+        return Err(Fail::Invalid(format!(
+            "pin_core_count {} is more than {MAX_PIN_CORES}",
+            c.pin_core_count
+        )));
+    }
+    // SAFETY: non-null; the caller guarantees `pin_core_count` (≤ MAX_PIN_CORES) values.
+    let cores = unsafe { std::slice::from_raw_parts(c.pin_cores, c.pin_core_count) };
+    Ok(cores.iter().map(|&c| c as usize).collect())
+}
+
+/// Most entries a pin list may have (more than any core count `threads` may take).
+const MAX_PIN_CORES: usize = 1024;
+
+/// A model given as bytes in the config: `None` when `data` is NULL and `len` 0; a typed
+/// model error for a NULL pointer with a length or an empty buffer.
+fn model_bytes(data: *const u8, len: usize, what: &str) -> Result<Option<Arc<[u8]>>, Fail> {
+    let refuse = |reason: String| {
+        Fail::Nexo(crate::Error::Model {
+            path: format!("<memory {what}>"),
+            reason,
+        })
+    };
+    match (data.is_null(), len) {
+        (true, 0) => Ok(None),
+        (true, n) => Err(refuse(format!("{what}_data is NULL with {what}_len {n}"))),
+        (false, 0) => Err(refuse(format!("{what}_len is 0"))),
+        (false, n) if n > isize::MAX as usize => {
+            Err(refuse(format!("{what}_len {n} is too large")))
+        }
+        // SAFETY: non-null; the caller guarantees `n` readable bytes for the call; n ≤
+        // isize::MAX. They are copied before the call returns.
+        (false, n) => Ok(Some(Arc::from(unsafe {
+            std::slice::from_raw_parts(data, n)
+        }))),
     }
 }
 
@@ -177,16 +244,56 @@ pub unsafe extern "C" fn nexo_runtime_new(
                 )))
             }
         };
-        let source = match cstr(c.model_path, "model_path")? {
-            None => ModelSource::Embedded(precision),
-            Some(p) => {
+        let network_bytes = model_bytes(c.model_data, c.model_len, "model")?;
+        let erpe_bytes = model_bytes(c.erpe_mlp_data, c.erpe_mlp_len, "erpe_mlp")?;
+        let model_path = cstr(c.model_path, "model_path")?;
+        let erpe_path = cstr(c.erpe_mlp_path, "erpe_mlp_path")?;
+        if network_bytes.is_some() && model_path.is_some() {
+            return Err(Fail::Invalid(
+                "both model_data and model_path are set: give one".into(),
+            ));
+        }
+        if erpe_bytes.is_some() && erpe_path.is_some() {
+            return Err(Fail::Invalid(
+                "both erpe_mlp_data and erpe_mlp_path are set: give one".into(),
+            ));
+        }
+        let read = |p: &str| -> Result<Arc<[u8]>, Fail> {
+            std::fs::read(p).map(Arc::from).map_err(|e| {
+                Fail::Nexo(crate::Error::Model {
+                    path: p.into(),
+                    reason: e.to_string(),
+                })
+            })
+        };
+        let source = match (network_bytes, model_path, erpe_bytes, erpe_path) {
+            (None, None, None, None) => ModelSource::Embedded(precision),
+            (None, None, _, _) => {
+                return Err(Fail::Invalid(
+                    "an ERPE MLP was given without a network (model_data or model_path)".into(),
+                ))
+            }
+            // Both from files: the ERPE MLP defaults to `erpe_mlp.onnx` beside the network.
+            (None, Some(p), None, e) => {
                 let network = PathBuf::from(p);
-                let erpe_mlp = match cstr(c.erpe_mlp_path, "erpe_mlp_path")? {
+                let erpe_mlp = match e {
                     Some(m) => PathBuf::from(m),
                     None => network.with_file_name("erpe_mlp.onnx"),
                 };
                 ModelSource::Files { network, erpe_mlp }
             }
+            // Any of them from memory: the ERPE MLP is the embedded one unless given.
+            (net, p, e, ep) => ModelSource::Bytes {
+                network: match net {
+                    Some(b) => b,
+                    None => read(p.ok_or(Fail::Null("model_path"))?)?,
+                },
+                erpe_mlp: match (e, ep) {
+                    (Some(b), _) => Some(b),
+                    (None, Some(p)) => Some(read(p)?),
+                    (None, None) => None,
+                },
+            },
         };
         let rig = if !c.cameras.is_null() {
             rig_from_c(c.cameras, c.camera_count)?
@@ -196,16 +303,10 @@ pub unsafe extern "C" fn nexo_runtime_new(
                 None => return Err(Fail::Null("config.cameras and config.rig")),
             }
         };
-        if c.threads == 0 || c.threads > 64 {
-            return Err(Fail::Invalid(format!(
-                "threads {} must be in 1..=64",
-                c.threads
-            )));
-        }
         let d = RuntimeConfig::default();
         let cfg = RuntimeConfig {
             threads: c.threads as usize,
-            pin_core: (c.pin_core >= 0).then_some(c.pin_core as usize),
+            pin: pin_list(&c)?,
             erpe_mode: match c.erpe_mode {
                 x if x == nexo_erpe_mode::Input as u32 => ErpeMode::Input,
                 x if x == nexo_erpe_mode::Baked as u32 => ErpeMode::Baked,

@@ -103,9 +103,11 @@ pub struct nexo_runtime_config {
     /// A `nexo_precision` value (carried as an integer: an out-of-range value from C is
     /// rejected, never trusted as an enum).
     pub precision: u32,
-    /// Intra-op threads (1 = single-threaded).
+    /// Threads that run a frame: the calling thread and `threads − 1` workers started
+    /// with the runtime (1 ..= the cores the process may run on). Depth is bitwise identical
+    /// whatever the count.
     pub threads: u32,
-    /// Core to pin the inference thread to, or -1.
+    /// Core to pin the inference thread to, or -1. With `pin_cores`, leave it -1.
     pub pin_core: i32,
     /// A `nexo_erpe_mode` value.
     pub erpe_mode: u32,
@@ -115,6 +117,20 @@ pub struct nexo_runtime_config {
     pub native_output: u32,
     /// Warm-up frames at start-up.
     pub warmup_frames: u32,
+    /// The network ONNX in memory (e.g. a blob whose signature the caller has checked),
+    /// `model_len` bytes, read during `nexo_runtime_new` only; NULL to use `model_path` or
+    /// the embedded model. Setting both this and `model_path` is refused.
+    pub model_data: *const u8,
+    pub model_len: usize,
+    /// The ERPE MLP ONNX in memory, `erpe_mlp_len` bytes; NULL for the embedded one (with
+    /// `model_data`) or the file rule of `erpe_mlp_path`. Setting both is refused.
+    pub erpe_mlp_data: *const u8,
+    pub erpe_mlp_len: usize,
+    /// Cores to pin the frame's threads to, `pin_core_count` of them (≤ `threads`): entry t
+    /// pins thread t (0 = the inference thread); threads past the list are not pinned. NULL
+    /// with a count of 0 for none. Each must be a core the process may run on, listed once.
+    pub pin_cores: *const u32,
+    pub pin_core_count: usize,
 }
 
 /// Static information about a runtime.

@@ -24,8 +24,8 @@ pub use layout::*;
 pub use services::{ServiceNames, Svc};
 
 /// Event ids on `frames.wake`.
-pub const EVENT_FRAME: usize = 1;
-pub const EVENT_CALIBRATION: usize = 2;
+pub(crate) const EVENT_FRAME: usize = 1;
+pub(crate) const EVENT_CALIBRATION: usize = 2;
 
 /// Failures of the shared-memory transport.
 #[derive(Debug, thiserror::Error)]

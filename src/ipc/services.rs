@@ -34,7 +34,7 @@ impl ServiceNames {
 
 /// Frames waiting in the sidecar's queue before the oldest is overwritten (and recorded
 /// as lost in transport).
-pub const FRAME_BUFFER: usize = 4;
+pub(crate) const FRAME_BUFFER: usize = 4;
 /// Depth samples a slow client may leave unread before the oldest is overwritten.
 pub const DEPTH_BUFFER: usize = 8;
 

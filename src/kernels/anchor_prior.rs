@@ -13,7 +13,7 @@
 //! contraction is done by the compiler; the max reduction is order-independent).
 
 /// Logits further than this below the cell's maximum are not exponentiated (see module).
-pub const SKIP_BELOW_MAX: f32 = 40.0;
+pub(crate) const SKIP_BELOW_MAX: f32 = 40.0;
 
 /// Widest reduction the logit pass is written for (the compiler maps it to AVX2 lanes).
 const LANES: usize = 8;

@@ -125,3 +125,47 @@ pub fn uses_avx2() -> bool {
         false
     }
 }
+
+/// The cores this process may run on (its affinity mask), ascending.
+pub fn allowed_cores() -> Vec<usize> {
+    // SAFETY: `set` is a plain bit set filled by sched_getaffinity for the calling thread
+    // (pid 0) with `size_of::<cpu_set_t>()` bytes; CPU_ISSET only reads it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+            return (0..n).collect();
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| libc::CPU_ISSET(c, &set))
+            .collect()
+    }
+}
+
+/// CPU time consumed by the calling thread, nanoseconds (CLOCK_THREAD_CPUTIME_ID).
+pub fn thread_cpu_ns() -> u64 {
+    clock_ns(libc::CLOCK_THREAD_CPUTIME_ID)
+}
+
+/// The CPU-time clock of another thread of this process (`pthread_getcpuclockid`), read
+/// with [`clock_ns`]; `None` when the system has none.
+pub fn thread_cpu_clock(thread: libc::pthread_t) -> Option<libc::clockid_t> {
+    let mut id: libc::clockid_t = 0;
+    // SAFETY: `thread` is a live thread of this process (the caller keeps its handle);
+    // `id` is a valid out-pointer.
+    let rc = unsafe { libc::pthread_getcpuclockid(thread, &mut id) };
+    (rc == 0).then_some(id)
+}
+
+/// Reads a clock, nanoseconds (0 if it cannot be read).
+pub fn clock_ns(clock: libc::clockid_t) -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid out-pointer; an invalid clock id makes the call fail, not UB.
+    if unsafe { libc::clock_gettime(clock, &mut ts) } != 0 {
+        return 0;
+    }
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}

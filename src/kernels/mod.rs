@@ -4,6 +4,8 @@
 pub mod anchor_prior;
 pub mod attention;
 pub mod cpu;
+pub mod linear;
 pub mod pointwise;
 pub mod rows;
 pub mod unfold;
+pub mod workers;

@@ -12,11 +12,11 @@ use tract_onnx::tract_core::internal::*;
 use crate::kernels::anchor_prior::{anchor_prior, PriorGeometry, PriorScratch};
 
 /// σ of the prior in tokens (`PRIOR_SIGMA` in the model code).
-pub const PRIOR_SIGMA: f32 = 0.3;
+pub(crate) const PRIOR_SIGMA: f32 = 0.3;
 /// Logit penalty of an invalid anchor (the same finite bias as SMA's mask).
-pub const MASK_BIAS: f32 = 1e4;
+pub(crate) const MASK_BIAS: f32 = 1e4;
 /// Reference depth of the log-depth prior, metres (`log_d0 = ln 10`).
-pub const REFERENCE_DEPTH: f32 = 10.0;
+pub(crate) const REFERENCE_DEPTH: f32 = 10.0;
 
 /// `[V, A, 3]` anchors and `[V, A]` mask → `[V, 2, rows, cols]` (prior, closeness).
 #[derive(Debug, Clone, PartialEq)]
@@ -185,7 +185,7 @@ impl EvalOp for NexoAnchorPrior {
 /// Largest difference from tract's own subgraph (relative to max(1, |value|)) at which the
 /// pass still swaps in the op: rounding is ~1e-6 here; a prior with other constants (σ,
 /// grid, reference depth) differs by > 1e-2.
-pub const VERIFY_TOLERANCE: f32 = 1e-4;
+pub(crate) const VERIFY_TOLERANCE: f32 = 1e-4;
 
 /// Replaces the anchor-prior subgraph of a **decluttered** network by [`NexoAnchorPrior`]:
 /// the first node (in evaluation order) that is computed from the `anchors` and
@@ -293,7 +293,7 @@ fn difference_from_tract(
     sub.outputs = vec![out];
     let plan = SimplePlan::new(sub)?;
     let (v, a) = (op.cameras, op.anchors);
-    let mut rng = crate::synth::rng::Rng::new(0xA9C4);
+    let mut rng = crate::rng::Rng::new(0xA9C4);
     let anchors: Vec<f32> = (0..v * a)
         .flat_map(|_| {
             [

@@ -3,13 +3,29 @@
 //! the model's `MatMul → Softmax → MatMul` (see [`super::passes::fused_attention`]) and runs
 //! [`crate::kernels::attention`] on the tensors as they are laid out: every input axis has a
 //! role (a batch axis, the query axis, the key axis, the head dim or the value dim), so no
-//! transpose is needed around it. Scratch comes from the op's state, reserved when tract
-//! spawns the plan's state; a run allocates only the output tensor (like every tract op).
+//! transpose is needed around it. The (batch, head) problems, in chunks of query rows, are
+//! the tasks of the runtime's worker pool. Scratch comes from the op's state, one per
+//! thread, reserved when tract spawns the plan's state (and for more threads on the first
+//! run in a larger pool); a run allocates only the output tensor (like every tract op).
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
-use crate::kernels::attention::{attention, AttentionScratch, Mat, MatMut};
+use crate::kernels::attention::{attention, AttentionScratch, Mat, MatMut, ROWS};
+use crate::kernels::workers::{current_threads, run_with_slots};
+
+/// The output buffer's pointer, shared by the tasks of one run (each writes its own rows).
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: used only inside `NexoAttention::run`, whose tasks write disjoint elements.
+unsafe impl Send for SharedOut {}
+// SAFETY: as above.
+unsafe impl Sync for SharedOut {}
+impl SharedOut {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
 
 /// What an axis of one of the op's tensors stands for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -27,7 +43,7 @@ pub enum Role {
 }
 
 /// Most batch axes the op handles (the model has one or two: cameras, heads).
-pub const MAX_BATCH_AXES: usize = 6;
+pub(crate) const MAX_BATCH_AXES: usize = 6;
 
 /// `out = softmax(q·kᵀ + bias) · v` with the softmax over the key axis.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -109,11 +125,23 @@ impl NexoAttention {
         Ok(())
     }
 
-    /// Runs the op with `scratch` (no allocation besides the output tensor).
+    /// Tasks of a run: every (batch, head) problem in chunks of query rows, enough of them
+    /// to share among a few threads. A function of the shapes only: the rows of a chunk
+    /// start at a multiple of the kernel's row block, so every row is computed as on one
+    /// thread.
+    pub fn query_chunk(&self) -> usize {
+        const TARGET_TASKS: usize = 12;
+        let problems: usize = self.batch.iter().product::<usize>().max(1);
+        let chunks = TARGET_TASKS.div_ceil(problems).max(1);
+        self.lq.div_ceil(chunks).div_ceil(ROWS).max(1) * ROWS
+    }
+
+    /// Runs the op with one scratch per thread of the current worker pool (no allocation
+    /// besides the output tensor).
     pub fn run(
         &self,
         inputs: &[TValue],
-        scratch: &mut AttentionScratch,
+        scratch: &mut [AttentionScratch],
     ) -> TractResult<TVec<TValue>> {
         ensure!(
             inputs.len() == 3 + self.bias.is_some() as usize,
@@ -140,6 +168,7 @@ impl NexoAttention {
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
+            let (out_ptr, out_len) = (SharedOut(out.as_mut_ptr()), out.len());
             let nb: usize = self.batch.iter().product();
             let (q, k, d, e) = (
                 role_index(Role::Query),
@@ -147,7 +176,12 @@ impl NexoAttention {
                 role_index(Role::Dim),
                 role_index(Role::ValueDim),
             );
-            for bi in 0..nb {
+            let chunk = self.query_chunk();
+            let chunks = self.lq.div_ceil(chunk).max(1);
+            let failed = std::sync::atomic::AtomicBool::new(false);
+            let task = |t: usize, scratch: &mut AttentionScratch| {
+                let (bi, ci) = (t / chunks, t % chunks);
+                let (r0, r1) = (ci * chunk, ((ci + 1) * chunk).min(self.lq));
                 // Row-major decomposition of bi over the batch axes.
                 let (mut oq, mut ok, mut ov, mut ob, mut oo) = (0, 0, 0, 0, 0);
                 let mut rest = bi;
@@ -164,25 +198,32 @@ impl NexoAttention {
                 }
                 let bias = sb.as_ref().map(|sb| Mat {
                     data: slices[3],
-                    offset: ob,
-                    rows: self.lq,
+                    offset: ob + r0 * sb[q],
+                    rows: r1 - r0,
                     cols: self.lk,
                     row_stride: sb[q],
                     col_stride: sb[k],
                 });
-                let mut o = MatMut {
-                    data: &mut *out,
-                    offset: oo,
-                    rows: self.lq,
-                    cols: self.dv,
-                    row_stride: so[q],
-                    col_stride: so[e],
+                // SAFETY: the output buffer outlives the job; this task writes only the
+                // rows r0..r1 of problem bi, which no other task addresses (the strides
+                // come from the output's dense shape, so distinct (problem, row, column)
+                // are distinct elements), and nothing reads the buffer during the job.
+                let mut o = unsafe {
+                    MatMut::shared(
+                        out_ptr.get(),
+                        out_len,
+                        oo + r0 * so[q],
+                        r1 - r0,
+                        self.dv,
+                        so[q],
+                        so[e],
+                    )
                 };
-                attention(
+                let r = attention(
                     Mat {
                         data: slices[0],
-                        offset: oq,
-                        rows: self.lq,
+                        offset: oq + r0 * sq[q],
+                        rows: r1 - r0,
                         cols: self.d,
                         row_stride: sq[q],
                         col_stride: sq[d],
@@ -206,9 +247,18 @@ impl NexoAttention {
                     bias,
                     &mut o,
                     scratch,
-                )
+                );
+                if r.is_err() {
+                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+            };
+            run_with_slots(scratch, nb * chunks, &task)
                 .map_err(|e| format_err!("{}: {e}", self.name()))?;
-            }
+            ensure!(
+                !failed.load(std::sync::atomic::Ordering::Relaxed),
+                "{}: a problem's views did not fit (shapes checked at planning)",
+                self.name()
+            );
         }
         Ok(tvec!(output.into_tvalue()))
     }
@@ -268,7 +318,9 @@ impl TypedOp for NexoAttention {
 /// The op's per-state scratch, reserved when tract spawns the state.
 #[derive(Debug, Clone)]
 pub struct NexoAttentionState {
-    scratch: AttentionScratch,
+    /// One scratch per thread of the worker pool the plan runs in (grown on the first run
+    /// in a larger pool: the warm-up frames).
+    scratch: Vec<AttentionScratch>,
 }
 
 impl OpState for NexoAttentionState {
@@ -281,6 +333,10 @@ impl OpState for NexoAttentionState {
         let op = op
             .downcast_ref::<NexoAttention>()
             .context("NexoAttentionState with another op")?;
+        let threads = current_threads();
+        if self.scratch.len() < threads {
+            self.scratch.resize_with(threads, || op.scratch());
+        }
         op.run(&inputs, &mut self.scratch)
     }
 
@@ -295,12 +351,14 @@ impl EvalOp for NexoAttention {
 
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        self.run(&inputs, &mut self.scratch())
+        let mut scratch: Vec<AttentionScratch> =
+            (0..current_threads()).map(|_| self.scratch()).collect();
+        self.run(&inputs, &mut scratch)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
         Ok(Some(Box::new(NexoAttentionState {
-            scratch: self.scratch(),
+            scratch: vec![self.scratch()],
         })))
     }
 }

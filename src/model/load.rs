@@ -57,6 +57,10 @@ pub struct PlanOptions {
     /// Replace 1×1 convolutions (and their bias) and overlapping-window convolutions by
     /// nexo's operators ([`super::pointwise::fused_pointwise`], [`super::conv::fused_conv`]).
     pub fused_conv: bool,
+    /// Replace constant-weight matrix products (with their bias, scale, GELU, residual add
+    /// and the layer norm before them) by nexo's operator ([`super::linear::fused_linear`],
+    /// [`super::linear::fused_layer_norm`]).
+    pub fused_linear: bool,
 }
 
 impl Default for PlanOptions {
@@ -66,6 +70,7 @@ impl Default for PlanOptions {
             fused_attention: crate::runtime::RuntimeConfig::default().fused_attention,
             fused_prior: crate::runtime::RuntimeConfig::default().fused_prior,
             fused_conv: crate::runtime::RuntimeConfig::default().fused_conv,
+            fused_linear: crate::runtime::RuntimeConfig::default().fused_linear,
         }
     }
 }
@@ -95,6 +100,10 @@ pub struct NetworkPlan {
     /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1) and
     /// [`super::conv::NexoConv`] (overlapping windows).
     pub fused_conv: usize,
+    /// Matrix products replaced by [`super::linear::NexoLinear`], and how many of them took
+    /// the layer norm before them into their prologue.
+    pub fused_linear: usize,
+    pub fused_layer_norm: usize,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -278,8 +287,12 @@ impl Network {
                 .set_outlet_fact(outlet, fact)
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
-        let (mut fused, mut prior, mut pointwise) = (0, (0, None), 0);
-        if options.fused_attention || options.fused_prior || options.fused_conv {
+        let (mut fused, mut prior, mut pointwise, mut linear) = (0, (0, None), 0, (0, 0));
+        if options.fused_attention
+            || options.fused_prior
+            || options.fused_conv
+            || options.fused_linear
+        {
             // The patterns are matched on the decluttered graph, where tract has folded the
             // transposes around the attention MatMuls into EinSum axes.
             typed.declutter().map_err(tract_err(name, "decluttering"))?;
@@ -297,6 +310,17 @@ impl Network {
                 .map_err(tract_err(name, "pointwise convolution pass"))?
                 + super::conv::fused_conv(&mut typed)
                     .map_err(tract_err(name, "convolution pass"))?;
+        }
+        if options.fused_linear {
+            // After the attention pass, which matches the projections' consumers.
+            linear.0 =
+                super::linear::fused_linear(&mut typed).map_err(tract_err(name, "linear pass"))?;
+            linear.1 = super::linear::fused_layer_norm(&mut typed)
+                .map_err(tract_err(name, "layer norm pass"))?;
+            crate::kernels::linear::prepare().map_err(|e| Error::Model {
+                path: name.into(),
+                reason: e.to_string(),
+            })?;
         }
         let mut optimized = typed
             .into_optimized()
@@ -316,6 +340,8 @@ impl Network {
             fused_prior: prior.0,
             fused_prior_difference: prior.1,
             fused_conv: pointwise,
+            fused_linear: linear.0,
+            fused_layer_norm: linear.1,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

@@ -5,6 +5,7 @@ pub mod anchor_prior;
 pub mod attention;
 mod contract;
 pub mod conv;
+pub mod linear;
 mod load;
 pub mod passes;
 pub mod pointwise;
@@ -13,6 +14,7 @@ pub use contract::{ModelContract, Precision};
 pub use load::{by_op, ErpeMlp, Network, NetworkPlan, NodeProfile, OpProfile, PlanOptions};
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Where the two ONNX files come from.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -21,6 +23,12 @@ pub enum ModelSource {
     Embedded(Precision),
     /// Files on disk: the network and the ERPE MLP.
     Files { network: PathBuf, erpe_mlp: PathBuf },
+    /// Models already in memory (on a vehicle, a blob whose signature was checked before it
+    /// reached nexo): the network, and the ERPE MLP or, when `None`, the embedded one.
+    Bytes {
+        network: Arc<[u8]>,
+        erpe_mlp: Option<Arc<[u8]>>,
+    },
 }
 
 /// The shipped f32 network.
@@ -57,6 +65,7 @@ impl ModelSource {
         match self {
             ModelSource::Embedded(p) => format!("embedded nexo-small ({})", p.name()),
             ModelSource::Files { network, .. } => network.display().to_string(),
+            ModelSource::Bytes { network, .. } => format!("<memory: {} bytes>", network.len()),
         }
     }
 
@@ -91,6 +100,16 @@ impl ModelSource {
                 ))
             }
             ModelSource::Files { network, erpe_mlp } => Ok((read(network)?, read(erpe_mlp)?)),
+            ModelSource::Bytes { network, erpe_mlp } => Ok((
+                ("<memory network>".to_string(), network.to_vec()),
+                match erpe_mlp {
+                    Some(m) => ("<memory erpe_mlp>".to_string(), m.to_vec()),
+                    None => (
+                        "<embedded erpe_mlp>".to_string(),
+                        EMBEDDED_ERPE_MLP.to_vec(),
+                    ),
+                },
+            )),
         }
     }
 }

@@ -51,10 +51,8 @@ pub struct CalibrationPreparer {
     pub(crate) erpe_mlp: ErpeMlp,
     pub(crate) network: Arc<Network>,
     pub(crate) mode: ErpeMode,
-    pub(crate) threads: usize,
-    pub(crate) fused_attention: bool,
-    pub(crate) fused_prior: bool,
-    pub(crate) fused_conv: bool,
+    /// How network plans are made for this runtime.
+    pub(crate) plan: crate::model::PlanOptions,
     pub(crate) generation: AtomicU64,
     pub(crate) ring: bool,
 }
@@ -72,16 +70,6 @@ pub fn ring_order(rig: &Rig) -> Vec<usize> {
 }
 
 impl CalibrationPreparer {
-    /// How network plans are made for this runtime.
-    pub(crate) fn plan_options(&self) -> crate::model::PlanOptions {
-        crate::model::PlanOptions {
-            threads: self.threads,
-            fused_attention: self.fused_attention,
-            fused_prior: self.fused_prior,
-            fused_conv: self.fused_conv,
-        }
-    }
-
     /// Validates `rig` against the layout and prepares everything calibration-dependent.
     pub fn prepare(&self, rig: &Rig) -> Result<Box<Calibration>> {
         let t0 = std::time::Instant::now();
@@ -119,7 +107,7 @@ impl CalibrationPreparer {
             ErpeMode::Baked => Some(self.network.plan_with(
                 rig.len(),
                 Some(table.clone()),
-                &self.plan_options(),
+                &self.plan,
             )?),
         };
         Ok(Box::new(Calibration {

@@ -4,10 +4,15 @@ use crate::anchors::AnchorConfig;
 /// Runtime settings. `Default` is what `nexo infer` uses.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RuntimeConfig {
-    /// Intra-op threads for tract (1 = single-threaded, bitwise deterministic either way).
+    /// Threads that run a frame: the inference thread (the caller of `infer`) and
+    /// `threads − 1` workers created at start-up, which nexo's operators split their work
+    /// across. 1 ..= the cores this process may run on; depth is bitwise identical whatever
+    /// the count.
     pub threads: usize,
-    /// Pin the inference thread (the one that runs the first frame) to this core.
-    pub pin_core: Option<usize>,
+    /// Cores to pin the frame's threads to: entry t pins thread t (0 = the inference thread,
+    /// the one that runs the first frame); threads past the end of the list are not pinned.
+    /// Every entry must be a core this process may run on, and appear once.
+    pub pin: Vec<usize>,
     pub erpe_mode: ErpeMode,
     /// Bytes of prefaulted pool memory to reserve for the frame loop (0 = none, use the
     /// system allocator; page faults and memory syscalls then happen per frame).
@@ -42,20 +47,28 @@ pub struct RuntimeConfig {
     /// an unfold into plain memory and the same kernel instead of tract's Im2col + matmul
     /// (see `docs/performance.md`). Overridable with `NEXO_FUSED_CONV=0|1`.
     pub fused_conv: bool,
+    /// Run the network's constant-weight matrix products, with their bias, scale, GELU,
+    /// residual add and the layer norm before them, as nexo's operator instead of tract's
+    /// pack → matmul and separate element-wise passes (see `docs/performance.md`; bitwise
+    /// equal to tract's graph). Overridable with `NEXO_FUSED_LINEAR=0|1`.
+    pub fused_linear: bool,
 }
 
 /// The built-in default of [`RuntimeConfig::fused_attention`].
-pub const FUSED_ATTENTION_DEFAULT: bool = true;
+pub(crate) const FUSED_ATTENTION_DEFAULT: bool = true;
 
 fn fused_attention_default() -> bool {
     env_switch("NEXO_FUSED_ATTENTION", FUSED_ATTENTION_DEFAULT)
 }
 
 /// The built-in default of [`RuntimeConfig::fused_prior`].
-pub const FUSED_PRIOR_DEFAULT: bool = true;
+pub(crate) const FUSED_PRIOR_DEFAULT: bool = true;
 
 /// The built-in default of [`RuntimeConfig::fused_conv`].
-pub const FUSED_CONV_DEFAULT: bool = true;
+pub(crate) const FUSED_CONV_DEFAULT: bool = true;
+
+/// The built-in default of [`RuntimeConfig::fused_linear`].
+pub(crate) const FUSED_LINEAR_DEFAULT: bool = true;
 
 /// A boolean default that an environment variable can override (so that one binary can
 /// be measured both ways).
@@ -71,7 +84,7 @@ impl Default for RuntimeConfig {
     fn default() -> Self {
         RuntimeConfig {
             threads: 1,
-            pin_core: None,
+            pin: Vec::new(),
             erpe_mode: ErpeMode::Input,
             pool_bytes: 1 << 30,
             lock_memory: false,
@@ -84,6 +97,7 @@ impl Default for RuntimeConfig {
             fused_attention: fused_attention_default(),
             fused_prior: env_switch("NEXO_FUSED_PRIOR", FUSED_PRIOR_DEFAULT),
             fused_conv: env_switch("NEXO_FUSED_CONV", FUSED_CONV_DEFAULT),
+            fused_linear: env_switch("NEXO_FUSED_LINEAR", FUSED_LINEAR_DEFAULT),
         }
     }
 }

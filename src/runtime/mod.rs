@@ -11,7 +11,7 @@ pub use calibration::{ring_order, Calibration, CalibrationPreparer, CalibrationU
 pub use config::RuntimeConfig;
 pub use frame::{CameraImage, DepthOut, FrameView, PixelFormat};
 pub use resample::{ImageResampler, MapResampler, Taps};
-pub use stats::FrameStats;
+pub use stats::{FrameStats, StageTimes};
 
 use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
@@ -26,6 +26,7 @@ use crate::calib::Rig;
 use crate::erpe::PatchGrid;
 use crate::error::{Error, Result};
 use crate::kernels::cpu;
+use crate::kernels::workers::{Workers, DEFAULT_SPIN};
 use crate::model::{ErpeMlp, ModelContract, ModelSource, Network, NetworkPlan, Precision};
 
 /// Where the runtime stands after start-up.
@@ -50,6 +51,14 @@ pub struct RuntimeInfo {
     /// Convolutions running as nexo's operators (0 when `RuntimeConfig::fused_conv` is
     /// off).
     pub fused_conv_nodes: usize,
+    /// Matrix products running as nexo's `NexoLinear` (0 when `RuntimeConfig::fused_linear`
+    /// is off), and how many of them also run the layer norm before them.
+    pub fused_linear_nodes: usize,
+    pub fused_layer_norm_nodes: usize,
+    /// The SIMD build nexo's kernels run (chosen at run time for this CPU).
+    pub kernel_path: cpu::KernelPath,
+    /// Cores the frame's threads are pinned to (entry t: thread t; empty: none).
+    pub pin: Vec<usize>,
     pub prepare_ms: f64,
 }
 
@@ -72,6 +81,62 @@ pub struct Runtime {
     upsamplers: Vec<MapResampler>,
     sequence: u64,
     thread_ready: bool,
+    /// The frame's worker threads (`threads − 1` of them), started with the runtime.
+    workers: Workers,
+}
+
+/// tract's own executor threads for `threads` frame threads. nexo's operators split their
+/// work across the runtime's worker pool; tract's remaining operators run on the inference
+/// thread (see `docs/performance.md`, threads). `NEXO_TRACT_MULTITHREAD=1` also gives
+/// tract's executor `threads` threads of its own, so that both can be measured.
+fn tract_threads(threads: usize) -> usize {
+    match std::env::var("NEXO_TRACT_MULTITHREAD").as_deref() {
+        Ok("1" | "on" | "true") => threads,
+        _ => 1,
+    }
+}
+
+/// Refuses a thread count or pin list this process cannot honour, naming the value.
+pub fn check_threads(threads: usize, pin: &[usize]) -> Result<()> {
+    let allowed = cpu::allowed_cores();
+    if threads == 0 || threads > allowed.len() {
+        return Err(Error::InvalidArgument(format!(
+            "threads = {threads}: must be in 1..={} (the cores this process may run on: {allowed:?})",
+            allowed.len()
+        )));
+    }
+    if pin.len() > threads {
+        return Err(Error::InvalidArgument(format!(
+            "pin list {pin:?} names {} cores for {threads} threads",
+            pin.len()
+        )));
+    }
+    for (i, &core) in pin.iter().enumerate() {
+        if !allowed.contains(&core) {
+            return Err(Error::InvalidArgument(format!(
+                "pin: core {core} is not one this process may run on ({allowed:?})"
+            )));
+        }
+        if pin[..i].contains(&core) {
+            return Err(Error::InvalidArgument(format!(
+                "pin: core {core} is listed twice in {pin:?}"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Start-up of worker thread `index`: FTZ/DAZ like the inference thread, then its core.
+fn worker_setup(pin: Vec<usize>) -> impl Fn(usize) -> std::result::Result<(), String> {
+    move |index| {
+        cpu::set_ftz_daz();
+        match pin.get(index) {
+            Some(&core) => {
+                cpu::pin_current_thread(core).map_err(|e| format!("pinning to core {core}: {e}"))
+            }
+            None => Ok(()),
+        }
+    }
 }
 
 fn zeros(shape: &[usize]) -> Result<Arc<Tensor>> {
@@ -112,12 +177,7 @@ impl Runtime {
     pub fn new(source: &ModelSource, rig: &Rig, config: RuntimeConfig) -> Result<Runtime> {
         let t0 = Instant::now();
         rig.validate()?;
-        if config.threads == 0 || config.threads > 64 {
-            return Err(Error::InvalidArgument(format!(
-                "threads = {} must be in 1..=64",
-                config.threads
-            )));
-        }
+        check_threads(config.threads, &config.pin)?;
         let ((net_name, net_bytes), (mlp_name, mlp_bytes)) = source.read()?;
         let network = Arc::new(Network::decode(&net_name, &net_bytes)?);
         drop(net_bytes);
@@ -150,16 +210,19 @@ impl Runtime {
             erpe_mlp,
             network: network.clone(),
             mode: config.erpe_mode,
-            threads: config.threads,
-            fused_attention: config.fused_attention,
-            fused_prior: config.fused_prior,
-            fused_conv: config.fused_conv,
+            plan: crate::model::PlanOptions {
+                threads: tract_threads(config.threads),
+                fused_attention: config.fused_attention,
+                fused_prior: config.fused_prior,
+                fused_conv: config.fused_conv,
+                fused_linear: config.fused_linear,
+            },
             generation: AtomicU64::new(0),
             ring: contract.ring_order,
         });
         let calib = preparer.prepare(rig)?;
         let engine = match config.erpe_mode {
-            ErpeMode::Input => Some(network.plan_with(v, None, &preparer.plan_options())?),
+            ErpeMode::Input => Some(network.plan_with(v, None, &preparer.plan)?),
             ErpeMode::Baked => None,
         };
         let (h, w, a) = (
@@ -201,8 +264,18 @@ impl Runtime {
             fused_attention_nodes: 0,
             fused_prior_nodes: 0,
             fused_conv_nodes: 0,
+            fused_linear_nodes: 0,
+            fused_layer_norm_nodes: 0,
+            kernel_path: cpu::KernelPath::detect(),
+            pin: config.pin.clone(),
             prepare_ms: 0.0,
         };
+        let workers = Workers::start(
+            config.threads,
+            DEFAULT_SPIN,
+            worker_setup(config.pin.clone()),
+        )
+        .map_err(|e| Error::InvalidArgument(e.to_string()))?;
         let updater = CalibrationUpdater {
             preparer,
             pending: Arc::new(ArrayQueue::new(1)),
@@ -221,17 +294,17 @@ impl Runtime {
             upsamplers,
             sequence: 0,
             thread_ready: false,
+            workers,
             config,
         };
         rt.warm_up()?;
-        (
-            rt.info.fused_attention_nodes,
-            rt.info.fused_prior_nodes,
-            rt.info.fused_conv_nodes,
-        ) = match (&rt.calib.baked, &rt.engine) {
-            (Some(p), _) | (None, Some(p)) => (p.fused_attention, p.fused_prior, p.fused_conv),
-            (None, None) => (0, 0, 0),
-        };
+        if let (Some(p), _) | (None, Some(p)) = (&rt.calib.baked, &rt.engine) {
+            rt.info.fused_attention_nodes = p.fused_attention;
+            rt.info.fused_prior_nodes = p.fused_prior;
+            rt.info.fused_conv_nodes = p.fused_conv;
+            rt.info.fused_linear_nodes = p.fused_linear;
+            rt.info.fused_layer_norm_nodes = p.fused_layer_norm;
+        }
         rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(rt)
     }
@@ -366,7 +439,7 @@ impl Runtime {
     /// its first call; call it explicitly to choose the moment.
     pub fn prepare_inference_thread(&mut self) -> Result<()> {
         cpu::set_ftz_daz();
-        if let Some(core) = self.config.pin_core {
+        if let Some(&core) = self.config.pin.first() {
             cpu::pin_current_thread(core)
                 .map_err(|e| Error::InvalidArgument(format!("pinning to core {core}: {e}")))?;
         }
@@ -425,6 +498,8 @@ impl Runtime {
             0
         };
         let counters0 = alloc::thread_counters();
+        let workers0 = self.workers.tallies();
+        let cpu0 = self.workers.cpu_ns();
         let t0 = Instant::now();
         let (h, w) = (self.contract.height as usize, self.contract.width as usize);
         let plane = h * w;
@@ -445,6 +520,7 @@ impl Runtime {
             }
         })?;
         let t1 = Instant::now();
+        let cpu1 = self.workers.cpu_ns();
 
         // Anchors: subsample an oversized sweep evenly (a longer stride over the same
         // buffer: deterministic, no copy), project, select, write the tensors.
@@ -465,6 +541,7 @@ impl Runtime {
             with_slice_mut(mask, |m| set.write_tensors(count, a, m))
         })??;
         let t2 = Instant::now();
+        let cpu2 = self.workers.cpu_ns();
 
         // Inference.
         let (img, anc, msk) = (
@@ -472,16 +549,20 @@ impl Runtime {
             TValue::from_const(self.anchors.clone()),
             TValue::from_const(self.mask.clone()),
         );
+        let workers = &self.workers;
         let outputs = match (&mut self.calib.baked, &mut self.engine) {
-            (Some(plan), _) => alloc::tract_scope(|| plan.state.run(tvec![img, anc, msk])),
+            (Some(plan), _) => {
+                workers.enter(|| alloc::tract_scope(|| plan.state.run(tvec![img, anc, msk])))
+            }
             (None, Some(plan)) => {
                 let erpe = TValue::from_const(self.calib.erpe.clone());
-                alloc::tract_scope(|| plan.state.run(tvec![img, erpe, anc, msk]))
+                workers.enter(|| alloc::tract_scope(|| plan.state.run(tvec![img, erpe, anc, msk])))
             }
             (None, None) => return Err(Error::Inference("no network plan".into())),
         }
         .map_err(|e| Error::Inference(format!("{e:#}")))?;
         let t3 = Instant::now();
+        let cpu3 = self.workers.cpu_ns();
 
         // Postprocess: slot order back to rig order, optional native-size depth.
         let depth = as_slice(&outputs[0])?;
@@ -528,9 +609,23 @@ impl Runtime {
         stats.inference_ns = (t3 - t2).as_nanos() as u64;
         stats.postprocess_ns = (t4 - t3).as_nanos() as u64;
         stats.total_ns = (t4 - t0).as_nanos() as u64;
+        let cpu4 = self.workers.cpu_ns();
+        stats.cpu = stats::StageTimes {
+            preprocess_ns: cpu1.saturating_sub(cpu0),
+            anchors_ns: cpu2.saturating_sub(cpu1),
+            inference_ns: cpu3.saturating_sub(cpu2),
+            postprocess_ns: cpu4.saturating_sub(cpu3),
+            total_ns: cpu4.saturating_sub(cpu0),
+        };
+        // The workers publish their tallies after each job, all done by now.
+        let workers1 = self.workers.tallies();
+        let w = workers1.0.since(&workers0.0);
         stats.allocations = alloc::thread_counters().since(&counters0);
+        stats.allocations.own += w.own;
+        stats.allocations.tract += w.tract;
+        stats.allocations.system += w.system;
         if self.config.measure_faults {
-            stats.minor_faults = alloc::thread_minor_faults() - faults0;
+            stats.minor_faults = alloc::thread_minor_faults() - faults0 + (workers1.1 - workers0.1);
         }
         Ok(stats)
     }

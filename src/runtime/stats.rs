@@ -22,4 +22,18 @@ pub struct FrameStats {
     pub allocations: ThreadCounters,
     /// Minor page faults of the inference thread during the frame (when measured).
     pub minor_faults: u64,
+    /// CPU time of the frame's threads (the inference thread and the workers, summed;
+    /// CLOCK_THREAD_CPUTIME_ID) per stage: what the software itself costs, without the
+    /// host's preemptions that wall time includes.
+    pub cpu: StageTimes,
+}
+
+/// Nanoseconds per frame stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StageTimes {
+    pub preprocess_ns: u64,
+    pub anchors_ns: u64,
+    pub inference_ns: u64,
+    pub postprocess_ns: u64,
+    pub total_ns: u64,
 }

@@ -7,8 +7,8 @@
 
 use nalgebra::{Rotation3, Vector3};
 
-use super::rng::Rng;
 use crate::calib::{Camera, Rig};
+use crate::rng::Rng;
 
 fn perturb_rotation(
     base: &Rotation3<f64>,

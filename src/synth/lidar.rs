@@ -6,8 +6,8 @@ use nalgebra::Vector3;
 
 use super::bvh::{pyramid_planes, RayTile, TILE_RAYS};
 use super::render::{ego_to_world_dir, ego_to_world_point, ground_limit, trace, trace_tile, Hit};
-use super::rng::Rng;
 use super::world::{Pose, Scene};
+use crate::rng::Rng;
 
 /// LiDAR model. The default is an HDL-32E on the nuScenes roof mount.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -7,13 +7,13 @@ pub mod dataset;
 pub mod jitter;
 pub mod lidar;
 pub mod native;
+pub mod noise;
 pub mod render;
-pub mod rng;
 pub mod world;
 
 use crate::calib::Rig;
+use crate::rng::Rng;
 use lidar::LidarConfig;
-use rng::Rng;
 use world::{Pose, World};
 
 /// How frames are drawn.

@@ -4,12 +4,12 @@
 use nalgebra::Vector3;
 
 use super::bvh::{add_scaled, dot, pyramid_planes, RayTile, TILE_RAYS, V3};
-use super::rng::{fbm, hash01};
+use super::noise::{fbm, hash01};
 use super::world::{Material, Pose, Scene};
 use crate::calib::Camera;
 
 /// Rays that travel further than this (m) see sky; ground truth is 0 there.
-pub const MAX_DEPTH_RANGE: f32 = 300.0;
+pub(crate) const MAX_DEPTH_RANGE: f32 = 300.0;
 
 /// Rotates an ego-frame vector into the world frame for `pose`.
 #[inline]

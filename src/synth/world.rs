@@ -6,7 +6,8 @@
 //! World frame: x along the street, y left, z up (metres). The ego drives along +x.
 
 use super::bvh::{Bvh, Shape, V3};
-use super::rng::{fbm, hash01, Rng};
+use super::noise::{fbm, hash01};
+use crate::rng::Rng;
 
 /// Surface kinds, with the parameters their procedural texture needs.
 #[derive(Debug, Clone, Copy)]

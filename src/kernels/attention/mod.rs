@@ -39,15 +39,20 @@ pub struct Mat<'a> {
     pub col_stride: usize,
 }
 
-/// A writable strided matrix view (same addressing as [`Mat`]).
+/// A writable strided matrix view (same addressing as [`Mat`]). Held as a pointer and a
+/// length so that the tasks of one parallel job can each write their own rows of one
+/// tensor (see [`MatMut::shared`]); the kernel checks the view against the length before it
+/// writes.
 #[derive(Debug)]
 pub struct MatMut<'a> {
-    pub data: &'a mut [f32],
+    data: *mut f32,
+    len: usize,
     pub offset: usize,
     pub rows: usize,
     pub cols: usize,
     pub row_stride: usize,
     pub col_stride: usize,
+    _borrow: std::marker::PhantomData<&'a mut [f32]>,
 }
 
 /// Why a call was refused (checked before anything is written).
@@ -105,13 +110,54 @@ impl<'a> Mat<'a> {
 impl<'a> MatMut<'a> {
     /// A dense row-major view of `data` (rows × cols).
     pub fn dense(data: &'a mut [f32], rows: usize, cols: usize) -> MatMut<'a> {
+        MatMut::strided(data, 0, rows, cols, cols, 1)
+    }
+
+    /// A strided view of `data`.
+    pub fn strided(
+        data: &'a mut [f32],
+        offset: usize,
+        rows: usize,
+        cols: usize,
+        row_stride: usize,
+        col_stride: usize,
+    ) -> MatMut<'a> {
         MatMut {
-            data,
-            offset: 0,
+            data: data.as_mut_ptr(),
+            len: data.len(),
+            offset,
             rows,
             cols,
-            row_stride: cols,
-            col_stride: 1,
+            row_stride,
+            col_stride,
+            _borrow: std::marker::PhantomData,
+        }
+    }
+
+    /// A strided view of `len` floats at `data` that other views of the same buffer may
+    /// write at the same time.
+    ///
+    /// # Safety
+    /// `data` must be valid for writes of `len` floats for `'a`, and no other view or
+    /// reference may read or write the elements this view addresses while it lives.
+    pub unsafe fn shared(
+        data: *mut f32,
+        len: usize,
+        offset: usize,
+        rows: usize,
+        cols: usize,
+        row_stride: usize,
+        col_stride: usize,
+    ) -> MatMut<'a> {
+        MatMut {
+            data,
+            len,
+            offset,
+            rows,
+            cols,
+            row_stride,
+            col_stride,
+            _borrow: std::marker::PhantomData,
         }
     }
 
@@ -123,7 +169,17 @@ impl<'a> MatMut<'a> {
             self.row_stride,
             self.col_stride,
         );
-        matches!(last, Some(i) if self.rows == 0 || self.cols == 0 || i < self.data.len())
+        matches!(last, Some(i) if self.rows == 0 || self.cols == 0 || i < self.len)
+    }
+
+    /// Writes element (r, c), which `in_bounds` covers.
+    #[inline(always)]
+    fn set(&mut self, r: usize, c: usize, x: f32) {
+        let i = self.offset + r * self.row_stride + c * self.col_stride;
+        assert!(i < self.len, "attention output index out of its view");
+        // SAFETY: i < len and the pointer is valid for `len` writes (constructor contract);
+        // no one else touches this element while the view lives.
+        unsafe { *self.data.add(i) = x };
     }
 }
 
@@ -342,15 +398,8 @@ fn write_out(o: &[f32], l: &[f32; ROWS], r0: usize, rows: usize, out: &mut MatMu
     for r in 0..rows {
         let inv = 1.0 / l[r];
         let src = &o[r * dv..(r + 1) * dv];
-        let base = out.offset + (r0 + r) * out.row_stride;
-        if out.col_stride == 1 {
-            for (y, x) in out.data[base..base + dv].iter_mut().zip(src) {
-                *y = *x * inv;
-            }
-        } else {
-            for (e, x) in src.iter().enumerate() {
-                out.data[base + e * out.col_stride] = *x * inv;
-            }
+        for (e, x) in src.iter().enumerate() {
+            out.set(r0 + r, e, *x * inv);
         }
     }
 }

@@ -1,0 +1,612 @@
+//! A linear layer over token rows: `y[m, n] = Σ_k x[m, k] · w[k, n] (+ b[n])`, x and y row
+//! major (tokens × channels), with an optional layer norm of each x row before the product
+//! and element-wise steps after it (scale, GELU, a residual add).
+//!
+//! Why a kernel of our own: tract plans each of the network's ~50 weight matrix products as
+//! a packing pass over the activations and a matmul, and the layer norms, biases, GELUs and
+//! residual adds around them as separate passes (see `docs/performance.md`). Here the
+//! weights are packed once at load time, the activations are read in place, and everything
+//! around the product happens while a row block is in L1.
+//!
+//! * **Arithmetic.** Each output is `fma(x[m,k], w[k,n], acc)` over k = 0, 1, … from acc = 0,
+//!   then `+ b[n]` — what tract's matmul kernels and its separate bias Add do, so the
+//!   product is bitwise equal to tract's. The layer norm calls tract-linalg's own row kernels
+//!   (sum, then RMS normalization, then the affine Mul and Add), and GELU its erf kernel, in
+//!   the order of tract's `LayerNorm` and `GeluExact` ops: the fused op gives tract's bits.
+//! * **Register tiles.** AVX-512: 8 rows × 32 columns (16 accumulators); AVX2+FMA: 6 rows ×
+//!   16 columns (12); a portable path with `f32::mul_add` (the same fused rounding, so the
+//!   same bits, on any target). The widest path the CPU runs is chosen at run time
+//!   ([`KernelPath::detect`]). Every element gets the same arithmetic whatever tile, path or
+//!   row block it falls in, so the result does not depend on the thread count.
+//! * **Threads.** Rows are split into blocks of [`ROW_BLOCK`] (a multiple of both tile
+//!   heights); blocks are the tasks of the runtime's worker pool.
+
+use super::cpu::KernelPath;
+
+/// Columns per packed weight panel (one AVX-512 register, two AVX2 registers).
+const PANEL: usize = 16;
+/// Rows of a task: a multiple of both tile heights (8 and 6).
+pub const ROW_BLOCK: usize = 48;
+/// Longest row (K) a layer-norm prologue accepts: its scratch lives on the stack.
+pub const MAX_NORM_LEN: usize = 1024;
+/// Rows of the largest tile.
+const MAX_TILE_ROWS: usize = 8;
+
+/// Why weights or a call were refused (checked before anything is written).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LinearError(pub &'static str);
+
+impl std::fmt::Display for LinearError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.0)
+    }
+}
+
+impl std::error::Error for LinearError {}
+
+/// A K × N weight matrix packed in panels of 16 columns, and the bias.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinearWeights {
+    k: usize,
+    n: usize,
+    /// Panel p holds, for each k, columns p·16.. (zero past N):
+    /// `panels[(p·K + k)·16 + j] = w[k, p·16 + j]`.
+    panels: Vec<f32>,
+    /// N values padded with zeros to whole panels, when the layer has a bias.
+    bias: Option<Vec<f32>>,
+}
+
+impl LinearWeights {
+    /// Packs a K × N matrix given by `w(k, n)` (any layout) and an optional bias of N values.
+    pub fn new(
+        k: usize,
+        n: usize,
+        w: impl Fn(usize, usize) -> f32,
+        bias: Option<&[f32]>,
+    ) -> Result<LinearWeights, LinearError> {
+        if k == 0 || n == 0 {
+            return Err(LinearError("no rows or columns"));
+        }
+        if bias.is_some_and(|b| b.len() != n) {
+            return Err(LinearError("bias is not N values"));
+        }
+        let panels_n = n.div_ceil(PANEL);
+        let mut panels = vec![0f32; panels_n * k * PANEL];
+        for p in 0..panels_n {
+            for kk in 0..k {
+                for j in 0..PANEL.min(n - p * PANEL) {
+                    panels[(p * k + kk) * PANEL + j] = w(kk, p * PANEL + j);
+                }
+            }
+        }
+        let bias = bias.map(|b| {
+            let mut padded = b.to_vec();
+            padded.resize(panels_n * PANEL, 0.0);
+            padded
+        });
+        Ok(LinearWeights { k, n, panels, bias })
+    }
+
+    /// Packs row-major K × N `w`.
+    pub fn from_kn(
+        w: &[f32],
+        k: usize,
+        n: usize,
+        bias: Option<&[f32]>,
+    ) -> Result<LinearWeights, LinearError> {
+        if k.checked_mul(n) != Some(w.len()) {
+            return Err(LinearError("weights are not K × N"));
+        }
+        LinearWeights::new(k, n, |kk, nn| w[kk * n + nn], bias)
+    }
+
+    /// Input channels.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Output channels.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Whether a bias is added.
+    pub fn has_bias(&self) -> bool {
+        self.bias.is_some()
+    }
+
+    #[inline(always)]
+    fn w(&self, k: usize, n: usize) -> f32 {
+        self.panels[((n / PANEL) * self.k + k) * PANEL + n % PANEL]
+    }
+}
+
+/// A layer norm over each x row before the product: `(x − mean) / √(var + eps)`, then
+/// `· gamma` and `+ beta` when given — tract's `LayerNorm` followed by the affine Mul and Add
+/// it declutters ONNX `LayerNormalization` into.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LayerNorm {
+    pub eps: f32,
+    pub gamma: Option<Vec<f32>>,
+    pub beta: Option<Vec<f32>>,
+}
+
+/// One element-wise step after the product (and its bias), in order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Step {
+    /// `y · s`.
+    Scale(f32),
+    /// GELU, `0.5·y·(1 + erf(y/√2))` as tract's `GeluExact` computes it.
+    Gelu,
+    /// `y + r` with r the residual input (same shape as y).
+    Residual,
+}
+
+/// The operands of one call.
+pub struct Linear<'a> {
+    pub weights: &'a LinearWeights,
+    pub norm: Option<&'a LayerNorm>,
+    pub steps: &'a [Step],
+}
+
+/// tract-linalg's row kernels, fetched once per process (each fetch allocates a box).
+struct TractKernels {
+    sum: Box<dyn tract_onnx::tract_core::tract_linalg::reduce::Reduce<f32>>,
+    rms_norm: fn(&mut [f32], f32),
+    erf: Box<dyn tract_onnx::tract_core::tract_linalg::element_wise::ElementWise<f32>>,
+}
+
+fn tract_kernels() -> Result<&'static TractKernels, LinearError> {
+    use tract_onnx::tract_core::tract_linalg::routines::{rms_norm_f32, Func};
+    static K: std::sync::OnceLock<Option<TractKernels>> = std::sync::OnceLock::new();
+    K.get_or_init(|| {
+        Some(TractKernels {
+            sum: Func::ReduceSum.reduce_f32().ok()?,
+            rms_norm: rms_norm_f32().ok()?,
+            erf: Func::Erf.ew_f32().ok()?,
+        })
+    })
+    .as_ref()
+    .ok_or(LinearError(
+        "tract-linalg has no sum, rms_norm or erf kernel here",
+    ))
+}
+
+/// Makes sure tract-linalg's kernels are fetched (start-up work, so that the first frame
+/// does not allocate).
+pub fn prepare() -> Result<(), LinearError> {
+    tract_kernels().map(|_| ())
+}
+
+/// Runs the layer on `m` rows: `x` is m × K, `residual` (required when a step needs it)
+/// and `out` m × N, all dense. Row blocks of [`ROW_BLOCK`] go to the current worker pool.
+/// Allocates nothing.
+pub fn linear(
+    layer: &Linear<'_>,
+    x: &[f32],
+    residual: Option<&[f32]>,
+    m: usize,
+    out: &mut [f32],
+) -> Result<(), LinearError> {
+    let (k, n) = (layer.weights.k, layer.weights.n);
+    if m.checked_mul(k) != Some(x.len()) {
+        return Err(LinearError("input is not M × K"));
+    }
+    if m.checked_mul(n) != Some(out.len()) {
+        return Err(LinearError("output is not M × N"));
+    }
+    let needs_residual = layer.steps.contains(&Step::Residual);
+    match residual {
+        Some(r) if r.len() != out.len() => return Err(LinearError("residual is not M × N")),
+        None if needs_residual => return Err(LinearError("a residual step without its input")),
+        _ => {}
+    }
+    if let Some(norm) = layer.norm {
+        if k > MAX_NORM_LEN {
+            return Err(LinearError("layer-norm rows longer than MAX_NORM_LEN"));
+        }
+        if norm.gamma.as_ref().is_some_and(|g| g.len() != k)
+            || norm.beta.as_ref().is_some_and(|b| b.len() != k)
+        {
+            return Err(LinearError("layer-norm gamma or beta is not K values"));
+        }
+    }
+    let kernels = tract_kernels()?;
+    let path = KernelPath::detect();
+    super::workers::par_chunks_mut(out, ROW_BLOCK * n, &|block, out_rows| {
+        let r0 = block * ROW_BLOCK;
+        let rows = out_rows.len() / n;
+        let xs = &x[r0 * k..(r0 + rows) * k];
+        let res = residual.map(|r| &r[r0 * n..(r0 + rows) * n]);
+        // Shapes were checked above; an error here would be a bug of this function.
+        let _ = block_rows(layer, kernels, path, xs, res, rows, out_rows);
+    })
+    .map_err(|_| LinearError("a row block panicked"))
+}
+
+/// One row block: the product tile by tile (with the layer norm of each tile's rows first),
+/// then the steps over the block.
+fn block_rows(
+    layer: &Linear<'_>,
+    kernels: &TractKernels,
+    path: KernelPath,
+    x: &[f32],
+    residual: Option<&[f32]>,
+    rows: usize,
+    out: &mut [f32],
+) -> Result<(), LinearError> {
+    let (k, n) = (layer.weights.k, layer.weights.n);
+    let tile = match path {
+        KernelPath::Avx512 => 8,
+        KernelPath::Avx2 => 6,
+        _ => MAX_TILE_ROWS,
+    };
+    // Layer-normed rows of one tile: 64-byte aligned like tract's tensors, so tract's sum
+    // kernel splits each row the same way (its summation order depends on alignment).
+    #[repr(C, align(64))]
+    struct Scratch([std::mem::MaybeUninit<f32>; MAX_TILE_ROWS * MAX_NORM_LEN]);
+    let mut scratch = Scratch([std::mem::MaybeUninit::uninit(); MAX_TILE_ROWS * MAX_NORM_LEN]);
+    for t0 in (0..rows).step_by(tile) {
+        let tr = tile.min(rows - t0);
+        let xt: &[f32] = match layer.norm {
+            None => &x[t0 * k..(t0 + tr) * k],
+            Some(norm) => {
+                let src = &x[t0 * k..(t0 + tr) * k];
+                let s = &mut scratch.0[..tr * k];
+                for (d, v) in s.iter_mut().zip(src) {
+                    d.write(*v);
+                }
+                // SAFETY: every one of the tr·k elements was written just above.
+                let s = unsafe { &mut *(s as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
+                for row in s.chunks_exact_mut(k) {
+                    normalize(row, norm, kernels)?;
+                }
+                s
+            }
+        };
+        let o = &mut out[t0 * n..(t0 + tr) * n];
+        product(layer.weights, path, xt, tr, o);
+    }
+    let mut residual = residual;
+    for step in layer.steps {
+        match *step {
+            Step::Scale(s) => out.iter_mut().for_each(|v| *v *= s),
+            Step::Gelu => gelu(out, kernels)?,
+            Step::Residual => {
+                let r = residual.take().ok_or(LinearError("residual used twice"))?;
+                out.iter_mut().zip(r).for_each(|(v, r)| *v += *r);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// tract's `LayerNorm` row (sum kernel, mean, centre, RMS-norm kernel), then the affine
+/// Mul and Add as tract's separate nodes round them.
+fn normalize(row: &mut [f32], norm: &LayerNorm, kernels: &TractKernels) -> Result<(), LinearError> {
+    let sum = kernels
+        .sum
+        .run_with_params(row, ())
+        .map_err(|_| LinearError("tract's sum kernel failed"))?;
+    let mean = sum / row.len() as f32;
+    row.iter_mut().for_each(|v| *v -= mean);
+    (kernels.rms_norm)(row, norm.eps);
+    if let Some(g) = &norm.gamma {
+        row.iter_mut().zip(g).for_each(|(v, g)| *v *= *g);
+    }
+    if let Some(b) = &norm.beta {
+        row.iter_mut().zip(b).for_each(|(v, b)| *v += *b);
+    }
+    Ok(())
+}
+
+/// tract's `GeluExact` on f32: `s = y·(1/√2)`, `erf(s)` by tract's kernel, `(y·0.5)·(e + 1)`.
+fn gelu(y: &mut [f32], kernels: &TractKernels) -> Result<(), LinearError> {
+    const CHUNK: usize = 1024;
+    let c = 2f32.sqrt().recip();
+    #[repr(C, align(64))]
+    struct Buf([f32; CHUNK]);
+    let mut buf = Buf([0.0; CHUNK]);
+    for chunk in y.chunks_mut(CHUNK) {
+        let s = &mut buf.0[..chunk.len()];
+        s.iter_mut()
+            .zip(chunk.iter())
+            .for_each(|(s, x)| *s = *x * c);
+        kernels
+            .erf
+            .run(s)
+            .map_err(|_| LinearError("tract's erf kernel failed"))?;
+        chunk
+            .iter_mut()
+            .zip(s.iter())
+            .for_each(|(x, e)| *x = (*x * 0.5) * (*e + 1.0));
+    }
+    Ok(())
+}
+
+/// `out = x · w (+ b)` for `rows` (≤ the path's tile height) rows.
+fn product(w: &LinearWeights, path: KernelPath, x: &[f32], rows: usize, out: &mut [f32]) {
+    match path {
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx512 => {
+            // SAFETY: the CPU has AVX-512F (what `detect` found); x is rows × K and out
+            // rows × N with rows ≤ 8, all the tile loop relies on.
+            unsafe { avx512::rows(w, x, rows, out) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx2 => {
+            // SAFETY: the CPU has AVX2 and FMA; shapes as above with rows ≤ 6.
+            unsafe { avx2::rows(w, x, rows, out) }
+        }
+        _ => portable_rows(w, x, rows, out),
+    }
+}
+
+/// The portable path: the same fused multiply-adds in the same order (`mul_add` rounds once,
+/// like the SIMD FMAs), so the same bits as the SIMD paths.
+fn portable_rows(w: &LinearWeights, x: &[f32], rows: usize, out: &mut [f32]) {
+    let (k, n) = (w.k, w.n);
+    for r in 0..rows {
+        let xr = &x[r * k..(r + 1) * k];
+        for c in 0..n {
+            let mut acc = 0f32;
+            for (kk, xv) in xr.iter().enumerate() {
+                acc = xv.mul_add(w.w(kk, c), acc);
+            }
+            if let Some(b) = &w.bias {
+                acc += b[c];
+            }
+            out[r * n + c] = acc;
+        }
+    }
+}
+
+/// Expands `$tile::<R>(args)` for the runtime row count `$rows` in 1..=`$max`.
+macro_rules! with_rows {
+    ($rows:expr, $tile:ident, $args:tt, [$($r:literal),*]) => {
+        match $rows {
+            $($r => $tile::<$r> $args,)*
+            _ => {}
+        }
+    };
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// R rows × two panels (32 columns) at panel `p`, or one panel when `two` is false.
+    ///
+    /// # Safety
+    /// AVX-512F present; `x` holds R rows of K floats; panel p (and p + 1 when `two`) exists;
+    /// `out` holds R rows of `n` floats from which columns p·16 .. p·16 + `cols` are written
+    /// (cols ≤ 16 or 32); `bias` is null or has whole panels.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile<const R: usize, const TWO: bool>(
+        w: &LinearWeights,
+        x: *const f32,
+        p: usize,
+        out: *mut f32,
+        cols: usize,
+    ) {
+        let two = TWO;
+        let (k, n) = (w.k, w.n);
+        // SAFETY: every pointer stays inside the buffers of the contract.
+        unsafe {
+            let p0 = w.panels.as_ptr().add(p * k * PANEL);
+            let p1 = if two { p0.add(k * PANEL) } else { p0 };
+            let mut acc = [[_mm512_setzero_ps(); 2]; R];
+            for kk in 0..k {
+                let w0 = _mm512_loadu_ps(p0.add(kk * PANEL));
+                let w1 = _mm512_loadu_ps(p1.add(kk * PANEL));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm512_set1_ps(*x.add(r * k + kk));
+                    a[0] = _mm512_fmadd_ps(xv, w0, a[0]);
+                    if two {
+                        a[1] = _mm512_fmadd_ps(xv, w1, a[1]);
+                    }
+                }
+            }
+            if let Some(b) = &w.bias {
+                let b0 = _mm512_loadu_ps(b.as_ptr().add(p * PANEL));
+                let b1 = if two {
+                    _mm512_loadu_ps(b.as_ptr().add((p + 1) * PANEL))
+                } else {
+                    b0
+                };
+                for a in acc.iter_mut() {
+                    a[0] = _mm512_add_ps(a[0], b0);
+                    a[1] = _mm512_add_ps(a[1], b1);
+                }
+            }
+            let m0: __mmask16 = if cols >= PANEL {
+                0xFFFF
+            } else {
+                (1u32 << cols) as u16 - 1
+            };
+            let m1: __mmask16 = if !two || cols <= PANEL {
+                0
+            } else if cols >= 2 * PANEL {
+                0xFFFF
+            } else {
+                (1u32 << (cols - PANEL)) as u16 - 1
+            };
+            for (r, a) in acc.iter().enumerate() {
+                let dst = out.add(r * n + p * PANEL);
+                _mm512_mask_storeu_ps(dst, m0, a[0]);
+                if m1 != 0 {
+                    _mm512_mask_storeu_ps(dst.add(PANEL), m1, a[1]);
+                }
+            }
+        }
+    }
+
+    /// [`tile`] over two panels.
+    ///
+    /// # Safety
+    /// As `tile` with TWO.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn pair<const R: usize>(
+        w: &LinearWeights,
+        x: *const f32,
+        p: usize,
+        out: *mut f32,
+        cols: usize,
+    ) {
+        // SAFETY: the caller's contract is tile's.
+        unsafe { tile::<R, true>(w, x, p, out, cols) }
+    }
+
+    /// [`tile`] over one panel.
+    ///
+    /// # Safety
+    /// As `tile` without TWO.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn single<const R: usize>(
+        w: &LinearWeights,
+        x: *const f32,
+        p: usize,
+        out: *mut f32,
+        cols: usize,
+    ) {
+        // SAFETY: the caller's contract is tile's.
+        unsafe { tile::<R, false>(w, x, p, out, cols) }
+    }
+
+    /// All column panels of `rows` (≤ 8) rows.
+    ///
+    /// # Safety
+    /// AVX-512F present; x is rows × K, out rows × N.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn rows(w: &LinearWeights, x: &[f32], rows: usize, out: &mut [f32]) {
+        let panels = w.n.div_ceil(PANEL);
+        let (xp, op) = (x.as_ptr(), out.as_mut_ptr());
+        let mut p = 0;
+        while p < panels {
+            let two = p + 1 < panels;
+            let cols = (w.n - p * PANEL).min(if two { 2 * PANEL } else { PANEL });
+            // SAFETY: rows ≤ 8 rows of x and out (the caller's contract); panel p (and p+1
+            // when two) exists; cols counts the columns left in them.
+            unsafe {
+                if two {
+                    with_rows!(rows, pair, (w, xp, p, op, cols), [1, 2, 3, 4, 5, 6, 7, 8]);
+                } else {
+                    with_rows!(rows, single, (w, xp, p, op, cols), [1, 2, 3, 4, 5, 6, 7, 8]);
+                }
+            }
+            p += if two { 2 } else { 1 };
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// R rows × one panel (16 columns, two registers) at panel `p`.
+    ///
+    /// # Safety
+    /// AVX2+FMA present; `x` holds R rows of K floats; panel p exists; `out` holds R rows of
+    /// `n` floats from which columns p·16 .. p·16 + `cols` (≤ 16) are written; `bias` has
+    /// whole panels.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile<const R: usize>(
+        w: &LinearWeights,
+        x: *const f32,
+        p: usize,
+        out: *mut f32,
+        cols: usize,
+    ) {
+        let (k, n) = (w.k, w.n);
+        // SAFETY: every pointer stays inside the buffers of the contract.
+        unsafe {
+            let pw = w.panels.as_ptr().add(p * k * PANEL);
+            let mut acc = [[_mm256_setzero_ps(); 2]; R];
+            for kk in 0..k {
+                let w0 = _mm256_loadu_ps(pw.add(kk * PANEL));
+                let w1 = _mm256_loadu_ps(pw.add(kk * PANEL + 8));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm256_broadcast_ss(&*x.add(r * k + kk));
+                    a[0] = _mm256_fmadd_ps(xv, w0, a[0]);
+                    a[1] = _mm256_fmadd_ps(xv, w1, a[1]);
+                }
+            }
+            if let Some(b) = &w.bias {
+                let b0 = _mm256_loadu_ps(b.as_ptr().add(p * PANEL));
+                let b1 = _mm256_loadu_ps(b.as_ptr().add(p * PANEL + 8));
+                for a in acc.iter_mut() {
+                    a[0] = _mm256_add_ps(a[0], b0);
+                    a[1] = _mm256_add_ps(a[1], b1);
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                let dst = out.add(r * n + p * PANEL);
+                if cols == PANEL {
+                    _mm256_storeu_ps(dst, a[0]);
+                    _mm256_storeu_ps(dst.add(8), a[1]);
+                } else {
+                    let mut tmp = [0f32; PANEL];
+                    _mm256_storeu_ps(tmp.as_mut_ptr(), a[0]);
+                    _mm256_storeu_ps(tmp.as_mut_ptr().add(8), a[1]);
+                    std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, cols);
+                }
+            }
+        }
+    }
+
+    /// All column panels of `rows` (≤ 6) rows.
+    ///
+    /// # Safety
+    /// AVX2+FMA present; x is rows × K, out rows × N.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn rows(w: &LinearWeights, x: &[f32], rows: usize, out: &mut [f32]) {
+        let (xp, op) = (x.as_ptr(), out.as_mut_ptr());
+        for p in 0..w.n.div_ceil(PANEL) {
+            let cols = (w.n - p * PANEL).min(PANEL);
+            // SAFETY: rows ≤ 6 rows of x and out; panel p exists; cols ≤ 16 are left.
+            unsafe {
+                with_rows!(rows, tile, (w, xp, p, op, cols), [1, 2, 3, 4, 5, 6]);
+            }
+        }
+    }
+}
+
+/// The paths this CPU can run, widest last: what tests compare bitwise.
+pub fn paths() -> Vec<KernelPath> {
+    [KernelPath::Scalar, KernelPath::Avx2, KernelPath::Avx512]
+        .into_iter()
+        .filter(|p| p.supported())
+        .collect()
+}
+
+/// [`product`] on one path, for tests and benches (rows ≤ the path's tile height is not
+/// required here: the rows are tiled).
+pub fn product_on(w: &LinearWeights, path: KernelPath, x: &[f32], m: usize, out: &mut [f32]) {
+    let tile = match path {
+        KernelPath::Avx512 => 8,
+        KernelPath::Avx2 => 6,
+        KernelPath::Scalar => MAX_TILE_ROWS,
+    };
+    let path = if path.supported() {
+        path
+    } else {
+        KernelPath::Scalar
+    };
+    let (k, n) = (w.k, w.n);
+    for t0 in (0..m).step_by(tile) {
+        let tr = tile.min(m - t0);
+        product(
+            w,
+            path,
+            &x[t0 * k..(t0 + tr) * k],
+            tr,
+            &mut out[t0 * n..(t0 + tr) * n],
+        );
+    }
+}

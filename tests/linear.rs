@@ -1,0 +1,323 @@
+//! nexo's linear layer (`NexoLinear`). The kernel against an f64 reference on odd shapes,
+//! every SIMD path bitwise against the portable one; the op bitwise against tract's own
+//! subgraph (EinSum + bias Add, with scale, GELU, residual, and the layer norm before it);
+//! what the passes take from the shipped network and what they leave; the whole network
+//! bitwise equal with and without the op, at one and two threads; refusals; allocations.
+
+mod common;
+
+use nexo::kernels::cpu::KernelPath;
+use nexo::kernels::linear::{self, LayerNorm, Linear, LinearWeights, Step};
+use nexo::kernels::workers::Workers;
+use nexo::model::linear::{fused_layer_norm, fused_linear, reference_subgraph, NexoLinear};
+use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
+use tract_onnx::prelude::*;
+
+const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny.onnx");
+
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_add(0x9E37_79B9);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+#[test]
+fn product_matches_an_f64_reference_on_every_path() {
+    let shapes = [
+        (1, 1, 1),
+        (7, 3, 5),
+        (13, 64, 17),
+        (48, 64, 192),
+        (50, 256, 64),
+        (9, 4, 16),
+        (31, 33, 33),
+    ];
+    for &(m, k, n) in &shapes {
+        let w = values(k * n, 1);
+        let b = values(n, 2);
+        let x = values(m * k, 3);
+        let packed = LinearWeights::from_kn(&w, k, n, Some(&b)).unwrap();
+        let mut portable = vec![0f32; m * n];
+        linear::product_on(&packed, KernelPath::Scalar, &x, m, &mut portable);
+        for mm in 0..m {
+            for nn in 0..n {
+                let want: f64 = b[nn] as f64
+                    + (0..k)
+                        .map(|kk| x[mm * k + kk] as f64 * w[kk * n + nn] as f64)
+                        .sum::<f64>();
+                let got = portable[mm * n + nn] as f64;
+                let tol = 2e-6 * (1.0 + want.abs()) * (k as f64).sqrt();
+                assert!(
+                    (got - want).abs() <= tol,
+                    "{m}×{k}×{n} at ({mm},{nn}): {got} vs {want}"
+                );
+            }
+        }
+        for path in linear::paths() {
+            let mut out = vec![f32::NAN; m * n];
+            linear::product_on(&packed, path, &x, m, &mut out);
+            assert_eq!(
+                bits(&out),
+                bits(&portable),
+                "{path:?} vs portable, {m}×{k}×{n}"
+            );
+        }
+    }
+}
+
+#[test]
+fn refuses_mismatched_buffers_without_writing() {
+    let w = LinearWeights::from_kn(&[1.0; 6], 2, 3, None).unwrap();
+    let layer = Linear {
+        weights: &w,
+        norm: None,
+        steps: &[],
+    };
+    let mut out = vec![7.0f32; 9];
+    assert!(linear::linear(&layer, &[0.0; 5], None, 3, &mut out).is_err());
+    assert!(linear::linear(&layer, &[0.0; 6], None, 3, &mut out[..8]).is_err());
+    let with_residual = Linear {
+        steps: &[Step::Residual],
+        ..layer
+    };
+    assert!(linear::linear(&with_residual, &[0.0; 6], None, 3, &mut out).is_err());
+    assert!(linear::linear(&with_residual, &[0.0; 6], Some(&[0.0; 8]), 3, &mut out).is_err());
+    assert!(out.iter().all(|&v| v == 7.0));
+    assert!(LinearWeights::from_kn(&[1.0; 5], 2, 3, None).is_err());
+    assert!(LinearWeights::from_kn(&[1.0; 6], 2, 3, Some(&[0.0; 2])).is_err());
+    assert!(LinearWeights::from_kn(&[], 0, 3, None).is_err());
+}
+
+fn run_model(model: TypedModel, inputs: &[Tensor]) -> Vec<f32> {
+    let plan = model.into_optimized().unwrap().into_runnable().unwrap();
+    let out = plan
+        .run(inputs.iter().map(|t| t.clone().into_tvalue()).collect())
+        .unwrap();
+    common::f32s(&out[0])
+}
+
+/// The op against tract's own subgraph: the same bits, with every kind of step and with the
+/// layer norm taken into its prologue, at the model's shapes and odd ones.
+#[test]
+fn op_is_bitwise_equal_to_tracts_subgraph() {
+    let ln = |k: usize, seed: u64| LayerNorm {
+        eps: 1e-5,
+        gamma: Some(values(k, seed).iter().map(|v| 1.0 + 0.5 * v).collect()),
+        beta: Some(values(k, seed + 1)),
+    };
+    type Case = (&'static [usize], usize, bool, bool, &'static [Step]);
+    let cases: [Case; 9] = [
+        (&[6, 180, 64], 64, true, false, &[]), // k/v projection
+        (&[6, 180, 64], 64, true, true, &[Step::Scale(0.17677669)]), // q: norm, bias, scale
+        (&[6, 180, 64], 256, true, true, &[Step::Gelu]), // fc1
+        (&[6, 180, 256], 64, true, false, &[Step::Residual]), // fc2
+        (&[6, 256, 4], 16, false, false, &[Step::Residual]), // SMA encoder piece
+        (&[2, 37, 33], 21, true, true, &[Step::Gelu, Step::Residual]),
+        (&[1, 5, 7], 3, false, true, &[]),
+        (
+            &[3, 49, 64],
+            40,
+            true,
+            false,
+            &[Step::Scale(-2.5), Step::Gelu],
+        ),
+        (&[1, 1, 1], 1, true, false, &[]),
+    ];
+    for (c, &(shape, n, bias, norm, steps)) in cases.iter().enumerate() {
+        let k = shape[2];
+        let w = values(k * n, 10 + c as u64);
+        let b = bias.then(|| values(n, 20 + c as u64));
+        let norm = norm.then(|| ln(k, 30 + c as u64));
+        let model = reference_subgraph(shape, &w, b.as_deref(), norm.as_ref(), steps).unwrap();
+        let mut inputs =
+            vec![
+                Tensor::from_shape(shape, &values(shape.iter().product(), 40 + c as u64)).unwrap(),
+            ];
+        if steps.contains(&Step::Residual) {
+            let rs = [shape[0], shape[1], n];
+            inputs.push(
+                Tensor::from_shape(&rs, &values(rs.iter().product(), 50 + c as u64)).unwrap(),
+            );
+        }
+        let want = run_model(model.clone(), &inputs);
+        let mut fused = model.into_decluttered().unwrap();
+        assert_eq!(fused_linear(&mut fused).unwrap(), 1, "case {c}");
+        assert_eq!(
+            fused_layer_norm(&mut fused).unwrap(),
+            norm.is_some() as usize,
+            "case {c}"
+        );
+        let op = fused
+            .nodes()
+            .iter()
+            .find_map(|n| n.op_as::<NexoLinear>())
+            .unwrap()
+            .clone();
+        assert_eq!(op.steps.as_slice(), steps, "case {c}: the steps it took");
+        assert_eq!(op.norm.is_some(), norm.is_some());
+        let optimized = fused.clone().into_optimized().unwrap();
+        let left: Vec<String> = optimized
+            .nodes()
+            .iter()
+            .filter(|n| {
+                !n.op_is::<NexoLinear>()
+                    && !n.op.name().contains("Source")
+                    && !n.op.name().contains("Const")
+            })
+            .map(|n| n.op.name().to_string())
+            .collect();
+        assert!(left.is_empty(), "case {c}: tract nodes left: {left:?}");
+        let got = run_model(fused, &inputs);
+        assert_eq!(
+            bits(&got),
+            bits(&want),
+            "case {c}: {shape:?} → {n}, steps {steps:?}"
+        );
+    }
+}
+
+#[test]
+fn pass_leaves_activation_products_and_other_contractions_alone() {
+    use tract_onnx::tract_core::ops::einsum::EinSum;
+    let mut m = TypedModel::default();
+    let x = m.add_source("x", f32::fact([2, 4, 3])).unwrap();
+    let y = m.add_source("y", f32::fact([2, 3, 5])).unwrap();
+    // Both operands activations (QKᵀ-like).
+    let op = EinSum::new("amk,akn->amn".parse().unwrap(), f32::datum_type());
+    let z = m.wire_node("act", op, &[x, y]).unwrap();
+    // A constant contracted with a leading axis of x: not a row-major product.
+    let k = m
+        .add_const("k", Tensor::from_shape(&[2, 6], &values(12, 3)).unwrap())
+        .unwrap();
+    let op = EinSum::new("amn,ab->bmn".parse().unwrap(), f32::datum_type());
+    let o = m.wire_node("lead", op, &[z[0], k]).unwrap();
+    m.select_output_outlets(&o).unwrap();
+    let mut d = m.into_decluttered().unwrap();
+    assert_eq!(fused_linear(&mut d).unwrap(), 0);
+}
+
+#[test]
+fn passes_take_every_weight_product_of_the_shipped_and_tiny_networks() {
+    for (bytes, v) in [
+        (EMBEDDED_F32.to_vec(), 6),
+        (std::fs::read(TINY).unwrap(), 5),
+    ] {
+        let (_, mut model) = common::decluttered(&bytes, v);
+        nexo::model::passes::fused_attention(&mut model).unwrap();
+        nexo::model::pointwise::fused_pointwise(&mut model).unwrap();
+        let n = fused_linear(&mut model).unwrap();
+        let normed = fused_layer_norm(&mut model).unwrap();
+        // Per block: q, k, v, proj, fc1, fc2 (8 blocks); per SMA: 4 pos + 3 dep pieces,
+        // vis, 3 fuse pieces, fuse.2, q, 2 kv, o (2 SMAs).
+        eprintln!("V {v}: {n} linear, {normed} with their layer norm");
+        assert_eq!(n, 8 * 6 + 2 * 15, "linear nodes");
+        // Shipped: q, k, v and fc1 of each block read a layer norm that feeds only them.
+        // The untrained tiny model's norms are γ = 1, β = 0, which tract folds away and then
+        // shares one norm between a block and a head tap: those stay tract's.
+        if v == 6 {
+            assert_eq!(normed, 8 * 4, "layer norms taken in");
+        } else {
+            assert!(normed >= 16, "layer norms taken in: {normed}");
+        }
+        // What stays EinSum: the SMA tent sampling (activation × activation), the
+        // K = 1 products of the depth encoder (rank-1 weights), the head's NHWC taps, the
+        // anchor prior's product (the prior's own op takes it).
+        let left: Vec<String> = model
+            .nodes()
+            .iter()
+            .filter(|n| n.op.name() == "EinSum")
+            .map(|n| n.name.clone())
+            .collect();
+        assert!(
+            left.iter()
+                .all(|n| n.contains("/sma.") || n.contains("tap_proj") || n.contains("/prior/")),
+            "{left:?}"
+        );
+    }
+}
+
+/// The whole shipped network: bitwise the same depth and confidence with the op as with
+/// tract's graph, and at two threads as at one.
+#[test]
+fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
+    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let inputs = common::network_inputs(&net);
+    let run = |fused_linear: bool, threads: usize| {
+        let options = PlanOptions {
+            fused_linear,
+            ..Default::default()
+        };
+        let mut plan = net.plan_with(2, None, &options).unwrap();
+        let pool =
+            Workers::start(threads, nexo::kernels::workers::DEFAULT_SPIN, |_| Ok(())).unwrap();
+        let out = pool.enter(|| plan.state.run(inputs.clone())).unwrap();
+        (
+            plan.fused_linear,
+            bits(&common::f32s(&out[0])),
+            bits(&common::f32s(&out[1])),
+        )
+    };
+    let (n0, d0, c0) = run(false, 1);
+    let (n1, d1, c1) = run(true, 1);
+    let (n2, d2, c2) = run(true, 2);
+    assert_eq!((n0, n1, n2), (0, 78, 78));
+    assert!(
+        d0 == d1 && c0 == c1,
+        "NexoLinear changed the network's output"
+    );
+    assert!(
+        d1 == d2 && c1 == c2,
+        "two threads changed the network's output"
+    );
+}
+
+#[test]
+fn op_run_allocates_only_its_output_at_one_and_two_threads() {
+    let shape = [6usize, 180, 64];
+    let norm = LayerNorm {
+        eps: 1e-5,
+        gamma: Some(values(64, 1)),
+        beta: Some(values(64, 2)),
+    };
+    let model = reference_subgraph(
+        &shape,
+        &values(64 * 256, 3),
+        Some(&values(256, 4)),
+        Some(&norm),
+        &[Step::Gelu],
+    )
+    .unwrap();
+    let mut fused = model.into_decluttered().unwrap();
+    fused_linear(&mut fused).unwrap();
+    fused_layer_norm(&mut fused).unwrap();
+    let op = fused
+        .nodes()
+        .iter()
+        .find_map(|n| n.op_as::<NexoLinear>())
+        .unwrap()
+        .clone();
+    let x = Tensor::from_shape(&shape, &values(6 * 180 * 64, 5))
+        .unwrap()
+        .into_tvalue();
+    for threads in [1, 2] {
+        let pool =
+            Workers::start(threads, nexo::kernels::workers::DEFAULT_SPIN, |_| Ok(())).unwrap();
+        let d = pool.enter(|| {
+            common::allocations_in_ten_calls(|| drop(op.run(std::slice::from_ref(&x)).unwrap()))
+        });
+        // The output's buffer and its `Arc`, as for every tract op (on this thread; the
+        // worker's share allocates nothing, counted in tests/no_alloc.rs).
+        assert_eq!(d.own + d.tract, 20, "{threads} threads: {d:?}");
+        assert_eq!(d.system, 0);
+    }
+}
