@@ -130,7 +130,7 @@ fn op_run_allocates_only_its_output() {
         .unwrap()
         .into_tvalue();
     let x = [anchors, mask];
-    let mut scratch = nexo::kernels::anchor_prior::PriorScratch::new(256);
+    let mut scratch = [nexo::kernels::anchor_prior::PriorScratch::new(256)];
     let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut scratch).unwrap()));
     // The output's buffer and its `Arc`, as for every tract op; nothing per camera.
     assert_eq!(d.own + d.tract, 20, "{d:?}");

@@ -8,7 +8,9 @@
 
 mod common;
 
+use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
 use nexo::model::conv::{self, fused_conv, NexoConv};
+use nexo::model::deconv::{self, fused_deconv, NexoDeconv};
 use nexo::model::pointwise::{self, fused_pointwise, NexoPointwiseConv};
 use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
 use tract_onnx::prelude::*;
@@ -153,7 +155,7 @@ fn op_run_allocates_only_its_output() {
 }
 
 #[test]
-fn whole_network_with_the_fused_convolutions_matches_tract() {
+fn whole_network_with_the_fused_convolutions_is_bitwise_unchanged() {
     let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
     let run = |fused_conv: bool| {
@@ -174,18 +176,17 @@ fn whole_network_with_the_fused_convolutions_matches_tract() {
     };
     let (n0, d0, c0) = run(false);
     let (n1, d1, c1) = run(true);
-    // The seven 1×1 convolutions of the head and stem2.
-    assert_eq!((n0, n1), (0, 8));
-    let rel = |a: &[f32], b: &[f32]| {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs() / x.abs().max(1e-3))
-            .fold(0f32, f32::max)
-    };
-    let (rd, rc) = (rel(&d0, &d1), rel(&c0, &c1));
-    eprintln!("fused 1×1 convolutions vs tract: max relative Δdepth {rd:e}, Δconfidence {rc:e}");
-    assert!(rd <= 1e-5, "max relative Δdepth = {rd}");
-    assert!(rc <= 1e-5, "max relative Δconfidence = {rc}");
+    // The seven 1×1 convolutions of the head, stem2 and three of its four upsamplings.
+    assert_eq!((n0, n1), (0, 11));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert!(
+        bits(&d0) == bits(&d1),
+        "the fused convolutions changed the depth"
+    );
+    assert!(
+        bits(&c0) == bits(&c1),
+        "the fused convolutions changed the confidence"
+    );
 }
 
 fn window_model(
@@ -267,8 +268,102 @@ fn unfolded_conv_allocates_only_its_output() {
     let x = Tensor::from_shape(&[6, 16, 80, 144], &values(6 * 16 * 11520, 5))
         .unwrap()
         .into_tvalue();
-    let mut cols = vec![0f32; op.scratch_len()];
+    let mut cols = [vec![0f32; op.scratch_len()]];
     let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut cols).unwrap()));
     assert_eq!(d.own + d.tract, 20, "{d:?}");
     assert_eq!(d.system, 0);
+}
+
+// ---------------------------------------------------------------------------------------
+// NexoDeconv: transposed convolutions with kernel = stride, with their skips and ReLU.
+
+fn deconv_model(
+    x: [usize; 4],
+    o: usize,
+    k: [usize; 2],
+    skip: bool,
+    relu: bool,
+    seed: u64,
+) -> TypedModel {
+    let shape = [o, x[1], k[0], k[1]];
+    let w = Tensor::from_shape(&shape, &values(shape.iter().product(), seed)).unwrap();
+    deconv::reference_subgraph(x, &w, &values(o, seed + 1), skip, relu).unwrap()
+}
+
+#[test]
+fn deconv_is_bitwise_equal_to_tract_with_its_skip_and_relu() {
+    type Case = ([usize; 4], usize, [usize; 2], bool, bool);
+    let cases: [Case; 5] = [
+        ([6, 64, 10, 18], 48, [2, 2], false, true), // up8
+        ([6, 32, 40, 72], 16, [2, 2], true, true),  // up2 + skip + ReLU
+        ([2, 5, 3, 7], 3, [2, 2], true, false),
+        ([1, 4, 5, 5], 6, [3, 2], false, false), // kernel = stride, not square
+        ([3, 1, 2, 2], 1, [1, 1], false, true),
+    ];
+    for (c, &(x, o, k, skip, relu)) in cases.iter().enumerate() {
+        let model = deconv_model(x, o, k, skip, relu, 30 + c as u64);
+        let mut inputs =
+            vec![Tensor::from_shape(&x, &values(x.iter().product(), 60 + c as u64)).unwrap()];
+        let out = [x[0], o, x[2] * k[0], x[3] * k[1]];
+        if skip {
+            inputs.push(
+                Tensor::from_shape(&out, &values(out.iter().product(), 90 + c as u64)).unwrap(),
+            );
+        }
+        let run = |m: TypedModel| {
+            let plan = m.into_optimized().unwrap().into_runnable().unwrap();
+            let r = plan
+                .run(inputs.iter().map(|t| t.clone().into_tvalue()).collect())
+                .unwrap();
+            common::f32s(&r[0])
+        };
+        let want = run(model.clone());
+        let mut fused = model.into_decluttered().unwrap();
+        assert_eq!(fused_deconv(&mut fused).unwrap(), 1, "case {c}");
+        let op = fused
+            .nodes()
+            .iter()
+            .find_map(|n| n.op_as::<NexoDeconv>())
+            .unwrap();
+        assert_eq!(
+            op.steps.len(),
+            skip as usize + relu as usize,
+            "case {c}: {:?}",
+            op.steps
+        );
+        let got = run(fused.clone());
+        let same = got
+            .iter()
+            .zip(&want)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(
+            same && got.len() == want.len(),
+            "case {c}: {x:?} → {o}, kernel {k:?}"
+        );
+        for threads in [2, 3] {
+            let pool = Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap();
+            let par = pool.enter(|| run(fused.clone()));
+            assert!(
+                par.iter()
+                    .zip(&got)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "case {c}: {threads} threads"
+            );
+        }
+    }
+}
+
+#[test]
+fn deconv_pass_takes_the_heads_three_upsamplings() {
+    let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+    fused_pointwise(&mut net).unwrap();
+    assert_eq!(fused_deconv(&mut net).unwrap(), 3);
+    // The final 8×8 stride-4 upsampling of the depth overlaps its taps: tract's.
+    let left: Vec<&str> = net
+        .nodes()
+        .iter()
+        .filter(|n| n.op.name() == "Deconv")
+        .map(|n| n.name.as_str())
+        .collect();
+    assert_eq!(left, ["/up/ConvTranspose"]);
 }

@@ -60,6 +60,11 @@ pub struct BenchArgs {
     /// thread).
     #[arg(long, value_delimiter = ',')]
     pin: Vec<usize>,
+    /// Also run a second runtime with this many threads on the same frames, interleaved in
+    /// blocks of 10 with the first (and onnxruntime): `threads_speedup` is its inference
+    /// p50 over the first's, measured side by side.
+    #[arg(long)]
+    vs_threads: Option<usize>,
 }
 
 /// Hidden helper run under callgrind: K frames with P synthetic LiDAR points.
@@ -213,6 +218,21 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         rig.len(),
         a.threads
     ));
+    let mut other = match a.vs_threads {
+        Some(t) => Some(
+            Runtime::new(
+                &source,
+                &rig,
+                RuntimeConfig {
+                    threads: t,
+                    pin: Vec::new(),
+                    ..config.clone()
+                },
+            )
+            .map_err(|e| e.to_string())?,
+        ),
+        None => None,
+    };
     let mut rt = Runtime::new(&source, &rig, config).map_err(|e| e.to_string())?;
     let info = rt.info().clone();
     let (w, h) = (info.input_width, info.input_height);
@@ -248,6 +268,9 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     };
     for i in 0..a.warmup.max(1) {
         infer(&mut rt, i)?;
+        if let Some(o) = other.as_mut() {
+            infer(o, i)?;
+        }
     }
 
     say("probing the matmul peak ...");
@@ -302,6 +325,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let mut e2e = histogram();
     let mut e2e_cpu = histogram();
     let mut ort_h = histogram();
+    let (mut other_inf, mut other_e2e) = (histogram(), histogram());
     let (mut e2e_ms, mut ort_ms) = (Vec::new(), Vec::new());
     let (mut allocs, mut tract_allocs, mut system, mut faults) = (0u64, 0u64, 0u64, 0u64);
     let block = 10;
@@ -345,6 +369,13 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             tract_allocs += st.allocations.tract;
             system += st.allocations.system;
             faults += st.minor_faults;
+        }
+        if let Some(o) = other.as_mut() {
+            for i in 0..k {
+                let st = infer(o, done + i)?;
+                record(&mut other_inf, st.inference_ns);
+                record(&mut other_e2e, st.total_ns);
+            }
         }
         if let Some(p) = ort.as_mut() {
             for ns in p.run(k)? {
@@ -435,6 +466,17 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         j["onnxruntime"] = json!(peer_note.clone().unwrap_or_default());
     }
     drop(ort);
+    if let Some(t) = a.vs_threads {
+        let (oi, oe) = (summary(&other_inf), summary(&other_e2e));
+        j["vs_threads"] = json!({
+            "threads": t,
+            "inference": s_json(&oi),
+            "end_to_end": s_json(&oe),
+        });
+        // How much faster `--threads` is than `--vs-threads`, same frames, same run.
+        j["threads_speedup_inference_p50"] = json!(oi.p50_ms / inference.p50_ms);
+        j["threads_speedup_e2e_p50"] = json!(oe.p50_ms / total.p50_ms);
+    }
 
     if a.instructions {
         say("counting instructions per frame under callgrind (slow) ...");

@@ -26,7 +26,7 @@ use super::cpu::KernelPath;
 /// Columns per packed weight panel (one AVX-512 register, two AVX2 registers).
 const PANEL: usize = 16;
 /// Rows of a task: a multiple of both tile heights (8 and 6).
-pub const ROW_BLOCK: usize = 48;
+pub const ROW_BLOCK: usize = 24;
 /// Longest row (K) a layer-norm prologue accepts: its scratch lives on the stack.
 pub const MAX_NORM_LEN: usize = 1024;
 /// Rows of the largest tile.
@@ -305,13 +305,15 @@ fn gelu(y: &mut [f32], kernels: &TractKernels) -> Result<(), LinearError> {
     const CHUNK: usize = 1024;
     let c = 2f32.sqrt().recip();
     #[repr(C, align(64))]
-    struct Buf([f32; CHUNK]);
-    let mut buf = Buf([0.0; CHUNK]);
+    struct Buf([std::mem::MaybeUninit<f32>; CHUNK]);
+    let mut buf = Buf([std::mem::MaybeUninit::uninit(); CHUNK]);
     for chunk in y.chunks_mut(CHUNK) {
         let s = &mut buf.0[..chunk.len()];
-        s.iter_mut()
-            .zip(chunk.iter())
-            .for_each(|(s, x)| *s = *x * c);
+        for (s, x) in s.iter_mut().zip(chunk.iter()) {
+            s.write(*x * c);
+        }
+        // SAFETY: every one of the chunk.len() elements was written just above.
+        let s = unsafe { &mut *(s as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
         kernels
             .erf
             .run(s)

@@ -4,8 +4,22 @@
 pub mod anchor_prior;
 pub mod attention;
 pub mod cpu;
+pub mod deconv;
 pub mod linear;
 pub mod pointwise;
 pub mod rows;
 pub mod unfold;
 pub mod workers;
+
+/// An f32 tensor of `shape` whose elements are unspecified until written, for an operator
+/// that writes every element of its output before the tensor leaves it (what tract's own
+/// ops do): it saves zeroing megabytes per call on one thread. Every caller in nexo's ops
+/// writes the whole output (their tests compare it element by element).
+pub fn output_for_overwrite(
+    shape: &[usize],
+) -> tract_onnx::prelude::TractResult<tract_onnx::prelude::Tensor> {
+    // SAFETY: f32 has no invalid bit patterns, the memory comes from the allocator (the
+    // prefaulted pool in the frame loop), and the callers overwrite every element before
+    // anything reads the tensor.
+    unsafe { tract_onnx::prelude::Tensor::uninitialized::<f32>(shape) }
+}

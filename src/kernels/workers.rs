@@ -326,6 +326,66 @@ pub fn par_chunks_mut<T: Send>(
     })
 }
 
+/// [`par_chunks_mut`] with per-thread scratch: `f(index, chunk, slot)`, `slot` being the
+/// entry of `slots` that belongs to the thread running the task (see [`run_with_slots`]).
+pub fn par_chunks_with_slots<T: Send, S: Send>(
+    out: &mut [T],
+    chunk: usize,
+    slots: &mut [S],
+    f: &(dyn Fn(usize, &mut [T], &mut S) + Sync),
+) -> Result<(), SlotsError> {
+    let chunk = chunk.max(1);
+    let (len, base) = (out.len(), SendPtr(out.as_mut_ptr()));
+    run_with_slots(slots, len.div_ceil(chunk), &|i, slot| {
+        let from = i * chunk;
+        let n = chunk.min(len - from);
+        // SAFETY: as in `par_chunks_mut`: task i alone owns elements from..from + n.
+        let part = unsafe { std::slice::from_raw_parts_mut(base.get().add(from), n) };
+        f(i, part, slot)
+    })
+}
+
+/// Runs `f(i, &mut a[i], &mut b_chunk)` for every i on the current pool, `b_chunk` being
+/// chunk `slot[i]` of `b` cut in chunks of `chunk` elements: e.g. a per-camera resampler
+/// and the tensor slot that camera fills. `slot` must be a permutation of distinct chunk
+/// indices (checked, so every task gets its own memory), as long as `a`.
+pub fn par_pairs_mut<A: Send, B: Send>(
+    a: &mut [A],
+    b: &mut [B],
+    chunk: usize,
+    slot: &[usize],
+    f: &(dyn Fn(usize, &mut A, &mut [B]) + Sync),
+) -> Result<(), PairsError> {
+    let chunks = b.len() / chunk.max(1);
+    if slot.len() != a.len() {
+        return Err(PairsError("one slot per item"));
+    }
+    for (i, &s) in slot.iter().enumerate() {
+        if s >= chunks || slot[..i].contains(&s) {
+            return Err(PairsError("slots must be distinct chunks of b"));
+        }
+    }
+    let (pa, pb) = (SendPtr(a.as_mut_ptr()), SendPtr(b.as_mut_ptr()));
+    run_current(a.len(), &|i| {
+        // SAFETY: task i is the only one to touch a[i] and chunk slot[i] of b (the slots
+        // were checked distinct and in range above); both slices are exclusively borrowed
+        // for the call.
+        let (x, y) = unsafe {
+            (
+                &mut *pa.get().add(i),
+                std::slice::from_raw_parts_mut(pb.get().add(slot[i] * chunk), chunk),
+            )
+        };
+        f(i, x, y)
+    })
+    .map_err(|_| PairsError("a task panicked"))
+}
+
+/// Why [`par_pairs_mut`] refused or did not complete.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct PairsError(pub &'static str);
+
 /// Runs `f(task, slot)` for tasks `0..tasks` on the current pool, `slot` being the entry of
 /// `slots` that belongs to the thread running the task — per-thread scratch without locks.
 /// `slots` must have an entry per thread of the pool ([`current_threads`]); a shorter

@@ -7,6 +7,8 @@
 //! as it is. Scratch comes from the op's state; a run allocates only its output tensor.
 
 use tract_onnx::prelude::*;
+
+use crate::kernels::workers::{current_threads, par_chunks_with_slots};
 use tract_onnx::tract_core::internal::*;
 
 use crate::kernels::anchor_prior::{anchor_prior, PriorGeometry, PriorScratch};
@@ -79,7 +81,11 @@ impl NexoAnchorPrior {
     }
 
     /// Runs the op with `scratch` (no allocation besides the output tensor).
-    pub fn run(&self, inputs: &[TValue], scratch: &mut PriorScratch) -> TractResult<TVec<TValue>> {
+    pub fn run(
+        &self,
+        inputs: &[TValue],
+        scratch: &mut [PriorScratch],
+    ) -> TractResult<TVec<TValue>> {
         ensure!(inputs.len() == 2, "{} inputs", inputs.len());
         let anchors = inputs[0].try_as_plain_ram()?.as_slice::<f32>()?;
         let mask = inputs[1].try_as_plain_ram()?.as_slice::<f32>()?;
@@ -94,18 +100,27 @@ impl NexoAnchorPrior {
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            for (c, per_camera) in out.chunks_exact_mut(2 * q).enumerate() {
+            // One task per camera on the worker pool, each with its thread's scratch.
+            let failed = std::sync::atomic::AtomicBool::new(false);
+            par_chunks_with_slots(out, 2 * q, scratch, &|c, per_camera, scratch| {
                 let (prior, near) = per_camera.split_at_mut(q);
-                anchor_prior(
+                let r = anchor_prior(
                     &self.geometry,
                     &anchors[c * a * 3..(c + 1) * a * 3],
                     &mask[c * a..(c + 1) * a],
                     scratch,
                     prior,
                     near,
-                )
-                .map_err(|e| format_err!("NexoAnchorPrior: {e}"))?;
-            }
+                );
+                if r.is_err() {
+                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+            })
+            .map_err(|e| format_err!("NexoAnchorPrior: {e}"))?;
+            ensure!(
+                !failed.load(std::sync::atomic::Ordering::Relaxed),
+                "NexoAnchorPrior: a camera's buffers did not fit"
+            );
         }
         Ok(tvec!(output.into_tvalue()))
     }
@@ -145,7 +160,8 @@ impl TypedOp for NexoAnchorPrior {
 /// The op's per-state scratch, reserved when tract spawns the state.
 #[derive(Debug, Clone)]
 pub struct NexoAnchorPriorState {
-    scratch: PriorScratch,
+    /// One per thread of the worker pool (grown on the first run in a larger pool).
+    scratch: Vec<PriorScratch>,
 }
 
 impl OpState for NexoAnchorPriorState {
@@ -158,6 +174,11 @@ impl OpState for NexoAnchorPriorState {
         let op = op
             .downcast_ref::<NexoAnchorPrior>()
             .context("NexoAnchorPriorState with another op")?;
+        let threads = current_threads();
+        if self.scratch.len() < threads {
+            self.scratch
+                .resize_with(threads, || PriorScratch::new(op.anchors));
+        }
         op.run(&inputs, &mut self.scratch)
     }
 
@@ -172,12 +193,15 @@ impl EvalOp for NexoAnchorPrior {
 
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        self.run(&inputs, &mut PriorScratch::new(self.anchors))
+        let mut scratch: Vec<PriorScratch> = (0..current_threads())
+            .map(|_| PriorScratch::new(self.anchors))
+            .collect();
+        self.run(&inputs, &mut scratch)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
         Ok(Some(Box::new(NexoAnchorPriorState {
-            scratch: PriorScratch::new(self.anchors),
+            scratch: vec![PriorScratch::new(self.anchors)],
         })))
     }
 }
@@ -311,7 +335,7 @@ fn difference_from_tract(
         Tensor::from_shape(&[v, a], &mask)?.into_tvalue(),
     ];
     let want = plan.run(inputs.clone())?;
-    let got = op.run(&inputs, &mut PriorScratch::new(a))?;
+    let got = op.run(&inputs, &mut [PriorScratch::new(a)])?;
     let (want, got) = (want[0].try_as_plain_ram()?, got[0].try_as_plain_ram()?);
     let (want, got) = (want.as_slice::<f32>()?, got.as_slice::<f32>()?);
     ensure!(

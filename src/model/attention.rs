@@ -163,7 +163,7 @@ impl NexoAttention {
             None => None,
         };
         let shape = self.output_shape();
-        let mut output = Tensor::zero::<f32>(&shape)?;
+        let mut output = crate::kernels::output_for_overwrite(&shape)?;
         let so = self.strides(&self.out, &shape)?;
         {
             let mut plain = output.try_as_plain_ram_mut()?;

@@ -7,6 +7,8 @@
 //! lever 2e). The ONNX file is unchanged.
 
 use tract_onnx::prelude::*;
+
+use crate::kernels::workers::{current_threads, par_chunks_with_slots};
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
 use tract_onnx::tract_core::ops::cnn::Conv;
@@ -50,7 +52,9 @@ impl NexoConv {
     }
 
     /// Runs the op with `cols` as the unfolded matrix (no allocation besides the output).
-    pub fn run(&self, input: &TValue, cols: &mut [f32]) -> TractResult<TVec<TValue>> {
+    /// Runs the op with one unfolded-matrix scratch per thread of the current worker pool,
+    /// one task per image (no allocation besides the output tensor).
+    pub fn run(&self, input: &TValue, cols: &mut [Vec<f32>]) -> TractResult<TVec<TValue>> {
         ensure!(
             input.datum_type() == f32::datum_type() && input.shape() == self.input_shape(),
             "NexoConv: input {:?} {:?}, expected f32 {:?}",
@@ -59,21 +63,32 @@ impl NexoConv {
             self.input_shape()
         );
         ensure!(
-            cols.len() == self.scratch_len(),
-            "NexoConv: scratch of {} floats",
-            cols.len()
+            cols.iter().all(|c| c.len() == self.scratch_len()),
+            "NexoConv: scratch of another size than {} floats",
+            self.scratch_len()
         );
         let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
         let [h, w] = self.window.input;
         let (c, p, o) = (self.channels, self.window.pixels(), self.weights.outputs());
-        let mut output = Tensor::zero::<f32>(&self.output_shape())?;
+        let mut output = crate::kernels::output_for_overwrite(&self.output_shape())?;
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            for (xs, ys) in x.chunks_exact(c * h * w).zip(out.chunks_exact_mut(o * p)) {
-                unfold(xs, c, &self.window, cols).map_err(|e| format_err!("NexoConv: {e}"))?;
-                pointwise(&self.weights, cols, p, ys).map_err(|e| format_err!("NexoConv: {e}"))?;
-            }
+            let failed = std::sync::atomic::AtomicBool::new(false);
+            par_chunks_with_slots(out, o * p, cols, &|i, ys, cols| {
+                let xs = &x[i * c * h * w..(i + 1) * c * h * w];
+                let r = unfold(xs, c, &self.window, cols)
+                    .map_err(|e| e.to_string())
+                    .and_then(|_| pointwise(&self.weights, cols, p, ys).map_err(|e| e.to_string()));
+                if r.is_err() {
+                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+            })
+            .map_err(|e| format_err!("NexoConv: {e}"))?;
+            ensure!(
+                !failed.load(std::sync::atomic::Ordering::Relaxed),
+                "NexoConv: an image's buffers did not fit"
+            );
         }
         Ok(tvec!(output.into_tvalue()))
     }
@@ -119,7 +134,8 @@ impl TypedOp for NexoConv {
 /// The op's unfolded-matrix scratch, reserved when tract spawns the state.
 #[derive(Debug, Clone)]
 pub struct NexoConvState {
-    cols: Vec<f32>,
+    /// One per thread of the worker pool (grown on the first run in a larger pool).
+    cols: Vec<Vec<f32>>,
 }
 
 impl OpState for NexoConvState {
@@ -133,6 +149,11 @@ impl OpState for NexoConvState {
             .downcast_ref::<NexoConv>()
             .context("NexoConvState with another op")?;
         ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        let threads = current_threads();
+        if self.cols.len() < threads {
+            self.cols
+                .resize_with(threads, || vec![0.0; op.scratch_len()]);
+        }
         op.run(&inputs[0], &mut self.cols)
     }
 
@@ -148,12 +169,15 @@ impl EvalOp for NexoConv {
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         ensure!(inputs.len() == 1, "{} inputs", inputs.len());
-        self.run(&inputs[0], &mut vec![0.0; self.scratch_len()])
+        let mut cols: Vec<Vec<f32>> = (0..current_threads())
+            .map(|_| vec![0.0; self.scratch_len()])
+            .collect();
+        self.run(&inputs[0], &mut cols)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
         Ok(Some(Box::new(NexoConvState {
-            cols: vec![0.0; self.scratch_len()],
+            cols: vec![vec![0.0; self.scratch_len()]],
         })))
     }
 }

@@ -71,7 +71,7 @@ impl NexoLinear {
             }
             None => None,
         };
-        let mut output = Tensor::zero::<f32>(&self.output_shape)?;
+        let mut output = crate::kernels::output_for_overwrite(&self.output_shape)?;
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let layer = Linear {

@@ -309,7 +309,9 @@ impl Network {
             pointwise = super::pointwise::fused_pointwise(&mut typed)
                 .map_err(tract_err(name, "pointwise convolution pass"))?
                 + super::conv::fused_conv(&mut typed)
-                    .map_err(tract_err(name, "convolution pass"))?;
+                    .map_err(tract_err(name, "convolution pass"))?
+                + super::deconv::fused_deconv(&mut typed)
+                    .map_err(tract_err(name, "transposed convolution pass"))?;
         }
         if options.fused_linear {
             // After the attention pass, which matches the projections' consumers.

@@ -5,6 +5,7 @@ pub mod anchor_prior;
 pub mod attention;
 mod contract;
 pub mod conv;
+pub mod deconv;
 pub mod linear;
 mod load;
 pub mod passes;

@@ -14,6 +14,7 @@ use tract_onnx::tract_core::ops::math::Add;
 
 use super::passes::{concrete, plain_einsum, pos, sole_consumer};
 use crate::kernels::pointwise::{pointwise, PointwiseWeights};
+use crate::kernels::workers::par_chunks_mut;
 
 /// `[N, I, spatial…]` → `[N, O, spatial…]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -49,14 +50,22 @@ impl NexoPointwiseConv {
         );
         let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
         let (i, o, p) = (self.weights.inputs(), self.weights.outputs(), self.pixels());
-        let mut output = Tensor::zero::<f32>(&self.output_shape())?;
+        let mut output = crate::kernels::output_for_overwrite(&self.output_shape())?;
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            for (xs, ys) in x.chunks_exact(i * p).zip(out.chunks_exact_mut(o * p)) {
-                pointwise(&self.weights, xs, p, ys)
-                    .map_err(|e| format_err!("NexoPointwiseConv: {e}"))?;
-            }
+            // One task per image on the worker pool.
+            let failed = std::sync::atomic::AtomicBool::new(false);
+            par_chunks_mut(out, o * p, &|n, ys| {
+                if pointwise(&self.weights, &x[n * i * p..(n + 1) * i * p], p, ys).is_err() {
+                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+            })
+            .map_err(|e| format_err!("NexoPointwiseConv: {e}"))?;
+            ensure!(
+                !failed.load(std::sync::atomic::Ordering::Relaxed),
+                "NexoPointwiseConv: an image's buffers did not fit"
+            );
         }
         Ok(tvec!(output.into_tvalue()))
     }

@@ -13,6 +13,9 @@ pub struct RuntimeConfig {
     /// the one that runs the first frame); threads past the end of the list are not pinned.
     /// Every entry must be a core this process may run on, and appear once.
     pub pin: Vec<usize>,
+    /// How long an idle worker spins for the next job of a frame before it parks (see
+    /// `kernels::workers`). Overridable with `NEXO_SPIN_US`.
+    pub spin: std::time::Duration,
     pub erpe_mode: ErpeMode,
     /// Bytes of prefaulted pool memory to reserve for the frame loop (0 = none, use the
     /// system allocator; page faults and memory syscalls then happen per frame).
@@ -85,6 +88,13 @@ impl Default for RuntimeConfig {
         RuntimeConfig {
             threads: 1,
             pin: Vec::new(),
+            spin: std::env::var("NEXO_SPIN_US")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .map_or(
+                    crate::kernels::workers::DEFAULT_SPIN,
+                    std::time::Duration::from_micros,
+                ),
             erpe_mode: ErpeMode::Input,
             pool_bytes: 1 << 30,
             lock_memory: false,

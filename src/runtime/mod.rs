@@ -26,7 +26,7 @@ use crate::calib::Rig;
 use crate::erpe::PatchGrid;
 use crate::error::{Error, Result};
 use crate::kernels::cpu;
-use crate::kernels::workers::{Workers, DEFAULT_SPIN};
+use crate::kernels::workers::{par_pairs_mut, Workers};
 use crate::model::{ErpeMlp, ModelContract, ModelSource, Network, NetworkPlan, Precision};
 
 /// Where the runtime stands after start-up.
@@ -272,7 +272,7 @@ impl Runtime {
         };
         let workers = Workers::start(
             config.threads,
-            DEFAULT_SPIN,
+            config.spin,
             worker_setup(config.pin.clone()),
         )
         .map_err(|e| Error::InvalidArgument(e.to_string()))?;
@@ -425,12 +425,15 @@ impl Runtime {
         let img = TValue::from_const(self.images.clone());
         let anc = TValue::from_const(self.anchors.clone());
         let msk = TValue::from_const(self.mask.clone());
+        let workers = &self.workers;
         match (&mut self.calib.baked, &mut self.engine) {
-            (Some(plan), _) => plan.profile_nodes(&tvec![img, anc, msk], runs),
-            (None, Some(plan)) => plan.profile_nodes(
-                &tvec![img, TValue::from_const(self.calib.erpe.clone()), anc, msk],
-                runs,
-            ),
+            (Some(plan), _) => workers.enter(|| plan.profile_nodes(&tvec![img, anc, msk], runs)),
+            (None, Some(plan)) => workers.enter(|| {
+                plan.profile_nodes(
+                    &tvec![img, TValue::from_const(self.calib.erpe.clone()), anc, msk],
+                    runs,
+                )
+            }),
             (None, None) => Err(Error::Inference("no network plan".into())),
         }
     }
@@ -512,13 +515,23 @@ impl Runtime {
         // Preprocess: resize + normalize each camera into its ring slot.
         let images = writable(&mut self.images)?;
         let (mean, std) = (self.contract.mean, self.contract.std);
-        let (order, resamplers) = (&self.calib.order, &mut self.resamplers);
+        // Camera `cam` goes to ring slot `slot_of[cam]`; the cameras are the tasks of the
+        // worker pool.
+        let mut slot_of = [0usize; crate::calib::MAX_CAMERAS];
+        for (slot, &cam) in self.calib.order.iter().enumerate() {
+            slot_of[cam] = slot;
+        }
+        let v = self.resamplers.len();
+        let resamplers = &mut self.resamplers;
+        let workers = &self.workers;
         with_slice_mut(images, |dst| {
-            for (slot, &cam) in order.iter().enumerate() {
-                let out = &mut dst[slot * 3 * plane..(slot + 1) * 3 * plane];
-                resamplers[cam].run(&frame.cameras[cam], mean, std, out);
-            }
-        })?;
+            workers.enter(|| {
+                par_pairs_mut(resamplers, dst, 3 * plane, &slot_of[..v], &|cam, r, out| {
+                    r.run(&frame.cameras[cam], mean, std, out)
+                })
+            })
+        })?
+        .map_err(|e| Error::Inference(format!("preprocess: {e}")))?;
         let t1 = Instant::now();
         let cpu1 = self.workers.cpu_ns();
 
