@@ -401,11 +401,13 @@ typedef struct nexo_runtime_config {
    */
   uint32_t precision;
   /**
-   * Intra-op threads (1 = single-threaded).
+   * Threads that run a frame: the calling thread and `threads − 1` workers started
+   * with the runtime (1 ..= the cores the process may run on). Depth is bitwise identical
+   * whatever the count.
    */
   uint32_t threads;
   /**
-   * Core to pin the inference thread to, or -1.
+   * Core to pin the inference thread to, or -1. With `pin_cores`, leave it -1.
    */
   int32_t pin_core;
   /**
@@ -437,6 +439,13 @@ typedef struct nexo_runtime_config {
    */
   const uint8_t *erpe_mlp_data;
   size_t erpe_mlp_len;
+  /**
+   * Cores to pin the frame's threads to, `pin_core_count` of them (≤ `threads`): entry t
+   * pins thread t (0 = the inference thread); threads past the list are not pinned. NULL
+   * with a count of 0 for none. Each must be a core the process may run on, listed once.
+   */
+  const uint32_t *pin_cores;
+  size_t pin_core_count;
 } nexo_runtime_config;
 
 /**

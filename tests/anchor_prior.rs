@@ -39,7 +39,7 @@ fn op_vs_tract(model: &TypedModel, op: &NexoAnchorPrior, seed: u64, masked: &[us
     let got = op
         .run(
             &inputs,
-            &mut nexo::kernels::anchor_prior::PriorScratch::new(a),
+            &mut [nexo::kernels::anchor_prior::PriorScratch::new(a)],
         )
         .unwrap();
     let want = want[0].try_as_plain_ram().unwrap();

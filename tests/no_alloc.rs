@@ -1,22 +1,31 @@
 //! The frame loop's real-time invariants, measured with nexo's counting allocator:
 //! after warm-up, nexo's own code makes no heap allocation per frame; tract's intermediates
 //! are all served by the prefaulted pool (no system-allocator call, hence no mmap/munmap/brk
-//! from the heap), and the inference thread takes no minor page faults.
+//! from the heap), and the frame's threads take no minor page faults — at one thread and at
+//! two.
 
 use nexo::calib::{shipped_rig, Rig};
 use nexo::synth::native::native_frames;
 use nexo::{CameraImage, DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
 
-#[test]
-fn a_thousand_frames_without_allocation_page_faults_or_memory_syscalls() {
+/// `n` frames of `cameras` cameras on `threads` threads: the counters summed over the
+/// frames (the workers' included).
+fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
     assert!(
         nexo::alloc::installed(),
         "the test needs the pool-allocator feature"
     );
-    let front = shipped_rig("nuscenes").unwrap().cameras[0].resized(400, 225);
-    let rig = Rig::new(vec![front]).unwrap();
+    let rig = shipped_rig("nuscenes").unwrap();
+    let rig = Rig::new(
+        rig.cameras[..cameras]
+            .iter()
+            .map(|c| c.resized(400, 225))
+            .collect(),
+    )
+    .unwrap();
     let frames = native_frames(&rig, 9, 4, (288, 160));
     let config = RuntimeConfig {
+        threads,
         pool_bytes: 256 << 20,
         warmup_frames: 3,
         ..Default::default()
@@ -27,11 +36,15 @@ fn a_thousand_frames_without_allocation_page_faults_or_memory_syscalls() {
     let mut native = vec![0f32; rt.native_output_len()];
     let views: Vec<Vec<CameraImage<'_>>> = frames
         .iter()
-        .map(|f| vec![CameraImage::rgb(&f.images[0], 400, 225)])
+        .map(|f| {
+            f.images
+                .iter()
+                .map(|im| CameraImage::rgb(im, 400, 225))
+                .collect()
+        })
         .collect();
     let pool0 = nexo::alloc::pool_stats();
     let (mut own, mut tract, mut system, mut faults) = (0u64, 0u64, 0u64, 0u64);
-    let n = 1000;
     for i in 0..n {
         let f = &frames[i % frames.len()];
         let view = FrameView {
@@ -53,8 +66,9 @@ fn a_thousand_frames_without_allocation_page_faults_or_memory_syscalls() {
     }
     let pool1 = nexo::alloc::pool_stats();
     eprintln!(
-        "{n} frames: nexo allocations {own}, tract allocations {tract} ({:.0}/frame, all from the pool), \
-         system-allocator calls {system}, minor faults {faults}, pool peak {} MiB of {} MiB",
+        "{threads} thread(s), {cameras} camera(s), {n} frames: nexo allocations {own}, tract \
+         allocations {tract} ({:.0}/frame, all from the pool), system-allocator calls {system}, \
+         minor faults {faults}, pool peak {} MiB of {} MiB",
         tract as f64 / n as f64,
         pool1.peak >> 20,
         pool1.reserved >> 20
@@ -65,11 +79,23 @@ fn a_thousand_frames_without_allocation_page_faults_or_memory_syscalls() {
         "an allocation reached the system allocator (possible mmap/brk)"
     );
     assert_eq!(pool1.fallbacks, pool0.fallbacks);
-    assert_eq!(faults, 0, "the inference thread took page faults");
+    assert_eq!(faults, 0, "a frame thread took page faults");
     assert!(
         tract > 0,
         "tract's allocations are counted (the counter works)"
     );
+}
+
+#[test]
+fn a_thousand_frames_without_allocation_page_faults_or_memory_syscalls() {
+    frames_without_allocation(1, 1, 1000);
+}
+
+/// The same on two threads (the inference thread and a worker), two cameras so that the
+/// per-camera tasks split too: the workers' counters are part of each frame's.
+#[test]
+fn two_threads_without_allocation_page_faults_or_memory_syscalls() {
+    frames_without_allocation(2, 2, 400);
 }
 
 /// The same guarantee through the C ABI, counting around the whole `nexo_runtime_infer`
@@ -110,6 +136,8 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
     cfg.camera_count = 1;
     cfg.pool_bytes = 256 << 20;
     cfg.warmup_frames = 3;
+    // Two frame threads: the workers' counters are part of what the stats report.
+    cfg.threads = 2;
     let mut rt: *mut nexo_runtime = std::ptr::null_mut();
     // SAFETY: valid config and out-pointer.
     assert_eq!(unsafe { nexo_runtime_new(&cfg, &mut rt) }, nexo_status::Ok);

@@ -106,6 +106,87 @@ fn same_input_gives_bitwise_identical_depth_across_runs_and_instances() {
     assert_eq!(c1, c3);
 }
 
+/// Depth and confidence bitwise the same on one frame thread and on two (and three: an
+/// uneven split), on the six-camera rig: every op's partition gives each output element
+/// the arithmetic of one thread.
+#[test]
+fn depth_is_bitwise_identical_whatever_the_thread_count() {
+    let rig = shipped_rig("nuscenes").unwrap();
+    let rig = Rig::new(rig.cameras.iter().map(|c| c.resized(400, 225)).collect()).unwrap();
+    let frames = native_frames(&rig, 5, 2, (288, 160));
+    let src = ModelSource::Embedded(nexo::Precision::F32);
+    let cores = nexo::kernels::cpu::allowed_cores().len();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let mut reference = None;
+    for threads in [1, 2, 3].into_iter().filter(|&t| t <= cores) {
+        let cfg = RuntimeConfig {
+            threads,
+            ..config()
+        };
+        let mut rt = Runtime::new(&src, &rig, cfg).unwrap();
+        assert_eq!(rt.info().threads, threads);
+        let out: Vec<(Vec<u32>, Vec<u32>)> = frames
+            .iter()
+            .map(|f| {
+                let (d, c, st) = run(&mut rt, f, &rig).unwrap();
+                assert!(st.cpu.total_ns > 0, "CPU time is measured");
+                (bits(&d), bits(&c))
+            })
+            .collect();
+        match &reference {
+            None => reference = Some(out),
+            Some(r) => assert!(*r == out, "{threads} threads changed the output"),
+        }
+    }
+}
+
+#[test]
+fn thread_counts_and_pin_lists_the_host_cannot_honour_are_refused_by_value() {
+    let rig = small_native_rig();
+    let src = ModelSource::Embedded(nexo::Precision::F32);
+    let cores = nexo::kernels::cpu::allowed_cores();
+    let not_online = (0..4096).find(|c| !cores.contains(c)).unwrap();
+    let cases: [(usize, Vec<usize>, String); 4] = [
+        (0, vec![], "threads = 0".to_string()),
+        (
+            cores.len() + 1,
+            vec![],
+            format!("threads = {}", cores.len() + 1),
+        ),
+        (1, vec![not_online], format!("core {not_online}")),
+        (
+            1,
+            vec![cores[0], cores[0]],
+            "names 2 cores for 1 threads".to_string(),
+        ),
+    ];
+    for (threads, pin, named) in cases {
+        let cfg = RuntimeConfig {
+            threads,
+            pin: pin.clone(),
+            ..config()
+        };
+        match Runtime::new(&src, &rig, cfg) {
+            Err(Error::InvalidArgument(m)) => {
+                assert!(m.contains(&named), "{m:?} should name {named:?}")
+            }
+            Err(e) => panic!("threads {threads}, pin {pin:?}: {e:?}"),
+            Ok(_) => panic!("threads {threads}, pin {pin:?} was accepted"),
+        }
+    }
+    if cores.len() >= 2 {
+        let cfg = RuntimeConfig {
+            threads: 2,
+            pin: vec![cores[0], cores[0]],
+            ..config()
+        };
+        match Runtime::new(&src, &rig, cfg) {
+            Err(Error::InvalidArgument(m)) => assert!(m.contains("listed twice"), "{m}"),
+            other => panic!("a core pinned twice: {:?}", other.err()),
+        }
+    }
+}
+
 #[test]
 fn bad_frames_are_typed_errors_and_lose_nothing() {
     let rig = small_native_rig();

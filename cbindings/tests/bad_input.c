@@ -105,6 +105,25 @@ int main(int argc, char **argv) {
   c = cfg;
   c.threads = 0;
   EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  c.threads = 100000; /* more threads than cores */
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  c = cfg;
+  c.pin_core = 4095; /* not a core of this machine */
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  c.pin_core = -7;
+  EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  {
+    const uint32_t cores[2] = {0, 0};
+    c = cfg;
+    c.pin_core_count = 1; /* a count without a list */
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_NULL_PARAMETER);
+    c.pin_cores = cores;
+    c.pin_core = 0; /* both forms */
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+    c.pin_core = -1;
+    c.pin_core_count = 2; /* more cores than threads (1) */
+    EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);
+  }
   c = cfg;
   c.precision = 77;
   EXPECT(nexo_runtime_new(&c, &rt), NEXO_STATUS_INVALID_ARGUMENT);

@@ -3,6 +3,9 @@
 /// Sets flush-to-zero and denormals-are-zero on the calling thread (x86-64 MXCSR bits 15
 /// and 6), so that denormal intermediates never take the slow microcode path and latency
 /// does not depend on the data. Returns whether the bits are now set. No-op elsewhere.
+/// Never inlined: its inline assembly stays in one function (rustc 1.95's LLVM crashed in
+/// its assembly printer when the block was inlined into the worker pool's start-up).
+#[inline(never)]
 pub fn set_ftz_daz() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -24,6 +27,7 @@ pub fn set_ftz_daz() -> bool {
 }
 
 /// Whether FTZ and DAZ are set on the calling thread.
+#[inline(never)]
 pub fn ftz_daz_enabled() -> bool {
     #[cfg(target_arch = "x86_64")]
     {

@@ -26,9 +26,9 @@ use super::cpu::KernelPath;
 /// Columns per packed weight panel (one AVX-512 register, two AVX2 registers).
 const PANEL: usize = 16;
 /// Rows of a task: a multiple of both tile heights (8 and 6).
-pub const ROW_BLOCK: usize = 24;
+pub(crate) const ROW_BLOCK: usize = 24;
 /// Longest row (K) a layer-norm prologue accepts: its scratch lives on the stack.
-pub const MAX_NORM_LEN: usize = 1024;
+pub(crate) const MAX_NORM_LEN: usize = 1024;
 /// Rows of the largest tile.
 const MAX_TILE_ROWS: usize = 8;
 
@@ -423,18 +423,7 @@ mod avx512 {
                     a[1] = _mm512_add_ps(a[1], b1);
                 }
             }
-            let m0: __mmask16 = if cols >= PANEL {
-                0xFFFF
-            } else {
-                (1u32 << cols) as u16 - 1
-            };
-            let m1: __mmask16 = if !two || cols <= PANEL {
-                0
-            } else if cols >= 2 * PANEL {
-                0xFFFF
-            } else {
-                (1u32 << (cols - PANEL)) as u16 - 1
-            };
+            let (m0, m1) = store_masks(cols, two);
             for (r, a) in acc.iter().enumerate() {
                 let dst = out.add(r * n + p * PANEL);
                 _mm512_mask_storeu_ps(dst, m0, a[0]);
@@ -443,6 +432,21 @@ mod avx512 {
                 }
             }
         }
+    }
+
+    /// The store masks of the two registers of a tile row for `cols` valid columns
+    /// (computed without arithmetic that could overflow, outside the SIMD body).
+    #[inline(never)]
+    fn store_masks(cols: usize, two: bool) -> (__mmask16, __mmask16) {
+        const FULL: u32 = 0xFFFF;
+        let lanes = |n: usize| -> __mmask16 { (FULL >> (16 - n.min(16) as u32)) as __mmask16 };
+        let m0 = if cols == 0 { 0 } else { lanes(cols) };
+        let m1 = if two && cols > PANEL {
+            lanes(cols - PANEL)
+        } else {
+            0
+        };
+        (m0, m1)
     }
 
     /// [`tile`] over two panels.

@@ -253,7 +253,7 @@ impl Workers {
         let mut spins = 0u32;
         while sh.pending.load(Ordering::Acquire) != 0 {
             spins = spins.wrapping_add(1);
-            if spins % 4096 == 0 {
+            if spins & 4095 == 0 {
                 // A worker was descheduled: give the core back rather than spin on it.
                 std::thread::yield_now();
             } else {
@@ -495,7 +495,7 @@ fn worker_loop(sh: &Shared, index: usize) {
                 break;
             }
             spins = spins.wrapping_add(1);
-            if spins % 64 != 0 || since.elapsed() < sh.spin {
+            if spins & 63 != 0 || since.elapsed() < sh.spin {
                 std::hint::spin_loop();
                 continue;
             }
