@@ -1,22 +1,22 @@
 # C and C++ consumers of nexo, and the CMake package a user's project finds with
 # find_package(nexo).
 #
-#   cmake -S cbindings -B build && cmake --build build      # builds nexo with cargo, then the examples
+#   cmake -S cbindings -B build && cmake --build build      # builds nexo with cargo (profile dist), then the examples
 #   cmake --install build --prefix /opt/nexo               # headers, libnexo.a/.so, nexoConfig.cmake
 cmake_minimum_required(VERSION 3.16)
 project(nexo_cbindings VERSION 0.1.0 LANGUAGES C CXX)
 
 get_filename_component(NEXO_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/.." ABSOLUTE)
-set(NEXO_CARGO_PROFILE "release" CACHE STRING "cargo profile whose library to use: release or debug")
+set(NEXO_CARGO_PROFILE "dist" CACHE STRING "cargo profile whose library to use: dist (LTO, stripped: what users link), release or debug")
 option(NEXO_RUN_CARGO "build the nexo library with cargo as part of this build" ON)
 set(NEXO_LIB_DIR "${NEXO_ROOT}/target/${NEXO_CARGO_PROFILE}" CACHE PATH "where libnexo.a / libnexo.so are")
 
 if(NEXO_RUN_CARGO)
   find_program(CARGO cargo REQUIRED)
-  if(NEXO_CARGO_PROFILE STREQUAL "release")
-    set(_profile_flag --release)
-  else()
+  if(NEXO_CARGO_PROFILE STREQUAL "debug")
     set(_profile_flag)
+  else()
+    set(_profile_flag --profile ${NEXO_CARGO_PROFILE})
   endif()
   add_custom_target(nexo_cargo ALL
     COMMAND ${CARGO} build --lib ${_profile_flag}

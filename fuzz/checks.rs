@@ -134,7 +134,7 @@ pub fn nuscenes_tables(data: &[u8]) -> bool {
 /// ROS CameraInfo YAML NUL extrinsic YAML: a typed error or a valid camera.
 pub fn ros_yaml(data: &[u8]) -> bool {
     let (info, ext) = two_texts(data);
-    match ros::import_ros(&info, &ext, None) {
+    match ros::import_ros(&info, &ext, None, ros::RosImages::Raw) {
         Ok(cam) => {
             cam.validate().expect("an imported camera validates");
             true

@@ -1,3 +1,4 @@
+#![recursion_limit = "256"] // the bench's one json! object has many fields
 //! The `nexo` command line.
 
 mod cli;

@@ -414,7 +414,7 @@ distortion_model: plumb_bob
     let stamped = "header: {frame_id: base_link}\ntransform:\n  translation: {x: 1.70, y: 0.02, z: 1.51}\n  rotation: {x: -0.5030, y: 0.4997, z: -0.4973, w: 0.4998}\n".to_string();
     let reference = &parse_rig_toml(FRONT).unwrap().cameras[0];
     for (info, ext) in [(msg, ext.to_string()), (file, stamped)] {
-        let c = ros::import_ros(info, &ext, None).unwrap();
+        let c = ros::import_ros(info, &ext, None, ros::RosImages::Raw).unwrap();
         assert_eq!(
             (c.width, c.height, c.fx, c.fy, c.cx, c.cy),
             (1600, 900, 1266.4, 1266.4, 816.3, 491.5)
@@ -423,21 +423,22 @@ distortion_model: plumb_bob
         assert_eq!(c.translation, reference.translation);
     }
     assert_eq!(
-        ros::import_ros(msg, ext, None).unwrap().name,
+        ros::import_ros(msg, ext, None, ros::RosImages::Raw).unwrap().name,
         "cam_front_optical"
     );
-    assert_eq!(ros::import_ros(file, ext, Some("X")).unwrap().name, "X");
+    assert_eq!(ros::import_ros(file, ext, Some("X"), ros::RosImages::Raw).unwrap().name, "X");
     // Errors.
     assert!(matches!(
-        ros::import_ros("width: 3", ext, None),
+        ros::import_ros("width: 3", ext, None, ros::RosImages::Raw),
         Err(CalibError::Import(_))
     ));
-    assert!(ros::import_ros(msg, "translation: {x: 1}", None).is_err());
+    assert!(ros::import_ros(msg, "translation: {x: 1}", None, ros::RosImages::Raw).is_err());
     assert!(matches!(
         ros::import_ros(
             msg,
             "translation: {x: 0, y: 0, z: 0}\nrotation: {x: 0, y: 0, z: 0, w: 2}",
-            None
+            None,
+            ros::RosImages::Raw
         ),
         Err(CalibError::QuaternionNorm { .. })
     ));
@@ -445,11 +446,11 @@ distortion_model: plumb_bob
         .replace("k: [1266.4,", "k: [-1266.4,")
         .replace("p: [1266.4,", "p: [0.0,");
     assert!(matches!(
-        ros::import_ros(&bad_k, ext, None),
+        ros::import_ros(&bad_k, ext, None, ros::RosImages::Raw),
         Err(CalibError::NonPositive { .. })
     ));
     // A rig of ROS cameras survives the TOML round trip.
-    let rig = Rig::new(vec![ros::import_ros(msg, ext, None).unwrap()]).unwrap();
+    let rig = Rig::new(vec![ros::import_ros(msg, ext, None, ros::RosImages::Raw).unwrap()]).unwrap();
     assert_eq!(
         parse_rig_toml(&rig_to_toml(&rig)).unwrap().cameras[0].name,
         "cam_front_optical"

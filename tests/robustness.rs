@@ -171,7 +171,7 @@ fn corrupted_nuscenes_and_ros_tables_never_panic() {
     let info =
         "height: 900\nwidth: 1600\nk: [1266.4, 0.0, 816.3, 0.0, 1266.4, 491.5, 0.0, 0.0, 1.0]\n";
     let ext = "translation: {x: 1.70, y: 0.02, z: 1.51}\nrotation: {x: -0.5030, y: 0.4997, z: -0.4973, w: 0.4998}\n";
-    ros::import_ros(info, ext, Some("front")).unwrap();
+    ros::import_ros(info, ext, Some("front"), ros::RosImages::Raw).unwrap();
     let mut r = Rng::new(13);
     for i in 0..4_000 {
         let (c, s) = if i % 2 == 0 {
@@ -186,7 +186,7 @@ fn corrupted_nuscenes_and_ros_tables_never_panic() {
         } else {
             (info.to_string(), mutate_text(ext, &mut r))
         };
-        let res = catch_unwind(|| ros::import_ros(&a, &b, None));
+        let res = catch_unwind(|| ros::import_ros(&a, &b, None, ros::RosImages::Raw));
         assert!(res.is_ok(), "ROS importer panicked on\n{a}\n{b}");
     }
 }

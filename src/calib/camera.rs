@@ -1,5 +1,6 @@
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
+use super::lens::Lens;
 use super::CalibError;
 
 /// Compile-time maximum number of cameras in a rig. Fixed-capacity buffers in the runtime
@@ -8,7 +9,8 @@ pub const MAX_CAMERAS: usize = 12;
 /// Longest accepted camera name, in bytes (the C ABI carries names in fixed arrays).
 pub const MAX_NAME_LEN: usize = 63;
 
-/// One pinhole camera of a rig. Images are assumed undistorted (rectified).
+/// One camera of a rig: OpenCV intrinsics, a lens model ([`Lens`]: pinhole, radial–
+/// tangential or fisheye) and the camera→ego extrinsic.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Camera {
     pub name: String,
@@ -22,6 +24,8 @@ pub struct Camera {
     pub rotation: Rotation3<f64>,
     /// Camera centre in the ego frame, metres.
     pub translation: Vector3<f64>,
+    /// How rays bend before the intrinsics ([`Lens::PINHOLE`] for rectified images).
+    pub lens: Lens,
 }
 
 impl Camera {
@@ -48,28 +52,68 @@ impl Camera {
         self.rotation * p + self.translation
     }
 
-    /// Projects a camera-frame point (z > 0) to pixel coordinates.
+    /// Projects a camera-frame point through the lens to pixel coordinates; `None` when it
+    /// has no image (behind a perspective camera, or outside the lens's valid domain).
     #[inline]
-    pub fn project_cam(&self, p: &Vector3<f64>) -> (f64, f64) {
-        (self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy)
+    pub fn project_cam(&self, p: &Vector3<f64>) -> Option<(f64, f64)> {
+        let (x, y) = self.lens.project(p)?;
+        Some((self.fx * x + self.cx, self.fy * y + self.cy))
     }
 
-    /// Pixel (u, v) at depth `z` (metres along the optical axis) → camera-frame point.
+    /// The camera-frame point of pixel (u, v) at `depth` in this camera's depth quantity
+    /// (z-depth, or range along the ray for a fisheye: [`Camera::depth_is_range`]); `None`
+    /// for a pixel without a ray.
     #[inline]
-    pub fn unproject_cam(&self, u: f64, v: f64, z: f64) -> Vector3<f64> {
-        Vector3::new((u - self.cx) / self.fx * z, (v - self.cy) / self.fy * z, z)
+    pub fn point_at(&self, u: f64, v: f64, depth: f64) -> Option<Vector3<f64>> {
+        let r = self.ray_cam(u, v)?;
+        if self.depth_is_range() {
+            Some(r * depth)
+        } else if r.z > 0.0 {
+            Some(r * (depth / r.z))
+        } else {
+            None
+        }
     }
 
-    /// Unit viewing ray of pixel (u, v) in the camera frame: K⁻¹[u, v, 1]ᵀ normalized.
+    /// This camera's depth of a camera-frame point: z, or the range ‖p‖ for a fisheye.
     #[inline]
-    pub fn ray_cam(&self, u: f64, v: f64) -> Vector3<f64> {
-        Vector3::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0).normalize()
+    pub fn depth_of(&self, p: &Vector3<f64>) -> f64 {
+        if self.depth_is_range() {
+            p.norm()
+        } else {
+            p.z
+        }
     }
 
-    /// Unit viewing ray of pixel (u, v) in the ego frame: R_cam→ego · K⁻¹p / ‖K⁻¹p‖.
+    /// Whether this camera's depth is range along the ray (fisheye lenses, whose pixels
+    /// past 90° have no positive z) rather than z-depth (pinhole and radial–tangential,
+    /// REP 118).
+    #[inline]
+    pub fn depth_is_range(&self) -> bool {
+        self.lens.model().depth_is_range()
+    }
+
+    /// Unit viewing ray of pixel (u, v) in the camera frame, through the lens; `None` for a
+    /// pixel outside the lens's valid domain (a fisheye's black corners).
+    #[inline]
+    pub fn ray_cam(&self, u: f64, v: f64) -> Option<Vector3<f64>> {
+        self.lens
+            .unproject((u - self.cx) / self.fx, (v - self.cy) / self.fy)
+    }
+
+    /// [`Camera::ray_cam`] with pixels outside the valid domain pulled radially onto its
+    /// edge: a ray for every pixel.
+    #[inline]
+    pub fn ray_cam_clamped(&self, u: f64, v: f64) -> Vector3<f64> {
+        self.lens
+            .unproject_clamped((u - self.cx) / self.fx, (v - self.cy) / self.fy)
+    }
+
+    /// Unit viewing ray of pixel (u, v) in the ego frame (R_cam→ego · the camera ray; pixels
+    /// outside the lens's domain clamped onto its edge, see [`Camera::ray_cam_clamped`]).
     #[inline]
     pub fn ray_ego(&self, u: f64, v: f64) -> Vector3<f64> {
-        self.rotation * self.ray_cam(u, v)
+        self.rotation * self.ray_cam_clamped(u, v)
     }
 
     /// Whether pixel coordinates lie inside the image (OpenCV convention: pixel centres are
@@ -95,6 +139,7 @@ impl Camera {
             cy: sy * (self.cy + 0.5) - 0.5,
             rotation: self.rotation,
             translation: self.translation,
+            lens: self.lens,
         }
     }
 
@@ -110,10 +155,16 @@ impl Camera {
         z.z.atan2((z.x * z.x + z.y * z.y).sqrt())
     }
 
-    /// Horizontal field of view in radians.
+    /// Horizontal field of view in radians: the angle between the rays of the left and
+    /// right image borders at the principal row (through the lens; a fisheye's may exceed
+    /// 180°).
     pub fn hfov(&self) -> f64 {
         let w = self.width as f64;
-        ((self.cx + 0.5) / self.fx).atan() + ((w - 0.5 - self.cx) / self.fx).atan()
+        let edge = |u: f64| {
+            let r = self.ray_cam_clamped(u, self.cy);
+            r.x.abs().atan2(r.z)
+        };
+        edge(-0.5) + edge(w - 0.5)
     }
 
     /// Checks the intrinsics (finite, positive focal lengths, non-zero size, principal point
@@ -177,7 +228,27 @@ impl Camera {
                 });
             }
         }
-        validate_rotation_matrix(&self.name, self.rotation.matrix())
+        validate_rotation_matrix(&self.name, self.rotation.matrix())?;
+        // The lens must be valid over the circle inscribed in the image around the principal
+        // point (pixels past it, a fisheye's corners, are outside its field of view).
+        let inscribed = [
+            (self.cx + 0.5) / self.fx,
+            (self.width as f64 - 0.5 - self.cx) / self.fx,
+            (self.cy + 0.5) / self.fy,
+            (self.height as f64 - 0.5 - self.cy) / self.fy,
+        ]
+        .into_iter()
+        .fold(f64::INFINITY, f64::min)
+        .max(0.0);
+        if inscribed >= self.lens.max_distorted_radius() {
+            return Err(CalibError::LensDomain {
+                camera: cam(),
+                model: self.lens.model().name(),
+                radius: inscribed,
+                limit: self.lens.max_distorted_radius(),
+            });
+        }
+        Ok(())
     }
 }
 

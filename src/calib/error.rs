@@ -58,6 +58,19 @@ pub enum CalibError {
         expected: usize,
         got: usize,
     },
+    #[error("camera {camera}: `distortion_model` {value:?} is not one of none, plumb_bob, rational_polynomial, equidistant")]
+    UnknownLensModel { camera: String, value: String },
+    #[error("camera {camera}: field `distortion`: {reason}")]
+    Distortion { camera: String, reason: String },
+    #[error("camera {camera}: the {model} distortion is not monotone over the image: it turns at normalized radius {limit:.4}, inside the image's inscribed circle ({radius:.4})")]
+    LensDomain {
+        camera: String,
+        model: &'static str,
+        radius: f64,
+        limit: f64,
+    },
+    #[error("camera {camera}: unknown field `{field}`")]
+    UnknownField { camera: String, field: String },
     #[error("import: {0}")]
     Import(String),
 }

@@ -1,4 +1,5 @@
-//! Rig calibration: cameras with intrinsics and camera→ego extrinsics.
+//! Rig calibration: cameras with intrinsics, lens models (pinhole, radial–tangential,
+//! fisheye) and camera→ego extrinsics.
 //!
 //! Frames (DEVELOPERS.md): ego x forward, y left, z up; camera optical frame x right,
 //! y down, z forward. Intrinsics follow OpenCV: integer pixel coordinates are pixel
@@ -6,6 +7,7 @@
 
 mod camera;
 mod error;
+mod lens;
 pub mod nuscenes;
 mod rigfile;
 pub mod ros;
@@ -13,6 +15,7 @@ mod shipped;
 
 pub use camera::{Camera, Rig, MAX_CAMERAS, MAX_NAME_LEN};
 pub use error::CalibError;
+pub use lens::{Lens, LensError, LensModel};
 pub use rigfile::{parse_rig_toml, rig_to_toml};
 pub use shipped::{look_rotation, shipped_rig, SHIPPED_RIGS};
 

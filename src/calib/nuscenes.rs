@@ -114,6 +114,7 @@ fn camera_from_row(
         cy: k[1][2],
         rotation: rotation_from_wxyz(channel, [q[0], q[1], q[2], q[3]])?,
         translation: Vector3::new(c.translation[0], c.translation[1], c.translation[2]),
+        lens: crate::calib::Lens::PINHOLE,
     };
     cam.validate()?;
     Ok(cam)

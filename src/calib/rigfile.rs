@@ -13,6 +13,9 @@
 //! translation = [1.70, 0.02, 1.51]
 //! ```
 //! `rotation_matrix = [9 numbers, row-major]` may be given instead of `rotation`.
+//! `distortion_model = "plumb_bob" | "rational_polynomial" | "equidistant"` with
+//! `distortion = [...]` (ROS D order) gives the lens; without them the camera is a pinhole.
+//! Any other key is an error naming key and camera.
 
 use std::fmt::Write as _;
 
@@ -20,7 +23,7 @@ use nalgebra::Vector3;
 use toml::{Table, Value};
 
 use super::camera::{rotation_from_rows, rotation_from_wxyz};
-use super::{CalibError, Camera, Rig};
+use super::{CalibError, Camera, Lens, LensModel, Rig};
 
 /// Parses and validates a rig file.
 pub fn parse_rig_toml(text: &str) -> Result<Rig, CalibError> {
@@ -51,6 +54,23 @@ pub fn parse_rig_toml(text: &str) -> Result<Rig, CalibError> {
     }
     Rig::new(cameras)
 }
+
+/// The keys of a `[[camera]]` table; any other is refused (a field nexo does not
+/// understand is an error, never silently dropped).
+const CAMERA_KEYS: [&str; 12] = [
+    "name",
+    "width",
+    "height",
+    "fx",
+    "fy",
+    "cx",
+    "cy",
+    "rotation",
+    "rotation_matrix",
+    "translation",
+    "distortion_model",
+    "distortion",
+];
 
 fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
     let name = match t.get("name") {
@@ -115,6 +135,12 @@ fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
             ))),
         }
     };
+    if let Some(field) = t.keys().find(|k| !CAMERA_KEYS.contains(&k.as_str())) {
+        return Err(CalibError::UnknownField {
+            camera: name,
+            field: field.clone(),
+        });
+    }
     let width = size("width")?;
     let height = size("height")?;
     let (fx, fy, cx, cy) = (num("fx")?, num("fy")?, num("cx")?, num("cy")?);
@@ -143,6 +169,22 @@ fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
             got: tr.len(),
         });
     }
+    let model = match t.get("distortion_model") {
+        None => LensModel::Pinhole,
+        Some(Value::String(m)) => {
+            LensModel::from_name(m).ok_or_else(|| CalibError::UnknownLensModel {
+                camera: name.clone(),
+                value: m.clone(),
+            })?
+        }
+        Some(_) => {
+            return Err(CalibError::Parse(format!(
+                "camera {name}: `distortion_model` must be a string"
+            )))
+        }
+    };
+    let coefficients = list("distortion")?.unwrap_or_default();
+    let lens = lens_of(&name, model, &coefficients)?;
     let cam = Camera {
         name,
         width,
@@ -153,16 +195,33 @@ fn parse_camera(index: usize, t: &Table) -> Result<Camera, CalibError> {
         cy,
         rotation,
         translation: Vector3::new(tr[0], tr[1], tr[2]),
+        lens,
     };
     cam.validate()?;
     Ok(cam)
+}
+
+/// The lens of `model` with `coefficients` (ROS D order), as a calibration error naming the
+/// camera. A pinhole may list no coefficients or only zeros (what ROS writes for `none`).
+pub(crate) fn lens_of(
+    camera: &str,
+    model: LensModel,
+    coefficients: &[f64],
+) -> Result<Lens, CalibError> {
+    if model == LensModel::Pinhole && coefficients.iter().all(|&c| c == 0.0) {
+        return Ok(Lens::PINHOLE);
+    }
+    Lens::new(model, coefficients).map_err(|e| CalibError::Distortion {
+        camera: camera.into(),
+        reason: e.to_string(),
+    })
 }
 
 /// Writes a rig as TOML in the documented format (quaternions w x y z), with numbers in
 /// shortest round-trip form so that parse(write(rig)) reproduces the rig.
 pub fn rig_to_toml(rig: &Rig) -> String {
     let mut s =
-        String::from("# nexo rig file: camera->ego extrinsics, OpenCV pinhole intrinsics.\n");
+        String::from("# nexo rig file: camera->ego extrinsics, OpenCV intrinsics and lens models.\n");
     s.push_str("# ego: x forward, y left, z up; camera: x right, y down, z forward.\n");
     for c in &rig.cameras {
         let q = c.quaternion();
@@ -170,7 +229,7 @@ pub fn rig_to_toml(rig: &Rig) -> String {
         let _ = write!(
             s,
             "\n[[camera]]\nname = {}\nwidth = {}\nheight = {}\nfx = {:?}\nfy = {:?}\ncx = {:?}\ncy = {:?}\n\
-             rotation = [{:?}, {:?}, {:?}, {:?}]   # w x y z, camera->ego\ntranslation = [{:?}, {:?}, {:?}]\n",
+             rotation = [{:?}, {:?}, {:?}, {:?}]   # w x y z, camera->ego\ntranslation = [{:?}, {:?}, {:?}]\n{}",
             toml_string(&c.name),
             c.width,
             c.height,
@@ -184,10 +243,24 @@ pub fn rig_to_toml(rig: &Rig) -> String {
             q.k,
             c.translation.x,
             c.translation.y,
-            c.translation.z
+            c.translation.z,
+            lens_toml(&c.lens)
         );
     }
     s
+}
+
+/// The `distortion_model` and `distortion` lines of a lens (none for a pinhole).
+fn lens_toml(lens: &Lens) -> String {
+    if lens.model() == LensModel::Pinhole {
+        return String::new();
+    }
+    let k: Vec<String> = lens.coefficients().iter().map(|v| format!("{v:?}")).collect();
+    format!(
+        "distortion_model = \"{}\"\ndistortion = [{}]\n",
+        lens.model().name(),
+        k.join(", ")
+    )
 }
 
 /// A TOML basic string: quotes, backslashes and control characters escaped.

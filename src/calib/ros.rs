@@ -5,13 +5,27 @@
 //! as a `geometry_msgs/Transform` YAML (`translation: {x, y, z}`, `rotation: {x, y, z, w}`,
 //! optionally under `transform:`). ROS quaternions are **x, y, z, w**.
 //!
-//! Intrinsics come from P (the rectified image's projection) when it is present and
-//! non-zero, else from K: nexo expects undistorted images.
+//! Which images the calibration describes ([`RosImages`]): raw images by default (ROS
+//! `image_raw`): intrinsics from K and the lens from `distortion_model` + D (plumb_bob,
+//! rational_polynomial, equidistant; anything else is refused by name). Images rectified
+//! upstream (`image_rect`) take P and no distortion, the rectification rotation R folded
+//! into the extrinsic.
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde_yaml::Value;
 
-use super::{CalibError, Camera};
+use super::rigfile::lens_of;
+use super::{CalibError, Camera, Lens, LensModel};
+
+/// What the camera's images are: as the sensor delivers them, or rectified upstream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RosImages {
+    /// `image_raw`: K and the distortion model with D.
+    #[default]
+    Raw,
+    /// `image_rect`: P, no distortion; the rectified frame is R · camera.
+    Rectified,
+}
 
 fn get<'a>(v: &'a Value, keys: &[&str]) -> Option<&'a Value> {
     keys.iter().find_map(|k| v.get(*k))
@@ -89,6 +103,7 @@ pub fn import_ros(
     camera_info_yaml: &str,
     extrinsic_yaml: &str,
     name: Option<&str>,
+    images: RosImages,
 ) -> Result<Camera, CalibError> {
     let doc: Value = serde_yaml::from_str(camera_info_yaml)
         .map_err(|e| CalibError::Import(format!("CameraInfo YAML: {e}")))?;
@@ -117,16 +132,58 @@ pub fn import_ros(
         Some(v) => Some(numbers(v, "CameraInfo P")?),
         None => None,
     };
-    let (fx, fy, cx, cy) = match (&p, &k) {
-        (Some(p), _) if p.len() == 12 && p[0] != 0.0 => (p[0], p[5], p[2], p[6]),
-        (_, Some(k)) if k.len() == 9 => (k[0], k[4], k[2], k[5]),
-        _ => {
-            return Err(CalibError::Import(
-                "CameraInfo: need K (9 numbers) or P (12 numbers)".into(),
-            ))
+    let r = match get(&doc, &["r", "R", "rectification_matrix"]) {
+        Some(v) => Some(numbers(v, "CameraInfo R")?),
+        None => None,
+    };
+    let (fx, fy, cx, cy, lens, rect) = match images {
+        RosImages::Raw => {
+            let k = k
+                .filter(|k| k.len() == 9)
+                .ok_or_else(|| CalibError::Import("CameraInfo: raw images need K (9 numbers)".into()))?;
+            let model_name = get(&doc, &["distortion_model"])
+                .and_then(Value::as_str)
+                .unwrap_or("");
+            let model = LensModel::from_name(model_name).ok_or_else(|| {
+                CalibError::UnknownLensModel {
+                    camera: name.clone(),
+                    value: model_name.into(),
+                }
+            })?;
+            let d = match get(&doc, &["d", "D", "distortion_coefficients"]) {
+                Some(v) => numbers(v, "CameraInfo D")?,
+                None => Vec::new(),
+            };
+            // ROS writes plumb_bob with an empty or all-zero D for ideal cameras.
+            let perspective = matches!(model, LensModel::PlumbBob | LensModel::RationalPolynomial);
+            let lens = if perspective && d.iter().all(|&v| v == 0.0) {
+                Lens::PINHOLE
+            } else {
+                lens_of(&name, model, &d)?
+            };
+            (k[0], k[4], k[2], k[5], lens, None)
+        }
+        RosImages::Rectified => {
+            let p = p
+                .filter(|p| p.len() == 12 && p[0] != 0.0)
+                .ok_or_else(|| {
+                    CalibError::Import("CameraInfo: rectified images need P (12 numbers)".into())
+                })?;
+            let rect = match r {
+                Some(r) if r.len() == 9 => Some(nalgebra::Matrix3::from_row_slice(&r)),
+                Some(_) => return Err(CalibError::Import("CameraInfo: R must have 9 numbers".into())),
+                None => None,
+            };
+            (p[0], p[5], p[2], p[6], Lens::PINHOLE, rect)
         }
     };
     let (translation, q) = parse_extrinsic(extrinsic_yaml)?;
+    let mut rotation = q.to_rotation_matrix();
+    if let Some(r) = rect {
+        // x_rect = R x_cam, so rectified → ego is (camera → ego) · Rᵀ.
+        super::camera::validate_rotation_matrix(&name, &r)?;
+        rotation = rotation * nalgebra::Rotation3::from_matrix(&r.transpose());
+    }
     let cam = Camera {
         name,
         width,
@@ -135,8 +192,9 @@ pub fn import_ros(
         fy,
         cx,
         cy,
-        rotation: q.to_rotation_matrix(),
+        rotation,
         translation,
+        lens,
     };
     cam.validate()?;
     Ok(cam)

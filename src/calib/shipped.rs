@@ -48,6 +48,7 @@ fn cam(
         cy,
         rotation: rot,
         translation: Vector3::from(t),
+        lens: crate::calib::Lens::PINHOLE,
     }
 }
 

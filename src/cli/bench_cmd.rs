@@ -65,6 +65,10 @@ pub struct BenchArgs {
     /// p50 over the first's, measured side by side.
     #[arg(long)]
     vs_threads: Option<usize>,
+    /// Replace each frame's LiDAR sweep by a synthetic cloud of this many points around the
+    /// car (e.g. 300000: the runtime's cap, the worst case of the anchor stage).
+    #[arg(long)]
+    points: Option<usize>,
 }
 
 /// Hidden helper run under callgrind: K frames with P synthetic LiDAR points.
@@ -247,6 +251,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
                 .collect()
         })
         .collect();
+    let cloud = a.points.map(synthetic_cloud);
     let n = rt.output_len();
     let mut depth = vec![0f32; n];
     let mut conf = vec![0f32; n];
@@ -255,7 +260,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         let f = &frames[i % frames.len()];
         let view = FrameView {
             cameras: &views[i % frames.len()],
-            lidar: &f.lidar,
+            lidar: cloud.as_deref().unwrap_or(&f.lidar),
             lidar_stride: 5,
             timestamp_us: i as u64,
         };
@@ -328,6 +333,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let (mut other_inf, mut other_e2e) = (histogram(), histogram());
     let (mut e2e_ms, mut ort_ms) = (Vec::new(), Vec::new());
     let (mut allocs, mut tract_allocs, mut system, mut faults) = (0u64, 0u64, 0u64, 0u64);
+    let mut anchors_selected = (u32::MAX, 0u32);
     let block = 10;
     let t0 = std::time::Instant::now();
     let mut nexo_time = 0f64;
@@ -369,6 +375,10 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             tract_allocs += st.allocations.tract;
             system += st.allocations.system;
             faults += st.minor_faults;
+            anchors_selected = (
+                anchors_selected.0.min(st.anchors.selected),
+                anchors_selected.1.max(st.anchors.selected),
+            );
         }
         if let Some(o) = other.as_mut() {
             for i in 0..k {
@@ -415,6 +425,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "tract_threads": std::env::var("NEXO_TRACT_MULTITHREAD").map_or("1 (tract's executor single-threaded)".to_string(), |v| v),
         "erpe_mode": format!("{:?}", info.erpe_mode).to_lowercase(),
         "frames": a.frames,
+        "lidar_points": a.points.map_or("the synthetic frames' sweeps (~34k)".to_string(), |p| p.to_string()),
         "p50_ms": total.p50_ms, "p99_ms": total.p99_ms, "p999_ms": total.p999_ms, "max_ms": total.max_ms, "mean_ms": total.mean_ms,
         "fps": frames_n / nexo_time,
         "tail_ratio_p999_p50": total.p999_ms / total.p50_ms,
@@ -422,6 +433,10 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "tract_allocs_per_frame": tract_allocs as f64 / frames_n,
         "system_allocs_per_frame": system as f64 / frames_n,
         "minor_faults_per_frame": faults as f64 / frames_n,
+        // Anchors taken per frame (all cameras), least and most: with every anchor slot
+        // filled the anchor stage and SMA do their most work.
+        "anchors_selected": {"min": anchors_selected.0, "max": anchors_selected.1,
+            "capacity": info.anchors * rig.len()},
         "cpu_time": s_json(&total_cpu),
         "cpu_tail_ratio_p999_p50": total_cpu.p999_ms / total_cpu.p50_ms,
         "stages": {

@@ -29,6 +29,10 @@ pub enum RigCommand {
     ImportRos {
         #[arg(long = "camera", required = true)]
         cameras: Vec<String>,
+        /// The images are rectified upstream (`image_rect`): take P and no distortion.
+        /// Without it the calibration is for raw images: K, `distortion_model` and D.
+        #[arg(long)]
+        rectified: bool,
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -91,14 +95,23 @@ pub fn run(c: RigCommand) -> Result<(), String> {
             .map_err(|e| e.to_string())?;
             emit(&rig, out)
         }
-        RigCommand::ImportRos { cameras, out } => {
+        RigCommand::ImportRos {
+            cameras,
+            rectified,
+            out,
+        } => {
+            let images = if rectified {
+                ros::RosImages::Rectified
+            } else {
+                ros::RosImages::Raw
+            };
             let mut cams = Vec::new();
             for spec in cameras {
                 let (info, ext) = spec.split_once(':').ok_or_else(|| {
                     format!("--camera {spec:?}: expected INFO.yaml:EXTRINSIC.yaml")
                 })?;
                 cams.push(
-                    ros::import_ros(&read(info.as_ref())?, &read(ext.as_ref())?, None)
+                    ros::import_ros(&read(info.as_ref())?, &read(ext.as_ref())?, None, images)
                         .map_err(|e| e.to_string())?,
                 );
             }

@@ -271,6 +271,7 @@ impl NuScenes {
                 cy: k[1][2],
                 rotation: self.rotation(ch, c).map_err(table_err)?,
                 translation: Vector3::new(c.translation[0], c.translation[1], c.translation[2]),
+                lens: crate::calib::Lens::PINHOLE,
             };
             cameras.push(cam);
             images.push(rgb);
@@ -356,7 +357,9 @@ pub fn project_sweep(cam: &Camera, lidar: &[f32]) -> Vec<f32> {
         if q.z <= 1e-3 {
             continue;
         }
-        let (u, v) = cam.project_cam(&q);
+        let Some((u, v)) = cam.project_cam(&q) else {
+            continue;
+        };
         if !cam.contains(u, v) {
             continue;
         }

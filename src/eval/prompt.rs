@@ -110,7 +110,10 @@ pub fn random_pixels(rig: &Rig, gt: &[Vec<f32>], percent: f32, caps: &Caps, seed
                 (i % cam.width as usize) as f64,
                 (i / cam.width as usize) as f64,
             );
-            let p = cam.cam_to_ego(&cam.unproject_cam(u, v, map[i] as f64));
+            let Some(p) = cam.point_at(u, v, map[i] as f64) else {
+                continue;
+            };
+            let p = cam.cam_to_ego(&p);
             out.extend_from_slice(&[p.x as f32, p.y as f32, p.z as f32, 0.0, 0.0]);
         }
     }

@@ -266,10 +266,17 @@ fn recon_pixels(frame: &Frame, caps: &Caps, budget: usize) -> Vec<(usize, u32, u
     out
 }
 
+/// The ego-frame point of pixel (x, y) at depth `d` (the camera's quantity); NaN for a
+/// pixel without a ray.
 fn unproject(rig: &Rig, c: usize, x: u32, y: u32, d: f32) -> [f32; 3] {
     let cam = &rig.cameras[c];
-    let p = cam.cam_to_ego(&cam.unproject_cam(x as f64, y as f64, d as f64));
-    [p.x as f32, p.y as f32, p.z as f32]
+    match cam.point_at(x as f64, y as f64, d as f64) {
+        Some(p) => {
+            let p = cam.cam_to_ego(&p);
+            [p.x as f32, p.y as f32, p.z as f32]
+        }
+        None => [f32::NAN; 3],
+    }
 }
 
 /// The fused predicted cloud at the network resolution, coloured from the images.

@@ -64,6 +64,7 @@ fn camera_from_c(i: usize, c: &nexo_camera) -> Result<Camera, Fail> {
         cy: c.cy,
         rotation: UnitQuaternion::from_quaternion(q).to_rotation_matrix(),
         translation: Vector3::from(c.translation),
+        lens: crate::calib::Lens::PINHOLE,
     })
 }
 

@@ -94,6 +94,7 @@ fn camera_from_msg(c: &nexo_calibration_camera) -> Result<Camera, String> {
         cy: c.cy,
         rotation: nalgebra::UnitQuaternion::from_quaternion(q).to_rotation_matrix(),
         translation: nalgebra::Vector3::from(c.translation),
+        lens: crate::calib::Lens::PINHOLE,
     })
 }
 

@@ -62,6 +62,7 @@ pub fn jitter_rig(base: &Rig, r: &mut Rng, width: u32, height: u32) -> Rig {
                     cy: (height as f64 - 1.0) / 2.0 + r.range(-0.02, 0.02) * height as f64,
                     rotation: rot,
                     translation: t,
+                    lens: crate::calib::Lens::PINHOLE,
                 }
             })
             .collect()

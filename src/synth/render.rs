@@ -242,7 +242,8 @@ const TILE: usize = 8;
 ///
 /// Rays are cast in 8×8 tiles that walk the BVH together ([`crate::synth::bvh::RayTile`]):
 /// the same nearest hits and shadows as [`render_camera_per_ray`], a node tested once per
-/// tile instead of once per ray.
+/// tile instead of once per ray. The tile's bounding pyramid holds its rays only for a
+/// pinhole; a camera with a lens model renders one ray at a time.
 pub fn render_camera(
     scene: &Scene<'_>,
     pose: &Pose,
@@ -251,12 +252,17 @@ pub fn render_camera(
     depth: &mut [f32],
     shadows: bool,
 ) {
+    if cam.lens.model() != crate::calib::LensModel::Pinhole {
+        return render_camera_per_ray(scene, pose, cam, rgb, depth, shadows);
+    }
     let (w, h) = (cam.width as usize, cam.height as usize);
     assert_eq!(rgb.len(), w * h * 3);
     assert_eq!(depth.len(), w * h);
     let o = ego_to_world_point(pose, &cam.translation);
     let yaw = pose.yaw.sin_cos();
-    let dir = |u: f64, v: f64| yaw_rotate(yaw, &(cam.rotation * cam.ray_cam(u, v)));
+    // A pinhole (checked above): every pixel has a ray.
+    let ray = |u: f64, v: f64| cam.ray_cam_clamped(u, v);
+    let dir = |u: f64, v: f64| yaw_rotate(yaw, &(cam.rotation * ray(u, v)));
     let mut tile = RayTile::default();
     let mut z = [0f32; TILE_RAYS];
     let mut ground = [false; TILE_RAYS];
@@ -271,7 +277,7 @@ pub fn render_camera(
             tile.clear();
             for v in ty..v1 {
                 for u in tx..u1 {
-                    let rc = cam.ray_cam(u as f64, v as f64);
+                    let rc = ray(u as f64, v as f64);
                     let d = yaw_rotate(yaw, &(cam.rotation * rc));
                     let (tmax, g) = ground_limit(o, d);
                     z[tile.len] = rc.z as f32;
@@ -329,7 +335,10 @@ pub fn render_camera(
 }
 
 /// [`render_camera`] one ray at a time ([`trace`] and [`Bvh::occluded`] per pixel): the
-/// reference the tiled renderer is tested and benchmarked against.
+/// reference the tiled renderer is tested and benchmarked against, and the renderer of
+/// cameras with a lens model (each pixel's ray through the lens's unprojection; a pixel
+/// outside the lens's domain is black with depth 0). Depth is the camera's quantity:
+/// z-depth, or range along the ray for a fisheye.
 ///
 /// [`Bvh::occluded`]: crate::synth::bvh::Bvh::occluded
 pub fn render_camera_per_ray(
@@ -344,14 +353,19 @@ pub fn render_camera_per_ray(
     assert_eq!(rgb.len(), w * h * 3);
     assert_eq!(depth.len(), w * h);
     let o = ego_to_world_point(pose, &cam.translation);
+    let range = cam.depth_is_range();
     for v in 0..h {
         for u in 0..w {
-            let rc = cam.ray_cam(u as f64, v as f64);
-            let d = ego_to_world_dir(pose, &(cam.rotation * rc));
             let i = v * w + u;
+            let Some(rc) = cam.ray_cam(u as f64, v as f64) else {
+                depth[i] = 0.0;
+                rgb[i * 3..i * 3 + 3].fill(0);
+                continue;
+            };
+            let d = ego_to_world_dir(pose, &(cam.rotation * rc));
             let c = match trace(scene, o, d) {
                 Some(hit) => {
-                    depth[i] = hit.t * rc.z as f32;
+                    depth[i] = if range { hit.t } else { hit.t * rc.z as f32 };
                     let in_shadow = shadows
                         && shadow_origin(scene, &hit).is_some_and(|p| {
                             scene.bvh.occluded(p, scene.world.sky.sun, SHADOW_RANGE)
