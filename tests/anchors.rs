@@ -39,7 +39,7 @@ fn reference(cloud: &[f32], cfg: &AnchorConfig) -> Vec<Vec<(f64, f64, f64)>> {
                     if pc.z <= cfg.min_depth as f64 || pc.z > cfg.max_depth as f64 {
                         return None;
                     }
-                    let (u, v) = c.project_cam(&pc);
+                    let (u, v) = c.project_cam(&pc).unwrap();
                     let (un, vn) = ((u + 0.5) / W as f64, (v + 0.5) / H as f64);
                     ((0.0..1.0).contains(&un) && (0.0..1.0).contains(&vn)).then_some((un, vn, pc.z))
                 })

@@ -266,8 +266,8 @@ fn resize_follows_the_pixel_centre_convention() {
     assert!((r.cy - (sy * (c.cy + 0.5) - 0.5)).abs() < 1e-12);
     // A 3-D point lands at the same relative image position before and after resizing.
     let p = c.cam_to_ego(&Vector3::new(2.0, -1.0, 10.0));
-    let (u, v) = c.project_cam(&c.ego_to_cam(&p));
-    let (u2, v2) = r.project_cam(&r.ego_to_cam(&p));
+    let (u, v) = c.project_cam(&c.ego_to_cam(&p)).unwrap();
+    let (u2, v2) = r.project_cam(&r.ego_to_cam(&p)).unwrap();
     assert!(
         ((u + 0.5) * sx - (u2 + 0.5)).abs() < 1e-9 && ((v + 0.5) * sy - (v2 + 0.5)).abs() < 1e-9
     );
@@ -286,16 +286,16 @@ fn project_unproject_round_trip() {
             .iter()
             .enumerate()
             {
-                let p_ego = c.cam_to_ego(&c.unproject_cam(u, v, z));
+                let p_ego = c.cam_to_ego(&c.point_at(u, v, z).unwrap());
                 let pc = c.ego_to_cam(&p_ego);
-                let (u2, v2) = c.project_cam(&pc);
+                let (u2, v2) = c.project_cam(&pc).unwrap();
                 assert!((pc.z - z).abs() < 1e-9, "{name} case {k}");
                 assert!(
                     (u2 - u).abs() < 1e-6 && (v2 - v).abs() < 1e-6,
                     "{name} case {k}"
                 );
                 // And metric: unproject the projection, compare in metres.
-                let back = c.cam_to_ego(&c.unproject_cam(u2, v2, pc.z));
+                let back = c.cam_to_ego(&c.point_at(u2, v2, pc.z).unwrap());
                 assert!((back - p_ego).norm() < 1e-4, "{name} case {k}");
             }
         }
@@ -348,7 +348,7 @@ fn projection_matches_nuscenes_devkit_view_points() {
         let cam = rig.cameras.iter().find(|c| c.name == case.channel).unwrap();
         for ((p, px), d) in case.points_ego.iter().zip(&case.pixels).zip(&case.depth) {
             let pc = cam.ego_to_cam(&Vector3::new(p[0], p[1], p[2]));
-            let (u, v) = cam.project_cam(&pc);
+            let (u, v) = cam.project_cam(&pc).unwrap();
             assert!(
                 (pc.z - d).abs() < 1e-9,
                 "{}: depth {} vs {}",
@@ -423,10 +423,17 @@ distortion_model: plumb_bob
         assert_eq!(c.translation, reference.translation);
     }
     assert_eq!(
-        ros::import_ros(msg, ext, None, ros::RosImages::Raw).unwrap().name,
+        ros::import_ros(msg, ext, None, ros::RosImages::Raw)
+            .unwrap()
+            .name,
         "cam_front_optical"
     );
-    assert_eq!(ros::import_ros(file, ext, Some("X"), ros::RosImages::Raw).unwrap().name, "X");
+    assert_eq!(
+        ros::import_ros(file, ext, Some("X"), ros::RosImages::Raw)
+            .unwrap()
+            .name,
+        "X"
+    );
     // Errors.
     assert!(matches!(
         ros::import_ros("width: 3", ext, None, ros::RosImages::Raw),
@@ -450,7 +457,10 @@ distortion_model: plumb_bob
         Err(CalibError::NonPositive { .. })
     ));
     // A rig of ROS cameras survives the TOML round trip.
-    let rig = Rig::new(vec![ros::import_ros(msg, ext, None, ros::RosImages::Raw).unwrap()]).unwrap();
+    let rig = Rig::new(vec![
+        ros::import_ros(msg, ext, None, ros::RosImages::Raw).unwrap()
+    ])
+    .unwrap();
     assert_eq!(
         parse_rig_toml(&rig_to_toml(&rig)).unwrap().cameras[0].name,
         "cam_front_optical"

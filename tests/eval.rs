@@ -320,7 +320,7 @@ fn prompts_subsample_beams_and_pixels() {
     let cam = &f.rig.cameras[0];
     for p in pts.chunks_exact(5).take(461) {
         let q = cam.ego_to_cam(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
-        let (u, v) = cam.project_cam(&q);
+        let (u, v) = cam.project_cam(&q).unwrap();
         let g = f.gt[0][(v.round() as usize) * 288 + u.round() as usize];
         assert!(((q.z as f32 - g) / g).abs() < 1e-3, "{} vs {g}", q.z);
     }

@@ -37,7 +37,9 @@ fn lidar_agrees_with_rendered_depth() {
             if pc.z < 1.0 {
                 continue;
             }
-            let (u, v) = cam.project_cam(&pc);
+            let Some((u, v)) = cam.project_cam(&pc) else {
+                continue;
+            };
             if !cam.contains(u, v) {
                 continue;
             }

@@ -220,8 +220,9 @@ pub(crate) fn lens_of(
 /// Writes a rig as TOML in the documented format (quaternions w x y z), with numbers in
 /// shortest round-trip form so that parse(write(rig)) reproduces the rig.
 pub fn rig_to_toml(rig: &Rig) -> String {
-    let mut s =
-        String::from("# nexo rig file: camera->ego extrinsics, OpenCV intrinsics and lens models.\n");
+    let mut s = String::from(
+        "# nexo rig file: camera->ego extrinsics, OpenCV intrinsics and lens models.\n",
+    );
     s.push_str("# ego: x forward, y left, z up; camera: x right, y down, z forward.\n");
     for c in &rig.cameras {
         let q = c.quaternion();
@@ -255,7 +256,11 @@ fn lens_toml(lens: &Lens) -> String {
     if lens.model() == LensModel::Pinhole {
         return String::new();
     }
-    let k: Vec<String> = lens.coefficients().iter().map(|v| format!("{v:?}")).collect();
+    let k: Vec<String> = lens
+        .coefficients()
+        .iter()
+        .map(|v| format!("{v:?}"))
+        .collect();
     format!(
         "distortion_model = \"{}\"\ndistortion = [{}]\n",
         lens.model().name(),

@@ -138,18 +138,17 @@ pub fn import_ros(
     };
     let (fx, fy, cx, cy, lens, rect) = match images {
         RosImages::Raw => {
-            let k = k
-                .filter(|k| k.len() == 9)
-                .ok_or_else(|| CalibError::Import("CameraInfo: raw images need K (9 numbers)".into()))?;
+            let k = k.filter(|k| k.len() == 9).ok_or_else(|| {
+                CalibError::Import("CameraInfo: raw images need K (9 numbers)".into())
+            })?;
             let model_name = get(&doc, &["distortion_model"])
                 .and_then(Value::as_str)
                 .unwrap_or("");
-            let model = LensModel::from_name(model_name).ok_or_else(|| {
-                CalibError::UnknownLensModel {
+            let model =
+                LensModel::from_name(model_name).ok_or_else(|| CalibError::UnknownLensModel {
                     camera: name.clone(),
                     value: model_name.into(),
-                }
-            })?;
+                })?;
             let d = match get(&doc, &["d", "D", "distortion_coefficients"]) {
                 Some(v) => numbers(v, "CameraInfo D")?,
                 None => Vec::new(),
@@ -164,14 +163,16 @@ pub fn import_ros(
             (k[0], k[4], k[2], k[5], lens, None)
         }
         RosImages::Rectified => {
-            let p = p
-                .filter(|p| p.len() == 12 && p[0] != 0.0)
-                .ok_or_else(|| {
-                    CalibError::Import("CameraInfo: rectified images need P (12 numbers)".into())
-                })?;
+            let p = p.filter(|p| p.len() == 12 && p[0] != 0.0).ok_or_else(|| {
+                CalibError::Import("CameraInfo: rectified images need P (12 numbers)".into())
+            })?;
             let rect = match r {
                 Some(r) if r.len() == 9 => Some(nalgebra::Matrix3::from_row_slice(&r)),
-                Some(_) => return Err(CalibError::Import("CameraInfo: R must have 9 numbers".into())),
+                Some(_) => {
+                    return Err(CalibError::Import(
+                        "CameraInfo: R must have 9 numbers".into(),
+                    ))
+                }
                 None => None,
             };
             (p[0], p[5], p[2], p[6], Lens::PINHOLE, rect)
