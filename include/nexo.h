@@ -50,7 +50,13 @@
 
 #define NEXO_CALIBRATION_MAGIC 1314410307
 
-#define NEXO_LAYOUT_VERSION 1
+/**
+ * Version of every shared-memory layout here (2: lens fields in the calibration
+ * message). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
+ * and counted in `nexo_sidecar_stats::rejected_version`; a client built against another
+ * calibration message cannot open the service (iceoryx2 checks its size).
+ */
+#define NEXO_LAYOUT_VERSION 2
 
 /**
  * Result of every nexo C function. Values are stable and never reused.
@@ -115,6 +121,40 @@ enum nexo_status
 typedef enum nexo_status nexo_status;
 #else
 typedef uint32_t nexo_status;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
+/**
+ * Lens models of `nexo_camera::distortion_model` (ROS names). Values are stable.
+ */
+enum nexo_distortion_model
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * Pinhole (rectified images); `distortion` all zero.
+   */
+  NEXO_DISTORTION_MODEL_NONE = 0,
+  /**
+   * Radial–tangential: k1 k2 p1 p2 k3.
+   */
+  NEXO_DISTORTION_MODEL_PLUMB_BOB = 1,
+  /**
+   * k1 k2 p1 p2 k3 k4 k5 k6.
+   */
+  NEXO_DISTORTION_MODEL_RATIONAL_POLYNOMIAL = 2,
+  /**
+   * Fisheye (OpenCV / Kannala–Brandt): k1 k2 k3 k4 of θd = θ(1 + k1θ² + …). Its depth
+   * is range along the ray, not z.
+   */
+  NEXO_DISTORTION_MODEL_EQUIDISTANT = 3,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum nexo_distortion_model nexo_distortion_model;
+#else
+typedef uint32_t nexo_distortion_model;
 #endif // __STDC_VERSION__ >= 202311L
 #endif // __cplusplus
 
@@ -217,6 +257,10 @@ enum nexo_depth_status
    * Overwritten in the transport queue before the sidecar read it (sequence gap).
    */
   NEXO_DEPTH_STATUS_LOST_IN_TRANSPORT = 6,
+  /**
+   * The frame header has another `version` than this sidecar's `NEXO_LAYOUT_VERSION`.
+   */
+  NEXO_DEPTH_STATUS_REJECTED_VERSION = 7,
 };
 #ifndef __cplusplus
 #if __STDC_VERSION__ >= 202311L
@@ -257,6 +301,12 @@ typedef struct nexo_client_config {
    * Floats per LiDAR point (≥ 3).
    */
   uint32_t lidar_stride;
+  /**
+   * `sizeof(nexo_camera)` as the caller knows it (set by `nexo_client_config_init`):
+   * the stride of the cameras of `nexo_client_send_calibration`. A caller whose config
+   * has no such field uses the layout without lens fields.
+   */
+  size_t camera_struct_size;
 } nexo_client_config;
 
 /**
@@ -341,9 +391,10 @@ typedef struct nexo_depth_view {
 } nexo_depth_view;
 
 /**
- * One camera: pinhole intrinsics (OpenCV convention, pixel centres at integers) and the
+ * One camera: intrinsics (OpenCV convention, pixel centres at integers), the lens and the
  * camera→ego extrinsic. Ego frame: x forward, y left, z up; camera: x right, y down,
- * z forward.
+ * z forward. Callers built before the lens fields existed pass arrays of the shorter
+ * struct: `nexo_runtime_config::camera_struct_size` tells nexo which.
  */
 typedef struct nexo_camera {
   /**
@@ -364,6 +415,16 @@ typedef struct nexo_camera {
    * Camera centre in the ego frame, metres.
    */
   double translation[3];
+  /**
+   * A `nexo_distortion_model` value (carried as an integer: an out-of-range value is
+   * refused, never trusted as an enum).
+   */
+  uint32_t distortion_model;
+  uint32_t reserved;
+  /**
+   * Coefficients in ROS D order; the slots past the model's count must be 0.
+   */
+  double distortion[8];
 } nexo_camera;
 
 /**
@@ -446,6 +507,13 @@ typedef struct nexo_runtime_config {
    */
   const uint32_t *pin_cores;
   size_t pin_core_count;
+  /**
+   * `sizeof(nexo_camera)` as the caller knows it (set by `nexo_runtime_config_init`):
+   * the stride of `cameras` here and in every later call on the runtime that takes or
+   * fills cameras. A caller whose config has no such field uses the layout without lens
+   * fields.
+   */
+  size_t camera_struct_size;
 } nexo_runtime_config;
 
 /**
@@ -633,6 +701,13 @@ typedef struct nexo_calibration_camera {
    */
   double rotation[4];
   double translation[3];
+  /**
+   * A `nexo_distortion_model` value and the coefficients in ROS D order (the slots
+   * past the model's count 0).
+   */
+  uint32_t distortion_model;
+  uint32_t reserved;
+  double distortion[8];
 } nexo_calibration_camera;
 
 /**
@@ -640,7 +715,12 @@ typedef struct nexo_calibration_camera {
  */
 typedef struct nexo_calibration_msg {
   uint32_t magic;
+  /**
+   * `NEXO_LAYOUT_VERSION`.
+   */
+  uint32_t version;
   uint32_t camera_count;
+  uint32_t reserved;
   struct nexo_calibration_camera cameras[NEXO_MAX_CAMERAS];
 } nexo_calibration_msg;
 
@@ -682,7 +762,13 @@ typedef struct nexo_sidecar_stats {
   double latency_p99_us;
   double latency_p999_us;
   double latency_max_us;
+  /**
+   * Frames of another layout version (refused).
+   */
+  uint64_t rejected_version;
 } nexo_sidecar_stats;
+
+
 
 
 

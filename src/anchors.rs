@@ -163,6 +163,10 @@ struct CamProj {
     fy: f32,
     cx: f32,
     cy: f32,
+    /// The lens of a camera that is not a pinhole (projected through it in f64).
+    lens: Option<crate::calib::Lens>,
+    /// Its anchors' depth is range along the ray (else z).
+    range: bool,
 }
 
 /// Settings of anchor extraction.
@@ -170,10 +174,25 @@ struct CamProj {
 pub struct AnchorConfig {
     /// Anchors per camera, A ≤ [`MAX_ANCHORS`].
     pub count: usize,
-    /// Points with z at or below this (metres) are dropped.
+    /// Points with a depth at or below this (metres) are dropped.
     pub min_depth: f32,
-    /// Points with z above this (metres) are dropped.
+    /// Points with a depth above this (metres) are dropped.
     pub max_depth: f32,
+    /// What the anchors' depth measures.
+    pub depth: AnchorDepth,
+}
+
+/// The depth quantity of anchors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AnchorDepth {
+    /// z in every camera (a fisheye's points past 90° have none and are dropped).
+    #[default]
+    Z,
+    /// Range along the ray in every camera.
+    Range,
+    /// Each camera's own output quantity: z, range for a fisheye (what ground truth and
+    /// the runtime's outputs use; for baselines that predict depth from the anchors).
+    PerCamera,
 }
 
 impl Default for AnchorConfig {
@@ -182,6 +201,7 @@ impl Default for AnchorConfig {
             count: 256,
             min_depth: 0.5,
             max_depth: 200.0,
+            depth: AnchorDepth::Z,
         }
     }
 }
@@ -367,6 +387,12 @@ impl AnchorProjector {
                 fy: c.fy as f32,
                 cx: c.cx as f32,
                 cy: c.cy as f32,
+                lens: (c.lens.model() != crate::calib::LensModel::Pinhole).then_some(c.lens),
+                range: match config.depth {
+                    AnchorDepth::Z => false,
+                    AnchorDepth::Range => true,
+                    AnchorDepth::PerCamera => c.depth_is_range(),
+                },
             });
         }
         let grids = (0..rig.len())
@@ -416,16 +442,40 @@ impl AnchorProjector {
             for (cam, grid) in self.cams.iter().zip(self.grids.iter_mut()) {
                 let (dx, dy, dz) = (x - cam.t[0], y - cam.t[1], z - cam.t[2]);
                 let pz = cam.r[2][0] * dx + cam.r[2][1] * dy + cam.r[2][2] * dz;
-                if pz <= zmin || pz > zmax {
-                    continue;
-                }
                 let px = cam.r[0][0] * dx + cam.r[0][1] * dy + cam.r[0][2] * dz;
                 let py = cam.r[1][0] * dx + cam.r[1][1] * dy + cam.r[1][2] * dz;
-                let un = (cam.fx * px / pz + cam.cx + 0.5) / w;
-                let vn = (cam.fy * py / pz + cam.cy + 0.5) / h;
+                let d = if cam.range {
+                    (px * px + py * py + pz * pz).sqrt()
+                } else {
+                    pz
+                };
+                if d <= zmin || d > zmax {
+                    continue;
+                }
+                let (un, vn) = match &cam.lens {
+                    // Pinhole: in front of the camera (z > 0; with range depth, z may be
+                    // below the minimum depth).
+                    None if pz > 1e-6 => (
+                        (cam.fx * px / pz + cam.cx + 0.5) / w,
+                        (cam.fy * py / pz + cam.cy + 0.5) / h,
+                    ),
+                    None => continue,
+                    // A lens: visible where it has an image (for a fisheye, by the angle
+                    // from the axis, not z > 0).
+                    Some(lens) => {
+                        let ray = nalgebra::Vector3::new(px as f64, py as f64, pz as f64);
+                        let Some((xd, yd)) = lens.project(&ray) else {
+                            continue;
+                        };
+                        (
+                            (cam.fx * xd as f32 + cam.cx + 0.5) / w,
+                            (cam.fy * yd as f32 + cam.cy + 0.5) / h,
+                        )
+                    }
+                };
                 if (0.0..1.0).contains(&un) && (0.0..1.0).contains(&vn) {
                     stats.in_view += 1;
-                    grid.offer(un, vn, pz);
+                    grid.offer(un, vn, d);
                 }
             }
         }

@@ -286,16 +286,22 @@ fn project_unproject_round_trip() {
             .iter()
             .enumerate()
             {
-                let p_ego = c.cam_to_ego(&c.point_at(u, v, z).unwrap());
+                // A fisheye's corner pixels are outside its field of view.
+                let Some(pc0) = c.point_at(u, v, z) else {
+                    assert!(c.ray_cam(u, v).is_none());
+                    continue;
+                };
+                let p_ego = c.cam_to_ego(&pc0);
                 let pc = c.ego_to_cam(&p_ego);
                 let (u2, v2) = c.project_cam(&pc).unwrap();
-                assert!((pc.z - z).abs() < 1e-9, "{name} case {k}");
+                // The depth is the camera's quantity: z, or range for a fisheye.
+                assert!((c.depth_of(&pc) - z).abs() < 1e-9, "{name} case {k}");
                 assert!(
                     (u2 - u).abs() < 1e-6 && (v2 - v).abs() < 1e-6,
                     "{name} case {k}"
                 );
                 // And metric: unproject the projection, compare in metres.
-                let back = c.cam_to_ego(&c.point_at(u2, v2, pc.z).unwrap());
+                let back = c.cam_to_ego(&c.point_at(u2, v2, c.depth_of(&pc)).unwrap());
                 assert!((back - p_ego).norm() < 1e-4, "{name} case {k}");
             }
         }

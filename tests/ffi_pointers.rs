@@ -250,6 +250,9 @@ fn configs_of_older_and_broken_sizes_and_bad_cameras_are_refused_without_a_model
         cy: 239.5,
         rotation: [0.5, -0.5, 0.5, -0.5],
         translation: [1.5, 0.0, 1.6],
+        distortion_model: 0,
+        reserved: 0,
+        distortion: [0.0; 8],
     };
     let mut named = good;
     named.name[1] = 0;

@@ -122,6 +122,9 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
             front.translation.y,
             front.translation.z,
         ],
+        distortion_model: 0,
+        reserved: 0,
+        distortion: [0.0; 8],
     };
     for (d, s) in cam.name.iter_mut().zip(b"CAM_FRONT") {
         *d = *s as std::ffi::c_char;

@@ -48,7 +48,10 @@ int main(int argc, char **argv) {
     s = nexo_runtime_camera(rt, c, &cam);
     if (s != NEXO_STATUS_OK) fail("nexo_runtime_camera", s);
     uint32_t w = cam.width, h = cam.height;
-    printf("  %s %ux%u\n", cam.name, w, h);
+    static const char *models[] = {"pinhole", "plumb_bob", "rational_polynomial", "equidistant"};
+    printf("  %s %ux%u, %s lens, depth as %s\n", cam.name, w, h,
+           cam.distortion_model < 4 ? models[cam.distortion_model] : "?",
+           cam.distortion_model == NEXO_DISTORTION_MODEL_EQUIDISTANT ? "range" : "z");
     pixels[c] = malloc((size_t)w * h * 3);
     for (uint32_t y = 0; y < h; y++)
       for (uint32_t x = 0; x < w; x++) {

@@ -217,6 +217,41 @@ pub(crate) fn lens_of(
     })
 }
 
+/// The lens of a C camera struct: a model value (0 = none, 1 = plumb_bob,
+/// 2 = rational_polynomial, 3 = equidistant) and 8 coefficient slots, the ones past the
+/// model's count zero.
+pub fn lens_from_c(camera: &str, model: u32, coefficients: &[f64; 8]) -> Result<Lens, CalibError> {
+    let m = LensModel::ALL.get(model as usize).copied().ok_or_else(|| {
+        CalibError::UnknownLensModel {
+            camera: camera.into(),
+            value: model.to_string(),
+        }
+    })?;
+    let n = m.coefficients();
+    if let Some(i) = (n..8).find(|&i| coefficients[i] != 0.0) {
+        return Err(CalibError::Distortion {
+            camera: camera.into(),
+            reason: format!(
+                "{} takes {n} coefficients, but distortion[{i}] = {} is set",
+                m.name(),
+                coefficients[i]
+            ),
+        });
+    }
+    lens_of(camera, m, &coefficients[..n])
+}
+
+/// A lens as the C structs carry it: model value and 8 coefficient slots.
+pub fn lens_to_c(lens: &Lens) -> (u32, [f64; 8]) {
+    let mut d = [0.0; 8];
+    d[..lens.coefficients().len()].copy_from_slice(lens.coefficients());
+    let model = LensModel::ALL
+        .iter()
+        .position(|m| *m == lens.model())
+        .unwrap_or(0) as u32;
+    (model, d)
+}
+
 /// Writes a rig as TOML in the documented format (quaternions w x y z), with numbers in
 /// shortest round-trip form so that parse(write(rig)) reproduces the rig.
 pub fn rig_to_toml(rig: &Rig) -> String {

@@ -5,6 +5,9 @@
 //!   built from their yaw with zero pitch/roll, and cx/cy are typical nuScenes values).
 //! - `ddad`: six 1936×1216 cameras at 60° intervals (≈85° horizontal FOV).
 //! - `waymo5`: Waymo's five cameras (three 1920×1280 front cameras, two 1920×886 sides).
+//! - `fisheye4`: a surround-view parking rig: four 1280×800 equidistant (Kannala–Brandt)
+//!   fisheyes of ~195° horizontal field of view, low on the body and tilted down (front
+//!   grille, mirrors, tailgate) — the layout of WoodScape-style rigs.
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
@@ -12,7 +15,11 @@ use super::camera::rotation_from_wxyz;
 use super::{Camera, Rig};
 
 /// Names accepted by [`shipped_rig`].
-pub const SHIPPED_RIGS: [&str; 3] = ["nuscenes", "ddad", "waymo5"];
+pub const SHIPPED_RIGS: [&str; 4] = ["nuscenes", "ddad", "waymo5", "fisheye4"];
+
+/// The `fisheye4` lens: θd = θ(1 − 0.02θ² + 0.003θ⁴ − 0.0004θ⁶ + 0.00002θ⁸), increasing up
+/// to π; f = 368 px puts 97.5° (θd 1.63) 600 px from the centre.
+const FISHEYE4_K: [f64; 4] = [-0.02, 0.003, -0.0004, 0.00002];
 
 /// Camera→ego rotation of a camera looking along ego yaw `yaw` (radians, + = left) and
 /// pitch `pitch` (radians, + = up), with no roll.
@@ -191,6 +198,29 @@ pub fn shipped_rig(name: &str) -> Option<Rig> {
                 [1.43, -0.15, 2.12],
             ),
         ],
+        "fisheye4" => [
+            ("FRONT", 0.0, -25.0, [3.80, 0.00, 0.60]),
+            ("LEFT", 90.0, -45.0, [2.05, 1.02, 1.05]),
+            ("REAR", 180.0, -25.0, [-0.95, 0.00, 0.85]),
+            ("RIGHT", -90.0, -45.0, [2.05, -1.02, 1.05]),
+        ]
+        .into_iter()
+        .map(|(name, yaw, pitch, t)| {
+            let mut c = cam(
+                name,
+                1280,
+                800,
+                368.0,
+                639.5,
+                399.5,
+                look_rotation(d(yaw), d(pitch)),
+                t,
+            );
+            c.lens = super::Lens::new(super::LensModel::Equidistant, &FISHEYE4_K)
+                .expect("the fisheye4 lens is valid");
+            c
+        })
+        .collect(),
         _ => return None,
     };
     Some(Rig::new(cameras).expect("shipped rigs are valid"))

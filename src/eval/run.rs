@@ -198,6 +198,8 @@ fn baseline(
         count: shape.anchors,
         min_depth: shape.anchor_min,
         max_depth: shape.anchor_max,
+        // The baseline's depth is compared with each camera's ground truth.
+        depth: crate::anchors::AnchorDepth::PerCamera,
     };
     let mut proj = AnchorProjector::new(&frame.rig, shape.width, shape.height, cfg)
         .map_err(|e| EvalError::Argument(e.to_string()))?;

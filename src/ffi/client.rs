@@ -6,8 +6,9 @@
 use std::ffi::c_char;
 use std::time::Duration;
 
-use super::runtime::{cstr, rig_from_c};
+use super::runtime::{cstr, read_versioned, rig_from_c};
 use super::types::nexo_camera;
+use super::types::NEXO_CAMERA_V1_SIZE;
 use super::types::NEXO_MAX_CAMERAS;
 use super::{boundary, nexo_status, Fail};
 use crate::calib::resolve_rig;
@@ -20,6 +21,7 @@ pub struct nexo_client {
     loan: Option<FrameLoan>,
     held: Option<DepthSample>,
     max_points: usize,
+    camera_stride: usize,
 }
 
 /// Client configuration; initialize with `nexo_client_config_init`.
@@ -35,6 +37,10 @@ pub struct nexo_client_config {
     pub max_lidar_points: usize,
     /// Floats per LiDAR point (≥ 3).
     pub lidar_stride: u32,
+    /// `sizeof(nexo_camera)` as the caller knows it (set by `nexo_client_config_init`):
+    /// the stride of the cameras of `nexo_client_send_calibration`. A caller whose config
+    /// has no such field uses the layout without lens fields.
+    pub camera_struct_size: usize,
 }
 
 /// One camera image to fill in a loaned frame.
@@ -88,17 +94,21 @@ pub unsafe extern "C" fn nexo_client_config_init(config: *mut nexo_client_config
         if config.is_null() {
             return Err(Fail::Null("config"));
         }
-        let d = nexo_client_config {
-            struct_size: std::mem::size_of::<nexo_client_config>(),
-            service: c"nexo/nuscenes".as_ptr(),
-            rig: c"nuscenes".as_ptr(),
-            max_lidar_points: 300_000,
-            lidar_stride: 4,
-        };
         // SAFETY: non-null and writable (contract).
-        unsafe { config.write(d) };
+        unsafe { config.write(client_defaults()) };
         Ok(())
     })
+}
+
+fn client_defaults() -> nexo_client_config {
+    nexo_client_config {
+        struct_size: std::mem::size_of::<nexo_client_config>(),
+        service: c"nexo/nuscenes".as_ptr(),
+        rig: c"nuscenes".as_ptr(),
+        max_lidar_points: 300_000,
+        lidar_stride: 4,
+        camera_struct_size: std::mem::size_of::<nexo_camera>(),
+    }
 }
 
 /// Opens the services of a sidecar. `*out` is written only on success.
@@ -117,14 +127,13 @@ pub unsafe extern "C" fn nexo_client_open(
         if out.is_null() {
             return Err(Fail::Null("out"));
         }
-        // SAFETY: non-null (contract: initialized by nexo_client_config_init).
-        let c = unsafe { *config };
-        if c.struct_size < std::mem::size_of::<nexo_client_config>() {
-            return Err(Fail::Invalid(format!(
-                "config.struct_size {} is too small",
-                c.struct_size
-            )));
+        let mut c = read_versioned(config, client_defaults())?;
+        if c.0 < std::mem::offset_of!(nexo_client_config, camera_struct_size) + 8 {
+            // A caller from before the lens fields: its cameras are the shorter struct.
+            c.1.camera_struct_size = NEXO_CAMERA_V1_SIZE;
         }
+        let c = c.1;
+        let camera_stride = super::runtime::camera_stride(c.camera_struct_size)?;
         let service = cstr(c.service, "service")?.ok_or(Fail::Null("config.service"))?;
         let rig = cstr(c.rig, "rig")?.ok_or(Fail::Null("config.rig"))?;
         let rig = resolve_rig(rig).map_err(crate::Error::from)?;
@@ -141,6 +150,7 @@ pub unsafe extern "C" fn nexo_client_open(
             loan: None,
             held: None,
             max_points: c.max_lidar_points,
+            camera_stride,
         }));
         // SAFETY: non-null, writable.
         unsafe { *out = h };
@@ -329,7 +339,7 @@ pub unsafe extern "C" fn nexo_client_send_calibration(
 ) -> nexo_status {
     boundary(|| {
         let c = client_mut(client)?;
-        let rig = rig_from_c(cameras, count)?;
+        let rig = rig_from_c(cameras, count, c.camera_stride)?;
         c.inner
             .send_calibration(&rig)
             .map_err(|e| Fail::Ipc(e.to_string()))?;

@@ -17,6 +17,8 @@ use crate::runtime::{
 /// An opaque runtime.
 pub struct nexo_runtime {
     inner: Runtime,
+    /// `sizeof(nexo_camera)` of the caller that created it (see `camera_struct_size`).
+    camera_stride: usize,
 }
 
 pub(crate) fn cstr<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, Fail> {
@@ -64,11 +66,60 @@ fn camera_from_c(i: usize, c: &nexo_camera) -> Result<Camera, Fail> {
         cy: c.cy,
         rotation: UnitQuaternion::from_quaternion(q).to_rotation_matrix(),
         translation: Vector3::from(c.translation),
-        lens: crate::calib::Lens::PINHOLE,
+        lens: crate::calib::lens_from_c(name, c.distortion_model, &c.distortion)
+            .map_err(crate::Error::from)?,
     })
 }
 
-pub(crate) fn rig_from_c(cameras: *const nexo_camera, count: usize) -> Result<Rig, Fail> {
+/// Checks a caller's `sizeof(nexo_camera)`: the layout without lens fields or this one.
+pub(crate) fn camera_stride(size: usize) -> Result<usize, Fail> {
+    if size == NEXO_CAMERA_V1_SIZE || size == std::mem::size_of::<nexo_camera>() {
+        Ok(size)
+    } else {
+        Err(Fail::Invalid(format!(
+            "camera_struct_size {size} is not sizeof(nexo_camera) ({}) nor the layout before \
+             lens fields ({NEXO_CAMERA_V1_SIZE})",
+            std::mem::size_of::<nexo_camera>()
+        )))
+    }
+}
+
+/// Camera `i` of a caller's array whose elements are `stride` bytes (an older, shorter
+/// layout gets the lens fields' defaults: a pinhole).
+fn camera_at(cameras: *const nexo_camera, i: usize, stride: usize) -> nexo_camera {
+    let mut c = nexo_camera {
+        name: [0; NEXO_CAMERA_NAME_LEN],
+        width: 0,
+        height: 0,
+        fx: 0.0,
+        fy: 0.0,
+        cx: 0.0,
+        cy: 0.0,
+        rotation: [0.0; 4],
+        translation: [0.0; 3],
+        distortion_model: 0,
+        reserved: 0,
+        distortion: [0.0; 8],
+    };
+    let n = stride.min(std::mem::size_of::<nexo_camera>());
+    // SAFETY: the caller guarantees `count` elements of `stride` bytes from `cameras` (i <
+    // count, checked by the caller of this function); `c` is a valid destination of at least
+    // `n` bytes; the older layout is a prefix of this one.
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            cameras.cast::<u8>().add(i * stride),
+            (&mut c as *mut nexo_camera).cast::<u8>(),
+            n,
+        )
+    };
+    c
+}
+
+pub(crate) fn rig_from_c(
+    cameras: *const nexo_camera,
+    count: usize,
+    stride: usize,
+) -> Result<Rig, Fail> {
     if cameras.is_null() {
         return Err(Fail::Null("cameras"));
     }
@@ -77,12 +128,8 @@ pub(crate) fn rig_from_c(cameras: *const nexo_camera, count: usize) -> Result<Ri
             "camera_count {count} must be in 1..={MAX_CAMERAS}"
         )));
     }
-    // SAFETY: non-null; the caller guarantees `count` cameras; count ≤ MAX_CAMERAS.
-    let cams = unsafe { std::slice::from_raw_parts(cameras, count) };
-    let cams = cams
-        .iter()
-        .enumerate()
-        .map(|(i, c)| camera_from_c(i, c))
+    let cams = (0..count)
+        .map(|i| camera_from_c(i, &camera_at(cameras, i, stride)))
         .collect::<Result<Vec<_>, _>>()?;
     Ok(Rig::new(cams).map_err(crate::Error::from)?)
 }
@@ -109,6 +156,7 @@ fn defaults() -> nexo_runtime_config {
         erpe_mlp_len: 0,
         pin_cores: std::ptr::null(),
         pin_core_count: 0,
+        camera_struct_size: std::mem::size_of::<nexo_camera>(),
     }
 }
 
@@ -189,31 +237,35 @@ pub unsafe extern "C" fn nexo_runtime_config_init(config: *mut nexo_runtime_conf
     })
 }
 
+/// Reads a caller's versioned struct (`struct_size` first) over `defaults`: fields past the
+/// size the caller knows keep their defaults. Returns the caller's size and the struct.
+pub(crate) fn read_versioned<T: Copy>(p: *const T, defaults: T) -> Result<(usize, T), Fail> {
+    // SAFETY: non-null (checked by the callers); every versioned struct starts with its
+    // `struct_size`, which every version has.
+    let size = unsafe { p.cast::<usize>().read_unaligned() };
+    if size < std::mem::size_of::<usize>() {
+        return Err(Fail::Invalid(format!(
+            "struct_size {size} is too small: call the struct's _init function"
+        )));
+    }
+    let mut out = defaults;
+    let n = size.min(std::mem::size_of::<T>());
+    // SAFETY: the caller's struct has at least `n` readable bytes (its struct_size, capped
+    // at ours); `out` is a valid destination of size_of::<T>() ≥ n bytes; the layouts of a
+    // struct's versions share their prefix and T is plain data.
+    unsafe { std::ptr::copy_nonoverlapping(p.cast::<u8>(), (&mut out as *mut T).cast::<u8>(), n) };
+    Ok((size, out))
+}
+
 /// Reads the caller's config honouring its `struct_size`: fields it does not have keep
 /// their defaults.
 fn read_config(config: *const nexo_runtime_config) -> Result<nexo_runtime_config, Fail> {
-    // SAFETY: non-null (checked by the caller of this function); reading the leading
-    // `struct_size` field is valid for every version of the struct.
-    let size = unsafe { std::ptr::addr_of!((*config).struct_size).read_unaligned() };
-    let full = std::mem::size_of::<nexo_runtime_config>();
-    if size < std::mem::size_of::<usize>() {
-        return Err(Fail::Invalid(format!(
-            "config.struct_size {size} is too small: call nexo_runtime_config_init"
-        )));
+    let (size, mut out) = read_versioned(config, defaults())?;
+    if size < std::mem::offset_of!(nexo_runtime_config, camera_struct_size) + 8 {
+        // A caller from before the lens fields: its cameras are the shorter struct.
+        out.camera_struct_size = NEXO_CAMERA_V1_SIZE;
     }
-    let mut out = defaults();
-    let n = size.min(full);
-    // SAFETY: the caller's struct has at least `n` readable bytes (its struct_size, capped
-    // at ours); `out` is a valid destination of `full ≥ n` bytes; field layout is a common
-    // prefix across versions.
-    unsafe {
-        std::ptr::copy_nonoverlapping(
-            config.cast::<u8>(),
-            (&mut out as *mut nexo_runtime_config).cast::<u8>(),
-            n,
-        )
-    };
-    out.struct_size = full;
+    out.struct_size = std::mem::size_of::<nexo_runtime_config>();
     Ok(out)
 }
 
@@ -296,8 +348,9 @@ pub unsafe extern "C" fn nexo_runtime_new(
                 },
             },
         };
+        let stride = camera_stride(c.camera_struct_size)?;
         let rig = if !c.cameras.is_null() {
-            rig_from_c(c.cameras, c.camera_count)?
+            rig_from_c(c.cameras, c.camera_count, stride)?
         } else {
             match cstr(c.rig, "rig")? {
                 Some(spec) => resolve_rig(spec).map_err(crate::Error::from)?,
@@ -327,7 +380,10 @@ pub unsafe extern "C" fn nexo_runtime_new(
             ..d
         };
         let rt = Runtime::new(&source, &rig, cfg)?;
-        let handle = Box::into_raw(Box::new(nexo_runtime { inner: rt }));
+        let handle = Box::into_raw(Box::new(nexo_runtime {
+            inner: rt,
+            camera_stride: stride,
+        }));
         // SAFETY: `out` is non-null and writable (caller contract).
         unsafe { *out = handle };
         Ok(())
@@ -410,12 +466,22 @@ pub unsafe extern "C" fn nexo_runtime_camera(
             return Err(Fail::Null("camera"));
         }
         // SAFETY: live handle (contract), only read.
-        let rig = &unsafe { &(*runtime).inner }.calibration().rig;
+        let handle = unsafe { &*runtime };
+        let rig = &handle.inner.calibration().rig;
         let c = rig.cameras.get(index).ok_or_else(|| {
             Fail::Invalid(format!("camera index {index} out of 0..{}", rig.len()))
         })?;
-        // SAFETY: non-null and writable (contract).
-        unsafe { camera.write(nexo_camera::from(c)) };
+        let v = nexo_camera::from(c);
+        // A caller with the layout before lens fields gets that prefix only.
+        // SAFETY: non-null and writable for the caller's struct size (contract), which is
+        // `camera_stride` ≤ size_of::<nexo_camera>() bytes.
+        unsafe {
+            std::ptr::copy_nonoverlapping(
+                (&v as *const nexo_camera).cast::<u8>(),
+                camera.cast::<u8>(),
+                handle.camera_stride,
+            )
+        };
         Ok(())
     })
 }
@@ -432,9 +498,13 @@ pub unsafe extern "C" fn nexo_runtime_set_calibration(
     count: usize,
 ) -> nexo_status {
     boundary(|| {
-        let rt = runtime_mut(runtime)?;
-        let rig = rig_from_c(cameras, count)?;
-        rt.set_calibration(&rig)?;
+        if runtime.is_null() {
+            return Err(Fail::Null("runtime"));
+        }
+        // SAFETY: non-null handle from nexo_runtime_new, not used concurrently (contract).
+        let stride = unsafe { (*runtime).camera_stride };
+        let rig = rig_from_c(cameras, count, stride)?;
+        runtime_mut(runtime)?.set_calibration(&rig)?;
         Ok(())
     })
 }

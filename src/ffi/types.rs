@@ -9,9 +9,25 @@ const _: () = assert!(NEXO_MAX_CAMERAS == crate::calib::MAX_CAMERAS);
 /// Maximum camera name length in `nexo_camera::name`, NUL included.
 pub const NEXO_CAMERA_NAME_LEN: usize = 64;
 
-/// One camera: pinhole intrinsics (OpenCV convention, pixel centres at integers) and the
+/// Lens models of `nexo_camera::distortion_model` (ROS names). Values are stable.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum nexo_distortion_model {
+    /// Pinhole (rectified images); `distortion` all zero.
+    None = 0,
+    /// Radial–tangential: k1 k2 p1 p2 k3.
+    PlumbBob = 1,
+    /// k1 k2 p1 p2 k3 k4 k5 k6.
+    RationalPolynomial = 2,
+    /// Fisheye (OpenCV / Kannala–Brandt): k1 k2 k3 k4 of θd = θ(1 + k1θ² + …). Its depth
+    /// is range along the ray, not z.
+    Equidistant = 3,
+}
+
+/// One camera: intrinsics (OpenCV convention, pixel centres at integers), the lens and the
 /// camera→ego extrinsic. Ego frame: x forward, y left, z up; camera: x right, y down,
-/// z forward.
+/// z forward. Callers built before the lens fields existed pass arrays of the shorter
+/// struct: `nexo_runtime_config::camera_struct_size` tells nexo which.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
 pub struct nexo_camera {
@@ -27,7 +43,17 @@ pub struct nexo_camera {
     pub rotation: [f64; 4],
     /// Camera centre in the ego frame, metres.
     pub translation: [f64; 3],
+    /// A `nexo_distortion_model` value (carried as an integer: an out-of-range value is
+    /// refused, never trusted as an enum).
+    pub distortion_model: u32,
+    pub reserved: u32,
+    /// Coefficients in ROS D order; the slots past the model's count must be 0.
+    pub distortion: [f64; 8],
 }
+
+/// `sizeof(nexo_camera)` before the lens fields (name … translation): the layout of
+/// callers whose `nexo_runtime_config` has no `camera_struct_size`.
+pub const NEXO_CAMERA_V1_SIZE: usize = std::mem::offset_of!(nexo_camera, distortion_model);
 
 impl From<&crate::calib::Camera> for nexo_camera {
     /// The C struct of a camera (name truncated to `NEXO_CAMERA_NAME_LEN − 1` bytes).
@@ -41,6 +67,7 @@ impl From<&crate::calib::Camera> for nexo_camera {
         }
         let q = c.quaternion();
         let q = q.quaternion();
+        let (distortion_model, distortion) = crate::calib::lens_to_c(&c.lens);
         nexo_camera {
             name,
             width: c.width,
@@ -51,6 +78,9 @@ impl From<&crate::calib::Camera> for nexo_camera {
             cy: c.cy,
             rotation: [q.w, q.i, q.j, q.k],
             translation: [c.translation.x, c.translation.y, c.translation.z],
+            distortion_model,
+            reserved: 0,
+            distortion,
         }
     }
 }
@@ -131,6 +161,11 @@ pub struct nexo_runtime_config {
     /// with a count of 0 for none. Each must be a core the process may run on, listed once.
     pub pin_cores: *const u32,
     pub pin_core_count: usize,
+    /// `sizeof(nexo_camera)` as the caller knows it (set by `nexo_runtime_config_init`):
+    /// the stride of `cameras` here and in every later call on the runtime that takes or
+    /// fills cameras. A caller whose config has no such field uses the layout without lens
+    /// fields.
+    pub camera_struct_size: usize,
 }
 
 /// Static information about a runtime.

@@ -14,7 +14,11 @@ use crate::ffi::NEXO_MAX_CAMERAS;
 pub const NEXO_FRAME_MAGIC: u32 = 0x4E58_4F46; // "NXOF"
 pub const NEXO_DEPTH_MAGIC: u32 = 0x4E58_4F44; // "NXOD"
 pub const NEXO_CALIBRATION_MAGIC: u32 = 0x4E58_4F43; // "NXOC"
-pub const NEXO_LAYOUT_VERSION: u32 = 1;
+/// Version of every shared-memory layout here (2: lens fields in the calibration
+/// message). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
+/// and counted in `nexo_sidecar_stats::rejected_version`; a client built against another
+/// calibration message cannot open the service (iceoryx2 checks its size).
+pub const NEXO_LAYOUT_VERSION: u32 = 2;
 
 /// Where one camera's image lies in a frame slice.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
@@ -92,6 +96,8 @@ pub enum nexo_depth_status {
     Failed = 5,
     /// Overwritten in the transport queue before the sidecar read it (sequence gap).
     LostInTransport = 6,
+    /// The frame header has another `version` than this sidecar's `NEXO_LAYOUT_VERSION`.
+    RejectedVersion = 7,
 }
 
 /// User header of a `depth` sample; the payload is f32: depth [V,H,W] then confidence
@@ -142,6 +148,11 @@ pub struct nexo_calibration_camera {
     /// Camera→ego quaternion w x y z.
     pub rotation: [f64; 4],
     pub translation: [f64; 3],
+    /// A `nexo_distortion_model` value and the coefficients in ROS D order (the slots
+    /// past the model's count 0).
+    pub distortion_model: u32,
+    pub reserved: u32,
+    pub distortion: [f64; 8],
 }
 
 /// Payload of a `calibration` sample: a new rig for the sidecar's hot swap.
@@ -150,7 +161,10 @@ pub struct nexo_calibration_camera {
 #[type_name("nexo::Calibration")]
 pub struct nexo_calibration_msg {
     pub magic: u32,
+    /// `NEXO_LAYOUT_VERSION`.
+    pub version: u32,
     pub camera_count: u32,
+    pub reserved: u32,
     pub cameras: [nexo_calibration_camera; NEXO_MAX_CAMERAS],
 }
 
@@ -185,13 +199,17 @@ pub struct nexo_sidecar_stats {
     pub latency_p99_us: f64,
     pub latency_p999_us: f64,
     pub latency_max_us: f64,
+    /// Frames of another layout version (refused).
+    pub rejected_version: u64,
 }
 
 /// A frame header that does not describe its slice.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum HeaderError {
-    #[error("bad magic {0:#x} or version {1}")]
-    Magic(u32, u32),
+    #[error("bad magic {0:#x}")]
+    Magic(u32),
+    #[error("layout version {0}, this sidecar speaks {NEXO_LAYOUT_VERSION}")]
+    Version(u32),
     #[error("camera count {got}, the rig has {want}")]
     CameraCount { got: u32, want: usize },
     #[error("camera {camera}: {width}x{height}, the rig has {rig_w}x{rig_h}")]
@@ -255,8 +273,11 @@ impl nexo_frame_header {
     /// (`sizes[i]` = native width, height). Pure arithmetic: never reads the slice, never
     /// allocates, never panics.
     pub fn validate(&self, len: usize, sizes: &[(u32, u32)]) -> Result<FrameLayout, HeaderError> {
-        if self.magic != NEXO_FRAME_MAGIC || self.version != NEXO_LAYOUT_VERSION {
-            return Err(HeaderError::Magic(self.magic, self.version));
+        if self.magic != NEXO_FRAME_MAGIC {
+            return Err(HeaderError::Magic(self.magic));
+        }
+        if self.version != NEXO_LAYOUT_VERSION {
+            return Err(HeaderError::Version(self.version));
         }
         if self.camera_count as usize != sizes.len() || sizes.len() > MAX_CAMERAS {
             return Err(HeaderError::CameraCount {

@@ -94,7 +94,8 @@ fn camera_from_msg(c: &nexo_calibration_camera) -> Result<Camera, String> {
         cy: c.cy,
         rotation: nalgebra::UnitQuaternion::from_quaternion(q).to_rotation_matrix(),
         translation: nalgebra::Vector3::from(c.translation),
-        lens: crate::calib::Lens::PINHOLE,
+        lens: crate::calib::lens_from_c(name, c.distortion_model, &c.distortion)
+            .map_err(|e| e.to_string())?,
     })
 }
 
@@ -102,6 +103,12 @@ fn camera_from_msg(c: &nexo_calibration_camera) -> Result<Camera, String> {
 pub fn rig_from_msg(m: &nexo_calibration_msg) -> Result<Rig, String> {
     if m.magic != NEXO_CALIBRATION_MAGIC {
         return Err("bad calibration magic".into());
+    }
+    if m.version != NEXO_LAYOUT_VERSION {
+        return Err(format!(
+            "calibration layout version {}, this sidecar speaks {NEXO_LAYOUT_VERSION}",
+            m.version
+        ));
     }
     let n = m.camera_count as usize;
     if n == 0 || n > m.cameras.len() {
@@ -126,10 +133,15 @@ pub fn msg_from_rig(rig: &Rig) -> nexo_calibration_msg {
         cy: 0.0,
         rotation: [1.0, 0.0, 0.0, 0.0],
         translation: [0.0; 3],
+        distortion_model: 0,
+        reserved: 0,
+        distortion: [0.0; 8],
     };
     let mut m = nexo_calibration_msg {
         magic: NEXO_CALIBRATION_MAGIC,
+        version: NEXO_LAYOUT_VERSION,
         camera_count: rig.len() as u32,
+        reserved: 0,
         cameras: [empty; crate::calib::MAX_CAMERAS],
     };
     for (d, c) in m.cameras.iter_mut().zip(&rig.cameras) {
@@ -149,6 +161,9 @@ pub fn msg_from_rig(rig: &Rig) -> nexo_calibration_msg {
             cy: c.cy,
             rotation: [q.w, q.i, q.j, q.k],
             translation: [c.translation.x, c.translation.y, c.translation.z],
+            distortion_model: crate::calib::lens_to_c(&c.lens).0,
+            reserved: 0,
+            distortion: crate::calib::lens_to_c(&c.lens).1,
         };
     }
     m
@@ -319,6 +334,10 @@ impl Sidecar {
         let counters0 = crate::alloc::thread_counters();
         let layout = match h.validate(s.payload().len(), &self.sizes) {
             Ok(l) => l,
+            Err(crate::ipc::HeaderError::Version(_)) => {
+                self.stats.rejected_version += 1;
+                return self.record(&h, nexo_depth_status::RejectedVersion, received);
+            }
             Err(_) => {
                 self.stats.rejected_malformed += 1;
                 return self.record(&h, nexo_depth_status::RejectedMalformed, received);

@@ -4,7 +4,8 @@
 //! [V,A]; outputs `depth` [V,1,H,W] (metres), `confidence` [V,1,H,W]; all f32; V symbolic.
 //! `metadata_props` carry `nexo.format`, `nexo.input_size` (`WxH`), `nexo.patch`,
 //! `nexo.fourier_dim`, `nexo.channels`, `nexo.anchors`, `nexo.norm_mean`, `nexo.norm_std`,
-//! `nexo.depth_range`, `nexo.camera_order` and `nexo.precision`.
+//! `nexo.depth_range`, `nexo.camera_order`, `nexo.precision` and, optionally,
+//! `nexo.depth_quantity` (`z` or `range`: what depth and the anchors' third value mean).
 //! ERPE MLP: input `fourier` [V,N,F] → output `erpe` [V,N,C].
 
 use std::collections::HashMap;
@@ -37,6 +38,24 @@ impl Precision {
     }
 }
 
+/// The depth quantity a network predicts (and its anchors carry).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum DepthQuantity {
+    /// Along the optical axis (the models trained on pinhole cameras).
+    Z,
+    /// Along each pixel's ray: defined for every lens, fisheyes past 90° included.
+    Range,
+}
+
+impl DepthQuantity {
+    pub fn name(self) -> &'static str {
+        match self {
+            DepthQuantity::Z => "z",
+            DepthQuantity::Range => "range",
+        }
+    }
+}
+
 /// What the metadata of a network says, validated.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelContract {
@@ -54,6 +73,8 @@ pub struct ModelContract {
     /// Cameras must be fed in ring order (sorted by yaw).
     pub ring_order: bool,
     pub precision: Precision,
+    /// `nexo.depth_quantity` (`z` when absent: the models before lens support).
+    pub depth_quantity: DepthQuantity,
 }
 
 impl ModelContract {
@@ -256,6 +277,15 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
         depth_max: range[1],
         ring_order: md.get("nexo.camera_order").map(String::as_str) == Some("ring"),
         precision,
+        depth_quantity: match md.get("nexo.depth_quantity").map(String::as_str) {
+            None | Some("z") => DepthQuantity::Z,
+            Some("range") => DepthQuantity::Range,
+            Some(other) => {
+                return Err(bad(format!(
+                    "metadata `nexo.depth_quantity` = {other:?}, expected z or range"
+                )))
+            }
+        },
     };
     if c.fourier_dim != crate::erpe::FOURIER_DIM {
         return Err(bad(format!(

@@ -11,7 +11,7 @@ mod load;
 pub mod passes;
 pub mod pointwise;
 
-pub use contract::{ModelContract, Precision};
+pub use contract::{DepthQuantity, ModelContract, Precision};
 pub use load::{by_op, ErpeMlp, Network, NetworkPlan, NodeProfile, OpProfile, PlanOptions};
 
 use std::path::{Path, PathBuf};

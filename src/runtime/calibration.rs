@@ -17,7 +17,7 @@ use crate::anchors::{AnchorConfig, AnchorProjector};
 use crate::calib::Rig;
 use crate::erpe::{self, PatchGrid};
 use crate::error::{Error, Result};
-use crate::model::{ErpeMlp, Network, NetworkPlan};
+use crate::model::{DepthQuantity, ErpeMlp, Network, NetworkPlan};
 
 /// How the ERPE table reaches the network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -40,7 +40,40 @@ pub struct Calibration {
     pub erpe: Arc<Tensor>,
     /// In baked mode, the network planned with this table.
     pub baked: Option<NetworkPlan>,
+    /// Per rig camera, the factor from the network's depth quantity to the camera's at each
+    /// network pixel (row-major H × W; NaN where the pixel has no ray or no value in the
+    /// camera's quantity), or `None` when the two agree and every pixel has a ray.
+    pub depth_factors: Vec<Option<Vec<f32>>>,
     pub prepare_ms: f64,
+}
+
+/// The factor from the network's depth quantity to `cam`'s (at network resolution) per
+/// pixel: z → range is 1/cos of the ray's angle from the axis, range → z its cosine; NaN
+/// for pixels without a ray (a fisheye's corners) or without a positive z. `None` when
+/// every factor is 1.
+pub fn depth_factors(cam: &crate::calib::Camera, network: DepthQuantity) -> Option<Vec<f32>> {
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let want_range = cam.depth_is_range();
+    let identity = (network == DepthQuantity::Range) == want_range;
+    if identity && cam.lens.model() == crate::calib::LensModel::Pinhole {
+        return None;
+    }
+    let mut map = vec![1f32; w * h];
+    let mut all_one = identity;
+    for v in 0..h {
+        for u in 0..w {
+            let f = match cam.ray_cam(u as f64, v as f64) {
+                None => f32::NAN,
+                Some(_) if identity => 1.0,
+                Some(r) if r.z <= 1e-6 => f32::NAN,
+                Some(r) if want_range => (1.0 / r.z) as f32,
+                Some(r) => r.z as f32,
+            };
+            all_one &= f == 1.0;
+            map[v * w + u] = f;
+        }
+    }
+    (!all_one).then_some(map)
 }
 
 /// Builds calibrations for one layout (camera count and native sizes).
@@ -110,6 +143,16 @@ impl CalibrationPreparer {
                 &self.plan,
             )?),
         };
+        let depth_factors = rig
+            .cameras
+            .iter()
+            .map(|c| {
+                depth_factors(
+                    &c.resized(self.grid.width, self.grid.height),
+                    self.network.contract.depth_quantity,
+                )
+            })
+            .collect();
         Ok(Box::new(Calibration {
             generation: self.generation.fetch_add(1, Ordering::Relaxed) + 1,
             rig: rig.clone(),
@@ -117,6 +160,7 @@ impl CalibrationPreparer {
             projector,
             erpe: table,
             baked,
+            depth_factors,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         }))
     }

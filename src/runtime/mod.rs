@@ -7,7 +7,9 @@ mod frame;
 mod resample;
 mod stats;
 
-pub use calibration::{ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode};
+pub use calibration::{
+    depth_factors, ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode,
+};
 pub use config::RuntimeConfig;
 pub use frame::{CameraImage, DepthOut, FrameView, PixelFormat};
 pub use resample::{ImageResampler, MapResampler, Taps};
@@ -202,6 +204,10 @@ impl Runtime {
             count: contract.anchors,
             min_depth: config.anchor_min_depth,
             max_depth: config.anchor_max_depth,
+            depth: match contract.depth_quantity {
+                crate::model::DepthQuantity::Z => crate::anchors::AnchorDepth::Z,
+                crate::model::DepthQuantity::Range => crate::anchors::AnchorDepth::Range,
+            },
         };
         let preparer = Arc::new(CalibrationPreparer {
             layout: rig.clone(),
@@ -601,15 +607,28 @@ impl Runtime {
         }
         for (slot, &cam) in self.calib.order.iter().enumerate() {
             let src = &depth[slot * plane..(slot + 1) * plane];
-            out_depth[cam * plane..(cam + 1) * plane].copy_from_slice(src);
+            let dst = &mut out_depth[cam * plane..(cam + 1) * plane];
+            dst.copy_from_slice(src);
+            // The camera's quantity (z, or range for a fisheye); NaN where a pixel has no
+            // ray or no value in it.
+            let factors = self.calib.depth_factors[cam].as_deref();
+            if let Some(f) = factors {
+                dst.iter_mut().zip(f).for_each(|(d, f)| *d *= *f);
+            }
             if let Some(c) = out_conf.as_deref_mut() {
-                c[cam * plane..(cam + 1) * plane]
-                    .copy_from_slice(&conf[slot * plane..(slot + 1) * plane]);
+                let c = &mut c[cam * plane..(cam + 1) * plane];
+                c.copy_from_slice(&conf[slot * plane..(slot + 1) * plane]);
+                if let Some(f) = factors {
+                    c.iter_mut()
+                        .zip(f)
+                        .filter(|(_, f)| f.is_nan())
+                        .for_each(|(c, _)| *c = 0.0);
+                }
             }
             if let Some(nd) = native.as_deref_mut() {
                 let up = &mut self.upsamplers[cam];
                 let o = native_offsets[cam];
-                up.run(src, &mut nd[o..o + up.output_len()]);
+                up.run(dst, &mut nd[o..o + up.output_len()]);
             }
         }
         drop(outputs);

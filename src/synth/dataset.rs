@@ -66,8 +66,11 @@ pub fn write_frame(
         .iter()
         .all(|c| c.width == c0.width && c.height == c0.height);
     if uniform {
+        // In each camera's own quantity, like its ground-truth depth (z; range for a
+        // fisheye).
         let cfg = AnchorConfig {
             count: opts.anchors,
+            depth: crate::anchors::AnchorDepth::PerCamera,
             ..Default::default()
         };
         let mut proj =
