@@ -362,11 +362,10 @@ impl Lens {
     /// the 2-D map, started from the radial-only inverse.
     fn undistort_xy(&self, xd: f64, yd: f64) -> Option<(f64, f64)> {
         let rd = (xd * xd + yd * yd).sqrt();
-        if rd >= self.limit_d {
-            return None;
-        }
+        // Started from the radial-only inverse (clamped inside the radial bound: with the
+        // tangential terms a point of the domain may lie slightly past it).
         let (mut x, mut y) = if rd > 0.0 {
-            let r = self.invert_radial(rd)?;
+            let r = self.invert_radial(rd.min(self.limit_d * (1.0 - 1e-12)))?;
             (xd * r / rd, yd * r / rd)
         } else {
             (0.0, 0.0)
