@@ -18,7 +18,7 @@ use super::{Camera, Rig};
 pub const SHIPPED_RIGS: [&str; 4] = ["nuscenes", "ddad", "waymo5", "fisheye4"];
 
 /// The `fisheye4` lens: θd = θ(1 − 0.02θ² + 0.003θ⁴ − 0.0004θ⁶ + 0.00002θ⁸), increasing up
-/// to π; f = 368 px puts 97.5° (θd 1.63) 600 px from the centre.
+/// to π; f = 392 px puts 97.5° (θd 1.632) at the left and right image edges: 195°.
 const FISHEYE4_K: [f64; 4] = [-0.02, 0.003, -0.0004, 0.00002];
 
 /// Camera→ego rotation of a camera looking along ego yaw `yaw` (radians, + = left) and
@@ -210,7 +210,7 @@ pub fn shipped_rig(name: &str) -> Option<Rig> {
                 name,
                 1280,
                 800,
-                368.0,
+                392.0,
                 639.5,
                 399.5,
                 look_rotation(d(yaw), d(pitch)),

@@ -75,6 +75,19 @@ pub fn run(c: RigCommand) -> Result<(), String> {
                     cam.translation.y,
                     cam.translation.z
                 );
+                let lens = &cam.lens;
+                println!(
+                    "  {:<18} lens {}{}  (field of view to {:.1}° off the axis; depth as {})",
+                    "",
+                    lens.model().name(),
+                    if lens.coefficients().is_empty() {
+                        String::new()
+                    } else {
+                        format!(" {:?}", lens.coefficients())
+                    },
+                    lens.max_angle().to_degrees().min(180.0),
+                    if cam.depth_is_range() { "range" } else { "z" }
+                );
             }
             println!("adjacent pairs: {:?}", rig.adjacent_pairs());
             Ok(())

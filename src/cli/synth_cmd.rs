@@ -26,6 +26,9 @@ pub struct SynthArgs {
     /// Perturb the rig per frame and draw rigs of 4-7 cameras (training data).
     #[arg(long)]
     jitter: bool,
+    /// With --jitter, also draw lens models: plumb_bob distortion and whole fisheye rigs.
+    #[arg(long, requires = "jitter")]
+    lenses: bool,
     /// Frames per world before a new street is drawn.
     #[arg(long, default_value_t = 8)]
     scene_length: u32,
@@ -64,6 +67,7 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
     let cfg = SynthConfig {
         size,
         jitter: a.jitter,
+        lenses: a.lenses,
         shadows: !a.no_shadows,
         scene_length: a.scene_length.max(1),
         ..SynthConfig::default()

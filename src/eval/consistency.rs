@@ -40,12 +40,15 @@ pub struct CrossView {
     pub pixels: u64,
 }
 
-/// Source camera → target camera in f32: `q = m·p + c`, then the target intrinsics.
+/// Source camera → target camera in f32: `q = m·p + c`, then the target intrinsics; for
+/// cameras with a lens model, through their unprojection and projection (f64).
 struct Warp {
     m: [[f32; 3]; 3],
     c: [f32; 3],
     src: [f32; 4],
     dst: [f32; 4],
+    /// The two cameras when either has a lens model.
+    lenses: Option<(Camera, Camera)>,
 }
 
 impl Warp {
@@ -60,17 +63,31 @@ impl Warp {
             }
         }
         let k = |c: &Camera| [c.fx as f32, c.fy as f32, c.cx as f32, c.cy as f32];
+        let pinhole = |c: &Camera| c.lens.model() == crate::calib::LensModel::Pinhole;
         Warp {
             m: mm,
             c: [c.x as f32, c.y as f32, c.z as f32],
             src: k(s),
             dst: k(t),
+            lenses: (!pinhole(s) || !pinhole(t)).then(|| (s.clone(), t.clone())),
         }
     }
 
-    /// Source pixel (x, y) at depth d → target (u, v, z).
+    /// Source pixel (x, y) at depth d (the source camera's quantity) → target (u, v, depth
+    /// in the target's quantity); NaN when the point has no image in the target.
     #[inline]
     fn apply(&self, x: f32, y: f32, d: f32) -> (f32, f32, f32) {
+        if let Some((s, t)) = &self.lenses {
+            let nan = (f32::NAN, f32::NAN, f32::NAN);
+            let Some(p) = s.point_at(x as f64, y as f64, d as f64) else {
+                return nan;
+            };
+            let q = t.ego_to_cam(&s.cam_to_ego(&p));
+            return match t.project_cam(&q) {
+                Some((u, v)) => (u as f32, v as f32, t.depth_of(&q) as f32),
+                None => nan,
+            };
+        }
         let [fx, fy, cx, cy] = self.src;
         let p = [(x - cx) / fx * d, (y - cy) / fy * d, d];
         let m = &self.m;

@@ -7,11 +7,15 @@
 //!   rig.toml               the base rig at the render size
 //!   contact_sheet.png      first frame: images (top row) and colour-mapped depth (bottom)
 //!   frames/NNNNNN/
-//!     rig.toml             the rig of this frame (differs per frame with --jitter)
-//!     <CAM>.png            RGB u8
-//!     <CAM>.depth.npy      float32 [H, W], z-depth in metres along the optical axis, 0 = sky
+//!     rig.toml             the rig of this frame (differs per frame with --jitter), lenses
+//!                          included (`distortion_model`, `distortion`)
+//!     <CAM>.png            RGB u8 (black outside a fisheye's field of view)
+//!     <CAM>.depth.npy      float32 [H, W] metres in the camera's quantity: z-depth along
+//!                          the optical axis, range along the ray for a fisheye; 0 = sky
+//!                          or no ray
 //!     lidar.npy            float32 [P, 5]: x, y, z (ego frame, m), intensity 0–255, ring
-//!     anchors.npy          float32 [V, A, 3]: u/W, v/H, depth (m) — `anchors` module
+//!     anchors.npy          float32 [V, A, 3]: u/W, v/H, depth (m, the camera's quantity)
+//!                          — `anchors` module
 //!     anchor_mask.npy      float32 [V, A]: 1 valid, 0 padding
 //!     erpe_angles.npy      float32 [V, N, 2]: (θ, φ) radians per patch (only when the
 //!                          size is a multiple of the patch)

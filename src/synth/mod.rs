@@ -30,6 +30,9 @@ pub struct SynthConfig {
     pub frame_dt: f64,
     /// Perturb or redraw the rig per frame (see [`jitter`]).
     pub jitter: bool,
+    /// With `jitter`, also give cameras lens models: radial–tangential distortion on
+    /// perspective cameras, and whole fisheye rigs (see [`jitter`]).
+    pub lenses: bool,
 }
 
 impl Default for SynthConfig {
@@ -41,6 +44,7 @@ impl Default for SynthConfig {
             scene_length: 8,
             frame_dt: 0.5,
             jitter: false,
+            lenses: false,
         }
     }
 }
@@ -106,7 +110,12 @@ impl Synth {
                 .cfg
                 .size
                 .unwrap_or((self.base.cameras[0].width, self.base.cameras[0].height));
-            jitter::jitter_rig(&self.base, &mut rng, w, h)
+            let rig = jitter::jitter_rig(&self.base, &mut rng, w, h);
+            if self.cfg.lenses {
+                jitter::with_lenses(&rig, &mut rng)
+            } else {
+                rig
+            }
         } else {
             self.render_rig()
         };
