@@ -1,11 +1,12 @@
 //! Throughput micro-benches of the geometry layer: ERPE precompute (per calibration),
-//! anchor projection of a 34k-point HDL-32E sweep (per frame) and rendering one synthetic
+//! anchor projection of a 34k-point HDL-32E sweep (per frame) — pinhole, radial–tangential
+//! and fisheye rigs — and rendering one synthetic
 //! 6-camera frame at 288×160 (data generation; the tiled renderer and the per-ray reference
 //! side by side).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nexo::anchors::{AnchorConfig, AnchorProjector, BeamFilter, PointCloud};
-use nexo::calib::shipped_rig;
+use nexo::calib::{shipped_rig, Lens, LensModel};
 use nexo::erpe::{write_features, PatchGrid, FOURIER_DIM};
 use nexo::synth::{Synth, SynthConfig};
 
@@ -32,6 +33,35 @@ fn benches(c: &mut Criterion) {
     c.bench_function(&format!("anchors_project_{n}_points_6cam"), |b| {
         b.iter(|| proj.project(cloud, BeamFilter::All).stats.selected)
     });
+
+    // The same with lens models: the nuScenes rig with radial–tangential distortion on
+    // every camera, and the four fisheyes of `fisheye4` (each ray through Newton's
+    // unprojection, each LiDAR point through the forward model).
+    let mut distorted = rig.clone();
+    for cam in distorted.cameras.iter_mut() {
+        cam.lens = Lens::new(LensModel::PlumbBob, &[-0.12, 0.03, 0.0004, -0.0003, -0.002]).unwrap();
+    }
+    let fish = shipped_rig("fisheye4").unwrap();
+    // The fisheye rig's cameras (poses, K) as pinholes: the cost to compare the
+    // fisheyes' with.
+    let mut fish_pinhole = fish.clone();
+    for cam in fish_pinhole.cameras.iter_mut() {
+        cam.lens = Lens::PINHOLE;
+    }
+    for (name, r) in [
+        ("plumb_bob_6cam", &distorted),
+        ("fisheye_4cam", &fish),
+        ("fisheye_4cam_as_pinholes", &fish_pinhole),
+    ] {
+        let mut t = vec![0f32; r.len() * grid.len() * FOURIER_DIM];
+        c.bench_function(&format!("erpe_precompute_{name}_288x160_p16"), |b| {
+            b.iter(|| write_features(r, &grid, &mut t))
+        });
+        let mut p = AnchorProjector::new(r, 288, 160, AnchorConfig::default()).unwrap();
+        c.bench_function(&format!("anchors_project_{n}_points_{name}"), |b| {
+            b.iter(|| p.project(cloud, BeamFilter::All).stats.selected)
+        });
+    }
 
     let mut g = c.benchmark_group("synth");
     g.sample_size(10);

@@ -163,10 +163,36 @@ struct CamProj {
     fy: f32,
     cx: f32,
     cy: f32,
-    /// The lens of a camera that is not a pinhole (projected through it in f64).
-    lens: Option<crate::calib::Lens>,
+    /// The lens of a camera that is not a pinhole.
+    lens: Option<crate::calib::LensF32>,
+    /// For a lens: the cosine of the largest angle from the optical axis at which a ray
+    /// can still land in the image (its corners, with a margin), so that most points
+    /// outside the view are rejected before the lens's formulas.
+    view_cos: f32,
     /// Its anchors' depth is range along the ray (else z).
     range: bool,
+}
+
+/// The cosine of the widest angle from the optical axis among the rays of the image's
+/// border pixels (sampled along every edge), widened by 1°: a conservative cone around
+/// every ray that lands in the image.
+fn view_cos(c: &crate::calib::Camera) -> f32 {
+    let (w, h) = (c.width as f64, c.height as f64);
+    let mut widest = 0f64;
+    let steps = 64;
+    for i in 0..=steps {
+        let t = i as f64 / steps as f64;
+        for (u, v) in [
+            (t * w - 0.5, -0.5),
+            (t * w - 0.5, h - 0.5),
+            (-0.5, t * h - 0.5),
+            (w - 0.5, t * h - 0.5),
+        ] {
+            let r = c.ray_cam_clamped(u, v);
+            widest = widest.max(r.x.hypot(r.y).atan2(r.z));
+        }
+    }
+    (widest + 1f64.to_radians()).min(std::f64::consts::PI).cos() as f32
 }
 
 /// Settings of anchor extraction.
@@ -387,7 +413,9 @@ impl AnchorProjector {
                 fy: c.fy as f32,
                 cx: c.cx as f32,
                 cy: c.cy as f32,
-                lens: (c.lens.model() != crate::calib::LensModel::Pinhole).then_some(c.lens),
+                lens: (c.lens.model() != crate::calib::LensModel::Pinhole)
+                    .then_some(c.lens.to_f32()),
+                view_cos: view_cos(&c),
                 range: match config.depth {
                     AnchorDepth::Z => false,
                     AnchorDepth::Range => true,
@@ -463,13 +491,21 @@ impl AnchorProjector {
                     // A lens: visible where it has an image (for a fisheye, by the angle
                     // from the axis, not z > 0).
                     Some(lens) => {
-                        let ray = nalgebra::Vector3::new(px as f64, py as f64, pz as f64);
-                        let Some((xd, yd)) = lens.project(&ray) else {
+                        // Outside the cone that holds the image: no lens formula needed.
+                        // (A lens wider than a hemisphere sees most points: the test
+                        // would cost more than it saves.)
+                        if cam.view_cos > 0.0 {
+                            let n2 = px * px + py * py + pz * pz;
+                            if pz <= 0.0 || pz * pz < cam.view_cos * cam.view_cos * n2 {
+                                continue;
+                            }
+                        }
+                        let Some((xd, yd)) = lens.project(px, py, pz) else {
                             continue;
                         };
                         (
-                            (cam.fx * xd as f32 + cam.cx + 0.5) / w,
-                            (cam.fy * yd as f32 + cam.cy + 0.5) / h,
+                            (cam.fx * xd + cam.cx + 0.5) / w,
+                            (cam.fy * yd + cam.cy + 0.5) / h,
                         )
                     }
                 };

@@ -282,6 +282,20 @@ impl Lens {
         }
     }
 
+    /// The lens in f32 for the per-frame paths (see [`LensF32`]).
+    pub fn to_f32(&self) -> LensF32 {
+        let mut k = [0f32; 8];
+        for (d, s) in k.iter_mut().zip(self.k.iter()) {
+            *d = *s as f32;
+        }
+        LensF32 {
+            model: self.model,
+            k,
+            limit: self.limit as f32,
+            limit_cos: self.limit.cos() as f32,
+        }
+    }
+
     /// Distorted normalized image coordinates → the unit camera-frame ray; `None` outside
     /// the valid domain.
     pub fn unproject(&self, xd: f64, yd: f64) -> Option<Vector3<f64>> {
@@ -398,5 +412,126 @@ impl Lens {
         }
         let (fx, fy) = self.distort_xy(x, y);
         ((fx - xd).abs().max((fy - yd).abs()) <= 1e-9 * (1.0 + rd)).then_some((x, y))
+    }
+}
+
+/// [`Lens::project`] in f32 for the per-frame paths (anchor projection of every LiDAR
+/// point into every camera), where f32's 1e-7 relative is far below a pixel: the same
+/// formulas with the coefficients and the domain's bounds converted once, the domain
+/// tested without a square root or an arctangent where possible.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LensF32 {
+    model: LensModel,
+    k: [f32; 8],
+    /// As [`Lens`]'s `limit`: radius² bound in normalized units or the angle bound.
+    limit: f32,
+    /// cos of the angle bound (equidistant).
+    limit_cos: f32,
+}
+
+impl LensF32 {
+    /// Camera-frame point → distorted normalized image coordinates; `None` outside the
+    /// valid domain.
+    #[inline]
+    pub fn project(&self, x: f32, y: f32, z: f32) -> Option<(f32, f32)> {
+        let k = &self.k;
+        match self.model {
+            LensModel::Pinhole => (z > 0.0).then(|| (x / z, y / z)),
+            LensModel::PlumbBob | LensModel::RationalPolynomial => {
+                if z <= 0.0 {
+                    return None;
+                }
+                let iz = 1.0 / z;
+                let (xn, yn) = (x * iz, y * iz);
+                let r2 = xn * xn + yn * yn;
+                if r2 >= self.limit * self.limit {
+                    return None;
+                }
+                let num = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * k[4]));
+                let f = if self.model == LensModel::RationalPolynomial {
+                    num / (1.0 + r2 * (k[5] + r2 * (k[6] + r2 * k[7])))
+                } else {
+                    num
+                };
+                let (p1, p2) = (k[2], k[3]);
+                Some((
+                    xn * f + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn),
+                    yn * f + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn,
+                ))
+            }
+            LensModel::Equidistant => {
+                let r2 = x * x + y * y;
+                // θ < limit ⇔ the ray's angle from +z is below it: compare cosines first.
+                let n2 = r2 + z * z;
+                let c = self.limit_cos;
+                if c >= 0.0 {
+                    if z <= 0.0 || z * z < c * c * n2 {
+                        return None;
+                    }
+                } else if z < 0.0 && z * z > c * c * n2 {
+                    return None;
+                }
+                let rxy = r2.sqrt();
+                if rxy == 0.0 {
+                    return Some((0.0, 0.0));
+                }
+                let t = angle_from_axis(rxy, z);
+                let t2 = t * t;
+                let td = t * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))));
+                let s = td / rxy;
+                Some((x * s, y * s))
+            }
+        }
+    }
+}
+
+/// atan2(r, z) for r ≥ 0 (the angle of a ray from the optical axis, in [0, π]) without
+/// libm: an odd minimax polynomial for atan on [0, 1] after folding the octant, within
+/// 2e-6 rad of the exact angle (tested) — a thousandth of a pixel for any fisheye focal
+/// length, at a fraction of `atan2f`'s cost on the path that runs for every LiDAR point
+/// and camera.
+#[inline]
+fn angle_from_axis(r: f32, z: f32) -> f32 {
+    use std::f32::consts::{FRAC_PI_2, PI};
+    let az = z.abs();
+    let (num, den) = if r <= az { (r, az) } else { (az, r) };
+    let q = num / den;
+    let q2 = q * q;
+    let a = q
+        * (0.999_977_3
+            + q2 * (-0.332_623_5
+                + q2 * (0.193_543_5
+                    + q2 * (-0.116_432_9 + q2 * (0.052_653_3 + q2 * -0.011_721_2)))));
+    // a = atan(min/max) ∈ [0, π/4]; unfold to the angle of (z, r) from +z.
+    let a = if r <= az { a } else { FRAC_PI_2 - a };
+    if z >= 0.0 {
+        a
+    } else {
+        PI - a
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The polynomial angle against f64's atan2 over every direction of a half plane,
+    /// including the octant boundaries and rays behind the camera.
+    #[test]
+    fn angle_from_axis_within_2e6_rad() {
+        let mut worst = 0f64;
+        let n = 200_000;
+        for i in 0..=n {
+            let t = std::f64::consts::PI * i as f64 / n as f64;
+            for scale in [1e-3f64, 1.0, 37.0] {
+                let (r, z) = ((t.sin() * scale) as f32, (t.cos() * scale) as f32);
+                if r <= 0.0 {
+                    continue;
+                }
+                let exact = (r as f64).atan2(z as f64);
+                worst = worst.max((angle_from_axis(r, z) as f64 - exact).abs());
+            }
+        }
+        assert!(worst <= 2e-6, "worst {worst:e} rad");
     }
 }

@@ -15,7 +15,7 @@ mod shipped;
 
 pub use camera::{Camera, Rig, MAX_CAMERAS, MAX_NAME_LEN};
 pub use error::CalibError;
-pub use lens::{Lens, LensError, LensModel};
+pub use lens::{Lens, LensError, LensF32, LensModel};
 pub use rigfile::{lens_from_c, lens_to_c, parse_rig_toml, rig_to_toml};
 pub use shipped::{look_rotation, shipped_rig, SHIPPED_RIGS};
 

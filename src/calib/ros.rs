@@ -183,7 +183,7 @@ pub fn import_ros(
     if let Some(r) = rect {
         // x_rect = R x_cam, so rectified → ego is (camera → ego) · Rᵀ.
         super::camera::validate_rotation_matrix(&name, &r)?;
-        rotation = rotation * nalgebra::Rotation3::from_matrix(&r.transpose());
+        rotation *= nalgebra::Rotation3::from_matrix(&r.transpose());
     }
     let cam = Camera {
         name,
