@@ -7,7 +7,7 @@
 mod common;
 
 use nexo::kernels::cpu::KernelPath;
-use nexo::kernels::linear::{self, LayerNorm, Linear, LinearWeights, Step};
+use nexo::kernels::linear::{self, LayerNorm, Linear, LinearWeights, Step, Weights};
 use nexo::kernels::workers::Workers;
 use nexo::model::linear::{fused_layer_norm, fused_linear, reference_subgraph, NexoLinear};
 use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
@@ -77,7 +77,7 @@ fn product_matches_an_f64_reference_on_every_path() {
 
 #[test]
 fn refuses_mismatched_buffers_without_writing() {
-    let w = LinearWeights::from_kn(&[1.0; 6], 2, 3, None).unwrap();
+    let w = Weights::F32(LinearWeights::from_kn(&[1.0; 6], 2, 3, None).unwrap());
     let layer = Linear {
         weights: &w,
         norm: None,

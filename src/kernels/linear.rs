@@ -22,6 +22,7 @@
 //!   heights); blocks are the tasks of the runtime's worker pool.
 
 use super::cpu::KernelPath;
+use super::linear_int8::{Int8Path, QuantWeights};
 
 /// Columns per packed weight panel (one AVX-512 register, two AVX2 registers).
 const PANEL: usize = 16;
@@ -142,9 +143,43 @@ pub enum Step {
     Residual,
 }
 
+/// The weights of a layer: f32, or int8 with its scales (the integer path of
+/// [`super::linear_int8`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Weights {
+    F32(LinearWeights),
+    Int8(QuantWeights),
+}
+
+impl Weights {
+    /// Input channels.
+    pub fn k(&self) -> usize {
+        match self {
+            Weights::F32(w) => w.k,
+            Weights::Int8(w) => w.k(),
+        }
+    }
+
+    /// Output channels.
+    pub fn n(&self) -> usize {
+        match self {
+            Weights::F32(w) => w.n,
+            Weights::Int8(w) => w.n(),
+        }
+    }
+
+    /// Whether a bias is added.
+    pub fn has_bias(&self) -> bool {
+        match self {
+            Weights::F32(w) => w.has_bias(),
+            Weights::Int8(w) => w.has_bias(),
+        }
+    }
+}
+
 /// The operands of one call.
 pub struct Linear<'a> {
-    pub weights: &'a LinearWeights,
+    pub weights: &'a Weights,
     pub norm: Option<&'a LayerNorm>,
     pub steps: &'a [Step],
 }
@@ -188,7 +223,7 @@ pub fn linear(
     m: usize,
     out: &mut [f32],
 ) -> Result<(), LinearError> {
-    let (k, n) = (layer.weights.k, layer.weights.n);
+    let (k, n) = (layer.weights.k(), layer.weights.n());
     if m.checked_mul(k) != Some(x.len()) {
         return Err(LinearError("input is not M × K"));
     }
@@ -213,13 +248,14 @@ pub fn linear(
     }
     let kernels = tract_kernels()?;
     let path = KernelPath::detect();
+    let int8 = Int8Path::detect();
     super::workers::par_chunks_mut(out, ROW_BLOCK * n, &|block, out_rows| {
         let r0 = block * ROW_BLOCK;
         let rows = out_rows.len() / n;
         let xs = &x[r0 * k..(r0 + rows) * k];
         let res = residual.map(|r| &r[r0 * n..(r0 + rows) * n]);
         // Shapes were checked above; an error here would be a bug of this function.
-        let _ = block_rows(layer, kernels, path, xs, res, rows, out_rows);
+        let _ = block_rows(layer, kernels, (path, int8), xs, res, rows, out_rows);
     })
     .map_err(|_| LinearError("a row block panicked"))
 }
@@ -229,16 +265,17 @@ pub fn linear(
 fn block_rows(
     layer: &Linear<'_>,
     kernels: &TractKernels,
-    path: KernelPath,
+    (path, int8): (KernelPath, Int8Path),
     x: &[f32],
     residual: Option<&[f32]>,
     rows: usize,
     out: &mut [f32],
 ) -> Result<(), LinearError> {
-    let (k, n) = (layer.weights.k, layer.weights.n);
-    let tile = match path {
-        KernelPath::Avx512 => 8,
-        KernelPath::Avx2 => 6,
+    let (k, n) = (layer.weights.k(), layer.weights.n());
+    let tile = match (layer.weights, path) {
+        (Weights::Int8(_), _) => int8.tile(),
+        (_, KernelPath::Avx512) => 8,
+        (_, KernelPath::Avx2) => 6,
         _ => MAX_TILE_ROWS,
     };
     // Layer-normed rows of one tile: 64-byte aligned like tract's tensors, so tract's sum
@@ -265,7 +302,10 @@ fn block_rows(
             }
         };
         let o = &mut out[t0 * n..(t0 + tr) * n];
-        product(layer.weights, path, xt, tr, o);
+        match layer.weights {
+            Weights::F32(w) => product(w, path, xt, tr, o),
+            Weights::Int8(w) => super::linear_int8::product(w, int8, xt, tr, o),
+        }
     }
     let mut residual = residual;
     for step in layer.steps {

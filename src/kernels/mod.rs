@@ -6,6 +6,7 @@ pub mod attention;
 pub mod cpu;
 pub mod deconv;
 pub mod linear;
+pub mod linear_int8;
 pub mod pointwise;
 pub mod rows;
 pub mod unfold;

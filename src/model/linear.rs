@@ -12,12 +12,16 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Add, Mul};
 use tract_onnx::tract_core::ops::nn::{GeluExact, LayerNorm as TractLayerNorm};
 
 use super::passes::{concrete, plain_einsum, pos, sole_consumer};
-use crate::kernels::linear::{linear, LayerNorm, Linear, LinearWeights, Step, MAX_NORM_LEN};
+use crate::kernels::linear::{
+    linear, LayerNorm, Linear, LinearWeights, Step, Weights, MAX_NORM_LEN,
+};
+use crate::kernels::linear_int8::{Int8Path, QuantWeights};
 
 /// `x[rows…, k…] → y[rows…, n]` (the contracted axes are x's trailing ones), then the steps;
 /// a second input when a step is a residual add.
@@ -27,7 +31,7 @@ pub struct NexoLinear {
     pub output_shape: TVec<usize>,
     /// Product of the leading (row) axes of x.
     pub rows: usize,
-    pub weights: Arc<LinearWeights>,
+    pub weights: Arc<Weights>,
     pub norm: Option<LayerNorm>,
     pub steps: TVec<Step>,
 }
@@ -156,7 +160,7 @@ impl EvalOp for NexoLinear {
 
 /// A constant-weight EinSum as a row-major product: x's leading axes are rows, its trailing
 /// axes are contracted with W, W's one other axis is the output's last.
-struct Product {
+struct Product<T> {
     x: OutletId,
     input_shape: TVec<usize>,
     output_shape: TVec<usize>,
@@ -164,20 +168,144 @@ struct Product {
     k: usize,
     n: usize,
     /// W's values as `w(k, n)`, with k flattened in x's (row-major) order.
-    w: Vec<f32>,
+    w: Vec<T>,
 }
 
-fn match_product(model: &TypedModel, id: usize) -> TractResult<Option<Product>> {
+/// The integer product `python/quantize.py` writes, as tract declutters it:
+/// `QuantizeLinearI8(x) → EinSum(…, W i8) (I32 out) → Cast(f32) → Mul(s[n])` with every
+/// zero point 0 and the EinSum's own scales 1. Returns the product (x the f32 input of the
+/// quantization), tract's multiplier of x, the per-column rescale and the Mul's outlet —
+/// or a contract error for a quantization whose scales are not finite and positive.
+struct Quantized {
+    product: Product<i8>,
+    x_scale: f32,
+    scale: Vec<f32>,
+    end: OutletId,
+}
+
+/// A quantized EinSum: `q_params` I32, the 9 inputs of an ONNX MatMulInteger (a, b, bias,
+/// a0, a_scale, b0, b_scale, c0, c_scale) with the seven trailing ones constant 0 / 1.
+fn integer_einsum<'m>(model: &'m TypedModel, node: &'m TypedNode) -> Option<&'m EinSum> {
+    let e = node.op_as::<EinSum>()?;
+    // bias, a0, a_scale, b0, b_scale, c0, c_scale: zero points and bias 0, scales 1.
+    const WANT: [f32; 7] = [0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0];
+    let trailing_ok = node.inputs.len() == 9
+        && node.inputs[2..].iter().zip(WANT).all(|(o, want)| {
+            model
+                .outlet_fact(*o)
+                .ok()
+                .and_then(|f| f.konst.clone())
+                .is_some_and(|k| k.len() == 1 && k.cast_to_scalar::<f32>().is_ok_and(|v| v == want))
+        });
+    (e.q_params == Some(i32::datum_type()) && e.axes.output_count() == 1 && trailing_ok)
+        .then_some(e)
+}
+
+fn match_quantized(model: &TypedModel, id: usize) -> TractResult<Option<Quantized>> {
+    use tract_onnx::tract_core::ops::cast::Cast;
+    use tract_onnx::tract_core::ops::quant::QuantizeLinearI8;
     let node = model.node(id);
-    let Some(einsum) = plain_einsum(node) else {
+    if integer_einsum(model, node).is_none() {
+        return Ok(None);
+    }
+    // x → QuantizeLinearI8 (zero point 0) [→ reshapes] → this EinSum's input 0. A reshape
+    // keeps the row-major order, and quantization is element-wise: the op reads x as it
+    // is, rows × K.
+    let mut src = node.inputs[0];
+    let qnode = loop {
+        let n = model.node(src.node);
+        match n.op_as::<AxisOp>() {
+            Some(AxisOp::Reshape(..) | AxisOp::Add(_) | AxisOp::Rm(_)) if n.inputs.len() == 1 => {
+                src = n.inputs[0]
+            }
+            _ => break n,
+        }
+    };
+    let Some(q) = qnode
+        .op_as::<ElementWiseOp>()
+        .and_then(|e| e.0.downcast_ref::<QuantizeLinearI8>())
+    else {
         return Ok(None);
     };
+    if q.zero_point != 0 || qnode.inputs.len() != 1 {
+        return Ok(None);
+    }
+    if model.outlet_fact(qnode.inputs[0])?.datum_type != f32::datum_type() {
+        return Ok(None);
+    }
+    if !(q.scale.is_finite() && q.scale > 0.0) {
+        bail!(
+            "quantization {:?}: its scale (1/{}) is not finite and positive",
+            qnode.name,
+            q.scale
+        );
+    }
+    let Some(mut product) = match_product::<i8>(model, id, |_| Some(()))? else {
+        return Ok(None);
+    };
+    product.x = qnode.inputs[0];
+    match concrete(model, product.x)? {
+        Some(s) if s.iter().product::<usize>() == product.rows * product.k => {
+            product.input_shape = s
+        }
+        _ => return Ok(None),
+    }
+    // → Cast(f32) → Mul(per-column constant).
+    let Some(cast) = sole_consumer(model, OutletId::new(id, 0)) else {
+        return Ok(None);
+    };
+    let cast_node = model.node(cast.node);
+    if cast_node
+        .op_as::<Cast>()
+        .is_none_or(|c| c.to != f32::datum_type())
+    {
+        return Ok(None);
+    }
+    let Some(mul) = sole_consumer(model, OutletId::new(cast.node, 0)) else {
+        return Ok(None);
+    };
+    let rank = product.output_shape.len();
+    let Some((bin, other)) = binary_with(model, mul) else {
+        return Ok(None);
+    };
+    if !bin.0.is::<Mul>() {
+        return Ok(None);
+    }
+    let Some(scale) = per_last_axis(model, other, rank, product.n) else {
+        return Ok(None);
+    };
+    if let Some(bad) = scale.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+        bail!(
+            "rescale {:?}: a scale ({bad}) is not finite and positive",
+            model.node(mul.node).name
+        );
+    }
+    Ok(Some(Quantized {
+        product,
+        x_scale: q.scale,
+        scale,
+        end: OutletId::new(mul.node, 0),
+    }))
+}
+
+fn match_product<T: Datum + Copy>(
+    model: &TypedModel,
+    id: usize,
+    einsum_of: impl Fn(&TypedNode) -> Option<()>,
+) -> TractResult<Option<Product<T>>> {
+    let node = model.node(id);
+    let Some(einsum) = node.op_as::<EinSum>() else {
+        return Ok(None);
+    };
+    if einsum_of(node).is_none() {
+        return Ok(None);
+    }
     let konst = |slot: usize| -> TractResult<Option<Arc<Tensor>>> {
         let fact = model.outlet_fact(node.inputs[slot])?;
         Ok(fact
             .konst
             .clone()
-            .filter(|k| k.datum_type() == f32::datum_type()))
+            .filter(|k| k.datum_type() == T::datum_type()))
     };
     let (w_slot, w) = match (konst(0)?, konst(1)?) {
         (None, Some(w)) => (1, w),
@@ -185,10 +313,17 @@ fn match_product(model: &TypedModel, id: usize) -> TractResult<Option<Product>> 
         _ => return Ok(None),
     };
     let x_slot = 1 - w_slot;
-    let (Some(x_shape), Some(y_shape)) = (
-        concrete(model, node.inputs[x_slot])?,
-        concrete(model, OutletId::new(id, 0))?,
-    ) else {
+    // (Of any datum type: the integer product reads i8 and writes i32.)
+    let shape = |o: OutletId| -> TractResult<Option<TVec<usize>>> {
+        let fact = model.outlet_fact(o)?;
+        Ok(fact
+            .shape
+            .as_concrete()
+            .map(|s| s.iter().copied().collect()))
+    };
+    let (Some(x_shape), Some(y_shape)) =
+        (shape(node.inputs[x_slot])?, shape(OutletId::new(id, 0))?)
+    else {
         return Ok(None);
     };
     let (rx, ry, rw) = (x_shape.len(), y_shape.len(), w.rank());
@@ -238,11 +373,11 @@ fn match_product(model: &TypedModel, id: usize) -> TractResult<Option<Product>> 
     let rows: usize = x_shape[..lead].iter().product();
     // W as a dense K × N matrix in x's order of the contracted axes.
     let w_plain = w.try_as_plain_ram()?;
-    let wv = w_plain.as_slice::<f32>()?;
+    let wv = w_plain.as_slice::<T>()?;
     let strides: TVec<usize> = (0..rw)
         .map(|a| w.shape()[a + 1..].iter().product())
         .collect();
-    let mut dense = vec![0f32; k * n];
+    let mut dense = vec![wv[0]; k * n];
     for kk in 0..k {
         let mut rem = kk;
         let mut off = 0;
@@ -309,12 +444,45 @@ fn scalar(model: &TypedModel, o: OutletId) -> Option<f32> {
 /// fused.
 pub fn fused_linear(model: &mut TypedModel) -> TractResult<usize> {
     let mut fused = 0;
+    let int8 = Int8Path::detect();
     for id in model.eval_order()? {
-        let Some(p) = match_product(model, id)? else {
-            continue;
-        };
+        // An f32 product, or the integer product of a quantized one (its chain then starts
+        // after the rescale).
+        let (p, start, quant) =
+            if let Some(p) = match_product::<f32>(model, id, |n| plain_einsum(n).map(|_| ()))? {
+                let start = OutletId::new(id, 0);
+                (p, start, None)
+            } else if let Some(q) = match_quantized(model, id)? {
+                let Quantized {
+                    product,
+                    x_scale,
+                    scale,
+                    end,
+                } = q;
+                let Product {
+                    x,
+                    input_shape,
+                    output_shape,
+                    rows,
+                    k,
+                    n,
+                    w,
+                } = product;
+                let p = Product {
+                    x,
+                    input_shape,
+                    output_shape,
+                    rows,
+                    k,
+                    n,
+                    w: Vec::new(),
+                };
+                (p, end, Some((w, x_scale, scale)))
+            } else {
+                continue;
+            };
         let rank = p.output_shape.len();
-        let mut out = OutletId::new(id, 0);
+        let mut out = start;
         let (mut bias, mut steps, mut residual) = (None, TVec::<Step>::new(), None);
         while let Some(inlet) = sole_consumer(model, out) {
             let next = model.node(inlet.node);
@@ -356,8 +524,36 @@ pub fn fused_linear(model: &mut TypedModel) -> TractResult<usize> {
             }
             out = OutletId::new(next.id, 0);
         }
-        let weights = LinearWeights::from_kn(&p.w, p.k, p.n, bias.as_deref())
-            .map_err(|e| format_err!("packing {}: {e}", model.node(id).name))?;
+        let packing = |e| format_err!("packing {}: {e}", model.node(id).name);
+        let (k, n) = (p.k, p.n);
+        let weights = match quant {
+            None => {
+                Weights::F32(LinearWeights::from_kn(&p.w, k, n, bias.as_deref()).map_err(packing)?)
+            }
+            // The integer kernels where the CPU has SIMD ones; elsewhere the f32 kernels on
+            // the same weights (`w · sw`, reported as `int8_kernel: none`) rather than a
+            // scalar integer loop several times slower than f32.
+            Some((w, x_scale, scale)) if int8.is_fast() => Weights::Int8(
+                QuantWeights::new(
+                    k,
+                    n,
+                    |kk, nn| w[kk * n + nn],
+                    x_scale,
+                    &scale,
+                    bias.as_deref(),
+                )
+                .map_err(packing)?,
+            ),
+            Some((w, x_scale, scale)) => Weights::F32(
+                LinearWeights::new(
+                    k,
+                    n,
+                    |kk, nn| w[kk * n + nn] as f32 * (scale[nn] * x_scale),
+                    bias.as_deref(),
+                )
+                .map_err(packing)?,
+            ),
+        };
         let op = NexoLinear {
             input_shape: p.input_shape,
             output_shape: p.output_shape,
@@ -378,6 +574,18 @@ pub fn fused_linear(model: &mut TypedModel) -> TractResult<usize> {
         fused += 1;
     }
     Ok(fused)
+}
+
+/// The `NexoLinear` nodes of `model` that run on integer kernels.
+pub fn int8_linears(model: &TypedModel) -> usize {
+    model
+        .nodes()
+        .iter()
+        .filter(|n| {
+            n.op_as::<NexoLinear>()
+                .is_some_and(|o| matches!(*o.weights, Weights::Int8(_)))
+        })
+        .count()
 }
 
 /// A layer norm chain `LayerNorm(last axis) [→ Mul(γ)] [→ Add(β)]` ending at `end`.

@@ -104,6 +104,9 @@ pub struct NetworkPlan {
     /// the layer norm before them into their prologue.
     pub fused_linear: usize,
     pub fused_layer_norm: usize,
+    /// Of them, the quantized products that run on integer kernels
+    /// ([`crate::kernels::linear_int8`]).
+    pub int8_linears: usize,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -288,6 +291,7 @@ impl Network {
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
         let (mut fused, mut prior, mut pointwise, mut linear) = (0, (0, None), 0, (0, 0));
+        let mut int8_linears = 0;
         if options.fused_attention
             || options.fused_prior
             || options.fused_conv
@@ -319,6 +323,7 @@ impl Network {
                 super::linear::fused_linear(&mut typed).map_err(tract_err(name, "linear pass"))?;
             linear.1 = super::linear::fused_layer_norm(&mut typed)
                 .map_err(tract_err(name, "layer norm pass"))?;
+            int8_linears = super::linear::int8_linears(&typed);
             crate::kernels::linear::prepare().map_err(|e| Error::Model {
                 path: name.into(),
                 reason: e.to_string(),
@@ -344,6 +349,7 @@ impl Network {
             fused_conv: pointwise,
             fused_linear: linear.0,
             fused_layer_norm: linear.1,
+            int8_linears,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

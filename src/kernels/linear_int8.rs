@@ -1,0 +1,578 @@
+//! The integer path of the linear layer: `y[m, n] = f32(Σ_k q(x[m, k]) · w[k, n]) · s[n]
+//! (+ b[n])`, with `q(x) = clamp(round_half_even(x · x_scale), −128, 127)` and w int8.
+//!
+//! This is what `python/quantize.py` writes and tract runs as `QuantizeLinear →
+//! MatMulInteger → Cast → Mul(sx·sw) → Add(b)`, as one pass over a row block: the
+//! activations are quantized while the tile is in L1 (no int8 tensor in memory, no
+//! standalone quantization node), the products accumulate exactly in i32, and the
+//! rescale and bias are the same two f32 roundings as tract's Mul and Add, so the result is
+//! bitwise tract's (the runtime's tests compare whole int8 networks).
+//!
+//! * **AVX-512 VNNI** (`vpdpbusd`: u8 × s8, four products into each i32 lane): the
+//!   activations are shifted to u8 (`q + 128`) and `128 · Σ_k w[k, n]` is taken off in the
+//!   epilogue — exact. 8 rows × 32 columns (16 accumulators).
+//! * **AVX2** (`vpmaddubsw` then `vpmaddwd`): `vpmaddubsw` adds two u8 × s8 products into
+//!   a *saturating* i16, so the u8 shift would overflow (255·127·2 > 32767). Instead the
+//!   sign of x moves onto w (`vpsignb`) and |x| ≤ 128 is the unsigned operand: a pair is at
+//!   most 128·127·2 = 32512, exact — when no weight is −128 (`quantize.py` clips to ±127;
+//!   a layer with a −128 weight runs the portable path, checked at load). 4 rows × 16
+//!   columns.
+//! * **Portable**: the same sums in i32 on any target (exact integers: every path gives
+//!   the same bits).
+
+use super::cpu::KernelPath;
+use super::linear::LinearError;
+use std::mem::MaybeUninit;
+
+/// Columns per packed panel.
+const PANEL: usize = 16;
+/// k values per i32 lane (what `vpdpbusd` and `vpmaddubsw`+`vpmaddwd` sum).
+const GROUP: usize = 4;
+/// Rows of the largest tile.
+pub(crate) const MAX_TILE_ROWS: usize = 8;
+/// Longest row (K) the quantized scratch of a tile holds.
+pub(crate) const MAX_K: usize = 4096;
+
+/// Which integer kernel a layer runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Int8Path {
+    Portable,
+    Avx2,
+    Avx512Vnni,
+}
+
+impl Int8Path {
+    /// The fastest integer kernel this CPU runs (`NEXO_AVX512=0` rules out AVX-512 as for
+    /// the f32 kernels).
+    pub fn detect() -> Int8Path {
+        match KernelPath::detect() {
+            KernelPath::Avx512 if vnni() => Int8Path::Avx512Vnni,
+            KernelPath::Avx512 | KernelPath::Avx2 => Int8Path::Avx2,
+            KernelPath::Scalar => Int8Path::Portable,
+        }
+    }
+
+    /// Whether this CPU runs the path.
+    pub fn supported(self) -> bool {
+        match self {
+            Int8Path::Portable => true,
+            Int8Path::Avx2 => super::cpu::uses_avx2(),
+            Int8Path::Avx512Vnni => super::cpu::uses_avx512() && vnni(),
+        }
+    }
+
+    /// The name the runtime reports (`int8_kernel`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Int8Path::Portable => "portable",
+            Int8Path::Avx2 => "avx2",
+            Int8Path::Avx512Vnni => "avx512-vnni",
+        }
+    }
+
+    /// Whether the path is SIMD (faster than the f32 kernels); the portable path is not.
+    pub fn is_fast(self) -> bool {
+        self != Int8Path::Portable
+    }
+
+    /// Rows of the path's register tile.
+    pub(crate) fn tile(self) -> usize {
+        match self {
+            Int8Path::Avx512Vnni => 8,
+            Int8Path::Avx2 => 4,
+            Int8Path::Portable => MAX_TILE_ROWS,
+        }
+    }
+}
+
+fn vnni() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// An int8 K × N weight matrix packed for the integer kernels, with the activation scale,
+/// the per-column rescale and the bias.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuantWeights {
+    k: usize,
+    n: usize,
+    /// Panel p, k-group g: 16 columns × 4 consecutive k,
+    /// `panels[((p·G + g)·16 + j)·4 + i] = w[4g + i, 16p + j]` (zero past K and N).
+    panels: Vec<i8>,
+    /// `128 · Σ_k w[k, n]` per column (padded to whole panels): the VNNI shift's correction.
+    shift: Vec<i32>,
+    /// Multiplier of x before rounding (tract's `QuantizeLinearI8::scale`, 1/sx).
+    x_scale: f32,
+    /// `sx · sw[n]` per column, padded.
+    scale: Vec<f32>,
+    bias: Option<Vec<f32>>,
+    /// Some weight is −128 (the AVX2 kernel's sign trick would overflow).
+    has_min: bool,
+}
+
+impl QuantWeights {
+    /// Packs `w(k, n)`; `x_scale` multiplies x before rounding, `scale` has N values.
+    pub fn new(
+        k: usize,
+        n: usize,
+        w: impl Fn(usize, usize) -> i8,
+        x_scale: f32,
+        scale: &[f32],
+        bias: Option<&[f32]>,
+    ) -> Result<QuantWeights, LinearError> {
+        if k == 0 || n == 0 {
+            return Err(LinearError("no rows or columns"));
+        }
+        if k > MAX_K {
+            return Err(LinearError("int8 rows longer than MAX_K"));
+        }
+        if scale.len() != n || bias.is_some_and(|b| b.len() != n) {
+            return Err(LinearError("scale or bias is not N values"));
+        }
+        if !(x_scale.is_finite() && x_scale > 0.0) {
+            return Err(LinearError("activation scale is not finite and positive"));
+        }
+        if scale.iter().any(|s| !s.is_finite()) {
+            return Err(LinearError("a weight scale is not finite"));
+        }
+        let (pn, g) = (n.div_ceil(PANEL), k.div_ceil(GROUP));
+        let mut panels = vec![0i8; pn * g * PANEL * GROUP];
+        let mut shift = vec![0i32; pn * PANEL];
+        let mut has_min = false;
+        for c in 0..n {
+            let (p, j) = (c / PANEL, c % PANEL);
+            let mut sum = 0i32;
+            for kk in 0..k {
+                let v = w(kk, c);
+                has_min |= v == i8::MIN;
+                sum += v as i32;
+                panels[((p * g + kk / GROUP) * PANEL + j) * GROUP + kk % GROUP] = v;
+            }
+            shift[c] = 128 * sum;
+        }
+        let pad = |v: &[f32]| {
+            let mut p = v.to_vec();
+            p.resize(pn * PANEL, 0.0);
+            p
+        };
+        Ok(QuantWeights {
+            k,
+            n,
+            panels,
+            shift,
+            x_scale,
+            scale: pad(scale),
+            bias: bias.map(pad),
+            has_min,
+        })
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    pub fn has_bias(&self) -> bool {
+        self.bias.is_some()
+    }
+
+    /// The weight at (k, n).
+    pub fn w(&self, k: usize, n: usize) -> i8 {
+        let g = self.k.div_ceil(GROUP);
+        self.panels[(((n / PANEL) * g + k / GROUP) * PANEL + n % PANEL) * GROUP + k % GROUP]
+    }
+
+    /// The real-valued weight the integer product stands for, `w · sw[n]` (`sw = s[n] ·
+    /// x_scale`): the f32 path of the same weights on a CPU without an integer kernel.
+    pub fn dequantized(&self, k: usize, n: usize) -> f32 {
+        self.w(k, n) as f32 * (self.scale[n] * self.x_scale)
+    }
+
+    /// The bias (N values) when the layer has one.
+    pub fn bias(&self) -> Option<&[f32]> {
+        self.bias.as_deref().map(|b| &b[..self.n])
+    }
+
+    /// The kernel this layer runs on `path`: the portable one when AVX2's sign trick does
+    /// not hold for its weights.
+    pub fn path_for(&self, path: Int8Path) -> Int8Path {
+        if path == Int8Path::Avx2 && self.has_min {
+            Int8Path::Portable
+        } else {
+            path
+        }
+    }
+}
+
+/// tract's `quantize_linear_f32_i8` with zero point 0.
+#[inline]
+pub fn quantize(x: f32, x_scale: f32) -> i8 {
+    (tract_onnx::tract_core::tract_data::prelude::round_ties_to_even(x * x_scale) as i32)
+        .clamp(i8::MIN as i32, i8::MAX as i32) as i8
+}
+
+/// A tile's quantized rows: R rows of K padded to whole groups (zeros past K), written
+/// before they are read (not zeroed: 32 KiB per tile would cost more than the tile).
+#[repr(C, align(64))]
+struct Quantized([MaybeUninit<i8>; MAX_TILE_ROWS * (MAX_K + GROUP)]);
+
+/// `out = f32(q(x) · w) · s (+ b)` for `m` rows of x (m × K) into out (m × N), tile by tile
+/// on `path` (unsupported paths fall back to the portable one). Allocates nothing.
+pub fn product(w: &QuantWeights, path: Int8Path, x: &[f32], m: usize, out: &mut [f32]) {
+    let path = w.path_for(if path.supported() {
+        path
+    } else {
+        Int8Path::Portable
+    });
+    let (k, n) = (w.k, w.n);
+    let kp = k.div_ceil(GROUP) * GROUP;
+    let tile = path.tile();
+    let mut q = Quantized([MaybeUninit::uninit(); MAX_TILE_ROWS * (MAX_K + GROUP)]);
+    for t0 in (0..m).step_by(tile) {
+        let tr = tile.min(m - t0);
+        let xt = &x[t0 * k..(t0 + tr) * k];
+        let qt = &mut q.0[..tr * kp];
+        quantize_rows(path, xt, k, kp, w.x_scale, qt);
+        // SAFETY: quantize_rows wrote all tr·kp bytes (k values and the zero padding of
+        // each row).
+        let qt = unsafe { &*(qt as *const [MaybeUninit<i8>] as *const [i8]) };
+        let o = &mut out[t0 * n..(t0 + tr) * n];
+        match path {
+            #[cfg(target_arch = "x86_64")]
+            Int8Path::Avx512Vnni => {
+                // SAFETY: the CPU has AVX-512F/BW/VNNI (`supported`); qt is tr ≤ 8 rows of
+                // kp bytes, o tr rows of N.
+                unsafe { vnni::rows(w, qt, kp, tr, o) }
+            }
+            #[cfg(target_arch = "x86_64")]
+            Int8Path::Avx2 => {
+                // SAFETY: the CPU has AVX2 (`supported`); no weight is −128 (`path_for`);
+                // qt is tr ≤ 4 rows of kp bytes, o tr rows of N.
+                unsafe { avx2::rows(w, qt, kp, tr, o) }
+            }
+            _ => portable_rows(w, qt, kp, tr, o),
+        }
+    }
+}
+
+/// Quantizes `rows` rows of K floats into rows of `kp` bytes (zero padded): signed q for
+/// every path (the VNNI kernel flips the sign bit itself).
+fn quantize_rows(
+    path: Int8Path,
+    x: &[f32],
+    k: usize,
+    kp: usize,
+    s: f32,
+    q: &mut [MaybeUninit<i8>],
+) {
+    for (xr, qr) in x.chunks_exact(k).zip(q.chunks_exact_mut(kp)) {
+        match path {
+            #[cfg(target_arch = "x86_64")]
+            Int8Path::Avx512Vnni | Int8Path::Avx2 => {
+                // SAFETY: both paths imply AVX2 on this CPU; xr has k floats, qr kp ≥ k bytes.
+                unsafe { avx2::quantize_row(xr, s, qr) }
+            }
+            _ => {
+                for (d, v) in qr.iter_mut().zip(xr) {
+                    d.write(quantize(*v, s));
+                }
+            }
+        }
+        qr[k..].iter_mut().for_each(|d| {
+            d.write(0);
+        });
+    }
+}
+
+/// The epilogue of one output: tract's Cast, Mul and Add.
+#[inline(always)]
+fn finish(acc: i32, w: &QuantWeights, c: usize) -> f32 {
+    let y = acc as f32 * w.scale[c];
+    match &w.bias {
+        Some(b) => y + b[c],
+        None => y,
+    }
+}
+
+fn portable_rows(w: &QuantWeights, q: &[i8], kp: usize, rows: usize, out: &mut [f32]) {
+    let (k, n) = (w.k, w.n);
+    for r in 0..rows {
+        let qr = &q[r * kp..r * kp + k];
+        for c in 0..n {
+            let acc: i32 = qr
+                .iter()
+                .enumerate()
+                .map(|(kk, v)| *v as i32 * w.w(kk, c) as i32)
+                .sum();
+            out[r * n + c] = finish(acc, w, c);
+        }
+    }
+}
+
+/// Writes an R × 16 block of i32 accumulators (`acc[r][j]`, column p·16 + j) through the
+/// epilogue into columns p·16 .. p·16 + cols of `out`.
+#[inline(always)]
+fn store_block<const R: usize>(
+    w: &QuantWeights,
+    acc: &[[i32; PANEL]; R],
+    p: usize,
+    cols: usize,
+    out: &mut [f32],
+) {
+    let n = w.n;
+    for (r, a) in acc.iter().enumerate() {
+        for (j, v) in a.iter().enumerate().take(cols) {
+            out[r * n + p * PANEL + j] = finish(*v, w, p * PANEL + j);
+        }
+    }
+}
+
+/// Expands `$tile::<R>(args)` for the runtime row count `$rows` in the listed values.
+macro_rules! with_rows {
+    ($rows:expr, $tile:ident, $args:tt, [$($r:literal),*]) => {
+        match $rows {
+            $($r => $tile::<$r> $args,)*
+            _ => {}
+        }
+    };
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// q = clamp(round_half_even(x · s)) for one row, 8 at a time. tract rounds with the
+    /// `x + 2²³ − 2²³` trick, which is round-half-even under the default rounding mode —
+    /// what `vcvtps2dq` does; the clamp happens in f32 first (so that out-of-range values
+    /// do not wrap to i32::MIN) and NaN becomes 0 as Rust's `as i32` makes it.
+    ///
+    /// # Safety
+    /// AVX2 present; `q.len() ≥ x.len()`.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn quantize_row(x: &[f32], s: f32, q: &mut [MaybeUninit<i8>]) {
+        let k = x.len();
+        let full = k / 8 * 8;
+        // SAFETY: loads read x[i..i + 8] with i + 8 ≤ full ≤ k; stores write 8 bytes of q
+        // at i + 8 ≤ k ≤ q.len().
+        unsafe {
+            let sv = _mm256_set1_ps(s);
+            let (lo, hi) = (_mm256_set1_ps(-128.0), _mm256_set1_ps(127.0));
+            for i in (0..full).step_by(8) {
+                let v = _mm256_mul_ps(_mm256_loadu_ps(x.as_ptr().add(i)), sv);
+                let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(v, v);
+                let v = _mm256_andnot_ps(nan, _mm256_min_ps(_mm256_max_ps(v, lo), hi));
+                let i32s = _mm256_cvtps_epi32(v);
+                // 8 × i32 → 8 × i8 (values already in range: the packs do not saturate).
+                let w16 = _mm256_packs_epi32(i32s, i32s);
+                let w16 = _mm256_permute4x64_epi64::<0b1000>(w16);
+                let b8 = _mm256_packs_epi16(w16, w16);
+                let lo64 = _mm_cvtsi128_si64(_mm256_castsi256_si128(b8));
+                std::ptr::write_unaligned(q.as_mut_ptr().add(i) as *mut i64, lo64);
+            }
+        }
+        for i in full..k {
+            q[i].write(quantize(x[i], s));
+        }
+    }
+
+    /// R rows × one panel (16 columns): `Σ |x|·(w·sign x)` in pairs (exact: |x| ≤ 128,
+    /// |w| ≤ 127), then pairs of pairs into i32.
+    ///
+    /// # Safety
+    /// AVX2 present; q holds R rows of kp bytes; panel p exists; no weight is −128.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn tile<const R: usize>(
+        w: &QuantWeights,
+        q: *const i8,
+        kp: usize,
+        p: usize,
+        out: &mut [f32],
+        cols: usize,
+    ) {
+        let g = kp / GROUP;
+        // SAFETY: every pointer stays inside the buffers of the contract.
+        unsafe {
+            let base = w.panels.as_ptr().add(p * g * PANEL * GROUP);
+            let ones = _mm256_set1_epi16(1);
+            let mut acc = [[_mm256_setzero_si256(); 2]; R];
+            for gg in 0..g {
+                let w0 = _mm256_loadu_si256(base.add(gg * PANEL * GROUP) as *const __m256i);
+                let w1 = _mm256_loadu_si256(base.add(gg * PANEL * GROUP + 32) as *const __m256i);
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm256_set1_epi32(std::ptr::read_unaligned(
+                        q.add(r * kp + gg * GROUP) as *const i32,
+                    ));
+                    let ax = _mm256_abs_epi8(xv);
+                    let p0 = _mm256_maddubs_epi16(ax, _mm256_sign_epi8(w0, xv));
+                    let p1 = _mm256_maddubs_epi16(ax, _mm256_sign_epi8(w1, xv));
+                    a[0] = _mm256_add_epi32(a[0], _mm256_madd_epi16(p0, ones));
+                    a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(p1, ones));
+                }
+            }
+            let mut block = [[0i32; PANEL]; R];
+            for (b, a) in block.iter_mut().zip(acc.iter()) {
+                _mm256_storeu_si256(b.as_mut_ptr() as *mut __m256i, a[0]);
+                _mm256_storeu_si256(b.as_mut_ptr().add(8) as *mut __m256i, a[1]);
+            }
+            store_block::<R>(w, &block, p, cols, out);
+        }
+    }
+
+    /// All panels of `rows` (≤ 4) rows.
+    ///
+    /// # Safety
+    /// AVX2 present; q is rows × kp bytes, out rows × N; no weight is −128.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn rows(w: &QuantWeights, q: &[i8], kp: usize, rows: usize, out: &mut [f32]) {
+        let qp = q.as_ptr();
+        for p in 0..w.n.div_ceil(PANEL) {
+            let cols = (w.n - p * PANEL).min(PANEL);
+            // SAFETY: rows ≤ 4 rows of q and out; panel p exists.
+            unsafe {
+                with_rows!(rows, tile, (w, qp, kp, p, out, cols), [1, 2, 3, 4]);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod vnni {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// R rows × two panels (32 columns) from panel p, or one when `TWO` is false:
+    /// `Σ (q + 128)·w` by `vpdpbusd`, then `− 128·Σw`.
+    ///
+    /// # Safety
+    /// AVX-512F/BW/VNNI present; q holds R rows of kp bytes; panels p (and p + 1) exist.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile<const R: usize, const TWO: bool>(
+        w: &QuantWeights,
+        q: *const i8,
+        kp: usize,
+        p: usize,
+        out: &mut [f32],
+        cols: usize,
+    ) {
+        let g = kp / GROUP;
+        // SAFETY: every pointer stays inside the buffers of the contract.
+        unsafe {
+            let b0 = w.panels.as_ptr().add(p * g * PANEL * GROUP);
+            let b1 = if TWO { b0.add(g * PANEL * GROUP) } else { b0 };
+            let flip = _mm512_set1_epi32(0x8080_8080u32 as i32);
+            let mut acc = [[_mm512_setzero_si512(); 2]; R];
+            for gg in 0..g {
+                let w0 = _mm512_loadu_si512(b0.add(gg * PANEL * GROUP) as *const _);
+                let w1 = _mm512_loadu_si512(b1.add(gg * PANEL * GROUP) as *const _);
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm512_set1_epi32(std::ptr::read_unaligned(
+                        q.add(r * kp + gg * GROUP) as *const i32,
+                    ));
+                    let u = _mm512_xor_si512(xv, flip);
+                    a[0] = _mm512_dpbusd_epi32(a[0], u, w0);
+                    if TWO {
+                        a[1] = _mm512_dpbusd_epi32(a[1], u, w1);
+                    }
+                }
+            }
+            let s0 = _mm512_loadu_si512(w.shift.as_ptr().add(p * PANEL) as *const _);
+            let s1 = if TWO {
+                _mm512_loadu_si512(w.shift.as_ptr().add((p + 1) * PANEL) as *const _)
+            } else {
+                s0
+            };
+            let mut block = [[0i32; PANEL]; R];
+            let mut block1 = [[0i32; PANEL]; R];
+            for ((b, b1), a) in block.iter_mut().zip(block1.iter_mut()).zip(acc.iter()) {
+                _mm512_storeu_si512(b.as_mut_ptr() as *mut _, _mm512_sub_epi32(a[0], s0));
+                if TWO {
+                    _mm512_storeu_si512(b1.as_mut_ptr() as *mut _, _mm512_sub_epi32(a[1], s1));
+                }
+            }
+            store_block::<R>(w, &block, p, cols.min(PANEL), out);
+            if TWO {
+                store_block::<R>(w, &block1, p + 1, cols - PANEL, out);
+            }
+        }
+    }
+
+    /// All panels of `rows` (≤ 8) rows, two at a time.
+    ///
+    /// # Safety
+    /// AVX-512F/BW/VNNI present; q is rows × kp bytes, out rows × N.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub(super) unsafe fn rows(w: &QuantWeights, q: &[i8], kp: usize, rows: usize, out: &mut [f32]) {
+        let qp = q.as_ptr();
+        let pn = w.n.div_ceil(PANEL);
+        let mut p = 0;
+        while p < pn {
+            let cols = (w.n - p * PANEL).min(2 * PANEL);
+            // SAFETY: rows ≤ 8 rows of q and out; panels p (and p + 1 when two) exist.
+            unsafe {
+                if p + 1 < pn {
+                    with_rows!(
+                        rows,
+                        tile2,
+                        (w, qp, kp, p, out, cols),
+                        [1, 2, 3, 4, 5, 6, 7, 8]
+                    );
+                    p += 2;
+                } else {
+                    with_rows!(
+                        rows,
+                        tile1,
+                        (w, qp, kp, p, out, cols),
+                        [1, 2, 3, 4, 5, 6, 7, 8]
+                    );
+                    p += 1;
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile2<const R: usize>(
+        w: &QuantWeights,
+        q: *const i8,
+        kp: usize,
+        p: usize,
+        out: &mut [f32],
+        cols: usize,
+    ) {
+        // SAFETY: as for `tile` with two panels.
+        unsafe { tile::<R, true>(w, q, kp, p, out, cols) }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile1<const R: usize>(
+        w: &QuantWeights,
+        q: *const i8,
+        kp: usize,
+        p: usize,
+        out: &mut [f32],
+        cols: usize,
+    ) {
+        // SAFETY: as for `tile` with one panel.
+        unsafe { tile::<R, false>(w, q, kp, p, out, cols) }
+    }
+}
+
+/// The paths this CPU runs: what tests compare bitwise.
+pub fn paths() -> Vec<Int8Path> {
+    [Int8Path::Portable, Int8Path::Avx2, Int8Path::Avx512Vnni]
+        .into_iter()
+        .filter(|p| p.supported())
+        .collect()
+}

@@ -1,0 +1,255 @@
+//! The integer path of `NexoLinear`. The kernel on every path this CPU runs against an
+//! exact reference (i64 sums, then tract's f32 rescale and bias) on odd shapes, at the
+//! worst case of the AVX2 kernel's i16 pairs, with NaN and infinities in x and with −128
+//! weights; the whole int8 network bitwise equal with and without the op at one and two
+//! threads; refusals of scales that are not finite and positive.
+
+mod common;
+
+use nexo::kernels::linear_int8::{self, paths, quantize, Int8Path, QuantWeights};
+use nexo::kernels::workers::Workers;
+use nexo::model::{Network, PlanOptions, EMBEDDED_INT8};
+
+fn rng(seed: u64) -> impl FnMut() -> u64 {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        s
+    }
+}
+
+/// The reference: q by the scalar formula, exact sums in i64, then `f32(acc) · s + b`.
+fn reference(
+    x: &[f32],
+    w: &[i8],
+    k: usize,
+    n: usize,
+    xs: f32,
+    s: &[f32],
+    b: Option<&[f32]>,
+) -> Vec<f32> {
+    let m = x.len() / k;
+    let mut out = vec![0f32; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let acc: i64 = (0..k)
+                .map(|kk| quantize(x[r * k + kk], xs) as i64 * w[kk * n + c] as i64)
+                .sum();
+            let acc = i32::try_from(acc).unwrap();
+            let y = acc as f32 * s[c];
+            out[r * n + c] = match b {
+                Some(b) => y + b[c],
+                None => y,
+            };
+        }
+    }
+    out
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+fn check(m: usize, k: usize, n: usize, x: &[f32], w: &[i8], xs: f32, bias: bool) {
+    let mut next = rng((m * 31 + k * 7 + n) as u64);
+    let s: Vec<f32> = (0..n)
+        .map(|_| 1e-4 * (1.0 + (next() % 1000) as f32 / 100.0))
+        .collect();
+    let b: Vec<f32> = (0..n)
+        .map(|_| (next() % 2001) as f32 / 1000.0 - 1.0)
+        .collect();
+    let b = bias.then_some(&b[..]);
+    let q = QuantWeights::new(k, n, |kk, nn| w[kk * n + nn], xs, &s, b).unwrap();
+    let want = reference(x, w, k, n, xs, &s, b);
+    for path in paths() {
+        let mut out = vec![f32::NAN; m * n];
+        linear_int8::product(&q, path, x, m, &mut out);
+        assert_eq!(
+            bits(&out),
+            bits(&want),
+            "{path:?} m {m} k {k} n {n} bias {bias}"
+        );
+    }
+}
+
+#[test]
+fn every_path_equals_the_exact_reference_on_odd_shapes() {
+    eprintln!(
+        "int8 paths here: {:?} (detected {:?})",
+        paths(),
+        Int8Path::detect()
+    );
+    for &(m, k, n) in &[
+        (1, 1, 1),
+        (3, 3, 5),
+        (5, 4, 16),
+        (7, 67, 17),
+        (13, 64, 33),
+        (9, 129, 47),
+        (24, 256, 64),
+        (11, 96, 100),
+    ] {
+        let mut next = rng((m + k + n) as u64);
+        let x: Vec<f32> = (0..m * k)
+            .map(|_| (next() % 20001) as f32 / 1000.0 - 10.0)
+            .collect();
+        let w: Vec<i8> = (0..k * n)
+            .map(|_| ((next() % 255) as i32 - 127) as i8)
+            .collect();
+        check(m, k, n, &x, &w, 12.7, true);
+        check(m, k, n, &x, &w, 12.7, false);
+    }
+}
+
+/// Every x at −128 (and at +127) against weights all at ±127, at the longest rows: the
+/// AVX2 kernel's i16 pairs at their largest (128·127·2 = 32512), the i32 sums at ±66 M.
+#[test]
+fn worst_case_magnitudes_are_exact() {
+    let (m, k, n) = (9, 4096, 33);
+    for (xv, wv) in [(-1e9f32, 127i8), (-1e9, -127), (1e9, 127), (1e9, -127)] {
+        let x = vec![xv; m * k];
+        let w = vec![wv; k * n];
+        check(m, k, n, &x, &w, 1.0, true);
+    }
+    // Alternating signs in x and w.
+    let x: Vec<f32> = (0..m * 64)
+        .map(|i| if i % 2 == 0 { -200.0 } else { 200.0 })
+        .collect();
+    let w: Vec<i8> = (0..64 * n)
+        .map(|i| if i % 3 == 0 { -127 } else { 127 })
+        .collect();
+    check(m, 64, n, &x, &w, 1.0, false);
+}
+
+/// NaN quantizes to 0 and ±∞ to the bounds, as tract's QuantizeLinear does; the SIMD
+/// quantization agrees with the scalar formula on every kind of value (ties included).
+#[test]
+fn special_values_and_ties_quantize_as_tract_does() {
+    assert_eq!(quantize(f32::NAN, 1.0), 0);
+    assert_eq!(quantize(f32::INFINITY, 1.0), 127);
+    assert_eq!(quantize(f32::NEG_INFINITY, 1.0), -128);
+    assert_eq!(quantize(2.5, 1.0), 2);
+    assert_eq!(quantize(-2.5, 1.0), -2);
+    assert_eq!(quantize(3.5, 1.0), 4);
+    let (m, k, n) = (5, 19, 18);
+    let specials = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        0.5,
+        -0.5,
+        1.5,
+        -1.5,
+        126.5,
+        127.5,
+        -127.5,
+        -128.5,
+        1e30,
+        -1e30,
+        0.0,
+        -0.0,
+        1e-40,
+    ];
+    let x: Vec<f32> = (0..m * k).map(|i| specials[i % specials.len()]).collect();
+    let w: Vec<i8> = (0..k * n).map(|i| ((i * 37) % 255) as i8).collect();
+    check(m, k, n, &x, &w, 1.0, true);
+}
+
+/// A layer with a −128 weight: the AVX2 kernel's sign trick does not hold for it, so it
+/// runs the portable path there — still exact.
+#[test]
+fn minus_128_weights_stay_exact() {
+    let (m, k, n) = (6, 40, 20);
+    let mut next = rng(5);
+    let x: Vec<f32> = (0..m * k)
+        .map(|_| (next() % 2001) as f32 / 10.0 - 100.0)
+        .collect();
+    let w: Vec<i8> = (0..k * n)
+        .map(|i| {
+            if i % 5 == 0 {
+                -128
+            } else {
+                (next() % 256) as u8 as i8
+            }
+        })
+        .collect();
+    check(m, k, n, &x, &w, 1.0, true);
+    let q = QuantWeights::new(k, n, |kk, nn| w[kk * n + nn], 1.0, &vec![1.0; n], None).unwrap();
+    assert_eq!(q.path_for(Int8Path::Avx2), Int8Path::Portable);
+    assert_eq!(q.path_for(Int8Path::Avx512Vnni), Int8Path::Avx512Vnni);
+}
+
+#[test]
+fn refuses_bad_scales_and_shapes() {
+    let w = |_: usize, _: usize| 1i8;
+    for xs in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+        assert!(
+            QuantWeights::new(2, 2, w, xs, &[1.0, 1.0], None).is_err(),
+            "x scale {xs}"
+        );
+    }
+    assert!(QuantWeights::new(2, 2, w, 1.0, &[1.0, f32::NAN], None).is_err());
+    assert!(QuantWeights::new(2, 2, w, 1.0, &[1.0], None).is_err());
+    assert!(QuantWeights::new(2, 2, w, 1.0, &[1.0, 1.0], Some(&[0.0])).is_err());
+    assert!(QuantWeights::new(0, 2, w, 1.0, &[1.0, 1.0], None).is_err());
+    assert!(QuantWeights::new(4097, 2, w, 1.0, &[1.0, 1.0], None).is_err());
+}
+
+/// The shipped int8 network: every quantized product of `python/quantize.py` on the integer
+/// kernels (or on the f32 kernels of the same weights where the CPU has no SIMD integer
+/// path), bitwise the same output as tract's own graph with integer kernels, at one and two
+/// threads.
+#[test]
+fn whole_int8_network_is_bitwise_tracts_and_thread_count_independent() {
+    if EMBEDDED_INT8.is_empty() {
+        eprintln!("no embedded int8 model in this build");
+        return;
+    }
+    let net = Network::decode("nexo-small-int8.onnx", EMBEDDED_INT8).unwrap();
+    let inputs = common::network_inputs(&net);
+    let run = |fused_linear: bool, threads: usize| {
+        let options = PlanOptions {
+            fused_linear,
+            ..Default::default()
+        };
+        let mut plan = net.plan_with(2, None, &options).unwrap();
+        let pool =
+            Workers::start(threads, nexo::kernels::workers::DEFAULT_SPIN, |_| Ok(())).unwrap();
+        let out = pool.enter(|| plan.state.run(inputs.clone())).unwrap();
+        (
+            plan.fused_linear,
+            plan.int8_linears,
+            bits(&common::f32s(&out[0])),
+            bits(&common::f32s(&out[1])),
+        )
+    };
+    let (n0, i0, d0, c0) = run(false, 1);
+    let (n1, i1, d1, c1) = run(true, 1);
+    let (n2, i2, d2, c2) = run(true, 2);
+    eprintln!(
+        "fused {n1} linears, {i1} on the {:?} integer kernel",
+        Int8Path::detect()
+    );
+    assert_eq!((n0, i0), (0, 0));
+    assert_eq!((n1, i1), (n2, i2));
+    // tract splits the fused q/k/v products (and two more) into one EinSum per output
+    // slice: quantize.py's 44 quantized MatMuls are 62 products, every one of them taken
+    // (on the f32 kernels of the same weights where the CPU has no SIMD integer path);
+    // 12 of the f32 ones too.
+    assert_eq!(n1, 74, "linears taken");
+    if Int8Path::detect().is_fast() {
+        assert_eq!(i1, 62, "quantized linears on integer kernels");
+        assert!(
+            d0 == d1 && c0 == c1,
+            "the integer NexoLinear changed the int8 network's output"
+        );
+    } else {
+        assert_eq!(i1, 0);
+    }
+    assert!(
+        d1 == d2 && c1 == c2,
+        "two threads changed the network's output"
+    );
+}
