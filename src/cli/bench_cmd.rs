@@ -460,6 +460,8 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "fused_conv_nodes": info.fused_conv_nodes,
         "fused_linear_nodes": info.fused_linear_nodes,
         "fused_layer_norm_nodes": info.fused_layer_norm_nodes,
+        "int8_linears": info.int8_linears,
+        "int8_kernel": info.int8_kernel,
         "tract_x86_kind": std::env::var("TRACT_X86_KIND").unwrap_or_else(|_| "auto".into()),
         "pool_reserved_mib": info.pool_reserved >> 20,
         "wall_s": wall,
@@ -593,6 +595,18 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
         j["threads"],
         j["frames"]
     );
+    if j["precision"].as_str() == Some("int8") {
+        match j["int8_linears"].as_u64() {
+            Some(n) if n > 0 => println!(
+                "int8: {n} quantized products on the {} integer kernel",
+                j["int8_kernel"].as_str().unwrap_or("")
+            ),
+            _ => println!(
+                "int8: no SIMD integer kernel on this CPU (or NEXO_FUSED_LINEAR=0): the \
+                 quantized products run the f32 kernels on the int8 weights"
+            ),
+        }
+    }
     println!(
         "{:<12} {:>9} {:>9} {:>9} {:>9}",
         "stage", "p50 ms", "p99 ms", "p99.9 ms", "max ms"

@@ -274,12 +274,19 @@ fn quantize_rows(
     s: f32,
     q: &mut [MaybeUninit<i8>],
 ) {
+    // VNNI reads u8 = q + 128 (the sign bit flipped; its zero padding then reads 128,
+    // against zero weights).
+    let flip = if path == Int8Path::Avx512Vnni {
+        0x80u8
+    } else {
+        0
+    };
     for (xr, qr) in x.chunks_exact(k).zip(q.chunks_exact_mut(kp)) {
         match path {
             #[cfg(target_arch = "x86_64")]
             Int8Path::Avx512Vnni | Int8Path::Avx2 => {
                 // SAFETY: both paths imply AVX2 on this CPU; xr has k floats, qr kp ≥ k bytes.
-                unsafe { avx2::quantize_row(xr, s, qr) }
+                unsafe { avx2::quantize_row(xr, s, qr, flip) }
             }
             _ => {
                 for (d, v) in qr.iter_mut().zip(xr) {
@@ -288,7 +295,7 @@ fn quantize_rows(
             }
         }
         qr[k..].iter_mut().for_each(|d| {
-            d.write(0);
+            d.write(flip as i8);
         });
     }
 }
@@ -318,24 +325,6 @@ fn portable_rows(w: &QuantWeights, q: &[i8], kp: usize, rows: usize, out: &mut [
     }
 }
 
-/// Writes an R × 16 block of i32 accumulators (`acc[r][j]`, column p·16 + j) through the
-/// epilogue into columns p·16 .. p·16 + cols of `out`.
-#[inline(always)]
-fn store_block<const R: usize>(
-    w: &QuantWeights,
-    acc: &[[i32; PANEL]; R],
-    p: usize,
-    cols: usize,
-    out: &mut [f32],
-) {
-    let n = w.n;
-    for (r, a) in acc.iter().enumerate() {
-        for (j, v) in a.iter().enumerate().take(cols) {
-            out[r * n + p * PANEL + j] = finish(*v, w, p * PANEL + j);
-        }
-    }
-}
-
 /// Expands `$tile::<R>(args)` for the runtime row count `$rows` in the listed values.
 macro_rules! with_rows {
     ($rows:expr, $tile:ident, $args:tt, [$($r:literal),*]) => {
@@ -359,7 +348,7 @@ mod avx2 {
     /// # Safety
     /// AVX2 present; `q.len() ≥ x.len()`.
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn quantize_row(x: &[f32], s: f32, q: &mut [MaybeUninit<i8>]) {
+    pub(super) unsafe fn quantize_row(x: &[f32], s: f32, q: &mut [MaybeUninit<i8>], flip: u8) {
         let k = x.len();
         let full = k / 8 * 8;
         // SAFETY: loads read x[i..i + 8] with i + 8 ≤ full ≤ k; stores write 8 bytes of q
@@ -376,12 +365,13 @@ mod avx2 {
                 let w16 = _mm256_packs_epi32(i32s, i32s);
                 let w16 = _mm256_permute4x64_epi64::<0b1000>(w16);
                 let b8 = _mm256_packs_epi16(w16, w16);
-                let lo64 = _mm_cvtsi128_si64(_mm256_castsi256_si128(b8));
+                let lo64 =
+                    _mm_cvtsi128_si64(_mm256_castsi256_si128(b8)) ^ i64::from_ne_bytes([flip; 8]);
                 std::ptr::write_unaligned(q.as_mut_ptr().add(i) as *mut i64, lo64);
             }
         }
         for i in full..k {
-            q[i].write(quantize(x[i], s));
+            q[i].write((quantize(x[i], s) as u8 ^ flip) as i8);
         }
     }
 
@@ -420,12 +410,34 @@ mod avx2 {
                     a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(p1, ones));
                 }
             }
-            let mut block = [[0i32; PANEL]; R];
-            for (b, a) in block.iter_mut().zip(acc.iter()) {
-                _mm256_storeu_si256(b.as_mut_ptr() as *mut __m256i, a[0]);
-                _mm256_storeu_si256(b.as_mut_ptr().add(8) as *mut __m256i, a[1]);
+            // Epilogue in registers: tract's Cast, Mul and Add.
+            let (n, c0) = (w.n, p * PANEL);
+            let s0 = _mm256_loadu_ps(w.scale.as_ptr().add(c0));
+            let s1 = _mm256_loadu_ps(w.scale.as_ptr().add(c0 + 8));
+            let b = w.bias.as_ref().map(|b| {
+                (
+                    _mm256_loadu_ps(b.as_ptr().add(c0)),
+                    _mm256_loadu_ps(b.as_ptr().add(c0 + 8)),
+                )
+            });
+            for (r, a) in acc.iter().enumerate() {
+                let mut y0 = _mm256_mul_ps(_mm256_cvtepi32_ps(a[0]), s0);
+                let mut y1 = _mm256_mul_ps(_mm256_cvtepi32_ps(a[1]), s1);
+                if let Some((b0, b1)) = b {
+                    y0 = _mm256_add_ps(y0, b0);
+                    y1 = _mm256_add_ps(y1, b1);
+                }
+                let dst = out.as_mut_ptr().add(r * n + c0);
+                if cols == PANEL {
+                    _mm256_storeu_ps(dst, y0);
+                    _mm256_storeu_ps(dst.add(8), y1);
+                } else {
+                    let mut tmp = [0f32; PANEL];
+                    _mm256_storeu_ps(tmp.as_mut_ptr(), y0);
+                    _mm256_storeu_ps(tmp.as_mut_ptr().add(8), y1);
+                    std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, cols);
+                }
             }
-            store_block::<R>(w, &block, p, cols, out);
         }
     }
 
@@ -452,10 +464,12 @@ mod vnni {
     use std::arch::x86_64::*;
 
     /// R rows × two panels (32 columns) from panel p, or one when `TWO` is false:
-    /// `Σ (q + 128)·w` by `vpdpbusd`, then `− 128·Σw`.
+    /// `Σ (q + 128)·w` by `vpdpbusd` (q holds q + 128 as u8: `quantize_rows` flipped the
+    /// sign bits), then `− 128·Σw`.
     ///
     /// # Safety
-    /// AVX-512F/BW/VNNI present; q holds R rows of kp bytes; panels p (and p + 1) exist.
+    /// AVX-512F/BW/VNNI present; q holds R rows of kp bytes; panels p (and p + 1) exist;
+    /// `out` holds R rows of N floats.
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     unsafe fn tile<const R: usize, const TWO: bool>(
@@ -471,7 +485,6 @@ mod vnni {
         unsafe {
             let b0 = w.panels.as_ptr().add(p * g * PANEL * GROUP);
             let b1 = if TWO { b0.add(g * PANEL * GROUP) } else { b0 };
-            let flip = _mm512_set1_epi32(0x8080_8080u32 as i32);
             let mut acc = [[_mm512_setzero_si512(); 2]; R];
             for gg in 0..g {
                 let w0 = _mm512_loadu_si512(b0.add(gg * PANEL * GROUP) as *const _);
@@ -480,30 +493,35 @@ mod vnni {
                     let xv = _mm512_set1_epi32(std::ptr::read_unaligned(
                         q.add(r * kp + gg * GROUP) as *const i32,
                     ));
-                    let u = _mm512_xor_si512(xv, flip);
-                    a[0] = _mm512_dpbusd_epi32(a[0], u, w0);
+                    a[0] = _mm512_dpbusd_epi32(a[0], xv, w0);
                     if TWO {
-                        a[1] = _mm512_dpbusd_epi32(a[1], u, w1);
+                        a[1] = _mm512_dpbusd_epi32(a[1], xv, w1);
                     }
                 }
             }
-            let s0 = _mm512_loadu_si512(w.shift.as_ptr().add(p * PANEL) as *const _);
-            let s1 = if TWO {
-                _mm512_loadu_si512(w.shift.as_ptr().add((p + 1) * PANEL) as *const _)
-            } else {
-                s0
-            };
-            let mut block = [[0i32; PANEL]; R];
-            let mut block1 = [[0i32; PANEL]; R];
-            for ((b, b1), a) in block.iter_mut().zip(block1.iter_mut()).zip(acc.iter()) {
-                _mm512_storeu_si512(b.as_mut_ptr() as *mut _, _mm512_sub_epi32(a[0], s0));
-                if TWO {
-                    _mm512_storeu_si512(b1.as_mut_ptr() as *mut _, _mm512_sub_epi32(a[1], s1));
+            // Epilogue in registers: − 128·Σw, then tract's Cast, Mul and Add.
+            let n = w.n;
+            let bias = w.bias.as_ref().map(|b| b.as_ptr());
+            for half in 0..(1 + TWO as usize) {
+                let pp = p + half;
+                let c0 = pp * PANEL;
+                let left = cols - half * PANEL;
+                let mask: __mmask16 = if left >= PANEL {
+                    0xffff
+                } else {
+                    (1u16 << left) - 1
+                };
+                let shift = _mm512_loadu_si512(w.shift.as_ptr().add(c0) as *const _);
+                let scale = _mm512_loadu_ps(w.scale.as_ptr().add(c0));
+                let b = bias.map(|b| _mm512_loadu_ps(b.add(c0)));
+                for (r, a) in acc.iter().enumerate() {
+                    let y = _mm512_cvtepi32_ps(_mm512_sub_epi32(a[half], shift));
+                    let mut y = _mm512_mul_ps(y, scale);
+                    if let Some(b) = b {
+                        y = _mm512_add_ps(y, b);
+                    }
+                    _mm512_mask_storeu_ps(out.as_mut_ptr().add(r * n + c0), mask, y);
                 }
-            }
-            store_block::<R>(w, &block, p, cols.min(PANEL), out);
-            if TWO {
-                store_block::<R>(w, &block1, p + 1, cols - PANEL, out);
             }
         }
     }

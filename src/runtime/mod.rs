@@ -57,6 +57,12 @@ pub struct RuntimeInfo {
     /// is off), and how many of them also run the layer norm before them.
     pub fused_linear_nodes: usize,
     pub fused_layer_norm_nodes: usize,
+    /// Of the `NexoLinear` nodes, the quantized products of an int8 model that run on
+    /// integer kernels, and which kernel (`avx512-vnni`, `avx2`; `none` when there are none:
+    /// an f32 model, or a CPU without a SIMD integer path, where the quantized products run
+    /// the f32 kernels on the same weights instead of a scalar integer loop).
+    pub int8_linears: usize,
+    pub int8_kernel: &'static str,
     /// The SIMD build nexo's kernels run (chosen at run time for this CPU).
     pub kernel_path: cpu::KernelPath,
     /// Cores the frame's threads are pinned to (entry t: thread t; empty: none).
@@ -271,6 +277,8 @@ impl Runtime {
             fused_prior_nodes: 0,
             fused_conv_nodes: 0,
             fused_linear_nodes: 0,
+            int8_linears: 0,
+            int8_kernel: "none",
             fused_layer_norm_nodes: 0,
             kernel_path: cpu::KernelPath::detect(),
             pin: config.pin.clone(),
@@ -310,6 +318,10 @@ impl Runtime {
             rt.info.fused_conv_nodes = p.fused_conv;
             rt.info.fused_linear_nodes = p.fused_linear;
             rt.info.fused_layer_norm_nodes = p.fused_layer_norm;
+            rt.info.int8_linears = p.int8_linears;
+            if p.int8_linears > 0 {
+                rt.info.int8_kernel = crate::kernels::linear_int8::Int8Path::detect().name();
+            }
         }
         rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(rt)
