@@ -9,6 +9,7 @@ mod common;
 use nexo::kernels::linear_int8::{self, paths, quantize, Int8Path, QuantWeights};
 use nexo::kernels::workers::Workers;
 use nexo::model::{Network, PlanOptions, EMBEDDED_INT8};
+use tract_onnx::prelude::*;
 
 fn rng(seed: u64) -> impl FnMut() -> u64 {
     let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
@@ -251,5 +252,65 @@ fn whole_int8_network_is_bitwise_tracts_and_thread_count_independent() {
     assert!(
         d1 == d2 && c1 == c2,
         "two threads changed the network's output"
+    );
+}
+
+/// An int8 model whose quantization scale is zero, negative, NaN, infinite or missing, or
+/// whose zero point is not int8/uint8: a contract error at load naming the tensor.
+#[test]
+fn bad_quantization_parameters_are_contract_errors_naming_the_tensor() {
+    use nexo::Error;
+    if EMBEDDED_INT8.is_empty() {
+        return;
+    }
+    let parse = || {
+        tract_onnx::onnx()
+            .proto_model_for_read(&mut &EMBEDDED_INT8[..])
+            .unwrap()
+    };
+    let edit = |f: &dyn Fn(&mut tract_onnx::pb::GraphProto)| {
+        let mut proto = parse();
+        f(proto.graph.as_mut().unwrap());
+        Network::from_proto("edited-int8.onnx", proto)
+    };
+    assert!(edit(&|_| {}).is_ok(), "the unedited model loads");
+    let set_scale = |v: f32| {
+        move |g: &mut tract_onnx::pb::GraphProto| {
+            let t = g
+                .initializer
+                .iter_mut()
+                .find(|t| t.name == "q0_sx")
+                .unwrap();
+            t.float_data.clear();
+            t.raw_data = v.to_le_bytes().to_vec();
+        }
+    };
+    for v in [0.0f32, -0.01, f32::NAN, f32::INFINITY] {
+        match edit(&set_scale(v)) {
+            Err(Error::Contract { what, .. }) => {
+                assert!(what.contains("q0_sx"), "scale {v}: {what}")
+            }
+            other => panic!("scale {v}: {:?}", other.err()),
+        }
+    }
+    let missing = edit(&|g| g.initializer.retain(|t| t.name != "q0_sx"));
+    assert!(
+        matches!(&missing, Err(Error::Contract { what, .. }) if what.contains("q0_sx")),
+        "{:?}",
+        missing.err()
+    );
+    let wide_zero = edit(&|g| {
+        let t = g
+            .initializer
+            .iter_mut()
+            .find(|t| t.name == "q_zero_i8")
+            .unwrap();
+        t.data_type = 5; // INT16
+        t.raw_data = vec![0, 0];
+    });
+    assert!(
+        matches!(&wide_zero, Err(Error::Contract { what, .. }) if what.contains("q_zero_i8")),
+        "{:?}",
+        wide_zero.err()
     );
 }

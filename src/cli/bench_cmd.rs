@@ -65,6 +65,12 @@ pub struct BenchArgs {
     /// p50 over the first's, measured side by side.
     #[arg(long)]
     vs_threads: Option<usize>,
+    /// Also run a second runtime with this model (f32, int8 or a path), same threads, on the
+    /// same frames, interleaved in blocks of 10 with the first: `vs_model_ratio_*` is the
+    /// first's p50 over the second's (`--model int8 --vs-model f32`: int8's speed against
+    /// f32's, side by side).
+    #[arg(long, conflicts_with = "vs_threads")]
+    vs_model: Option<String>,
     /// Replace each frame's LiDAR sweep by a synthetic cloud of this many points around the
     /// car (e.g. 300000: the runtime's cap, the worst case of the anchor stage).
     #[arg(long)]
@@ -235,7 +241,13 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             )
             .map_err(|e| e.to_string())?,
         ),
-        None => None,
+        None => match &a.vs_model {
+            Some(m) => Some(
+                Runtime::new(&ModelSource::parse(m), &rig, config.clone())
+                    .map_err(|e| e.to_string())?,
+            ),
+            None => None,
+        },
     };
     let mut rt = Runtime::new(&source, &rig, config).map_err(|e| e.to_string())?;
     let info = rt.info().clone();
@@ -494,6 +506,18 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         j["threads_speedup_inference_p50"] = json!(oi.p50_ms / inference.p50_ms);
         j["threads_speedup_e2e_p50"] = json!(oe.p50_ms / total.p50_ms);
     }
+    if let (Some(m), Some(o)) = (&a.vs_model, other.as_ref()) {
+        let (oi, oe) = (summary(&other_inf), summary(&other_e2e));
+        j["vs_model"] = json!({
+            "model": m,
+            "precision": o.info().precision.name(),
+            "inference": s_json(&oi),
+            "end_to_end": s_json(&oe),
+        });
+        // This model's time over the other's, same frames, same run.
+        j["vs_model_ratio_inference_p50"] = json!(inference.p50_ms / oi.p50_ms);
+        j["vs_model_ratio_e2e_p50"] = json!(total.p50_ms / oe.p50_ms);
+    }
 
     if a.instructions {
         say("counting instructions per frame under callgrind (slow) ...");
@@ -547,6 +571,25 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "zero_page_faults".into(),
         json!({"met": faults == 0, "value": faults as f64 / frames_n}),
     );
+    // int8 against f32 side by side (`--model int8 --vs-model f32`), and against
+    // onnxruntime on the same int8 file.
+    if info.precision.name() == "int8" {
+        if let (Some(r), Some("f32")) = (
+            j["vs_model_ratio_inference_p50"].as_f64(),
+            j["vs_model"]["precision"].as_str(),
+        ) {
+            goals.insert(
+                "int8_over_f32_inference_p50_le_0.7".into(),
+                json!({"met": r <= 0.7, "value": r}),
+            );
+        }
+        if let Some(r) = j["vs_onnxruntime_p50"].as_f64() {
+            goals.insert(
+                "int8_vs_onnxruntime_int8_p50_le_0.6".into(),
+                json!({"met": r <= 0.6, "value": r}),
+            );
+        }
+    }
     if let Some(sp) = j["instructions_spread"].as_f64() {
         goals.insert(
             "instructions_spread_le_0.001".into(),

@@ -330,7 +330,114 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
             ("confidence", vec![None, Some(1), Some(h), Some(w)]),
         ],
     )?;
+    quantization(g).map_err(bad)?;
     Ok(c)
+}
+
+/// ONNX data types of the zero points nexo runs (TensorProto.DataType UINT8, INT8).
+const UINT8: i32 = 2;
+const INT8: i32 = 3;
+const FLOAT: i32 = 1;
+
+/// The values of a constant float tensor (an initializer or a `Constant` node's value).
+fn const_floats(g: &pb::GraphProto, name: &str) -> Option<Vec<f32>> {
+    let t = g.initializer.iter().find(|t| t.name == name).or_else(|| {
+        g.node
+            .iter()
+            .find(|n| n.op_type == "Constant" && n.output.first().is_some_and(|o| o == name))
+            .and_then(|n| n.attribute.iter().find(|a| a.name == "value"))
+            .and_then(|a| a.t.as_ref())
+    })?;
+    if t.data_type != FLOAT {
+        return None;
+    }
+    if !t.float_data.is_empty() {
+        return Some(t.float_data.clone());
+    }
+    Some(
+        t.raw_data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect(),
+    )
+}
+
+/// The data type of a constant tensor.
+fn const_type(g: &pb::GraphProto, name: &str) -> Option<i32> {
+    g.initializer
+        .iter()
+        .find(|t| t.name == name)
+        .map(|t| t.data_type)
+        .or_else(|| {
+            g.node
+                .iter()
+                .find(|n| n.op_type == "Constant" && n.output.first().is_some_and(|o| o == name))
+                .and_then(|n| n.attribute.iter().find(|a| a.name == "value"))
+                .and_then(|a| a.t.as_ref())
+                .map(|t| t.data_type)
+        })
+}
+
+/// The static quantization of an int8 model (what `python/quantize.py` writes): every
+/// QuantizeLinear / DequantizeLinear scale a constant of finite positive floats, every
+/// zero point (theirs and MatMulInteger's) a constant int8 or uint8. Names the tensor.
+fn quantization(g: &pb::GraphProto) -> std::result::Result<(), String> {
+    for n in &g.node {
+        let zero_points: &[usize] = match n.op_type.as_str() {
+            "QuantizeLinear" | "DequantizeLinear" => {
+                let Some(scale) = n.input.get(1) else {
+                    return Err(format!("{} {:?} has no scale input", n.op_type, n.name));
+                };
+                match const_floats(g, scale) {
+                    None => {
+                        return Err(format!(
+                            "{} {:?}: scale {scale:?} is not a constant float tensor \
+                             (nexo runs static quantization only)",
+                            n.op_type, n.name
+                        ))
+                    }
+                    Some(v) if v.is_empty() => {
+                        return Err(format!(
+                            "{} {:?}: scale {scale:?} is empty",
+                            n.op_type, n.name
+                        ))
+                    }
+                    Some(v) => {
+                        if let Some(bad) = v.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+                            return Err(format!(
+                                "{} {:?}: scale {scale:?} holds {bad}, not a finite positive number",
+                                n.op_type, n.name
+                            ));
+                        }
+                    }
+                }
+                &[2]
+            }
+            "MatMulInteger" => &[2, 3],
+            _ => continue,
+        };
+        for &i in zero_points {
+            let Some(zp) = n.input.get(i).filter(|z| !z.is_empty()) else {
+                continue;
+            };
+            match const_type(g, zp) {
+                Some(UINT8 | INT8) => {}
+                Some(t) => {
+                    return Err(format!(
+                        "{} {:?}: zero point {zp:?} has ONNX data type {t}, not int8 or uint8",
+                        n.op_type, n.name
+                    ))
+                }
+                None => {
+                    return Err(format!(
+                        "{} {:?}: zero point {zp:?} is not a constant",
+                        n.op_type, n.name
+                    ))
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Validates the ERPE MLP against the network's contract.

@@ -190,7 +190,12 @@ impl NetworkPlan {
 
 impl Network {
     pub fn decode(name: &str, bytes: &[u8]) -> Result<Network> {
-        let proto = decode(name, bytes)?;
+        Network::from_proto(name, decode(name, bytes)?)
+    }
+
+    /// A network from an ONNX model already parsed (e.g. edited in memory), checked against
+    /// the contract as [`Network::decode`] does.
+    pub fn from_proto(name: &str, proto: pb::ModelProto) -> Result<Network> {
         let contract = network_contract(name, &proto)?;
         Ok(Network {
             name: name.into(),
