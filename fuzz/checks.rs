@@ -174,6 +174,12 @@ pub fn frame_header(data: &[u8]) -> bool {
             for (i, &(start, end)) in layout.images[..layout.cameras].iter().enumerate() {
                 let (w, hh) = sizes[i];
                 let slot = &h.cameras[i];
+                if slot.status == 1 {
+                    // Missing: no image, no size.
+                    assert_eq!((start, end, slot.width, slot.height), (0, 0, 0, 0));
+                    continue;
+                }
+                assert_eq!(slot.status, 0, "a status other than present or missing");
                 assert!(start <= end && end <= len, "image {i} outside the slice");
                 assert_eq!(start as u64, slot.offset);
                 let want = slot.stride * (hh.max(1) as u64 - 1) + 3 * w as u64;
@@ -217,7 +223,7 @@ pub fn header_bytes(h: &nexo_frame_header) -> Vec<u8> {
         b.extend(c.stride.to_le_bytes());
         b.extend(c.offset.to_le_bytes());
         b.extend(c.format.to_le_bytes());
-        b.extend(c.reserved.to_le_bytes());
+        b.extend(c.status.to_le_bytes());
     }
     assert_eq!(b.len(), std::mem::size_of::<nexo_frame_header>());
     b
@@ -243,7 +249,7 @@ fn bytemuck_free_read(raw: &[u8; std::mem::size_of::<nexo_frame_header>()]) -> n
         c.stride = b.u64();
         c.offset = b.u64();
         c.format = b.u32();
-        c.reserved = b.u32();
+        c.status = b.u32();
     }
     h
 }

@@ -52,11 +52,11 @@
 
 /**
  * Version of every shared-memory layout here (2: lens fields in the calibration
- * message). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
+ * message; 3: a status per camera in the frame and depth headers, for missing cameras). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
  * and counted in `nexo_sidecar_stats::rejected_version`; a client built against another
  * calibration message cannot open the service (iceoryx2 checks its size).
  */
-#define NEXO_LAYOUT_VERSION 2
+#define NEXO_LAYOUT_VERSION 3
 
 /**
  * Result of every nexo C function. Values are stable and never reused.
@@ -115,12 +115,72 @@ enum nexo_status
    * The shared-memory transport failed (service, port, loan).
    */
   NEXO_STATUS_IPC = 12,
+  /**
+   * Every camera of the frame is marked missing: nothing was inferred and nothing
+   * written.
+   */
+  NEXO_STATUS_NO_CAMERAS = 13,
 };
 #ifndef __cplusplus
 #if __STDC_VERSION__ >= 202311L
 typedef enum nexo_status nexo_status;
 #else
 typedef uint32_t nexo_status;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
+/**
+ * What became of a camera in a frame (`nexo_runtime_camera_status`, and
+ * `nexo_depth_header::camera_status` of the sidecar).
+ */
+enum nexo_camera_status
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * Its image was used.
+   */
+  NEXO_CAMERA_STATUS_OK = 0,
+  /**
+   * Missing (a `nexo_image` with `data == NULL` and a zero size, or a frame slot marked
+   * `NEXO_CAMERA_SLOT_STATUS_MISSING`): blank to the network, no anchors; its depth is NaN
+   * and its confidence 0.
+   */
+  NEXO_CAMERA_STATUS_MISSING = 1,
+  /**
+   * Its image content repeated for `frozen_after` frames; still used.
+   */
+  NEXO_CAMERA_STATUS_FROZEN = 2,
+  /**
+   * Frozen and masked like a missing camera.
+   */
+  NEXO_CAMERA_STATUS_FROZEN_MASKED = 3,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum nexo_camera_status nexo_camera_status;
+#else
+typedef uint32_t nexo_camera_status;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
+/**
+ * Whether a camera of a frame carries an image.
+ */
+enum nexo_camera_slot_status
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+  NEXO_CAMERA_SLOT_STATUS_PRESENT = 0,
+  NEXO_CAMERA_SLOT_STATUS_MISSING = 1,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum nexo_camera_slot_status nexo_camera_slot_status;
+#else
+typedef uint32_t nexo_camera_slot_status;
 #endif // __STDC_VERSION__ >= 202311L
 #endif // __cplusplus
 
@@ -362,7 +422,10 @@ typedef struct nexo_depth_header {
   uint32_t camera_count;
   uint32_t width;
   uint32_t height;
-  uint32_t reserved;
+  /**
+   * Cameras left out of the frame (missing, or frozen and masked).
+   */
+  uint32_t cameras_masked;
   /**
    * Element offsets (f32) of depth and confidence in the payload.
    */
@@ -372,6 +435,11 @@ typedef struct nexo_depth_header {
   uint64_t anchors_ns;
   uint64_t inference_ns;
   uint64_t postprocess_ns;
+  /**
+   * Per camera in rig order: a `nexo_camera_status` value (0 used, 1 missing, 2 frozen,
+   * 3 frozen and masked). A masked camera's depth is NaN and its confidence 0.
+   */
+  uint32_t camera_status[NEXO_MAX_CAMERAS];
 } nexo_depth_header;
 
 /**
@@ -644,7 +712,11 @@ typedef struct nexo_camera_slot {
    * A `nexo_pixel_format` value.
    */
   uint32_t format;
-  uint32_t reserved;
+  /**
+   * A `nexo_camera_slot_status` value: `NEXO_CAMERA_SLOT_MISSING` for a camera without
+   * an image this frame (then width and height must be 0; the other fields are ignored).
+   */
+  uint32_t status;
 } nexo_camera_slot;
 
 /**
@@ -837,6 +909,17 @@ void nexo_client_free(struct nexo_client *client);
 nexo_status nexo_client_loan_frame(struct nexo_client *client, struct nexo_frame_loan *loan);
 
 /**
+ * Marks camera `camera` of the loaned frame missing (no image this frame: the sidecar
+ * masks it and answers its depth with NaN, confidence 0, and status
+ * `NEXO_CAMERA_STATUS_MISSING` in the depth header). The loan's image pointer for that
+ * camera must not be written afterwards.
+ *
+ * # Safety
+ * `client` must be a live handle.
+ */
+nexo_status nexo_client_mark_missing(struct nexo_client *client, size_t camera);
+
+/**
  * Publishes the loaned frame; `*sequence` (may be NULL) receives its sequence number.
  *
  * # Safety
@@ -941,6 +1024,21 @@ nexo_status nexo_runtime_set_calibration(struct nexo_runtime *runtime,
  * `runtime` must be a live handle; `rig` a NUL-terminated string.
  */
 nexo_status nexo_runtime_set_calibration_file(struct nexo_runtime *runtime, const char *rig);
+
+/**
+ * What became of each camera in the last frame `runtime` inferred: `status[i]` (rig
+ * order) receives a `nexo_camera_status` value — 0 used, 1 missing (masked: depth NaN,
+ * confidence 0), 2 frozen (its image repeated `frozen_after` frames; used), 3 frozen and
+ * masked. `*written` (may be NULL) receives the camera count. `len` below the camera count
+ * is `NEXO_STATUS_CAPACITY` and writes nothing.
+ *
+ * # Safety
+ * `runtime` must be a live handle; `status` must point to `len` writable `uint32_t`.
+ */
+nexo_status nexo_runtime_camera_status(const struct nexo_runtime *runtime,
+                                       uint32_t *status,
+                                       size_t len,
+                                       size_t *written);
 
 /**
  * Infers one frame into the caller's buffers; `stats` (may be NULL) receives the frame's

@@ -104,6 +104,13 @@ class Runtime {
     return nexo_runtime_infer(ptr_.get(), &frame, &out, stats);
   }
 
+  /// Each camera's nexo_camera_status in the last frame (rig order); `written` receives
+  /// the camera count.
+  [[nodiscard]] nexo_status camera_status(std::uint32_t *status, std::size_t len,
+                                          std::size_t *written = nullptr) const noexcept {
+    return nexo_runtime_camera_status(ptr_.get(), status, len, written);
+  }
+
   [[nodiscard]] nexo_status set_calibration(const nexo_camera *cameras, std::size_t count) noexcept {
     return nexo_runtime_set_calibration(ptr_.get(), cameras, count);
   }
@@ -154,6 +161,11 @@ class Client {
 
   /// Loans the next frame in shared memory; `loan` says where to write images and LiDAR.
   [[nodiscard]] nexo_status loan_frame(nexo_frame_loan &loan) noexcept { return nexo_client_loan_frame(ptr_.get(), &loan); }
+
+  /// Marks camera `camera` of the loaned frame missing (no image this frame).
+  [[nodiscard]] nexo_status mark_missing(std::size_t camera) noexcept {
+    return nexo_client_mark_missing(ptr_.get(), camera);
+  }
 
   /// Publishes the loaned frame.
   [[nodiscard]] nexo_status publish(std::uint64_t capture_us, std::size_t lidar_count,

@@ -447,6 +447,17 @@ impl AnchorProjector {
 
     /// Projects `cloud` (after `filter`) and selects the anchors of every camera.
     pub fn project(&mut self, cloud: PointCloud<'_>, filter: BeamFilter) -> &AnchorSet {
+        self.project_into(cloud, filter, &[true; MAX_CAMERAS])
+    }
+
+    /// [`AnchorProjector::project`] into the cameras with `present[c]` only (a missing
+    /// camera gets no anchors); `present` has at least one entry per camera.
+    pub fn project_into(
+        &mut self,
+        cloud: PointCloud<'_>,
+        filter: BeamFilter,
+        present: &[bool],
+    ) -> &AnchorSet {
         for g in self.grids.iter_mut() {
             g.clear();
         }
@@ -467,7 +478,13 @@ impl AnchorProjector {
                 stats.filtered += 1;
                 continue;
             }
-            for (cam, grid) in self.cams.iter().zip(self.grids.iter_mut()) {
+            for ((cam, grid), _) in self
+                .cams
+                .iter()
+                .zip(self.grids.iter_mut())
+                .zip(present)
+                .filter(|(_, p)| **p)
+            {
                 let (dx, dy, dz) = (x - cam.t[0], y - cam.t[1], z - cam.t[2]);
                 let pz = cam.r[2][0] * dx + cam.r[2][1] * dy + cam.r[2][2] * dz;
                 let px = cam.r[0][0] * dx + cam.r[0][1] * dy + cam.r[0][2] * dz;

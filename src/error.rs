@@ -29,6 +29,10 @@ pub enum Error {
     /// tract failed while running the network.
     #[error("inference: {0}")]
     Inference(String),
+    /// Every camera of the frame is marked missing: there is nothing to infer from (a
+    /// status of its own, so that no NaN depth is ever presented as a result).
+    #[error("every camera of the frame is missing")]
+    NoCameras,
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

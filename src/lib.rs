@@ -31,7 +31,8 @@ pub mod synth;
 pub use error::{Error, Result};
 pub use model::{ModelSource, Precision};
 pub use runtime::{
-    CameraImage, DepthOut, FrameStats, FrameView, PixelFormat, Runtime, RuntimeConfig,
+    CameraImage, CameraState, CameraStatus, DepthOut, FrameStats, FrameView, PixelFormat, Runtime,
+    RuntimeConfig,
 };
 
 #[cfg(feature = "pool-allocator")]

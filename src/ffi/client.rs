@@ -231,6 +231,33 @@ pub unsafe extern "C" fn nexo_client_loan_frame(
     })
 }
 
+/// Marks camera `camera` of the loaned frame missing (no image this frame: the sidecar
+/// masks it and answers its depth with NaN, confidence 0, and status
+/// `NEXO_CAMERA_STATUS_MISSING` in the depth header). The loan's image pointer for that
+/// camera must not be written afterwards.
+///
+/// # Safety
+/// `client` must be a live handle.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_client_mark_missing(
+    client: *mut nexo_client,
+    camera: usize,
+) -> nexo_status {
+    boundary(|| {
+        let c = client_mut(client)?;
+        let l = c
+            .loan
+            .as_mut()
+            .ok_or_else(|| Fail::Invalid("no frame is loaned".into()))?;
+        if !l.mark_missing(camera) {
+            return Err(Fail::Invalid(format!(
+                "camera {camera} is not a camera of the frame"
+            )));
+        }
+        Ok(())
+    })
+}
+
 /// Publishes the loaned frame; `*sequence` (may be NULL) receives its sequence number.
 ///
 /// # Safety

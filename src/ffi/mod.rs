@@ -55,6 +55,9 @@ pub enum nexo_status {
     Timeout = 11,
     /// The shared-memory transport failed (service, port, loan).
     Ipc = 12,
+    /// Every camera of the frame is marked missing: nothing was inferred and nothing
+    /// written.
+    NoCameras = 13,
 }
 
 /// Version of this library, as in Cargo.toml.
@@ -98,6 +101,7 @@ pub(crate) fn status_of(e: &Error) -> nexo_status {
         Error::InvalidArgument(_) => nexo_status::InvalidArgument,
         Error::Io(_) => nexo_status::Io,
         Error::Inference(_) => nexo_status::Inference,
+        Error::NoCameras => nexo_status::NoCameras,
     }
 }
 
@@ -167,7 +171,7 @@ pub extern "C" fn nexo_version() -> *const c_char {
 /// integer so that any value from C is safe; unknown values give "NEXO_STATUS_UNKNOWN").
 #[no_mangle]
 pub extern "C" fn nexo_status_name(status: u32) -> *const c_char {
-    const NAMES: [&str; 13] = [
+    const NAMES: [&str; 14] = [
         "NEXO_STATUS_OK\0",
         "NEXO_STATUS_NULL_PARAMETER\0",
         "NEXO_STATUS_INVALID_ARGUMENT\0",
@@ -181,6 +185,7 @@ pub extern "C" fn nexo_status_name(status: u32) -> *const c_char {
         "NEXO_STATUS_INFERENCE\0",
         "NEXO_STATUS_TIMEOUT\0",
         "NEXO_STATUS_IPC\0",
+        "NEXO_STATUS_NO_CAMERAS\0",
     ];
     NAMES
         .get(status as usize)

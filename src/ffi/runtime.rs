@@ -528,6 +528,10 @@ pub unsafe extern "C" fn nexo_runtime_set_calibration_file(
 }
 
 fn image_view<'a>(i: usize, img: &nexo_image) -> Result<CameraImage<'a>, Fail> {
+    // A missing camera: `data == NULL` and a zero size (nothing else means missing).
+    if img.data.is_null() && img.width == 0 && img.height == 0 {
+        return Ok(CameraImage::missing());
+    }
     if img.data.is_null() {
         return Err(Fail::Null("frame image data"));
     }
@@ -570,6 +574,7 @@ fn image_view<'a>(i: usize, img: &nexo_image) -> Result<CameraImage<'a>, Fail> {
         height: img.height,
         stride: img.stride,
         format,
+        state: crate::runtime::CameraState::Present,
     })
 }
 
@@ -587,6 +592,51 @@ fn out_slice<'a>(
     // SAFETY: non-null; the caller guarantees `cap` writable floats not aliased during the
     // call.
     Ok(Some(unsafe { std::slice::from_raw_parts_mut(p, cap) }))
+}
+
+/// What became of each camera in the last frame `runtime` inferred: `status[i]` (rig
+/// order) receives a `nexo_camera_status` value — 0 used, 1 missing (masked: depth NaN,
+/// confidence 0), 2 frozen (its image repeated `frozen_after` frames; used), 3 frozen and
+/// masked. `*written` (may be NULL) receives the camera count. `len` below the camera count
+/// is `NEXO_STATUS_CAPACITY` and writes nothing.
+///
+/// # Safety
+/// `runtime` must be a live handle; `status` must point to `len` writable `uint32_t`.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_camera_status(
+    runtime: *const nexo_runtime,
+    status: *mut u32,
+    len: usize,
+    written: *mut usize,
+) -> nexo_status {
+    boundary(|| {
+        if runtime.is_null() {
+            return Err(Fail::Null("runtime"));
+        }
+        if status.is_null() {
+            return Err(Fail::Null("status"));
+        }
+        // SAFETY: non-null live handle (contract), only read.
+        let rt = unsafe { &(*runtime).inner };
+        let st = rt.last_camera_status();
+        if len < st.len() {
+            return Err(Fail::Nexo(crate::Error::Capacity {
+                what: "camera statuses",
+                needed: st.len(),
+                got: len,
+            }));
+        }
+        // SAFETY: non-null; the caller guarantees `len` ≥ st.len() writable u32.
+        let out = unsafe { std::slice::from_raw_parts_mut(status, st.len()) };
+        for (o, s) in out.iter_mut().zip(st) {
+            *o = *s as u32;
+        }
+        if !written.is_null() {
+            // SAFETY: non-null, writable (contract).
+            unsafe { *written = st.len() };
+        }
+        Ok(())
+    })
 }
 
 /// Infers one frame into the caller's buffers; `stats` (may be NULL) receives the frame's

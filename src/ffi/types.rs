@@ -111,6 +111,23 @@ pub enum nexo_pixel_format {
     Bgr8 = 1,
 }
 
+/// What became of a camera in a frame (`nexo_runtime_camera_status`, and
+/// `nexo_depth_header::camera_status` of the sidecar).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum nexo_camera_status {
+    /// Its image was used.
+    Ok = 0,
+    /// Missing (a `nexo_image` with `data == NULL` and a zero size, or a frame slot marked
+    /// `NEXO_CAMERA_SLOT_STATUS_MISSING`): blank to the network, no anchors; its depth is NaN
+    /// and its confidence 0.
+    Missing = 1,
+    /// Its image content repeated for `frozen_after` frames; still used.
+    Frozen = 2,
+    /// Frozen and masked like a missing camera.
+    FrozenMasked = 3,
+}
+
 /// Runtime configuration. Initialize with `nexo_runtime_config_init`, which sets
 /// `struct_size`; fields past the `struct_size` a caller was built with take their
 /// defaults, so the struct can grow.

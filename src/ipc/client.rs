@@ -36,9 +36,27 @@ impl FrameLoan {
         self.sample.payload_mut()
     }
 
+    /// Marks camera `i` missing in this frame (its slot then carries no image: width and
+    /// height 0). Out-of-range `i` is ignored by returning false.
+    pub fn mark_missing(&mut self, i: usize) -> bool {
+        let h = self.sample.user_header_mut();
+        if i >= h.camera_count as usize {
+            return false;
+        }
+        let slot = &mut h.cameras[i];
+        slot.status = crate::ipc::layout::nexo_camera_slot_status::Missing as u32;
+        slot.width = 0;
+        slot.height = 0;
+        true
+    }
+
     /// Camera `i`'s image bytes (rows of `stride` bytes).
     pub fn image_mut(&mut self, i: usize) -> &mut [u8] {
         let slot = self.sample.user_header().cameras[i];
+        if slot.height == 0 || slot.width == 0 {
+            // Marked missing: no image.
+            return &mut [];
+        }
         let len = slot.stride as usize * (slot.height as usize - 1) + 3 * slot.width as usize;
         &mut self.sample.payload_mut()[slot.offset as usize..slot.offset as usize + len]
     }

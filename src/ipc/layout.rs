@@ -15,10 +15,10 @@ pub const NEXO_FRAME_MAGIC: u32 = 0x4E58_4F46; // "NXOF"
 pub const NEXO_DEPTH_MAGIC: u32 = 0x4E58_4F44; // "NXOD"
 pub const NEXO_CALIBRATION_MAGIC: u32 = 0x4E58_4F43; // "NXOC"
 /// Version of every shared-memory layout here (2: lens fields in the calibration
-/// message). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
+/// message; 3: a status per camera in the frame and depth headers, for missing cameras). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
 /// and counted in `nexo_sidecar_stats::rejected_version`; a client built against another
 /// calibration message cannot open the service (iceoryx2 checks its size).
-pub const NEXO_LAYOUT_VERSION: u32 = 2;
+pub const NEXO_LAYOUT_VERSION: u32 = 3;
 
 /// Where one camera's image lies in a frame slice.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
@@ -33,7 +33,17 @@ pub struct nexo_camera_slot {
     pub offset: u64,
     /// A `nexo_pixel_format` value.
     pub format: u32,
-    pub reserved: u32,
+    /// A `nexo_camera_slot_status` value: `NEXO_CAMERA_SLOT_MISSING` for a camera without
+    /// an image this frame (then width and height must be 0; the other fields are ignored).
+    pub status: u32,
+}
+
+/// Whether a camera of a frame carries an image.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum nexo_camera_slot_status {
+    Present = 0,
+    Missing = 1,
 }
 
 /// User header of a `frames` sample.
@@ -122,7 +132,8 @@ pub struct nexo_depth_header {
     pub camera_count: u32,
     pub width: u32,
     pub height: u32,
-    pub reserved: u32,
+    /// Cameras left out of the frame (missing, or frozen and masked).
+    pub cameras_masked: u32,
     /// Element offsets (f32) of depth and confidence in the payload.
     pub depth_offset: u64,
     pub confidence_offset: u64,
@@ -130,6 +141,9 @@ pub struct nexo_depth_header {
     pub anchors_ns: u64,
     pub inference_ns: u64,
     pub postprocess_ns: u64,
+    /// Per camera in rig order: a `nexo_camera_status` value (0 used, 1 missing, 2 frozen,
+    /// 3 frozen and masked). A masked camera's depth is NaN and its confidence 0.
+    pub camera_status: [u32; NEXO_MAX_CAMERAS],
 }
 
 /// One camera of a `calibration` message.
@@ -224,6 +238,14 @@ pub enum HeaderError {
     Stride { camera: usize, stride: u64 },
     #[error("camera {camera}: format {format} is not a pixel format")]
     Format { camera: usize, format: u32 },
+    #[error("camera {camera}: status {status} is not a nexo_camera_slot_status")]
+    Status { camera: usize, status: u32 },
+    #[error("camera {camera}: marked missing but {width}x{height}")]
+    MissingWithSize {
+        camera: usize,
+        width: u32,
+        height: u32,
+    },
     #[error("{what} [{start}, {end}) lies outside the {len}-byte slice")]
     OutOfBounds {
         what: &'static str,
@@ -291,6 +313,22 @@ impl nexo_frame_header {
             lidar: (0, 0),
         };
         for (i, (slot, &(w, h))) in self.cameras.iter().zip(sizes).enumerate() {
+            if slot.status == nexo_camera_slot_status::Missing as u32 {
+                if (slot.width, slot.height) != (0, 0) {
+                    return Err(HeaderError::MissingWithSize {
+                        camera: i,
+                        width: slot.width,
+                        height: slot.height,
+                    });
+                }
+                continue;
+            }
+            if slot.status != nexo_camera_slot_status::Present as u32 {
+                return Err(HeaderError::Status {
+                    camera: i,
+                    status: slot.status,
+                });
+            }
             if (slot.width, slot.height) != (w, h) {
                 return Err(HeaderError::CameraSize {
                     camera: i,
@@ -363,7 +401,7 @@ pub fn pack(sizes: &[(u32, u32)], max_points: usize, stride: u32) -> (nexo_frame
             stride: 3 * w as u64,
             offset: off,
             format: 0,
-            reserved: 0,
+            status: nexo_camera_slot_status::Present as u32,
         };
         off = (off + 3 * w as u64 * hh as u64).next_multiple_of(64);
     }

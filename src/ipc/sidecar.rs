@@ -369,13 +369,20 @@ impl Sidecar {
             } else {
                 PixelFormat::Rgb8
             };
-            let _ = cams.push(CameraImage {
-                data: &payload[a..b],
-                width: slot.width,
-                height: slot.height,
-                stride: slot.stride as usize,
-                format,
-            });
+            let _ = cams.push(
+                if slot.status == crate::ipc::layout::nexo_camera_slot_status::Missing as u32 {
+                    CameraImage::missing()
+                } else {
+                    CameraImage {
+                        data: &payload[a..b],
+                        width: slot.width,
+                        height: slot.height,
+                        stride: slot.stride as usize,
+                        format,
+                        state: crate::runtime::CameraState::Present,
+                    }
+                },
+            );
         }
         let view = FrameView {
             cameras: &cams,
@@ -431,13 +438,14 @@ impl Sidecar {
             camera_count: self.sizes.len() as u32,
             width: w,
             height: hh,
-            reserved: 0,
+            cameras_masked: st.cameras_masked,
             depth_offset: 0,
             confidence_offset: n as u64,
             preprocess_ns: st.preprocess_ns,
             anchors_ns: st.anchors_ns,
             inference_ns: st.inference_ns,
             postprocess_ns: st.postprocess_ns,
+            camera_status: st.camera_status.map(|s| s as u32),
         };
         // iceoryx2 allocates when it (re)connects ports, e.g. to a client that appeared since
         // the last sample: counted as IPC allocations, not as the loop's own.

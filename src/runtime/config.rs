@@ -55,6 +55,14 @@ pub struct RuntimeConfig {
     /// pack → matmul and separate element-wise passes (see `docs/performance.md`; bitwise
     /// equal to tract's graph). Overridable with `NEXO_FUSED_LINEAR=0|1`.
     pub fused_linear: bool,
+    /// A camera whose image content repeats for this many consecutive frames is reported
+    /// frozen (`FrameStats::camera_status`); 0 turns the check off. The check hashes a
+    /// fixed sample of 4,096 pixels per image (a frozen camera repeats every byte; a live
+    /// one changes its sensor noise everywhere).
+    pub frozen_after: u32,
+    /// Whether a frozen camera is also masked like a missing one (blank image, no anchors,
+    /// NaN depth); otherwise it is only reported.
+    pub mask_frozen: bool,
 }
 
 /// The built-in default of [`RuntimeConfig::fused_attention`].
@@ -108,6 +116,8 @@ impl Default for RuntimeConfig {
             fused_prior: env_switch("NEXO_FUSED_PRIOR", FUSED_PRIOR_DEFAULT),
             fused_conv: env_switch("NEXO_FUSED_CONV", FUSED_CONV_DEFAULT),
             fused_linear: env_switch("NEXO_FUSED_LINEAR", FUSED_LINEAR_DEFAULT),
+            frozen_after: 10,
+            mask_frozen: false,
         }
     }
 }

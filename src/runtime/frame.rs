@@ -11,6 +11,16 @@ pub enum PixelFormat {
     Bgr8 = 1,
 }
 
+/// Whether a camera delivered an image this frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CameraState {
+    Present,
+    /// The camera failed, is unplugged or did not deliver in time: the frame goes on with
+    /// the others. Its image is blank to the network (zeros after normalization), it gets
+    /// no anchors, and its depth comes back NaN with confidence 0.
+    Missing,
+}
+
 /// One camera's image at its native size, borrowed from the caller.
 #[derive(Debug, Clone, Copy)]
 pub struct CameraImage<'a> {
@@ -20,6 +30,7 @@ pub struct CameraImage<'a> {
     /// Bytes from one row to the next (≥ 3·width).
     pub stride: usize,
     pub format: PixelFormat,
+    pub state: CameraState,
 }
 
 impl<'a> CameraImage<'a> {
@@ -31,11 +42,40 @@ impl<'a> CameraImage<'a> {
             height,
             stride: width as usize * 3,
             format: PixelFormat::Rgb8,
+            state: CameraState::Present,
         }
+    }
+
+    /// A camera without an image this frame: no bytes, zero size.
+    pub fn missing() -> CameraImage<'static> {
+        CameraImage {
+            data: &[],
+            width: 0,
+            height: 0,
+            stride: 0,
+            format: PixelFormat::Rgb8,
+            state: CameraState::Missing,
+        }
+    }
+
+    pub fn is_missing(&self) -> bool {
+        self.state == CameraState::Missing
     }
 
     /// Checks size, stride and buffer length against the camera it claims to be.
     pub fn validate(&self, camera: usize, name: &str, width: u32, height: u32) -> Result<()> {
+        if self.is_missing() {
+            // A missing camera carries nothing: bytes or a size would contradict its state.
+            if !self.data.is_empty() || self.width != 0 || self.height != 0 {
+                return Err(Error::Shape(format!(
+                    "camera {camera} ({name}): marked missing but carries {} bytes of a {}x{} image",
+                    self.data.len(),
+                    self.width,
+                    self.height
+                )));
+            }
+            return Ok(());
+        }
         if (self.width, self.height) != (width, height) {
             return Err(Error::Shape(format!(
                 "camera {camera} ({name}): image is {}x{}, the rig says {width}x{height}",
@@ -83,6 +123,9 @@ impl FrameView<'_> {
         }
         for (i, (img, cam)) in self.cameras.iter().zip(&rig.cameras).enumerate() {
             img.validate(i, &cam.name, cam.width, cam.height)?;
+        }
+        if self.cameras.iter().all(CameraImage::is_missing) {
+            return Err(Error::NoCameras);
         }
         if self.lidar_stride < 3 {
             return Err(Error::Shape(format!(

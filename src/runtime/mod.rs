@@ -4,6 +4,7 @@
 mod calibration;
 mod config;
 mod frame;
+mod frozen;
 mod resample;
 mod stats;
 
@@ -11,9 +12,9 @@ pub use calibration::{
     depth_factors, ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode,
 };
 pub use config::RuntimeConfig;
-pub use frame::{CameraImage, DepthOut, FrameView, PixelFormat};
+pub use frame::{CameraImage, CameraState, DepthOut, FrameView, PixelFormat};
 pub use resample::{ImageResampler, MapResampler, Taps};
-pub use stats::{FrameStats, StageTimes};
+pub use stats::{CameraStatus, FrameStats, StageTimes};
 
 use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
@@ -91,6 +92,10 @@ pub struct Runtime {
     thread_ready: bool,
     /// The frame's worker threads (`threads − 1` of them), started with the runtime.
     workers: Workers,
+    /// Repeats of each camera's image content (frozen cameras).
+    frozen: frozen::FrozenTracker,
+    /// Each camera's status in the last frame inferred.
+    last_status: [stats::CameraStatus; crate::calib::MAX_CAMERAS],
 }
 
 /// tract's own executor threads for `threads` frame threads. nexo's operators split their
@@ -309,6 +314,8 @@ impl Runtime {
             sequence: 0,
             thread_ready: false,
             workers,
+            frozen: Default::default(),
+            last_status: Default::default(),
             config,
         };
         rt.warm_up()?;
@@ -506,6 +513,11 @@ impl Runtime {
 
     /// Turns one frame into depth. Validates everything before touching any state, so a
     /// rejected frame leaves the runtime as it was.
+    /// Each rig camera's status in the last frame inferred (all `Ok` before the first).
+    pub fn last_camera_status(&self) -> &[CameraStatus] {
+        &self.last_status[..self.calib.rig.len()]
+    }
+
     pub fn infer(&mut self, frame: &FrameView<'_>, out: DepthOut<'_>) -> Result<FrameStats> {
         if !self.thread_ready {
             self.prepare_inference_thread()?;
@@ -530,6 +542,33 @@ impl Runtime {
             ..Default::default()
         };
 
+        // Which cameras take part: missing ones never; frozen ones when masked. The
+        // tracker is committed only when the frame succeeds.
+        let mut frozen = self.frozen;
+        let mut status = [stats::CameraStatus::Ok; crate::calib::MAX_CAMERAS];
+        for (cam, img) in frame.cameras.iter().enumerate() {
+            status[cam] = if img.is_missing() {
+                frozen.reset(cam);
+                stats::CameraStatus::Missing
+            } else if self.config.frozen_after > 0
+                && frozen.update(cam, frozen::signature(img)) >= self.config.frozen_after
+            {
+                if self.config.mask_frozen {
+                    stats::CameraStatus::FrozenMasked
+                } else {
+                    stats::CameraStatus::Frozen
+                }
+            } else {
+                stats::CameraStatus::Ok
+            };
+        }
+        let v = frame.cameras.len();
+        if status[..v].iter().all(|s| s.masked()) {
+            return Err(Error::NoCameras);
+        }
+        stats.camera_status = status;
+        stats.cameras_masked = status[..v].iter().filter(|s| s.masked()).count() as u32;
+
         // Preprocess: resize + normalize each camera into its ring slot.
         let images = writable(&mut self.images)?;
         let (mean, std) = (self.contract.mean, self.contract.std);
@@ -545,7 +584,12 @@ impl Runtime {
         with_slice_mut(images, |dst| {
             workers.enter(|| {
                 par_pairs_mut(resamplers, dst, 3 * plane, &slot_of[..v], &|cam, r, out| {
-                    r.run(&frame.cameras[cam], mean, std, out)
+                    if status[cam].masked() {
+                        // Blank to the network: the normalized mean colour.
+                        out.fill(0.0);
+                    } else {
+                        r.run(&frame.cameras[cam], mean, std, out)
+                    }
                 })
             })
         })?
@@ -564,7 +608,14 @@ impl Runtime {
             data: &frame.lidar[..used * k * frame.lidar_stride],
             stride: frame.lidar_stride * k,
         };
-        let set = self.calib.projector.project(cloud, BeamFilter::All);
+        let mut present = [true; crate::calib::MAX_CAMERAS];
+        for (slot, &cam) in self.calib.order.iter().enumerate() {
+            present[slot] = !status[cam].masked();
+        }
+        let set = self
+            .calib
+            .projector
+            .project_into(cloud, BeamFilter::All, &present);
         stats.anchors = set.stats;
         let count = self.contract.anchors;
         let (anchors, mask) = (writable(&mut self.anchors)?, writable(&mut self.mask)?);
@@ -618,8 +669,20 @@ impl Runtime {
             native_off += up.output_len();
         }
         for (slot, &cam) in self.calib.order.iter().enumerate() {
-            let src = &depth[slot * plane..(slot + 1) * plane];
             let dst = &mut out_depth[cam * plane..(cam + 1) * plane];
+            if status[cam].masked() {
+                // No depth for a camera that was not seen: NaN, confidence 0.
+                dst.fill(f32::NAN);
+                if let Some(c) = out_conf.as_deref_mut() {
+                    c[cam * plane..(cam + 1) * plane].fill(0.0);
+                }
+                if let Some(nd) = native.as_deref_mut() {
+                    let o = native_offsets[cam];
+                    nd[o..o + self.upsamplers[cam].output_len()].fill(f32::NAN);
+                }
+                continue;
+            }
+            let src = &depth[slot * plane..(slot + 1) * plane];
             dst.copy_from_slice(src);
             // The camera's quantity (z, or range for a fisheye); NaN where a pixel has no
             // ray or no value in it.
@@ -647,6 +710,8 @@ impl Runtime {
         let t4 = Instant::now();
 
         self.sequence += 1;
+        self.frozen = frozen;
+        self.last_status = status;
         stats.sequence = self.sequence;
         stats.preprocess_ns = (t1 - t0).as_nanos() as u64;
         stats.anchors_ns = (t2 - t1).as_nanos() as u64;

@@ -26,6 +26,33 @@ pub struct FrameStats {
     /// CLOCK_THREAD_CPUTIME_ID) per stage: what the software itself costs, without the
     /// host's preemptions that wall time includes.
     pub cpu: StageTimes,
+    /// Per camera in rig order (entries past the rig's cameras are `Ok`): whether it was
+    /// used, missing or frozen this frame.
+    pub camera_status: [CameraStatus; crate::calib::MAX_CAMERAS],
+    /// Cameras that did not contribute to the frame (missing, or frozen and masked).
+    pub cameras_masked: u32,
+}
+
+/// What became of one camera in a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(u32)]
+pub enum CameraStatus {
+    /// Its image was used.
+    #[default]
+    Ok = 0,
+    /// It was marked missing: masked (blank image, no anchors), depth NaN, confidence 0.
+    Missing = 1,
+    /// Its image repeated for `RuntimeConfig::frozen_after` frames; used as it is.
+    Frozen = 2,
+    /// Frozen, and masked like a missing camera (`RuntimeConfig::mask_frozen`).
+    FrozenMasked = 3,
+}
+
+impl CameraStatus {
+    /// Whether the camera was left out of the frame.
+    pub fn masked(self) -> bool {
+        matches!(self, CameraStatus::Missing | CameraStatus::FrozenMasked)
+    }
 }
 
 /// Nanoseconds per frame stage.

@@ -7,6 +7,7 @@ use super::{Synth, SynthConfig};
 use crate::calib::Rig;
 
 /// One frame at native sizes.
+#[derive(Clone)]
 pub struct NativeFrame {
     /// RGB u8, tightly packed, one per camera at its native size.
     pub images: Vec<Vec<u8>>,
