@@ -308,6 +308,36 @@ fn degraded_input_gives_depth_or_a_typed_status() {
         "zero-size camera"
     );
 
+    // A camera marked missing (the slot's status): depth for the others, NaN with
+    // confidence 0 and status MISSING for it — the frame is not rejected.
+    let mut loan = client.loan_frame().unwrap();
+    assert!(loan.mark_missing(1));
+    assert!(loan.image_mut(1).is_empty());
+    let seq = client.publish(loan, now_us(), 0).unwrap();
+    let t0 = Instant::now();
+    let mut seen = false;
+    while !seen && t0.elapsed() < Duration::from_secs(30) {
+        if let Some(d) = client.receive_depth(Some(Duration::from_secs(5))).unwrap() {
+            if d.header().sequence != seq {
+                continue;
+            }
+            let h = *d.header();
+            assert_eq!(d.status(), ok, "missing camera");
+            assert_eq!(h.cameras_masked, 1);
+            assert_eq!(
+                h.camera_status[1],
+                nexo::ffi::nexo_camera_status::Missing as u32
+            );
+            assert_eq!(h.camera_status[0], nexo::ffi::nexo_camera_status::Ok as u32);
+            let plane = (h.width * h.height) as usize;
+            assert!(d.depth()[plane..2 * plane].iter().all(|x| x.is_nan()));
+            assert!(d.confidence()[plane..2 * plane].iter().all(|x| *x == 0.0));
+            assert!(d.depth()[..plane].iter().all(|x| x.is_finite() && *x > 0.0));
+            seen = true;
+        }
+    }
+    assert!(seen, "no answer for the frame with a missing camera");
+
     // A calibration with one camera rotated 180° about the vertical: swapped in, depth.
     let mut turned = rig.clone();
     let yaw =

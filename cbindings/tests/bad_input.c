@@ -387,6 +387,39 @@ int main(int argc, char **argv) {
   f.lidar_count = 0;
   EXPECT(nexo_runtime_infer(rt, &f, &out, &st), NEXO_STATUS_OK);
 
+  /* A missing camera: data NULL and a zero size. The frame goes on; that camera's depth is
+     NaN with confidence 0 and its status NEXO_CAMERA_STATUS_MISSING. */
+  memcpy(bad, images, sizeof bad);
+  f = frame;
+  f.images = bad;
+  bad[1].data = NULL;
+  bad[1].width = 0;
+  bad[1].height = 0;
+  bad[1].stride = 0;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, &st), NEXO_STATUS_OK);
+  {
+    uint32_t cs[4] = {9, 9, 9, 9};
+    size_t ncs = 0;
+    EXPECT(nexo_runtime_camera_status(rt, cs, 4, &ncs), NEXO_STATUS_OK);
+    CHECK(ncs == 2 && cs[0] == NEXO_CAMERA_STATUS_OK && cs[1] == NEXO_CAMERA_STATUS_MISSING && cs[2] == 9);
+    size_t plane = info.output_len / 2;
+    int masked = 1, kept = 1;
+    for (size_t i = 0; i < plane; i++) kept &= isfinite(depth[i]) && depth[i] > 0.0f;
+    for (size_t i = plane; i < 2 * plane; i++) masked &= isnan(depth[i]) && conf[i] == 0.0f;
+    CHECK(kept && masked);
+    EXPECT(nexo_runtime_camera_status(rt, cs, 1, NULL), NEXO_STATUS_CAPACITY);
+    EXPECT(nexo_runtime_camera_status(NULL, cs, 4, NULL), NEXO_STATUS_NULL_PARAMETER);
+    EXPECT(nexo_runtime_camera_status(rt, NULL, 4, NULL), NEXO_STATUS_NULL_PARAMETER);
+  }
+  /* Every camera missing: its own status, nothing written. */
+  bad[0] = bad[1];
+  for (size_t i = 0; i < info.output_len; i++) depth[i] = -7.0f;
+  EXPECT(nexo_runtime_infer(rt, &f, &out, &st), NEXO_STATUS_NO_CAMERAS);
+  untouched = 1;
+  for (size_t i = 0; i < info.output_len; i++) untouched &= depth[i] == -7.0f;
+  CHECK(untouched);
+  CHECK(strcmp(nexo_status_name(NEXO_STATUS_NO_CAMERAS), "NEXO_STATUS_NO_CAMERAS") == 0);
+
   /* Calibration changes. */
   EXPECT(nexo_runtime_set_calibration(NULL, cams, 2), NEXO_STATUS_NULL_PARAMETER);
   EXPECT(nexo_runtime_set_calibration(rt, NULL, 2), NEXO_STATUS_NULL_PARAMETER);
