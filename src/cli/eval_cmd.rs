@@ -47,9 +47,13 @@ pub struct EvalArgs {
     /// Intra-op threads of each runtime.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Seed of the random prompts.
+    /// Seed of the random prompts (and of the dropped cameras).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Also run the model with K cameras per frame marked missing (seeded) and report its
+    /// accuracy on the cameras that remain beside the full rig's on the same cameras.
+    #[arg(long, default_value_t = 0)]
+    pub drop_cameras: usize,
 }
 
 pub fn run(a: EvalArgs) -> Result<(), String> {
@@ -76,6 +80,7 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
         ply: a.ply.clone(),
         threads: a.threads,
         seed: a.seed,
+        drop_cameras: a.drop_cameras,
         ..Default::default()
     };
     eprintln!(

@@ -100,6 +100,24 @@ pub struct Report {
     pub model: MethodReport,
     pub baseline: MethodReport,
     pub compare: Option<MethodReport>,
+    /// With `--drop-cameras K`: the first model on the cameras that remained, with the full
+    /// rig and with K cameras missing, same frames.
+    pub dropped: Option<DroppedReport>,
+}
+
+/// Depth on the remaining cameras with and without K cameras missing.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DroppedReport {
+    pub cameras: usize,
+    pub full: MethodReport,
+    pub degraded: MethodReport,
+}
+
+impl DroppedReport {
+    /// AbsRel with cameras missing over AbsRel of the full rig, same cameras.
+    pub fn abs_rel_ratio(&self) -> Option<f64> {
+        Some(self.degraded.metrics.as_ref()?.abs_rel / self.full.metrics.as_ref()?.abs_rel)
+    }
 }
 
 fn f(x: f64, digits: usize) -> String {
@@ -152,6 +170,14 @@ impl Report {
         o["baseline"] = self.baseline.to_json();
         if let Some(c) = &self.compare {
             o["compare"] = c.to_json();
+        }
+        if let Some(d) = &self.dropped {
+            o["drop_cameras"] = json!({
+                "cameras": d.cameras,
+                "full_rig": d.full.to_json(),
+                "degraded": d.degraded.to_json(),
+                "abs_rel_ratio": d.abs_rel_ratio(),
+            });
         }
         o["skipped"] = self
             .skipped
@@ -231,6 +257,27 @@ impl Report {
                     metric_cells(&Some(c.metrics))
                 ),
             );
+        }
+        if let Some(d) = &self.dropped {
+            line(
+                &mut s,
+                &format!(
+                    "\nWith {} camera(s) per frame missing (drawn per frame), on the cameras \
+                     that remained ({} images):\n",
+                    d.cameras, d.degraded.images
+                ),
+            );
+            line(&mut s, &format!("| run {HEADER}"));
+            line(&mut s, &format!("|---{RULE}"));
+            for m in [&d.full, &d.degraded] {
+                line(
+                    &mut s,
+                    &format!("| {} | {} |", m.name, metric_cells(&m.metrics)),
+                );
+            }
+            if let Some(r) = d.abs_rel_ratio() {
+                line(&mut s, &format!("\nAbsRel degraded / full rig: {r:.4}"));
+            }
         }
         if !self.skipped.is_empty() {
             line(

@@ -36,6 +36,9 @@ pub struct EvalOptions {
     /// At most this many ground-truth pixels per frame go into the reconstruction clouds
     /// (an even pixel grid over dense ground truth), which bounds the k-d tree work.
     pub recon_points: usize,
+    /// Also run the first model with this many cameras per frame marked missing (drawn
+    /// with `seed`), and score it and the full-rig run on the cameras that remain.
+    pub drop_cameras: usize,
 }
 
 impl Default for EvalOptions {
@@ -51,6 +54,7 @@ impl Default for EvalOptions {
             icp: IcpConfig::default(),
             idw: IdwConfig::default(),
             recon_points: 40_000,
+            drop_cameras: 0,
         }
     }
 }
@@ -212,12 +216,24 @@ fn baseline(
     Ok(Prediction { net, native })
 }
 
-fn infer(rt: &mut Runtime, frame: &Frame, cloud: &[f32]) -> Result<Prediction, EvalError> {
+fn infer(
+    rt: &mut Runtime,
+    frame: &Frame,
+    cloud: &[f32],
+    missing: &[usize],
+) -> Result<Prediction, EvalError> {
     let cams: Vec<CameraImage<'_>> = frame
         .images
         .iter()
         .zip(&frame.rig.cameras)
-        .map(|(img, c)| CameraImage::rgb(img, c.width, c.height))
+        .enumerate()
+        .map(|(i, (img, c))| {
+            if missing.contains(&i) {
+                CameraImage::missing()
+            } else {
+                CameraImage::rgb(img, c.width, c.height)
+            }
+        })
         .collect();
     let view = FrameView {
         cameras: &cams,
@@ -333,7 +349,7 @@ fn predict(
             anchor_max: cfg.anchor_max_depth,
             max_lidar_points: cfg.max_lidar_points,
         });
-        preds.push(infer(rt, frame, cloud)?);
+        preds.push(infer(rt, frame, cloud, &[])?);
     }
     let shape = shape.ok_or_else(|| EvalError::Argument("no model to evaluate".into()))?;
     Ok((preds, shape))
@@ -461,6 +477,8 @@ pub fn evaluate(
             reason: e.to_string(),
         })?;
     }
+    // With --drop-cameras: the full-rig run and the degraded run, on the remaining cameras.
+    let mut dropped = (MethodAcc::default(), MethodAcc::default());
     let mut skipped = Vec::new();
     let mut evaluated = 0usize;
     let mut visibility = "zbuffer";
@@ -491,6 +509,32 @@ pub fn evaluate(
                 })?;
             preds.push(baseline(&frame, &cloud, &shape, &opts.idw)?);
             visibility = score(&frame, &preds, &shape, opts, &mut accs);
+            if opts.drop_cameras > 0 {
+                // K distinct cameras (never all of them), drawn per frame.
+                let v = frame.rig.len();
+                let k = opts.drop_cameras.min(v - 1);
+                let mut rng = crate::rng::Rng::fork(opts.seed, 0xD40F ^ i as u64);
+                let mut order: Vec<usize> = (0..v).collect();
+                for j in 0..k {
+                    let pick = rng.int(j as i64, v as i64 - 1) as usize;
+                    order.swap(j, pick);
+                }
+                let missing = &order[..k];
+                let rt = engines[0].runtime(&frame.rig, opts.threads)?;
+                let degraded = infer(rt, &frame, &cloud, missing)?;
+                for (c, cam) in frame.rig.cameras.iter().enumerate() {
+                    if missing.contains(&c) {
+                        continue;
+                    }
+                    let (full, part) = (&mut dropped.0, &mut dropped.1);
+                    if let Some(m) = image_metrics(&preds[0].native[c], &frame.gt[c], &opts.caps) {
+                        full.depth.add(&cam.name, &m);
+                    }
+                    if let Some(m) = image_metrics(&degraded.native[c], &frame.gt[c], &opts.caps) {
+                        part.depth.add(&cam.name, &m);
+                    }
+                }
+            }
             write_outputs(i, &frame, &preds[0], &shape, opts)
         });
         match step {
@@ -523,5 +567,15 @@ pub fn evaluate(
         model: accs[0].report(&engines[0].label),
         compare: (n == 2).then(|| accs[1].report(&engines[1].label)),
         baseline: accs[n].report("idw"),
+        dropped: (opts.drop_cameras > 0).then(|| super::report::DroppedReport {
+            cameras: opts.drop_cameras,
+            full: dropped
+                .0
+                .report(&format!("{} (full rig)", engines[0].label)),
+            degraded: dropped.1.report(&format!(
+                "{} ({} missing)",
+                engines[0].label, opts.drop_cameras
+            )),
+        }),
     })
 }

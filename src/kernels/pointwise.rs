@@ -21,6 +21,7 @@
 /// Output channels per register tile.
 const ROWS: usize = 4;
 /// Pixels per register tile of the AVX2 path.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const TILE: usize = 24;
 
 /// Why a call or a weight set was refused (checked before anything is written).
@@ -151,6 +152,7 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
 /// stays in L1 across the output blocks) and output blocks, calling the `tile` of the module
 /// it expands in; evaluates to the end of the last whole tile. Its unsafe block relies on
 /// that module's `run` contract (x is I × pixels, out O × pixels, the CPU has the features).
+#[cfg(target_arch = "x86_64")]
 macro_rules! tile_loop {
     ($w:ident, $x:ident, $pixels:ident, $out:ident, $from:expr, $width:expr) => {{
         let (outputs, inputs) = ($w.outputs, $w.inputs);
