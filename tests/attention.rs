@@ -406,13 +406,64 @@ fn check_problem(p: &Problem, seed: u64, masked_camera: Option<usize>) {
     let got = fused.run(x.clone()).unwrap();
     assert_eq!(got[0].shape(), want[0].shape());
     let (g, w) = (f32s(&got[0]), f32s(&want[0]));
-    let e = rel_err(g, w);
-    assert!(
-        e <= 1e-5,
-        "{} / {}: relative error {e:e} against tract",
-        p.qk,
-        p.pv
-    );
+    match masked_camera {
+        None => {
+            let e = rel_err(g, w);
+            assert!(
+                e <= 1e-5,
+                "{} / {}: relative error {e:e} against tract",
+                p.qk,
+                p.pv
+            );
+        }
+        Some(cam) => {
+            // The output's first axis is the camera. Every other camera: as strict as
+            // above. The masked camera's scores sit at −1e4, where f32 keeps ~1e-3 of them
+            // (one ulp of 1e4): its weights then depend on the last bit of each q·k dot, so
+            // nexo equals tract there only where both form the dots the same way — sequential
+            // FMAs, what nexo's SIMD paths and tract's x86 kernels do. Elsewhere (nexo's
+            // portable path against tract's NEON kernels on aarch64) the two agree to that
+            // resolution, and the test says so instead of loosening the bound for all.
+            let per = g.len() / got[0].shape()[0];
+            let (gm, wm) = (
+                &g[cam * per..(cam + 1) * per],
+                &w[cam * per..(cam + 1) * per],
+            );
+            let others = |v: &[f32]| -> Vec<f32> {
+                v.iter()
+                    .enumerate()
+                    .filter(|(i, _)| i / per != cam)
+                    .map(|(_, x)| *x)
+                    .collect()
+            };
+            let e = rel_err(&others(g), &others(w));
+            assert!(
+                e <= 1e-5,
+                "{} / {}: relative error {e:e} against tract on the unmasked cameras",
+                p.qk,
+                p.pv
+            );
+            let em = rel_err(gm, wm);
+            let same_dots =
+                cfg!(target_arch = "x86_64") && KernelPath::detect() != KernelPath::Scalar;
+            if same_dots {
+                assert!(
+                    em <= 1e-5,
+                    "masked camera: relative error {em:e} against tract"
+                );
+            } else {
+                eprintln!(
+                    "masked camera: nexo's portable path and tract's kernels form the q·k dots \
+                     differently here; relative difference {em:e}, within the f32 resolution \
+                     of scores at −1e4"
+                );
+                assert!(
+                    em <= 2e-3,
+                    "masked camera: relative error {em:e} against tract"
+                );
+            }
+        }
+    }
     // Same bits on a second run through a fresh state.
     let again = fused.run(x.clone()).unwrap();
     assert_eq!(f32s(&again[0]), g);

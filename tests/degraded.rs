@@ -42,19 +42,7 @@ fn infer(
     missing: &[usize],
     out: &mut Out,
 ) -> nexo::Result<FrameStats> {
-    let cams: Vec<CameraImage<'_>> = f
-        .images
-        .iter()
-        .zip(&rig.cameras)
-        .enumerate()
-        .map(|(i, (img, c))| {
-            if missing.contains(&i) {
-                CameraImage::missing()
-            } else {
-                CameraImage::rgb(img, c.width, c.height)
-            }
-        })
-        .collect();
+    let cams = nexo::runtime::rgb_views(&f.images, rig, missing);
     let view = FrameView {
         cameras: &cams,
         lidar: &f.lidar,

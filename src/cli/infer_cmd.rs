@@ -5,7 +5,7 @@ use hdrhistogram::Histogram;
 use nexo::calib::resolve_rig;
 use nexo::runtime::ErpeMode;
 use nexo::synth::native::native_frames;
-use nexo::{CameraImage, DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
+use nexo::{DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
 
 #[derive(Args, Debug)]
 pub struct InferArgs {
@@ -100,12 +100,7 @@ pub fn run(a: InferArgs) -> Result<(), String> {
     }
     for i in 0..a.frames {
         let f = &frames[i % frames.len()];
-        let cams: Vec<CameraImage<'_>> = f
-            .images
-            .iter()
-            .zip(&rig.cameras)
-            .map(|(img, c)| CameraImage::rgb(img, c.width, c.height))
-            .collect();
+        let cams = nexo::runtime::rgb_views(&f.images, &rig, &[]);
         let view = FrameView {
             cameras: &cams,
             lidar: &f.lidar,

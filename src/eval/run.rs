@@ -16,7 +16,7 @@ use super::vis;
 use crate::anchors::{AnchorConfig, AnchorProjector, BeamFilter, PointCloud};
 use crate::calib::Rig;
 use crate::runtime::MapResampler;
-use crate::{CameraImage, DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
+use crate::{DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
 
 /// What `nexo eval` measures and writes.
 #[derive(Debug, Clone)]
@@ -222,19 +222,7 @@ fn infer(
     cloud: &[f32],
     missing: &[usize],
 ) -> Result<Prediction, EvalError> {
-    let cams: Vec<CameraImage<'_>> = frame
-        .images
-        .iter()
-        .zip(&frame.rig.cameras)
-        .enumerate()
-        .map(|(i, (img, c))| {
-            if missing.contains(&i) {
-                CameraImage::missing()
-            } else {
-                CameraImage::rgb(img, c.width, c.height)
-            }
-        })
-        .collect();
+    let cams = crate::runtime::rgb_views(&frame.images, &frame.rig, missing);
     let view = FrameView {
         cameras: &cams,
         lidar: cloud,

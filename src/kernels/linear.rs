@@ -403,17 +403,6 @@ fn portable_rows(w: &LinearWeights, x: &[f32], rows: usize, out: &mut [f32]) {
     }
 }
 
-/// Expands `$tile::<R>(args)` for the runtime row count `$rows` in 1..=`$max`.
-#[cfg(target_arch = "x86_64")]
-macro_rules! with_rows {
-    ($rows:expr, $tile:ident, $args:tt, [$($r:literal),*]) => {
-        match $rows {
-            $($r => $tile::<$r> $args,)*
-            _ => {}
-        }
-    };
-}
-
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::*;

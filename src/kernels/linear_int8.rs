@@ -325,17 +325,6 @@ fn portable_rows(w: &QuantWeights, q: &[i8], kp: usize, rows: usize, out: &mut [
     }
 }
 
-/// Expands `$tile::<R>(args)` for the runtime row count `$rows` in the listed values.
-#[cfg(target_arch = "x86_64")]
-macro_rules! with_rows {
-    ($rows:expr, $tile:ident, $args:tt, [$($r:literal),*]) => {
-        match $rows {
-            $($r => $tile::<$r> $args,)*
-            _ => {}
-        }
-    };
-}
-
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::*;

@@ -1,6 +1,18 @@
 //! Low-level CPU control and kernels (the only place besides the allocator, FFI and IPC
 //! where `unsafe` appears).
 
+/// Expands `$tile::<R>(args)` for the runtime row count `$rows` among the listed values
+/// (the register-tile kernels are generic over their row count).
+#[cfg(target_arch = "x86_64")]
+macro_rules! with_rows {
+    ($rows:expr, $tile:ident, $args:tt, [$($r:literal),*]) => {
+        match $rows {
+            $($r => $tile::<$r> $args,)*
+            _ => {}
+        }
+    };
+}
+
 pub mod anchor_prior;
 pub mod attention;
 pub mod cpu;

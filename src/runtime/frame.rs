@@ -101,6 +101,23 @@ impl<'a> CameraImage<'a> {
     }
 }
 
+/// Views of tightly packed RGB images, one per camera of `rig` (rig order), the cameras
+/// listed in `missing` marked missing — for tools and tests (it allocates the list).
+pub fn rgb_views<'a>(images: &'a [Vec<u8>], rig: &Rig, missing: &[usize]) -> Vec<CameraImage<'a>> {
+    images
+        .iter()
+        .zip(&rig.cameras)
+        .enumerate()
+        .map(|(i, (img, c))| {
+            if missing.contains(&i) {
+                CameraImage::missing()
+            } else {
+                CameraImage::rgb(img, c.width, c.height)
+            }
+        })
+        .collect()
+}
+
 /// A frame: every camera of the rig (in rig order), the LiDAR sweep in the ego frame
 /// (`lidar_stride` f32 per point: x, y, z, then optionally intensity and ring) and the
 /// capture time.

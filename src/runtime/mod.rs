@@ -12,7 +12,7 @@ pub use calibration::{
     depth_factors, ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode,
 };
 pub use config::RuntimeConfig;
-pub use frame::{CameraImage, CameraState, DepthOut, FrameView, PixelFormat};
+pub use frame::{rgb_views, CameraImage, CameraState, DepthOut, FrameView, PixelFormat};
 pub use resample::{ImageResampler, MapResampler, Taps};
 pub use stats::{CameraStatus, FrameStats, StageTimes};
 

@@ -531,6 +531,7 @@ fn scalar_run(
 /// module's features; K and V are packed into the scratch for `lk` keys; dv is a multiple of
 /// the module's width; the views are in bounds and the scratch fits (what `attention`
 /// checks).
+#[cfg(target_arch = "x86_64")]
 macro_rules! blocked_loop {
     ($q:ident, $bias:ident, $out:ident, $s:ident, $lk:ident) => {{
         let (lq, d, dv) = ($q.rows, $q.cols, $out.cols);
