@@ -38,7 +38,8 @@ fn nasty(r: &mut Rng) -> u64 {
 
 fn mutate_header(h: &mut nexo_frame_header, r: &mut Rng) {
     let cam = r.int(0, h.cameras.len() as i64 - 1) as usize;
-    match r.int(0, 9) {
+    match r.int(0, 10) {
+        10 => h.cameras[cam].status = nasty(r) as u32,
         0 => h.camera_count = nasty(r) as u32,
         1 => h.cameras[cam].width = nasty(r) as u32,
         2 => h.cameras[cam].height = nasty(r) as u32,
@@ -142,11 +143,29 @@ fn mutate_text(text: &str, r: &mut Rng) -> String {
 
 #[test]
 fn corrupted_rig_files_give_typed_errors_or_valid_rigs() {
-    let text = rig_to_toml(&shipped_rig("nuscenes").unwrap());
+    // A pinhole rig, the fisheye rig (equidistant lenses) and a rig of radial–tangential
+    // and rational lenses: the mutations reach the lens fields too.
+    let mut lensed = shipped_rig("nuscenes").unwrap();
+    lensed.cameras[0].lens = nexo::calib::Lens::new(
+        nexo::calib::LensModel::PlumbBob,
+        &[-0.12, 0.03, 0.0004, -0.0003, -0.002],
+    )
+    .unwrap();
+    lensed.cameras[1].lens = nexo::calib::Lens::new(
+        nexo::calib::LensModel::RationalPolynomial,
+        &[-0.1, 0.02, 0.0002, 0.0001, 0.0, 0.01, 0.0, 0.0],
+    )
+    .unwrap();
+    let texts = [
+        rig_to_toml(&shipped_rig("nuscenes").unwrap()),
+        rig_to_toml(&shipped_rig("fisheye4").unwrap()),
+        rig_to_toml(&lensed),
+    ];
+    assert!(texts[1].contains("equidistant") && texts[2].contains("rational_polynomial"));
     let mut r = Rng::new(11);
     let (mut ok, mut err) = (0, 0);
-    for _ in 0..5_000 {
-        let t = mutate_text(&text, &mut r);
+    for i in 0..6_000 {
+        let t = mutate_text(&texts[i % texts.len()], &mut r);
         match catch_unwind(|| parse_rig_toml(&t)).unwrap_or_else(|_| panic!("panic on:\n{t}")) {
             Ok(rig) => {
                 ok += 1;
@@ -172,6 +191,12 @@ fn corrupted_nuscenes_and_ros_tables_never_panic() {
         "height: 900\nwidth: 1600\nk: [1266.4, 0.0, 816.3, 0.0, 1266.4, 491.5, 0.0, 0.0, 1.0]\n";
     let ext = "translation: {x: 1.70, y: 0.02, z: 1.51}\nrotation: {x: -0.5030, y: 0.4997, z: -0.4973, w: 0.4998}\n";
     ros::import_ros(info, ext, Some("front"), ros::RosImages::Raw).unwrap();
+    // A raw fisheye CameraInfo (distortion model, D, and a P of the rectified camera).
+    let fisheye = "height: 800\nwidth: 1280\ndistortion_model: equidistant\n\
+                   d: [-0.02, 0.003, -0.0004, 0.00002]\n\
+                   k: [392.0, 0.0, 639.5, 0.0, 392.0, 399.5, 0.0, 0.0, 1.0]\n\
+                   p: [300.0, 0.0, 639.5, 0.0, 0.0, 300.0, 399.5, 0.0, 0.0, 0.0, 1.0, 0.0]\n";
+    ros::import_ros(fisheye, ext, Some("fish"), ros::RosImages::Raw).unwrap();
     let mut r = Rng::new(13);
     for i in 0..4_000 {
         let (c, s) = if i % 2 == 0 {
@@ -181,12 +206,19 @@ fn corrupted_nuscenes_and_ros_tables_never_panic() {
         };
         let res = catch_unwind(|| nuscenes::import_nuscenes(&c, &s, 1600, 900));
         assert!(res.is_ok(), "nuScenes importer panicked on\n{c}\n{s}");
+        let base = if i % 4 < 2 { info } else { fisheye };
         let (a, b) = if i % 2 == 0 {
-            (mutate_text(info, &mut r), ext.to_string())
+            (mutate_text(base, &mut r), ext.to_string())
         } else {
-            (info.to_string(), mutate_text(ext, &mut r))
+            (base.to_string(), mutate_text(ext, &mut r))
         };
-        let res = catch_unwind(|| ros::import_ros(&a, &b, None, ros::RosImages::Raw));
-        assert!(res.is_ok(), "ROS importer panicked on\n{a}\n{b}");
+        for images in [ros::RosImages::Raw, ros::RosImages::Rectified] {
+            let res = catch_unwind(|| ros::import_ros(&a, &b, None, images));
+            assert!(res.is_ok(), "ROS importer panicked on\n{a}\n{b}");
+            // What is accepted is a valid camera (lens domain included).
+            if let Ok(Ok(cam)) = res {
+                cam.validate().unwrap();
+            }
+        }
     }
 }

@@ -132,6 +132,8 @@ pub fn pointwise(
     Ok(())
 }
 
+/// The portable path: the same fused multiply-adds in the same order of inputs as the SIMD
+/// paths and tract's kernels (`mul_add` rounds once; native on aarch64), so the same bits.
 fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
     for o in 0..w.outputs {
         let row = &mut out[o * pixels..(o + 1) * pixels];
@@ -139,7 +141,7 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
         for i in 0..w.inputs {
             let wi = w.w(o, i);
             for (y, xi) in row.iter_mut().zip(&x[i * pixels..(i + 1) * pixels]) {
-                *y += wi * *xi;
+                *y = wi.mul_add(*xi, *y);
             }
         }
         for y in row.iter_mut() {
@@ -375,6 +377,23 @@ mod tests {
                     "O {o} I {i} P {p} at {k}: {got} vs {want}"
                 );
             }
+        }
+    }
+
+    /// The portable path gives the bits of the path this CPU runs (fused multiply-adds in
+    /// the same order), on shapes that hit every tile tail.
+    #[test]
+    fn portable_path_is_bitwise_the_detected_path() {
+        for &(o, i, p) in &[(16, 16, 240), (7, 33, 101), (48, 48, 1), (5, 256, 57)] {
+            let w = values(o * i, 4);
+            let b = values(o, 5);
+            let x = values(i * p, 6);
+            let packed = PointwiseWeights::new(&w, o, i, Some(&b)).unwrap();
+            let (mut simd, mut portable) = (vec![f32::NAN; o * p], vec![f32::NAN; o * p]);
+            pointwise(&packed, &x, p, &mut simd).unwrap();
+            scalar_run(&packed, &x, p, &mut portable);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&simd), bits(&portable), "O {o} I {i} P {p}");
         }
     }
 
