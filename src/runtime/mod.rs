@@ -511,13 +511,13 @@ impl Runtime {
         Ok(())
     }
 
-    /// Turns one frame into depth. Validates everything before touching any state, so a
-    /// rejected frame leaves the runtime as it was.
     /// Each rig camera's status in the last frame inferred (all `Ok` before the first).
     pub fn last_camera_status(&self) -> &[CameraStatus] {
         &self.last_status[..self.calib.rig.len()]
     }
 
+    /// Turns one frame into depth. Validates everything before touching any state, so a
+    /// rejected frame leaves the runtime as it was.
     pub fn infer(&mut self, frame: &FrameView<'_>, out: DepthOut<'_>) -> Result<FrameStats> {
         if !self.thread_ready {
             self.prepare_inference_thread()?;
