@@ -10,7 +10,7 @@ use nexo::kernels::cpu::KernelPath;
 use nexo::kernels::linear::{self, LayerNorm, Linear, LinearWeights, Step, Weights};
 use nexo::kernels::workers::Workers;
 use nexo::model::linear::{fused_layer_norm, fused_linear, reference_subgraph, NexoLinear};
-use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
+use nexo::model::{Network, EMBEDDED_F32};
 use tract_onnx::prelude::*;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny.onnx");
@@ -253,19 +253,8 @@ fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
     let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
     let run = |fused_linear: bool, threads: usize| {
-        let options = PlanOptions {
-            fused_linear,
-            ..Default::default()
-        };
-        let mut plan = net.plan_with(2, None, &options).unwrap();
-        let pool =
-            Workers::start(threads, nexo::kernels::workers::DEFAULT_SPIN, |_| Ok(())).unwrap();
-        let out = pool.enter(|| plan.state.run(inputs.clone())).unwrap();
-        (
-            plan.fused_linear,
-            bits(&common::f32s(&out[0])),
-            bits(&common::f32s(&out[1])),
-        )
+        let (plan, d, c) = common::run_two_cameras(&net, &inputs, fused_linear, threads);
+        (plan.fused_linear, d, c)
     };
     let (n0, d0, c0) = run(false, 1);
     let (n1, d1, c1) = run(true, 1);

@@ -7,8 +7,7 @@
 mod common;
 
 use nexo::kernels::linear_int8::{self, paths, quantize, Int8Path, QuantWeights};
-use nexo::kernels::workers::Workers;
-use nexo::model::{Network, PlanOptions, EMBEDDED_INT8};
+use nexo::model::{Network, EMBEDDED_INT8};
 use tract_onnx::prelude::*;
 
 fn rng(seed: u64) -> impl FnMut() -> u64 {
@@ -211,20 +210,8 @@ fn whole_int8_network_is_bitwise_tracts_and_thread_count_independent() {
     let net = Network::decode("nexo-small-int8.onnx", EMBEDDED_INT8).unwrap();
     let inputs = common::network_inputs(&net);
     let run = |fused_linear: bool, threads: usize| {
-        let options = PlanOptions {
-            fused_linear,
-            ..Default::default()
-        };
-        let mut plan = net.plan_with(2, None, &options).unwrap();
-        let pool =
-            Workers::start(threads, nexo::kernels::workers::DEFAULT_SPIN, |_| Ok(())).unwrap();
-        let out = pool.enter(|| plan.state.run(inputs.clone())).unwrap();
-        (
-            plan.fused_linear,
-            plan.int8_linears,
-            bits(&common::f32s(&out[0])),
-            bits(&common::f32s(&out[1])),
-        )
+        let (plan, d, c) = common::run_two_cameras(&net, &inputs, fused_linear, threads);
+        (plan.fused_linear, plan.int8_linears, d, c)
     };
     let (n0, i0, d0, c0) = run(false, 1);
     let (n1, i1, d1, c1) = run(true, 1);

@@ -91,3 +91,30 @@ pub fn decluttered(bytes: &[u8], v: usize) -> (Network, TypedModel) {
     let typed = model.into_typed().unwrap().into_decluttered().unwrap();
     (net, typed)
 }
+
+/// `net` planned for 2 cameras with `fused_linear` on or off (every other option at its
+/// default), run once on `inputs` on a pool of `threads`: the plan (for its counters) and
+/// the bits of depth and confidence.
+#[allow(dead_code)]
+pub fn run_two_cameras(
+    net: &Network,
+    inputs: &TVec<TValue>,
+    fused_linear: bool,
+    threads: usize,
+) -> (nexo::model::NetworkPlan, Vec<u32>, Vec<u32>) {
+    let options = nexo::model::PlanOptions {
+        fused_linear,
+        ..Default::default()
+    };
+    let mut plan = net.plan_with(2, None, &options).unwrap();
+    let pool = nexo::kernels::workers::Workers::start(
+        threads,
+        nexo::kernels::workers::DEFAULT_SPIN,
+        |_| Ok(()),
+    )
+    .unwrap();
+    let out = pool.enter(|| plan.state.run(inputs.clone())).unwrap();
+    let bits = |t: &Tensor| f32s(t).iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let (d, c) = (bits(&out[0]), bits(&out[1]));
+    (plan, d, c)
+}
