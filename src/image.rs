@@ -15,17 +15,25 @@ pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> std::i
     w.finish().map_err(std::io::Error::other)
 }
 
-/// Reads a PNG as RGB u8 (grey and RGBA are converted); returns (width, height, pixels).
+/// Reads a PNG file as RGB u8 (grey and RGBA are converted); returns (width, height,
+/// pixels).
 pub fn read_png_rgb(path: &Path) -> std::io::Result<(u32, u32, Vec<u8>)> {
-    let file = std::fs::File::open(path)?;
-    let mut dec = png::Decoder::new(std::io::BufReader::new(file));
+    let bytes = std::fs::read(path)?;
+    decode_png_rgb(&bytes).map_err(std::io::Error::other)
+}
+
+/// Decodes a PNG in memory as RGB u8 (grey and RGBA converted, 16-bit stripped).
+pub fn decode_png_rgb(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), String> {
+    let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = dec.read_info().map_err(std::io::Error::other)?;
+    let mut reader = dec.read_info().map_err(|e| format!("PNG: {e}"))?;
     let size = reader
         .output_buffer_size()
-        .ok_or_else(|| std::io::Error::other("png: image too large"))?;
+        .ok_or_else(|| "PNG: image too large".to_string())?;
     let mut buf = vec![0; size];
-    let info = reader.next_frame(&mut buf).map_err(std::io::Error::other)?;
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| format!("PNG: {e}"))?;
     buf.truncate(info.buffer_size());
     let (w, h) = (info.width, info.height);
     let rgb = match info.color_type {
@@ -39,9 +47,56 @@ pub fn read_png_rgb(path: &Path) -> std::io::Result<(u32, u32, Vec<u8>)> {
             .chunks_exact(2)
             .flat_map(|p| [p[0], p[0], p[0]])
             .collect(),
-        png::ColorType::Indexed => return Err(std::io::Error::other("png: palette not expanded")),
+        png::ColorType::Indexed => return Err("PNG: palette not expanded".into()),
     };
     Ok((w, h, rgb))
+}
+
+/// Encodes RGB u8 as PNG in memory.
+pub fn encode_png_rgb(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, String> {
+    let mut out = Vec::new();
+    let mut enc = png::Encoder::new(&mut out, width, height);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::Fast);
+    let mut w = enc.write_header().map_err(|e| format!("PNG: {e}"))?;
+    w.write_image_data(rgb).map_err(|e| format!("PNG: {e}"))?;
+    w.finish().map_err(|e| format!("PNG: {e}"))?;
+    Ok(out)
+}
+
+/// Decodes a JPEG in memory into tightly packed RGB.
+pub fn decode_jpeg_rgb(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), String> {
+    use zune_jpeg::zune_core::bytestream::ZCursor;
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut dec = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), opts);
+    let px = dec.decode().map_err(|e| format!("JPEG: {e:?}"))?;
+    let info = dec.info().ok_or("JPEG: no image header")?;
+    let (w, h) = (info.width as u32, info.height as u32);
+    if px.len() != (w as usize) * (h as usize) * 3 {
+        return Err(format!("JPEG: decoded {} bytes for {w}x{h} RGB", px.len()));
+    }
+    Ok((w, h, px))
+}
+
+/// Encodes RGB u8 as a baseline JPEG of `quality` (1–100) in memory.
+pub fn encode_jpeg_rgb(
+    width: u32,
+    height: u32,
+    rgb: &[u8],
+    quality: u8,
+) -> Result<Vec<u8>, String> {
+    let (w, h) = (
+        u16::try_from(width).map_err(|_| "JPEG: width above 65535")?,
+        u16::try_from(height).map_err(|_| "JPEG: height above 65535")?,
+    );
+    let mut out = Vec::new();
+    jpeg_encoder::Encoder::new(&mut out, quality)
+        .encode(rgb, w, h, jpeg_encoder::ColorType::Rgb)
+        .map_err(|e| format!("JPEG: {e}"))?;
+    Ok(out)
 }
 
 /// Turbo colour map (Google, polynomial approximation), t ∈ [0, 1].

@@ -24,6 +24,7 @@ pub mod ipc;
 pub mod kernels;
 pub mod model;
 pub mod npy;
+pub mod recording;
 pub mod rng;
 pub mod runtime;
 pub mod synth;

@@ -136,29 +136,78 @@ pub fn import_ros(
         Some(v) => Some(numbers(v, "CameraInfo R")?),
         None => None,
     };
+    let model_name = get(&doc, &["distortion_model"])
+        .and_then(Value::as_str)
+        .unwrap_or("");
+    let d = match get(&doc, &["d", "D", "distortion_coefficients"]) {
+        Some(v) => numbers(v, "CameraInfo D")?,
+        None => Vec::new(),
+    };
+    let (translation, q) = parse_extrinsic(extrinsic_yaml)?;
+    camera_from_info(
+        &CameraInfoFields {
+            name: &name,
+            width,
+            height,
+            k: k.as_deref(),
+            p: p.as_deref(),
+            r: r.as_deref(),
+            distortion_model: model_name,
+            d: &d,
+        },
+        images,
+        translation,
+        q,
+    )
+}
+
+/// The fields of a `sensor_msgs/CameraInfo` that make a camera, from whichever source.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraInfoFields<'a> {
+    pub name: &'a str,
+    pub width: u32,
+    pub height: u32,
+    pub k: Option<&'a [f64]>,
+    pub p: Option<&'a [f64]>,
+    pub r: Option<&'a [f64]>,
+    pub distortion_model: &'a str,
+    pub d: &'a [f64],
+}
+
+/// Builds one camera from CameraInfo fields and its camera→ego pose, following the
+/// raw-vs-rectified rule of [`RosImages`].
+pub fn camera_from_info(
+    info: &CameraInfoFields<'_>,
+    images: RosImages,
+    translation: Vector3<f64>,
+    q: UnitQuaternion<f64>,
+) -> Result<Camera, CalibError> {
+    let name = info.name.to_string();
+    let (width, height) = (info.width, info.height);
+    let (k, p, r) = (info.k, info.p, info.r);
     let (fx, fy, cx, cy, lens, rect) = match images {
         RosImages::Raw => {
             let k = k.filter(|k| k.len() == 9).ok_or_else(|| {
                 CalibError::Import("CameraInfo: raw images need K (9 numbers)".into())
             })?;
-            let model_name = get(&doc, &["distortion_model"])
-                .and_then(Value::as_str)
-                .unwrap_or("");
+            if k.iter().all(|&v| v == 0.0) {
+                return Err(CalibError::Import(format!(
+                    "CameraInfo of {name}: K is all zero (an uncalibrated camera)"
+                )));
+            }
+            let model_name = info.distortion_model;
             let model =
                 LensModel::from_name(model_name).ok_or_else(|| CalibError::UnknownLensModel {
                     camera: name.clone(),
                     value: model_name.into(),
                 })?;
-            let d = match get(&doc, &["d", "D", "distortion_coefficients"]) {
-                Some(v) => numbers(v, "CameraInfo D")?,
-                None => Vec::new(),
-            };
+            let d = info.d;
             // ROS writes plumb_bob with an empty or all-zero D for ideal cameras.
             let perspective = matches!(model, LensModel::PlumbBob | LensModel::RationalPolynomial);
             let lens = if perspective && d.iter().all(|&v| v == 0.0) {
                 Lens::PINHOLE
             } else {
-                lens_of(&name, model, &d)?
+                lens_of(&name, model, d)?
             };
             (k[0], k[4], k[2], k[5], lens, None)
         }
@@ -167,7 +216,7 @@ pub fn import_ros(
                 CalibError::Import("CameraInfo: rectified images need P (12 numbers)".into())
             })?;
             let rect = match r {
-                Some(r) if r.len() == 9 => Some(nalgebra::Matrix3::from_row_slice(&r)),
+                Some(r) if r.len() == 9 => Some(nalgebra::Matrix3::from_row_slice(r)),
                 Some(_) => {
                     return Err(CalibError::Import(
                         "CameraInfo: R must have 9 numbers".into(),
@@ -178,7 +227,6 @@ pub fn import_ros(
             (p[0], p[5], p[2], p[6], Lens::PINHOLE, rect)
         }
     };
-    let (translation, q) = parse_extrinsic(extrinsic_yaml)?;
     let mut rotation = q.to_rotation_matrix();
     if let Some(r) = rect {
         // x_rect = R x_cam, so rectified → ego is (camera → ego) · Rᵀ.

@@ -9,8 +9,12 @@ use nexo::ModelSource;
 pub struct EvalArgs {
     /// Dataset folder: `nexo synth` output (manifest.json) or nuScenes format (samples/,
     /// v1.0-*/).
+    #[arg(long, required_unless_present = "mcap", conflicts_with = "mcap")]
+    pub data: Option<PathBuf>,
+    /// A ROS 2 recording with ground-truth depth on `/<ns>/depth/ground_truth` (32FC1;
+    /// `nexo synth --format mcap` writes them), read as `nexo infer --mcap` reads it.
     #[arg(long)]
-    pub data: PathBuf,
+    pub mcap: Option<PathBuf>,
     /// `f32` or `int8` (the embedded models) or a network ONNX file (erpe_mlp.onnx beside
     /// it). Default: the embedded model of --precision.
     #[arg(long)]
@@ -66,6 +70,14 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
             a.min_depth, a.max_depth
         ));
     }
+    let data = a
+        .data
+        .clone()
+        .or_else(|| a.mcap.clone())
+        .ok_or("--data or --mcap is required")?;
+    if a.mcap.as_ref().is_some_and(|m| !m.is_file()) {
+        return Err(format!("--mcap {}: no such file", data.display()));
+    }
     let prompt = Prompt::parse(&a.prompt).map_err(|e| format!("--prompt: {e}"))?;
     let model = ModelSource::parse(a.model.as_deref().unwrap_or(&a.precision));
     let compare = a.compare.as_deref().map(ModelSource::parse);
@@ -90,7 +102,7 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
             .as_ref()
             .map(|c| format!(" and {}", c.describe()))
             .unwrap_or_default(),
-        a.data.display(),
+        data.display(),
         prompt.name()
     );
     let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());
@@ -101,7 +113,7 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
     );
     let t0 = std::time::Instant::now();
     let report = evaluate(
-        &a.data,
+        &data,
         &model,
         compare.as_ref(),
         &opts,

@@ -9,9 +9,45 @@ use nexo::{DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
 
 #[derive(Args, Debug)]
 pub struct InferArgs {
-    /// Shipped rig name (nuscenes, ddad, waymo5) or rig TOML file.
+    /// Shipped rig name (nuscenes, ddad, waymo5) or rig TOML file (synthetic frames; a
+    /// recording brings its own rig).
     #[arg(long, default_value = "nuscenes")]
     pub rig: String,
+    /// A ROS 2 recording (MCAP) to run instead of synthetic frames; depth goes to the
+    /// recording given by --out.
+    #[arg(long)]
+    pub mcap: Option<PathBuf>,
+    /// With --mcap: the frame the rig and LiDAR are resolved to through tf.
+    #[arg(long, default_value = "base_link")]
+    pub base_frame: String,
+    /// With --mcap: the PointCloud2 topic (needed when there are several).
+    #[arg(long)]
+    pub lidar_topic: Option<String>,
+    /// With --mcap: cameras by name or namespace (default: every image topic).
+    #[arg(long, value_delimiter = ',')]
+    pub cameras: Vec<String>,
+    /// With --mcap: images further than this from a sweep are not part of its frame.
+    #[arg(long, default_value_t = 60.0)]
+    pub sync_ms: f64,
+    /// With --mcap: first frame this many seconds after the recording's start.
+    #[arg(long, default_value_t = 0.0)]
+    pub start: f64,
+    /// With --mcap: seconds of the recording to run (default: to the end).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// With --mcap: `auto` (per topic: image_rect* rectified, else raw), `raw` (K and the
+    /// distortion model) or `rectified` (P, no distortion).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "raw", "rectified"])]
+    pub images: String,
+    /// With --mcap: write only nexo's topics, not the input messages.
+    #[arg(long)]
+    pub only_depth: bool,
+    /// With --mcap: chunk compression of the output (`zstd`, `lz4`, `none`).
+    #[arg(long, default_value = "zstd")]
+    pub compression: String,
+    /// With --mcap: print the summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
     /// `f32` or `int8` (the embedded models) or a path to a network ONNX file (its
     /// erpe_mlp.onnx beside it).
     #[arg(long, default_value = "f32")]
@@ -25,7 +61,8 @@ pub struct InferArgs {
     /// World seed of the synthetic frames.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
-    /// Write colour-mapped depth PNGs (first distinct frames) here.
+    /// Write colour-mapped depth PNGs (first distinct frames) here; with --mcap, the
+    /// output recording.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Threads per frame (the inference thread and its workers).
@@ -55,7 +92,59 @@ fn pct(h: &Histogram<u64>, q: f64) -> f64 {
     h.value_at_quantile(q) as f64 / 1e3
 }
 
+fn seconds_ns(what: &str, s: f64) -> Result<u64, String> {
+    if !(s.is_finite() && s >= 0.0) {
+        return Err(format!("{what} {s}: expected seconds ≥ 0"));
+    }
+    Ok((s * 1e9).round() as u64)
+}
+
+fn run_mcap(a: &InferArgs, input: &std::path::Path) -> Result<(), String> {
+    let output = a
+        .out
+        .as_deref()
+        .ok_or("--mcap needs --out OUT.mcap (the output recording)")?;
+    if output == input {
+        return Err("--out must differ from --mcap".into());
+    }
+    let opts = nexo::recording::RecordingOptions {
+        base_frame: a.base_frame.clone(),
+        lidar_topic: a.lidar_topic.clone(),
+        cameras: a.cameras.clone(),
+        sync_ns: seconds_ns("--sync-ms", a.sync_ms / 1e3)?,
+        start_ns: seconds_ns("--start", a.start)?,
+        duration_ns: a
+            .duration
+            .map(|d| seconds_ns("--duration", d))
+            .transpose()?,
+        images: match a.images.as_str() {
+            "raw" => nexo::recording::ImagesRule::Raw,
+            "rectified" => nexo::recording::ImagesRule::Rectified,
+            _ => nexo::recording::ImagesRule::Auto,
+        },
+        ground_truth: false,
+    };
+    super::recording_cmd::run(super::recording_cmd::McapJob {
+        input,
+        output,
+        opts,
+        model: &a.model,
+        config: RuntimeConfig {
+            threads: a.threads,
+            erpe_mode: parse_erpe(&a.erpe)?,
+            pin: a.pin.clone(),
+            ..Default::default()
+        },
+        only_depth: a.only_depth,
+        json: a.json,
+        compression: nexo::recording::ChunkCompression::parse(&a.compression)?,
+    })
+}
+
 pub fn run(a: InferArgs) -> Result<(), String> {
+    if let Some(input) = a.mcap.clone() {
+        return run_mcap(&a, &input);
+    }
     let rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
     let config = RuntimeConfig {
         threads: a.threads,

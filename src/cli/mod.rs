@@ -5,6 +5,7 @@ mod erpe_cmd;
 mod eval_cmd;
 mod gate_cmd;
 mod infer_cmd;
+mod recording_cmd;
 mod rig_cmd;
 mod sidecar_cmd;
 mod soak_cmd;
@@ -21,11 +22,13 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
-    /// Render a synthetic surround dataset (images, depth, LiDAR, anchors) for a rig.
+    /// Render a synthetic surround dataset (images, depth, LiDAR, anchors) for a rig, or a
+    /// synthetic drive as a ROS 2 recording (--format mcap).
     Synth(synth_cmd::SynthArgs),
     /// Write the ERPE angle table (θ, φ) [V, N, 2] of a rig as .npy.
     Erpe(erpe_cmd::ErpeArgs),
-    /// Run the runtime on synthetic frames; print latency percentiles, write depth PNGs.
+    /// Run the runtime on synthetic frames (latency percentiles, depth PNGs) or on a ROS 2
+    /// recording (--mcap IN --out OUT: depth as REP 118 images).
     Infer(infer_cmd::InferArgs),
     /// Evaluate depth accuracy, cross-view consistency and 3-D reconstruction on a dataset
     /// (nexo synth or nuScenes format), beside the IDW baseline and optionally a second model.

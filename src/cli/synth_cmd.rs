@@ -17,9 +17,29 @@ pub struct SynthArgs {
     /// World seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Output directory.
+    /// Output directory (`--format dataset`) or recording file (`--format mcap`).
     #[arg(long)]
     out: PathBuf,
+    /// `dataset` (nexo's folder: PNGs, .npy) or `mcap` (a ROS 2 recording of the drive at
+    /// --rate, ground-truth depth on `/<cam>/depth/ground_truth`).
+    #[arg(long, default_value = "dataset", value_parser = ["dataset", "mcap"])]
+    format: String,
+    /// With --format mcap: `raw` (sensor_msgs/Image rgb8), `jpeg` or `png`
+    /// (CompressedImage).
+    #[arg(long, default_value = "raw", value_parser = ["raw", "jpeg", "png"])]
+    image_format: String,
+    /// With --format mcap and jpeg: the JPEG quality.
+    #[arg(long, default_value_t = 90)]
+    jpeg_quality: u8,
+    /// With --format mcap: frames per second.
+    #[arg(long, default_value_t = 10.0)]
+    rate: f64,
+    /// With --format mcap: ms between one camera's exposure and the next's.
+    #[arg(long, default_value_t = 5.0)]
+    stagger_ms: f64,
+    /// With --format mcap: leave the ground-truth depth topics out.
+    #[arg(long)]
+    no_ground_truth: bool,
     /// Render size WxH for every camera (default: each camera's native size).
     #[arg(long)]
     size: Option<String>,
@@ -72,6 +92,9 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
         scene_length: a.scene_length.max(1),
         ..SynthConfig::default()
     };
+    if a.format == "mcap" {
+        return run_mcap(&a, rig, cfg);
+    }
     let synth = Synth::new(rig, a.seed, cfg);
     let opts = DatasetOptions {
         frames: a.frames,
@@ -96,6 +119,61 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
         t0.elapsed().as_secs_f64(),
         manifest.display(),
         a.out.join("contact_sheet.png").display()
+    );
+    Ok(())
+}
+
+fn run_mcap(a: &SynthArgs, rig: nexo::calib::Rig, cfg: SynthConfig) -> Result<(), String> {
+    use nexo::synth::recording::{write_recording, ImageFormat, RecordingOptions};
+    if !(a.rate.is_finite() && a.rate > 0.0 && a.rate <= 1000.0) {
+        return Err(format!("--rate {}: expected 0 < Hz ≤ 1000", a.rate));
+    }
+    if !(a.stagger_ms.is_finite() && a.stagger_ms >= 0.0 && a.stagger_ms < 1000.0) {
+        return Err(format!(
+            "--stagger-ms {}: expected 0 ≤ ms < 1000",
+            a.stagger_ms
+        ));
+    }
+    if !(1..=100).contains(&a.jpeg_quality) {
+        return Err("--jpeg-quality must be in 1..=100".into());
+    }
+    let images = match a.image_format.as_str() {
+        "jpeg" => ImageFormat::Jpeg(a.jpeg_quality),
+        "png" => ImageFormat::Png,
+        _ => ImageFormat::Raw,
+    };
+    let mut synth = Synth::new(
+        rig,
+        a.seed,
+        SynthConfig {
+            frame_dt: 1.0 / a.rate,
+            ..cfg
+        },
+    );
+    let bar = ProgressBar::new(a.frames);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})")
+            .map_err(|e| e.to_string())?
+            .progress_chars("=> "),
+    );
+    bar.set_message("synth");
+    let t0 = std::time::Instant::now();
+    let opts = RecordingOptions {
+        frames: a.frames,
+        images,
+        ground_truth: !a.no_ground_truth,
+        stagger_ns: (a.stagger_ms * 1e6).round() as u64,
+    };
+    write_recording(&mut synth, &a.out, &opts, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "wrote {} frames ({} images) to {} in {:.1} s ({:.1} MB)",
+        a.frames,
+        a.image_format,
+        a.out.display(),
+        t0.elapsed().as_secs_f64(),
+        size as f64 / 1e6
     );
     Ok(())
 }

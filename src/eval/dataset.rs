@@ -34,12 +34,17 @@ pub struct Frame {
 pub enum Dataset {
     Synth(SynthDataset),
     NuScenes(NuScenes),
+    Recording(Box<super::recording::RecordingDataset>),
 }
 
 impl Dataset {
-    /// Recognizes the layout of `dir`: `manifest.json` (nexo synth) or `samples/` plus a
-    /// `v1.0-*` table folder (nuScenes).
+    /// Recognizes the layout of `dir`: `manifest.json` (nexo synth), `samples/` plus a
+    /// `v1.0-*` table folder (nuScenes), or a `.mcap` file (a ROS 2 recording).
     pub fn open(dir: &Path) -> Result<Dataset, EvalError> {
+        if dir.is_file() && dir.extension().is_some_and(|e| e == "mcap") {
+            let rec = super::recording::RecordingDataset::open(dir)?;
+            return Ok(Dataset::Recording(Box::new(rec)));
+        }
         if !dir.is_dir() {
             return Err(EvalError::dataset(dir, "no such folder"));
         }
@@ -61,6 +66,7 @@ impl Dataset {
         match self {
             Dataset::Synth(_) => "nexo-synth",
             Dataset::NuScenes(_) => "nuscenes",
+            Dataset::Recording(_) => "ros2-mcap",
         }
     }
 
@@ -68,6 +74,7 @@ impl Dataset {
         match self {
             Dataset::Synth(d) => d.frames.len(),
             Dataset::NuScenes(d) => d.len(),
+            Dataset::Recording(d) => d.len(),
         }
     }
 
@@ -80,6 +87,7 @@ impl Dataset {
         match self {
             Dataset::Synth(d) => d.frames[i].dir.clone(),
             Dataset::NuScenes(d) => d.frame_name(i),
+            Dataset::Recording(d) => d.frame_name(i),
         }
     }
 
@@ -87,6 +95,7 @@ impl Dataset {
         match self {
             Dataset::Synth(d) => d.load(i),
             Dataset::NuScenes(d) => d.load(i),
+            Dataset::Recording(d) => d.load(i),
         }
     }
 }

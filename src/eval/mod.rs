@@ -2,7 +2,8 @@
 //! robustness of the runtime on a dataset, side by side with the IDW densification
 //! baseline and optionally a second model.
 //!
-//! - [`dataset`], [`nuscenes`]: frames from `nexo synth` output and nuScenes-format folders;
+//! - [`dataset`], [`nuscenes`], [`recording`]: frames from `nexo synth` output,
+//!   nuScenes-format folders and ROS 2 recordings (MCAP) with ground-truth depth topics;
 //! - [`prompt`]: which sparse depth the runtime is given (LiDAR beam subsets, random pixels);
 //! - [`metrics`]: AbsRel, SqRel, RMSE, RMSElog, δ < 1.25ᵏ;
 //! - [`consistency`]: cross-view consistency between adjacent cameras;
@@ -20,6 +21,7 @@ pub mod metrics;
 pub mod nuscenes;
 pub mod prompt;
 pub mod recon;
+pub mod recording;
 pub mod report;
 pub mod run;
 pub mod vis;

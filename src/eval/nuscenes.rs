@@ -306,21 +306,10 @@ impl NuScenes {
     }
 }
 
-/// Decodes a JPEG into tightly packed RGB.
+/// Decodes a JPEG file into tightly packed RGB.
 pub fn decode_jpeg(path: &Path) -> Result<(u32, u32, Vec<u8>), String> {
-    use zune_jpeg::zune_core::bytestream::ZCursor;
-    use zune_jpeg::zune_core::colorspace::ColorSpace;
-    use zune_jpeg::zune_core::options::DecoderOptions;
     let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
-    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
-    let mut dec = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(&bytes), opts);
-    let px = dec.decode().map_err(|e| format!("JPEG: {e:?}"))?;
-    let info = dec.info().ok_or("JPEG: no image header")?;
-    let (w, h) = (info.width as u32, info.height as u32);
-    if px.len() != (w * h * 3) as usize {
-        return Err(format!("JPEG: decoded {} bytes for {w}x{h} RGB", px.len()));
-    }
-    Ok((w, h, px))
+    crate::image::decode_jpeg_rgb(&bytes)
 }
 
 /// Reads a `.pcd.bin` sweep (5 × f32 per point, sensor frame) into the ego frame.

@@ -8,6 +8,7 @@ pub mod jitter;
 pub mod lidar;
 pub mod native;
 pub mod noise;
+pub mod recording;
 pub mod render;
 pub mod world;
 
