@@ -146,6 +146,66 @@ pub fn ros_yaml(data: &[u8]) -> bool {
     }
 }
 
+/// ROS 2 messages of a recording (the first byte picks the type, the rest is the CDR
+/// message): whatever decodes is consistent — an image holds exactly its pixels, a cloud
+/// gives finite points in whole rows of five — and nothing else panics or reads out of
+/// bounds.
+pub fn ros_messages(data: &[u8]) -> bool {
+    use nexo::recording::msgs::{decode_image_f32, decode_tf, peek_stamp, CameraInfo};
+    use nexo::recording::sensors::{decode_image, decode_points, ImageKind, POINT_STRIDE};
+    let Some((&kind, msg)) = data.split_first() else {
+        return false;
+    };
+    let _ = peek_stamp(msg);
+    match kind % 6 {
+        k @ (0 | 1) => {
+            let kind = if k == 0 {
+                ImageKind::Raw
+            } else {
+                ImageKind::Compressed
+            };
+            let mut rgb = Vec::new();
+            match decode_image(kind, msg, &mut rgb) {
+                Ok((_, w, h)) => {
+                    assert_eq!(rgb.len(), w as usize * h as usize * 3);
+                    true
+                }
+                Err(e) => {
+                    assert!(!e.is_empty());
+                    false
+                }
+            }
+        }
+        2 => CameraInfo::decode(msg)
+            .map(|info| {
+                // What decodes re-encodes to the same message.
+                assert_eq!(CameraInfo::decode(&info.encode()).as_ref(), Ok(&info));
+            })
+            .is_ok(),
+        3 => {
+            let mut pts = Vec::new();
+            match decode_points(msg, None, &mut pts) {
+                Ok((_, n)) => {
+                    assert_eq!(pts.len(), n * POINT_STRIDE);
+                    assert!(pts
+                        .chunks_exact(POINT_STRIDE)
+                        .all(|p| p[..3].iter().all(|v| v.is_finite())));
+                    true
+                }
+                Err(_) => false,
+            }
+        }
+        4 => decode_tf(msg).is_ok(),
+        _ => match decode_image_f32(msg) {
+            Ok((_, w, h, d)) => {
+                assert_eq!(d.len(), w as usize * h as usize);
+                true
+            }
+            Err(_) => false,
+        },
+    }
+}
+
 /// Frame header (the bytes of a `nexo_frame_header`, then the slice length, then up to
 /// `NEXO_MAX_CAMERAS` rig sizes): accepted layouts lie inside the slice and cover exactly
 /// what the header describes.

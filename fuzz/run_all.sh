@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 minutes=${1:-10}
-targets=(c_abi_infer frame_header rig_toml nuscenes_tables ros_yaml)
+targets=(c_abi_infer frame_header rig_toml nuscenes_tables ros_yaml ros_messages)
 cargo +nightly fuzz build
 run() {
   local t=$1 rc=0

@@ -73,6 +73,11 @@ fn frame_header_corpus() {
 }
 
 #[test]
+fn ros_messages_corpus() {
+    replay("ros_messages", 6, checks::ros_messages);
+}
+
+#[test]
 fn c_abi_infer_corpus() {
     let h = checks::AbiHarness::new(&root().join("models/tiny"));
     replay("c_abi_infer", 2, |d| checks::c_abi_infer(&h, d));
@@ -127,6 +132,49 @@ fn write_seeds() {
         t.push(0);
         t.extend(ext.bytes());
         put("ros_yaml", &format!("{i}"), &t);
+    }
+    // ROS 2 messages: one valid message of each type the recording reader decodes.
+    {
+        use nexo::recording::msgs::*;
+        let h = Header::from_ns(1_767_225_600_000_000_000, "cam_front_optical");
+        let rgb: Vec<u8> = (0..4 * 3 * 3).map(|i| i as u8).collect();
+        let png = nexo::image::encode_png_rgb(4, 3, &rgb).unwrap();
+        let jpeg = nexo::image::encode_jpeg_rgb(4, 3, &rgb, 90).unwrap();
+        let rig = shipped_rig("nuscenes").unwrap();
+        let info = nexo::synth::recording::camera_info(&rig.cameras[0], h.clone());
+        let tf = TransformStamped {
+            header: Header::from_ns(0, "base_link"),
+            child_frame_id: "lidar_top".into(),
+            translation: [0.9, 0.0, 1.8],
+            rotation: [0.0, 0.0, 0.0, 1.0],
+        };
+        let seeds: [(u8, &str, Vec<u8>); 8] = [
+            (0, "rgb8", encode_image_u8(&h, 4, 3, "rgb8", 3, &rgb)),
+            (
+                0,
+                "mono8",
+                encode_image_u8(&h, 4, 3, "mono8", 1, &rgb[..12]),
+            ),
+            (1, "png", CompressedImage::encode(&h, "png", &png)),
+            (1, "jpeg", CompressedImage::encode(&h, "jpeg", &jpeg)),
+            (2, "camera_info", info.encode()),
+            (
+                3,
+                "points",
+                PointCloud2::encode_f32(&h, &["x", "y", "z", "intensity"], &[1.0; 12]),
+            ),
+            (4, "tf", encode_tf(&[tf.clone(), tf])),
+            (
+                5,
+                "depth",
+                encode_image_f32(&h, 2, 2, &[1.0, 2.0, f32::NAN, 4.0]),
+            ),
+        ];
+        for (kind, name, msg) in seeds {
+            let mut b = vec![kind];
+            b.extend(msg);
+            put("ros_messages", name, &b);
+        }
     }
     // C ABI: valid frames (flags: only "native_depth NULL", as the harness's runtime has no
     // native output; the rig's camera count, native sizes, packed strides, RGB), with no
