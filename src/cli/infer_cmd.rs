@@ -45,6 +45,11 @@ pub struct InferArgs {
     /// With --mcap: chunk compression of the output (`zstd`, `lz4`, `none`).
     #[arg(long, default_value = "zstd")]
     pub compression: String,
+    /// With --mcap: depth (and confidence, camera_info) at `native` size — each source
+    /// image's — or at the `network`'s (288x160 for the shipped models: 30x fewer bytes
+    /// to write for 1600x900 cameras).
+    #[arg(long, default_value = "native", value_parser = ["native", "network"])]
+    pub depth_size: String,
     /// With --mcap: print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -138,6 +143,7 @@ fn run_mcap(a: &InferArgs, input: &std::path::Path) -> Result<(), String> {
         only_depth: a.only_depth,
         json: a.json,
         compression: nexo::recording::ChunkCompression::parse(&a.compression)?,
+        network_size: a.depth_size == "network",
     })
 }
 

@@ -6,8 +6,11 @@ use std::time::Instant;
 
 use hdrhistogram::Histogram;
 use indicatif::{ProgressBar, ProgressStyle};
-use nexo::recording::msgs::encode_image_f32;
-use nexo::recording::{discover, FrameStream, RecordingError, RecordingOptions, RecordingWriter};
+use nexo::recording::msgs::{encode_image_f32, CameraInfo};
+use nexo::recording::{
+    discover, FrameStream, RecordedFrame, RecordingError, RecordingOptions, RecordingWriter,
+    StreamStats,
+};
 use nexo::runtime::MapResampler;
 use nexo::{CameraImage, DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
 use serde_json::json;
@@ -22,6 +25,9 @@ pub struct McapJob<'a> {
     pub only_depth: bool,
     pub json: bool,
     pub compression: nexo::recording::ChunkCompression,
+    /// Depth at the network's resolution (with a resized camera_info) instead of each
+    /// camera's own.
+    pub network_size: bool,
 }
 
 fn hist() -> Histogram<u64> {
@@ -110,7 +116,7 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
     let cam_topics = found.selection.cameras.clone();
     let total = found.selection.lidar_messages;
     let lidar_topic = found.selection.lidar_topic.clone();
-    let mut stream = FrameStream::open(job.input, found, &job.opts).map_err(err)?;
+    let stream = FrameStream::open(job.input, found, &job.opts).map_err(err)?;
     let bar = match total {
         Some(n) => ProgressBar::new(n),
         None => ProgressBar::new_spinner(),
@@ -121,21 +127,55 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
             .progress_chars("=> "),
     );
     bar.set_message("infer");
-    let (mut h_total, mut h_infer, mut h_read, mut h_write) = (hist(), hist(), hist(), hist());
+    let copy = !job.only_depth;
+    // Three stages on their own threads, so that reading and writing overlap inference:
+    // the reader decodes frame k+1 and the writer compresses frame k−1 while the runtime
+    // runs frame k. Bounded queues keep memory to a few frames; the order of everything
+    // written is the reader's, so the output is the same for any timing.
+    let (frames_tx, frames_rx) = crossbeam::channel::bounded::<Batch>(2);
+    let (jobs_tx, jobs_rx) = crossbeam::channel::bounded::<WriteJob>(64);
+    let reader = std::thread::Builder::new()
+        .name("nexo-mcap-read".into())
+        .spawn(move || read_stage(stream, copy, frames_tx))
+        .map_err(|e| e.to_string())?;
+    let writer = std::thread::Builder::new()
+        .name("nexo-mcap-write".into())
+        .spawn(move || write_stage(writer, jobs_rx))
+        .map_err(|e| e.to_string())?;
+    let (mut h_frame, mut h_infer) = (hist(), hist());
     let mut inferred = 0u64;
+    let mut infer_cpu_ns = 0u64;
     let mut runtime_skips: std::collections::BTreeMap<String, u64> = Default::default();
     let mut offsets = hist();
-    let copy = !job.only_depth;
     let mut last_sweeps = 0;
-    loop {
-        let t_read = Instant::now();
-        let frame = stream
-            .next_frame(&mut |m| if copy { writer.copy(m) } else { Ok(()) })
-            .map_err(err)?;
-        let read_us = t_read.elapsed().as_micros() as u64;
-        let sweeps = stream.stats().sweeps;
+    let mut failure: Option<String> = None;
+    let t_loop = Instant::now();
+    let mut t_prev = Instant::now();
+    let mut end = None;
+    for batch in frames_rx.iter() {
+        let (copies, frame, sweeps) = match batch {
+            Batch::Frame {
+                copies,
+                frame,
+                sweeps,
+            } => (copies, Some(frame), sweeps),
+            Batch::End {
+                copies,
+                result,
+                sweeps,
+            } => {
+                end = Some(result);
+                (copies, None, sweeps)
+            }
+        };
         bar.inc(sweeps - last_sweeps);
         last_sweeps = sweeps;
+        if copies
+            .into_iter()
+            .any(|m| jobs_tx.send(WriteJob::Copy(m)).is_err())
+        {
+            break;
+        }
         let Some(frame) = frame else { break };
         let views: Vec<CameraImage<'_>> = frame
             .cameras
@@ -158,16 +198,19 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
             native_depth: Some(&mut native),
         };
         let st = match rt.infer(&view, out) {
-            Ok(st) => st,
+            Ok(st) => {
+                infer_cpu_ns += st.cpu.total_ns;
+                st
+            }
             Err(e) => {
                 // The runtime refuses this frame (every camera missing, a shape): counted.
                 *runtime_skips.entry(e.to_string()).or_insert(0) += 1;
                 continue;
             }
         };
-        let t_write = Instant::now();
         let plane = (nw * nh) as usize;
         let mut off = 0usize;
+        let mut outputs = Vec::with_capacity(rig.len());
         for (c, cam) in rig.cameras.iter().enumerate() {
             let n = (cam.width * cam.height) as usize;
             let Some(shot) = &frame.cameras[c] else {
@@ -177,36 +220,80 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
             offsets
                 .record(shot.offset_ns.unsigned_abs() / 1000 + 1)
                 .map_err(|e| e.to_string())?;
-            conf_up[c].run(
-                &conf[c * plane..(c + 1) * plane],
-                &mut conf_native[off..off + n],
-            );
             let (d_ch, c_ch, i_ch) = channels[c];
-            let h = &shot.header;
-            let log = shot.log_time;
-            let msg = encode_image_f32(h, cam.width, cam.height, &native[off..off + n]);
-            writer.write(d_ch, log, log, &msg).map_err(err)?;
-            let msg = encode_image_f32(h, cam.width, cam.height, &conf_native[off..off + n]);
-            writer.write(c_ch, log, log, &msg).map_err(err)?;
-            let mut ci = infos[c].clone();
-            ci.header = h.clone();
-            writer.write(i_ch, log, log, &ci.encode()).map_err(err)?;
+            let net = c * plane..(c + 1) * plane;
+            let (mut ci, size, values, confidence_values) = if job.network_size {
+                (
+                    infos[c].resized(nw, nh),
+                    (nw, nh),
+                    depth[net.clone()].to_vec(),
+                    conf[net].to_vec(),
+                )
+            } else {
+                conf_up[c].run(&conf[net], &mut conf_native[off..off + n]);
+                (
+                    infos[c].clone(),
+                    (cam.width, cam.height),
+                    native[off..off + n].to_vec(),
+                    conf_native[off..off + n].to_vec(),
+                )
+            };
+            ci.header = shot.header.clone();
+            outputs.push(CameraDepth {
+                depth: d_ch,
+                confidence: c_ch,
+                info: i_ch,
+                log_time: shot.log_time,
+                camera_info: ci,
+                size,
+                values,
+                confidence_values,
+            });
             off += n;
         }
-        let write_us = t_write.elapsed().as_micros() as u64;
-        inferred += 1;
-        let infer_us = st.total_ns / 1000;
-        for (h, v) in [
-            (&mut h_total, read_us + infer_us + write_us),
-            (&mut h_infer, infer_us),
-            (&mut h_read, read_us),
-            (&mut h_write, write_us),
-        ] {
-            h.record(v.max(1)).map_err(|e| e.to_string())?;
+        if jobs_tx.send(WriteJob::Frame(outputs)).is_err() {
+            break;
         }
+        inferred += 1;
+        h_infer
+            .record((st.total_ns / 1000).max(1))
+            .map_err(|e| e.to_string())?;
+        let now = Instant::now();
+        h_frame
+            .record(((now - t_prev).as_micros() as u64).max(1))
+            .map_err(|e| e.to_string())?;
+        t_prev = now;
     }
+    let wall_s = t_loop.elapsed().as_secs_f64();
     bar.finish_and_clear();
-    let stats = stream.stats().clone();
+    // Unblocks a reader waiting on a full queue when the loop stopped early.
+    drop(frames_rx);
+    let read = reader
+        .join()
+        .map_err(|_| "the reader thread panicked".to_string())?;
+    match end {
+        Some(Err(e)) => failure = Some(e),
+        None if failure.is_none() => {
+            // The loop stopped early: the writer failed (its error comes from the join).
+        }
+        _ => {}
+    }
+    let finish = failure.is_none() && inferred > 0;
+    if finish {
+        let _ = jobs_tx.send(WriteJob::Finish);
+    }
+    drop(jobs_tx);
+    let written = writer
+        .join()
+        .map_err(|_| "the writer thread panicked".to_string())?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let (stats, read_cpu_ns, h_read) = read;
+    let (out, write_cpu_ns, h_write) = match written {
+        Ok(w) => w,
+        Err(e) => return Err(e),
+    };
     if inferred == 0 {
         let first = stats
             .errors
@@ -220,7 +307,8 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
         }
         .to_string());
     }
-    let out = writer.finish().map_err(err)?;
+    let out = out.ok_or("the output recording was not finished")?;
+    let h_total = h_frame;
     let mut skipped = stats.skipped_frames.clone();
     for (k, v) in runtime_skips {
         *skipped.entry(format!("runtime: {k}")).or_insert(0) += v;
@@ -232,6 +320,9 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
         .collect();
     let ratio = (h_read.value_at_quantile(0.5) + h_write.value_at_quantile(0.5)) as f64
         / h_infer.value_at_quantile(0.5).max(1) as f64;
+    // CPU time of the reader and writer threads against the runtime's own, per frame.
+    let cpu_ratio = (read_cpu_ns + write_cpu_ns) as f64 / infer_cpu_ns.max(1) as f64;
+    let per = |ns: u64| ns as f64 / inferred as f64 / 1e6;
     let summary = json!({
         "input": job.input.display().to_string(),
         "output": out.display().to_string(),
@@ -254,6 +345,13 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
             "encode_write": pct_json(&h_write),
             "decode_encode_vs_inference_p50": ratio,
         },
+        "cpu_ms_per_frame": {
+            "read_decode": per(read_cpu_ns),
+            "encode_write": per(write_cpu_ns),
+            "inference": per(infer_cpu_ns),
+            "decode_encode_vs_inference": cpu_ratio,
+        },
+        "frames_per_s": inferred as f64 / wall_s,
         "first_errors": stats.errors,
         "copied_input": copy,
         "model": info.model,
@@ -274,15 +372,17 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
             out.display()
         );
         println!(
-            "latency per frame: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms (inference p50 {:.2} ms, \
-             read+decode p50 {:.2} ms, encode+write p50 {:.2} ms: {:.1} % of inference)",
+            "per frame: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms ({:.1} frames/s); inference p50 \
+             {:.2} ms; beside it on their own threads, read+decode p50 {:.2} ms and \
+             encode+write p50 {:.2} ms (CPU time {:.1} % of the runtime's)",
             ms(&h_total, 0.5),
             ms(&h_total, 0.99),
             h_total.max() as f64 / 1e3,
+            inferred as f64 / wall_s,
             ms(&h_infer, 0.5),
             ms(&h_read, 0.5),
             ms(&h_write, 0.5),
-            100.0 * ratio
+            100.0 * cpu_ratio
         );
         println!(
             "sync offsets: p50 {} µs, max {} µs; skipped frames: {}; cameras missing: {}",
@@ -297,17 +397,141 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
                     .collect::<Vec<_>>()
                     .join(", ")
             },
-            cam_topics
-                .iter()
-                .zip(&stats.camera_missing)
-                .filter(|(_, &n)| n > 0)
-                .map(|(c, n)| format!("{} {n}", c.name))
-                .collect::<Vec<_>>()
-                .join(", ")
+            {
+                let m: Vec<String> = cam_topics
+                    .iter()
+                    .zip(&stats.camera_missing)
+                    .filter(|(_, &n)| n > 0)
+                    .map(|(c, n)| format!("{} {n}", c.name))
+                    .collect();
+                if m.is_empty() {
+                    "none".into()
+                } else {
+                    m.join(", ")
+                }
+            }
         );
         for e in &stats.errors {
             println!("  {e}");
         }
     }
     Ok(())
+}
+
+/// What the reader hands the inference loop: the input messages read since the last
+/// frame (to copy), then the frame — or the end of the recording.
+enum Batch {
+    Frame {
+        copies: Vec<mcap::Message<'static>>,
+        frame: RecordedFrame,
+        sweeps: u64,
+    },
+    End {
+        copies: Vec<mcap::Message<'static>>,
+        result: Result<(), String>,
+        sweeps: u64,
+    },
+}
+
+/// One camera's outputs of a frame.
+struct CameraDepth {
+    depth: u16,
+    confidence: u16,
+    info: u16,
+    log_time: u64,
+    camera_info: CameraInfo,
+    size: (u32, u32),
+    values: Vec<f32>,
+    confidence_values: Vec<f32>,
+}
+
+/// What the writer is asked, in order.
+enum WriteJob {
+    Copy(mcap::Message<'static>),
+    /// nexo's topics of one frame.
+    Frame(Vec<CameraDepth>),
+    /// Everything is written: summary, rename.
+    Finish,
+}
+
+type ReadResult = (StreamStats, u64, Histogram<u64>);
+
+fn read_stage(
+    mut stream: FrameStream,
+    copy: bool,
+    tx: crossbeam::channel::Sender<Batch>,
+) -> ReadResult {
+    let mut h = hist();
+    let cpu0 = nexo::kernels::cpu::thread_cpu_ns();
+    loop {
+        let mut copies = Vec::new();
+        let t = Instant::now();
+        let next = stream.next_frame(&mut |m| {
+            if copy {
+                copies.push(m.clone());
+            }
+            Ok(())
+        });
+        let sweeps = stream.stats().sweeps;
+        let batch = match next {
+            Ok(Some(frame)) => {
+                let _ = h.record((t.elapsed().as_micros() as u64).max(1));
+                Batch::Frame {
+                    copies,
+                    frame,
+                    sweeps,
+                }
+            }
+            Ok(None) => Batch::End {
+                copies,
+                result: Ok(()),
+                sweeps,
+            },
+            Err(e) => Batch::End {
+                copies,
+                result: Err(e.to_string()),
+                sweeps,
+            },
+        };
+        let end = matches!(batch, Batch::End { .. });
+        if tx.send(batch).is_err() || end {
+            break;
+        }
+    }
+    let cpu = nexo::kernels::cpu::thread_cpu_ns() - cpu0;
+    (stream.stats().clone(), cpu, h)
+}
+
+type WriteResult = Result<(Option<std::path::PathBuf>, u64, Histogram<u64>), String>;
+
+fn write_stage(mut w: RecordingWriter, rx: crossbeam::channel::Receiver<WriteJob>) -> WriteResult {
+    let mut h = hist();
+    let cpu0 = nexo::kernels::cpu::thread_cpu_ns();
+    let e = |e: RecordingError| e.to_string();
+    for job in rx.iter() {
+        match job {
+            WriteJob::Copy(m) => w.copy(&m).map_err(e)?,
+            WriteJob::Frame(cams) => {
+                let t = Instant::now();
+                for c in cams {
+                    let (hd, (width, height), log) = (&c.camera_info.header, c.size, c.log_time);
+                    let msg = encode_image_f32(hd, width, height, &c.values);
+                    w.write(c.depth, log, log, &msg).map_err(e)?;
+                    let msg = encode_image_f32(hd, width, height, &c.confidence_values);
+                    w.write(c.confidence, log, log, &msg).map_err(e)?;
+                    w.write(c.info, log, log, &c.camera_info.encode())
+                        .map_err(e)?;
+                }
+                let _ = h.record((t.elapsed().as_micros() as u64).max(1));
+            }
+            WriteJob::Finish => {
+                let path = w.finish().map_err(e)?;
+                let cpu = nexo::kernels::cpu::thread_cpu_ns() - cpu0;
+                return Ok((Some(path), cpu, h));
+            }
+        }
+    }
+    // No Finish: the run failed; dropping the writer removes the partial file.
+    let cpu = nexo::kernels::cpu::thread_cpu_ns() - cpu0;
+    Ok((None, cpu, h))
 }

@@ -37,6 +37,10 @@ pub struct SynthArgs {
     /// With --format mcap: ms between one camera's exposure and the next's.
     #[arg(long, default_value_t = 5.0)]
     stagger_ms: f64,
+    /// With --format mcap: render this many frames and cycle through them (0 = render
+    /// every frame): long recordings for memory and soak measurements.
+    #[arg(long, default_value_t = 0)]
+    distinct: u64,
     /// With --format mcap: leave the ground-truth depth topics out.
     #[arg(long)]
     no_ground_truth: bool,
@@ -163,6 +167,7 @@ fn run_mcap(a: &SynthArgs, rig: nexo::calib::Rig, cfg: SynthConfig) -> Result<()
         images,
         ground_truth: !a.no_ground_truth,
         stagger_ns: (a.stagger_ms * 1e6).round() as u64,
+        distinct: a.distinct,
     };
     write_recording(&mut synth, &a.out, &opts, &|| bar.inc(1))?;
     bar.finish_and_clear();

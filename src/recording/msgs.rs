@@ -204,6 +204,28 @@ pub struct CameraInfo {
 }
 
 impl CameraInfo {
+    /// The calibration of the same camera's images resized to `width`×`height` (K and P
+    /// scaled with the pixel-centre convention of nexo's resize; D and R act on normalized
+    /// coordinates and stay).
+    pub fn resized(&self, width: u32, height: u32) -> CameraInfo {
+        let sx = width as f64 / self.width.max(1) as f64;
+        let sy = height as f64 / self.height.max(1) as f64;
+        let mut out = self.clone();
+        out.width = width;
+        out.height = height;
+        for (m, stride) in [(&mut out.k[..], 3), (&mut out.p[..], 4)] {
+            m[0] *= sx;
+            m[1] *= sx;
+            m[2] = sx * (m[2] + 0.5) - 0.5;
+            m[stride + 1] *= sy;
+            m[stride + 2] = sy * (m[stride + 2] + 0.5) - 0.5;
+        }
+        // P's fourth column (Tx, Ty) is in pixels too.
+        out.p[3] *= sx;
+        out.p[7] *= sy;
+        out
+    }
+
     pub fn decode(msg: &[u8]) -> CdrResult<CameraInfo> {
         let mut r = CdrReader::new(msg)?;
         Ok(CameraInfo {

@@ -35,6 +35,9 @@ pub struct RecordingOptions {
     pub ground_truth: bool,
     /// Between one camera's exposure and the next's.
     pub stagger_ns: u64,
+    /// Render this many frames and cycle through them (0 = every frame rendered): long
+    /// drives for soak and memory measurements, at the cost of repeating content.
+    pub distinct: u64,
 }
 
 /// 2026-01-01T00:00:00Z: the first sweep's stamp.
@@ -146,8 +149,19 @@ pub fn write_recording(
         .collect();
     w.write(tf_static, EPOCH_NS, EPOCH_NS, &encode_tf(&mounts))
         .map_err(e)?;
+    let mut rendered: Vec<super::SynthFrame> = Vec::new();
     for i in 0..opts.frames {
-        let f = synth.frame(i);
+        let fresh;
+        let f = if opts.distinct == 0 {
+            fresh = synth.frame(i);
+            &fresh
+        } else {
+            let k = (i % opts.distinct) as usize;
+            if k == rendered.len() {
+                rendered.push(synth.frame(i));
+            }
+            &rendered[k]
+        };
         let t = EPOCH_NS + (i as f64 * cfg.frame_dt * 1e9).round() as u64;
         // The sweep in the sensor frame.
         let mut pts = f.lidar.clone();
