@@ -496,6 +496,35 @@ mod tests {
             roi: (0, 0, 0, 0, false),
         };
         assert_eq!(CameraInfo::decode(&info.encode()).unwrap(), info);
+        // Resized as nexo resizes cameras (pixel centres).
+        let small = info.resized(288, 160);
+        let cam = crate::calib::Camera {
+            name: "c".into(),
+            width: 1600,
+            height: 900,
+            fx: 800.0,
+            fy: 800.0,
+            cx: 800.0,
+            cy: 450.0,
+            rotation: nalgebra::Rotation3::identity(),
+            translation: nalgebra::Vector3::zeros(),
+            lens: crate::calib::Lens::PINHOLE,
+        }
+        .resized(288, 160);
+        assert_eq!((small.width, small.height), (288, 160));
+        for (a, b) in [
+            (small.k[0], cam.fx),
+            (small.k[2], cam.cx),
+            (small.k[4], cam.fy),
+            (small.k[5], cam.cy),
+            (small.p[0], cam.fx),
+            (small.p[2], cam.cx),
+            (small.p[5], cam.fy),
+            (small.p[6], cam.cy),
+        ] {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+        assert_eq!(small.d, info.d);
         assert_eq!(info.header.stamp_ns(), 1_700_000_000_123_456_789);
         let t = TransformStamped {
             header: Header::from_ns(5, "base_link"),
