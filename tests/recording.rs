@@ -426,8 +426,8 @@ fn broken_calibration_clouds_and_encodings_are_refused_by_topic() {
         return;
     }
     let dir = tmp("bad");
-    let ds = dataset(&dir, 1);
-    let cases: [(&str, &[&str]); 5] = [
+    let ds = dataset(&dir, 2);
+    let cases: [(&str, &[&str]); 6] = [
         ("k-zero", &["/cam_front/camera_info", "K is all zero"]),
         (
             "short-step",
@@ -439,6 +439,10 @@ fn broken_calibration_clouds_and_encodings_are_refused_by_topic() {
             &["cam_front_optical", "no chain to \"base_link\""],
         ),
         ("encoding", &["/cam_front/image/compressed", "\"json\""]),
+        (
+            "info-change",
+            &["/cam_front/camera_info message #1", "first CameraInfo"],
+        ),
     ];
     for (case, expect) in cases {
         let p = dir.join(format!("{case}.mcap"));

@@ -15,7 +15,8 @@ once (latched), the ground truth goes on `/<ns>/depth/ground_truth`.
 
 `--bad` writes a broken recording for the error tests: `k-zero` (CameraInfo K all zero),
 `short-step` (PointCloud2 point_step shorter than its fields), `tf-loop`, `tf-missing`,
-`encoding` (the image topic's message encoding is `json`).
+`encoding` (the image topic's message encoding is `json`), `info-change` (the first
+camera's CameraInfo published again with another focal length).
 """
 
 import argparse
@@ -140,7 +141,8 @@ def main():
     ap.add_argument("dataset")
     ap.add_argument("out")
     ap.add_argument("--images", default="png", choices=["png", "rgb8", "bgr8"])
-    ap.add_argument("--bad", choices=["k-zero", "short-step", "tf-loop", "tf-missing", "encoding"])
+    ap.add_argument("--bad", choices=["k-zero", "short-step", "tf-loop", "tf-missing", "encoding",
+                                      "info-change"])
     a = ap.parse_args()
     root = Path(a.dataset)
     manifest = json.loads((root / "manifest.json").read_text())
@@ -186,8 +188,10 @@ def main():
                 name = cam["name"].lower()
                 ts = t + 7_000_000 * ci
                 hdr = {"stamp": stamp(ts), "frame_id": f"{name}_optical"}
-                if fi == 0:
-                    k = [cam["fx"], 0.0, cam["cx"], 0.0, cam["fy"], cam["cy"], 0.0, 0.0, 1.0]
+                changed = a.bad == "info-change" and fi == 1 and ci == 0
+                if fi == 0 or changed:
+                    fx = cam["fx"] * (1.1 if changed else 1.0)
+                    k = [fx, 0.0, cam["cx"], 0.0, cam["fy"], cam["cy"], 0.0, 0.0, 1.0]
                     if a.bad == "k-zero" and ci == 0:
                         k = [0.0] * 9
                     info = {"header": hdr, "height": cam["height"], "width": cam["width"],

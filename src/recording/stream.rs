@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Isometry3;
 
-use super::msgs::{decode_image_f32, decode_tf, peek_stamp, Header};
+use super::msgs::{decode_image_f32, decode_tf, peek_stamp, CameraInfo, Header};
 use super::rig::{container_error, reader_options, RecordingOptions, RecordingRig};
 use super::sensors::{decode_image, decode_points};
 use super::tf::TfTree;
@@ -90,6 +90,7 @@ struct Pending {
 enum Role {
     Sweep,
     Camera(usize),
+    Info(usize),
     GroundTruth(usize),
     Tf,
     Other,
@@ -181,6 +182,8 @@ impl FrameStream {
             Role::Sweep
         } else if let Some(i) = sel.cameras.iter().position(|c| c.image_topic == ch.topic) {
             Role::Camera(i)
+        } else if let Some(i) = sel.cameras.iter().position(|c| c.info_topic == ch.topic) {
+            Role::Info(i)
         } else if let Some(i) = self.gt_topics.iter().position(|t| *t == ch.topic) {
             Role::GroundTruth(i)
         } else if (ch.topic == "/tf" || ch.topic == "/tf_static") && schema == TF_MESSAGE {
@@ -237,6 +240,32 @@ impl FrameStream {
                     })?;
                 }
                 self.lidar_pose = None;
+            }
+            Role::Info(c) => {
+                // One rig per run: a calibration that changes mid-drive is not silently
+                // ignored (split the drive with --start / --duration instead).
+                let info = CameraInfo::decode(&m.data).map_err(|e| RecordingError::Message {
+                    topic: topic.clone(),
+                    index,
+                    reason: e.to_string(),
+                })?;
+                let first = &self.rig.infos[c];
+                let same = (info.width, info.height) == (first.width, first.height)
+                    && info.distortion_model == first.distortion_model
+                    && info.d == first.d
+                    && info.k == first.k
+                    && info.r == first.r
+                    && info.p == first.p;
+                if !same {
+                    return Err(RecordingError::Message {
+                        topic,
+                        index,
+                        reason: "the calibration differs from the camera's first CameraInfo: \
+                                 nexo runs one rig per recording; split the drive with \
+                                 --start / --duration"
+                            .into(),
+                    });
+                }
             }
             Role::Sweep if inside => match peek_stamp(&m.data) {
                 Ok(stamp) => {
