@@ -415,6 +415,19 @@ fn truncated_and_corrupt_recordings_are_refused() {
     let crc = dir.join("bad-crc.mcap");
     std::fs::write(&crc, &bad).unwrap();
     refused(&crc, &["not a readable MCAP recording"]);
+    // A chunk compression nobody registered: every chunk record names its codec.
+    let mut codec = bytes.clone();
+    let mut renamed = 0;
+    for i in 0..codec.len() - 4 {
+        if &codec[i..i + 4] == b"zstd" {
+            codec[i..i + 4].copy_from_slice(b"brot");
+            renamed += 1;
+        }
+    }
+    assert!(renamed > 0);
+    let unknown = dir.join("unknown-codec.mcap");
+    std::fs::write(&unknown, &codec).unwrap();
+    refused(&unknown, &["not a readable MCAP recording", "brot"]);
     let empty = dir.join("empty.mcap");
     std::fs::write(&empty, b"").unwrap();
     refused(&empty, &["not a readable MCAP recording"]);
