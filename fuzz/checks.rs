@@ -178,8 +178,10 @@ pub fn ros_messages(data: &[u8]) -> bool {
         }
         2 => CameraInfo::decode(msg)
             .map(|info| {
-                // What decodes re-encodes to the same message.
-                assert_eq!(CameraInfo::decode(&info.encode()).as_ref(), Ok(&info));
+                // What decodes re-encodes to the same message (compared as bytes: a NaN
+                // coefficient is not equal to itself).
+                let again = CameraInfo::decode(&info.encode()).expect("re-encoded decodes");
+                assert_eq!(again.encode(), info.encode());
             })
             .is_ok(),
         3 => {

@@ -22,11 +22,26 @@ pub fn read_png_rgb(path: &Path) -> std::io::Result<(u32, u32, Vec<u8>)> {
     decode_png_rgb(&bytes).map_err(std::io::Error::other)
 }
 
+/// The largest image side decoded from memory (camera images; a header that claims more
+/// is refused before anything is allocated for it).
+pub const MAX_DECODED_SIDE: u32 = 8192;
+
+fn check_side(what: &str, w: u32, h: u32) -> Result<(), String> {
+    if w == 0 || h == 0 || w > MAX_DECODED_SIDE || h > MAX_DECODED_SIDE {
+        return Err(format!(
+            "{what}: the header says {w}x{h} (sides must be in 1..={MAX_DECODED_SIDE})"
+        ));
+    }
+    Ok(())
+}
+
 /// Decodes a PNG in memory as RGB u8 (grey and RGBA converted, 16-bit stripped).
 pub fn decode_png_rgb(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), String> {
     let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
     let mut reader = dec.read_info().map_err(|e| format!("PNG: {e}"))?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    check_side("PNG", w, h)?;
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| "PNG: image too large".to_string())?;
@@ -70,8 +85,14 @@ pub fn decode_jpeg_rgb(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), String> {
     use zune_jpeg::zune_core::bytestream::ZCursor;
     use zune_jpeg::zune_core::colorspace::ColorSpace;
     use zune_jpeg::zune_core::options::DecoderOptions;
-    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let opts = DecoderOptions::default()
+        .jpeg_set_out_colorspace(ColorSpace::RGB)
+        .set_max_width(MAX_DECODED_SIDE as usize)
+        .set_max_height(MAX_DECODED_SIDE as usize);
     let mut dec = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), opts);
+    dec.decode_headers().map_err(|e| format!("JPEG: {e:?}"))?;
+    let (hw, hh) = dec.dimensions().ok_or("JPEG: no image header")?;
+    check_side("JPEG", hw as u32, hh as u32)?;
     let px = dec.decode().map_err(|e| format!("JPEG: {e:?}"))?;
     let info = dec.info().ok_or("JPEG: no image header")?;
     let (w, h) = (info.width as u32, info.height as u32);
