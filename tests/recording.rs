@@ -5,8 +5,13 @@
 //! broken recordings, each refused with an error that names what is wrong and no output
 //! file left behind.
 //!
-//! The Python cases need `python3` with `mcap-ros2-support` (`.ci/run` installs it). Without
-//! it they say so and pass, unless `NEXO_REQUIRE_MCAP_PY` is set (CI sets it).
+//! A rosbag2 bag as a ROS 2 logger leaves it (a folder with `metadata.yaml` and one MCAP
+//! file) comes from `rosbags`, a reimplementation of rosbag2's writer with the ROS 2 Humble
+//! message definitions (`python/tools/dataset_to_rosbag2.py`).
+//!
+//! The Python cases need `python3` with `mcap-ros2-support` and `rosbags` (`.ci/run`
+//! installs them). Without them they say so and pass, unless `NEXO_REQUIRE_MCAP_PY` is set
+//! (CI sets it).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -44,10 +49,13 @@ fn json_of(out: &Output) -> Value {
     })
 }
 
-/// Whether the independent Python writer and reader are here.
+/// Whether the independent Python writers and reader are here.
 fn python_mcap() -> bool {
     let ok = Command::new("python3")
-        .args(["-c", "import mcap_ros2.writer, mcap_ros2.reader"])
+        .args([
+            "-c",
+            "import mcap_ros2.writer, mcap_ros2.reader, rosbags.rosbag2",
+        ])
         .output()
         .is_ok_and(|o| o.status.success());
     if !ok {
@@ -55,7 +63,7 @@ fn python_mcap() -> bool {
             std::env::var("NEXO_REQUIRE_MCAP_PY").is_err(),
             "python3 with mcap-ros2-support is required (NEXO_REQUIRE_MCAP_PY is set)"
         );
-        eprintln!("SKIPPED: python3 with mcap-ros2-support is not installed");
+        eprintln!("SKIPPED: python3 with mcap-ros2-support and rosbags is not installed");
     }
     ok
 }
@@ -250,6 +258,43 @@ fn a_recording_from_the_python_writer_round_trips() {
         );
         assert!(rec < 0.5, "AbsRel {rec}");
     }
+}
+
+#[test]
+fn a_rosbag2_bag_runs_unchanged() {
+    if !python_mcap() {
+        return;
+    }
+    let dir = tmp("rosbag2");
+    let ds = dataset(&dir, 2);
+    let bag = dir.join("bag");
+    let o = Command::new("python3")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/tools/dataset_to_rosbag2.py"))
+        .arg(&ds)
+        .arg(&bag)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(bag.join("metadata.yaml").is_file());
+    // The bag folder itself, as `ros2 bag record` leaves it.
+    let s = json_of(&run(nexo()
+        .args(["infer", "--mcap"])
+        .arg(&bag)
+        .arg("--out")
+        .arg(dir.join("depth.mcap"))
+        .args(["--only-depth", "--json"])));
+    assert_eq!(s["frames"], 2, "{s}");
+    assert_eq!(s["lidar_topic"], "/lidar/points");
+    for c in CAMS {
+        assert_eq!(s["camera_missing"][c], 0, "{s}");
+    }
+    let (n_bag, from_bag) = eval_abs_rel(&["--mcap"], &bag);
+    let (n_ds, folder) = eval_abs_rel(&["--data"], &ds);
+    assert_eq!((n_bag, n_ds), (2, 2));
+    assert!(
+        (from_bag - folder).abs() < 1e-4,
+        "AbsRel {from_bag} from the bag, {folder} from the folder"
+    );
 }
 
 #[test]

@@ -75,7 +75,7 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
         .clone()
         .or_else(|| a.mcap.clone())
         .ok_or("--data or --mcap is required")?;
-    if a.mcap.as_ref().is_some_and(|m| !m.is_file()) {
+    if a.mcap.as_ref().is_some_and(|m| !m.exists()) {
         return Err(format!("--mcap {}: no such file", data.display()));
     }
     let prompt = Prompt::parse(&a.prompt).map_err(|e| format!("--prompt: {e}"))?;

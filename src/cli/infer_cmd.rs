@@ -13,8 +13,8 @@ pub struct InferArgs {
     /// recording brings its own rig).
     #[arg(long, default_value = "nuscenes")]
     pub rig: String,
-    /// A ROS 2 recording (MCAP) to run instead of synthetic frames; depth goes to the
-    /// recording given by --out.
+    /// A ROS 2 recording (an MCAP file, or a rosbag2 bag folder holding one) to run instead
+    /// of synthetic frames; depth goes to the recording given by --out.
     #[arg(long)]
     pub mcap: Option<PathBuf>,
     /// With --mcap: the frame the rig and LiDAR are resolved to through tf.
@@ -105,6 +105,7 @@ fn seconds_ns(what: &str, s: f64) -> Result<u64, String> {
 }
 
 fn run_mcap(a: &InferArgs, input: &std::path::Path) -> Result<(), String> {
+    let input = &nexo::recording::recording_file(input).map_err(|e| e.to_string())?;
     let output = a
         .out
         .as_deref()

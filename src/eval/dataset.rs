@@ -39,10 +39,14 @@ pub enum Dataset {
 
 impl Dataset {
     /// Recognizes the layout of `dir`: `manifest.json` (nexo synth), `samples/` plus a
-    /// `v1.0-*` table folder (nuScenes), or a `.mcap` file (a ROS 2 recording).
+    /// `v1.0-*` table folder (nuScenes), or a `.mcap` file or rosbag2 bag folder (a ROS 2
+    /// recording).
     pub fn open(dir: &Path) -> Result<Dataset, EvalError> {
-        if dir.is_file() && dir.extension().is_some_and(|e| e == "mcap") {
-            let rec = super::recording::RecordingDataset::open(dir)?;
+        let bag = dir.is_dir() && dir.join("metadata.yaml").is_file();
+        if bag || (dir.is_file() && dir.extension().is_some_and(|e| e == "mcap")) {
+            let file =
+                crate::recording::recording_file(dir).map_err(|e| EvalError::dataset(dir, e))?;
+            let rec = super::recording::RecordingDataset::open(&file)?;
             return Ok(Dataset::Recording(Box::new(rec)));
         }
         if !dir.is_dir() {

@@ -24,3 +24,38 @@ pub use error::RecordingError;
 pub use rig::{discover, ImagesRule, RecordingOptions, RecordingRig};
 pub use stream::{FrameStream, RecordedFrame, Shot, StreamStats};
 pub use writer::{ChunkCompression, RecordingWriter};
+
+/// The MCAP file of `path`: the file itself, or the one `.mcap` file of a rosbag2 bag
+/// folder (what `ros2 bag record -s mcap` leaves: `metadata.yaml` beside `<name>_0.mcap`).
+/// A bag split into several files is refused with their names: pass one at a time.
+pub fn recording_file(path: &std::path::Path) -> Result<std::path::PathBuf, RecordingError> {
+    if !path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    let rd = std::fs::read_dir(path).map_err(|e| RecordingError::io(path, e))?;
+    let mut files: Vec<std::path::PathBuf> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    files.sort();
+    match files.len() {
+        1 => Ok(files.remove(0)),
+        0 => Err(RecordingError::Io {
+            path: path.display().to_string(),
+            reason: "a folder without an .mcap file (a rosbag2 bag in another storage format?)"
+                .into(),
+        }),
+        _ => Err(RecordingError::Io {
+            path: path.display().to_string(),
+            reason: format!(
+                "a bag split into {} files ({}): pass one file at a time",
+                files.len(),
+                files
+                    .iter()
+                    .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        }),
+    }
+}
