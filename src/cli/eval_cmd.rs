@@ -25,9 +25,9 @@ pub struct EvalArgs {
     /// A second model evaluated side by side (same forms as --model).
     #[arg(long)]
     pub compare: Option<String>,
-    /// Sparse depth given to the runtime: lidar32 (the whole sweep), lidar8, lidar4 (beam
-    /// subsets), random0.1, random1 (that percentage of each camera's pixels, drawn among
-    /// those with ground truth).
+    /// Sparse depth given to the runtime: lidar32 (the whole sweep), lidar16, lidar8, lidar4
+    /// (beam subsets), sector90 (a 90° sector blocked), none (no LiDAR), random0.1, random1
+    /// (that percentage of each camera's pixels, drawn among those with ground truth).
     #[arg(long, default_value = "lidar32")]
     pub prompt: String,
     /// Ground truth at or below this (metres) is ignored; predictions are clamped to it.

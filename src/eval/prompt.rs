@@ -3,8 +3,11 @@
 //! is expressed as a point cloud in the ego frame:
 //!
 //! - `lidar32`: the whole sweep (a 32-beam sensor);
-//! - `lidar8`, `lidar4`: every 4th / 8th beam, by the ring column (ring % (32/k) == 0), as
-//!   [`crate::anchors::BeamFilter::hdl32`] selects;
+//! - `lidar16`, `lidar8`, `lidar4`: every 2nd / 4th / 8th beam (half the beams gone, …), by
+//!   the ring column (ring % (32/k) == 0), as [`crate::anchors::BeamFilter::hdl32`] selects;
+//! - `sector90`: the whole sweep but a 90° azimuth sector blocked (the front-left quadrant
+//!   of the ego frame, 0° ≤ atan2(y, x) < 90°: a sensor partly covered);
+//! - `none`: no LiDAR at all (the sensor failed; the network runs without anchors);
 //! - `random0.1`, `random1`: 0.1 % / 1 % of each camera's pixels, drawn uniformly (seeded)
 //!   among the pixels that have ground truth, unprojected into the ego frame at their
 //!   ground-truth depth.
@@ -23,14 +26,31 @@ pub enum Prompt {
     Lidar(u32),
     /// This percentage of each camera's pixels, from the ground truth.
     Random(f32),
+    /// The whole sweep without the points in this many degrees of azimuth from ego +x
+    /// towards +y.
+    Sector(u32),
+    /// No points.
+    None,
 }
 
 impl Prompt {
-    pub const NAMES: [&'static str; 5] = ["lidar32", "lidar8", "lidar4", "random0.1", "random1"];
+    pub const NAMES: [&'static str; 8] = [
+        "lidar32",
+        "lidar16",
+        "lidar8",
+        "lidar4",
+        "sector90",
+        "none",
+        "random0.1",
+        "random1",
+    ];
 
     pub fn parse(s: &str) -> Result<Prompt, String> {
         match s {
             "lidar32" => Ok(Prompt::Lidar(32)),
+            "lidar16" => Ok(Prompt::Lidar(16)),
+            "sector90" => Ok(Prompt::Sector(90)),
+            "none" => Ok(Prompt::None),
             "lidar8" => Ok(Prompt::Lidar(8)),
             "lidar4" => Ok(Prompt::Lidar(4)),
             "random0.1" => Ok(Prompt::Random(0.1)),
@@ -46,6 +66,8 @@ impl Prompt {
         match self {
             Prompt::Lidar(k) => format!("lidar{k}"),
             Prompt::Random(p) => format!("random{p}"),
+            Prompt::Sector(d) => format!("sector{d}"),
+            Prompt::None => "none".into(),
         }
     }
 }
@@ -87,6 +109,22 @@ pub fn beam_subset(lidar: &[f32], stride: usize, keep: u32) -> Vec<f32> {
             p.get(4).copied().unwrap_or(0.0),
         ]);
     }
+    out
+}
+
+/// The sweep without the points whose azimuth (ego frame, from +x towards +y) lies in
+/// [0°, `deg`).
+pub fn blocked_sector(lidar: &[f32], stride: usize, deg: f32) -> Vec<f32> {
+    let mut out = beam_subset(lidar, stride, 32);
+    let mut keep = Vec::with_capacity(out.len());
+    for p in out.chunks_exact(STRIDE) {
+        let az = p[1].atan2(p[0]).to_degrees();
+        if !(0.0..deg).contains(&az) {
+            keep.extend_from_slice(p);
+        }
+    }
+    out.clear();
+    out.extend(keep);
     out
 }
 
@@ -133,5 +171,37 @@ pub fn prompt_cloud(
     match *prompt {
         Prompt::Lidar(keep) => beam_subset(lidar, stride, keep),
         Prompt::Random(p) => random_pixels(rig, gt, p, caps, seed),
+        Prompt::Sector(deg) => blocked_sector(lidar, stride, deg as f32),
+        Prompt::None => Vec::new(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn degraded_lidar_prompts() {
+        // Four points at azimuth 45°, 135°, 225°, 315°, rings 0..3.
+        let pts: Vec<f32> = [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)]
+            .iter()
+            .enumerate()
+            .flat_map(|(i, &(x, y))| [x, y, 0.0, 7.0, i as f32])
+            .collect();
+        let kept = blocked_sector(&pts, STRIDE, 90.0);
+        assert_eq!(kept.len(), 3 * STRIDE);
+        assert!(kept
+            .chunks_exact(STRIDE)
+            .all(|p| !(p[0] > 0.0 && p[1] > 0.0)));
+        assert_eq!(beam_subset(&pts, STRIDE, 16).len(), 2 * STRIDE);
+        for name in Prompt::NAMES {
+            assert_eq!(Prompt::parse(name).unwrap().name(), name);
+        }
+        let caps = Caps {
+            min: 0.1,
+            max: 80.0,
+        };
+        let rig = crate::calib::shipped_rig("nuscenes").unwrap();
+        assert!(prompt_cloud(&Prompt::None, &rig, &pts, STRIDE, &[], &caps, 0).is_empty());
     }
 }
