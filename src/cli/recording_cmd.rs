@@ -290,10 +290,7 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
         return Err(e);
     }
     let (stats, read_cpu_ns, h_read) = read;
-    let (out, write_cpu_ns, h_write) = match written {
-        Ok(w) => w,
-        Err(e) => return Err(e),
-    };
+    let (out, write_cpu_ns, h_write) = written?;
     if inferred == 0 {
         let first = stats
             .errors
