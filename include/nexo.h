@@ -582,6 +582,16 @@ typedef struct nexo_runtime_config {
    * fields.
    */
   size_t camera_struct_size;
+  /**
+   * A camera whose image content repeats for this many frames is reported frozen
+   * (`NEXO_CAMERA_STATUS_FROZEN`); 0 turns the check off. Default 10.
+   */
+  uint32_t frozen_after;
+  /**
+   * Non-zero: a frozen camera is also masked like a missing one (blank image, no anchors,
+   * NaN depth, confidence 0; `NEXO_CAMERA_STATUS_FROZEN_MASKED`). Default 0.
+   */
+  uint32_t mask_frozen;
 } nexo_runtime_config;
 
 /**
@@ -1026,9 +1036,9 @@ nexo_status nexo_runtime_set_calibration(struct nexo_runtime *runtime,
 nexo_status nexo_runtime_set_calibration_file(struct nexo_runtime *runtime, const char *rig);
 
 /**
- * What became of each camera in the last frame `runtime` inferred: `status[i]` (rig
- * order) receives a `nexo_camera_status` value — 0 used, 1 missing (masked: depth NaN,
- * confidence 0), 2 frozen (its image repeated `frozen_after` frames; used), 3 frozen and
+ * What became of each camera in the last frame `runtime` inferred (or refused with
+ * `NEXO_STATUS_NO_CAMERAS`): `status[i]` (rig order) receives a `nexo_camera_status`
+ * value — 0 used, 1 missing (masked: depth NaN, confidence 0), 2 frozen (its image repeated `frozen_after` frames; used), 3 frozen and
  * masked. `*written` (may be NULL) receives the camera count. `len` below the camera count
  * is `NEXO_STATUS_CAPACITY` and writes nothing.
  *

@@ -445,6 +445,31 @@ int main(int argc, char **argv) {
   CHECK(info.calibration_generation == 2);
 
   nexo_runtime_free(rt);
+
+  /* Frozen cameras, configured from C: after frozen_after identical images a camera is
+     reported FROZEN; with mask_frozen it is masked like a missing one (here both cameras
+     are, so the frame has none left). */
+  for (int mask = 0; mask <= 1; mask++) {
+    nexo_runtime *fr = NULL;
+    nexo_runtime_config fc = c;
+    fc.frozen_after = 2;
+    fc.mask_frozen = (uint32_t)mask;
+    EXPECT(nexo_runtime_new(&fc, &fr), NEXO_STATUS_OK);
+    if (!fr) break;
+    nexo_status last = NEXO_STATUS_OK;
+    for (int k = 0; k < 4; k++) last = nexo_runtime_infer(fr, &frame, &out, &st);
+    uint32_t cs[2] = {9, 9};
+    size_t ncs = 0;
+    EXPECT(nexo_runtime_camera_status(fr, cs, 2, &ncs), NEXO_STATUS_OK);
+    if (mask) {
+      EXPECT(last, NEXO_STATUS_NO_CAMERAS);
+      CHECK(cs[0] == NEXO_CAMERA_STATUS_FROZEN_MASKED && cs[1] == NEXO_CAMERA_STATUS_FROZEN_MASKED);
+    } else {
+      EXPECT(last, NEXO_STATUS_OK);
+      CHECK(cs[0] == NEXO_CAMERA_STATUS_FROZEN && cs[1] == NEXO_CAMERA_STATUS_FROZEN);
+    }
+    nexo_runtime_free(fr);
+  }
   free(img);
   free(depth);
   free(first);

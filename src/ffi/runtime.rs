@@ -157,6 +157,8 @@ fn defaults() -> nexo_runtime_config {
         pin_cores: std::ptr::null(),
         pin_core_count: 0,
         camera_struct_size: std::mem::size_of::<nexo_camera>(),
+        frozen_after: d.frozen_after,
+        mask_frozen: d.mask_frozen as u32,
     }
 }
 
@@ -377,6 +379,8 @@ pub unsafe extern "C" fn nexo_runtime_new(
             },
             native_output: c.native_output != 0,
             warmup_frames: c.warmup_frames as usize,
+            frozen_after: c.frozen_after,
+            mask_frozen: c.mask_frozen != 0,
             ..d
         };
         let rt = Runtime::new(&source, &rig, cfg)?;
@@ -594,9 +598,9 @@ fn out_slice<'a>(
     Ok(Some(unsafe { std::slice::from_raw_parts_mut(p, cap) }))
 }
 
-/// What became of each camera in the last frame `runtime` inferred: `status[i]` (rig
-/// order) receives a `nexo_camera_status` value — 0 used, 1 missing (masked: depth NaN,
-/// confidence 0), 2 frozen (its image repeated `frozen_after` frames; used), 3 frozen and
+/// What became of each camera in the last frame `runtime` inferred (or refused with
+/// `NEXO_STATUS_NO_CAMERAS`): `status[i]` (rig order) receives a `nexo_camera_status`
+/// value — 0 used, 1 missing (masked: depth NaN, confidence 0), 2 frozen (its image repeated `frozen_after` frames; used), 3 frozen and
 /// masked. `*written` (may be NULL) receives the camera count. `len` below the camera count
 /// is `NEXO_STATUS_CAPACITY` and writes nothing.
 ///

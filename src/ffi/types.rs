@@ -183,6 +183,12 @@ pub struct nexo_runtime_config {
     /// fills cameras. A caller whose config has no such field uses the layout without lens
     /// fields.
     pub camera_struct_size: usize,
+    /// A camera whose image content repeats for this many frames is reported frozen
+    /// (`NEXO_CAMERA_STATUS_FROZEN`); 0 turns the check off. Default 10.
+    pub frozen_after: u32,
+    /// Non-zero: a frozen camera is also masked like a missing one (blank image, no anchors,
+    /// NaN depth, confidence 0; `NEXO_CAMERA_STATUS_FROZEN_MASKED`). Default 0.
+    pub mask_frozen: u32,
 }
 
 /// Static information about a runtime.

@@ -511,7 +511,8 @@ impl Runtime {
         Ok(())
     }
 
-    /// Each rig camera's status in the last frame inferred (all `Ok` before the first).
+    /// Each rig camera's status in the last frame inferred, or refused with
+    /// [`Error::NoCameras`] (all `Ok` before the first).
     pub fn last_camera_status(&self) -> &[CameraStatus] {
         &self.last_status[..self.calib.rig.len()]
     }
@@ -564,6 +565,9 @@ impl Runtime {
         }
         let v = frame.cameras.len();
         if status[..v].iter().all(|s| s.masked()) {
+            // Nothing is written and the tracker stays as it was, but the statuses say why
+            // (every camera missing, or frozen and masked).
+            self.last_status = status;
             return Err(Error::NoCameras);
         }
         stats.camera_status = status;
