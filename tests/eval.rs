@@ -297,7 +297,8 @@ fn idw_baseline_interpolates_its_anchors() {
 fn prompts_subsample_beams_and_pixels() {
     assert_eq!(Prompt::parse("lidar8").unwrap(), Prompt::Lidar(8));
     assert_eq!(Prompt::parse("random0.1").unwrap(), Prompt::Random(0.1));
-    assert!(Prompt::parse("lidar16").unwrap_err().contains("lidar32"));
+    assert_eq!(Prompt::parse("lidar16").unwrap(), Prompt::Lidar(16));
+    assert!(Prompt::parse("lidar12").unwrap_err().contains("sector90"));
     // 32 rings, 10 points each.
     let sweep: Vec<f32> = (0..320)
         .flat_map(|i| [10.0, 0.0, 0.0, 1.0, (i % 32) as f32])
