@@ -106,13 +106,7 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
         anchors: a.anchors,
         threads: a.threads,
     };
-    let bar = ProgressBar::new(a.frames);
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})")
-            .map_err(|e| e.to_string())?
-            .progress_chars("=> "),
-    );
-    bar.set_message("synth");
+    let bar = progress(a.frames)?;
     let t0 = std::time::Instant::now();
     let manifest = write_dataset(&synth, &a.out, &opts, a.seed, &|| bar.inc(1))?;
     bar.finish_and_clear();
@@ -154,13 +148,7 @@ fn run_mcap(a: &SynthArgs, rig: nexo::calib::Rig, cfg: SynthConfig) -> Result<()
             ..cfg
         },
     );
-    let bar = ProgressBar::new(a.frames);
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})")
-            .map_err(|e| e.to_string())?
-            .progress_chars("=> "),
-    );
-    bar.set_message("synth");
+    let bar = progress(a.frames)?;
     let t0 = std::time::Instant::now();
     let opts = RecordingOptions {
         frames: a.frames,
@@ -181,4 +169,15 @@ fn run_mcap(a: &SynthArgs, rig: nexo::calib::Rig, cfg: SynthConfig) -> Result<()
         size as f64 / 1e6
     );
     Ok(())
+}
+
+fn progress(frames: u64) -> Result<ProgressBar, String> {
+    let bar = ProgressBar::new(frames);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})")
+            .map_err(|e| e.to_string())?
+            .progress_chars("=> "),
+    );
+    bar.set_message("synth");
+    Ok(bar)
 }

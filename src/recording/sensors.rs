@@ -148,46 +148,24 @@ pub fn decode_points(
         ));
     }
     let big = pc.is_bigendian;
+    // Any PointField datatype as f32 (intensity and ring come in every width).
     let num = |b: &[u8], dt: u8| -> f32 {
+        let size = point_field_size(dt).unwrap_or(8) as usize;
+        let mut a = [0u8; 8];
+        a[..size].copy_from_slice(&b[..size]);
+        if big {
+            a[..size].reverse();
+        }
+        let bits = u64::from_le_bytes(a);
         match dt {
-            1 => b[0] as i8 as f32,
-            2 => b[0] as f32,
-            3 | 4 => {
-                let a = [b[0], b[1]];
-                let v = if big {
-                    u16::from_be_bytes(a)
-                } else {
-                    u16::from_le_bytes(a)
-                };
-                if dt == 3 {
-                    v as i16 as f32
-                } else {
-                    v as f32
-                }
-            }
-            5 | 6 => {
-                let a = [b[0], b[1], b[2], b[3]];
-                let v = if big {
-                    u32::from_be_bytes(a)
-                } else {
-                    u32::from_le_bytes(a)
-                };
-                if dt == 5 {
-                    v as i32 as f32
-                } else {
-                    v as f32
-                }
-            }
-            7 => read_f32(b, big),
-            _ => {
-                let mut a = [0u8; 8];
-                a.copy_from_slice(&b[..8]);
-                (if big {
-                    f64::from_be_bytes(a)
-                } else {
-                    f64::from_le_bytes(a)
-                }) as f32
-            }
+            1 => bits as u8 as i8 as f32,
+            2 => bits as u8 as f32,
+            3 => bits as u16 as i16 as f32,
+            4 => bits as u16 as f32,
+            5 => bits as u32 as i32 as f32,
+            6 => bits as u32 as f32,
+            7 => f32::from_bits(bits as u32),
+            _ => f64::from_bits(bits) as f32,
         }
     };
     let before = out.len();
@@ -251,5 +229,49 @@ mod tests {
         let (_, n) = decode_points(&msg, Some(&pose), &mut pts).unwrap();
         assert_eq!(n, 1);
         assert_eq!(pts, [1.0, 2.0, 5.0, 9.0, 0.0]);
+    }
+
+    #[test]
+    fn big_endian_points_with_integer_intensity_and_ring() {
+        use super::super::cdr::CdrWriter;
+        // x y z float32, intensity uint16, ring int8, in 16-byte big-endian points.
+        let mut w = CdrWriter::new();
+        w.i32(0);
+        w.u32(0);
+        w.string("lidar");
+        w.u32(1);
+        w.u32(2);
+        w.u32(5);
+        for (name, off, dt) in [
+            ("x", 0, 7),
+            ("y", 4, 7),
+            ("z", 8, 7),
+            ("intensity", 12, 4),
+            ("ring", 14, 1),
+        ] {
+            w.string(name);
+            w.u32(off);
+            w.u8(dt);
+            w.u32(1);
+        }
+        w.bool(true);
+        w.u32(16);
+        w.u32(32);
+        let mut data = Vec::new();
+        for (x, i, r) in [(1.5f32, 300u16, -2i8), (f32::INFINITY, 1, 1)] {
+            data.extend(x.to_be_bytes());
+            data.extend(2.0f32.to_be_bytes());
+            data.extend(3.0f32.to_be_bytes());
+            data.extend(i.to_be_bytes());
+            data.push(r as u8);
+            data.push(0);
+        }
+        w.bytes(&data);
+        w.bool(false);
+        let mut pts = Vec::new();
+        let (_, n) = decode_points(&w.finish(), None, &mut pts).unwrap();
+        // The non-finite point is dropped.
+        assert_eq!(n, 1);
+        assert_eq!(pts, [1.5, 2.0, 3.0, 300.0, -2.0]);
     }
 }
