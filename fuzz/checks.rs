@@ -186,7 +186,7 @@ pub fn ros_messages(data: &[u8]) -> bool {
             .is_ok(),
         3 => {
             let mut pts = Vec::new();
-            match decode_points(msg, None, &mut pts) {
+            match decode_points(msg, &mut pts) {
                 Ok((_, n)) => {
                     assert_eq!(pts.len(), n * POINT_STRIDE);
                     assert!(pts

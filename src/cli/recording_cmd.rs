@@ -148,7 +148,6 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
     let mut runtime_skips: std::collections::BTreeMap<String, u64> = Default::default();
     let mut offsets = hist();
     let mut last_sweeps = 0;
-    let mut failure: Option<String> = None;
     let t_loop = Instant::now();
     let mut t_prev = Instant::now();
     let mut end = None;
@@ -271,13 +270,11 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
     let read = reader
         .join()
         .map_err(|_| "the reader thread panicked".to_string())?;
-    match end {
-        Some(Err(e)) => failure = Some(e),
-        None if failure.is_none() => {
-            // The loop stopped early: the writer failed (its error comes from the join).
-        }
-        _ => {}
-    }
+    // A reader error fails the run; a writer error comes from its join below.
+    let failure = match end {
+        Some(Err(e)) => Some(e),
+        _ => None,
+    };
     let finish = failure.is_none() && inferred > 0;
     if finish {
         let _ = jobs_tx.send(WriteJob::Finish);

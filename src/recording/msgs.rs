@@ -125,15 +125,28 @@ impl<'a> Image<'a> {
     }
 }
 
-/// Encodes a 32FC1 image (REP 118 depth: metres, NaN where invalid), little endian.
-pub fn encode_image_f32(header: &Header, width: u32, height: u32, data: &[f32]) -> Vec<u8> {
-    let mut w = CdrWriter::with_capacity(data.len() * 4 + 64 + header.frame_id.len());
+/// An Image's fields up to its pixels (`data` follows), little endian.
+fn image_fields(
+    header: &Header,
+    width: u32,
+    height: u32,
+    encoding: &str,
+    step: u32,
+    bytes: usize,
+) -> CdrWriter {
+    let mut w = CdrWriter::with_capacity(bytes + 64 + header.frame_id.len());
     header.write(&mut w);
     w.u32(height);
     w.u32(width);
-    w.string("32FC1");
+    w.string(encoding);
     w.u8(0);
-    w.u32(width * 4);
+    w.u32(step);
+    w
+}
+
+/// Encodes a 32FC1 image (REP 118 depth: metres, NaN where invalid), little endian.
+pub fn encode_image_f32(header: &Header, width: u32, height: u32, data: &[f32]) -> Vec<u8> {
+    let mut w = image_fields(header, width, height, "32FC1", width * 4, data.len() * 4);
     w.f32_bytes(data);
     w.finish()
 }
@@ -147,13 +160,14 @@ pub fn encode_image_u8(
     channels: u32,
     data: &[u8],
 ) -> Vec<u8> {
-    let mut w = CdrWriter::with_capacity(data.len() + 64 + header.frame_id.len());
-    header.write(&mut w);
-    w.u32(height);
-    w.u32(width);
-    w.string(encoding);
-    w.u8(0);
-    w.u32(width * channels);
+    let mut w = image_fields(
+        header,
+        width,
+        height,
+        encoding,
+        width * channels,
+        data.len(),
+    );
     w.bytes(data);
     w.finish()
 }

@@ -100,14 +100,11 @@ fn read_f32(b: &[u8], big: bool) -> f32 {
     }
 }
 
-/// Appends the finite points of a PointCloud2 to `out`, moved into the base frame by
-/// `pose` (sensor → base). `x`, `y`, `z` must be float32; `intensity` (any numeric type)
-/// is optional, and so is `ring`. Returns the header and the points appended.
-pub fn decode_points(
-    msg: &[u8],
-    pose: Option<&Isometry3<f64>>,
-    out: &mut Vec<f32>,
-) -> Result<(Header, usize), String> {
+/// Appends the finite points of a PointCloud2 to `out`, in the sensor's frame (its
+/// header's `frame_id`; [`to_base`] moves them). `x`, `y`, `z` must be float32;
+/// `intensity` (any numeric type) is optional, and so is `ring`. Returns the header and
+/// the points appended.
+pub fn decode_points(msg: &[u8], out: &mut Vec<f32>) -> Result<(Header, usize), String> {
     let pc = PointCloud2::decode(msg).map_err(|e| e.to_string())?;
     let step = pc.point_step as usize;
     let field = |name: &str| pc.fields.iter().find(|f| f.name == name);
@@ -181,13 +178,6 @@ pub fn decode_points(
             if !v.iter().all(|c| c.is_finite()) {
                 continue;
             }
-            let q = match pose {
-                Some(pose) => {
-                    let q = pose * Point3::new(v[0] as f64, v[1] as f64, v[2] as f64);
-                    [q.x as f32, q.y as f32, q.z as f32]
-                }
-                None => v,
-            };
             let (mut intensity, mut ring) = (0.0, 0.0);
             for &(is_ring, off, dt) in &extra {
                 let val = num(&p[off..], dt);
@@ -197,10 +187,19 @@ pub fn decode_points(
                     intensity = val;
                 }
             }
-            out.extend_from_slice(&[q[0], q[1], q[2], intensity, ring]);
+            out.extend_from_slice(&[v[0], v[1], v[2], intensity, ring]);
         }
     }
     Ok((pc.header, (out.len() - before) / POINT_STRIDE))
+}
+
+/// Moves points (rows of [`POINT_STRIDE`]) from the sensor frame into the base frame by
+/// `pose` (sensor → base).
+pub fn to_base(points: &mut [f32], pose: &Isometry3<f64>) {
+    for p in points.chunks_exact_mut(POINT_STRIDE) {
+        let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        p[..3].copy_from_slice(&[q.x as f32, q.y as f32, q.z as f32]);
+    }
 }
 
 #[cfg(test)]
@@ -226,7 +225,8 @@ mod tests {
         );
         let mut pts = Vec::new();
         let pose = Isometry3::translation(0.0, 0.0, 2.0);
-        let (_, n) = decode_points(&msg, Some(&pose), &mut pts).unwrap();
+        let (_, n) = decode_points(&msg, &mut pts).unwrap();
+        to_base(&mut pts, &pose);
         assert_eq!(n, 1);
         assert_eq!(pts, [1.0, 2.0, 5.0, 9.0, 0.0]);
     }
@@ -269,7 +269,7 @@ mod tests {
         w.bytes(&data);
         w.bool(false);
         let mut pts = Vec::new();
-        let (_, n) = decode_points(&w.finish(), None, &mut pts).unwrap();
+        let (_, n) = decode_points(&w.finish(), &mut pts).unwrap();
         // The non-finite point is dropped.
         assert_eq!(n, 1);
         assert_eq!(pts, [1.5, 2.0, 3.0, 300.0, -2.0]);

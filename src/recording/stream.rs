@@ -15,7 +15,7 @@ use nalgebra::Isometry3;
 
 use super::msgs::{decode_image_f32, decode_tf, peek_stamp, CameraInfo, Header};
 use super::rig::{container_error, reader_options, RecordingOptions, RecordingRig};
-use super::sensors::{decode_image, decode_points};
+use super::sensors::{decode_image, decode_points, to_base};
 use super::tf::TfTree;
 use super::topics::TF_MESSAGE;
 use super::RecordingError;
@@ -348,9 +348,10 @@ impl FrameStream {
     fn assemble(&mut self) -> Result<Option<RecordedFrame>, RecordingError> {
         let s = self.sweeps.pop_front().expect("a complete sweep");
         let lidar_topic = self.rig.selection.lidar_topic.clone();
-        // The sweep's frame first: its pose comes from tf.
-        let frame_id = match super::msgs::PointCloud2::decode(&s.data) {
-            Ok(pc) => pc.header.frame_id,
+        // Decoded once in the sensor frame, then moved by the pose tf gives its frame.
+        let mut lidar = Vec::new();
+        let header = match decode_points(&s.data, &mut lidar) {
+            Ok((header, _)) => header,
             Err(e) => {
                 return self.skip_frame(
                     "undecodable sweep",
@@ -358,14 +359,8 @@ impl FrameStream {
                 )
             }
         };
-        let pose = self.lidar_pose(&frame_id, s.index)?;
-        let mut lidar = Vec::new();
-        if let Err(e) = decode_points(&s.data, Some(&pose), &mut lidar) {
-            return self.skip_frame(
-                "undecodable sweep",
-                format!("{lidar_topic} message #{}: {e}", s.index),
-            );
-        }
+        let pose = self.lidar_pose(&header.frame_id, s.index)?;
+        to_base(&mut lidar, &pose);
         let mut cameras = Vec::with_capacity(self.images.len());
         for c in 0..self.images.len() {
             // Nearest image within the window; older ones can serve no later sweep.
