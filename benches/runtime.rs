@@ -42,6 +42,7 @@ fn benches(c: &mut Criterion) {
                     lidar: &f.lidar,
                     lidar_stride: 5,
                     timestamp_us: 0,
+                    ego_pose: None,
                 };
                 rt.infer(
                     &view,

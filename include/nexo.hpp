@@ -104,6 +104,27 @@ class Runtime {
     return nexo_runtime_infer(ptr_.get(), &frame, &out, stats);
   }
 
+  /// Infers a frame with its ego pose (`world_to_ego`: 16 doubles, row-major, world → ego),
+  /// which a streaming network needs to use the previous frame.
+  [[nodiscard]] nexo_status infer(const nexo_frame &frame, const double (&world_to_ego)[16],
+                                  const nexo_depth_out &out, nexo_frame_stats *stats = nullptr) noexcept {
+    nexo_frame_ext ext;
+    nexo_status s = nexo_frame_ext_init(&ext);
+    if (s != NEXO_STATUS_OK) return s;
+    ext.world_to_ego = world_to_ego;
+    return nexo_runtime_infer_ext(ptr_.get(), &frame, &ext, &out, stats);
+  }
+
+  /// Forgets a streaming network's past: the next frame runs as a reset frame.
+  [[nodiscard]] nexo_status reset_stream() noexcept { return nexo_runtime_reset_stream(ptr_.get()); }
+
+  /// The nexo_stream_status of the last frame, and the frames with and without the past.
+  [[nodiscard]] nexo_status stream_status(std::uint32_t &status, std::uint64_t *frames_with_past = nullptr,
+                                          std::uint64_t *reset_frames = nullptr,
+                                          std::size_t *past_bytes = nullptr) const noexcept {
+    return nexo_runtime_stream_status(ptr_.get(), &status, frames_with_past, reset_frames, past_bytes);
+  }
+
   /// Each camera's nexo_camera_status in the last frame (rig order); `written` receives
   /// the camera count.
   [[nodiscard]] nexo_status camera_status(std::uint32_t *status, std::size_t len,
@@ -163,6 +184,12 @@ class Client {
   [[nodiscard]] nexo_status loan_frame(nexo_frame_loan &loan) noexcept { return nexo_client_loan_frame(ptr_.get(), &loan); }
 
   /// Marks camera `camera` of the loaned frame missing (no image this frame).
+  /// The loaned frame's ego pose (16 doubles, row-major, world → ego), or clears it.
+  [[nodiscard]] nexo_status set_ego_pose(const double (&world_to_ego)[16]) noexcept {
+    return nexo_client_set_ego_pose(ptr_.get(), world_to_ego);
+  }
+  [[nodiscard]] nexo_status clear_ego_pose() noexcept { return nexo_client_set_ego_pose(ptr_.get(), nullptr); }
+
   [[nodiscard]] nexo_status mark_missing(std::size_t camera) noexcept {
     return nexo_client_mark_missing(ptr_.get(), camera);
   }

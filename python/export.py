@@ -54,13 +54,38 @@ def dummy_inputs(v, seed=0):
     return images, fourier, anchors, mask
 
 
-def load_full(ckpt):
+def load_full(ckpt, streaming=False):
     torch.manual_seed(0)
-    full = M.Full()
+    full = M.Full(streaming)
     if ckpt:
         sd = torch.load(ckpt, map_location="cpu")
-        full.load_state_dict(sd["model"] if "model" in sd else sd)
+        sd = sd["model"] if "model" in sd else sd
+        if streaming and not any(k.startswith("net.cross_frame.") for k in sd):
+            full.warm_start(sd)  # a single-frame checkpoint: the past starts unused
+        else:
+            full.load_state_dict(sd)
+    elif streaming:
+        # The untrained contract model: a past that changes the depth, so that the tests
+        # of the runtime's streaming can tell a used past from a reset (the head's last
+        # layer starts at zero, so untrained depth is the anchor prior alone).
+        for m in [*full.net.cross_frame.values()]:
+            torch.nn.init.trunc_normal_(m.o.weight, std=0.5)
+        torch.nn.init.trunc_normal_(full.net.past_enc.motion[2].weight, std=0.5)
+        torch.nn.init.trunc_normal_(full.net.head.out.weight, std=0.05)
     return full.eval()
+
+
+STREAM_INPUTS = ["past_tokens", "past_fourier", "past_motion", "past_valid"]
+
+
+def dummy_past(v, seed=0):
+    g = torch.Generator().manual_seed(100 + seed)
+    tokens = torch.randn(v, M.N_TOK, M.WIDTH, generator=g)
+    fourier = torch.rand(v, M.N_TOK, FOURIER_DIM, generator=g) * 2 - 1
+    motion = torch.tensor([[1.2, -0.1, 0.0, 0.1]])
+    valid = torch.ones(v)
+    valid[0] = 0.0
+    return tokens, fourier, motion, valid
 
 
 def fix_output_shapes(model, shapes):
@@ -80,24 +105,27 @@ def export(full, out_dir, extra_meta=None):
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     images, fourier, anchors, mask = dummy_inputs(2)
+    streaming = full.net.streaming
     with torch.no_grad():
         erpe = full.erpe(fourier)
-    net_path = out_dir / f"nexo-{M.SIZE}.onnx"
+    net_path = out_dir / (f"nexo-{M.SIZE}-stream.onnx" if streaming else f"nexo-{M.SIZE}.onnx")
     mlp_path = out_dir / "erpe_mlp.onnx"
+    inputs = ["images", "erpe", "anchors", "anchor_mask"] + (STREAM_INPUTS if streaming else [])
+    outputs = ["depth", "confidence"] + (["tokens"] if streaming else [])
+    args = (images, erpe, anchors, mask) + (dummy_past(2) if streaming else ())
+    axes = {n: {0: "V"} for n in inputs + outputs if n != "past_motion"}
     with torch.no_grad():
-        torch.onnx.export(full.net, (images, erpe, anchors, mask), str(net_path), dynamo=False,
-                          opset_version=OPSET, input_names=["images", "erpe", "anchors", "anchor_mask"],
-                          output_names=["depth", "confidence"],
-                          dynamic_axes={n: {0: "V"} for n in ["images", "erpe", "anchors", "anchor_mask",
-                                                               "depth", "confidence"]},
-                          do_constant_folding=True)
+        torch.onnx.export(full.net, args, str(net_path), dynamo=False,
+                          opset_version=OPSET, input_names=inputs, output_names=outputs,
+                          dynamic_axes=axes, do_constant_folding=True)
         torch.onnx.export(full.erpe, (fourier,), str(mlp_path), dynamo=False, opset_version=OPSET,
                           input_names=["fourier"], output_names=["erpe"],
                           dynamic_axes={"fourier": {0: "V"}, "erpe": {0: "V"}}, do_constant_folding=True)
     meta = dict(COMMON_META, **(extra_meta or {}))
     out_shapes = {"depth": ("V", 1, M.IMG_H, M.IMG_W), "confidence": ("V", 1, M.IMG_H, M.IMG_W),
-                  "erpe": ("V", M.N_TOK, M.WIDTH)}
-    for path, fmt in ((net_path, "nexo-small/1"), (mlp_path, "nexo-erpe-mlp/1")):
+                  "erpe": ("V", M.N_TOK, M.WIDTH), "tokens": ("V", M.N_TOK, M.WIDTH)}
+    net_fmt = "nexo-small-stream/1" if streaming else "nexo-small/1"
+    for path, fmt in ((net_path, net_fmt), (mlp_path, "nexo-erpe-mlp/1")):
         m = onnx.load(str(path))
         fix_output_shapes(m, out_shapes)
         onnx.shape_inference.infer_shapes(m, check_type=True, strict_mode=True)
@@ -116,13 +144,16 @@ def check_ort(full, net_path, mlp_path):
     net = ort.InferenceSession(str(net_path), so, providers=["CPUExecutionProvider"])
     mlp = ort.InferenceSession(str(mlp_path), so, providers=["CPUExecutionProvider"])
     worst = 0.0
+    streaming = full.net.streaming
     for v in (1, 2, 6):
         images, fourier, anchors, mask = dummy_inputs(v, seed=v)
         erpe = mlp.run(None, {"fourier": fourier.numpy()})[0]
-        d, c = net.run(None, {"images": images.numpy(), "erpe": erpe, "anchors": anchors.numpy(),
-                              "anchor_mask": mask.numpy()})
+        feed = {"images": images.numpy(), "erpe": erpe, "anchors": anchors.numpy(), "anchor_mask": mask.numpy()}
+        past = dummy_past(v, seed=v) if streaming else ()
+        feed.update({n: t.numpy() for n, t in zip(STREAM_INPUTS, past)})
+        d, c = net.run(None, feed)[:2]
         with torch.no_grad():
-            td, tc = full(images, fourier, anchors, mask)
+            td, tc = full(images, fourier, anchors, mask, *past)[:2]
         err = float(np.abs(d - td.numpy()).max())
         worst = max(worst, err)
         print(f"V={v}: depth {d.shape} conf {c.shape} max|Δdepth| torch vs ort = {err:.2e} m, "
@@ -138,9 +169,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--ckpt", default=None)
     ap.add_argument("--out", default=str(ROOT / "models"))
+    ap.add_argument("--streaming", action="store_true",
+                    help="the streaming network (nexo-<size>-stream.onnx: past inputs, tokens output)")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    full = load_full(args.ckpt)
+    full = load_full(args.ckpt, args.streaming)
     net_path, mlp_path = export(full, args.out)
     worst = check_ort(full, net_path, mlp_path)
     assert worst <= 1e-3, worst

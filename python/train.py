@@ -30,7 +30,7 @@ import torch.nn.functional as F
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "python"))
 from nexo_model import model as M  # noqa: E402
-from nexo_model.data import MEAN, STD, load_dataset  # noqa: E402
+from nexo_model.data import MEAN, STD, load_dataset, past_inputs, relative_motion  # noqa: E402
 
 GT_MIN, GT_MAX = 0.1, 120.0
 AUG_P = (0.50, 0.25, 0.15, 0.05, 0.05)
@@ -63,23 +63,40 @@ def augment_anchors(anchors, mask, rng):
     return anchors, mask
 
 
-def make_batch(f, rng=None, subset_p=0.1):
+def view_subset(f, rng, subset_p=0.1):
     idx = np.arange(len(f["images"]))
     if rng is not None and rng.random() < subset_p:
         # Dynamic view sampling: a contiguous ring segment of 2-3 cameras.
         n = int(rng.integers(2, 4))
         s = int(rng.integers(0, len(idx)))
         idx = np.array([(s + i) % len(idx) for i in range(n)])
+    return idx
+
+
+def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None):
+    """One frame's tensors for cameras `idx` (drawn when None). `drop`: a camera slot
+    blanked as the runtime blanks a missing camera (image 0 after normalization, no
+    anchors) and left out of the losses."""
+    if idx is None:
+        idx = view_subset(f, rng, subset_p)
     anchors, mask = f["anchors"][idx], f["mask"][idx]
     if rng is not None:
         anchors, mask = augment_anchors(anchors, mask, rng)
+    images = normalize(f["images"][idx])
+    gt = torch.from_numpy(f["depth"][idx].astype(np.float32)).unsqueeze(1)
+    if drop is not None:
+        images[drop] = 0.0
+        mask = mask.copy()
+        mask[drop] = 0.0
+        gt[drop] = 0.0
     return dict(
-        images=normalize(f["images"][idx]),
+        images=images,
         fourier=torch.from_numpy(f["fourier"][idx]),
         anchors=torch.from_numpy(anchors),
         mask=torch.from_numpy(mask),
-        gt=torch.from_numpy(f["depth"][idx].astype(np.float32)).unsqueeze(1),
+        gt=gt,
         K=torch.from_numpy(f["K"][idx]), R=torch.from_numpy(f["R"][idx]), t=torch.from_numpy(f["t"][idx]),
+        pinhole=f["pinhole"][idx] if "pinhole" in f else np.ones(len(idx), bool),
     )
 
 
@@ -129,40 +146,72 @@ def _sample(img, uv, w, h, mode):
     return F.grid_sample(img, g, mode=mode, padding_mode="border", align_corners=False).view(-1)
 
 
-def cross_view_loss(logd, gt, K, R, t):
-    """Reprojection consistency between ring neighbours (both directions), at half res.
+def pair_consistency(ld_i, gt_i, cam_i, ld_j, gt_j, cam_j, H, W):
+    """Reprojection consistency of camera i's predicted log-depth into camera j (half res),
+    on pixels whose ground-truth point lands in j, in front of it and unoccluded (GT
+    transferred into j agrees with j's GT within 5 %: moving objects drop out too).
+    cam = (K, R, t) camera -> a shared frame. -> (loss or None, pixels)."""
+    uv_pred = _pix_grid(H, W, 2, 0.5)   # centres of the half-res pixels
+    uv_gt = _pix_grid(H, W, 2, 0.0)
+    with torch.no_grad():
+        gi = gt_i[0, ::2, ::2].reshape(-1)
+        gvalid = (gi > GT_MIN) & (gi < GT_MAX)
+        if gvalid.sum() == 0:
+            return None, 0
+        uvj, zj = _transfer(gi.clamp(min=GT_MIN), uv_gt, *cam_i, *cam_j)
+        inside = (uvj[:, 0] >= 0) & (uvj[:, 0] <= W - 1) & (uvj[:, 1] >= 0) & (uvj[:, 1] <= H - 1)
+        gj = _sample(gt_j[None], uvj, W, H, "nearest")
+        ok = gvalid & inside & (zj > GT_MIN) & (gj > GT_MIN) & (gj < GT_MAX)
+        ok &= (torch.log(zj.clamp(min=GT_MIN)) - torch.log(gj.clamp(min=GT_MIN))).abs() < 0.05
+    if ok.sum() < 16:
+        return None, 0
+    di = torch.exp(ld_i.reshape(-1)[ok].clamp(math.log(M.DEPTH_MIN), math.log(M.DEPTH_MAX)))
+    uvp, zp = _transfer(di, uv_pred[ok], *cam_i, *cam_j)
+    lj = _sample(ld_j[None], uvp, W, H, "bilinear")
+    return (torch.log(zp.clamp(min=GT_MIN)) - lj).abs().mean(), int(ok.sum())
 
-    The overlap mask (inside the neighbour's image, in front of it, not occluded) comes
-    from the ground truth: a pixel counts where its GT point transferred into the
-    neighbour agrees with the neighbour's GT depth within 5 %."""
+
+def cross_view_loss(logd, gt, K, R, t, pinhole):
+    """Reprojection consistency between ring neighbours (both directions), at half res.
+    Only undistorted cameras take part (the transfer projects through K)."""
     V, _, H, W = logd.shape
     if V < 2:
         return logd.sum() * 0, 0
     ld_half = F.avg_pool2d(logd, 2)
-    uv_pred = _pix_grid(H, W, 2, 0.5)   # centres of the half-res pixels
-    uv_gt = _pix_grid(H, W, 2, 0.0)
-    gt_half = gt[:, :, ::2, ::2].reshape(V, -1)
     pairs = [(i, (i + 1) % V) for i in range(V if V > 2 else 1)]
     losses, npix = [], 0
     for a, b in pairs:
+        if not (pinhole[a] and pinhole[b]):
+            continue
         for i, j in ((a, b), (b, a)):
-            with torch.no_grad():
-                gi = gt_half[i]
-                gvalid = (gi > GT_MIN) & (gi < GT_MAX)
-                if gvalid.sum() == 0:
-                    continue
-                uvj, zj = _transfer(gi.clamp(min=GT_MIN), uv_gt, K[i], R[i], t[i], K[j], R[j], t[j])
-                inside = (uvj[:, 0] >= 0) & (uvj[:, 0] <= W - 1) & (uvj[:, 1] >= 0) & (uvj[:, 1] <= H - 1)
-                gj = _sample(gt[j:j + 1], uvj, W, H, "nearest")
-                ok = gvalid & inside & (zj > GT_MIN) & (gj > GT_MIN) & (gj < GT_MAX)
-                ok &= (torch.log(zj.clamp(min=GT_MIN)) - torch.log(gj.clamp(min=GT_MIN))).abs() < 0.05
-            if ok.sum() < 16:
-                continue
-            di = torch.exp(ld_half[i].reshape(-1)[ok].clamp(math.log(M.DEPTH_MIN), math.log(M.DEPTH_MAX)))
-            uvp, zp = _transfer(di, uv_pred[ok], K[i], R[i], t[i], K[j], R[j], t[j])
-            lj = _sample(ld_half[j:j + 1], uvp, W, H, "bilinear")
-            losses.append((torch.log(zp.clamp(min=GT_MIN)) - lj).abs().mean())
-            npix += int(ok.sum())
+            l, n = pair_consistency(ld_half[i], gt[i], (K[i], R[i], t[i]), ld_half[j], gt[j],
+                                    (K[j], R[j], t[j]), H, W)
+            if l is not None:
+                losses.append(l)
+                npix += n
+    if not losses:
+        return logd.sum() * 0, 0
+    return torch.stack(losses).mean(), npix
+
+
+def temporal_loss(logd, gt, b, logd_past, gt_past, bp, T_past_cur):
+    """Each camera's depth at t reprojected into the same camera at t-1 (the previous
+    frame's prediction, no gradient) through the ego motion, on static, co-visible pixels."""
+    V, _, H, W = logd.shape
+    ld_half = F.avg_pool2d(logd, 2)
+    lp_half = F.avg_pool2d(logd_past, 2)
+    Rm = torch.from_numpy(T_past_cur[:3, :3].astype(np.float32))
+    tm = torch.from_numpy(T_past_cur[:3, 3].astype(np.float32))
+    losses, npix = [], 0
+    for v in range(V):
+        if not b["pinhole"][v]:
+            continue
+        cam_cur = (b["K"][v], Rm @ b["R"][v], Rm @ b["t"][v] + tm)  # camera(t) -> ego(t-1)
+        cam_past = (bp["K"][v], bp["R"][v], bp["t"][v])
+        l, n = pair_consistency(ld_half[v], gt[v], cam_cur, lp_half[v], gt_past[v], cam_past, H, W)
+        if l is not None:
+            losses.append(l)
+            npix += n
     if not losses:
         return logd.sum() * 0, 0
     return torch.stack(losses).mean(), npix
@@ -177,8 +226,8 @@ def conf_loss(logd, cl, loggt, valid, alpha=0.2):
     return (c * e - alpha * torch.log(c)).mean()
 
 
-def compute_losses(model, b, w_cv):
-    logd, cl = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"])
+def compute_losses(model, b, w_cv, past=None, w_tc=0.0, tc=None):
+    logd, cl, _ = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past)
     gt = b["gt"]
     valid = (gt > GT_MIN) & (gt < GT_MAX)
     loggt = torch.log(gt.clamp(min=GT_MIN))
@@ -186,21 +235,59 @@ def compute_losses(model, b, w_cv):
     l_gr = grad_loss(logd, loggt, valid)
     l_cf = conf_loss(logd, cl, loggt, valid)
     if w_cv > 0:
-        l_cv, npix = cross_view_loss(logd, gt, b["K"], b["R"], b["t"])
+        l_cv, npix = cross_view_loss(logd, gt, b["K"], b["R"], b["t"], b["pinhole"])
     else:
         l_cv, npix = logd.sum() * 0, 0
-    total = 1.0 * l_si + 0.5 * l_gr + w_cv * l_cv + 0.05 * l_cf
+    if w_tc > 0 and tc is not None:
+        l_tc, _ = temporal_loss(logd, gt, b, *tc)
+    else:
+        l_tc = logd.sum() * 0
+    total = 1.0 * l_si + 0.5 * l_gr + w_cv * l_cv + 0.05 * l_cf + w_tc * l_tc
     f = lambda x: float(x.detach())  # noqa: E731
-    return total, dict(silog=f(l_si), grad=f(l_gr), cv=f(l_cv), conf=f(l_cf), cv_px=npix)
+    return total, dict(silog=f(l_si), grad=f(l_gr), cv=f(l_cv), conf=f(l_cf), tc=f(l_tc), cv_px=npix)
+
+
+def past_pairs(frames, max_gap=2):
+    """For each frame, the earlier frames of its scene within `max_gap` frames (the
+    candidates for its past), by list index."""
+    out = []
+    for i, f in enumerate(frames):
+        c = [j for j in range(max(0, i - max_gap), i)
+             if frames[j]["scene"] == f["scene"] and frames[j]["ts"] < f["ts"]
+             and frames[j]["images"].shape == f["images"].shape and f["scene"] >= 0]
+        out.append(c)
+    return out
+
+
+def streaming_inputs(fp, f, idx, drop):
+    """(past_tokens placeholder, past_fourier, past_motion, past_valid) for frame f with past
+    fp over cameras idx; tokens are filled in by the caller. -> also T (past <- current)."""
+    T_cur_past = relative_motion(f["world_to_ego"], fp["world_to_ego"])
+    four, motion = past_inputs(fp["angles"][idx], T_cur_past, f["ts"] - fp["ts"])
+    valid = torch.ones(len(idx))
+    if drop is not None:
+        valid[drop] = 0.0
+    return torch.from_numpy(four), torch.from_numpy(motion), valid, np.linalg.inv(T_cur_past)
 
 
 @torch.no_grad()
-def quick_eval(model, frames, cap=80.0):
+def quick_eval(model, frames, cap=80.0, streaming=False):
+    """AbsRel, δ1 over the frames' cameras. With `streaming`, each frame whose predecessor in
+    the list is the previous frame of its scene gets that frame's tokens as its past."""
     model.eval()
     rel, d1, n = 0.0, 0.0, 0
+    prev = None  # (frame, tokens)
     for f in frames:
         b = make_batch(f)
-        depth, _ = model(b["images"], b["fourier"], b["anchors"], b["mask"])
+        idx = np.arange(len(f["images"]))
+        past = None
+        if streaming and prev is not None and prev[0]["scene"] == f["scene"] >= 0 \
+                and prev[0]["images"].shape == f["images"].shape:
+            four, motion, valid, _ = streaming_inputs(prev[0], f, idx, None)
+            past = (prev[1], four, motion, valid)
+        logd, _, cache = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past)
+        depth = torch.exp(torch.clamp(logd, math.log(M.DEPTH_MIN), math.log(M.DEPTH_MAX)))
+        prev = (f, cache)
         for v in range(depth.shape[0]):
             g = b["gt"][v, 0]
             m = (g > 0.1) & (g <= cap)
@@ -241,6 +328,18 @@ def main():
     ap.add_argument("--budget-minutes", type=float, default=None,
                     help="time-budgeted schedule: progress = max(step/steps, elapsed/budget); the cosine "
                          "schedule and the cv ramp follow progress and training stops when it reaches 1")
+    ap.add_argument("--streaming", action="store_true",
+                    help="the streaming network: pairs (t-1, t) of a scene, cross-frame attention")
+    ap.add_argument("--init", default=None,
+                    help="start from these weights (a single-frame checkpoint warm-starts a streaming model)")
+    ap.add_argument("--reset-p", type=float, default=0.2, help="streaming: share of steps with no past")
+    ap.add_argument("--tc-weight", type=float, default=0.1, help="streaming: temporal consistency weight")
+    ap.add_argument("--drop-camera-p", type=float, default=0.0,
+                    help="share of steps with one camera blanked as a missing camera")
+    ap.add_argument("--state", default=None,
+                    help="training state (weights, EMA, optimizer, step, elapsed time), saved every "
+                         "--state-every minutes and at the end; resumed from when it exists")
+    ap.add_argument("--state-every", type=float, default=10.0)
     ap.add_argument("--out", default=str(ROOT / "models" / "nexo-small.pt"))
     ap.add_argument("--log", default=str(ROOT / "models" / "train_log.txt"))
     args = ap.parse_args()
@@ -248,7 +347,8 @@ def main():
     torch.set_num_threads(2)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    logf = open(args.log, "w")
+    resume = args.state and pathlib.Path(args.state).exists()
+    logf = open(args.log, "a" if resume else "w")
 
     def log(msg):
         print(msg, flush=True)
@@ -256,33 +356,64 @@ def main():
         logf.flush()
 
     t0 = time.time()
-    log("command: python " + " ".join(sys.argv))
+    log(("resumed: " if resume else "command: ") + "python " + " ".join(sys.argv))
     frames = []
     for d in args.train:
-        frames += load_dataset(d)
+        fs = load_dataset(d)
+        for f in fs:  # scenes of different datasets never pair
+            f["scene"] = f["scene"] + 1_000_000 * len(frames) if f["scene"] >= 0 else f["scene"]
+        frames += fs
     val = load_dataset(args.val)[: args.val_frames] if args.val else []
     ncams = sum(len(f["images"]) for f in frames)
-    log(f"train frames {len(frames)} ({ncams} images) from {args.train}; val frames {len(val)}; "
-        f"loaded in {time.time() - t0:.0f} s")
+    pasts = past_pairs(frames) if args.streaming else [[] for _ in frames]
+    log(f"train frames {len(frames)} ({ncams} images, {sum(1 for p in pasts if p)} with a past) from "
+        f"{args.train}; val frames {len(val)}; loaded in {time.time() - t0:.0f} s")
 
-    model = M.Full()
+    model = M.Full(streaming=args.streaming)
+    if args.init:
+        sd = torch.load(args.init, map_location="cpu")
+        model.warm_start(sd["model"] if "model" in sd else sd)
+        log(f"initialized from {args.init}")
+        if args.streaming:
+            # MLP_ray stays as shipped: models/erpe_mlp.onnx serves both networks.
+            model.erpe.requires_grad_(False)
+            log("MLP_ray frozen (shared with the single-frame network)")
     ema = copy.deepcopy(model).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
     log(f"parameters: {sum(p.numel() for p in model.parameters()):,}")
-    decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
-    no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and p.requires_grad]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim < 2 and p.requires_grad]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.wd},
                              {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.999))
-    t_train = time.time()
+    start, elapsed0 = 0, 0.0
+    if resume:
+        st = torch.load(args.state, map_location="cpu", weights_only=False)
+        model.load_state_dict(st["model"])
+        ema.load_state_dict(st["ema"])
+        opt.load_state_dict(st["opt"])
+        start, elapsed0 = st["step"], st["elapsed"]
+        rng = np.random.default_rng([args.seed, start])
+        log(f"resumed at step {start}, {elapsed0 / 60:.1f} training minutes done")
+
+    def save_state(step, elapsed):
+        if args.state:
+            tmp = pathlib.Path(args.state + ".tmp")
+            torch.save({"model": model.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
+                        "step": step, "elapsed": elapsed}, tmp)
+            tmp.replace(args.state)
+
+    t_train = time.time() - elapsed0
+    last_state = time.time()
     order = rng.permutation(len(frames))
     pos = 0
     acc = {}
-    step = 0
-    for step in range(args.steps):
+    step = start
+    for step in range(start, args.steps):
         if pos >= len(order):
             order, pos = rng.permutation(len(frames)), 0
-        f = frames[order[pos]]
+        fi = int(order[pos])
+        f = frames[fi]
         pos += 1
         frac = step / args.steps
         if args.budget_minutes:
@@ -293,37 +424,65 @@ def main():
         for g in opt.param_groups:
             g["lr"] = lr_at(frac, args.lr, args.warmup)
         w_cv = args.cv_weight * min(1.0, max(0.0, (frac - args.cv_start) / (args.cv_full - args.cv_start)))
-        b = make_batch(f, rng)
-        loss, parts = compute_losses(model, b, w_cv)
+        idx = view_subset(f, rng)
+        drop = None
+        if len(idx) >= 3 and rng.random() < args.drop_camera_p:
+            drop = int(rng.integers(0, len(idx)))
+        b = make_batch(f, rng, idx=idx, drop=drop)
+        past, tc = None, None
+        if pasts[fi] and rng.random() >= args.reset_p:
+            fp = frames[pasts[fi][-1] if rng.random() < 0.8 else int(rng.choice(pasts[fi]))]
+            bp = make_batch(fp, rng, idx=idx)
+            with torch.no_grad():
+                logd_p, _, tokens_p = model.forward_raw(bp["images"], bp["fourier"], bp["anchors"], bp["mask"])
+            four, motion, valid, T_past_cur = streaming_inputs(fp, f, idx, drop)
+            past = (tokens_p, four, motion, valid)
+            tc = (logd_p, bp["gt"], bp, T_past_cur)
+        loss, parts = compute_losses(model, b, w_cv, past, args.tc_weight, tc)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         with torch.no_grad():
-            d = min(args.ema, (1 + step) / (10 + step))
+            d = min(args.ema, (1 + step) / (10 + step)) if not args.init else args.ema
             for pe, pm in zip(ema.parameters(), model.parameters()):
                 pe.mul_(d).add_(pm.detach(), alpha=1 - d)
-        parts["loss"] = float(loss)
+        parts["loss"] = float(loss.detach())
         parts["gnorm"] = float(gn)
+        parts["past"] = float(past is not None)
         for k, v in parts.items():
             acc[k] = acc.get(k, 0.0) + v
         acc["n"] = acc.get("n", 0) + 1
-        if (step + 1) % 50 == 0 or step == 0:
+        if (step + 1) % 50 == 0 or step == start:
             el = time.time() - t_train
             n = acc.pop("n")
             msg = " ".join(f"{k} {v / n:.4f}" for k, v in acc.items() if k != "cv_px")
             log(f"step {step + 1}/{args.steps} {msg} cv_px {acc.get('cv_px', 0) / n:.0f} w_cv {w_cv:.3f} "
-                f"lr {opt.param_groups[0]['lr']:.2e} | {el / (step + 1):.3f} s/step, {el / 60:.1f} min")
+                f"lr {opt.param_groups[0]['lr']:.2e} | {(el - elapsed0) / (step + 1 - start):.3f} s/step, "
+                f"{el / 60:.1f} min")
             acc = {}
         if val and (step + 1) % args.eval_every == 0:
             rel, d1 = quick_eval(ema, val)
-            log(f"  eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}")
+            msg = f"  eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}"
+            if args.streaming:
+                srel, sd1 = quick_eval(ema, val, streaming=True)
+                msg += f" | streaming AbsRel {srel:.4f} d1 {sd1:.4f}"
+            log(msg)
+        if time.time() - last_state > args.state_every * 60:
+            save_state(step + 1, time.time() - t_train)
+            last_state = time.time()
     steps_done = step + 1 if step + 1 == args.steps else step
+    save_state(steps_done, time.time() - t_train)
     if val:
         rel, d1 = quick_eval(ema, val)
-        log(f"  final eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}")
+        msg = f"  final eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}"
+        if args.streaming:
+            srel, sd1 = quick_eval(ema, val, streaming=True)
+            msg += f" | streaming AbsRel {srel:.4f} d1 {sd1:.4f}"
+        log(msg)
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"model": ema.state_dict(), "steps": steps_done, "args": vars(args)}, args.out)
+    torch.save({"model": ema.state_dict(), "steps": steps_done, "args": vars(args),
+                "streaming": args.streaming}, args.out)
     log(f"saved EMA weights to {args.out}; wall time {(time.time() - t0) / 60:.1f} min "
         f"(training {(time.time() - t_train) / 60:.1f} min)")
 

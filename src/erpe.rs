@@ -141,6 +141,23 @@ pub fn write_angles(rig: &Rig, grid: &PatchGrid, out: &mut [f32]) {
     }
 }
 
+/// The unit ego-frame ray of every patch centre [V·N] for `rig` at `grid` (the rays the
+/// angles are taken of).
+pub fn rays(rig: &Rig, grid: &PatchGrid) -> Vec<[f64; 3]> {
+    let n = grid.len();
+    let mut out = Vec::with_capacity(rig.len() * n);
+    for cam in &rig.cameras {
+        let cam = cam.resized(grid.width, grid.height);
+        for i in 0..n {
+            let (u, v) = grid.centre(i);
+            let r = cam.ray_ego(u, v);
+            let r = r / r.norm().max(f64::MIN_POSITIVE);
+            out.push([r.x, r.y, r.z]);
+        }
+    }
+    out
+}
+
 /// The (θ, φ) table [V, N, 2] as a new vector.
 pub fn angles(rig: &Rig, grid: &PatchGrid) -> Vec<f32> {
     let mut out = vec![0.0; rig.len() * grid.len() * 2];

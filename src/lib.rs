@@ -32,8 +32,8 @@ pub mod synth;
 pub use error::{Error, Result};
 pub use model::{ModelSource, Precision};
 pub use runtime::{
-    CameraImage, CameraState, CameraStatus, DepthOut, FrameStats, FrameView, PixelFormat, Runtime,
-    RuntimeConfig,
+    CameraImage, CameraState, CameraStatus, DepthOut, EgoPose, FrameStats, FrameView, PixelFormat,
+    Runtime, RuntimeConfig, StreamStatus,
 };
 
 #[cfg(feature = "pool-allocator")]

@@ -1,4 +1,4 @@
-//! Minimal NumPy `.npy` (format 1.0) reader and writer for little-endian f32 and u8
+//! Minimal NumPy `.npy` (format 1.0) reader and writer for little-endian f32, f64 and u8
 //! arrays: the exchange format with the Python model tools and with users' notebooks.
 
 use std::io::{self, Read, Write};
@@ -26,6 +26,24 @@ impl NpyElement for f32 {
         bytes
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    }
+}
+
+impl NpyElement for f64 {
+    const DESCR: &'static str = "<f8";
+    const SIZE: usize = 8;
+    fn write_le(v: &[f64], w: &mut dyn Write) -> io::Result<()> {
+        let mut buf = Vec::with_capacity(v.len() * 8);
+        for x in v {
+            buf.extend_from_slice(&x.to_le_bytes());
+        }
+        w.write_all(&buf)
+    }
+    fn read_le(bytes: &[u8]) -> Vec<f64> {
+        bytes
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
             .collect()
     }
 }

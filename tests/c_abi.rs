@@ -149,7 +149,16 @@ fn programs(dir: &Path, extra: &[&str], tiny: bool) -> Vec<(PathBuf, Vec<String>
         ),
         (
             compile("cbindings/tests/bad_input.c", &dir.join("bad_input"), extra),
-            vec![net, models.join("erpe_mlp.onnx").display().to_string(), rig],
+            vec![
+                net,
+                models.join("erpe_mlp.onnx").display().to_string(),
+                rig,
+                // The streaming checks run the tiny streaming contract model either way.
+                root()
+                    .join("models/tiny/nexo-tiny-stream.onnx")
+                    .display()
+                    .to_string(),
+            ],
         ),
     ]
 }

@@ -48,6 +48,7 @@ fn infer(
         lidar: &f.lidar,
         lidar_stride: 5,
         timestamp_us: f.timestamp_us,
+        ego_pose: None,
     };
     rt.infer(
         &view,
@@ -163,6 +164,7 @@ fn contradictory_and_empty_frames_are_typed_errors_that_write_nothing() {
             lidar: &f.lidar,
             lidar_stride: 5,
             timestamp_us: 0,
+            ego_pose: None,
         };
         let e = rt
             .infer(

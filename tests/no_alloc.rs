@@ -52,6 +52,7 @@ fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
             lidar: &f.lidar,
             lidar_stride: 5,
             timestamp_us: i as u64,
+            ego_pose: None,
         };
         let out = DepthOut {
             depth: &mut depth,

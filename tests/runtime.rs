@@ -33,6 +33,7 @@ fn views<'a>(f: &'a NativeFrame, rig: &Rig, cams: &'a mut Vec<CameraImage<'a>>) 
         lidar: &f.lidar,
         lidar_stride: 5,
         timestamp_us: f.timestamp_us,
+        ego_pose: None,
     }
 }
 
@@ -206,6 +207,7 @@ fn bad_frames_are_typed_errors_and_lose_nothing() {
                 lidar,
                 lidar_stride: stride,
                 timestamp_us: 0,
+                ego_pose: None,
             };
             rt.infer(
                 &view,
@@ -272,6 +274,7 @@ fn bad_frames_are_typed_errors_and_lose_nothing() {
             lidar,
             lidar_stride: 5,
             timestamp_us: 0,
+            ego_pose: None,
         };
         let st = rt
             .infer(

@@ -361,3 +361,56 @@ fn degraded_input_gives_depth_or_a_typed_status() {
     assert_eq!(st["failed"], 0, "{st}");
     assert_eq!(st["loop_allocations"], 0, "{st}");
 }
+
+#[test]
+fn a_streaming_sidecar_uses_the_pose_in_the_frame_header() {
+    let svc = service("stream");
+    let (rig, rig_path) = rig_file("stream");
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny-stream.onnx");
+    let sc = Proc::sidecar(&svc, &rig_path, &["--model", model]);
+    let mut client = Client::open(&svc, &rig, 1000, 4).unwrap();
+    let answer = |client: &mut Client, seq: u64| -> (u32, u32) {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(30) {
+            if let Some(d) = client.receive_depth(Some(Duration::from_secs(5))).unwrap() {
+                if d.header().sequence == seq {
+                    return (d.status(), d.header().stream_status);
+                }
+            }
+        }
+        panic!("no answer for frame {seq}");
+    };
+    let ok = nexo_depth_status::Ok as u32;
+    let mut pose = nexo::EgoPose::from_matrix(&[
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ]);
+    let send = |client: &mut Client, pose: Option<&nexo::EgoPose>, flag: Option<u32>| {
+        let mut loan = client.loan_frame().unwrap();
+        loan.set_ego_pose(pose);
+        if let Some(f) = flag {
+            loan.header_mut().pose_valid = f;
+        }
+        let seq = client.publish(loan, now_us(), 0).unwrap();
+        std::thread::sleep(Duration::from_millis(60));
+        seq
+    };
+    use nexo::StreamStatus as S;
+    let seq = send(&mut client, Some(&pose), None);
+    assert_eq!(answer(&mut client, seq), (ok, S::First as u32));
+    pose.translation[0] -= 0.5;
+    let seq = send(&mut client, Some(&pose), None);
+    assert_eq!(answer(&mut client, seq), (ok, S::Past as u32));
+    let seq = send(&mut client, None, None);
+    assert_eq!(answer(&mut client, seq), (ok, S::NoPose as u32));
+    // A pose flag the sidecar does not understand: refused, typed.
+    let seq = send(&mut client, Some(&pose), Some(2));
+    assert_eq!(
+        answer(&mut client, seq).0,
+        nexo_depth_status::RejectedMalformed as u32
+    );
+    let stats = sc.stop();
+    assert_eq!(stats["rejected_malformed"], 1, "{stats}");
+}

@@ -89,29 +89,51 @@ fn depth_varies_from_near_to_far_and_sky_is_zero() {
 }
 
 #[test]
-fn jitter_draws_valid_rigs_of_four_to_seven_cameras() {
+fn jitter_draws_valid_rigs_of_four_to_seven_cameras_once_per_scene() {
     let rig = shipped_rig("nuscenes").unwrap();
-    let mut s = Synth::new(
-        rig,
-        4,
-        SynthConfig {
-            jitter: true,
-            ..cfg()
-        },
-    );
+    let c = SynthConfig {
+        jitter: true,
+        scene_length: 3,
+        ..cfg()
+    };
+    let mut s = Synth::new(rig, 4, c);
     let mut counts = std::collections::BTreeSet::new();
-    for i in 0..24 {
-        let f = s.frame(i);
-        f.rig.validate().unwrap();
-        counts.insert(f.rig.len());
-        assert_eq!(f.images.len(), f.rig.len());
-        for (img, cam) in f.images.iter().zip(&f.rig.cameras) {
+    for scene in 0..16u64 {
+        let first = s.frame(scene * 3);
+        first.rig.validate().unwrap();
+        counts.insert(first.rig.len());
+        assert_eq!(first.images.len(), first.rig.len());
+        for (img, cam) in first.images.iter().zip(&first.rig.cameras) {
             assert_eq!((cam.width, cam.height), (144, 80));
             assert_eq!(img.len(), 144 * 80 * 3);
         }
+        // The other frames of the scene: the same rig, the ego moved on at 10 Hz.
+        let next = s.frame(scene * 3 + 2);
+        assert_eq!(next.scene, first.scene);
+        assert_eq!(next.rig, first.rig, "scene {scene}: the rig changed within a scene");
+        assert_eq!(next.timestamp_us - first.timestamp_us, 200_000);
     }
     assert!(counts.iter().all(|n| (4..=7).contains(n)), "{counts:?}");
     assert!(counts.len() >= 3, "{counts:?}");
+}
+
+#[test]
+fn world_to_ego_inverts_the_renderers_ego_to_world() {
+    use nalgebra::Vector3;
+    use nexo::synth::render::ego_to_world_point;
+    use nexo::synth::world::Pose;
+    let pose = Pose {
+        x: 12.5,
+        y: -3.25,
+        yaw: 0.3,
+    };
+    let m = pose.world_to_ego();
+    let p = Vector3::new(4.0, -1.5, 1.2);
+    let w = ego_to_world_point(&pose, &p);
+    for (r, want) in m.iter().take(3).zip([p.x, p.y, p.z]) {
+        let got = r[0] * w[0] as f64 + r[1] * w[1] as f64 + r[2] * w[2] as f64 + r[3];
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
 }
 
 /// The tiled renderer (rays walking the BVH 64 at a time) against the one-ray-at-a-time

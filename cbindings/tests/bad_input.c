@@ -65,7 +65,7 @@ static nexo_runtime_config base_config(const char *rig) {
 
 int main(int argc, char **argv) {
   if (argc < 4) {
-    fprintf(stderr, "usage: %s MODEL.onnx ERPE_MLP.onnx RIG.toml\n", argv[0]);
+    fprintf(stderr, "usage: %s MODEL.onnx ERPE_MLP.onnx RIG.toml [STREAMING_MODEL.onnx]\n", argv[0]);
     return 2;
   }
   const char *model = argv[1], *mlp = argv[2], *rig = argv[3];
@@ -444,6 +444,9 @@ int main(int argc, char **argv) {
   EXPECT(nexo_runtime_get_info(rt, &info), NEXO_STATUS_OK);
   CHECK(info.calibration_generation == 2);
 
+  uint32_t single = 99;
+  EXPECT(nexo_runtime_stream_status(rt, &single, NULL, NULL, NULL), NEXO_STATUS_OK);
+  CHECK(single == NEXO_STREAM_STATUS_NOT_STREAMING);
   nexo_runtime_free(rt);
 
   /* Frozen cameras, configured from C: after frozen_after identical images a camera is
@@ -469,6 +472,70 @@ int main(int argc, char **argv) {
       CHECK(cs[0] == NEXO_CAMERA_STATUS_FROZEN && cs[1] == NEXO_CAMERA_STATUS_FROZEN);
     }
     nexo_runtime_free(fr);
+  }
+  /* A single-frame network has no stream; the stream calls check their handle. */
+  uint32_t ss = 99;
+  EXPECT(nexo_runtime_stream_status(NULL, &ss, NULL, NULL, NULL), NEXO_STATUS_NULL_PARAMETER);
+  CHECK(ss == 99);
+  EXPECT(nexo_runtime_reset_stream(NULL), NEXO_STATUS_NULL_PARAMETER);
+  EXPECT(nexo_frame_ext_init(NULL), NEXO_STATUS_NULL_PARAMETER);
+
+  /* The streaming network: a pose per frame through nexo_frame_ext. */
+  if (argc > 4) {
+    nexo_runtime_config sc = c;
+    sc.model_path = argv[4];
+    sc.erpe_mlp_path = NULL; /* erpe_mlp.onnx beside it */
+    nexo_runtime *srt = NULL;
+    EXPECT(nexo_runtime_new(&sc, &srt), NEXO_STATUS_OK);
+    if (srt) {
+      nexo_runtime_info si;
+      EXPECT(nexo_runtime_get_info(srt, &si), NEXO_STATUS_OK);
+      float *sd = malloc(si.output_len * sizeof(float));
+      nexo_depth_out so = {sd, si.output_len, NULL, 0, NULL, 0};
+      double pose[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+      nexo_frame_ext ext;
+      EXPECT(nexo_frame_ext_init(&ext), NEXO_STATUS_OK);
+      CHECK(ext.struct_size == sizeof ext && ext.world_to_ego == NULL);
+      ext.world_to_ego = pose;
+      nexo_frame sf = frame;
+      uint64_t past = 0, resets = 0;
+      size_t bytes = 0;
+      sf.timestamp_us = 1000000;
+      EXPECT(nexo_runtime_infer_ext(srt, &sf, &ext, &so, NULL), NEXO_STATUS_OK);
+      EXPECT(nexo_runtime_stream_status(srt, &ss, NULL, NULL, &bytes), NEXO_STATUS_OK);
+      CHECK(ss == NEXO_STREAM_STATUS_FIRST && bytes > 0);
+      sf.timestamp_us += 100000;
+      pose[3] = -1.0; /* one metre further along x */
+      EXPECT(nexo_runtime_infer_ext(srt, &sf, &ext, &so, NULL), NEXO_STATUS_OK);
+      EXPECT(nexo_runtime_stream_status(srt, &ss, &past, &resets, NULL), NEXO_STATUS_OK);
+      CHECK(ss == NEXO_STREAM_STATUS_PAST && past == 1 && resets == 1);
+      /* The old entry point: no pose, a reset frame. */
+      sf.timestamp_us += 100000;
+      EXPECT(nexo_runtime_infer(srt, &sf, &so, NULL), NEXO_STATUS_OK);
+      EXPECT(nexo_runtime_stream_status(srt, &ss, NULL, NULL, NULL), NEXO_STATUS_OK);
+      CHECK(ss == NEXO_STREAM_STATUS_NO_POSE);
+      /* A pose that is not rigid is not an error: a reset frame, said so. */
+      pose[0] = 2.0;
+      sf.timestamp_us += 100000;
+      EXPECT(nexo_runtime_infer_ext(srt, &sf, &ext, &so, NULL), NEXO_STATUS_OK);
+      EXPECT(nexo_runtime_stream_status(srt, &ss, NULL, NULL, NULL), NEXO_STATUS_OK);
+      CHECK(ss == NEXO_STREAM_STATUS_BAD_POSE);
+      pose[0] = 1.0;
+      EXPECT(nexo_runtime_reset_stream(srt), NEXO_STATUS_OK);
+      sf.timestamp_us += 100000;
+      EXPECT(nexo_runtime_infer_ext(srt, &sf, &ext, &so, NULL), NEXO_STATUS_OK);
+      EXPECT(nexo_runtime_stream_status(srt, &ss, NULL, NULL, NULL), NEXO_STATUS_OK);
+      CHECK(ss == NEXO_STREAM_STATUS_REQUESTED);
+      /* An extension without its struct_size is refused and changes nothing. */
+      nexo_frame_ext bad = ext;
+      bad.struct_size = 0;
+      sd[0] = 12345.0f;
+      sf.timestamp_us += 100000;
+      EXPECT(nexo_runtime_infer_ext(srt, &sf, &bad, &so, NULL), NEXO_STATUS_INVALID_ARGUMENT);
+      CHECK(sd[0] == 12345.0f);
+      free(sd);
+      nexo_runtime_free(srt);
+    }
   }
   free(img);
   free(depth);

@@ -2,8 +2,10 @@
 
 Per frame we keep: images u8 [V,H,W,3], depth f16 [V,H,W] (0 = sky), anchors f32 [V,A,3],
 anchor_mask f32 [V,A], fourier f32 [V,N,24] (from erpe_angles.npy), K [V,3,3],
-R [V,3,3] (camera->ego), t [V,3] (camera->ego, m). Cameras are re-ordered into ring
-order: ascending yaw = atan2(axis_y, axis_x) of the optical axis in the ego frame.
+R [V,3,3] (camera->ego), t [V,3] (camera->ego, m), pinhole [V] (no distortion: the
+geometric losses, which project through K, use only these). Per frame also scene (int),
+ts (s) and world_to_ego [4,4] (from the manifest) for streaming pairs. Cameras are re-ordered
+into ring order: ascending yaw = atan2(axis_y, axis_x) of the optical axis in the ego frame.
 """
 import json
 import math
@@ -39,8 +41,10 @@ def load_rig(path):
         else:
             R = np.array(c["rotation_matrix"], dtype=np.float64).reshape(3, 3)
         K = np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1]], dtype=np.float64)
+        model = c.get("distortion_model", "none")
         cams.append(dict(name=c["name"], width=int(c["width"]), height=int(c["height"]), K=K, R=R,
-                         t=np.array(c["translation"], dtype=np.float64)))
+                         t=np.array(c["translation"], dtype=np.float64),
+                         pinhole=model in ("none", "") or not any(c.get("distortion", []))))
     return cams
 
 
@@ -68,9 +72,11 @@ def load_frame(fdir):
         names=[c["name"] for c in cams],
         images=images, depth=depth, anchors=anchors, mask=mask,
         fourier=fourier_from_angles(angles),
+        angles=angles.astype(np.float32),
         K=np.stack([c["K"] for c in cams]).astype(np.float32),
         R=np.stack([c["R"] for c in cams]).astype(np.float32),
         t=np.stack([c["t"] for c in cams]).astype(np.float32),
+        pinhole=np.array([c["pinhole"] for c in cams], dtype=np.bool_),
     )
 
 
@@ -80,6 +86,18 @@ def frame_dirs(root):
     return [root / f["dir"] for f in man["frame_list"]]
 
 
+def frame_meta(root):
+    """Per frame: scene, timestamp (s), world_to_ego [4,4] (identity where the manifest
+    predates ego poses: such frames are never paired)."""
+    man = json.loads((pathlib.Path(root) / "manifest.json").read_text())
+    scene, ts, pose = [], [], []
+    for f in man["frame_list"]:
+        scene.append(int(f["scene"]) if "world_to_ego" in f else -1 - len(scene))
+        ts.append(float(f["timestamp_us"]) * 1e-6)
+        pose.append(np.array(f.get("world_to_ego", np.eye(4)), dtype=np.float64))
+    return np.array(scene, np.int64), np.array(ts, np.float64), np.stack(pose)
+
+
 def load_dataset(root, limit=None, cache_dir=None):
     """All frames of a dataset as a list of dicts; cached as one .npz per dataset, by default
     in a `cache/` folder beside the dataset's own."""
@@ -87,12 +105,19 @@ def load_dataset(root, limit=None, cache_dir=None):
     if cache_dir is None:
         cache_dir = root.resolve().parent / "cache"
     cache = pathlib.Path(cache_dir) / (root.name + (f"_{limit}" if limit else "") + ".npz")
-    keys = ("images", "depth", "anchors", "mask", "fourier", "K", "R", "t")
+    keys = ("images", "depth", "anchors", "mask", "fourier", "angles", "K", "R", "t", "pinhole")
+    scene, ts, pose = frame_meta(root)
+
+    def with_meta(frames):
+        for i, f in enumerate(frames):
+            f["scene"], f["ts"], f["world_to_ego"] = int(scene[i]), float(ts[i]), pose[i]
+        return frames
+
     if cache.exists():
         z = np.load(cache, allow_pickle=False)
         off = z["offsets"]
         arrs = {k: z[k] for k in keys}  # read each array once; frames are views
-        return [{k: arrs[k][off[i]:off[i + 1]] for k in keys} for i in range(len(off) - 1)]
+        return with_meta([{k: arrs[k][off[i]:off[i + 1]] for k in keys} for i in range(len(off) - 1)])
     dirs = frame_dirs(root)
     if limit:
         dirs = dirs[:limit]
@@ -102,7 +127,35 @@ def load_dataset(root, limit=None, cache_dir=None):
     cache.parent.mkdir(parents=True, exist_ok=True)
     off = np.cumsum([0] + [len(f["images"]) for f in frames])
     np.savez(cache, offsets=off, **{k: np.concatenate([f[k] for f in frames]) for k in keys})
-    return frames
+    return with_meta(frames)
+
+
+def relative_motion(w2e_cur, w2e_past):
+    """The transform past ego -> current ego (4x4): p_cur = T · p_past."""
+    return w2e_cur @ np.linalg.inv(w2e_past)
+
+
+def rays_from_angles(angles):
+    """[..., 2] (θ, φ) -> unit ego-frame rays [..., 3] (the inverse of the ERPE angles)."""
+    th, ph = angles[..., 0].astype(np.float64), angles[..., 1].astype(np.float64)
+    return np.stack([np.cos(ph) * np.cos(th), np.cos(ph) * np.sin(th), np.sin(ph)], axis=-1)
+
+
+def angles_from_rays(r):
+    return np.stack([np.arctan2(r[..., 1], r[..., 0]),
+                     np.arctan2(r[..., 2], np.sqrt(r[..., 0] ** 2 + r[..., 1] ** 2))], axis=-1)
+
+
+def past_inputs(angles_past, T_cur_past, dt):
+    """The streaming inputs that encode the past's position in the current ego frame:
+    past_fourier [V,N,24] (Fourier of the past patch rays rotated by T's rotation) and
+    past_motion [1,4] (T's translation, i.e. the past ego origin in the current frame, m;
+    and dt, s). The same computation as the Rust runtime's."""
+    R = T_cur_past[:3, :3]
+    rays = rays_from_angles(angles_past) @ R.T
+    fourier = fourier_from_angles(angles_from_rays(rays))
+    motion = np.array([[T_cur_past[0, 3], T_cur_past[1, 3], T_cur_past[2, 3], dt]], dtype=np.float32)
+    return fourier, motion
 
 
 def normalize_u8(images_u8):

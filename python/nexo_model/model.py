@@ -7,6 +7,20 @@ Shapes (V cameras, symbolic; everything else fixed):
   anchor_mask  [V, 256]          1 valid, 0 invalid
   -> depth [V, 1, 160, 288] metres in [0.1, 150], confidence [V, 1, 160, 288] = 1 + exp(c)
 
+The streaming network (`streaming=True`, models/nexo-small-stream.onnx) adds the paper's
+cross-frame attention: after each cross-view block, camera v's tokens attend to the tokens
+camera v had at the previous frame. Extra inputs and one extra output:
+  past_tokens  [V, 180, 64]  the `tokens` output of the previous frame (zeros on a reset)
+  past_fourier [V, 180, 24]  Fourier(θ, φ) of the previous frame's patch rays rotated into
+                             the current ego frame (the pose-aware position of the past)
+  past_motion  [1, 4]        the previous ego origin in the current ego frame (x, y, z m)
+                             and the time since the previous frame (s)
+  past_valid   [V]           1 where camera v's past may be used, 0 on a reset: the
+                             cross-frame update is multiplied by it, so 0 is exactly the
+                             single-frame network
+  -> tokens    [V, 180, 64]  to cache for the next frame: the tokens after block CACHE_AFTER
+                             (they never depend on the past, so a stream cannot drift)
+
 Export-friendly by construction: reshapes use -1 for the camera axis (V stays symbolic),
 attention is MatMul -> Softmax -> MatMul, bilinear sampling of the token map at the anchors
 is a MatMul with tent weights (no GridSample), the head upsamples with ConvTranspose and
@@ -42,6 +56,11 @@ STD = (0.229, 0.224, 0.225)
 SCHEDULE = ("local", "local", "local", "cross", "local", "cross", "global", "global")
 SMA_BLOCKS = (3, 7)
 HEAD_TAPS = (1, 3, 5, 7)  # tokens after these blocks feed the depth head
+# Streaming: a cross-frame attention after these blocks (the cross-view ones), fed by the
+# tokens the previous frame had after block CACHE_AFTER.
+CROSS_FRAME_AFTER = (3, 5)
+CACHE_AFTER = 3
+MOTION_SCALE = (0.2, 0.2, 0.2, 10.0)  # metres / 5 m, seconds / 0.1 s
 
 POS_OCTAVES = 4   # φ_pos: sin/cos(2^k π u), sin/cos(2^k π v), k < 4 -> 16 features
 DEP_FREQS = (0.5, 1.0, 2.0, 4.0)  # φ_dep: [log d, sin/cos(f log d)] -> 9 features
@@ -193,6 +212,52 @@ class SMA(nn.Module):
         return self.o(o) * gate
 
 
+class PastEncoding(nn.Module):
+    """The pose-aware position of the cached tokens: MLP(Fourier of their rays rotated into
+    the current ego frame) + MLP(ego translation, time gap). The ray MLP starts as a copy
+    of MLP_ray (warm start), the motion MLP at zero."""
+
+    def __init__(self, fdim=FOURIER_DIM, c=WIDTH):
+        super().__init__()
+        self.ray = ErpeMLP(fdim, c)
+        self.motion = nn.Sequential(nn.Linear(4, c), nn.GELU(), nn.Linear(c, c))
+        self.register_buffer("motion_scale", torch.tensor(MOTION_SCALE).view(1, 4), persistent=False)
+
+    def forward(self, past_fourier, past_motion):
+        m = self.motion(past_motion * self.motion_scale)  # [1, C]
+        return self.ray(past_fourier) + m.unsqueeze(1)     # [V, N, C]
+
+
+class CrossFrame(nn.Module):
+    """Camera v's tokens (queries) attend to camera v's cached tokens of the previous frame
+    (keys/values, with their pose-aware encoding); the update is gated by past_valid and
+    starts at zero (the output projection is zero-initialized)."""
+
+    def __init__(self, c=WIDTH, heads=HEADS):
+        super().__init__()
+        self.c, self.h, self.d = c, heads, c // heads
+        self.norm_q = nn.LayerNorm(c)
+        self.norm_kv = nn.LayerNorm(c)
+        self.q = nn.Linear(c, c)
+        self.kv = nn.Linear(c, 2 * c)
+        self.o = nn.Linear(c, c)
+        self.scale = 1.0 / math.sqrt(self.d)
+
+    def reset_output(self):
+        nn.init.zeros_(self.o.weight)
+        nn.init.zeros_(self.o.bias)
+
+    def forward(self, x, past, gate):
+        c, h, d = self.c, self.h, self.d
+        q = (self.q(self.norm_q(x)) * self.scale).reshape(-1, N_TOK, h, d).transpose(1, 2)
+        kv = self.kv(self.norm_kv(past))
+        k = kv[..., :c].reshape(-1, N_TOK, h, d).permute(0, 2, 3, 1)  # [V, h, d, N]
+        v = kv[..., c:].reshape(-1, N_TOK, h, d).transpose(1, 2)      # [V, h, N, d]
+        a = torch.softmax(torch.matmul(q, k), dim=-1)
+        o = torch.matmul(a, v).transpose(1, 2).reshape(-1, N_TOK, c)
+        return self.o(o) * gate
+
+
 def conv(cin, cout, k, s=1, p=0):
     return nn.Conv2d(cin, cout, k, stride=s, padding=p)
 
@@ -293,8 +358,9 @@ class DepthHead(nn.Module):
 
 
 class SurroundNexoSmall(nn.Module):
-    def __init__(self):
+    def __init__(self, streaming=False):
         super().__init__()
+        self.streaming = streaming
         self.stem1 = conv(3, 16, 3, 2, 1)
         self.stem2 = conv(16, 32, 3, 2, 1)
         self.patch = conv(32, WIDTH, 4, 4)
@@ -303,7 +369,15 @@ class SurroundNexoSmall(nn.Module):
         self.head = DepthHead()
         self.log_d0 = math.log(10.0)
         self.prior = AnchorPrior(self.log_d0)
+        if streaming:
+            self.past_enc = PastEncoding()
+            self.cross_frame = nn.ModuleDict({str(i): CrossFrame() for i in CROSS_FRAME_AFTER})
         self.apply(self._init)
+        if streaming:
+            nn.init.zeros_(self.past_enc.motion[2].weight)
+            nn.init.zeros_(self.past_enc.motion[2].bias)
+            for m in self.cross_frame.values():
+                m.reset_output()
 
     @staticmethod
     def _init(m):
@@ -311,41 +385,66 @@ class SurroundNexoSmall(nn.Module):
             nn.init.trunc_normal_(m.weight, std=0.02)
             nn.init.zeros_(m.bias)
 
-    def forward_raw(self, images, erpe, anchors, anchor_mask):
-        """-> log-depth [V,1,H,W] (before clamping) and confidence logit [V,1,H,W]."""
+    def forward_raw(self, images, erpe, anchors, anchor_mask, past=None):
+        """-> log-depth [V,1,H,W] (before clamping), confidence logit [V,1,H,W] and the
+        tokens to cache. `past` = (past_tokens, past_fourier, past_motion, past_valid) or
+        None (a reset: no cross-frame update at all)."""
         s2 = F.relu(self.stem1(images))   # [V, 16, 80, 144]
         s4 = F.relu(self.stem2(s2))       # [V, 32, 40, 72]
         x = self.patch(s4).reshape(-1, WIDTH, N_TOK).transpose(1, 2)  # [V, N, C]
         x = x + erpe
         taps = []
+        cache = None
+        kv_past = gate = None
+        if past is not None:
+            p_tok, p_four, p_mot, p_valid = past
+            kv_past = p_tok + self.past_enc(p_four, p_mot)
+            gate = p_valid.reshape(-1, 1, 1)
         for i, blk in enumerate(self.blocks):
             if i in SMA_BLOCKS:
                 x = x + self.sma[str(i)](x, anchors, anchor_mask)
             x = blk(x)
+            if i == CACHE_AFTER:
+                cache = x
+            if kv_past is not None and i in CROSS_FRAME_AFTER:
+                x = x + self.cross_frame[str(i)](x, kv_past, gate)
             if i in HEAD_TAPS:
                 taps.append(x)
         pf = self.prior(anchors, anchor_mask)  # [V, 2, 40, 72]
         out = self.head(taps, s2, s4, pf)
         # log-depth = log 10 + upsampled anchor prior + the head's residual
-        return out[:, 0:1] + self.prior.upsample4(pf[:, 0:1]) + self.log_d0, out[:, 1:2]
+        return out[:, 0:1] + self.prior.upsample4(pf[:, 0:1]) + self.log_d0, out[:, 1:2], cache
 
-    def forward(self, images, erpe, anchors, anchor_mask):
-        logd, c = self.forward_raw(images, erpe, anchors, anchor_mask)
+    def forward(self, images, erpe, anchors, anchor_mask, past_tokens=None, past_fourier=None,
+                past_motion=None, past_valid=None):
+        past = None if past_tokens is None else (past_tokens, past_fourier, past_motion, past_valid)
+        logd, c, cache = self.forward_raw(images, erpe, anchors, anchor_mask, past)
         depth = torch.exp(torch.clamp(logd, math.log(DEPTH_MIN), math.log(DEPTH_MAX)))
         conf = 1.0 + torch.exp(torch.clamp(c, -10.0, 10.0))
+        if self.streaming:
+            return depth, conf, cache
         return depth, conf
 
 
 class Full(nn.Module):
     """ERPE MLP + network, for training (fourier features in, depth out)."""
 
-    def __init__(self):
+    def __init__(self, streaming=False):
         super().__init__()
         self.erpe = ErpeMLP()
-        self.net = SurroundNexoSmall()
+        self.net = SurroundNexoSmall(streaming)
 
-    def forward_raw(self, images, fourier, anchors, mask):
-        return self.net.forward_raw(images, self.erpe(fourier), anchors, mask)
+    def warm_start(self, state):
+        """Loads a single-frame checkpoint into a streaming model: every shared weight, the
+        past's ray MLP as a copy of MLP_ray; the cross-frame updates stay at zero."""
+        missing, unexpected = self.load_state_dict(state, strict=False)
+        if unexpected or any(not k.startswith(("net.past_enc.", "net.cross_frame.")) for k in missing):
+            raise ValueError(f"checkpoint does not fit: missing {missing}, unexpected {unexpected}")
+        if self.net.streaming and any(k.startswith("net.past_enc.ray.") for k in missing):
+            self.net.past_enc.ray.load_state_dict(self.erpe.state_dict())
 
-    def forward(self, images, fourier, anchors, mask):
-        return self.net(images, self.erpe(fourier), anchors, mask)
+    def forward_raw(self, images, fourier, anchors, mask, past=None):
+        return self.net.forward_raw(images, self.erpe(fourier), anchors, mask, past)
+
+    def forward(self, images, fourier, anchors, mask, *past):
+        return self.net(images, self.erpe(fourier), anchors, mask, *past)

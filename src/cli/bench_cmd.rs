@@ -71,6 +71,11 @@ pub struct BenchArgs {
     /// f32's, side by side).
     #[arg(long, conflicts_with = "vs_threads")]
     vs_model: Option<String>,
+    /// A streaming network runs every frame as a reset frame (the same network without its
+    /// past). Frames otherwise come 100 ms apart with an ego pose moving 1 m per frame, so
+    /// that a streaming network uses its past on every frame.
+    #[arg(long)]
+    no_temporal: bool,
     /// Replace each frame's LiDAR sweep by a synthetic cloud of this many points around the
     /// car (e.g. 300000: the runtime's cap, the worst case of the anchor stage).
     #[arg(long)]
@@ -147,6 +152,7 @@ pub fn run_frames(a: FramesArgs) -> Result<(), String> {
             lidar: &cloud,
             lidar_stride: 5,
             timestamp_us: k as u64,
+            ego_pose: None,
         };
         rt.infer(
             &view,
@@ -211,6 +217,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
     let config = RuntimeConfig {
         threads: a.threads,
+        temporal: !a.no_temporal,
         erpe_mode: super::infer_cmd::parse_erpe(&a.erpe)?,
         native_output: a.native,
         pin: a.pin.clone(),
@@ -270,11 +277,14 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let mut native = vec![0f32; rt.native_output_len()];
     let mut infer = |rt: &mut Runtime, i: usize| {
         let f = &frames[i % frames.len()];
+        let mut pose = frames[0].ego_pose;
+        pose.translation[0] -= i as f64;
         let view = FrameView {
             cameras: &views[i % frames.len()],
             lidar: cloud.as_deref().unwrap_or(&f.lidar),
             lidar_stride: 5,
-            timestamp_us: i as u64,
+            timestamp_us: 1_000_000 + i as u64 * 100_000,
+            ego_pose: Some(pose),
         };
         let out = DepthOut {
             depth: &mut depth,
@@ -474,6 +484,11 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "fused_layer_norm_nodes": info.fused_layer_norm_nodes,
         "int8_linears": info.int8_linears,
         "int8_kernel": info.int8_kernel,
+        // A streaming network: the past's memory, and the frames that used it (all of the
+        // timed ones unless --no-temporal).
+        "streaming": info.streaming,
+        "past_bytes": info.past_bytes,
+        "stream_frames_with_past": rt.stream_counters().get(nexo::StreamStatus::Past),
         "tract_x86_kind": std::env::var("TRACT_X86_KIND").unwrap_or_else(|_| "auto".into()),
         "pool_reserved_mib": info.pool_reserved >> 20,
         "wall_s": wall,

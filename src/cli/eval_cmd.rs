@@ -58,6 +58,14 @@ pub struct EvalArgs {
     /// accuracy on the cameras that remain beside the full rig's on the same cameras.
     #[arg(long, default_value_t = 0)]
     pub drop_cameras: usize,
+    /// A streaming network runs every frame as a reset frame (the same network without
+    /// its past), for --model.
+    #[arg(long)]
+    pub no_temporal: bool,
+    /// The same for --compare: `--model M --compare M --compare-no-temporal` scores a
+    /// streaming network with and without its past in one run.
+    #[arg(long, requires = "compare")]
+    pub compare_no_temporal: bool,
 }
 
 pub fn run(a: EvalArgs) -> Result<(), String> {
@@ -93,6 +101,8 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
         threads: a.threads,
         seed: a.seed,
         drop_cameras: a.drop_cameras,
+        temporal: !a.no_temporal,
+        compare_temporal: !a.compare_no_temporal,
         ..Default::default()
     };
     eprintln!(

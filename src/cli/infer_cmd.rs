@@ -202,6 +202,7 @@ pub fn run(a: InferArgs) -> Result<(), String> {
             lidar: &f.lidar,
             lidar_stride: 5,
             timestamp_us: f.timestamp_us,
+            ego_pose: Some(f.ego_pose),
         };
         let out = DepthOut {
             depth: &mut depth,

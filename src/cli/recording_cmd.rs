@@ -190,6 +190,7 @@ pub fn run(job: McapJob<'_>) -> Result<(), String> {
             lidar: &frame.lidar,
             lidar_stride: nexo::recording::sensors::POINT_STRIDE,
             timestamp_us: frame.stamp_ns / 1000,
+            ego_pose: None,
         };
         let out = DepthOut {
             depth: &mut depth,

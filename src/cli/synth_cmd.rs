@@ -31,7 +31,7 @@ pub struct SynthArgs {
     /// With --format mcap and jpeg: the JPEG quality.
     #[arg(long, default_value_t = 90)]
     jpeg_quality: u8,
-    /// With --format mcap: frames per second.
+    /// Frames per second within a scene (10: a camera rig's rate).
     #[arg(long, default_value_t = 10.0)]
     rate: f64,
     /// With --format mcap: ms between one camera's exposure and the next's.
@@ -47,12 +47,15 @@ pub struct SynthArgs {
     /// Render size WxH for every camera (default: each camera's native size).
     #[arg(long)]
     size: Option<String>,
-    /// Perturb the rig per frame and draw rigs of 4-7 cameras (training data).
+    /// Perturb the rig once per scene and draw rigs of 4-7 cameras (training data).
     #[arg(long)]
     jitter: bool,
     /// With --jitter, also draw lens models: plumb_bob distortion and whole fisheye rigs.
     #[arg(long, requires = "jitter")]
     lenses: bool,
+    /// With --lenses, the share of scenes drawn as fisheye rigs (0..=1).
+    #[arg(long, default_value_t = 0.25, requires = "lenses")]
+    fisheye_share: f64,
     /// Frames per world before a new street is drawn.
     #[arg(long, default_value_t = 8)]
     scene_length: u32,
@@ -88,10 +91,21 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
             nexo::anchors::MAX_ANCHORS
         ));
     }
+    if !(a.rate.is_finite() && a.rate > 0.0 && a.rate <= 1000.0) {
+        return Err(format!("--rate {}: expected 0 < Hz ≤ 1000", a.rate));
+    }
+    if !(0.0..=1.0).contains(&a.fisheye_share) {
+        return Err(format!(
+            "--fisheye-share {}: expected a share in 0..=1",
+            a.fisheye_share
+        ));
+    }
     let cfg = SynthConfig {
         size,
         jitter: a.jitter,
         lenses: a.lenses,
+        fisheye_share: a.fisheye_share,
+        frame_dt: 1.0 / a.rate,
         shadows: !a.no_shadows,
         scene_length: a.scene_length.max(1),
         ..SynthConfig::default()
@@ -123,9 +137,6 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
 
 fn run_mcap(a: &SynthArgs, rig: nexo::calib::Rig, cfg: SynthConfig) -> Result<(), String> {
     use nexo::synth::recording::{write_recording, ImageFormat, RecordingOptions};
-    if !(a.rate.is_finite() && a.rate > 0.0 && a.rate <= 1000.0) {
-        return Err(format!("--rate {}: expected 0 < Hz ≤ 1000", a.rate));
-    }
     if !(a.stagger_ms.is_finite() && a.stagger_ms >= 0.0 && a.stagger_ms < 1000.0) {
         return Err(format!(
             "--stagger-ms {}: expected 0 ≤ ms < 1000",
@@ -140,14 +151,7 @@ fn run_mcap(a: &SynthArgs, rig: nexo::calib::Rig, cfg: SynthConfig) -> Result<()
         "png" => ImageFormat::Png,
         _ => ImageFormat::Raw,
     };
-    let mut synth = Synth::new(
-        rig,
-        a.seed,
-        SynthConfig {
-            frame_dt: 1.0 / a.rate,
-            ..cfg
-        },
-    );
+    let mut synth = Synth::new(rig, a.seed, cfg);
     let bar = progress(a.frames)?;
     let t0 = std::time::Instant::now();
     let opts = RecordingOptions {

@@ -229,3 +229,74 @@ pub fn cross_view(rig: &Rig, depth: &[f32], gt: Option<&[f32]>, caps: &Caps) -> 
         pixels,
     })
 }
+
+/// `cam` (camera → one ego frame) expressed in another ego frame, `p_other = r·p + t`.
+fn moved(cam: &Camera, r: &nalgebra::Rotation3<f64>, t: &nalgebra::Vector3<f64>) -> Camera {
+    let mut c = cam.clone();
+    c.rotation = r * cam.rotation;
+    c.translation = r * cam.translation + t;
+    c
+}
+
+/// Temporal consistency: each camera's depth at t warped into the same camera at t−1
+/// with the ego motion, and back, compared as [`cross_view`] compares neighbours (same
+/// visibility tests; with dense ground truth, moving objects drop out because their
+/// ground truth does not transfer). `now_to_past` maps the current ego frame into the
+/// previous one (`p_past = r·p_now + t`); `rig` and `past` share their layout, the maps
+/// are [V, H, W] at the cameras' sizes. `None` without a camera that overlaps.
+#[allow(clippy::too_many_arguments)]
+pub fn temporal(
+    rig: &Rig,
+    past: &Rig,
+    now_to_past: (nalgebra::Rotation3<f64>, nalgebra::Vector3<f64>),
+    depth: &[f32],
+    past_depth: &[f32],
+    gt: Option<(&[f32], &[f32])>,
+    caps: &Caps,
+) -> Option<CrossView> {
+    let (r, t) = now_to_past;
+    let (ri, ti) = (r.inverse(), -(r.inverse() * t));
+    let mut mean = MeanMetrics::default();
+    let mut pixels = 0u64;
+    let mut zbuf = Vec::new();
+    let mut off = 0usize;
+    for (now, then) in rig.cameras.iter().zip(&past.cameras) {
+        let n = (now.width * now.height) as usize;
+        let span = off..off + n;
+        off += n;
+        let dirs = [
+            (moved(now, &r, &t), then.clone(), depth, past_depth, false),
+            (moved(then, &ri, &ti), now.clone(), past_depth, depth, true),
+        ];
+        for (src, dst, ps, pd, back) in &dirs {
+            let g = gt.map(|(a, b)| {
+                let (a, b) = (&a[span.clone()], &b[span.clone()]);
+                if *back {
+                    (b, a)
+                } else {
+                    (a, b)
+                }
+            });
+            let acc = directed(
+                src,
+                dst,
+                &ps[span.clone()],
+                &pd[span.clone()],
+                g,
+                caps,
+                &mut zbuf,
+            );
+            if acc.pixels() >= MIN_PIXELS {
+                if let Some(m) = acc.finish() {
+                    mean.add(&m);
+                    pixels += acc.pixels();
+                }
+            }
+        }
+    }
+    Some(CrossView {
+        metrics: mean.mean()?,
+        pairs: mean.count(),
+        pixels,
+    })
+}

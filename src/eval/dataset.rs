@@ -28,6 +28,8 @@ pub struct Frame {
     /// intensity, ring.
     pub lidar: Vec<f32>,
     pub timestamp_us: u64,
+    /// The ego pose (world → ego) where the dataset records one.
+    pub ego_pose: Option<crate::runtime::EgoPose>,
 }
 
 /// An opened dataset: the list of frames; [`Dataset::load`] reads one.
@@ -118,6 +120,9 @@ struct ManifestFrame {
     timestamp_us: u64,
     #[serde(default)]
     cameras: Vec<String>,
+    /// Row-major world → ego (datasets written before ego poses have none).
+    #[serde(default)]
+    world_to_ego: Option<[[f64; 4]; 4]>,
 }
 
 /// A `nexo synth` output folder (layout in `crate::synth::dataset`).
@@ -218,6 +223,10 @@ impl SynthDataset {
             dense_gt: true,
             lidar,
             timestamp_us: rec.timestamp_us,
+            ego_pose: rec
+                .world_to_ego
+                .as_ref()
+                .map(crate::runtime::EgoPose::from_matrix),
         })
     }
 }

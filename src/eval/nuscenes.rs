@@ -302,6 +302,7 @@ impl NuScenes {
             dense_gt: false,
             lidar,
             timestamp_us: s.timestamp,
+            ego_pose: None,
         })
     }
 }

@@ -107,6 +107,7 @@ impl RecordingDataset {
             dense_gt: true,
             lidar: frame.lidar,
             timestamp_us: frame.stamp_ns / 1000,
+            ego_pose: None,
         })
     }
 }

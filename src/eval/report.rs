@@ -38,6 +38,11 @@ pub struct MethodReport {
     pub images: usize,
     pub per_camera: Vec<CameraReport>,
     pub cross_view: Option<CrossViewReport>,
+    /// Each camera's depth against its previous frame's, warped with the ego motion
+    /// (consecutive frames of a scene with ego poses only).
+    pub temporal: Option<CrossViewReport>,
+    /// For a streaming network: frames that used the previous frame, and reset frames.
+    pub stream: Option<(u64, u64)>,
     pub recon: Option<ReconReport>,
 }
 
@@ -60,6 +65,19 @@ impl MethodReport {
                 v["pairs_per_frame"] = json!(c.pairs);
                 v
             }
+            None => Value::Null,
+        };
+        o["temporal_consistency"] = match &self.temporal {
+            Some(c) => {
+                let mut v = c.metrics.to_json();
+                v["frame_pairs"] = json!(c.frames);
+                v["cameras_per_pair"] = json!(c.pairs);
+                v
+            }
+            None => Value::Null,
+        };
+        o["stream"] = match self.stream {
+            Some((past, reset)) => json!({"frames_with_past": past, "reset_frames": reset}),
             None => Value::Null,
         };
         o["recon"] = match &self.recon {

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use super::baseline::{idw_densify, IdwConfig};
-use super::consistency::cross_view;
+use super::consistency::{cross_view, temporal};
 use super::dataset::{Dataset, Frame};
 use super::error::EvalError;
 use super::kdtree::KdTree;
@@ -39,6 +39,10 @@ pub struct EvalOptions {
     /// Also run the first model with this many cameras per frame marked missing (drawn
     /// with `seed`), and score it and the full-rig run on the cameras that remain.
     pub drop_cameras: usize,
+    /// A streaming network uses the previous frame (false: every frame is a reset frame,
+    /// the same network without its past), for the model and for the compared model.
+    pub temporal: bool,
+    pub compare_temporal: bool,
 }
 
 impl Default for EvalOptions {
@@ -55,6 +59,8 @@ impl Default for EvalOptions {
             idw: IdwConfig::default(),
             recon_points: 40_000,
             drop_cameras: 0,
+            temporal: true,
+            compare_temporal: true,
         }
     }
 }
@@ -64,11 +70,13 @@ struct Engine {
     source: ModelSource,
     label: String,
     runtime: Option<Runtime>,
+    temporal: bool,
 }
 
-fn runtime_config(threads: usize) -> RuntimeConfig {
+fn runtime_config(threads: usize, temporal: bool) -> RuntimeConfig {
     RuntimeConfig {
         threads,
+        temporal,
         // Evaluation does not need the prefaulted pool (and two runtimes would each ask
         // for one); the frame loop's zero-allocation property is not what is measured.
         pool_bytes: 0,
@@ -89,7 +97,11 @@ impl Engine {
             .is_some_and(|rt| rt.calibration().rig.same_layout(rig));
         if !reuse {
             self.runtime = None;
-            self.runtime = Some(Runtime::new(&self.source, rig, runtime_config(threads))?);
+            self.runtime = Some(Runtime::new(
+                &self.source,
+                rig,
+                runtime_config(threads, self.temporal),
+            )?);
         }
         let rt = self
             .runtime
@@ -114,6 +126,9 @@ struct MethodAcc {
     depth: CameraMetrics,
     cross_view: MeanMetrics,
     cv_pairs: usize,
+    temporal: MeanMetrics,
+    tc_cameras: usize,
+    stream: Option<(u64, u64)>,
     acc: f64,
     comp: f64,
     recon_frames: usize,
@@ -142,6 +157,12 @@ impl MethodAcc {
                 frames: self.cross_view.count(),
                 pairs: self.cv_pairs as f64 / self.cross_view.count().max(1) as f64,
             }),
+            temporal: self.temporal.mean().map(|m| CrossViewReport {
+                metrics: m,
+                frames: self.temporal.count(),
+                pairs: self.tc_cameras as f64 / self.temporal.count().max(1) as f64,
+            }),
+            stream: self.stream,
             recon: (self.recon_frames > 0).then(|| ReconReport {
                 acc: self.acc / self.recon_frames as f64,
                 comp: self.comp / self.recon_frames as f64,
@@ -228,6 +249,7 @@ fn infer(
         lidar: cloud,
         lidar_stride: STRIDE,
         timestamp_us: frame.timestamp_us,
+        ego_pose: frame.ego_pose,
     };
     let mut net = vec![0f32; rt.output_len()];
     let mut all = vec![0f32; rt.native_output_len()];
@@ -444,14 +466,33 @@ pub fn evaluate(
 ) -> Result<Report, EvalError> {
     let ds = Dataset::open(data)?;
     let total = opts.frames.map_or(ds.len(), |n| n.min(ds.len()));
+    let temporal_of = [opts.temporal, opts.compare_temporal];
     let mut engines: Vec<Engine> = std::iter::once(model)
         .chain(compare)
-        .map(|s| Engine {
+        .zip(temporal_of)
+        .map(|(s, temporal)| Engine {
             source: s.clone(),
-            label: label(s),
+            label: if temporal {
+                label(s)
+            } else {
+                format!("{} (no temporal)", label(s))
+            },
             runtime: None,
+            temporal,
         })
         .collect();
+    // The degraded runs of --drop-cameras get their own runtime, so that a streaming
+    // network's past stays that of the full-rig frames (and theirs that of theirs).
+    let mut degraded_engine = Engine {
+        source: model.clone(),
+        label: String::new(),
+        runtime: None,
+        temporal: opts.temporal,
+    };
+    // The previous frame (network-size rig, pose, time, ground truth, every method's
+    // depth) for temporal consistency.
+    let mut prev: Option<(Rig, crate::runtime::EgoPose, u64, Option<Vec<f32>>, Vec<Vec<f32>>)> =
+        None;
     if engines.len() == 2 && engines[0].label == engines[1].label {
         engines[1].label.push_str(" (compare)");
     }
@@ -497,6 +538,51 @@ pub fn evaluate(
                 })?;
             preds.push(baseline(&frame, &cloud, &shape, &opts.idw)?);
             visibility = score(&frame, &preds, &shape, opts, &mut accs);
+            for (e, acc) in engines.iter().zip(accs.iter_mut()) {
+                if let Some(rt) = &e.runtime {
+                    if rt.info().streaming {
+                        let c = rt.stream_counters();
+                        let past = c.get(crate::StreamStatus::Past);
+                        acc.stream = Some((past, c.frames.iter().sum::<u64>() - past));
+                    }
+                }
+            }
+            let net_rig = frame.rig.resized(shape.width, shape.height);
+            let net_gt = (frame.dense_gt
+                && frame
+                    .rig
+                    .cameras
+                    .iter()
+                    .all(|c| (c.width, c.height) == (shape.width, shape.height)))
+            .then(|| frame.gt.concat());
+            let here = frame.ego_pose.filter(|p| p.is_rigid());
+            if let (Some((prig, ppose, pts, pgt, pnets)), Some(pose)) = (&prev, &here) {
+                let consecutive = prig.same_layout(&net_rig)
+                    && frame.timestamp_us > *pts
+                    && frame.timestamp_us - pts <= 250_000;
+                if consecutive {
+                    let (r, t) = ppose.relative_to(pose); // now → past
+                    let motion = (nalgebra::Rotation3::from_matrix_unchecked(r), t);
+                    for (k, acc) in accs.iter_mut().enumerate() {
+                        let gt = pgt.as_deref().zip(net_gt.as_deref()).map(|(p, n)| (n, p));
+                        if let Some(tc) = temporal(
+                            &net_rig, prig, motion, &preds[k].net, &pnets[k], gt, &opts.caps,
+                        ) {
+                            acc.temporal.add(&tc.metrics);
+                            acc.tc_cameras += tc.pairs;
+                        }
+                    }
+                }
+            }
+            prev = here.map(|p| {
+                (
+                    net_rig,
+                    p,
+                    frame.timestamp_us,
+                    net_gt,
+                    preds.iter().map(|p| p.net.clone()).collect(),
+                )
+            });
             if opts.drop_cameras > 0 {
                 // K distinct cameras (never all of them), drawn per frame.
                 let v = frame.rig.len();
@@ -508,7 +594,7 @@ pub fn evaluate(
                     order.swap(j, pick);
                 }
                 let missing = &order[..k];
-                let rt = engines[0].runtime(&frame.rig, opts.threads)?;
+                let rt = degraded_engine.runtime(&frame.rig, opts.threads)?;
                 let degraded = infer(rt, &frame, &cloud, missing)?;
                 for (c, cam) in frame.rig.cameras.iter().enumerate() {
                     if missing.contains(&c) {

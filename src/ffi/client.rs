@@ -258,6 +258,39 @@ pub unsafe extern "C" fn nexo_client_mark_missing(
     })
 }
 
+/// Sets the ego pose of the loaned frame: `world_to_ego` is 16 doubles, row-major (the
+/// rigid transform world → ego at the frame's capture time), or NULL to clear it. A
+/// streaming network needs it to use the previous frame; without it the frame runs as a
+/// reset frame (`nexo_depth_header::stream_status`).
+///
+/// # Safety
+/// `client` must be a live handle; `world_to_ego` NULL or 16 readable doubles.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_client_set_ego_pose(
+    client: *mut nexo_client,
+    world_to_ego: *const f64,
+) -> nexo_status {
+    boundary(|| {
+        let c = client_mut(client)?;
+        let l = c
+            .loan
+            .as_mut()
+            .ok_or_else(|| Fail::Invalid("no frame is loaned".into()))?;
+        if world_to_ego.is_null() {
+            l.set_ego_pose(None);
+            return Ok(());
+        }
+        // SAFETY: non-null; the caller guarantees 16 readable doubles for the call.
+        let m = unsafe { std::slice::from_raw_parts(world_to_ego, 16) };
+        let mut rows = [[0f64; 4]; 4];
+        for (r, row) in rows.iter_mut().enumerate() {
+            row.copy_from_slice(&m[r * 4..r * 4 + 4]);
+        }
+        l.set_ego_pose(Some(&crate::runtime::EgoPose::from_matrix(&rows)));
+        Ok(())
+    })
+}
+
 /// Publishes the loaned frame; `*sequence` (may be NULL) receives its sequence number.
 ///
 /// # Safety

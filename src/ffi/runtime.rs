@@ -658,6 +658,65 @@ pub unsafe extern "C" fn nexo_runtime_infer(
     out: *const nexo_depth_out,
     stats: *mut nexo_frame_stats,
 ) -> nexo_status {
+    // SAFETY: forwarded under this function's contract; no extension.
+    unsafe { nexo_runtime_infer_ext(runtime, frame, std::ptr::null(), out, stats) }
+}
+
+/// Fills `ext` with the defaults (no pose) and sets `struct_size`.
+///
+/// # Safety
+/// `ext` must be NULL or point to a writable `nexo_frame_ext`.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_frame_ext_init(ext: *mut nexo_frame_ext) -> nexo_status {
+    boundary(|| {
+        if ext.is_null() {
+            return Err(Fail::Null("ext"));
+        }
+        // SAFETY: non-null and writable (caller contract).
+        unsafe { ext.write(frame_ext_defaults()) };
+        Ok(())
+    })
+}
+
+fn frame_ext_defaults() -> nexo_frame_ext {
+    nexo_frame_ext {
+        struct_size: std::mem::size_of::<nexo_frame_ext>(),
+        world_to_ego: std::ptr::null(),
+    }
+}
+
+/// The pose of a frame extension (NULL: none).
+fn ext_pose(ext: *const nexo_frame_ext) -> Result<Option<crate::runtime::EgoPose>, Fail> {
+    if ext.is_null() {
+        return Ok(None);
+    }
+    let (_, e) = read_versioned(ext, frame_ext_defaults())?;
+    if e.world_to_ego.is_null() {
+        return Ok(None);
+    }
+    // SAFETY: non-null; the caller guarantees 16 readable doubles for the call.
+    let m = unsafe { std::slice::from_raw_parts(e.world_to_ego, 16) };
+    let mut rows = [[0f64; 4]; 4];
+    for (r, row) in rows.iter_mut().enumerate() {
+        row.copy_from_slice(&m[r * 4..r * 4 + 4]);
+    }
+    Ok(Some(crate::runtime::EgoPose::from_matrix(&rows)))
+}
+
+/// `nexo_runtime_infer` with per-frame inputs beyond `nexo_frame`: `ext` (may be NULL)
+/// carries the ego pose a streaming network needs to use the previous frame.
+///
+/// # Safety
+/// As `nexo_runtime_infer`; `ext` must be NULL or point to an initialized
+/// `nexo_frame_ext` whose pointers are valid for the call.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_infer_ext(
+    runtime: *mut nexo_runtime,
+    frame: *const nexo_frame,
+    ext: *const nexo_frame_ext,
+    out: *const nexo_depth_out,
+    stats: *mut nexo_frame_stats,
+) -> nexo_status {
     boundary(|| {
         // The frame's pointers and sizes are checked before the handle is touched, so
         // the checks can run (under Miri too) without a model.
@@ -713,12 +772,14 @@ pub unsafe extern "C" fn nexo_runtime_infer(
             out_slice(o.depth, o.depth_capacity, "depth")?.ok_or(Fail::Null("out.depth"))?;
         let confidence = out_slice(o.confidence, o.confidence_capacity, "confidence")?;
         let native_depth = out_slice(o.native_depth, o.native_capacity, "native_depth")?;
+        let ego_pose = ext_pose(ext)?;
         let rt = runtime_mut(runtime)?;
         let view = FrameView {
             cameras: &cams,
             lidar,
             lidar_stride: f.lidar_stride,
             timestamp_us: f.timestamp_us,
+            ego_pose,
         };
         let st = rt.infer(
             &view,
@@ -749,6 +810,64 @@ pub unsafe extern "C" fn nexo_runtime_infer(
             };
             // SAFETY: non-null and writable (contract).
             unsafe { stats.write(s) };
+        }
+        Ok(())
+    })
+}
+
+/// Forgets a streaming network's past: the next frame runs as a reset frame
+/// (`NEXO_STREAM_STATUS_REQUESTED`). A no-op for a single-frame network.
+///
+/// # Safety
+/// `runtime` must be a live handle not used by another thread during the call.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_reset_stream(runtime: *mut nexo_runtime) -> nexo_status {
+    boundary(|| {
+        runtime_mut(runtime)?.reset_stream();
+        Ok(())
+    })
+}
+
+/// The streaming state: `*status` (may be NULL) receives the `nexo_stream_status` of the
+/// last frame inferred (`NEXO_STREAM_STATUS_NOT_STREAMING` for a single-frame network or
+/// before the first frame), `*frames_with_past` and `*reset_frames` (may be NULL) the
+/// counts since start-up, `*past_bytes` (may be NULL) the memory the past takes.
+///
+/// # Safety
+/// `runtime` must be a live handle; the out pointers NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn nexo_runtime_stream_status(
+    runtime: *const nexo_runtime,
+    status: *mut u32,
+    frames_with_past: *mut u64,
+    reset_frames: *mut u64,
+    past_bytes: *mut usize,
+) -> nexo_status {
+    boundary(|| {
+        if runtime.is_null() {
+            return Err(Fail::Null("runtime"));
+        }
+        // SAFETY: non-null live handle (contract), only read.
+        let rt = unsafe { &(*runtime).inner };
+        let c = rt.stream_counters();
+        let past = c.get(crate::runtime::StreamStatus::Past);
+        let resets = c.frames.iter().sum::<u64>()
+            - past
+            - c.get(crate::runtime::StreamStatus::NotStreaming);
+        // SAFETY: each pointer is NULL or writable (contract).
+        unsafe {
+            if !status.is_null() {
+                *status = rt.last_stream_status() as u32;
+            }
+            if !frames_with_past.is_null() {
+                *frames_with_past = past;
+            }
+            if !reset_frames.is_null() {
+                *reset_frames = resets;
+            }
+            if !past_bytes.is_null() {
+                *past_bytes = rt.info().past_bytes;
+            }
         }
         Ok(())
     })

@@ -236,6 +236,53 @@ pub struct nexo_frame {
     pub timestamp_us: u64,
 }
 
+/// Per-frame inputs beyond `nexo_frame`, for `nexo_runtime_infer_ext`. Versioned:
+/// initialize with `nexo_frame_ext_init`, which sets `struct_size`; fields past the
+/// `struct_size` a caller was built with take their defaults, so the struct can grow.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct nexo_frame_ext {
+    /// `sizeof(nexo_frame_ext)` as the caller knows it.
+    pub struct_size: usize,
+    /// The ego pose at the frame's timestamp: the rigid transform world → ego as 16
+    /// doubles, row-major (`p_ego = R·p_world + t`; the last row 0 0 0 1), in any fixed
+    /// world frame (odometry's will do: only the motion between frames is used); read
+    /// during the call. NULL: no pose, and a streaming network runs the frame as a reset
+    /// frame (`NEXO_STREAM_STATUS_NO_POSE`). A pose that is not a rigid transform is not an
+    /// error: the frame runs as a reset frame (`NEXO_STREAM_STATUS_BAD_POSE`).
+    pub world_to_ego: *const f64,
+}
+
+/// Whether a streaming network used the previous frame, or why it ran a frame as a reset
+/// frame (`nexo_runtime_stream_status`; the sidecar's `nexo_depth_header::stream_status`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum nexo_stream_status {
+    /// The network is not a streaming one.
+    NotStreaming = 0,
+    /// The previous frame's tokens were used.
+    Past = 1,
+    /// Reset: the first frame.
+    First = 2,
+    /// Reset: `nexo_runtime_reset_stream` was called.
+    Requested = 3,
+    /// Reset: the calibration changed.
+    Calibration = 4,
+    /// Reset: this frame or the previous one carried no ego pose.
+    NoPose = 5,
+    /// Reset: the pose is not a rigid transform (NaN, not orthonormal, a reflection).
+    BadPose = 6,
+    /// Reset: more time passed since the previous frame than the runtime's limit (250 ms).
+    Gap = 7,
+    /// Reset: the timestamp did not advance (out of order, or another stream interleaved).
+    Backwards = 8,
+    /// Reset: the ego moved faster than 70 m/s or turned faster than 2 rad/s since the
+    /// previous frame.
+    Motion = 9,
+    /// Reset: temporal fusion is off.
+    Disabled = 10,
+}
+
 /// Caller-owned outputs. `depth` is required; `confidence` and `native_depth` may be NULL.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]

@@ -36,6 +36,12 @@ impl FrameLoan {
         self.sample.payload_mut()
     }
 
+    /// The ego pose at this frame's capture time (world → ego), for a streaming network;
+    /// without one the sidecar runs the frame as a reset frame.
+    pub fn set_ego_pose(&mut self, pose: Option<&crate::runtime::EgoPose>) {
+        self.sample.user_header_mut().set_ego_pose(pose);
+    }
+
     /// Marks camera `i` missing in this frame (its slot then carries no image: width and
     /// height 0). Out-of-range `i` is ignored by returning false.
     pub fn mark_missing(&mut self, i: usize) -> bool {

@@ -15,10 +15,12 @@ pub const NEXO_FRAME_MAGIC: u32 = 0x4E58_4F46; // "NXOF"
 pub const NEXO_DEPTH_MAGIC: u32 = 0x4E58_4F44; // "NXOD"
 pub const NEXO_CALIBRATION_MAGIC: u32 = 0x4E58_4F43; // "NXOC"
 /// Version of every shared-memory layout here (2: lens fields in the calibration
-/// message; 3: a status per camera in the frame and depth headers, for missing cameras). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
+/// message; 3: a status per camera in the frame and depth headers, for missing cameras;
+/// 4: the ego pose in the frame header and the stream status in the depth header, for a
+/// streaming network). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
 /// and counted in `nexo_sidecar_stats::rejected_version`; a client built against another
 /// calibration message cannot open the service (iceoryx2 checks its size).
-pub const NEXO_LAYOUT_VERSION: u32 = 3;
+pub const NEXO_LAYOUT_VERSION: u32 = 4;
 
 /// Where one camera's image lies in a frame slice.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
@@ -47,7 +49,7 @@ pub enum nexo_camera_slot_status {
 }
 
 /// User header of a `frames` sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("nexo::FrameHeader")]
 pub struct nexo_frame_header {
@@ -68,6 +70,14 @@ pub struct nexo_frame_header {
     /// Byte offset of the LiDAR floats in the slice (4-byte aligned).
     pub lidar_offset: u64,
     pub cameras: [nexo_camera_slot; NEXO_MAX_CAMERAS],
+    /// 1: `world_to_ego` holds the ego pose at `capture_us` (what a streaming network needs
+    /// to use the previous frame); 0: no pose (the frame runs as a reset frame). Any other
+    /// value is refused.
+    pub pose_valid: u32,
+    pub reserved: u32,
+    /// The rigid transform world → ego, row-major 4×4 (`p_ego = R·p_world + t`), in any
+    /// fixed world frame (odometry's will do).
+    pub world_to_ego: [f64; 16],
 }
 
 impl Default for nexo_frame_header {
@@ -84,6 +94,9 @@ impl Default for nexo_frame_header {
             lidar_count: 0,
             lidar_offset: 0,
             cameras: [nexo_camera_slot::default(); NEXO_MAX_CAMERAS],
+            pose_valid: 0,
+            reserved: 0,
+            world_to_ego: [0.0; 16],
         }
     }
 }
@@ -144,6 +157,10 @@ pub struct nexo_depth_header {
     /// Per camera in rig order: a `nexo_camera_status` value (0 used, 1 missing, 2 frozen,
     /// 3 frozen and masked). A masked camera's depth is NaN and its confidence 0.
     pub camera_status: [u32; NEXO_MAX_CAMERAS],
+    /// A `nexo_stream_status` value: whether a streaming network used the previous frame
+    /// (1), or why it ran this one as a reset frame; 0 for a single-frame network.
+    pub stream_status: u32,
+    pub reserved: u32,
 }
 
 /// One camera of a `calibration` message.
@@ -257,6 +274,8 @@ pub enum HeaderError {
     LidarStride(u32),
     #[error("lidar offset {0} is not 4-byte aligned")]
     LidarAlign(u64),
+    #[error("pose_valid {0} is neither 0 nor 1")]
+    PoseFlag(u32),
 }
 
 /// Checked geometry of a frame: byte ranges of every image and of the LiDAR floats.
@@ -291,6 +310,36 @@ fn range(
 }
 
 impl nexo_frame_header {
+    /// The ego pose the header carries (`None` when `pose_valid` is 0).
+    pub fn ego_pose(&self) -> Option<crate::runtime::EgoPose> {
+        (self.pose_valid == 1).then(|| {
+            let m = &self.world_to_ego;
+            let mut rows = [[0f64; 4]; 4];
+            for (r, row) in rows.iter_mut().enumerate() {
+                row.copy_from_slice(&m[r * 4..r * 4 + 4]);
+            }
+            crate::runtime::EgoPose::from_matrix(&rows)
+        })
+    }
+
+    /// Sets (or with `None` clears) the ego pose.
+    pub fn set_ego_pose(&mut self, pose: Option<&crate::runtime::EgoPose>) {
+        match pose {
+            Some(p) => {
+                for r in 0..3 {
+                    self.world_to_ego[r * 4..r * 4 + 3].copy_from_slice(&p.rotation[r]);
+                    self.world_to_ego[r * 4 + 3] = p.translation[r];
+                }
+                self.world_to_ego[12..].copy_from_slice(&[0.0, 0.0, 0.0, 1.0]);
+                self.pose_valid = 1;
+            }
+            None => {
+                self.world_to_ego = [0.0; 16];
+                self.pose_valid = 0;
+            }
+        }
+    }
+
     /// Validates the header against a slice of `len` bytes and the rig's camera sizes
     /// (`sizes[i]` = native width, height). Pure arithmetic: never reads the slice, never
     /// allocates, never panics.
@@ -363,6 +412,9 @@ impl nexo_frame_header {
                     len,
                 })?;
             layout.images[i] = range("image", slot.offset, size, len)?;
+        }
+        if self.pose_valid > 1 {
+            return Err(HeaderError::PoseFlag(self.pose_valid));
         }
         if self.lidar_stride < 3 {
             return Err(HeaderError::LidarStride(self.lidar_stride));

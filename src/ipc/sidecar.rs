@@ -389,6 +389,7 @@ impl Sidecar {
             lidar,
             lidar_stride: h.lidar_stride as usize,
             timestamp_us: h.capture_us,
+            ego_pose: h.ego_pose(),
         };
         let n = self.runtime.output_len();
         let Ok(sample) = crate::alloc::ipc_scope(|| self.depth.loan_slice_uninit(2 * n)) else {
@@ -446,6 +447,8 @@ impl Sidecar {
             inference_ns: st.inference_ns,
             postprocess_ns: st.postprocess_ns,
             camera_status: st.camera_status.map(|s| s as u32),
+            stream_status: st.stream as u32,
+            reserved: 0,
         };
         // iceoryx2 allocates when it (re)connects ports, e.g. to a client that appeared since
         // the last sample: counted as IPC allocations, not as the loop's own.

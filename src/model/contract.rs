@@ -7,6 +7,14 @@
 //! `nexo.depth_range`, `nexo.camera_order`, `nexo.precision` and, optionally,
 //! `nexo.depth_quantity` (`z` or `range`: what depth and the anchors' third value mean).
 //! ERPE MLP: input `fourier` [V,N,F] → output `erpe` [V,N,C].
+//!
+//! A streaming network (`nexo.format` = `nexo-small-stream/1`) has the cross-frame
+//! attention of the paper's decomposed stage and four more inputs — `past_tokens` [V,N,C]
+//! (the previous frame's `tokens` output), `past_fourier` [V,N,F] (Fourier features of the
+//! previous frame's patch rays rotated into the current ego frame), `past_motion` [1,4]
+//! (the previous ego origin in the current ego frame, metres, and the time since it,
+//! seconds), `past_valid` [V] (1 where a camera's past may be used) — and one more output,
+//! `tokens` [V,N,C], to cache for the next frame.
 
 use std::collections::HashMap;
 
@@ -75,6 +83,8 @@ pub struct ModelContract {
     pub precision: Precision,
     /// `nexo.depth_quantity` (`z` when absent: the models before lens support).
     pub depth_quantity: DepthQuantity,
+    /// A streaming network (`nexo-small-stream/1`): past inputs and a `tokens` output.
+    pub streaming: bool,
 }
 
 impl ModelContract {
@@ -238,11 +248,16 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
         Ok(xs)
     };
     let format = get("nexo.format")?;
-    if format != "nexo-small/1" {
-        return Err(bad(format!(
-            "metadata `nexo.format` is {format:?}, expected \"nexo-small/1\""
-        )));
-    }
+    let streaming = match format.as_str() {
+        "nexo-small/1" => false,
+        "nexo-small-stream/1" => true,
+        _ => {
+            return Err(bad(format!(
+                "metadata `nexo.format` is {format:?}, expected \"nexo-small/1\" or \
+                 \"nexo-small-stream/1\""
+            )))
+        }
+    };
     let (width, height) = crate::parse_size(&get("nexo.input_size")?)
         .map_err(|e| bad(format!("metadata `nexo.input_size`: {e}")))?;
     let patch = num("nexo.patch")? as u32;
@@ -286,6 +301,7 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
                 )))
             }
         },
+        streaming,
     };
     if c.fourier_dim != crate::erpe::FOURIER_DIM {
         return Err(bad(format!(
@@ -310,26 +326,28 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
         c.channels as i64,
         c.anchors as i64,
     );
-    expect_ios(
-        path,
-        "inputs",
-        &ios(&g.input, &init),
-        &[
-            ("images", vec![None, Some(3), Some(h), Some(w)]),
-            ("erpe", vec![None, Some(n), Some(ch)]),
-            ("anchors", vec![None, Some(a), Some(3)]),
-            ("anchor_mask", vec![None, Some(a)]),
-        ],
-    )?;
-    expect_ios(
-        path,
-        "outputs",
-        &ios(&g.output, &[]),
-        &[
-            ("depth", vec![None, Some(1), Some(h), Some(w)]),
-            ("confidence", vec![None, Some(1), Some(h), Some(w)]),
-        ],
-    )?;
+    let f = c.fourier_dim as i64;
+    let mut inputs = vec![
+        ("images", vec![None, Some(3), Some(h), Some(w)]),
+        ("erpe", vec![None, Some(n), Some(ch)]),
+        ("anchors", vec![None, Some(a), Some(3)]),
+        ("anchor_mask", vec![None, Some(a)]),
+    ];
+    let mut outputs = vec![
+        ("depth", vec![None, Some(1), Some(h), Some(w)]),
+        ("confidence", vec![None, Some(1), Some(h), Some(w)]),
+    ];
+    if streaming {
+        inputs.extend([
+            ("past_tokens", vec![None, Some(n), Some(ch)]),
+            ("past_fourier", vec![None, Some(n), Some(f)]),
+            ("past_motion", vec![Some(1), Some(4)]),
+            ("past_valid", vec![None]),
+        ]);
+        outputs.push(("tokens", vec![None, Some(n), Some(ch)]));
+    }
+    expect_ios(path, "inputs", &ios(&g.input, &init), &inputs)?;
+    expect_ios(path, "outputs", &ios(&g.output, &[]), &outputs)?;
     quantization(g).map_err(bad)?;
     Ok(c)
 }

@@ -219,7 +219,12 @@ impl Network {
             c.channels,
             c.anchors,
         );
-        let facts: [&[usize]; 4] = [&[v, 3, h, w], &[v, n, ch], &[v, a, 3], &[v, a]];
+        let f = c.fourier_dim;
+        let mut facts: Vec<Vec<usize>> =
+            vec![vec![v, 3, h, w], vec![v, n, ch], vec![v, a, 3], vec![v, a]];
+        if c.streaming {
+            facts.extend([vec![v, n, ch], vec![v, n, f], vec![1, 4], vec![v]]);
+        }
         for (i, shape) in facts.iter().enumerate() {
             model
                 .set_input_fact(i, f32::fact(shape.to_vec()).into())

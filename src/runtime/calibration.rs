@@ -38,6 +38,9 @@ pub struct Calibration {
     pub projector: AnchorProjector,
     /// ERPE embedding [V, N, C].
     pub erpe: Arc<Tensor>,
+    /// Unit ego-frame ray of every patch centre [V·N] (ring slot order): what a streaming
+    /// network's past is rotated by the ego motion.
+    pub rays: Vec<[f64; 3]>,
     /// In baked mode, the network planned with this table.
     pub baked: Option<NetworkPlan>,
     /// Per rig camera, the factor from the network's depth quantity to the camera's at each
@@ -134,6 +137,7 @@ impl CalibrationPreparer {
             AnchorProjector::new(&ring_rig, self.grid.width, self.grid.height, self.anchors)
                 .map_err(|e| Error::InvalidArgument(e.to_string()))?;
         let fourier = erpe::features(&ring_rig, &self.grid);
+        let rays = erpe::rays(&ring_rig, &self.grid);
         let table = self.erpe_mlp.run(&fourier)?;
         let baked = match self.mode {
             ErpeMode::Input => None,
@@ -159,6 +163,7 @@ impl CalibrationPreparer {
             order,
             projector,
             erpe: table,
+            rays,
             baked,
             depth_factors,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,

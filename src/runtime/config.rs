@@ -63,6 +63,15 @@ pub struct RuntimeConfig {
     /// Whether a frozen camera is also masked like a missing one (blank image, no anchors,
     /// NaN depth); otherwise it is only reported.
     pub mask_frozen: bool,
+    /// With a streaming network: use the previous frame (off: every frame runs as a reset
+    /// frame, the same network without its past — `--no-temporal`).
+    pub temporal: bool,
+    /// The longest gap between two frames across which the past is still used (µs).
+    pub stream_max_gap_us: u64,
+    /// Ego motion faster than this since the previous frame (m/s, rad/s) is not physical:
+    /// the frame runs as a reset frame ([`super::StreamStatus::Motion`]).
+    pub stream_max_speed: f64,
+    pub stream_max_turn_rate: f64,
 }
 
 /// The built-in default of [`RuntimeConfig::fused_attention`].
@@ -118,6 +127,10 @@ impl Default for RuntimeConfig {
             fused_linear: env_switch("NEXO_FUSED_LINEAR", FUSED_LINEAR_DEFAULT),
             frozen_after: 10,
             mask_frozen: false,
+            temporal: true,
+            stream_max_gap_us: 250_000,
+            stream_max_speed: 70.0,
+            stream_max_turn_rate: 2.0,
         }
     }
 }

@@ -119,14 +119,16 @@ pub fn rgb_views<'a>(images: &'a [Vec<u8>], rig: &Rig, missing: &[usize]) -> Vec
 }
 
 /// A frame: every camera of the rig (in rig order), the LiDAR sweep in the ego frame
-/// (`lidar_stride` f32 per point: x, y, z, then optionally intensity and ring) and the
-/// capture time.
+/// (`lidar_stride` f32 per point: x, y, z, then optionally intensity and ring), the
+/// capture time and, for a streaming network, the ego pose (world → ego; without one the
+/// frame runs as a reset frame, [`super::StreamStatus::NoPose`]).
 #[derive(Debug, Clone, Copy)]
 pub struct FrameView<'a> {
     pub cameras: &'a [CameraImage<'a>],
     pub lidar: &'a [f32],
     pub lidar_stride: usize,
     pub timestamp_us: u64,
+    pub ego_pose: Option<super::EgoPose>,
 }
 
 impl FrameView<'_> {

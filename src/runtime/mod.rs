@@ -7,6 +7,7 @@ mod frame;
 mod frozen;
 mod resample;
 mod stats;
+mod stream;
 
 pub use calibration::{
     depth_factors, ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode,
@@ -15,6 +16,9 @@ pub use config::RuntimeConfig;
 pub use frame::{rgb_views, CameraImage, CameraState, DepthOut, FrameView, PixelFormat};
 pub use resample::{ImageResampler, MapResampler, Taps};
 pub use stats::{CameraStatus, FrameStats, StageTimes};
+pub use stream::{
+    write_past_fourier, EgoPose, StreamCounters, StreamLimits, StreamStatus, STREAM_STATUS_KINDS,
+};
 
 use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
@@ -69,6 +73,11 @@ pub struct RuntimeInfo {
     /// Cores the frame's threads are pinned to (entry t: thread t; empty: none).
     pub pin: Vec<usize>,
     pub prepare_ms: f64,
+    /// A streaming network (cross-frame attention over the previous frame), and the bytes
+    /// its past takes: the cached tokens plus the pose-aware inputs, allocated at
+    /// start-up (0 for a single-frame network).
+    pub streaming: bool,
+    pub past_bytes: usize,
 }
 
 /// SurroundNEXO on tract for one rig layout.
@@ -96,6 +105,10 @@ pub struct Runtime {
     frozen: frozen::FrozenTracker,
     /// Each camera's status in the last frame inferred.
     last_status: [stats::CameraStatus; crate::calib::MAX_CAMERAS],
+    /// The past of a streaming network (`None` for a single-frame one).
+    stream: Option<stream::StreamState>,
+    /// The stream decision of the last frame inferred (for `network_inputs`).
+    last_decision: Option<stream::Decision>,
 }
 
 /// tract's own executor threads for `threads` frame threads. nexo's operators split their
@@ -288,6 +301,17 @@ impl Runtime {
             kernel_path: cpu::KernelPath::detect(),
             pin: config.pin.clone(),
             prepare_ms: 0.0,
+            streaming: contract.streaming,
+            // Cached tokens (the previous output, held) + the zero tokens of a reset +
+            // past_fourier + past_motion + past_valid, f32.
+            past_bytes: if contract.streaming {
+                4 * (2 * v * contract.tokens() * contract.channels
+                    + v * contract.tokens() * contract.fourier_dim
+                    + 4
+                    + v)
+            } else {
+                0
+            },
         };
         let workers = Workers::start(
             config.threads,
@@ -300,7 +324,18 @@ impl Runtime {
             pending: Arc::new(ArrayQueue::new(1)),
             retired: Arc::new(ArrayQueue::new(4)),
         };
+        let stream = if contract.streaming {
+            Some(stream::StreamState::new(
+                v,
+                contract.tokens(),
+                contract.channels,
+                contract.fourier_dim,
+            )?)
+        } else {
+            None
+        };
         let mut rt = Runtime {
+            stream,
             contract,
             info,
             engine,
@@ -316,6 +351,7 @@ impl Runtime {
             workers,
             frozen: Default::default(),
             last_status: Default::default(),
+            last_decision: None,
             config,
         };
         rt.warm_up()?;
@@ -356,6 +392,7 @@ impl Runtime {
             lidar: &lidar,
             lidar_stride: 3,
             timestamp_us: 0,
+            ego_pose: None,
         };
         let n = self.output_len();
         let mut depth = vec![0f32; n];
@@ -374,6 +411,10 @@ impl Runtime {
             self.infer(&frame, out)?;
         }
         self.sequence = 0;
+        self.last_decision = None;
+        if let Some(s) = &mut self.stream {
+            s.clear();
+        }
         Ok(())
     }
 
@@ -427,15 +468,40 @@ impl Runtime {
     }
 
     /// The network inputs of the last frame, as fed to tract (ring slot order): images
-    /// [V,3,H,W], erpe [V,N,C], anchors [V,A,3], anchor_mask [V,A]. For peers and tools
-    /// that run the same ONNX file on the same inputs.
-    pub fn network_inputs(&self) -> [(&'static str, Arc<Tensor>); 4] {
-        [
+    /// [V,3,H,W], erpe [V,N,C], anchors [V,A,3], anchor_mask [V,A] and, for a streaming
+    /// network, the four past inputs as the last frame had them. For peers and tools that
+    /// run the same ONNX file on the same inputs (it allocates the list).
+    pub fn network_inputs(&self) -> Vec<(&'static str, Arc<Tensor>)> {
+        let mut v = vec![
             ("images", self.images.clone()),
             ("erpe", self.calib.erpe.clone()),
             ("anchors", self.anchors.clone()),
             ("anchor_mask", self.mask.clone()),
-        ]
+        ];
+        if let (Some(s), Some(d)) = (&self.stream, &self.last_decision) {
+            let names = ["past_tokens", "past_fourier", "past_motion", "past_valid"];
+            v.extend(names.into_iter().zip(s.inputs(d)));
+        }
+        v
+    }
+
+    /// Forgets the streaming network's past: the next frame runs as a reset frame
+    /// ([`StreamStatus::Requested`]). Nothing to do for a single-frame network.
+    pub fn reset_stream(&mut self) {
+        if let Some(s) = &mut self.stream {
+            s.request_reset();
+        }
+    }
+
+    /// The [`StreamStatus`] of the last frame inferred (`NotStreaming` for a single-frame
+    /// network or before the first frame).
+    pub fn last_stream_status(&self) -> StreamStatus {
+        self.last_decision.map(|d| d.status).unwrap_or_default()
+    }
+
+    /// Frames per [`StreamStatus`] since start-up (all zero for a single-frame network).
+    pub fn stream_counters(&self) -> StreamCounters {
+        self.stream.as_ref().map(|s| s.counters()).unwrap_or_default()
     }
 
     /// The network as decoded (for FLOP counts and re-planning).
@@ -447,18 +513,18 @@ impl Runtime {
     /// runs, slowest first ([`crate::model::by_op`] sums them per operator kind). A
     /// diagnostic that allocates; call it outside the frame loop.
     pub fn profile_last_frame(&mut self, runs: usize) -> Result<Vec<crate::model::NodeProfile>> {
-        let img = TValue::from_const(self.images.clone());
-        let anc = TValue::from_const(self.anchors.clone());
-        let msk = TValue::from_const(self.mask.clone());
+        let baked = self.calib.baked.is_some();
+        let inputs: TVec<TValue> = self
+            .network_inputs()
+            .into_iter()
+            .filter(|(name, _)| !(baked && *name == "erpe"))
+            .map(|(_, t)| TValue::from_const(t))
+            .collect();
         let workers = &self.workers;
         match (&mut self.calib.baked, &mut self.engine) {
-            (Some(plan), _) => workers.enter(|| plan.profile_nodes(&tvec![img, anc, msk], runs)),
-            (None, Some(plan)) => workers.enter(|| {
-                plan.profile_nodes(
-                    &tvec![img, TValue::from_const(self.calib.erpe.clone()), anc, msk],
-                    runs,
-                )
-            }),
+            (Some(plan), _) | (None, Some(plan)) => {
+                workers.enter(|| plan.profile_nodes(&inputs, runs))
+            }
             (None, None) => Err(Error::Inference("no network plan".into())),
         }
     }
@@ -629,6 +695,32 @@ impl Runtime {
         let t2 = Instant::now();
         let cpu2 = self.workers.cpu_ns();
 
+        // The streaming network's past: used, or a reset (and why).
+        let decision = match &mut self.stream {
+            Some(s) => {
+                let limits = StreamLimits {
+                    enabled: self.config.temporal,
+                    max_gap_us: self.config.stream_max_gap_us,
+                    max_speed: self.config.stream_max_speed,
+                    max_turn_rate: self.config.stream_max_turn_rate,
+                };
+                Some(s.prepare(
+                    &limits,
+                    frame.ego_pose.as_ref(),
+                    frame.timestamp_us,
+                    self.calib.generation,
+                    &present[..v],
+                    &self.calib.rays,
+                    self.contract.tokens(),
+                )?)
+            }
+            None => None,
+        };
+        let past = match (&self.stream, &decision) {
+            (Some(s), Some(d)) => Some(s.inputs(d).map(TValue::from_const)),
+            _ => None,
+        };
+
         // Inference.
         let (img, anc, msk) = (
             TValue::from_const(self.images.clone()),
@@ -636,17 +728,33 @@ impl Runtime {
             TValue::from_const(self.mask.clone()),
         );
         let workers = &self.workers;
-        let outputs = match (&mut self.calib.baked, &mut self.engine) {
-            (Some(plan), _) => {
-                workers.enter(|| alloc::tract_scope(|| plan.state.run(tvec![img, anc, msk])))
-            }
-            (None, Some(plan)) => {
-                let erpe = TValue::from_const(self.calib.erpe.clone());
-                workers.enter(|| alloc::tract_scope(|| plan.state.run(tvec![img, erpe, anc, msk])))
-            }
+        let erpe = match self.calib.baked {
+            Some(_) => None,
+            None => Some(TValue::from_const(self.calib.erpe.clone())),
+        };
+        let mut outputs = match (&mut self.calib.baked, &mut self.engine) {
+            (Some(plan), _) | (None, Some(plan)) => workers.enter(|| {
+                alloc::tract_scope(|| {
+                    // Built here: a streaming network's eight inputs outgrow the inline
+                    // TVec, and that allocation is tract's API, counted as tract's.
+                    let mut inputs: TVec<TValue> = tvec![img];
+                    inputs.extend(erpe);
+                    inputs.push(anc);
+                    inputs.push(msk);
+                    if let Some(p) = past {
+                        inputs.extend(p);
+                    }
+                    plan.state.run(inputs)
+                })
+            }),
             (None, None) => return Err(Error::Inference("no network plan".into())),
         }
         .map_err(|e| Error::Inference(format!("{e:#}")))?;
+        let tokens = if self.stream.is_some() {
+            outputs.pop().map(TValue::into_arc_tensor)
+        } else {
+            None
+        };
         let t3 = Instant::now();
         let cpu3 = self.workers.cpu_ns();
 
@@ -716,6 +824,11 @@ impl Runtime {
         self.sequence += 1;
         self.frozen = frozen;
         self.last_status = status;
+        if let (Some(s), Some(d)) = (&mut self.stream, decision) {
+            s.commit(d, tokens);
+            stats.stream = d.status;
+        }
+        self.last_decision = decision;
         stats.sequence = self.sequence;
         stats.preprocess_ns = (t1 - t0).as_nanos() as u64;
         stats.anchors_ns = (t2 - t1).as_nanos() as u64;

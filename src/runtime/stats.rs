@@ -31,6 +31,8 @@ pub struct FrameStats {
     pub camera_status: [CameraStatus; crate::calib::MAX_CAMERAS],
     /// Cameras that did not contribute to the frame (missing, or frozen and masked).
     pub cameras_masked: u32,
+    /// Whether a streaming network used the previous frame, or why it reset.
+    pub stream: super::StreamStatus,
 }
 
 /// What became of one camera in a frame.

@@ -2,12 +2,16 @@
 //!
 //! ```text
 //! OUT/
-//!   manifest.json          format, seed, size, jitter, patch, anchors, and per frame:
-//!                          dir, scene, timestamp_us, pose, cameras, lidar_points
+//!   manifest.json          format, seed, size, jitter, patch, anchors, scene_length,
+//!                          frame_dt_s, and per frame: dir, scene, timestamp_us,
+//!                          world_to_ego (row-major 4×4: p_ego = R·p_world + t; frames of
+//!                          one scene share a world, so two frames' relative motion is
+//!                          world_to_ego[b] · world_to_ego[a]⁻¹), pose ([x, y, yaw] of the
+//!                          ego in the world), cameras, lidar_points
 //!   rig.toml               the base rig at the render size
 //!   contact_sheet.png      first frame: images (top row) and colour-mapped depth (bottom)
 //!   frames/NNNNNN/
-//!     rig.toml             the rig of this frame (differs per frame with --jitter), lenses
+//!     rig.toml             the rig of this frame (drawn per scene with --jitter), lenses
 //!                          included (`distortion_model`, `distortion`)
 //!     <CAM>.png            RGB u8 (black outside a fisheye's field of view)
 //!     <CAM>.depth.npy      float32 [H, W] metres in the camera's quantity: z-depth along
@@ -100,6 +104,7 @@ pub fn write_frame(
     Ok(json!({
         "scene": f.scene,
         "timestamp_us": f.timestamp_us,
+        "world_to_ego": f.pose.world_to_ego(),
         "pose": [f.pose.x, f.pose.y, f.pose.yaw],
         "cameras": f.rig.cameras.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
         "lidar_points": f.lidar.len() / 5,
@@ -185,6 +190,8 @@ pub fn write_dataset(
         "frames": opts.frames,
         "size": size,
         "jitter": synth.cfg.jitter,
+        "jitter_per": "scene",
+        "ego_pose": "world_to_ego: row-major 4x4, p_ego = R p_world + t (ego: x forward, y left, z up, origin on the ground)",
         "patch": opts.patch,
         "anchors": opts.anchors,
         "scene_length": synth.cfg.scene_length,

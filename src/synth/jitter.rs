@@ -1,12 +1,13 @@
 //! Rig jitter for training data (`nexo synth --jitter`), so that a model meets rigs it has
-//! not seen. Per frame, with probability ½ the base rig is perturbed:
+//! not seen. Per scene (the frames of one drive share their rig), with probability ½ the
+//! base rig is perturbed:
 //! yaw ±5°, pitch ±3°, roll ±2°, focal length ×[0.85, 1.15], mounting ±0.10 m per axis.
 //! Otherwise a new rig of 4–7 cameras is drawn: yaws evenly spaced (random offset, ±5°
 //! each), horizontal FOV 60°–120°, pitch ±5°, roll ±2°, mounted around a 2 m × 1.8 m
 //! footprint at 1.4–2.2 m height. Every camera renders at the dataset size.
 //!
-//! With lenses ([`with_lenses`], `nexo synth --jitter --lenses`): per frame, with
-//! probability ¼ the rig becomes a surround fisheye rig (four equidistant ~180–210°
+//! With lenses ([`with_lenses`], `nexo synth --jitter --lenses`): per scene, with
+//! probability `fisheye_share` (¼ by default) the rig becomes a surround fisheye rig (four equidistant ~180–210°
 //! cameras low on the body, tilted 15–50° down, focal length set by the drawn field of
 //! view, coefficients around the shipped `fisheye4` lens); otherwise each camera gets
 //! plumb_bob distortion with probability ½ (k1 −0.35…0.1, k2 −0.05…0.15, p1, p2 ±0.002,
@@ -79,10 +80,10 @@ pub fn jitter_rig(base: &Rig, r: &mut Rng, width: u32, height: u32) -> Rig {
 
 /// A jittered rig with lens models drawn for its cameras (see the module docs). The sizes
 /// stay those of `rig`.
-pub fn with_lenses(rig: &Rig, r: &mut Rng) -> Rig {
+pub fn with_lenses(rig: &Rig, r: &mut Rng, fisheye_share: f64) -> Rig {
     use crate::calib::{Lens, LensModel};
     let (width, height) = (rig.cameras[0].width, rig.cameras[0].height);
-    if r.chance(0.25) {
+    if r.chance(fisheye_share) {
         let fov = r.range(180.0, 210.0).to_radians();
         let k = [
             -0.02 + r.range(-0.01, 0.01),

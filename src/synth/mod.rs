@@ -27,13 +27,17 @@ pub struct SynthConfig {
     pub shadows: bool,
     /// Consecutive frames that share one world (a "scene"); the next scene is a new world.
     pub scene_length: u32,
-    /// Time between frames, seconds.
+    /// Time between frames, seconds (0.1: a 10 Hz camera rig).
     pub frame_dt: f64,
-    /// Perturb or redraw the rig per frame (see [`jitter`]).
+    /// Perturb or redraw the rig once per scene (see [`jitter`]): the frames of one drive
+    /// share their rig, as a vehicle's do.
     pub jitter: bool,
     /// With `jitter`, also give cameras lens models: radial–tangential distortion on
     /// perspective cameras, and whole fisheye rigs (see [`jitter`]).
     pub lenses: bool,
+    /// With `lenses`, the share of scenes drawn as fisheye rigs (the rest get plumb_bob
+    /// perspective cameras).
+    pub fisheye_share: f64,
 }
 
 impl Default for SynthConfig {
@@ -43,9 +47,10 @@ impl Default for SynthConfig {
             lidar: LidarConfig::default(),
             shadows: true,
             scene_length: 8,
-            frame_dt: 0.5,
+            frame_dt: 0.1,
             jitter: false,
             lenses: false,
+            fisheye_share: 0.25,
         }
     }
 }
@@ -107,13 +112,15 @@ impl Synth {
         let world = &self.world.as_ref().expect("world was just generated").1;
         let mut rng = Rng::fork(self.seed, 0xF4A3E ^ index);
         let rig = if self.cfg.jitter {
+            // One rig per scene: drawn from the scene's own stream, whatever the frame.
+            let mut rig_rng = Rng::fork(self.seed, 0x816 ^ scene);
             let (w, h) = self
                 .cfg
                 .size
                 .unwrap_or((self.base.cameras[0].width, self.base.cameras[0].height));
-            let rig = jitter::jitter_rig(&self.base, &mut rng, w, h);
+            let rig = jitter::jitter_rig(&self.base, &mut rig_rng, w, h);
             if self.cfg.lenses {
-                jitter::with_lenses(&rig, &mut rng)
+                jitter::with_lenses(&rig, &mut rig_rng, self.cfg.fisheye_share)
             } else {
                 rig
             }

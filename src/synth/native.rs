@@ -17,6 +17,9 @@ pub struct NativeFrame {
     pub depths: Vec<Vec<f32>>,
     pub work_size: (u32, u32),
     pub timestamp_us: u64,
+    /// The ego pose (world → ego) and the scene (frames of one scene share a world).
+    pub ego_pose: crate::runtime::EgoPose,
+    pub scene: u64,
 }
 
 /// Bilinear enlargement (pixel-centre convention) of an RGB image.
@@ -75,6 +78,8 @@ pub fn native_frames(rig: &Rig, seed: u64, count: usize, work: (u32, u32)) -> Ve
                 depths: f.depths,
                 work_size: work,
                 timestamp_us: f.timestamp_us,
+                ego_pose: crate::runtime::EgoPose::from_matrix(&f.pose.world_to_ego()),
+                scene: f.scene,
             }
         })
         .collect()

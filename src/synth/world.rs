@@ -110,6 +110,24 @@ pub struct Pose {
     pub yaw: f64,
 }
 
+impl Pose {
+    /// The rigid transform world → ego as a row-major 4×4 matrix:
+    /// `p_ego = R · p_world + t` with `R = Rz(−yaw)`, `t = −R · (x, y, 0)` — the ego frame's
+    /// origin lies on the ground under the ego, x forward, y left, z up.
+    pub fn world_to_ego(&self) -> [[f64; 4]; 4] {
+        let (s, c) = self.yaw.sin_cos();
+        // Rz(−yaw) = [[c, s, 0], [−s, c, 0], [0, 0, 1]].
+        let tx = -(c * self.x + s * self.y);
+        let ty = -(-s * self.x + c * self.y);
+        [
+            [c, s, 0.0, tx],
+            [-s, c, 0.0, ty],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    }
+}
+
 /// The world at one time: geometry ready for ray casting.
 pub struct Scene<'w> {
     pub world: &'w World,

@@ -1,0 +1,230 @@
+//! The streaming runtime on the tiny streaming contract model (`models/tiny/`, untrained,
+//! its cross-frame update drawn large so that a used past shows in the depth): which frames
+//! use the previous frame's tokens, every reset rule with its counter, a reset that is
+//! exactly a fresh runtime, bitwise identity across thread counts, zero allocations.
+
+use nexo::calib::{shipped_rig, Rig};
+use nexo::synth::native::{native_frames, NativeFrame};
+use nexo::{
+    DepthOut, EgoPose, FrameStats, FrameView, ModelSource, Runtime, RuntimeConfig, StreamStatus,
+};
+
+const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny");
+
+fn rig() -> Rig {
+    let rig = shipped_rig("nuscenes").unwrap();
+    Rig::new(rig.cameras.iter().map(|c| c.resized(128, 72)).collect()).unwrap()
+}
+
+fn runtime(rig: &Rig, config: RuntimeConfig) -> Runtime {
+    Runtime::new(
+        &ModelSource::Files {
+            network: format!("{TINY}/nexo-tiny-stream.onnx").into(),
+            erpe_mlp: format!("{TINY}/erpe_mlp.onnx").into(),
+        },
+        rig,
+        RuntimeConfig {
+            pool_bytes: 64 << 20,
+            warmup_frames: 1,
+            ..config
+        },
+    )
+    .unwrap()
+}
+
+/// One frame at `ts` with `pose`; returns its stats and depth.
+fn run(
+    rt: &mut Runtime,
+    rig: &Rig,
+    f: &NativeFrame,
+    ts: u64,
+    pose: Option<EgoPose>,
+) -> (FrameStats, Vec<f32>) {
+    let cams = nexo::runtime::rgb_views(&f.images, rig, &[]);
+    let view = FrameView {
+        cameras: &cams,
+        lidar: &f.lidar,
+        lidar_stride: 5,
+        timestamp_us: ts,
+        ego_pose: pose,
+    };
+    let mut depth = vec![0f32; rt.output_len()];
+    let mut native = vec![0f32; rt.native_output_len()];
+    let st = rt
+        .infer(
+            &view,
+            DepthOut {
+                depth: &mut depth,
+                confidence: None,
+                native_depth: Some(&mut native),
+            },
+        )
+        .unwrap();
+    (st, depth)
+}
+
+fn frames(rig: &Rig) -> Vec<NativeFrame> {
+    native_frames(rig, 5, 4, (128, 72))
+}
+
+/// The pose of `f` moved `dx` metres further along the ego's x axis.
+fn moved(f: &NativeFrame, dx: f64) -> EgoPose {
+    let mut p = f.ego_pose;
+    p.translation[0] -= dx;
+    p
+}
+
+#[test]
+fn consecutive_frames_use_the_past_and_it_changes_depth() {
+    let rig = rig();
+    let fs = frames(&rig);
+    let mut rt = runtime(&rig, RuntimeConfig::default());
+    assert!(rt.info().streaming);
+    // 6 cameras x 8 tokens: tokens twice (held + zeros) x 16 channels + 24 Fourier, f32.
+    assert_eq!(rt.info().past_bytes, 4 * (2 * 6 * 8 * 16 + 6 * 8 * 24 + 4 + 6));
+    let (s0, _) = run(&mut rt, &rig, &fs[0], fs[0].timestamp_us, Some(fs[0].ego_pose));
+    assert_eq!(s0.stream, StreamStatus::First);
+    let (s1, with_past) = run(&mut rt, &rig, &fs[1], fs[1].timestamp_us, Some(fs[1].ego_pose));
+    assert_eq!(s1.stream, StreamStatus::Past);
+    assert_eq!(rt.last_stream_status(), StreamStatus::Past);
+    // The same frame on a fresh runtime (no past) gives other depth: the past is used.
+    let mut fresh = runtime(&rig, RuntimeConfig::default());
+    let (f1, alone) = run(&mut fresh, &rig, &fs[1], fs[1].timestamp_us, Some(fs[1].ego_pose));
+    assert_eq!(f1.stream, StreamStatus::First);
+    let diff = with_past
+        .iter()
+        .zip(&alone)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(diff > 1e-3, "the past changed depth by at most {diff}");
+    // And the past depends on the ego motion: the same tokens seen from elsewhere differ.
+    let mut other = runtime(&rig, RuntimeConfig::default());
+    run(&mut other, &rig, &fs[0], fs[0].timestamp_us, Some(fs[0].ego_pose));
+    let (_, moved_past) = run(&mut other, &rig, &fs[1], fs[1].timestamp_us, Some(moved(&fs[1], 3.0)));
+    assert_ne!(moved_past, with_past);
+    let c = rt.stream_counters();
+    assert_eq!((c.get(StreamStatus::First), c.get(StreamStatus::Past)), (1, 1));
+}
+
+#[test]
+fn a_reset_frame_is_exactly_a_fresh_runtime() {
+    let rig = rig();
+    let fs = frames(&rig);
+    let mut rt = runtime(&rig, RuntimeConfig::default());
+    for f in &fs[..3] {
+        run(&mut rt, &rig, f, f.timestamp_us, Some(f.ego_pose));
+    }
+    // A frame that goes back in time (another stream interleaved): no stale tokens.
+    let (st, after) = run(&mut rt, &rig, &fs[3], fs[0].timestamp_us, Some(fs[3].ego_pose));
+    assert_eq!(st.stream, StreamStatus::Backwards);
+    let mut fresh = runtime(&rig, RuntimeConfig::default());
+    let (_, want) = run(&mut fresh, &rig, &fs[3], fs[0].timestamp_us, Some(fs[3].ego_pose));
+    assert!(after == want, "a reset frame differs from a fresh runtime's first frame");
+}
+
+#[test]
+fn every_reset_rule_gives_its_status_and_counter() {
+    let rig = rig();
+    let fs = frames(&rig);
+    let mut rt = runtime(&rig, RuntimeConfig::default());
+    let (a, b) = (&fs[0], &fs[1]);
+    let mut ts = 1_000_000u64;
+    let mut step = |rt: &mut Runtime, f: &NativeFrame, dt: i64, pose: Option<EgoPose>| {
+        ts = (ts as i64 + dt) as u64;
+        run(rt, &rig, f, ts, pose).0.stream
+    };
+    assert_eq!(step(&mut rt, a, 0, Some(a.ego_pose)), StreamStatus::First);
+    assert_eq!(step(&mut rt, b, 100_000, Some(b.ego_pose)), StreamStatus::Past);
+    // No pose: reset; and the next frame has no past pose to move from.
+    assert_eq!(step(&mut rt, a, 100_000, None), StreamStatus::NoPose);
+    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::First);
+    // Not a rigid transform: NaN, a scaled rotation, a reflection.
+    let mut nan = a.ego_pose;
+    nan.translation[1] = f64::NAN;
+    assert_eq!(step(&mut rt, a, 100_000, Some(nan)), StreamStatus::BadPose);
+    let mut scaled = a.ego_pose;
+    scaled.rotation[0] = scaled.rotation[0].map(|x| x * 1.01);
+    assert_eq!(step(&mut rt, a, 100_000, Some(scaled)), StreamStatus::BadPose);
+    let mut mirror = a.ego_pose;
+    mirror.rotation[2] = mirror.rotation[2].map(|x| -x);
+    assert_eq!(step(&mut rt, a, 100_000, Some(mirror)), StreamStatus::BadPose);
+    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::First);
+    // Too long a gap, time going backwards, the same timestamp twice.
+    assert_eq!(step(&mut rt, a, 300_000, Some(a.ego_pose)), StreamStatus::Gap);
+    assert_eq!(step(&mut rt, a, -50_000, Some(a.ego_pose)), StreamStatus::Backwards);
+    assert_eq!(step(&mut rt, a, 0, Some(a.ego_pose)), StreamStatus::Backwards);
+    // 20 m in 0.1 s (200 m/s): not physical.
+    assert_eq!(step(&mut rt, a, 100_000, Some(moved(a, 20.0))), StreamStatus::Motion);
+    assert_eq!(step(&mut rt, a, 100_000, Some(moved(a, 21.0))), StreamStatus::Past);
+    // An explicit request, then a calibration change.
+    rt.reset_stream();
+    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::Requested);
+    rt.set_calibration(&rig).unwrap();
+    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::Calibration);
+    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::Past);
+    let c = rt.stream_counters();
+    let want = [
+        (StreamStatus::First, 3),
+        (StreamStatus::Past, 3),
+        (StreamStatus::NoPose, 1),
+        (StreamStatus::BadPose, 3),
+        (StreamStatus::Gap, 1),
+        (StreamStatus::Backwards, 2),
+        (StreamStatus::Motion, 1),
+        (StreamStatus::Requested, 1),
+        (StreamStatus::Calibration, 1),
+    ];
+    for (s, n) in want {
+        assert_eq!(c.get(s), n, "{}", s.name());
+    }
+    // Temporal fusion off: every frame is a reset frame.
+    let mut off = runtime(
+        &rig,
+        RuntimeConfig {
+            temporal: false,
+            ..Default::default()
+        },
+    );
+    for f in &fs[..2] {
+        let (st, _) = run(&mut off, &rig, f, f.timestamp_us, Some(f.ego_pose));
+        assert_eq!(st.stream, StreamStatus::Disabled);
+    }
+}
+
+#[test]
+fn streaming_depth_is_bitwise_identical_across_thread_counts() {
+    let rig = rig();
+    let fs = frames(&rig);
+    let mut outs = Vec::new();
+    for threads in [1, 2] {
+        let mut rt = runtime(
+            &rig,
+            RuntimeConfig {
+                threads,
+                ..Default::default()
+            },
+        );
+        let mut seq = Vec::new();
+        for f in &fs {
+            let (st, d) = run(&mut rt, &rig, f, f.timestamp_us, Some(f.ego_pose));
+            seq.push((st.stream, d));
+        }
+        outs.push(seq);
+    }
+    assert!(outs[0] == outs[1], "depth differs between 1 and 2 threads");
+}
+
+#[test]
+fn frames_with_a_past_make_no_allocation_of_nexos_own() {
+    let rig = rig();
+    let fs = frames(&rig);
+    let mut rt = runtime(&rig, RuntimeConfig::default());
+    for (i, f) in fs.iter().enumerate() {
+        let (st, _) = run(&mut rt, &rig, f, f.timestamp_us, Some(f.ego_pose));
+        if i > 0 {
+            assert_eq!(st.stream, StreamStatus::Past);
+            assert_eq!(st.allocations.own, 0, "frame {i}: {:?}", st.allocations);
+            assert_eq!(st.allocations.system, 0, "frame {i}: {:?}", st.allocations);
+        }
+    }
+}
