@@ -52,11 +52,13 @@
 
 /**
  * Version of every shared-memory layout here (2: lens fields in the calibration
- * message; 3: a status per camera in the frame and depth headers, for missing cameras). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
+ * message; 3: a status per camera in the frame and depth headers, for missing cameras;
+ * 4: the ego pose in the frame header and the stream status in the depth header, for a
+ * streaming network). A frame of another version is refused with `NEXO_DEPTH_STATUS_REJECTED_VERSION`
  * and counted in `nexo_sidecar_stats::rejected_version`; a client built against another
  * calibration message cannot open the service (iceoryx2 checks its size).
  */
-#define NEXO_LAYOUT_VERSION 3
+#define NEXO_LAYOUT_VERSION 4
 
 /**
  * Result of every nexo C function. Values are stable and never reused.
@@ -215,6 +217,69 @@ enum nexo_distortion_model
 typedef enum nexo_distortion_model nexo_distortion_model;
 #else
 typedef uint32_t nexo_distortion_model;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
+/**
+ * Whether a streaming network used the previous frame, or why it ran a frame as a reset
+ * frame (`nexo_runtime_stream_status`; the sidecar's `nexo_depth_header::stream_status`).
+ */
+enum nexo_stream_status
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * The network is not a streaming one.
+   */
+  NEXO_STREAM_STATUS_NOT_STREAMING = 0,
+  /**
+   * The previous frame's tokens were used.
+   */
+  NEXO_STREAM_STATUS_PAST = 1,
+  /**
+   * Reset: the first frame.
+   */
+  NEXO_STREAM_STATUS_FIRST = 2,
+  /**
+   * Reset: `nexo_runtime_reset_stream` was called.
+   */
+  NEXO_STREAM_STATUS_REQUESTED = 3,
+  /**
+   * Reset: the calibration changed.
+   */
+  NEXO_STREAM_STATUS_CALIBRATION = 4,
+  /**
+   * Reset: this frame or the previous one carried no ego pose.
+   */
+  NEXO_STREAM_STATUS_NO_POSE = 5,
+  /**
+   * Reset: the pose is not a rigid transform (NaN, not orthonormal, a reflection).
+   */
+  NEXO_STREAM_STATUS_BAD_POSE = 6,
+  /**
+   * Reset: more time passed since the previous frame than the runtime's limit (250 ms).
+   */
+  NEXO_STREAM_STATUS_GAP = 7,
+  /**
+   * Reset: the timestamp did not advance (out of order, or another stream interleaved).
+   */
+  NEXO_STREAM_STATUS_BACKWARDS = 8,
+  /**
+   * Reset: the ego moved faster than 70 m/s or turned faster than 2 rad/s since the
+   * previous frame.
+   */
+  NEXO_STREAM_STATUS_MOTION = 9,
+  /**
+   * Reset: temporal fusion is off.
+   */
+  NEXO_STREAM_STATUS_DISABLED = 10,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum nexo_stream_status nexo_stream_status;
+#else
+typedef uint32_t nexo_stream_status;
 #endif // __STDC_VERSION__ >= 202311L
 #endif // __cplusplus
 
@@ -440,6 +505,12 @@ typedef struct nexo_depth_header {
    * 3 frozen and masked). A masked camera's depth is NaN and its confidence 0.
    */
   uint32_t camera_status[NEXO_MAX_CAMERAS];
+  /**
+   * A `nexo_stream_status` value: whether a streaming network used the previous frame
+   * (1), or why it ran this one as a reset frame; 0 for a single-frame network.
+   */
+  uint32_t stream_status;
+  uint32_t reserved;
 } nexo_depth_header;
 
 /**
@@ -705,6 +776,27 @@ typedef struct nexo_frame_stats {
 } nexo_frame_stats;
 
 /**
+ * Per-frame inputs beyond `nexo_frame`, for `nexo_runtime_infer_ext`. Versioned:
+ * initialize with `nexo_frame_ext_init`, which sets `struct_size`; fields past the
+ * `struct_size` a caller was built with take their defaults, so the struct can grow.
+ */
+typedef struct nexo_frame_ext {
+  /**
+   * `sizeof(nexo_frame_ext)` as the caller knows it.
+   */
+  size_t struct_size;
+  /**
+   * The ego pose at the frame's timestamp: the rigid transform world → ego as 16
+   * doubles, row-major (`p_ego = R·p_world + t`; the last row 0 0 0 1), in any fixed
+   * world frame (odometry's will do: only the motion between frames is used); read
+   * during the call. NULL: no pose, and a streaming network runs the frame as a reset
+   * frame (`NEXO_STREAM_STATUS_NO_POSE`). A pose that is not a rigid transform is not an
+   * error: the frame runs as a reset frame (`NEXO_STREAM_STATUS_BAD_POSE`).
+   */
+  const double *world_to_ego;
+} nexo_frame_ext;
+
+/**
  * Where one camera's image lies in a frame slice.
  */
 typedef struct nexo_camera_slot {
@@ -762,6 +854,18 @@ typedef struct nexo_frame_header {
    */
   uint64_t lidar_offset;
   struct nexo_camera_slot cameras[NEXO_MAX_CAMERAS];
+  /**
+   * 1: `world_to_ego` holds the ego pose at `capture_us` (what a streaming network needs
+   * to use the previous frame); 0: no pose (the frame runs as a reset frame). Any other
+   * value is refused.
+   */
+  uint32_t pose_valid;
+  uint32_t reserved;
+  /**
+   * The rigid transform world → ego, row-major 4×4 (`p_ego = R·p_world + t`), in any
+   * fixed world frame (odometry's will do).
+   */
+  double world_to_ego[16];
 } nexo_frame_header;
 
 /**
@@ -930,6 +1034,17 @@ nexo_status nexo_client_loan_frame(struct nexo_client *client, struct nexo_frame
 nexo_status nexo_client_mark_missing(struct nexo_client *client, size_t camera);
 
 /**
+ * Sets the ego pose of the loaned frame: `world_to_ego` is 16 doubles, row-major (the
+ * rigid transform world → ego at the frame's capture time), or NULL to clear it. A
+ * streaming network needs it to use the previous frame; without it the frame runs as a
+ * reset frame (`nexo_depth_header::stream_status`).
+ *
+ * # Safety
+ * `client` must be a live handle; `world_to_ego` NULL or 16 readable doubles.
+ */
+nexo_status nexo_client_set_ego_pose(struct nexo_client *client, const double *world_to_ego);
+
+/**
  * Publishes the loaned frame; `*sequence` (may be NULL) receives its sequence number.
  *
  * # Safety
@@ -1064,6 +1179,52 @@ nexo_status nexo_runtime_infer(struct nexo_runtime *runtime,
                                const struct nexo_frame *frame,
                                const struct nexo_depth_out *out,
                                struct nexo_frame_stats *stats);
+
+/**
+ * Fills `ext` with the defaults (no pose) and sets `struct_size`.
+ *
+ * # Safety
+ * `ext` must be NULL or point to a writable `nexo_frame_ext`.
+ */
+nexo_status nexo_frame_ext_init(struct nexo_frame_ext *ext);
+
+/**
+ * `nexo_runtime_infer` with per-frame inputs beyond `nexo_frame`: `ext` (may be NULL)
+ * carries the ego pose a streaming network needs to use the previous frame.
+ *
+ * # Safety
+ * As `nexo_runtime_infer`; `ext` must be NULL or point to an initialized
+ * `nexo_frame_ext` whose pointers are valid for the call.
+ */
+nexo_status nexo_runtime_infer_ext(struct nexo_runtime *runtime,
+                                   const struct nexo_frame *frame,
+                                   const struct nexo_frame_ext *ext,
+                                   const struct nexo_depth_out *out,
+                                   struct nexo_frame_stats *stats);
+
+/**
+ * Forgets a streaming network's past: the next frame runs as a reset frame
+ * (`NEXO_STREAM_STATUS_REQUESTED`). A no-op for a single-frame network.
+ *
+ * # Safety
+ * `runtime` must be a live handle not used by another thread during the call.
+ */
+nexo_status nexo_runtime_reset_stream(struct nexo_runtime *runtime);
+
+/**
+ * The streaming state: `*status` (may be NULL) receives the `nexo_stream_status` of the
+ * last frame inferred (`NEXO_STREAM_STATUS_NOT_STREAMING` for a single-frame network or
+ * before the first frame), `*frames_with_past` and `*reset_frames` (may be NULL) the
+ * counts since start-up, `*past_bytes` (may be NULL) the memory the past takes.
+ *
+ * # Safety
+ * `runtime` must be a live handle; the out pointers NULL or writable.
+ */
+nexo_status nexo_runtime_stream_status(const struct nexo_runtime *runtime,
+                                       uint32_t *status,
+                                       uint64_t *frames_with_past,
+                                       uint64_t *reset_frames,
+                                       size_t *past_bytes);
 
 #ifdef __cplusplus
 }  // extern "C"

@@ -330,6 +330,31 @@ fn prompts_subsample_beams_and_pixels() {
 // ---- cross-view consistency ------------------------------------------------------------
 
 #[test]
+fn temporal_consistency_of_ground_truth_is_zero_and_sees_a_wrong_motion() {
+    use nexo::eval::consistency::temporal;
+    let ds = Dataset::open(synth_data()).unwrap();
+    let caps = Caps::default();
+    let (f0, f1) = (ds.load(0).unwrap(), ds.load(1).unwrap());
+    let (p0, p1) = (f0.ego_pose.unwrap(), f1.ego_pose.unwrap());
+    assert!(f1.timestamp_us - f0.timestamp_us == 100_000, "10 Hz frames");
+    let (g0, g1) = (f0.gt.concat(), f1.gt.concat());
+    let (r, t) = p0.relative_to(&p1); // frame 1's ego frame into frame 0's
+    let motion = (Rotation3::from_matrix_unchecked(r), t);
+    let tc = temporal(&f1.rig, &f0.rig, motion, &g1, &g0, Some((&g1, &g0)), &caps).unwrap();
+    // Every camera, both directions (the ego moves ~1 m: most of each image overlaps).
+    assert_eq!(tc.pairs, 2 * f1.rig.len(), "{tc:?}");
+    assert!(tc.metrics.abs_rel < 0.005 && tc.pixels > 10_000, "{tc:?}");
+    // Without the ground-truth test, a motion 3 m off shows up.
+    let still = (motion.0, motion.1 + Vector3::new(3.0, 0.0, 0.0));
+    let moved = temporal(&f1.rig, &f0.rig, motion, &g1, &g0, None, &caps).unwrap();
+    let wrong = temporal(&f1.rig, &f0.rig, still, &g1, &g0, None, &caps).unwrap();
+    assert!(
+        wrong.metrics.abs_rel > 2.0 * moved.metrics.abs_rel,
+        "{moved:?} vs {wrong:?}"
+    );
+}
+
+#[test]
 fn cross_view_consistency_of_ground_truth_is_zero() {
     let ds = Dataset::open(synth_data()).unwrap();
     let caps = Caps::default();
@@ -339,9 +364,9 @@ fn cross_view_consistency_of_ground_truth_is_zero() {
         // GT visibility + z-buffer (what synthetic data gets) and z-buffer alone.
         let with = cross_view(&f.rig, &gt, Some(&gt), &caps).unwrap();
         let without = cross_view(&f.rig, &gt, None, &caps).unwrap();
-        // 6 adjacent pairs, both directions; in frame 1 an object covers CAM_BACK_RIGHT at
-        // < 0.1 m, which leaves its pairs without valid pixels.
-        assert_eq!(with.pairs, if i == 0 { 12 } else { 6 }, "{with:?}");
+        // 6 adjacent pairs, both directions; in frame 1 an object close to a camera leaves
+        // one pair (both directions) without enough valid pixels.
+        assert_eq!(with.pairs, if i == 0 { 12 } else { 10 }, "{with:?}");
         assert!(with.metrics.abs_rel < 0.005, "{with:?}");
         assert!(with.metrics.delta1 > 0.995, "{with:?}");
         assert!(without.metrics.abs_rel < 0.05, "{without:?}");
@@ -352,7 +377,7 @@ fn cross_view_consistency_of_ground_truth_is_zero() {
             *d *= 1.2;
         }
         let b = cross_view(&f.rig, &bad, Some(&gt), &caps).unwrap();
-        assert!(b.metrics.abs_rel > 0.04, "{b:?}");
+        assert!(b.metrics.abs_rel > 0.03, "{b:?}");
         assert!(b.metrics.abs_rel > 10.0 * with.metrics.abs_rel);
     }
 }

@@ -366,7 +366,10 @@ fn degraded_input_gives_depth_or_a_typed_status() {
 fn a_streaming_sidecar_uses_the_pose_in_the_frame_header() {
     let svc = service("stream");
     let (rig, rig_path) = rig_file("stream");
-    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny-stream.onnx");
+    let model = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/tiny/nexo-tiny-stream.onnx"
+    );
     let sc = Proc::sidecar(&svc, &rig_path, &["--model", model]);
     let mut client = Client::open(&svc, &rig, 1000, 4).unwrap();
     let answer = |client: &mut Client, seq: u64| -> (u32, u32) {

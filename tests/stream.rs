@@ -81,15 +81,36 @@ fn consecutive_frames_use_the_past_and_it_changes_depth() {
     let mut rt = runtime(&rig, RuntimeConfig::default());
     assert!(rt.info().streaming);
     // 6 cameras x 8 tokens: tokens twice (held + zeros) x 16 channels + 24 Fourier, f32.
-    assert_eq!(rt.info().past_bytes, 4 * (2 * 6 * 8 * 16 + 6 * 8 * 24 + 4 + 6));
-    let (s0, _) = run(&mut rt, &rig, &fs[0], fs[0].timestamp_us, Some(fs[0].ego_pose));
+    assert_eq!(
+        rt.info().past_bytes,
+        4 * (2 * 6 * 8 * 16 + 6 * 8 * 24 + 4 + 6)
+    );
+    let (s0, _) = run(
+        &mut rt,
+        &rig,
+        &fs[0],
+        fs[0].timestamp_us,
+        Some(fs[0].ego_pose),
+    );
     assert_eq!(s0.stream, StreamStatus::First);
-    let (s1, with_past) = run(&mut rt, &rig, &fs[1], fs[1].timestamp_us, Some(fs[1].ego_pose));
+    let (s1, with_past) = run(
+        &mut rt,
+        &rig,
+        &fs[1],
+        fs[1].timestamp_us,
+        Some(fs[1].ego_pose),
+    );
     assert_eq!(s1.stream, StreamStatus::Past);
     assert_eq!(rt.last_stream_status(), StreamStatus::Past);
     // The same frame on a fresh runtime (no past) gives other depth: the past is used.
     let mut fresh = runtime(&rig, RuntimeConfig::default());
-    let (f1, alone) = run(&mut fresh, &rig, &fs[1], fs[1].timestamp_us, Some(fs[1].ego_pose));
+    let (f1, alone) = run(
+        &mut fresh,
+        &rig,
+        &fs[1],
+        fs[1].timestamp_us,
+        Some(fs[1].ego_pose),
+    );
     assert_eq!(f1.stream, StreamStatus::First);
     let diff = with_past
         .iter()
@@ -99,11 +120,26 @@ fn consecutive_frames_use_the_past_and_it_changes_depth() {
     assert!(diff > 1e-3, "the past changed depth by at most {diff}");
     // And the past depends on the ego motion: the same tokens seen from elsewhere differ.
     let mut other = runtime(&rig, RuntimeConfig::default());
-    run(&mut other, &rig, &fs[0], fs[0].timestamp_us, Some(fs[0].ego_pose));
-    let (_, moved_past) = run(&mut other, &rig, &fs[1], fs[1].timestamp_us, Some(moved(&fs[1], 3.0)));
+    run(
+        &mut other,
+        &rig,
+        &fs[0],
+        fs[0].timestamp_us,
+        Some(fs[0].ego_pose),
+    );
+    let (_, moved_past) = run(
+        &mut other,
+        &rig,
+        &fs[1],
+        fs[1].timestamp_us,
+        Some(moved(&fs[1], 3.0)),
+    );
     assert_ne!(moved_past, with_past);
     let c = rt.stream_counters();
-    assert_eq!((c.get(StreamStatus::First), c.get(StreamStatus::Past)), (1, 1));
+    assert_eq!(
+        (c.get(StreamStatus::First), c.get(StreamStatus::Past)),
+        (1, 1)
+    );
 }
 
 #[test]
@@ -115,11 +151,26 @@ fn a_reset_frame_is_exactly_a_fresh_runtime() {
         run(&mut rt, &rig, f, f.timestamp_us, Some(f.ego_pose));
     }
     // A frame that goes back in time (another stream interleaved): no stale tokens.
-    let (st, after) = run(&mut rt, &rig, &fs[3], fs[0].timestamp_us, Some(fs[3].ego_pose));
+    let (st, after) = run(
+        &mut rt,
+        &rig,
+        &fs[3],
+        fs[0].timestamp_us,
+        Some(fs[3].ego_pose),
+    );
     assert_eq!(st.stream, StreamStatus::Backwards);
     let mut fresh = runtime(&rig, RuntimeConfig::default());
-    let (_, want) = run(&mut fresh, &rig, &fs[3], fs[0].timestamp_us, Some(fs[3].ego_pose));
-    assert!(after == want, "a reset frame differs from a fresh runtime's first frame");
+    let (_, want) = run(
+        &mut fresh,
+        &rig,
+        &fs[3],
+        fs[0].timestamp_us,
+        Some(fs[3].ego_pose),
+    );
+    assert!(
+        after == want,
+        "a reset frame differs from a fresh runtime's first frame"
+    );
 }
 
 #[test]
@@ -134,34 +185,73 @@ fn every_reset_rule_gives_its_status_and_counter() {
         run(rt, &rig, f, ts, pose).0.stream
     };
     assert_eq!(step(&mut rt, a, 0, Some(a.ego_pose)), StreamStatus::First);
-    assert_eq!(step(&mut rt, b, 100_000, Some(b.ego_pose)), StreamStatus::Past);
+    assert_eq!(
+        step(&mut rt, b, 100_000, Some(b.ego_pose)),
+        StreamStatus::Past
+    );
     // No pose: reset; and the next frame has no past pose to move from.
     assert_eq!(step(&mut rt, a, 100_000, None), StreamStatus::NoPose);
-    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::First);
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(a.ego_pose)),
+        StreamStatus::First
+    );
     // Not a rigid transform: NaN, a scaled rotation, a reflection.
     let mut nan = a.ego_pose;
     nan.translation[1] = f64::NAN;
     assert_eq!(step(&mut rt, a, 100_000, Some(nan)), StreamStatus::BadPose);
     let mut scaled = a.ego_pose;
     scaled.rotation[0] = scaled.rotation[0].map(|x| x * 1.01);
-    assert_eq!(step(&mut rt, a, 100_000, Some(scaled)), StreamStatus::BadPose);
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(scaled)),
+        StreamStatus::BadPose
+    );
     let mut mirror = a.ego_pose;
     mirror.rotation[2] = mirror.rotation[2].map(|x| -x);
-    assert_eq!(step(&mut rt, a, 100_000, Some(mirror)), StreamStatus::BadPose);
-    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::First);
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(mirror)),
+        StreamStatus::BadPose
+    );
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(a.ego_pose)),
+        StreamStatus::First
+    );
     // Too long a gap, time going backwards, the same timestamp twice.
-    assert_eq!(step(&mut rt, a, 300_000, Some(a.ego_pose)), StreamStatus::Gap);
-    assert_eq!(step(&mut rt, a, -50_000, Some(a.ego_pose)), StreamStatus::Backwards);
-    assert_eq!(step(&mut rt, a, 0, Some(a.ego_pose)), StreamStatus::Backwards);
+    assert_eq!(
+        step(&mut rt, a, 300_000, Some(a.ego_pose)),
+        StreamStatus::Gap
+    );
+    assert_eq!(
+        step(&mut rt, a, -50_000, Some(a.ego_pose)),
+        StreamStatus::Backwards
+    );
+    assert_eq!(
+        step(&mut rt, a, 0, Some(a.ego_pose)),
+        StreamStatus::Backwards
+    );
     // 20 m in 0.1 s (200 m/s): not physical.
-    assert_eq!(step(&mut rt, a, 100_000, Some(moved(a, 20.0))), StreamStatus::Motion);
-    assert_eq!(step(&mut rt, a, 100_000, Some(moved(a, 21.0))), StreamStatus::Past);
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(moved(a, 20.0))),
+        StreamStatus::Motion
+    );
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(moved(a, 21.0))),
+        StreamStatus::Past
+    );
     // An explicit request, then a calibration change.
     rt.reset_stream();
-    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::Requested);
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(a.ego_pose)),
+        StreamStatus::Requested
+    );
     rt.set_calibration(&rig).unwrap();
-    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::Calibration);
-    assert_eq!(step(&mut rt, a, 100_000, Some(a.ego_pose)), StreamStatus::Past);
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(a.ego_pose)),
+        StreamStatus::Calibration
+    );
+    assert_eq!(
+        step(&mut rt, a, 100_000, Some(a.ego_pose)),
+        StreamStatus::Past
+    );
     let c = rt.stream_counters();
     let want = [
         (StreamStatus::First, 3),

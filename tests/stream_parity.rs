@@ -51,7 +51,10 @@ fn images(net: &Network, name: &str) -> Tensor {
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 fn plain(t: &TValue) -> Vec<f32> {
@@ -123,6 +126,14 @@ fn nexo_computes_the_past_inputs_of_the_training_formula() {
     assert!(d <= 1e-4, "past_fourier differs by {d}");
     let (_, ts) = nexo::npy::load::<f64>(format!("{DIR}/timestamps_us.npy")).unwrap();
     let (_, motion) = f32s("past_motion");
-    let want = [t.x as f32, t.y as f32, t.z as f32, ((ts[1] - ts[0]) * 1e-6) as f32];
-    assert!(max_abs_diff(&want, &motion) <= 1e-5, "{want:?} vs {motion:?}");
+    let want = [
+        t.x as f32,
+        t.y as f32,
+        t.z as f32,
+        ((ts[1] - ts[0]) * 1e-6) as f32,
+    ];
+    assert!(
+        max_abs_diff(&want, &motion) <= 1e-5,
+        "{want:?} vs {motion:?}"
+    );
 }

@@ -110,7 +110,10 @@ fn jitter_draws_valid_rigs_of_four_to_seven_cameras_once_per_scene() {
         // The other frames of the scene: the same rig, the ego moved on at 10 Hz.
         let next = s.frame(scene * 3 + 2);
         assert_eq!(next.scene, first.scene);
-        assert_eq!(next.rig, first.rig, "scene {scene}: the rig changed within a scene");
+        assert_eq!(
+            next.rig, first.rig,
+            "scene {scene}: the rig changed within a scene"
+        );
         assert_eq!(next.timestamp_us - first.timestamp_us, 200_000);
     }
     assert!(counts.iter().all(|n| (4..=7).contains(n)), "{counts:?}");

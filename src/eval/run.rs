@@ -491,8 +491,13 @@ pub fn evaluate(
     };
     // The previous frame (network-size rig, pose, time, ground truth, every method's
     // depth) for temporal consistency.
-    let mut prev: Option<(Rig, crate::runtime::EgoPose, u64, Option<Vec<f32>>, Vec<Vec<f32>>)> =
-        None;
+    let mut prev: Option<(
+        Rig,
+        crate::runtime::EgoPose,
+        u64,
+        Option<Vec<f32>>,
+        Vec<Vec<f32>>,
+    )> = None;
     if engines.len() == 2 && engines[0].label == engines[1].label {
         engines[1].label.push_str(" (compare)");
     }
@@ -566,7 +571,13 @@ pub fn evaluate(
                     for (k, acc) in accs.iter_mut().enumerate() {
                         let gt = pgt.as_deref().zip(net_gt.as_deref()).map(|(p, n)| (n, p));
                         if let Some(tc) = temporal(
-                            &net_rig, prig, motion, &preds[k].net, &pnets[k], gt, &opts.caps,
+                            &net_rig,
+                            prig,
+                            motion,
+                            &preds[k].net,
+                            &pnets[k],
+                            gt,
+                            &opts.caps,
                         ) {
                             acc.temporal.add(&tc.metrics);
                             acc.tc_cameras += tc.pairs;

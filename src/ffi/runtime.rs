@@ -851,9 +851,8 @@ pub unsafe extern "C" fn nexo_runtime_stream_status(
         let rt = unsafe { &(*runtime).inner };
         let c = rt.stream_counters();
         let past = c.get(crate::runtime::StreamStatus::Past);
-        let resets = c.frames.iter().sum::<u64>()
-            - past
-            - c.get(crate::runtime::StreamStatus::NotStreaming);
+        let resets =
+            c.frames.iter().sum::<u64>() - past - c.get(crate::runtime::StreamStatus::NotStreaming);
         // SAFETY: each pointer is NULL or writable (contract).
         unsafe {
             if !status.is_null() {

@@ -501,7 +501,10 @@ impl Runtime {
 
     /// Frames per [`StreamStatus`] since start-up (all zero for a single-frame network).
     pub fn stream_counters(&self) -> StreamCounters {
-        self.stream.as_ref().map(|s| s.counters()).unwrap_or_default()
+        self.stream
+            .as_ref()
+            .map(|s| s.counters())
+            .unwrap_or_default()
     }
 
     /// The network as decoded (for FLOP counts and re-planning).
