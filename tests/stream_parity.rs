@@ -14,8 +14,12 @@ use tract_onnx::prelude::*;
 const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/stream_parity");
 const NET: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/nexo-small-stream.onnx");
 
+fn path(file: &str) -> std::path::PathBuf {
+    std::path::Path::new(DIR).join(file)
+}
+
 fn f32s(name: &str) -> (Vec<usize>, Vec<f32>) {
-    nexo::npy::load::<f32>(format!("{DIR}/{name}.npy")).unwrap()
+    nexo::npy::load::<f32>(&path(&format!("{name}.npy"))).unwrap()
 }
 
 fn tensor(name: &str) -> Tensor {
@@ -24,7 +28,7 @@ fn tensor(name: &str) -> Tensor {
 }
 
 fn pose(name: &str) -> EgoPose {
-    let (shape, m) = nexo::npy::load::<f64>(format!("{DIR}/{name}.npy")).unwrap();
+    let (shape, m) = nexo::npy::load::<f64>(&path(&format!("{name}.npy"))).unwrap();
     assert_eq!(shape, [4, 4]);
     let mut rows = [[0f64; 4]; 4];
     for (r, row) in rows.iter_mut().enumerate() {
@@ -34,7 +38,7 @@ fn pose(name: &str) -> EgoPose {
 }
 
 fn images(net: &Network, name: &str) -> Tensor {
-    let (shape, px) = nexo::npy::load::<u8>(format!("{DIR}/{name}.npy")).unwrap();
+    let (shape, px) = nexo::npy::load::<u8>(&path(&format!("{name}.npy"))).unwrap();
     let (v, h, w) = (shape[0], shape[1], shape[2]);
     let (mean, std) = (net.contract.mean, net.contract.std);
     let mut out = vec![0f32; v * 3 * h * w];
@@ -124,7 +128,7 @@ fn nexo_computes_the_past_inputs_of_the_training_formula() {
     write_past_fourier(&rays(&rig, &grid), &r, &mut ours);
     let d = max_abs_diff(&ours, &f32s("past_fourier").1);
     assert!(d <= 1e-4, "past_fourier differs by {d}");
-    let (_, ts) = nexo::npy::load::<f64>(format!("{DIR}/timestamps_us.npy")).unwrap();
+    let (_, ts) = nexo::npy::load::<f64>(&path("timestamps_us.npy")).unwrap();
     let (_, motion) = f32s("past_motion");
     let want = [
         t.x as f32,

@@ -172,6 +172,16 @@ impl MethodAcc {
     }
 }
 
+/// The previous frame, for temporal consistency: its network-size rig, ego pose,
+/// timestamp, network-size ground truth (when dense) and every method's depth.
+type PrevFrame = (
+    Rig,
+    crate::runtime::EgoPose,
+    u64,
+    Option<Vec<f32>>,
+    Vec<Vec<f32>>,
+);
+
 /// The network geometry every method shares.
 #[derive(Clone, Copy)]
 struct NetShape {
@@ -491,13 +501,7 @@ pub fn evaluate(
     };
     // The previous frame (network-size rig, pose, time, ground truth, every method's
     // depth) for temporal consistency.
-    let mut prev: Option<(
-        Rig,
-        crate::runtime::EgoPose,
-        u64,
-        Option<Vec<f32>>,
-        Vec<Vec<f32>>,
-    )> = None;
+    let mut prev: Option<PrevFrame> = None;
     if engines.len() == 2 && engines[0].label == engines[1].label {
         engines[1].label.push_str(" (compare)");
     }
