@@ -101,6 +101,19 @@ def fix_output_shapes(model, shapes):
                 d.dim_value = want
 
 
+def check_shared_mlp(full, mlp_path):
+    """The checkpoint's MLP_ray computes what `mlp_path` computes (within 1e-6)."""
+    import onnxruntime as ort
+    if not mlp_path.exists():
+        raise SystemExit(f"{mlp_path} is missing: a streaming export reuses the single-frame network's MLP_ray")
+    fourier = dummy_inputs(3, seed=7)[1]
+    theirs = ort.InferenceSession(str(mlp_path), providers=["CPUExecutionProvider"]).run(
+        None, {"fourier": fourier.numpy()})[0]
+    worst = float(np.abs(full.erpe(fourier).numpy() - theirs).max())
+    if worst > 1e-6:
+        raise SystemExit(f"the checkpoint's MLP_ray differs from {mlp_path} by {worst:.2e}")
+
+
 def export(full, out_dir, extra_meta=None):
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -118,14 +131,20 @@ def export(full, out_dir, extra_meta=None):
         torch.onnx.export(full.net, args, str(net_path), dynamo=False,
                           opset_version=OPSET, input_names=inputs, output_names=outputs,
                           dynamic_axes=axes, do_constant_folding=True)
-        torch.onnx.export(full.erpe, (fourier,), str(mlp_path), dynamo=False, opset_version=OPSET,
-                          input_names=["fourier"], output_names=["erpe"],
-                          dynamic_axes={"fourier": {0: "V"}, "erpe": {0: "V"}}, do_constant_folding=True)
+        if streaming:
+            # MLP_ray is the single-frame network's (frozen in streaming training): the
+            # shared erpe_mlp.onnx must already be there and hold the same weights.
+            check_shared_mlp(full, mlp_path)
+        else:
+            torch.onnx.export(full.erpe, (fourier,), str(mlp_path), dynamo=False, opset_version=OPSET,
+                              input_names=["fourier"], output_names=["erpe"],
+                              dynamic_axes={"fourier": {0: "V"}, "erpe": {0: "V"}}, do_constant_folding=True)
     meta = dict(COMMON_META, **(extra_meta or {}))
     out_shapes = {"depth": ("V", 1, M.IMG_H, M.IMG_W), "confidence": ("V", 1, M.IMG_H, M.IMG_W),
                   "erpe": ("V", M.N_TOK, M.WIDTH), "tokens": ("V", M.N_TOK, M.WIDTH)}
     net_fmt = "nexo-small-stream/1" if streaming else "nexo-small/1"
-    for path, fmt in ((net_path, net_fmt), (mlp_path, "nexo-erpe-mlp/1")):
+    files = ((net_path, net_fmt),) if streaming else ((net_path, net_fmt), (mlp_path, "nexo-erpe-mlp/1"))
+    for path, fmt in files:
         m = onnx.load(str(path))
         fix_output_shapes(m, out_shapes)
         onnx.shape_inference.infer_shapes(m, check_type=True, strict_mode=True)

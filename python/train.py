@@ -446,7 +446,10 @@ def main():
         with torch.no_grad():
             d = min(args.ema, (1 + step) / (10 + step)) if not args.init else args.ema
             for pe, pm in zip(ema.parameters(), model.parameters()):
-                pe.mul_(d).add_(pm.detach(), alpha=1 - d)
+                if pm.requires_grad:
+                    pe.mul_(d).add_(pm.detach(), alpha=1 - d)
+                else:  # frozen (MLP_ray of a streaming run): exactly the model's, no rounding drift
+                    pe.copy_(pm)
         parts["loss"] = float(loss.detach())
         parts["gnorm"] = float(gn)
         parts["past"] = float(past is not None)

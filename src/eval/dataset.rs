@@ -30,6 +30,8 @@ pub struct Frame {
     pub timestamp_us: u64,
     /// The ego pose (world → ego) where the dataset records one.
     pub ego_pose: Option<crate::runtime::EgoPose>,
+    /// The scene (drive segment) the frame belongs to, where the dataset says.
+    pub scene: Option<u64>,
 }
 
 /// An opened dataset: the list of frames; [`Dataset::load`] reads one.
@@ -123,6 +125,8 @@ struct ManifestFrame {
     /// Row-major world → ego (datasets written before ego poses have none).
     #[serde(default)]
     world_to_ego: Option<[[f64; 4]; 4]>,
+    #[serde(default)]
+    scene: Option<u64>,
 }
 
 /// A `nexo synth` output folder (layout in `crate::synth::dataset`).
@@ -227,6 +231,7 @@ impl SynthDataset {
                 .world_to_ego
                 .as_ref()
                 .map(crate::runtime::EgoPose::from_matrix),
+            scene: rec.scene,
         })
     }
 }

@@ -303,6 +303,7 @@ impl NuScenes {
             lidar,
             timestamp_us: s.timestamp,
             ego_pose: None,
+            scene: None,
         })
     }
 }

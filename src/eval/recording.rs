@@ -108,6 +108,7 @@ impl RecordingDataset {
             lidar: frame.lidar,
             timestamp_us: frame.stamp_ns / 1000,
             ego_pose: None,
+            scene: None,
         })
     }
 }

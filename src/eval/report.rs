@@ -249,6 +249,29 @@ impl Report {
             };
             line(&mut s, &format!("| {} | {cells} | {pairs} |", m.name));
         }
+        if self.methods().iter().any(|m| m.temporal.is_some()) {
+            line(
+                &mut s,
+                "\nTemporal consistency (each camera's depth warped into its previous frame \
+                 with the ego motion, both directions; consecutive frames of a scene):\n",
+            );
+            line(&mut s, &format!("| method {HEADER} frame pairs | stream |"));
+            line(&mut s, &format!("|---{RULE}---|---|"));
+            for m in self.methods() {
+                let (cells, pairs) = match &m.temporal {
+                    Some(c) => (metric_cells(&Some(c.metrics)), c.frames.to_string()),
+                    None => (metric_cells(&None), "–".into()),
+                };
+                let stream = match m.stream {
+                    Some((past, reset)) => format!("{past} with past, {reset} reset"),
+                    None => "–".into(),
+                };
+                line(
+                    &mut s,
+                    &format!("| {} | {cells} | {pairs} | {stream} |", m.name),
+                );
+            }
+        }
         line(
             &mut s,
             "\n3-D reconstruction (ICP-aligned predicted cloud vs ground-truth cloud, metres):\n",

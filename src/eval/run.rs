@@ -173,11 +173,12 @@ impl MethodAcc {
 }
 
 /// The previous frame, for temporal consistency: its network-size rig, ego pose,
-/// timestamp, network-size ground truth (when dense) and every method's depth.
+/// timestamp, scene, network-size ground truth (when dense) and every method's depth.
 type PrevFrame = (
     Rig,
     crate::runtime::EgoPose,
     u64,
+    Option<u64>,
     Option<Vec<f32>>,
     Vec<Vec<f32>>,
 );
@@ -565,8 +566,9 @@ pub fn evaluate(
                     .all(|c| (c.width, c.height) == (shape.width, shape.height)))
             .then(|| frame.gt.concat());
             let here = frame.ego_pose.filter(|p| p.is_rigid());
-            if let (Some((prig, ppose, pts, pgt, pnets)), Some(pose)) = (&prev, &here) {
+            if let (Some((prig, ppose, pts, pscene, pgt, pnets)), Some(pose)) = (&prev, &here) {
                 let consecutive = prig.same_layout(&net_rig)
+                    && *pscene == frame.scene
                     && frame.timestamp_us > *pts
                     && frame.timestamp_us - pts <= 250_000;
                 if consecutive {
@@ -594,6 +596,7 @@ pub fn evaluate(
                     net_rig,
                     p,
                     frame.timestamp_us,
+                    frame.scene,
                     net_gt,
                     preds.iter().map(|p| p.net.clone()).collect(),
                 )
