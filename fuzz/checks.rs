@@ -248,6 +248,12 @@ pub fn frame_header(data: &[u8]) -> bool {
                 assert_eq!((end - start) as u64, want, "image {i} size");
                 assert!(slot.format <= 1);
             }
+            assert!(h.pose_valid <= 1, "a pose flag other than 0 or 1");
+            // Whatever the pose's numbers (NaN, a scaled rotation), reading it never panics;
+            // whether it is rigid is the runtime's question.
+            if let Some(p) = h.ego_pose() {
+                let _ = p.is_rigid();
+            }
             let (s, e) = layout.lidar;
             assert!(s <= e && e <= len, "lidar outside the slice");
             assert!(h.lidar_stride >= 3 && s % 4 == 0);
@@ -287,11 +293,16 @@ pub fn header_bytes(h: &nexo_frame_header) -> Vec<u8> {
         b.extend(c.format.to_le_bytes());
         b.extend(c.status.to_le_bytes());
     }
+    b.extend(h.pose_valid.to_le_bytes());
+    b.extend(h.reserved.to_le_bytes());
+    for v in h.world_to_ego {
+        b.extend(v.to_le_bytes());
+    }
     assert_eq!(b.len(), std::mem::size_of::<nexo_frame_header>());
     b
 }
 
-/// `nexo_frame_header` is plain old data (integers only): any bytes are a valid value.
+/// `nexo_frame_header` is plain old data (integers and floats): any bytes are a valid value.
 fn bytemuck_free_read(raw: &[u8; std::mem::size_of::<nexo_frame_header>()]) -> nexo_frame_header {
     let mut h = nexo_frame_header::default();
     let mut b = Bytes::new(raw);
@@ -312,6 +323,11 @@ fn bytemuck_free_read(raw: &[u8; std::mem::size_of::<nexo_frame_header>()]) -> n
         c.offset = b.u64();
         c.format = b.u32();
         c.status = b.u32();
+    }
+    h.pose_valid = b.u32();
+    h.reserved = b.u32();
+    for v in h.world_to_ego.iter_mut() {
+        *v = f64::from_bits(b.u64());
     }
     h
 }

@@ -104,16 +104,27 @@ fn write_seeds() {
         t.extend(sensors.bytes());
         put("nuscenes_tables", name, &t);
         let sizes: Vec<(u32, u32)> = rig.cameras.iter().map(|c| (c.width, c.height)).collect();
-        let (h, len) = pack(&sizes, 34_000, 4);
-        let mut b = checks::header_bytes(&h);
-        b.push(0);
-        b.extend((len as u64).to_le_bytes());
-        b.push(sizes.len() as u8);
-        for (w, hh) in &sizes {
-            b.extend(w.to_le_bytes());
-            b.extend(hh.to_le_bytes());
+        let (mut h, len) = pack(&sizes, 34_000, 4);
+        for posed in [false, true] {
+            if posed {
+                // A frame with its ego pose (layout 4): yawed 0.1 rad, 12 m along x.
+                let (s, c) = 0.1f64.sin_cos();
+                h.set_ego_pose(Some(&nexo::EgoPose {
+                    rotation: [[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]],
+                    translation: [-12.0, 0.5, 0.0],
+                }));
+            }
+            let mut b = checks::header_bytes(&h);
+            b.push(0);
+            b.extend((len as u64).to_le_bytes());
+            b.push(sizes.len() as u8);
+            for (w, hh) in &sizes {
+                b.extend(w.to_le_bytes());
+                b.extend(hh.to_le_bytes());
+            }
+            let tag = if posed { format!("{name}-posed") } else { name.to_string() };
+            put("frame_header", &tag, &b);
         }
-        put("frame_header", name, &b);
     }
     put(
         "rig_toml",
