@@ -663,6 +663,11 @@ typedef struct nexo_runtime_config {
    * NaN depth, confidence 0; `NEXO_CAMERA_STATUS_FROZEN_MASKED`). Default 0.
    */
   uint32_t mask_frozen;
+  /**
+   * With a streaming network: non-zero (the default) uses the previous frame; 0 runs
+   * every frame as a reset frame (`NEXO_STREAM_STATUS_DISABLED`).
+   */
+  uint32_t temporal;
 } nexo_runtime_config;
 
 /**

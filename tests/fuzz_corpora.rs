@@ -122,7 +122,11 @@ fn write_seeds() {
                 b.extend(w.to_le_bytes());
                 b.extend(hh.to_le_bytes());
             }
-            let tag = if posed { format!("{name}-posed") } else { name.to_string() };
+            let tag = if posed {
+                format!("{name}-posed")
+            } else {
+                name.to_string()
+            };
             put("frame_header", &tag, &b);
         }
     }

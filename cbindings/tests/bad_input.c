@@ -535,6 +535,23 @@ int main(int argc, char **argv) {
       CHECK(sd[0] == 12345.0f);
       free(sd);
       nexo_runtime_free(srt);
+      /* Temporal fusion off from C: every frame a reset frame. */
+      CHECK(sc.temporal == 1);
+      sc.temporal = 0;
+      srt = NULL;
+      EXPECT(nexo_runtime_new(&sc, &srt), NEXO_STATUS_OK);
+      if (srt) {
+        float *sd2 = malloc(si.output_len * sizeof(float));
+        nexo_depth_out so2 = {sd2, si.output_len, NULL, 0, NULL, 0};
+        for (int k = 0; k < 2; k++) {
+          sf.timestamp_us += 100000;
+          EXPECT(nexo_runtime_infer_ext(srt, &sf, &ext, &so2, NULL), NEXO_STATUS_OK);
+          EXPECT(nexo_runtime_stream_status(srt, &ss, NULL, NULL, NULL), NEXO_STATUS_OK);
+          CHECK(ss == NEXO_STREAM_STATUS_DISABLED);
+        }
+        free(sd2);
+        nexo_runtime_free(srt);
+      }
     }
   }
   free(img);

@@ -159,6 +159,7 @@ fn defaults() -> nexo_runtime_config {
         camera_struct_size: std::mem::size_of::<nexo_camera>(),
         frozen_after: d.frozen_after,
         mask_frozen: d.mask_frozen as u32,
+        temporal: d.temporal as u32,
     }
 }
 
@@ -381,6 +382,7 @@ pub unsafe extern "C" fn nexo_runtime_new(
             warmup_frames: c.warmup_frames as usize,
             frozen_after: c.frozen_after,
             mask_frozen: c.mask_frozen != 0,
+            temporal: c.temporal != 0,
             ..d
         };
         let rt = Runtime::new(&source, &rig, cfg)?;

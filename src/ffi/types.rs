@@ -189,6 +189,9 @@ pub struct nexo_runtime_config {
     /// Non-zero: a frozen camera is also masked like a missing one (blank image, no anchors,
     /// NaN depth, confidence 0; `NEXO_CAMERA_STATUS_FROZEN_MASKED`). Default 0.
     pub mask_frozen: u32,
+    /// With a streaming network: non-zero (the default) uses the previous frame; 0 runs
+    /// every frame as a reset frame (`NEXO_STREAM_STATUS_DISABLED`).
+    pub temporal: u32,
 }
 
 /// Static information about a runtime.
