@@ -71,6 +71,9 @@ struct Engine {
     label: String,
     runtime: Option<Runtime>,
     temporal: bool,
+    /// The scene of the last frame (a new scene is a new drive: the stream is reset, as a
+    /// user resets at a recording's segment boundary).
+    scene: Option<u64>,
 }
 
 fn runtime_config(threads: usize, temporal: bool) -> RuntimeConfig {
@@ -109,6 +112,18 @@ impl Engine {
             .ok_or_else(|| EvalError::Argument("runtime was not created".into()))?;
         if rt.calibration().rig != *rig {
             rt.set_calibration(rig)?;
+        }
+        Ok(rt)
+    }
+
+    /// [`Engine::runtime`] for `frame`, with a streaming network's past forgotten when the
+    /// dataset says a new scene begins.
+    fn runtime_for(&mut self, frame: &Frame, threads: usize) -> Result<&mut Runtime, EvalError> {
+        let new_scene = frame.scene.is_some() && frame.scene != self.scene;
+        self.scene = frame.scene;
+        let rt = self.runtime(&frame.rig, threads)?;
+        if new_scene {
+            rt.reset_stream();
         }
         Ok(rt)
     }
@@ -360,7 +375,7 @@ fn predict(
     let mut preds = Vec::with_capacity(engines.len() + 1);
     let mut shape = None;
     for e in engines.iter_mut() {
-        let rt = e.runtime(&frame.rig, threads)?;
+        let rt = e.runtime_for(frame, threads)?;
         let (c, cfg) = (rt.contract(), rt.config());
         shape.get_or_insert(NetShape {
             width: c.width,
@@ -490,6 +505,7 @@ pub fn evaluate(
             },
             runtime: None,
             temporal,
+            scene: None,
         })
         .collect();
     // The degraded runs of --drop-cameras get their own runtime, so that a streaming
@@ -499,6 +515,7 @@ pub fn evaluate(
         label: String::new(),
         runtime: None,
         temporal: opts.temporal,
+        scene: None,
     };
     // The previous frame (network-size rig, pose, time, ground truth, every method's
     // depth) for temporal consistency.
@@ -612,7 +629,7 @@ pub fn evaluate(
                     order.swap(j, pick);
                 }
                 let missing = &order[..k];
-                let rt = degraded_engine.runtime(&frame.rig, opts.threads)?;
+                let rt = degraded_engine.runtime_for(&frame, opts.threads)?;
                 let degraded = infer(rt, &frame, &cloud, missing)?;
                 for (c, cam) in frame.rig.cameras.iter().enumerate() {
                     if missing.contains(&c) {
