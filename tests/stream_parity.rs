@@ -30,11 +30,7 @@ fn tensor(name: &str) -> Tensor {
 fn pose(name: &str) -> EgoPose {
     let (shape, m) = nexo::npy::load::<f64>(&path(&format!("{name}.npy"))).unwrap();
     assert_eq!(shape, [4, 4]);
-    let mut rows = [[0f64; 4]; 4];
-    for (r, row) in rows.iter_mut().enumerate() {
-        row.copy_from_slice(&m[r * 4..r * 4 + 4]);
-    }
-    EgoPose::from_matrix(&rows)
+    EgoPose::from_row_major(&m).unwrap()
 }
 
 fn images(net: &Network, name: &str) -> Tensor {

@@ -282,11 +282,7 @@ pub unsafe extern "C" fn nexo_client_set_ego_pose(
         }
         // SAFETY: non-null; the caller guarantees 16 readable doubles for the call.
         let m = unsafe { std::slice::from_raw_parts(world_to_ego, 16) };
-        let mut rows = [[0f64; 4]; 4];
-        for (r, row) in rows.iter_mut().enumerate() {
-            row.copy_from_slice(&m[r * 4..r * 4 + 4]);
-        }
-        l.set_ego_pose(Some(&crate::runtime::EgoPose::from_matrix(&rows)));
+        l.set_ego_pose(crate::runtime::EgoPose::from_row_major(m).as_ref());
         Ok(())
     })
 }

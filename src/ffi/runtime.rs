@@ -698,11 +698,7 @@ fn ext_pose(ext: *const nexo_frame_ext) -> Result<Option<crate::runtime::EgoPose
     }
     // SAFETY: non-null; the caller guarantees 16 readable doubles for the call.
     let m = unsafe { std::slice::from_raw_parts(e.world_to_ego, 16) };
-    let mut rows = [[0f64; 4]; 4];
-    for (r, row) in rows.iter_mut().enumerate() {
-        row.copy_from_slice(&m[r * 4..r * 4 + 4]);
-    }
-    Ok(Some(crate::runtime::EgoPose::from_matrix(&rows)))
+    Ok(crate::runtime::EgoPose::from_row_major(m))
 }
 
 /// `nexo_runtime_infer` with per-frame inputs beyond `nexo_frame`: `ext` (may be NULL)

@@ -312,14 +312,9 @@ fn range(
 impl nexo_frame_header {
     /// The ego pose the header carries (`None` when `pose_valid` is 0).
     pub fn ego_pose(&self) -> Option<crate::runtime::EgoPose> {
-        (self.pose_valid == 1).then(|| {
-            let m = &self.world_to_ego;
-            let mut rows = [[0f64; 4]; 4];
-            for (r, row) in rows.iter_mut().enumerate() {
-                row.copy_from_slice(&m[r * 4..r * 4 + 4]);
-            }
-            crate::runtime::EgoPose::from_matrix(&rows)
-        })
+        (self.pose_valid == 1)
+            .then(|| crate::runtime::EgoPose::from_row_major(&self.world_to_ego))
+            .flatten()
     }
 
     /// Sets (or with `None` clears) the ego pose.

@@ -38,6 +38,13 @@ impl EgoPose {
         }
     }
 
+    /// The pose from 16 doubles, a row-major 4×4 (the C ABI's and the sidecar's form).
+    pub fn from_row_major(m: &[f64]) -> Option<EgoPose> {
+        let m: &[f64; 16] = m.try_into().ok()?;
+        let row = |r: usize| [m[r * 4], m[r * 4 + 1], m[r * 4 + 2], m[r * 4 + 3]];
+        Some(EgoPose::from_matrix(&[row(0), row(1), row(2), row(3)]))
+    }
+
     fn r(&self) -> Matrix3<f64> {
         Matrix3::from_fn(|i, j| self.rotation[i][j])
     }
