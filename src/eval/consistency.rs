@@ -98,6 +98,32 @@ impl Warp {
     }
 }
 
+/// The mean over directed pairs that had at least [`MIN_PIXELS`] comparable pixels.
+#[derive(Default)]
+struct PairMean {
+    mean: MeanMetrics,
+    pixels: u64,
+}
+
+impl PairMean {
+    fn add(&mut self, acc: &PixelAccumulator) {
+        if acc.pixels() >= MIN_PIXELS {
+            if let Some(m) = acc.finish() {
+                self.mean.add(&m);
+                self.pixels += acc.pixels();
+            }
+        }
+    }
+
+    fn finish(&self) -> Option<CrossView> {
+        Some(CrossView {
+            metrics: self.mean.mean()?,
+            pairs: self.mean.count(),
+            pixels: self.pixels,
+        })
+    }
+}
+
 /// Bilinear sample of `map` at (u, v) ∈ [0, W−1] × [0, H−1]; `None` when any of the four
 /// taps has no depth (a depth edge or a hole).
 #[inline]
@@ -201,8 +227,7 @@ pub fn cross_view(rig: &Rig, depth: &[f32], gt: Option<&[f32]>, caps: &Caps) -> 
         })
         .collect();
     let span = |c: usize| offsets[c]..offsets[c] + plane(c);
-    let mut mean = MeanMetrics::default();
-    let mut pixels = 0u64;
+    let mut pairs = PairMean::default();
     let mut zbuf = Vec::new();
     for (a, b) in rig.adjacent_pairs() {
         for (i, j) in [(a, b), (b, a)] {
@@ -215,19 +240,10 @@ pub fn cross_view(rig: &Rig, depth: &[f32], gt: Option<&[f32]>, caps: &Caps) -> 
                 caps,
                 &mut zbuf,
             );
-            if acc.pixels() >= MIN_PIXELS {
-                if let Some(m) = acc.finish() {
-                    mean.add(&m);
-                    pixels += acc.pixels();
-                }
-            }
+            pairs.add(&acc);
         }
     }
-    Some(CrossView {
-        metrics: mean.mean()?,
-        pairs: mean.count(),
-        pixels,
-    })
+    pairs.finish()
 }
 
 /// `cam` (camera → one ego frame) expressed in another ego frame, `p_other = r·p + t`.
@@ -256,8 +272,7 @@ pub fn temporal(
 ) -> Option<CrossView> {
     let (r, t) = now_to_past;
     let (ri, ti) = (r.inverse(), -(r.inverse() * t));
-    let mut mean = MeanMetrics::default();
-    let mut pixels = 0u64;
+    let mut pairs = PairMean::default();
     let mut zbuf = Vec::new();
     let mut off = 0usize;
     for (now, then) in rig.cameras.iter().zip(&past.cameras) {
@@ -286,17 +301,8 @@ pub fn temporal(
                 caps,
                 &mut zbuf,
             );
-            if acc.pixels() >= MIN_PIXELS {
-                if let Some(m) = acc.finish() {
-                    mean.add(&m);
-                    pixels += acc.pixels();
-                }
-            }
+            pairs.add(&acc);
         }
     }
-    Some(CrossView {
-        metrics: mean.mean()?,
-        pairs: mean.count(),
-        pixels,
-    })
+    pairs.finish()
 }
