@@ -54,9 +54,9 @@ def dummy_inputs(v, seed=0):
     return images, fourier, anchors, mask
 
 
-def load_full(ckpt, streaming=False):
+def load_full(ckpt, streaming=False, camera_mask=False):
     torch.manual_seed(0)
-    full = M.Full(streaming)
+    full = M.Full(streaming, camera_mask)
     if ckpt:
         sd = torch.load(ckpt, map_location="cpu")
         sd = sd["model"] if "model" in sd else sd
@@ -76,6 +76,14 @@ def load_full(ckpt, streaming=False):
 
 
 STREAM_INPUTS = ["past_tokens", "past_fourier", "past_motion", "past_valid"]
+
+
+def dummy_camera_valid(v):
+    """Every camera but the last of three or more (a missing one in the checks)."""
+    valid = torch.ones(v)
+    if v >= 3:
+        valid[-1] = 0.0
+    return valid
 
 
 def dummy_past(v, seed=0):
@@ -118,14 +126,16 @@ def export(full, out_dir, extra_meta=None):
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     images, fourier, anchors, mask = dummy_inputs(2)
-    streaming = full.net.streaming
+    streaming, masked = full.net.streaming, full.net.camera_mask
     with torch.no_grad():
         erpe = full.erpe(fourier)
     net_path = out_dir / (f"nexo-{M.SIZE}-stream.onnx" if streaming else f"nexo-{M.SIZE}.onnx")
     mlp_path = out_dir / "erpe_mlp.onnx"
-    inputs = ["images", "erpe", "anchors", "anchor_mask"] + (STREAM_INPUTS if streaming else [])
+    inputs = (["images", "erpe", "anchors", "anchor_mask"] + (STREAM_INPUTS if streaming else [])
+              + (["camera_valid"] if masked else []))
     outputs = ["depth", "confidence"] + (["tokens"] if streaming else [])
-    args = (images, erpe, anchors, mask) + (dummy_past(2) if streaming else ())
+    args = ((images, erpe, anchors, mask) + (dummy_past(2) if streaming else ())
+            + ((dummy_camera_valid(2),) if masked else ()))
     axes = {n: {0: "V"} for n in inputs + outputs if n != "past_motion"}
     with torch.no_grad():
         torch.onnx.export(full.net, args, str(net_path), dynamo=False,
@@ -142,7 +152,8 @@ def export(full, out_dir, extra_meta=None):
     meta = dict(COMMON_META, **(extra_meta or {}))
     out_shapes = {"depth": ("V", 1, M.IMG_H, M.IMG_W), "confidence": ("V", 1, M.IMG_H, M.IMG_W),
                   "erpe": ("V", M.N_TOK, M.WIDTH), "tokens": ("V", M.N_TOK, M.WIDTH)}
-    net_fmt = "nexo-small-stream/1" if streaming else "nexo-small/1"
+    version = 2 if masked else 1
+    net_fmt = f"nexo-small-stream/{version}" if streaming else f"nexo-small/{version}"
     files = ((net_path, net_fmt),) if streaming else ((net_path, net_fmt), (mlp_path, "nexo-erpe-mlp/1"))
     for path, fmt in files:
         m = onnx.load(str(path))
@@ -163,16 +174,19 @@ def check_ort(full, net_path, mlp_path):
     net = ort.InferenceSession(str(net_path), so, providers=["CPUExecutionProvider"])
     mlp = ort.InferenceSession(str(mlp_path), so, providers=["CPUExecutionProvider"])
     worst = 0.0
-    streaming = full.net.streaming
+    streaming, masked = full.net.streaming, full.net.camera_mask
     for v in (1, 2, 6):
         images, fourier, anchors, mask = dummy_inputs(v, seed=v)
         erpe = mlp.run(None, {"fourier": fourier.numpy()})[0]
         feed = {"images": images.numpy(), "erpe": erpe, "anchors": anchors.numpy(), "anchor_mask": mask.numpy()}
         past = dummy_past(v, seed=v) if streaming else ()
         feed.update({n: t.numpy() for n, t in zip(STREAM_INPUTS, past)})
+        cam = (dummy_camera_valid(v),) if masked else ()
+        if masked:
+            feed["camera_valid"] = cam[0].numpy()
         d, c = net.run(None, feed)[:2]
         with torch.no_grad():
-            td, tc = full(images, fourier, anchors, mask, *past)[:2]
+            td, tc = full(images, fourier, anchors, mask, *past, *cam)[:2]
         err = float(np.abs(d - td.numpy()).max())
         worst = max(worst, err)
         print(f"V={v}: depth {d.shape} conf {c.shape} max|Δdepth| torch vs ort = {err:.2e} m, "
@@ -190,9 +204,12 @@ def main():
     ap.add_argument("--out", default=str(ROOT / "models"))
     ap.add_argument("--streaming", action="store_true",
                     help="the streaming network (nexo-<size>-stream.onnx: past inputs, tokens output)")
+    ap.add_argument("--camera-mask", action="store_true",
+                    help="a camera_valid [V] input that masks missing cameras' tokens out of "
+                         "cross-view and global attention (format nexo-small[-stream]/2)")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    full = load_full(args.ckpt, args.streaming)
+    full = load_full(args.ckpt, args.streaming, args.camera_mask)
     net_path, mlp_path = export(full, args.out)
     worst = check_ort(full, net_path, mlp_path)
     assert worst <= 1e-3, worst

@@ -72,6 +72,39 @@ def test_camera_count_independent():
         assert d.shape == (v, 1, M.IMG_H, M.IMG_W) and torch.isfinite(d).all()
 
 
+def test_camera_mask():
+    """With camera_valid, a masked camera's tokens never reach another camera (exactly: the
+    -1e4 key bias underflows exp to 0), for single-frame and streaming networks; all ones
+    is exactly the network without the mask."""
+    torch.manual_seed(2)
+    for streaming in (False, True):
+        net = M.Full(streaming, camera_mask=True).eval()
+        plain = M.Full(streaming).eval()
+        plain.load_state_dict(net.state_dict())
+        for p in net.parameters():  # a head that is not zero at init, so depth varies
+            p.data += 0.02 * torch.randn_like(p)
+        plain.load_state_dict(net.state_dict())
+        v = 4
+        imgs = torch.randn(v, 3, M.IMG_H, M.IMG_W)
+        fourier, anchors = torch.rand(v, M.N_TOK, 24), torch.rand(v, M.ANCHORS, 3) * 10
+        mask = torch.ones(v, M.ANCHORS)
+        past = ((torch.randn(v, M.N_TOK, M.WIDTH), torch.rand(v, M.N_TOK, 24), torch.zeros(1, 4),
+                 torch.ones(v)) if streaming else ())
+        other = imgs.clone()
+        other[2] = torch.randn(3, M.IMG_H, M.IMG_W) * 3
+        valid = torch.tensor([1.0, 1.0, 0.0, 1.0])
+        with torch.no_grad():
+            a = net(imgs, fourier, anchors, mask, *past, valid)[0]
+            b = net(other, fourier, anchors, mask, *past, valid)[0]
+            c = net(other, fourier, anchors, mask, *past, torch.ones(v))[0]
+            d = plain(imgs, fourier, anchors, mask, *past)[0]
+            e = net(imgs, fourier, anchors, mask, *past, torch.ones(v))[0]
+        keep = [0, 1, 3]
+        assert torch.equal(a[keep], b[keep]), (a[keep] - b[keep]).abs().max()
+        assert not torch.equal(a[keep], c[keep]), "unmasked, camera 2 must be read"
+        assert torch.equal(d, e)
+
+
 if __name__ == "__main__":
     torch.set_num_threads(2)
     for name, fn in list(globals().items()):

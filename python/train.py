@@ -84,12 +84,15 @@ def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None):
         anchors, mask = augment_anchors(anchors, mask, rng)
     images = normalize(f["images"][idx])
     gt = torch.from_numpy(f["depth"][idx].astype(np.float32)).unsqueeze(1)
+    valid = torch.ones(len(idx))
     if drop is not None:
         images[drop] = 0.0
         mask = mask.copy()
         mask[drop] = 0.0
         gt[drop] = 0.0
+        valid[drop] = 0.0
     return dict(
+        valid=valid,
         images=images,
         fourier=torch.from_numpy(f["fourier"][idx]),
         anchors=torch.from_numpy(anchors),
@@ -226,8 +229,14 @@ def conf_loss(logd, cl, loggt, valid, alpha=0.2):
     return (c * e - alpha * torch.log(c)).mean()
 
 
+def camera_valid(model, b):
+    """The batch's camera_valid for a network with the camera mask, else None."""
+    return b["valid"] if model.net.camera_mask else None
+
+
 def compute_losses(model, b, w_cv, past=None, w_tc=0.0, tc=None):
-    logd, cl, _ = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past)
+    logd, cl, _ = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past,
+                                    camera_valid(model, b))
     gt = b["gt"]
     valid = (gt > GT_MIN) & (gt < GT_MAX)
     loggt = torch.log(gt.clamp(min=GT_MIN))
@@ -271,24 +280,30 @@ def streaming_inputs(fp, f, idx, drop):
 
 
 @torch.no_grad()
-def quick_eval(model, frames, cap=80.0, streaming=False):
+def quick_eval(model, frames, cap=80.0, streaming=False, drop=False, blank=True):
     """AbsRel, δ1 over the frames' cameras. With `streaming`, each frame whose predecessor in
-    the list is the previous frame of its scene gets that frame's tokens as its past."""
+    the list is the previous frame of its scene gets that frame's tokens as its past. With
+    `drop`, frame k is scored without camera k mod V, which runs missing (`blank`) or seen
+    (the full-rig figure on the same cameras)."""
     model.eval()
     rel, d1, n = 0.0, 0.0, 0
     prev = None  # (frame, tokens)
-    for f in frames:
-        b = make_batch(f)
+    for k, f in enumerate(frames):
         idx = np.arange(len(f["images"]))
+        gone = k % len(idx) if drop else None
+        b = make_batch(f, idx=idx, drop=gone if blank else None)
         past = None
         if streaming and prev is not None and prev[0]["scene"] == f["scene"] >= 0 \
                 and prev[0]["images"].shape == f["images"].shape:
-            four, motion, valid, _ = streaming_inputs(prev[0], f, idx, None)
+            four, motion, valid, _ = streaming_inputs(prev[0], f, idx, gone if blank else None)
             past = (prev[1], four, motion, valid)
-        logd, _, cache = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past)
+        logd, _, cache = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past,
+                                           camera_valid(model, b))
         depth = torch.exp(torch.clamp(logd, math.log(M.DEPTH_MIN), math.log(M.DEPTH_MAX)))
         prev = (f, cache)
         for v in range(depth.shape[0]):
+            if v == gone:
+                continue
             g = b["gt"][v, 0]
             m = (g > 0.1) & (g <= cap)
             if m.sum() == 0:
@@ -300,6 +315,19 @@ def quick_eval(model, frames, cap=80.0, streaming=False):
             n += 1
     model.train()
     return rel / max(n, 1), d1 / max(n, 1)
+
+
+def eval_line(ema, val, args, what="eval"):
+    rel, d1 = quick_eval(ema, val)
+    msg = f"  {what} (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}"
+    if args.streaming:
+        srel, sd1 = quick_eval(ema, val, streaming=True)
+        msg += f" | streaming AbsRel {srel:.4f} d1 {sd1:.4f}"
+    if args.drop_camera_p > 0:
+        same = quick_eval(ema, val, streaming=args.streaming, drop=True, blank=False)[0]
+        gone = quick_eval(ema, val, streaming=args.streaming, drop=True)[0]
+        msg += f" | one camera missing AbsRel {gone:.4f} vs {same:.4f} full rig (x{gone / same:.3f})"
+    return msg
 
 
 def lr_at(frac, peak, warmup, floor=0.02):
@@ -336,6 +364,9 @@ def main():
     ap.add_argument("--tc-weight", type=float, default=0.1, help="streaming: temporal consistency weight")
     ap.add_argument("--drop-camera-p", type=float, default=0.0,
                     help="share of steps with one camera blanked as a missing camera")
+    ap.add_argument("--camera-mask", action="store_true",
+                    help="the network with the camera_valid input (missing cameras masked out of "
+                         "cross-view and global attention); pair with --drop-camera-p")
     ap.add_argument("--state", default=None,
                     help="training state (weights, EMA, optimizer, step, elapsed time), saved every "
                          "--state-every minutes and at the end; resumed from when it exists")
@@ -369,7 +400,7 @@ def main():
     log(f"train frames {len(frames)} ({ncams} images, {sum(1 for p in pasts if p)} with a past) from "
         f"{args.train}; val frames {len(val)}; loaded in {time.time() - t0:.0f} s")
 
-    model = M.Full(streaming=args.streaming)
+    model = M.Full(streaming=args.streaming, camera_mask=args.camera_mask)
     if args.init:
         sd = torch.load(args.init, map_location="cpu")
         model.warm_start(sd["model"] if "model" in sd else sd)
@@ -465,24 +496,14 @@ def main():
                 f"{el / 60:.1f} min")
             acc = {}
         if val and (step + 1) % args.eval_every == 0:
-            rel, d1 = quick_eval(ema, val)
-            msg = f"  eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}"
-            if args.streaming:
-                srel, sd1 = quick_eval(ema, val, streaming=True)
-                msg += f" | streaming AbsRel {srel:.4f} d1 {sd1:.4f}"
-            log(msg)
+            log(eval_line(ema, val, args))
         if time.time() - last_state > args.state_every * 60:
             save_state(step + 1, time.time() - t_train)
             last_state = time.time()
     steps_done = step + 1 if step + 1 == args.steps else step
     save_state(steps_done, time.time() - t_train)
     if val:
-        rel, d1 = quick_eval(ema, val)
-        msg = f"  final eval (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}"
-        if args.streaming:
-            srel, sd1 = quick_eval(ema, val, streaming=True)
-            msg += f" | streaming AbsRel {srel:.4f} d1 {sd1:.4f}"
-        log(msg)
+        log(eval_line(ema, val, args, "final eval"))
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     torch.save({"model": ema.state_dict(), "steps": steps_done, "args": vars(args),
                 "streaming": args.streaming}, args.out)

@@ -318,3 +318,206 @@ fn frames_with_a_past_make_no_allocation_of_nexos_own() {
         }
     }
 }
+
+/// The tiny streaming network's inputs for `v` cameras, drawn from `seed`: images, erpe,
+/// anchors, anchor_mask, the four past inputs (a used past) and `camera_valid`.
+fn tiny_inputs(net: &nexo::model::Network, v: usize, seed: u64) -> Vec<Vec<f32>> {
+    let c = &net.contract;
+    let (h, w, n, ch, a, f) = (
+        c.height as usize,
+        c.width as usize,
+        c.tokens(),
+        c.channels,
+        c.anchors,
+        c.fourier_dim,
+    );
+    let mut rng = nexo::rng::Rng::new(seed);
+    let mut draw = |len: usize, lo: f64, hi: f64| -> Vec<f32> {
+        (0..len).map(|_| rng.range(lo, hi) as f32).collect()
+    };
+    let mut anchors = draw(v * a * 3, 0.0, 1.0);
+    anchors
+        .iter_mut()
+        .skip(2)
+        .step_by(3)
+        .for_each(|d| *d *= 40.0);
+    vec![
+        draw(v * 3 * h * w, -2.0, 2.0),
+        draw(v * n * ch, -1.0, 1.0),
+        anchors,
+        vec![1.0; v * a],
+        draw(v * n * ch, -1.0, 1.0),
+        draw(v * n * f, -1.0, 1.0),
+        vec![0.5, 0.0, 0.0, 0.1],
+        vec![1.0; v],
+        vec![1.0; v],
+    ]
+}
+
+fn run_tiny(
+    plan: &mut nexo::model::NetworkPlan,
+    net: &nexo::model::Network,
+    x: &[Vec<f32>],
+) -> Vec<f32> {
+    use tract_onnx::prelude::*;
+    let c = &net.contract;
+    let v = x[8].len();
+    let (h, w, n, ch, a, f) = (
+        c.height as usize,
+        c.width as usize,
+        c.tokens(),
+        c.channels,
+        c.anchors,
+        c.fourier_dim,
+    );
+    let shapes: [Vec<usize>; 9] = [
+        vec![v, 3, h, w],
+        vec![v, n, ch],
+        vec![v, a, 3],
+        vec![v, a],
+        vec![v, n, ch],
+        vec![v, n, f],
+        vec![1, 4],
+        vec![v],
+        vec![v],
+    ];
+    let inputs: TVec<TValue> = x
+        .iter()
+        .zip(&shapes)
+        .map(|(d, s)| Tensor::from_shape(s, d).unwrap().into())
+        .collect();
+    let out = plan.state.run(inputs).unwrap();
+    out[0]
+        .try_as_plain_ram()
+        .unwrap()
+        .as_slice::<f32>()
+        .unwrap()
+        .to_vec()
+}
+
+#[test]
+fn a_masked_camera_never_reaches_the_other_cameras() {
+    let bytes = std::fs::read(format!("{TINY}/nexo-tiny-stream.onnx")).unwrap();
+    let net = nexo::model::Network::decode("nexo-tiny-stream.onnx", &bytes).unwrap();
+    assert!(net.contract.camera_mask && net.contract.streaming);
+    let v = 4;
+    let plane = (net.contract.width * net.contract.height) as usize;
+    let mut plan = net.plan(v, 1, None).unwrap();
+    let mut x = tiny_inputs(&net, v, 11);
+    x[8][2] = 0.0; // camera 2 masked
+    let a = run_tiny(&mut plan, &net, &x);
+    // Anything in camera 2's inputs: its image, ERPE, anchors and past tokens redrawn.
+    let y = tiny_inputs(&net, v, 12);
+    let mut z = x.clone();
+    for (k, per) in [
+        (0, z[0].len() / v),
+        (1, z[1].len() / v),
+        (2, z[2].len() / v),
+        (4, z[4].len() / v),
+    ] {
+        z[k][2 * per..3 * per].copy_from_slice(&y[k][2 * per..3 * per]);
+    }
+    let b = run_tiny(&mut plan, &net, &z);
+    let others = |d: &[f32]| -> Vec<u32> {
+        (0..v)
+            .filter(|&c| c != 2)
+            .flat_map(|c| {
+                d[c * plane..(c + 1) * plane]
+                    .iter()
+                    .map(|x| x.to_bits())
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    };
+    assert_eq!(
+        others(&a),
+        others(&b),
+        "a masked camera's inputs reached another camera"
+    );
+    // Unmasked, the same change does reach them (the check above can fail).
+    z[8][2] = 1.0;
+    let c = run_tiny(&mut plan, &net, &z);
+    x[8][2] = 1.0;
+    let d = run_tiny(&mut plan, &net, &x);
+    assert_ne!(others(&c), others(&d));
+}
+
+#[test]
+fn the_runtime_masks_a_missing_camera_in_camera_valid() {
+    let rig = rig();
+    let fs = frames(&rig);
+    let mut rt = runtime(&rig, RuntimeConfig::default());
+    assert!(rt.info().camera_mask);
+    let slot_of_2 = nexo::runtime::ring_order(&rig)
+        .iter()
+        .position(|&c| c == 2)
+        .unwrap();
+    for missing in [vec![], vec![2]] {
+        let cams = nexo::runtime::rgb_views(&fs[0].images, &rig, &missing);
+        let view = FrameView {
+            cameras: &cams,
+            lidar: &fs[0].lidar,
+            lidar_stride: 5,
+            timestamp_us: fs[0].timestamp_us,
+            ego_pose: Some(fs[0].ego_pose),
+        };
+        let mut depth = vec![0f32; rt.output_len()];
+        rt.infer(
+            &view,
+            DepthOut {
+                depth: &mut depth,
+                confidence: None,
+                native_depth: None,
+            },
+        )
+        .unwrap();
+        let inputs = rt.network_inputs();
+        let (_, cv) = inputs.iter().find(|(n, _)| *n == "camera_valid").unwrap();
+        let cv = cv.try_as_plain_ram().unwrap();
+        let cv = cv.as_slice::<f32>().unwrap();
+        for (slot, x) in cv.iter().enumerate() {
+            let want = if slot == slot_of_2 && !missing.is_empty() {
+                0.0
+            } else {
+                1.0
+            };
+            assert_eq!(*x, want, "slot {slot} with cameras {missing:?} missing");
+        }
+    }
+}
+
+#[test]
+fn a_format_version_that_disagrees_with_the_inputs_is_refused() {
+    use nexo::model::Network;
+    use tract_onnx::prelude::Framework;
+    let relabel = |path: &str, format: &str| {
+        let bytes = std::fs::read(path).unwrap();
+        let mut proto = tract_onnx::onnx()
+            .proto_model_for_read(&mut bytes.as_slice())
+            .unwrap();
+        for p in proto.metadata_props.iter_mut() {
+            if p.key == "nexo.format" {
+                p.value = format.into();
+            }
+        }
+        Network::from_proto(path, proto)
+    };
+    let tiny = format!("{TINY}/nexo-tiny-stream.onnx");
+    assert!(relabel(&tiny, "nexo-small-stream/2").is_ok());
+    // Version 1 has no camera_valid input; the file does.
+    let e = relabel(&tiny, "nexo-small-stream/1").err().unwrap();
+    assert!(matches!(e, nexo::Error::Contract { .. }), "{e}");
+    assert!(e.to_string().contains("camera_valid"), "{e}");
+    // The shipped single-frame network (version 1) labelled version 2: no camera_valid.
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/models/nexo-small.onnx");
+    assert!(
+        !relabel(shipped, "nexo-small/1")
+            .unwrap()
+            .contract
+            .camera_mask
+    );
+    let e = relabel(shipped, "nexo-small/2").err().unwrap();
+    assert!(e.to_string().contains("camera_valid"), "{e}");
+    let e = relabel(shipped, "nexo-small/3").err().unwrap();
+    assert!(e.to_string().contains("nexo.format"), "{e}");
+}

@@ -21,6 +21,13 @@ camera v had at the previous frame. Extra inputs and one extra output:
   -> tokens    [V, 180, 64]  to cache for the next frame: the tokens after block CACHE_AFTER
                              (they never depend on the past, so a stream cannot drift)
 
+A network with the camera mask (`camera_mask=True`; formats nexo-small/2 and
+nexo-small-stream/2) has one more input, last:
+  camera_valid [V]           1 for a camera seen in this frame, 0 for a missing one (or a
+                             frozen one the runtime masks): cross-view and global attention
+                             get a key bias of -1e4 on its tokens, so no other camera reads
+                             them. All ones is exactly the network without the mask.
+
 Export-friendly by construction: reshapes use -1 for the camera axis (V stays symbolic),
 attention is MatMul -> Softmax -> MatMul, bilinear sampling of the token map at the anchors
 is a MatMul with tent weights (no GridSample), the head upsamples with ConvTranspose and
@@ -97,7 +104,7 @@ class Attention(nn.Module):
         self.proj = nn.Linear(c, c)
         self.scale = 1.0 / math.sqrt(self.d)
 
-    def forward(self, x, mode):
+    def forward(self, x, mode, key_bias=None):
         c, h, d = self.c, self.h, self.d
         qkv = self.qkv(x)  # [V, N, 3C]
         q = qkv[..., :c] * self.scale
@@ -122,7 +129,10 @@ class Attention(nn.Module):
             q = q.reshape(-1, lq, h, d).transpose(1, 2)       # [B, h, Lq, d]
             k = k.reshape(-1, lk, h, d).permute(0, 2, 3, 1)   # [B, h, d, Lk]
             v = v.reshape(-1, lk, h, d).transpose(1, 2)       # [B, h, Lk, d]
-        a = torch.softmax(torch.matmul(q, k), dim=-1)
+        s = torch.matmul(q, k)
+        if key_bias is not None and mode != "local":
+            s = s + key_bias[mode]
+        a = torch.softmax(s, dim=-1)
         o = torch.matmul(a, v).transpose(1, 2).reshape(-1, N_TOK, c)  # back to [V, N, C]
         return self.proj(o)
 
@@ -136,9 +146,20 @@ class Block(nn.Module):
         self.norm2 = nn.LayerNorm(c)
         self.mlp = nn.Sequential(nn.Linear(c, mlp_ratio * c), nn.GELU(), nn.Linear(mlp_ratio * c, c))
 
-    def forward(self, x):
-        x = x + self.attn(self.norm1(x), self.mode)
+    def forward(self, x, key_bias=None):
+        x = x + self.attn(self.norm1(x), self.mode, key_bias)
         return x + self.mlp(self.norm2(x))
+
+
+def camera_key_bias(camera_valid):
+    """Key biases of cross-view and global attention from camera_valid [V]: 0 on the
+    tokens of a valid camera, -1e4 on those of a masked one (finite, as the SMA mask, so a
+    query with every key masked still has a defined softmax)."""
+    tok = (camera_valid.reshape(-1, 1) - 1.0) * 1e4 * torch.ones(1, N_TOK)  # [V, N]
+    return {
+        "cross": _ring_neighbours(tok).reshape(-1, 1, 1, 3 * N_TOK),  # [V, 1, 1, 3N]
+        "global": tok.reshape(1, 1, 1, -1),  # [1, 1, 1, V*N]
+    }
 
 
 class SMA(nn.Module):
@@ -358,9 +379,10 @@ class DepthHead(nn.Module):
 
 
 class SurroundNexoSmall(nn.Module):
-    def __init__(self, streaming=False):
+    def __init__(self, streaming=False, camera_mask=False):
         super().__init__()
         self.streaming = streaming
+        self.camera_mask = camera_mask
         self.stem1 = conv(3, 16, 3, 2, 1)
         self.stem2 = conv(16, 32, 3, 2, 1)
         self.patch = conv(32, WIDTH, 4, 4)
@@ -385,10 +407,12 @@ class SurroundNexoSmall(nn.Module):
             nn.init.trunc_normal_(m.weight, std=0.02)
             nn.init.zeros_(m.bias)
 
-    def forward_raw(self, images, erpe, anchors, anchor_mask, past=None):
+    def forward_raw(self, images, erpe, anchors, anchor_mask, past=None, camera_valid=None):
         """-> log-depth [V,1,H,W] (before clamping), confidence logit [V,1,H,W] and the
         tokens to cache. `past` = (past_tokens, past_fourier, past_motion, past_valid) or
-        None (a reset: no cross-frame update at all)."""
+        None (a reset: no cross-frame update at all). `camera_valid` [V] or None (every
+        camera's tokens visible to the others)."""
+        key_bias = None if camera_valid is None else camera_key_bias(camera_valid)
         s2 = F.relu(self.stem1(images))   # [V, 16, 80, 144]
         s4 = F.relu(self.stem2(s2))       # [V, 32, 40, 72]
         x = self.patch(s4).reshape(-1, WIDTH, N_TOK).transpose(1, 2)  # [V, N, C]
@@ -403,7 +427,7 @@ class SurroundNexoSmall(nn.Module):
         for i, blk in enumerate(self.blocks):
             if i in SMA_BLOCKS:
                 x = x + self.sma[str(i)](x, anchors, anchor_mask)
-            x = blk(x)
+            x = blk(x, key_bias)
             if i == CACHE_AFTER:
                 cache = x
             if kv_past is not None and i in CROSS_FRAME_AFTER:
@@ -415,10 +439,14 @@ class SurroundNexoSmall(nn.Module):
         # log-depth = log 10 + upsampled anchor prior + the head's residual
         return out[:, 0:1] + self.prior.upsample4(pf[:, 0:1]) + self.log_d0, out[:, 1:2], cache
 
-    def forward(self, images, erpe, anchors, anchor_mask, past_tokens=None, past_fourier=None,
-                past_motion=None, past_valid=None):
-        past = None if past_tokens is None else (past_tokens, past_fourier, past_motion, past_valid)
-        logd, c, cache = self.forward_raw(images, erpe, anchors, anchor_mask, past)
+    def forward(self, images, erpe, anchors, anchor_mask, *rest):
+        """The exported signature: the past inputs follow for a streaming network, then
+        camera_valid for a network with the camera mask."""
+        rest = list(rest)
+        with_mask = self.camera_mask and len(rest) == (5 if self.streaming else 1)
+        camera_valid = rest.pop() if with_mask else None
+        past = tuple(rest) if rest and rest[0] is not None else None
+        logd, c, cache = self.forward_raw(images, erpe, anchors, anchor_mask, past, camera_valid)
         depth = torch.exp(torch.clamp(logd, math.log(DEPTH_MIN), math.log(DEPTH_MAX)))
         conf = 1.0 + torch.exp(torch.clamp(c, -10.0, 10.0))
         if self.streaming:
@@ -429,10 +457,10 @@ class SurroundNexoSmall(nn.Module):
 class Full(nn.Module):
     """ERPE MLP + network, for training (fourier features in, depth out)."""
 
-    def __init__(self, streaming=False):
+    def __init__(self, streaming=False, camera_mask=False):
         super().__init__()
         self.erpe = ErpeMLP()
-        self.net = SurroundNexoSmall(streaming)
+        self.net = SurroundNexoSmall(streaming, camera_mask)
 
     def warm_start(self, state):
         """Loads a single-frame checkpoint into a streaming model: every shared weight, the
@@ -443,8 +471,8 @@ class Full(nn.Module):
         if self.net.streaming and any(k.startswith("net.past_enc.ray.") for k in missing):
             self.net.past_enc.ray.load_state_dict(self.erpe.state_dict())
 
-    def forward_raw(self, images, fourier, anchors, mask, past=None):
-        return self.net.forward_raw(images, self.erpe(fourier), anchors, mask, past)
+    def forward_raw(self, images, fourier, anchors, mask, past=None, camera_valid=None):
+        return self.net.forward_raw(images, self.erpe(fourier), anchors, mask, past, camera_valid)
 
-    def forward(self, images, fourier, anchors, mask, *past):
-        return self.net(images, self.erpe(fourier), anchors, mask, *past)
+    def forward(self, images, fourier, anchors, mask, *rest):
+        return self.net(images, self.erpe(fourier), anchors, mask, *rest)

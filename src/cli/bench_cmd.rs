@@ -488,6 +488,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         // timed ones unless --no-temporal).
         "streaming": info.streaming,
         "past_bytes": info.past_bytes,
+        "camera_mask": info.camera_mask,
         "stream_frames_with_past": rt.stream_counters().get(nexo::StreamStatus::Past),
         "tract_x86_kind": std::env::var("TRACT_X86_KIND").unwrap_or_else(|_| "auto".into()),
         "pool_reserved_mib": info.pool_reserved >> 20,

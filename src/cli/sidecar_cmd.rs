@@ -37,6 +37,10 @@ pub struct SidecarArgs {
     /// Prefaulted pool (MiB).
     #[arg(long, default_value_t = 512)]
     pool_mib: usize,
+    /// Cores to pin the runtime's threads to, comma-separated (the first: the sidecar's
+    /// inference thread).
+    #[arg(long, value_delimiter = ',')]
+    pin: Vec<usize>,
 }
 
 pub fn run_sidecar(a: SidecarArgs) -> Result<(), String> {
@@ -46,6 +50,7 @@ pub fn run_sidecar(a: SidecarArgs) -> Result<(), String> {
         threads: a.threads,
         native_output: false,
         pool_bytes: a.pool_mib << 20,
+        pin: a.pin.clone(),
         ..Default::default()
     };
     let rt = Runtime::new(&ModelSource::parse(&a.model), &rig, cfg).map_err(|e| e.to_string())?;
@@ -102,10 +107,61 @@ pub struct PublishArgs {
     /// turned 1° to the left, alternating); 0 = never.
     #[arg(long, default_value_t = 0)]
     pub swap_every: u64,
+    /// Every k frames, one camera is marked missing (a different one each time); 0 = never.
+    #[arg(long, default_value_t = 0)]
+    pub missing_every: u64,
+    /// Every k frames, the frame carries no LiDAR points; 0 = never.
+    #[arg(long, default_value_t = 0)]
+    pub lidar_drop_every: u64,
+    /// Index of this publisher's first frame in a longer run: the fault schedules
+    /// (`--*-every`) count from it, so a run of several publishers keeps one schedule.
+    #[arg(long, default_value_t = 0)]
+    pub first_index: u64,
+    /// Print a line per frame sent (`S <sequence> <index>`) and per answer (`A <sequence>
+    /// <depth status> <capture → received µs>`), so a supervisor that kills this process
+    /// can account for every frame up to the kill.
+    #[arg(long)]
+    pub trace: bool,
+}
+
+/// The fault schedules of `nexo publish`, by frame index: which faults frame `i` carries.
+/// Offsets keep faults of different kinds on different frames where the periods allow.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FaultSchedule {
+    pub swap_every: u64,
+    pub malformed_every: u64,
+    pub missing_every: u64,
+    pub lidar_drop_every: u64,
+}
+
+impl FaultSchedule {
+    fn hits(every: u64, i: u64, offset: u64) -> bool {
+        every > 0 && i % every == offset % every
+    }
+    /// A new calibration is sent just before frame `i`.
+    pub fn swap(&self, i: u64) -> bool {
+        i > 0 && Self::hits(self.swap_every, i, 0)
+    }
+    pub fn malformed(&self, i: u64) -> bool {
+        Self::hits(
+            self.malformed_every,
+            i,
+            self.malformed_every.saturating_sub(1),
+        )
+    }
+    /// The camera marked missing in frame `i`, if any.
+    pub fn missing(&self, i: u64, cameras: usize) -> Option<usize> {
+        (Self::hits(self.missing_every, i, self.missing_every / 2) && cameras > 0)
+            .then(|| (i / self.missing_every) as usize % cameras)
+    }
+    pub fn lidar_drop(&self, i: u64) -> bool {
+        Self::hits(self.lidar_drop_every, i, self.lidar_drop_every / 4 + 1)
+    }
 }
 
 #[derive(Default)]
 struct Tally {
+    trace: bool,
     sent: u64,
     swaps: u64,
     ok: u64,
@@ -123,6 +179,26 @@ fn pct(v: &mut [f64], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
+/// Whether every camera the sidecar flagged (missing, or frozen and masked) came back as
+/// NaN depth with confidence 0, and every other camera as finite depth.
+fn masked_cameras_blank(d: &nexo::ipc::client::DepthSample) -> bool {
+    let h = d.header();
+    let v = h.camera_count as usize;
+    let (depth, conf) = (d.depth(), d.confidence());
+    let per = (h.width * h.height) as usize;
+    if v == 0 || v > h.camera_status.len() || depth.len() < v * per || conf.len() < v * per {
+        return h.status != nexo_depth_status::Ok as u32;
+    }
+    (0..v).all(|c| {
+        let (dc, cc) = (&depth[c * per..][..per], &conf[c * per..][..per]);
+        if matches!(h.camera_status[c], 1 | 3) {
+            dc.iter().all(|x| x.is_nan()) && cc.iter().all(|x| *x == 0.0)
+        } else {
+            dc.iter().all(|x| x.is_finite())
+        }
+    })
+}
+
 /// Takes one depth sample if there is one within `wait`: `Some(its sequence)`.
 fn take_depth(
     client: &mut Client,
@@ -134,6 +210,16 @@ fn take_depth(
         Some(d) => {
             let h = *d.header();
             let now = now_us();
+            if t.trace {
+                println!(
+                    "A {} {} {} {} {}",
+                    h.sequence,
+                    h.status,
+                    now.saturating_sub(h.capture_us),
+                    h.cameras_masked,
+                    u8::from(masked_cameras_blank(&d))
+                );
+            }
             if h.status == nexo_depth_status::Ok as u32 {
                 t.ok += 1;
                 t.transport_us
@@ -194,14 +280,30 @@ pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
     let mut client = Client::open(&service, &rig, 60_000, 5).map_err(|e| e.to_string())?;
     let frames = native_frames(&rig, 5, 2, (288, 160));
     let period = Duration::from_secs_f64(1.0 / a.hz.max(0.01));
-    let mut t = Tally::default();
+    let mut t = Tally {
+        trace: a.trace,
+        ..Default::default()
+    };
     let start = Instant::now();
     let mut last_live = Instant::now();
     let turned = yawed(&rig, 1.0);
-    for i in 0..a.frames {
-        if a.swap_every > 0 && i > 0 && i % a.swap_every == 0 {
+    let faults = FaultSchedule {
+        swap_every: a.swap_every,
+        malformed_every: a.malformed_every,
+        missing_every: a.missing_every,
+        lidar_drop_every: a.lidar_drop_every,
+    };
+    for k in 0..a.frames {
+        let i = a.first_index + k;
+        if faults.swap(i) {
             t.swaps += 1;
-            let next = if t.swaps % 2 == 1 { &turned } else { &rig };
+            // Alternating by the swap's place in the run, not in this process: a new
+            // publisher continues the sequence of calibrations.
+            let next = if (i / a.swap_every) % 2 == 1 {
+                &turned
+            } else {
+                &rig
+            };
             client.send_calibration(next).map_err(|e| e.to_string())?;
         }
         let f = &frames[(i % 2) as usize];
@@ -209,15 +311,28 @@ pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
         for (c, img) in f.images.iter().enumerate() {
             loan.image_mut(c).copy_from_slice(img);
         }
-        let n = (f.lidar.len() / 5).min(60_000);
+        let n = if faults.lidar_drop(i) {
+            0
+        } else {
+            (f.lidar.len() / 5).min(60_000)
+        };
         loan.lidar_mut()[..n * 5].copy_from_slice(&f.lidar[..n * 5]);
-        if a.malformed_every > 0 && (i + 1) % a.malformed_every == 0 {
+        if let Some(c) = faults.missing(i, rig.len()) {
+            loan.mark_missing(c);
+        }
+        if faults.malformed(i) {
             loan.header_mut().lidar_offset = u64::MAX / 2; // does not fit the slice
+        }
+        if a.trace {
+            println!("P {i}");
         }
         let seq = client
             .publish(loan, now_us(), n)
             .map_err(|e| e.to_string())?;
         t.sent += 1;
+        if a.trace {
+            println!("S {seq} {i}");
+        }
         if a.lockstep {
             let give_up = Instant::now() + Duration::from_secs(10);
             while Instant::now() < give_up {
@@ -227,7 +342,7 @@ pub fn run_publish(a: PublishArgs) -> Result<serde_json::Value, String> {
             }
             continue;
         }
-        let due = start + period * (i as u32 + 1);
+        let due = start + period * (k as u32 + 1);
         while !a.no_receive && Instant::now() < due {
             let left = due.saturating_duration_since(Instant::now());
             take_depth(
@@ -384,6 +499,10 @@ pub fn run_demo(a: DemoArgs) -> Result<(), String> {
         live: !a.json,
         lockstep: false,
         swap_every: 0,
+        missing_every: 0,
+        lidar_drop_every: 0,
+        first_index: 0,
+        trace: false,
     });
     let stats = sidecar.stop();
     let mut r = r?;

@@ -21,7 +21,7 @@ pub mod signals;
 
 pub use clock::now_us;
 pub use layout::*;
-pub use services::{ServiceNames, Svc};
+pub use services::{clean_dead_nodes, ServiceNames, Svc};
 
 /// Event ids on `frames.wake`.
 pub(crate) const EVENT_FRAME: usize = 1;

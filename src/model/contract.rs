@@ -15,6 +15,11 @@
 //! (the previous ego origin in the current ego frame, metres, and the time since it,
 //! seconds), `past_valid` [V] (1 where a camera's past may be used) — and one more output,
 //! `tokens` [V,N,C], to cache for the next frame.
+//!
+//! Format version 2 of either (`nexo-small/2`, `nexo-small-stream/2`) adds the camera mask:
+//! one more input, last, `camera_valid` [V] — 1 for a camera seen in the frame, 0 for one
+//! missing (or frozen and masked), whose tokens cross-view and global attention then
+//! ignore.
 
 use std::collections::HashMap;
 
@@ -83,8 +88,10 @@ pub struct ModelContract {
     pub precision: Precision,
     /// `nexo.depth_quantity` (`z` when absent: the models before lens support).
     pub depth_quantity: DepthQuantity,
-    /// A streaming network (`nexo-small-stream/1`): past inputs and a `tokens` output.
+    /// A streaming network (`nexo-small-stream/*`): past inputs and a `tokens` output.
     pub streaming: bool,
+    /// Format version 2: a `camera_valid` [V] input masks missing cameras' tokens.
+    pub camera_mask: bool,
 }
 
 impl ModelContract {
@@ -248,13 +255,15 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
         Ok(xs)
     };
     let format = get("nexo.format")?;
-    let streaming = match format.as_str() {
-        "nexo-small/1" => false,
-        "nexo-small-stream/1" => true,
+    let (streaming, camera_mask) = match format.as_str() {
+        "nexo-small/1" => (false, false),
+        "nexo-small/2" => (false, true),
+        "nexo-small-stream/1" => (true, false),
+        "nexo-small-stream/2" => (true, true),
         _ => {
             return Err(bad(format!(
-                "metadata `nexo.format` is {format:?}, expected \"nexo-small/1\" or \
-                 \"nexo-small-stream/1\""
+                "metadata `nexo.format` is {format:?}, expected \"nexo-small/1\", \
+                 \"nexo-small/2\", \"nexo-small-stream/1\" or \"nexo-small-stream/2\""
             )))
         }
     };
@@ -302,6 +311,7 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
             }
         },
         streaming,
+        camera_mask,
     };
     if c.fourier_dim != crate::erpe::FOURIER_DIM {
         return Err(bad(format!(
@@ -345,6 +355,9 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
             ("past_valid", vec![None]),
         ]);
         outputs.push(("tokens", vec![None, Some(n), Some(ch)]));
+    }
+    if camera_mask {
+        inputs.push(("camera_valid", vec![None]));
     }
     expect_ios(path, "inputs", &ios(&g.input, &init), &inputs)?;
     expect_ios(path, "outputs", &ios(&g.output, &[]), &outputs)?;

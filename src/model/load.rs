@@ -225,6 +225,9 @@ impl Network {
         if c.streaming {
             facts.extend([vec![v, n, ch], vec![v, n, f], vec![1, 4], vec![v]]);
         }
+        if c.camera_mask {
+            facts.push(vec![v]);
+        }
         for (i, shape) in facts.iter().enumerate() {
             model
                 .set_input_fact(i, f32::fact(shape.to_vec()).into())

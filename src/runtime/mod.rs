@@ -78,6 +78,9 @@ pub struct RuntimeInfo {
     /// start-up (0 for a single-frame network).
     pub streaming: bool,
     pub past_bytes: usize,
+    /// The network takes `camera_valid`: a missing camera's tokens are masked out of
+    /// cross-view and global attention (without it, only its image and anchors are blank).
+    pub camera_mask: bool,
 }
 
 /// SurroundNEXO on tract for one rig layout.
@@ -94,6 +97,8 @@ pub struct Runtime {
     images: Arc<Tensor>,
     anchors: Arc<Tensor>,
     mask: Arc<Tensor>,
+    /// `camera_valid` [V] (slot order) of a network with the camera mask.
+    camera_valid: Option<Arc<Tensor>>,
     /// Per rig camera (sizes are fixed by the layout).
     resamplers: Vec<ImageResampler>,
     upsamplers: Vec<MapResampler>,
@@ -302,6 +307,7 @@ impl Runtime {
             pin: config.pin.clone(),
             prepare_ms: 0.0,
             streaming: contract.streaming,
+            camera_mask: contract.camera_mask,
             // Cached tokens (the previous output, held) + the zero tokens of a reset +
             // past_fourier + past_motion + past_valid, f32.
             past_bytes: if contract.streaming {
@@ -334,6 +340,11 @@ impl Runtime {
         } else {
             None
         };
+        let camera_valid = if contract.camera_mask {
+            Some(zeros(&[v])?)
+        } else {
+            None
+        };
         let mut rt = Runtime {
             stream,
             contract,
@@ -344,6 +355,7 @@ impl Runtime {
             images: zeros(&[v, 3, h, w])?,
             anchors: zeros(&[v, a, 3])?,
             mask: zeros(&[v, a])?,
+            camera_valid,
             resamplers,
             upsamplers,
             sequence: 0,
@@ -481,6 +493,9 @@ impl Runtime {
         if let (Some(s), Some(d)) = (&self.stream, &self.last_decision) {
             let names = ["past_tokens", "past_fourier", "past_motion", "past_valid"];
             v.extend(names.into_iter().zip(s.inputs(d)));
+        }
+        if let Some(c) = &self.camera_valid {
+            v.push(("camera_valid", c.clone()));
         }
         v
     }
@@ -685,6 +700,13 @@ impl Runtime {
         for (slot, &cam) in self.calib.order.iter().enumerate() {
             present[slot] = !status[cam].masked();
         }
+        if let Some(c) = &mut self.camera_valid {
+            with_slice_mut(writable(c)?, |cv| {
+                cv.iter_mut()
+                    .zip(&present)
+                    .for_each(|(x, p)| *x = if *p { 1.0 } else { 0.0 })
+            })?;
+        }
         let set = self
             .calib
             .projector
@@ -730,6 +752,7 @@ impl Runtime {
             TValue::from_const(self.anchors.clone()),
             TValue::from_const(self.mask.clone()),
         );
+        let cam_valid = self.camera_valid.clone().map(TValue::from_const);
         let workers = &self.workers;
         let erpe = match self.calib.baked {
             Some(_) => None,
@@ -747,6 +770,7 @@ impl Runtime {
                     if let Some(p) = past {
                         inputs.extend(p);
                     }
+                    inputs.extend(cam_valid);
                     plan.state.run(inputs)
                 })
             }),
