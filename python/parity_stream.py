@@ -10,7 +10,9 @@ Inputs: the first 2 ring-adjacent cameras of frames 0 and 1 of a held-out 10 Hz 
 (past_valid 0); its `tokens` output is frame 1's past, with past_fourier / past_motion from
 the two frames' ego poses (`nexo_model.data.past_inputs`, the formula the runtime
 implements). Asserts max |Δdepth| <= 1e-3 m between torch and onnxruntime on both frames,
-and that the past changes frame 1's depth.
+and that the past changes frame 1's depth. A network with the camera mask (format version
+2) also runs frame 1 with camera 1 masked (camera_valid [1, 0], its past unused): checked
+against torch the same way and written as depth1_masked.
 """
 import argparse
 import json
@@ -64,27 +66,49 @@ def main():
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     models = pathlib.Path(args.models)
     net = ort.InferenceSession(str(models / "nexo-small-stream.onnx"), so, providers=["CPUExecutionProvider"])
+    masked = any(i.name == "camera_valid" for i in net.get_inputs())
     mlp = ort.InferenceSession(str(models / "erpe_mlp.onnx"), so, providers=["CPUExecutionProvider"])
     erpe0 = mlp.run(None, {"fourier": fo0})[0]
     erpe1 = mlp.run(None, {"fourier": fo1})[0]
     v, n, c = 2, M.N_TOK, M.WIDTH
     reset = dict(past_tokens=np.zeros((v, n, c), np.float32), past_fourier=np.zeros((v, n, 24), np.float32),
                  past_motion=np.zeros((1, 4), np.float32), past_valid=np.zeros(v, np.float32))
+    seen = dict(camera_valid=np.ones(v, np.float32)) if masked else {}
     x0, x1 = normalize_u8(im0), normalize_u8(im1)
-    d0, c0, tok0 = net.run(None, dict(images=x0, erpe=erpe0, anchors=a0, anchor_mask=m0, **reset))
+    d0, c0, tok0 = net.run(None, dict(images=x0, erpe=erpe0, anchors=a0, anchor_mask=m0, **reset, **seen))
     past = dict(past_tokens=tok0, past_fourier=past_fourier, past_motion=past_motion,
                 past_valid=np.ones(v, np.float32))
-    d1, c1, tok1 = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **past))
-    d1_reset = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **reset))[0]
+    d1, c1, tok1 = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **past, **seen))
+    d1_reset = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **reset, **seen))[0]
+    if masked:
+        # Camera 1 missing, as the runtime feeds it: blank image, no anchors, no past.
+        x1m, a1m, m1m = x1.copy(), a1.copy(), m1.copy()
+        x1m[1], a1m[1], m1m[1] = 0.0, 0.0, 0.0
+        past_m = dict(past, past_valid=np.array([1.0, 0.0], np.float32))
+        cv = np.array([1.0, 0.0], np.float32)
+        d1m = net.run(None, dict(images=x1m, erpe=erpe1, anchors=a1m, anchor_mask=m1m, **past_m,
+                                 camera_valid=cv))[0]
 
-    full = M.Full(streaming=True).eval()
+    full = M.Full(streaming=True, camera_mask=masked).eval()
     full.load_state_dict(torch.load(args.ckpt, map_location="cpu")["model"])
     T = torch.from_numpy
+    cam = (torch.ones(v),) if masked else ()
     with torch.no_grad():
-        td0, _, ttok0 = full(T(x0), T(fo0), T(a0), T(m0), *(T(reset[k]) for k in reset))
-        td1, _, _ = full(T(x1), T(fo1), T(a1), T(m1), ttok0, T(past_fourier), T(past_motion), torch.ones(v))
+        td0, _, ttok0 = full(T(x0), T(fo0), T(a0), T(m0), *(T(reset[k]) for k in reset), *cam)
+        td1, _, _ = full(T(x1), T(fo1), T(a1), T(m1), ttok0, T(past_fourier), T(past_motion), torch.ones(v),
+                         *cam)
+        if masked:
+            td1m = full(T(x1m), T(fo1), T(a1m), T(m1m), ttok0, T(past_fourier), T(past_motion),
+                        T(past_m["past_valid"]), T(cv))[0]
     e0 = float(np.abs(td0.numpy() - d0).max())
     e1 = float(np.abs(td1.numpy() - d1).max())
+    if masked:
+        em = float(np.abs(td1m.numpy() - d1m).max())
+        moved = float(np.abs(d1m[0] - d1[0]).max())
+        print(f"camera 1 masked: torch vs onnxruntime max|Δdepth| {em:.2e} m; camera 0's depth moves by up to "
+              f"{moved:.3f} m")
+        assert em <= 1e-3, em
+        assert moved > 1e-3, moved
     gain = float(np.abs(d1 - d1_reset).max())
     print(f"torch vs onnxruntime: frame 0 (reset) max|Δdepth| {e0:.2e} m, frame 1 (past) {e1:.2e} m; "
           f"the past moves frame 1's depth by up to {gain:.3f} m; motion {past_motion.tolist()}")
@@ -96,6 +120,8 @@ def main():
                       anchor_mask1=m1, erpe0=erpe0, erpe1=erpe1, tokens0=tok0, past_fourier=past_fourier,
                       past_motion=past_motion, depth0=d0, depth1=d1, world_to_ego0=w2e0, world_to_ego1=w2e1,
                       timestamps_us=np.array([recs[0]["timestamp_us"], recs[1]["timestamp_us"]], np.float64))
+        if masked:
+            arrays["depth1_masked"] = d1m
         for k, a in arrays.items():
             np.save(OUT / f"{k}.npy", a)
         total = sum(p.stat().st_size for p in OUT.glob("*.npy"))

@@ -73,8 +73,11 @@ fn tract_runs_two_consecutive_frames_like_onnxruntime() {
         net.contract.channels,
         net.contract.fourier_dim,
     );
+    // The shipped streaming network has the camera mask (format version 2).
+    assert!(net.contract.camera_mask);
     let mut plan = net.plan(2, 1, None).unwrap();
     let zeros = |shape: &[usize]| Tensor::zero::<f32>(shape).unwrap();
+    let pair = |a: f32, b: f32| -> TValue { Tensor::from_shape(&[2], &[a, b]).unwrap().into() };
     let out0 = plan
         .state
         .run(tvec![
@@ -86,6 +89,7 @@ fn tract_runs_two_consecutive_frames_like_onnxruntime() {
             zeros(&[2, n, f]).into(),
             zeros(&[1, 4]).into(),
             zeros(&[2]).into(),
+            pair(1.0, 1.0),
         ])
         .unwrap();
     let d0 = max_abs_diff(&plain(&out0[0]), &f32s("depth0").1);
@@ -100,12 +104,44 @@ fn tract_runs_two_consecutive_frames_like_onnxruntime() {
             out0[2].clone(),
             tensor("past_fourier").into(),
             tensor("past_motion").into(),
-            Tensor::from_shape(&[2], &[1f32, 1.0]).unwrap().into(),
+            pair(1.0, 1.0),
+            pair(1.0, 1.0),
         ])
         .unwrap();
     let d1 = max_abs_diff(&plain(&out1[0]), &f32s("depth1").1);
-    println!("tract vs onnxruntime: depth0 {d0:.2e} m, tokens0 {t0:.2e}, depth1 {d1:.2e} m");
+    // Frame 1 with camera 1 masked as the runtime feeds a missing camera: blank image, no
+    // anchors, no past, camera_valid 0.
+    let blank = |t: Tensor| -> TValue {
+        let mut t = t;
+        {
+            let mut view = t.try_as_plain_ram_mut().unwrap();
+            let s = view.as_slice_mut::<f32>().unwrap();
+            let half = s.len() / 2;
+            s[half..].fill(0.0);
+        }
+        t.into()
+    };
+    let out1m = plan
+        .state
+        .run(tvec![
+            blank(images(&net, "images1_u8")),
+            tensor("erpe1").into(),
+            blank(tensor("anchors1")),
+            blank(tensor("anchor_mask1")),
+            out0[2].clone(),
+            tensor("past_fourier").into(),
+            tensor("past_motion").into(),
+            pair(1.0, 0.0),
+            pair(1.0, 0.0),
+        ])
+        .unwrap();
+    let dm = max_abs_diff(&plain(&out1m[0]), &f32s("depth1_masked").1);
+    println!(
+        "tract vs onnxruntime: depth0 {d0:.2e} m, tokens0 {t0:.2e}, depth1 {d1:.2e} m, \
+         depth1 with camera 1 masked {dm:.2e} m"
+    );
     assert!(d0 <= 1e-3 && d1 <= 1e-3, "depth differs: {d0} / {d1} m");
+    assert!(dm <= 1e-3, "masked depth differs by {dm} m");
     assert!(t0 <= 1e-3, "tokens differ by {t0}");
 }
 
