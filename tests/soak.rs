@@ -78,6 +78,10 @@ fn fault_soak_accounts_for_every_frame() {
     let answered = at("/answered_depth") + at("/answered_dropped");
     assert_eq!(at("/unanswered"), 0, "{r}");
     assert_eq!(answered + at("/in_flight_at_kill"), sent, "{r}");
+    assert!(
+        at("/in_flight_answered_to_next_publisher") <= at("/in_flight_at_kill"),
+        "{r}"
+    );
     let acc = at("/sidecar_accounted");
     assert!(
         acc >= sent && acc <= sent + at("/killed_mid_publish"),

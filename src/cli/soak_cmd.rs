@@ -208,6 +208,9 @@ struct Count {
     unanswered: u64,
     late: [u64; 7],
     faulted: [u64; 4], // malformed, missing camera, LiDAR dropped, calibration swap
+    /// Answers that reached the next publisher for a frame its killed predecessor left in
+    /// flight (counted there, not as this publisher's).
+    answers_to_killed: u64,
     /// Depth answers to frames with a camera missing that flagged exactly that one camera.
     missing_flagged: u64,
     /// Depth answers whose flagged cameras disagree with what was sent, or whose flagged
@@ -289,6 +292,12 @@ fn run_publisher(
                 let [seq, status, e2e_us, masked, blank] = v[..] else {
                     continue;
                 };
+                if !index_of.contains_key(&seq) {
+                    // The answer to a frame a killed publisher left in flight: the sidecar
+                    // finished it and its depth sample reached this publisher's subscriber.
+                    c.answers_to_killed += 1;
+                    continue;
+                }
                 answered += 1;
                 if status == 0 {
                     let i = index_of.get(&seq).copied().unwrap_or(u64::MAX);
@@ -375,6 +384,7 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
         unanswered: 0,
         late: [0; 7],
         faulted: [0; 4],
+        answers_to_killed: 0,
         missing_flagged: 0,
         mask_errors: 0,
         e2e: hist(),
@@ -496,6 +506,7 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
         "answers": status,
         "unanswered": c.unanswered,
         "in_flight_at_kill": c.in_flight_at_kill,
+        "in_flight_answered_to_next_publisher": c.answers_to_killed,
         "killed_mid_publish": c.killed_mid_publish,
         "sidecar_accounted": sc_accounted,
         "calibration_swaps_sent": c.faulted[3],
