@@ -321,16 +321,21 @@ fn frames_with_a_past_make_no_allocation_of_nexos_own() {
 
 /// The tiny streaming network's inputs for `v` cameras, drawn from `seed`: images, erpe,
 /// anchors, anchor_mask, the four past inputs (a used past) and `camera_valid`.
-fn tiny_inputs(net: &nexo::model::Network, v: usize, seed: u64) -> Vec<Vec<f32>> {
+/// (H, W, N, C, A, F) of a network's contract.
+fn dims(net: &nexo::model::Network) -> (usize, usize, usize, usize, usize, usize) {
     let c = &net.contract;
-    let (h, w, n, ch, a, f) = (
+    (
         c.height as usize,
         c.width as usize,
         c.tokens(),
         c.channels,
         c.anchors,
         c.fourier_dim,
-    );
+    )
+}
+
+fn tiny_inputs(net: &nexo::model::Network, v: usize, seed: u64) -> Vec<Vec<f32>> {
+    let (h, w, n, ch, a, f) = dims(net);
     let mut rng = nexo::rng::Rng::new(seed);
     let mut draw = |len: usize, lo: f64, hi: f64| -> Vec<f32> {
         (0..len).map(|_| rng.range(lo, hi) as f32).collect()
@@ -360,16 +365,8 @@ fn run_tiny(
     x: &[Vec<f32>],
 ) -> Vec<f32> {
     use tract_onnx::prelude::*;
-    let c = &net.contract;
     let v = x[8].len();
-    let (h, w, n, ch, a, f) = (
-        c.height as usize,
-        c.width as usize,
-        c.tokens(),
-        c.channels,
-        c.anchors,
-        c.fourier_dim,
-    );
+    let (h, w, n, ch, a, f) = dims(net);
     let shapes: [Vec<usize>; 9] = [
         vec![v, 3, h, w],
         vec![v, n, ch],

@@ -69,7 +69,7 @@ pub fn run_sidecar(a: SidecarArgs) -> Result<(), String> {
         "{}",
         json!({"received": st.received, "inferred": st.inferred, "dropped_superseded": st.dropped_superseded,
             "dropped_deadline": st.dropped_deadline, "rejected_malformed": st.rejected_malformed,
-            "rejected_calibration": st.rejected_calibration, "failed": st.failed, "lost_in_transport": st.lost_in_transport,
+            "rejected_calibration": st.rejected_calibration, "rejected_version": st.rejected_version, "failed": st.failed, "lost_in_transport": st.lost_in_transport,
             "stream_restarts": st.stream_restarts, "calibration_swaps": st.calibration_swaps,
             "loop_allocations": st.loop_allocations, "ipc_allocations": st.ipc_allocations, "system_allocations": st.system_allocations, "latency_p50_us": st.latency_p50_us, "latency_p99_us": st.latency_p99_us})
     );

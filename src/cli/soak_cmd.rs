@@ -486,18 +486,11 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
             "p99_ms": h.value_at_quantile(0.99) as f64 / 1e3,
             "p999_ms": h.value_at_quantile(0.999) as f64 / 1e3, "max_ms": h.max() as f64 / 1e3})
     };
-    let sc_accounted = [
-        "inferred",
-        "dropped_superseded",
-        "dropped_deadline",
-        "rejected_malformed",
-        "rejected_calibration",
-        "failed",
-        "lost_in_transport",
-    ]
-    .iter()
-    .map(|k| sc[k].as_u64().unwrap_or(0))
-    .sum::<u64>();
+    // The sidecar's summary names its depth answers `inferred`, the others as above.
+    let sc_accounted = std::iter::once("inferred")
+        .chain(STATUS_NAMES[1..].iter().copied())
+        .map(|k| sc[k].as_u64().unwrap_or(0))
+        .sum::<u64>();
     let answered: u64 = c.by_status.iter().sum();
     Ok(json!({
         "frames_sent": c.sent,
