@@ -80,7 +80,6 @@ def test_camera_mask():
     for streaming in (False, True):
         net = M.Full(streaming, camera_mask=True).eval()
         plain = M.Full(streaming).eval()
-        plain.load_state_dict(net.state_dict())
         for p in net.parameters():  # a head that is not zero at init, so depth varies
             p.data += 0.02 * torch.randn_like(p)
         plain.load_state_dict(net.state_dict())

@@ -10,18 +10,31 @@ use std::sync::Mutex;
 /// The soaks count every iceoryx2 file in /dev/shm: they run one at a time.
 static SHM: Mutex<()> = Mutex::new(());
 
-#[test]
-fn soak_answers_every_frame_without_leaks() {
+/// `nexo soak <args> --json`, one at a time; its JSON result.
+fn soak(args: &[&str]) -> serde_json::Value {
     let _one = SHM.lock().unwrap_or_else(|e| e.into_inner());
     let out = Command::new(env!("CARGO_BIN_EXE_nexo"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["soak", "--frames", "1200", "--swap-every", "100"])
-        .args(["--restart-every", "300", "--json"])
+        .arg("soak")
+        .args(args)
+        .arg("--json")
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn soak_answers_every_frame_without_leaks() {
+    let r = soak(&[
+        "--frames",
+        "1200",
+        "--swap-every",
+        "100",
+        "--restart-every",
+        "300",
+    ]);
     let n = |k: &str| {
         r[k].as_u64()
             .unwrap_or_else(|| panic!("{k} missing in {r}"))
@@ -51,20 +64,21 @@ fn soak_answers_every_frame_without_leaks() {
     // Resident memory after warm-up: flat within 8 MiB over 900 frames (a leak of one
     // small frame's worth per frame would add ~100 MiB).
     assert!(r["rss_delta_kib"].as_i64().unwrap() < 8 << 10, "{r}");
+    // The sidecar's private memory (where a leak of its own shows): within 1 MiB.
+    assert!(r["rss_anon_delta_kib"].as_i64().unwrap() < 1 << 10, "{r}");
 }
 
 #[test]
 fn fault_soak_accounts_for_every_frame() {
-    let _one = SHM.lock().unwrap_or_else(|e| e.into_inner());
-    let out = Command::new(env!("CARGO_BIN_EXE_nexo"))
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["soak", "--frames", "600", "--faults", "--kill-every", "150"])
-        .args(["--seed", "3", "--json"])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = soak(&[
+        "--frames",
+        "600",
+        "--faults",
+        "--kill-every",
+        "150",
+        "--seed",
+        "3",
+    ]);
     let at = |p: &str| {
         r.pointer(p)
             .and_then(|v| v.as_u64())
@@ -124,4 +138,6 @@ fn fault_soak_accounts_for_every_frame() {
     assert_eq!(at("/shm_files_end"), at("/shm_files_warm"), "{r}");
     assert_eq!(at("/shm_files_after_exit"), at("/shm_files_before"), "{r}");
     assert!(r["rss_delta_kib"].as_i64().unwrap() < 8 << 10, "{r}");
+    // The sidecar's private memory (where a leak of its own shows): within 1 MiB.
+    assert!(r["rss_anon_delta_kib"].as_i64().unwrap() < 1 << 10, "{r}");
 }

@@ -40,7 +40,19 @@ fn run(
     ts: u64,
     pose: Option<EgoPose>,
 ) -> (FrameStats, Vec<f32>) {
-    let cams = nexo::runtime::rgb_views(&f.images, rig, &[]);
+    run_missing(rt, rig, f, ts, pose, &[])
+}
+
+/// [`run`] with the cameras `missing` marked missing.
+fn run_missing(
+    rt: &mut Runtime,
+    rig: &Rig,
+    f: &NativeFrame,
+    ts: u64,
+    pose: Option<EgoPose>,
+    missing: &[usize],
+) -> (FrameStats, Vec<f32>) {
+    let cams = nexo::runtime::rgb_views(&f.images, rig, missing);
     let view = FrameView {
         cameras: &cams,
         lidar: &f.lidar,
@@ -450,24 +462,8 @@ fn the_runtime_masks_a_missing_camera_in_camera_valid() {
         .position(|&c| c == 2)
         .unwrap();
     for missing in [vec![], vec![2]] {
-        let cams = nexo::runtime::rgb_views(&fs[0].images, &rig, &missing);
-        let view = FrameView {
-            cameras: &cams,
-            lidar: &fs[0].lidar,
-            lidar_stride: 5,
-            timestamp_us: fs[0].timestamp_us,
-            ego_pose: Some(fs[0].ego_pose),
-        };
-        let mut depth = vec![0f32; rt.output_len()];
-        rt.infer(
-            &view,
-            DepthOut {
-                depth: &mut depth,
-                confidence: None,
-                native_depth: None,
-            },
-        )
-        .unwrap();
+        let f = &fs[0];
+        run_missing(&mut rt, &rig, f, f.timestamp_us, Some(f.ego_pose), &missing);
         let inputs = rt.network_inputs();
         let (_, cv) = inputs.iter().find(|(n, _)| *n == "camera_valid").unwrap();
         let cv = cv.try_as_plain_ram().unwrap();

@@ -10,7 +10,7 @@ use nexo::ipc::client::Client;
 use nexo::ipc::sidecar::{Sidecar, SidecarConfig};
 use nexo::ipc::{default_service, nexo_depth_status, nexo_sidecar_stats, now_us};
 use nexo::synth::native::native_frames;
-use nexo::{ModelSource, Runtime, RuntimeConfig};
+use nexo::{CameraStatus, ModelSource, Runtime, RuntimeConfig};
 use serde_json::json;
 
 #[derive(Args, Debug)]
@@ -117,9 +117,11 @@ pub struct PublishArgs {
     /// (`--*-every`) count from it, so a run of several publishers keeps one schedule.
     #[arg(long, default_value_t = 0)]
     pub first_index: u64,
-    /// Print a line per frame sent (`S <sequence> <index>`) and per answer (`A <sequence>
-    /// <depth status> <capture → received µs>`), so a supervisor that kills this process
-    /// can account for every frame up to the kill.
+    /// Print a line per frame about to be published (`P <index>`), per frame sent (`S
+    /// <sequence> <index>`) and per answer (`A <sequence> <depth status> <capture → received
+    /// µs> <cameras masked> <1 if masked cameras are NaN / confidence 0 and the others
+    /// finite>`), so a supervisor that kills this process can account for every frame up
+    /// to the kill.
     #[arg(long)]
     pub trace: bool,
 }
@@ -157,6 +159,21 @@ impl FaultSchedule {
     pub fn lidar_drop(&self, i: u64) -> bool {
         Self::hits(self.lidar_drop_every, i, self.lidar_drop_every / 4 + 1)
     }
+    /// The faults frame `i` carries, in [`FaultSchedule::KINDS`] order.
+    pub fn carried(&self, i: u64) -> [bool; 4] {
+        [
+            self.swap(i),
+            self.malformed(i),
+            self.missing(i, 1).is_some(),
+            self.lidar_drop(i),
+        ]
+    }
+    pub const KINDS: [&'static str; 4] = [
+        "calibration_swap",
+        "malformed",
+        "missing_camera",
+        "lidar_dropped",
+    ];
 }
 
 #[derive(Default)]
@@ -191,7 +208,10 @@ fn masked_cameras_blank(d: &nexo::ipc::client::DepthSample) -> bool {
     }
     (0..v).all(|c| {
         let (dc, cc) = (&depth[c * per..][..per], &conf[c * per..][..per]);
-        if matches!(h.camera_status[c], 1 | 3) {
+        let masked = [CameraStatus::Missing, CameraStatus::FrozenMasked]
+            .iter()
+            .any(|s| *s as u32 == h.camera_status[c]);
+        if masked {
             dc.iter().all(|x| x.is_nan()) && cc.iter().all(|x| *x == 0.0)
         } else {
             dc.iter().all(|x| x.is_finite())

@@ -186,28 +186,29 @@ const STATUS_NAMES: [&str; 8] = [
     "rejected_version",
 ];
 
-/// Why an answer came later than the deadline: the first fault that frame carried, in this
-/// order, else the hog if it was running, else `unattributed`.
+/// Why an answer came later than the deadline: the first publisher frame, else the first
+/// fault that frame carried ([`FaultSchedule::KINDS`] order), else the hog if it was
+/// running, else `unattributed`.
 const LATE_CAUSES: [&str; 7] = [
     "publisher_start",
-    "calibration_swap",
-    "malformed",
-    "missing_camera",
-    "lidar_dropped",
+    FaultSchedule::KINDS[0],
+    FaultSchedule::KINDS[1],
+    FaultSchedule::KINDS[2],
+    FaultSchedule::KINDS[3],
     "cpu_hog",
     "unattributed",
 ];
 
 /// Everything counted over the run, from the publishers' traces.
 struct Count {
-    attempted: u64,
     sent: u64,
     by_status: [u64; 8],
     in_flight_at_kill: u64,
     killed_mid_publish: u64,
     unanswered: u64,
     late: [u64; 7],
-    faulted: [u64; 4], // malformed, missing camera, LiDAR dropped, calibration swap
+    /// Frames sent per fault kind ([`FaultSchedule::KINDS`] order).
+    faulted: [u64; 4],
     /// Answers that reached the next publisher for a frame its killed predecessor left in
     /// flight (counted there, not as this publisher's).
     answers_to_killed: u64,
@@ -221,7 +222,7 @@ struct Count {
 }
 
 /// One publisher process: spawned, read line by line, SIGKILLed after `kill_after` answers
-/// if given. Returns the publisher's own JSON summary when it ended by itself.
+/// if given. Returns whether it was killed (an error if it failed by itself).
 #[allow(clippy::too_many_arguments)]
 fn run_publisher(
     exe: &Path,
@@ -236,7 +237,7 @@ fn run_publisher(
     hog_core: Option<usize>,
     hog: &mut Option<Hog>,
     c: &mut Count,
-) -> Result<Option<Value>, String> {
+) -> Result<bool, String> {
     let f = &plan.faults;
     let mut child = Command::new(exe)
         .args(["publish", "--rig", rig, "--service", service])
@@ -259,7 +260,7 @@ fn run_publisher(
     let mut index_of: HashMap<u64, u64> = HashMap::new();
     let (mut sent, mut answered, mut attempted) = (0u64, 0u64, 0u64);
     let mut killed = false;
-    let mut summary = None;
+    let mut summary = false;
     for line in out.lines().map_while(Result::ok) {
         let mut w = line.split_whitespace();
         match w.next() {
@@ -277,14 +278,8 @@ fn run_publisher(
                         h.stop();
                     }
                 }
-                let counted = [
-                    f.malformed(i),
-                    f.missing(i, 1).is_some(),
-                    f.lidar_drop(i),
-                    f.swap(i),
-                ];
-                for (k, hit) in counted.iter().enumerate() {
-                    c.faulted[k] += u64::from(*hit);
+                for (n, hit) in c.faulted.iter_mut().zip(f.carried(i)) {
+                    *n += u64::from(hit);
                 }
             }
             Some("A") => {
@@ -300,7 +295,7 @@ fn run_publisher(
                 }
                 answered += 1;
                 if status == 0 {
-                    let i = index_of.get(&seq).copied().unwrap_or(u64::MAX);
+                    let i = index_of[&seq];
                     let want = u64::from(f.missing(i, 1).is_some());
                     c.missing_flagged += u64::from(want == 1 && masked == 1);
                     c.mask_errors += u64::from(masked != want || blank != 1);
@@ -309,16 +304,11 @@ fn run_publisher(
                 let hog_on = hog.is_some();
                 let _ = if hog_on { &mut c.e2e_hog } else { &mut c.e2e }.record(e2e_us.max(1));
                 if e2e_us > deadline_us {
-                    let i = index_of.get(&seq).copied().unwrap_or(u64::MAX);
-                    let causes = [
-                        i == first,
-                        f.swap(i),
-                        f.malformed(i),
-                        f.missing(i, 1).is_some(),
-                        f.lidar_drop(i),
-                        hog_on,
-                    ];
-                    let k = causes.iter().position(|x| *x).unwrap_or(6);
+                    let i = index_of[&seq];
+                    let causes = std::iter::once(i == first)
+                        .chain(f.carried(i))
+                        .chain([hog_on]);
+                    let k = causes.into_iter().position(|x| x).unwrap_or(6);
                     c.late[k] += 1;
                 }
                 if kill_after.is_some_and(|k| answered >= k) && !killed {
@@ -326,25 +316,22 @@ fn run_publisher(
                     killed = true;
                 }
             }
-            _ => {
-                if let Ok(v) = serde_json::from_str::<Value>(&line) {
-                    summary = Some(v);
-                }
-            }
+            // The publisher's closing JSON summary: it ended by itself.
+            _ => summary |= serde_json::from_str::<Value>(&line).is_ok(),
         }
     }
     let status = child.wait().map_err(|e| e.to_string())?;
-    c.attempted += attempted;
     c.sent += sent;
     if killed {
         c.in_flight_at_kill += sent - answered.min(sent);
         c.killed_mid_publish += attempted - sent;
-        return Ok(None);
+        return Ok(true);
     }
     c.unanswered += sent - answered.min(sent);
-    match summary {
-        Some(s) if status.success() => Ok(Some(s)),
-        _ => Err(format!("publisher failed ({status})")),
+    if summary && status.success() {
+        Ok(false)
+    } else {
+        Err(format!("publisher failed ({status})"))
     }
 }
 
@@ -376,7 +363,6 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
     let pid = sidecar.pid();
     let hist = || Histogram::<u64>::new_with_bounds(1, 600_000_000, 3).expect("valid bounds");
     let mut c = Count {
-        attempted: 0,
         sent: 0,
         by_status: [0; 8],
         in_flight_at_kill: 0,
@@ -426,8 +412,7 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
             &mut c,
         );
         let killed = match r {
-            Ok(Some(_)) => false,
-            Ok(None) => true,
+            Ok(k) => k,
             Err(e) => {
                 failure = Some(e);
                 break;
@@ -502,16 +487,16 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
         "in_flight_answered_to_next_publisher": c.answers_to_killed,
         "killed_mid_publish": c.killed_mid_publish,
         "sidecar_accounted": sc_accounted,
-        "calibration_swaps_sent": c.faulted[3],
+        "calibration_swaps_sent": c.faulted[0],
         "faults": {
             "publisher_kills": kills,
             "dead_nodes_cleaned": dead_cleaned,
-            "malformed_frames": c.faulted[0],
-            "missing_camera_frames": c.faulted[1],
+            "malformed_frames": c.faulted[1],
+            "missing_camera_frames": c.faulted[2],
             "missing_camera_flagged": c.missing_flagged,
             "camera_mask_errors": c.mask_errors,
-            "lidar_dropped_frames": c.faulted[2],
-            "calibration_swaps": c.faulted[3],
+            "lidar_dropped_frames": c.faulted[3],
+            "calibration_swaps": c.faulted[0],
             "hog_frames": if plan.hog { hog_window.1 - hog_window.0 } else { 0 },
             "hog_pinned": pinned,
         },
