@@ -4,14 +4,17 @@
 # Run it before merging a change to a kernel (src/kernels, src/model): the vehicle's CPU is
 # aarch64 and CI on x86-64 does not build the portable paths for it.
 #
-#   ci/aarch64.sh                 # every suite below
+#   ci/aarch64.sh                   # every suite below
 #   ci/aarch64.sh --test attention  # one suite (any cargo test arguments)
+#   ci/aarch64.sh --instructions    # instructions per frame, NEON and portable paths
 #
 # Needs root once (apt-get) on a Debian 12 x86-64 machine. A cold cross-build takes ~20 min
-# on 2 cores; qemu emulates, so nothing here measures speed.
-# Not run under qemu: the sidecar and transport tests (iceoryx2 between qemu processes),
-# valgrind and callgrind (x86 tools), the C ABI tests (they build with the host's gcc) and
-# the CLI tests that start those.
+# on 2 cores; qemu emulates, so nothing here measures speed (instructions are counted by
+# the TCG plugin in ci/qemu-insn, not timed).
+# Not run under qemu: the sidecar and transport tests (iceoryx2 between qemu processes), the
+# CLI tests that start those, valgrind and callgrind (x86 tools), and in the C ABI suite
+# the AddressSanitizer run (ASan's shadow memory does not map under qemu-user), valgrind,
+# the CMake consumer and the C++ sidecar client (iceoryx2 again): listed by name below.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -44,6 +47,26 @@ if grep -q '^warning' "$log"; then
   exit 1
 fi
 
+if [ "${1:-}" = --instructions ]; then
+  # Executed guest instructions of `nexo frames` (1 camera of the nuScenes rig, 34k LiDAR
+  # points) for 1 and 3 frames: the difference / 2 is one frame, start-up cancelled. The
+  # dev profile (opt-level 3 with debug assertions), so a ratio between the paths rather
+  # than the release build's count.
+  ci/qemu-insn/build.sh "$CARGO_TARGET_DIR/qemu-insn/libinsncount.so" >/dev/null
+  cargo build --target $T --bin nexo
+  bin="$CARGO_TARGET_DIR/$T/debug/nexo"
+  count() { # $1: NEXO_NEON value, $2: frames
+    local f; f=$(mktemp)
+    NEXO_NEON=$1 qemu-aarch64 -plugin "$CARGO_TARGET_DIR/qemu-insn/libinsncount.so,out=$f" \
+      "$bin" frames --cameras 1 --frames "$2" >/dev/null
+    awk '{print $2}' "$f"; rm -f "$f"
+  }
+  for path in 1 0; do
+    one=$(count $path 1); three=$(count $path 3)
+    echo "NEXO_NEON=$path: $(( (three - one) / 2 )) instructions per frame ($one for 1 frame, $three for 3)"
+  done
+  exit
+fi
 if [ $# -gt 0 ]; then
   cargo test --target $T "$@"
   exit
@@ -53,6 +76,14 @@ for t in --lib "--test attention" "--test linear" "--test linear_int8" "--test c
          "--test runtime" "--test degraded" "--test no_alloc" "--test model_parity" \
          "--test ffi_pointers" "--test pool"; do
   echo "== cargo test $t (qemu-aarch64)"
+  # no_alloc checks its invariants over 40 frames per test here instead of 400–1,000
+  # (a frame of the shipped network takes seconds under emulation).
   # shellcheck disable=SC2086
-  cargo test --target $T $t
+  NEXO_TEST_FRAMES=40 cargo test --target $T $t
 done
+echo "== cargo test --test c_abi (aarch64-linux-gnu-gcc/g++, programs under qemu-aarch64)"
+skip=(under_address_and_undefined_behaviour_sanitizers valgrind_infer_c valgrind_infer_cpp
+      valgrind_bad_input cmake_package_is_found_by_a_consumer_project
+      cpp_sidecar_client_gets_depth_from_a_real_sidecar)
+echo "   not run under qemu: ${skip[*]}"
+cargo test --target $T --test c_abi -- "${skip[@]/#/--skip=}"

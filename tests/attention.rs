@@ -61,18 +61,16 @@ fn rel_err(a: &[f32], b: &[f32]) -> f32 {
 enum Dots {
     /// In f64, rounded once.
     Exact,
-    /// f32 fused multiply-adds in order of d (the SIMD paths).
+    /// f32 fused multiply-adds in order of d (every kernel path, as tract's kernels).
     Fused,
-    /// f32 multiply then add in order of d (the scalar path).
-    Sequential,
 }
 
 /// Straightforward attention on dense row-major inputs: the scores rounded to f32 and the
 /// bias added in f32, as the graph does, the rest in f64. With a −1e4 bias the f32 sum
 /// keeps only ~1e-3 of the score (one ulp of 1e4), for every f32 implementation alike, so
 /// a last-bit difference in a dot product can move a weight by ~1e-3: `dots` then forms
-/// the dots as the kernel path does (sequential f32 multiply-adds, fused or not) so that
-/// the comparison measures the softmax and PV parts, not that rounding.
+/// the dots as the kernel paths do (sequential fused f32 multiply-adds) so that the
+/// comparison measures the softmax and PV parts, not that rounding.
 fn reference(
     q: &[f32],
     k: &[f32],
@@ -88,7 +86,6 @@ fn reference(
                 let (qi, kj) = (&q[i * d..(i + 1) * d], &k[j * d..(j + 1) * d]);
                 let dot = match dots {
                     Dots::Fused => (0..d).fold(0f32, |acc, t| qi[t].mul_add(kj[t], acc)),
-                    Dots::Sequential => (0..d).fold(0f32, |acc, t| acc + qi[t] * kj[t]),
                     Dots::Exact => (0..d).map(|t| qi[t] as f64 * kj[t] as f64).sum::<f64>() as f32,
                 };
                 (dot + bias.map_or(0.0, |b| b[i * lk + j])) as f64
@@ -107,7 +104,7 @@ fn reference(
 
 /// Every kernel path this CPU runs.
 fn paths() -> Vec<KernelPath> {
-    [KernelPath::Scalar, KernelPath::Avx2, KernelPath::Avx512]
+    KernelPath::all()
         .into_iter()
         .filter(|p| p.supported())
         .collect()
@@ -124,12 +121,10 @@ fn kernel_case(rng: &mut Rng, lq: usize, lk: usize, d: usize, dv: usize, bias: O
         b
     });
     for path in paths() {
-        // The SIMD paths form the dots with sequential fused multiply-adds (a path falls
-        // back to the scalar loop when dv is not a multiple of 8).
+        // Every path forms the dots with sequential fused multiply-adds.
         let dots = match bias.is_some_and(|b| b.abs() > 100.0) {
             false => Dots::Exact,
-            true if path != KernelPath::Scalar && dv.is_multiple_of(8) => Dots::Fused,
-            true => Dots::Sequential,
+            true => Dots::Fused,
         };
         let want = reference(&q, &k, &v, b.as_deref(), (lq, lk, d, dv), dots);
         let out = run_path(path, &q, &k, &v, b.as_deref(), (lq, lk, d, dv));
@@ -190,6 +185,32 @@ fn avx512_and_avx2_paths_agree_to_rounding() {
         let e = rel_err(&a5, &a2);
         eprintln!("Lq {lq} Lk {lk} d {d} dv {dv}: AVX-512 vs AVX2 {e:e}");
         assert!(e <= 1e-6, "Lq {lq} Lk {lk} dv {dv}: {e:e}");
+    }
+}
+
+/// Each SIMD path this CPU runs (AVX2, AVX-512 or NEON) against the portable loop, on the
+/// model's shapes: the same dots up to the fused roundings, within 1e-5.
+#[test]
+fn simd_paths_agree_with_the_portable_path() {
+    let mut rng = Rng(23);
+    for (lq, lk, d, dv, bias) in [
+        (180, 540, 32, 32, false),
+        (180, 256, 32, 32, true),
+        (37, 149, 24, 20, true),
+        (13, 17, 32, 4, false),
+    ] {
+        let q = rng.vec(lq * d, 1.5);
+        let k = rng.vec(lk * d, 1.5);
+        let v = rng.vec(lk * dv, 1.0);
+        let b = bias.then(|| rng.vec(lq * lk, 3.0));
+        let shape = (lq, lk, d, dv);
+        let portable = run_path(KernelPath::Scalar, &q, &k, &v, b.as_deref(), shape);
+        for path in paths().into_iter().filter(|p| *p != KernelPath::Scalar) {
+            let got = run_path(path, &q, &k, &v, b.as_deref(), shape);
+            let e = rel_err(&got, &portable);
+            eprintln!("Lq {lq} Lk {lk} d {d} dv {dv}: {path:?} vs portable {e:e}");
+            assert!(e <= 1e-5, "{path:?} Lq {lq} Lk {lk} dv {dv}: {e:e}");
+        }
     }
 }
 
@@ -420,10 +441,9 @@ fn check_problem(p: &Problem, seed: u64, masked_camera: Option<usize>) {
             // The output's first axis is the camera. Every other camera: as strict as
             // above. The masked camera's scores sit at −1e4, where f32 keeps ~1e-3 of them
             // (one ulp of 1e4): its weights then depend on the last bit of each q·k dot, so
-            // nexo equals tract there only where both form the dots the same way — sequential
-            // FMAs, what nexo's SIMD paths and tract's x86 kernels do. Elsewhere (nexo's
-            // portable path against tract's NEON kernels on aarch64) the two agree to that
-            // resolution, and the test says so instead of loosening the bound for all.
+            // nexo equals tract there only because both form the dots the same way. (On
+            // aarch64 the portable path once summed without fusing and differed from
+            // tract's NEON kernels by 1.9e-4 here; it now fuses like every other path.)
             let per = g.len() / got[0].shape()[0];
             let (gm, wm) = (
                 &g[cam * per..(cam + 1) * per],
@@ -444,24 +464,14 @@ fn check_problem(p: &Problem, seed: u64, masked_camera: Option<usize>) {
                 p.pv
             );
             let em = rel_err(gm, wm);
-            let same_dots =
-                cfg!(target_arch = "x86_64") && KernelPath::detect() != KernelPath::Scalar;
-            if same_dots {
-                assert!(
-                    em <= 1e-5,
-                    "masked camera: relative error {em:e} against tract"
-                );
-            } else {
-                eprintln!(
-                    "masked camera: nexo's portable path and tract's kernels form the q·k dots \
-                     differently here; relative difference {em:e}, within the f32 resolution \
-                     of scores at −1e4"
-                );
-                assert!(
-                    em <= 2e-3,
-                    "masked camera: relative error {em:e} against tract"
-                );
-            }
+            // Scores at −1e4 keep ~1e-3 of themselves in f32, so this holds only because
+            // every kernel path forms the q·k dots as tract's kernels do (sequential fused
+            // multiply-adds): a path that did not would differ by ~1e-4 here.
+            assert!(
+                em <= 1e-5,
+                "masked camera: relative error {em:e} against tract ({:?} path)",
+                KernelPath::detect()
+            );
         }
     }
     // Same bits on a second run through a fresh state.

@@ -17,6 +17,46 @@ fn profile_dir() -> PathBuf {
     exe.parent().unwrap().parent().unwrap().to_path_buf()
 }
 
+/// The target triple of a cross-built test binary (target/<dir>/<triple>/<profile>/deps),
+/// e.g. `ci/aarch64.sh`'s aarch64 build; `None` for a native one.
+fn cross_triple() -> Option<String> {
+    let triple = profile_dir().parent()?.file_name()?.to_str()?.to_string();
+    triple.contains("-linux-").then_some(triple)
+}
+
+/// The C or C++ compiler: for a cross-built test, the target's (`CC_<triple>` /
+/// `CXX_<triple>`, the cc crate's convention, which the cross environment sets).
+fn compiler(cpp: bool) -> String {
+    let native = if cpp { "g++" } else { "gcc" };
+    match cross_triple() {
+        Some(t) => {
+            let var = format!("{}_{}", if cpp { "CXX" } else { "CC" }, t.replace('-', "_"));
+            std::env::var(&var).unwrap_or_else(|_| panic!("cross-built test without {var}"))
+        }
+        None => native.into(),
+    }
+}
+
+/// A command running a program this test built: under the target's runner when cross-built
+/// (`CARGO_TARGET_<TRIPLE>_RUNNER`, e.g. qemu-aarch64, what cargo runs this test under).
+fn program(bin: &Path) -> Command {
+    let runner = cross_triple().and_then(|t| {
+        std::env::var(format!(
+            "CARGO_TARGET_{}_RUNNER",
+            t.to_uppercase().replace('-', "_")
+        ))
+        .ok()
+    });
+    match runner {
+        Some(r) => {
+            let mut c = Command::new(r);
+            c.arg(bin);
+            c
+        }
+        None => Command::new(bin),
+    }
+}
+
 /// Makes sure libnexo.a/.so of this profile are built and current (cargo test builds only
 /// the rlib). Runs once per test binary.
 fn built_lib() -> &'static Path {
@@ -26,6 +66,9 @@ fn built_lib() -> &'static Path {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
         cmd.current_dir(root()).args(["build", "--lib"]);
+        if let Some(t) = cross_triple() {
+            cmd.args(["--target", &t]);
+        }
         if dir.file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
         }
@@ -72,7 +115,7 @@ const SANITIZE: [&str; 3] = [
 fn compile(source: &str, out: &Path, extra: &[&str]) -> PathBuf {
     let lib = built_lib();
     let cpp = source.ends_with(".cpp");
-    let mut cmd = Command::new(if cpp { "g++" } else { "gcc" });
+    let mut cmd = Command::new(compiler(cpp));
     cmd.arg(if cpp { "-std=c++17" } else { "-std=c11" })
         .args(WARN)
         .args(extra)
@@ -167,7 +210,7 @@ fn programs(dir: &Path, extra: &[&str], tiny: bool) -> Vec<(PathBuf, Vec<String>
 fn examples_and_bad_input_build_warning_free_and_pass() {
     let dir = workdir("plain");
     for (bin, args) in programs(&dir, &[], false) {
-        let out = run(Command::new(&bin).args(&args), &bin.display().to_string());
+        let out = run(program(&bin).args(&args), &bin.display().to_string());
         if bin.ends_with("bad_input") {
             assert!(out.contains("0 failures"), "{out}");
         } else {

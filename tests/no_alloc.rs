@@ -8,9 +8,20 @@ use nexo::calib::{shipped_rig, Rig};
 use nexo::synth::native::native_frames;
 use nexo::{CameraImage, DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
 
+/// The frame count of a test: `n`, or fewer where `NEXO_TEST_FRAMES` says so — under
+/// emulation (`ci/aarch64.sh` runs these tests in qemu, where a frame takes seconds) the
+/// invariants are checked over fewer frames; the counts printed say how many.
+fn frame_count(n: usize) -> usize {
+    std::env::var("NEXO_TEST_FRAMES")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .map_or(n, |m| m.clamp(1, n))
+}
+
 /// `n` frames of `cameras` cameras on `threads` threads: the counters summed over the
 /// frames (the workers' included).
 fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
+    let n = frame_count(n);
     assert!(
         nexo::alloc::installed(),
         "the test needs the pool-allocator feature"
@@ -171,7 +182,8 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
     };
     let before = nexo::alloc::thread_counters();
     let mut stats = nexo_frame_stats::default();
-    for i in 0..1000 {
+    let n = frame_count(1000);
+    for i in 0..n {
         let f = &frames[i % 2];
         let frame = nexo_frame {
             images: &images[i % 2],
@@ -190,7 +202,7 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
     unsafe { nexo_runtime_free(rt) };
     assert_eq!(
         d.own, 0,
-        "the C ABI frame path allocated {} times in 1000 frames",
+        "the C ABI frame path allocated {} times in {n} frames",
         d.own
     );
     assert_eq!(d.system, 0);

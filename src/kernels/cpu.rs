@@ -1,10 +1,12 @@
 //! Per-thread CPU settings for the inference thread.
 
-/// Sets flush-to-zero and denormals-are-zero on the calling thread (x86-64 MXCSR bits 15
-/// and 6), so that denormal intermediates never take the slow microcode path and latency
-/// does not depend on the data. Returns whether the bits are now set. No-op elsewhere.
-/// Never inlined: its inline assembly stays in one function (rustc 1.95's LLVM crashed in
-/// its assembly printer when the block was inlined into the worker pool's start-up).
+/// Sets flush-to-zero and denormals-are-zero on the calling thread, so that denormal
+/// intermediates never take a slow path and latency does not depend on the data: on x86-64
+/// the MXCSR bits 15 (FTZ) and 6 (DAZ); on aarch64 FPCR bit 24 (FZ), which flushes denormal
+/// inputs and outputs of the FP and NEON instructions alike. Returns whether the bits are
+/// now set. No-op elsewhere. Never inlined: its inline assembly stays in one function
+/// (rustc 1.95's LLVM crashed in its assembly printer when the block was inlined into the
+/// worker pool's start-up).
 #[inline(never)]
 pub fn set_ftz_daz() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -20,13 +22,26 @@ pub fn set_ftz_daz() -> bool {
         }
         ftz_daz_enabled()
     }
-    #[cfg(not(target_arch = "x86_64"))]
+    #[cfg(target_arch = "aarch64")]
+    {
+        // SAFETY: mrs/msr read and write the calling thread's floating-point control
+        // register; only FZ (bit 24) is set, which affects the rounding of denormals, not
+        // memory safety.
+        unsafe {
+            let mut fpcr: u64;
+            std::arch::asm!("mrs {}, fpcr", out(reg) fpcr, options(nomem, nostack));
+            fpcr |= 1 << 24;
+            std::arch::asm!("msr fpcr, {}", in(reg) fpcr, options(nomem, nostack));
+        }
+        ftz_daz_enabled()
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
     {
         false
     }
 }
 
-/// Whether FTZ and DAZ are set on the calling thread.
+/// Whether FTZ and DAZ (aarch64: FZ) are set on the calling thread.
 #[inline(never)]
 pub fn ftz_daz_enabled() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -36,7 +51,14 @@ pub fn ftz_daz_enabled() -> bool {
         unsafe { std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack)) };
         csr & ((1 << 15) | (1 << 6)) == (1 << 15) | (1 << 6)
     }
-    #[cfg(not(target_arch = "x86_64"))]
+    #[cfg(target_arch = "aarch64")]
+    {
+        let fpcr: u64;
+        // SAFETY: mrs only reads the floating-point control register.
+        unsafe { std::arch::asm!("mrs {}, fpcr", out(reg) fpcr, options(nomem, nostack)) };
+        fpcr & (1 << 24) != 0
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
     {
         false
     }
@@ -65,29 +87,31 @@ pub fn pin_current_thread(core: usize) -> std::io::Result<()> {
     }
 }
 
-/// Which build of a SIMD kernel runs (attention, convolutions).
+/// Which build of a SIMD kernel runs (attention, linear layers, convolutions).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum KernelPath {
     Scalar,
     Avx2,
     Avx512,
+    /// aarch64 Advanced SIMD (4 lanes, fused multiply-adds).
+    Neon,
 }
 
 impl KernelPath {
     /// The widest path this CPU runs. AVX-512 can be ruled out for a whole process with the
-    /// environment variable `NEXO_AVX512=0` (read once), so that one binary can be measured
-    /// both ways.
+    /// environment variable `NEXO_AVX512=0`, NEON with `NEXO_NEON=0` (read once), so that
+    /// one binary can be measured both ways.
     pub fn detect() -> KernelPath {
         static WIDEST: std::sync::OnceLock<KernelPath> = std::sync::OnceLock::new();
         *WIDEST.get_or_init(|| {
-            let off = matches!(
-                std::env::var("NEXO_AVX512").as_deref(),
-                Ok("0" | "off" | "false")
-            );
-            if uses_avx512() && !off {
+            let off =
+                |var: &str| matches!(std::env::var(var).as_deref(), Ok("0" | "off" | "false"));
+            if uses_avx512() && !off("NEXO_AVX512") {
                 KernelPath::Avx512
             } else if uses_avx2() {
                 KernelPath::Avx2
+            } else if uses_neon() && !off("NEXO_NEON") {
+                KernelPath::Neon
             } else {
                 KernelPath::Scalar
             }
@@ -100,7 +124,56 @@ impl KernelPath {
             KernelPath::Scalar => true,
             KernelPath::Avx2 => uses_avx2(),
             KernelPath::Avx512 => uses_avx512(),
+            KernelPath::Neon => uses_neon(),
         }
+    }
+
+    /// Every path, narrowest first: what tests and benches filter with [`Self::supported`].
+    /// (A function, not an associated constant: cbindgen would export the type for one.)
+    pub fn all() -> [KernelPath; 4] {
+        [
+            KernelPath::Scalar,
+            KernelPath::Avx2,
+            KernelPath::Avx512,
+            KernelPath::Neon,
+        ]
+    }
+
+    /// The name the runtime reports (`kernel_path`).
+    pub fn name(self) -> &'static str {
+        match self {
+            KernelPath::Scalar => "scalar",
+            KernelPath::Avx2 => "avx2",
+            KernelPath::Avx512 => "avx512",
+            KernelPath::Neon => "neon",
+        }
+    }
+}
+
+/// Whether the NEON kernels run on this machine (Advanced SIMD is part of every aarch64
+/// Linux target, so this is `true` there and `false` elsewhere).
+#[inline]
+pub fn uses_neon() -> bool {
+    #[cfg(target_arch = "aarch64")]
+    {
+        std::arch::is_aarch64_feature_detected!("neon")
+    }
+    #[cfg(not(target_arch = "aarch64"))]
+    {
+        false
+    }
+}
+
+/// Whether the aarch64 dot-product instructions (`sdot`/`udot`, FEAT_DotProd) are present.
+#[inline]
+pub fn uses_dotprod() -> bool {
+    #[cfg(target_arch = "aarch64")]
+    {
+        std::arch::is_aarch64_feature_detected!("dotprod")
+    }
+    #[cfg(not(target_arch = "aarch64"))]
+    {
+        false
     }
 }
 

@@ -14,8 +14,8 @@
 //!   (sum, then RMS normalization, then the affine Mul and Add), and GELU its erf kernel, in
 //!   the order of tract's `LayerNorm` and `GeluExact` ops: the fused op gives tract's bits.
 //! * **Register tiles.** AVX-512: 8 rows × 32 columns (16 accumulators); AVX2+FMA: 6 rows ×
-//!   16 columns (12); a portable path with `f32::mul_add` (the same fused rounding, so the
-//!   same bits, on any target). The widest path the CPU runs is chosen at run time
+//!   16 columns (12); aarch64 NEON: 6 rows × 16 columns (24 of its 32 registers); a portable
+//!   path with `f32::mul_add` (the same fused rounding, so the same bits, on any target). The widest path the CPU runs is chosen at run time
 //!   ([`KernelPath::detect`]). Every element gets the same arithmetic whatever tile, path or
 //!   row block it falls in, so the result does not depend on the thread count.
 //! * **Threads.** Rows are split into blocks of [`ROW_BLOCK`] (a multiple of both tile
@@ -275,21 +275,26 @@ fn block_rows(
     let tile = match (layer.weights, path) {
         (Weights::Int8(_), _) => int8.tile(),
         (_, KernelPath::Avx512) => 8,
-        (_, KernelPath::Avx2) => 6,
+        (_, KernelPath::Avx2 | KernelPath::Neon) => 6,
         _ => MAX_TILE_ROWS,
     };
-    // Layer-normed rows of one tile: 64-byte aligned like tract's tensors, so tract's sum
-    // kernel splits each row the same way (its summation order depends on alignment).
+    // Layer-normed rows of one tile, placed at the source rows' address modulo 64 bytes:
+    // tract's sum kernel splits a row at alignment boundaries (its summation order depends
+    // on the address), so each row must sit where tract's own tensor has it, whatever the
+    // tile height (6-row tiles over odd K moved rows off it on aarch64).
+    const ALIGN_FLOATS: usize = 16;
     #[repr(C, align(64))]
-    struct Scratch([std::mem::MaybeUninit<f32>; MAX_TILE_ROWS * MAX_NORM_LEN]);
-    let mut scratch = Scratch([std::mem::MaybeUninit::uninit(); MAX_TILE_ROWS * MAX_NORM_LEN]);
+    struct Scratch([std::mem::MaybeUninit<f32>; MAX_TILE_ROWS * MAX_NORM_LEN + ALIGN_FLOATS]);
+    let mut scratch =
+        Scratch([std::mem::MaybeUninit::uninit(); MAX_TILE_ROWS * MAX_NORM_LEN + ALIGN_FLOATS]);
     for t0 in (0..rows).step_by(tile) {
         let tr = tile.min(rows - t0);
         let xt: &[f32] = match layer.norm {
             None => &x[t0 * k..(t0 + tr) * k],
             Some(norm) => {
                 let src = &x[t0 * k..(t0 + tr) * k];
-                let s = &mut scratch.0[..tr * k];
+                let shift = (src.as_ptr() as usize % 64) / 4;
+                let s = &mut scratch.0[shift..shift + tr * k];
                 for (d, v) in s.iter_mut().zip(src) {
                     d.write(*v);
                 }
@@ -379,6 +384,11 @@ fn product(w: &LinearWeights, path: KernelPath, x: &[f32], rows: usize, out: &mu
         KernelPath::Avx2 => {
             // SAFETY: the CPU has AVX2 and FMA; shapes as above with rows ≤ 6.
             unsafe { avx2::rows(w, x, rows, out) }
+        }
+        #[cfg(target_arch = "aarch64")]
+        KernelPath::Neon => {
+            // SAFETY: NEON is present (what `detect` found); shapes as above with rows ≤ 6.
+            unsafe { neon::rows(w, x, rows, out) }
         }
         _ => portable_rows(w, x, rows, out),
     }
@@ -613,9 +623,88 @@ mod avx2 {
     }
 }
 
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::*;
+    use std::arch::aarch64::*;
+
+    /// R rows × one panel (16 columns, four registers) at panel `p`.
+    ///
+    /// # Safety
+    /// `x` holds R rows of K floats; panel p exists; `out` holds R rows of `n` floats from
+    /// which columns p·16 .. p·16 + `cols` (≤ 16) are written; `bias` has whole panels.
+    #[inline]
+    unsafe fn tile<const R: usize>(
+        w: &LinearWeights,
+        x: *const f32,
+        p: usize,
+        out: *mut f32,
+        cols: usize,
+    ) {
+        let (k, n) = (w.k, w.n);
+        // SAFETY: every pointer stays inside the buffers of the contract.
+        unsafe {
+            let pw = w.panels.as_ptr().add(p * k * PANEL);
+            let mut acc = [[vdupq_n_f32(0.0); 4]; R];
+            for kk in 0..k {
+                let wk = pw.add(kk * PANEL);
+                let wv = [
+                    vld1q_f32(wk),
+                    vld1q_f32(wk.add(4)),
+                    vld1q_f32(wk.add(8)),
+                    vld1q_f32(wk.add(12)),
+                ];
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = vld1q_dup_f32(x.add(r * k + kk));
+                    for (ai, wi) in a.iter_mut().zip(&wv) {
+                        *ai = vfmaq_f32(*ai, xv, *wi);
+                    }
+                }
+            }
+            if let Some(b) = &w.bias {
+                let bp = b.as_ptr().add(p * PANEL);
+                for a in acc.iter_mut() {
+                    for (i, ai) in a.iter_mut().enumerate() {
+                        *ai = vaddq_f32(*ai, vld1q_f32(bp.add(4 * i)));
+                    }
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                let dst = out.add(r * n + p * PANEL);
+                if cols == PANEL {
+                    for (i, ai) in a.iter().enumerate() {
+                        vst1q_f32(dst.add(4 * i), *ai);
+                    }
+                } else {
+                    let mut tmp = [0f32; PANEL];
+                    for (i, ai) in a.iter().enumerate() {
+                        vst1q_f32(tmp.as_mut_ptr().add(4 * i), *ai);
+                    }
+                    std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, cols);
+                }
+            }
+        }
+    }
+
+    /// All column panels of `rows` (≤ 6) rows.
+    ///
+    /// # Safety
+    /// x is rows × K, out rows × N.
+    pub(super) unsafe fn rows(w: &LinearWeights, x: &[f32], rows: usize, out: &mut [f32]) {
+        let (xp, op) = (x.as_ptr(), out.as_mut_ptr());
+        for p in 0..w.n.div_ceil(PANEL) {
+            let cols = (w.n - p * PANEL).min(PANEL);
+            // SAFETY: rows ≤ 6 rows of x and out; panel p exists; cols ≤ 16 are left.
+            unsafe {
+                with_rows!(rows, tile, (w, xp, p, op, cols), [1, 2, 3, 4, 5, 6]);
+            }
+        }
+    }
+}
+
 /// The paths this CPU can run, widest last: what tests compare bitwise.
 pub fn paths() -> Vec<KernelPath> {
-    [KernelPath::Scalar, KernelPath::Avx2, KernelPath::Avx512]
+    KernelPath::all()
         .into_iter()
         .filter(|p| p.supported())
         .collect()
@@ -626,7 +715,7 @@ pub fn paths() -> Vec<KernelPath> {
 pub fn product_on(w: &LinearWeights, path: KernelPath, x: &[f32], m: usize, out: &mut [f32]) {
     let tile = match path {
         KernelPath::Avx512 => 8,
-        KernelPath::Avx2 => 6,
+        KernelPath::Avx2 | KernelPath::Neon => 6,
         KernelPath::Scalar => MAX_TILE_ROWS,
     };
     let path = if path.supported() {

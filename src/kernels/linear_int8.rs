@@ -17,6 +17,9 @@
 //!   most 128·127·2 = 32512, exact — when no weight is −128 (`quantize.py` clips to ±127;
 //!   a layer with a −128 weight runs the portable path, checked at load). 4 rows × 16
 //!   columns.
+//! * **aarch64 dot product** (`sdot`, FEAT_DotProd: s8 × s8, four products into each i32
+//!   lane): the signed operands as they are, no shift, 6 rows × 16 columns (24
+//!   accumulators). CPUs without FEAT_DotProd (Cortex-A72 and older) run the portable path.
 //! * **Portable**: the same sums in i32 on any target (exact integers: every path gives
 //!   the same bits).
 
@@ -39,6 +42,7 @@ pub enum Int8Path {
     Portable,
     Avx2,
     Avx512Vnni,
+    NeonDot,
 }
 
 impl Int8Path {
@@ -48,7 +52,8 @@ impl Int8Path {
         match KernelPath::detect() {
             KernelPath::Avx512 if vnni() => Int8Path::Avx512Vnni,
             KernelPath::Avx512 | KernelPath::Avx2 => Int8Path::Avx2,
-            KernelPath::Scalar => Int8Path::Portable,
+            KernelPath::Neon if super::cpu::uses_dotprod() => Int8Path::NeonDot,
+            KernelPath::Scalar | KernelPath::Neon => Int8Path::Portable,
         }
     }
 
@@ -58,6 +63,7 @@ impl Int8Path {
             Int8Path::Portable => true,
             Int8Path::Avx2 => super::cpu::uses_avx2(),
             Int8Path::Avx512Vnni => super::cpu::uses_avx512() && vnni(),
+            Int8Path::NeonDot => super::cpu::uses_neon() && super::cpu::uses_dotprod(),
         }
     }
 
@@ -67,6 +73,7 @@ impl Int8Path {
             Int8Path::Portable => "portable",
             Int8Path::Avx2 => "avx2",
             Int8Path::Avx512Vnni => "avx512-vnni",
+            Int8Path::NeonDot => "neon-dotprod",
         }
     }
 
@@ -79,6 +86,7 @@ impl Int8Path {
     pub(crate) fn tile(self) -> usize {
         match self {
             Int8Path::Avx512Vnni => 8,
+            Int8Path::NeonDot => 6,
             Int8Path::Avx2 => 4,
             Int8Path::Portable => MAX_TILE_ROWS,
         }
@@ -258,6 +266,12 @@ pub fn product(w: &QuantWeights, path: Int8Path, x: &[f32], m: usize, out: &mut 
                 // SAFETY: the CPU has AVX2 (`supported`); no weight is −128 (`path_for`);
                 // qt is tr ≤ 4 rows of kp bytes, o tr rows of N.
                 unsafe { avx2::rows(w, qt, kp, tr, o) }
+            }
+            #[cfg(target_arch = "aarch64")]
+            Int8Path::NeonDot => {
+                // SAFETY: the CPU has NEON and FEAT_DotProd (`supported`); qt is tr ≤ 6 rows
+                // of kp bytes, o tr rows of N.
+                unsafe { neondot::rows(w, qt, kp, tr, o) }
             }
             _ => portable_rows(w, qt, kp, tr, o),
         }
@@ -577,10 +591,114 @@ mod vnni {
     }
 }
 
+#[cfg(target_arch = "aarch64")]
+mod neondot {
+    use super::*;
+    use std::arch::aarch64::*;
+
+    /// `acc[l] += Σ_t w[4l + t] · x[4l + t]` over signed bytes (one `sdot`).
+    ///
+    /// # Safety
+    /// The CPU has FEAT_DotProd.
+    #[inline]
+    #[target_feature(enable = "dotprod")]
+    unsafe fn sdot(acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
+        let mut acc = acc;
+        // SAFETY: a register-only instruction the CPU has (the contract). The intrinsic
+        // `vdotq_s32` is not stable Rust yet, hence the assembly.
+        unsafe {
+            std::arch::asm!(
+                "sdot {a:v}.4s, {w:v}.16b, {x:v}.16b",
+                a = inout(vreg) acc,
+                w = in(vreg) w,
+                x = in(vreg) x,
+                options(pure, nomem, nostack),
+            );
+        }
+        acc
+    }
+
+    /// R rows × one panel (16 columns, four registers of 4 columns × 4 k) at panel `p`.
+    ///
+    /// # Safety
+    /// NEON and FEAT_DotProd present; `q` holds R rows of `kp` bytes (kp = whole groups);
+    /// panel p exists; `out` holds R rows of N floats from which columns p·16 .. p·16 +
+    /// `cols` (≤ 16) are written.
+    #[inline]
+    #[target_feature(enable = "dotprod")]
+    unsafe fn tile<const R: usize>(
+        w: &QuantWeights,
+        q: *const i8,
+        kp: usize,
+        p: usize,
+        out: *mut f32,
+        cols: usize,
+    ) {
+        let (n, g) = (w.n, kp / GROUP);
+        // SAFETY: every pointer stays inside the buffers of the contract (panel p spans
+        // g·64 bytes; scale and bias are padded to whole panels).
+        unsafe {
+            let base = w.panels.as_ptr().add(p * g * PANEL * GROUP);
+            let mut acc = [[vdupq_n_s32(0); 4]; R];
+            for gi in 0..g {
+                let wp = base.add(gi * PANEL * GROUP);
+                let wv = [
+                    vld1q_s8(wp),
+                    vld1q_s8(wp.add(16)),
+                    vld1q_s8(wp.add(32)),
+                    vld1q_s8(wp.add(48)),
+                ];
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let four = std::ptr::read_unaligned(q.add(r * kp + gi * GROUP) as *const i32);
+                    let xv = vreinterpretq_s8_s32(vdupq_n_s32(four));
+                    for (ai, wi) in a.iter_mut().zip(&wv) {
+                        *ai = sdot(*ai, *wi, xv);
+                    }
+                }
+            }
+            let sc = w.scale.as_ptr().add(p * PANEL);
+            let bias = w.bias.as_ref().map(|b| b.as_ptr().add(p * PANEL));
+            for (r, a) in acc.iter().enumerate() {
+                let mut tmp = [0f32; PANEL];
+                for (i, ai) in a.iter().enumerate() {
+                    // tract's Cast, Mul and Add: the same roundings as `finish`.
+                    let mut y = vmulq_f32(vcvtq_f32_s32(*ai), vld1q_f32(sc.add(4 * i)));
+                    if let Some(b) = bias {
+                        y = vaddq_f32(y, vld1q_f32(b.add(4 * i)));
+                    }
+                    vst1q_f32(tmp.as_mut_ptr().add(4 * i), y);
+                }
+                std::ptr::copy_nonoverlapping(tmp.as_ptr(), out.add(r * n + p * PANEL), cols);
+            }
+        }
+    }
+
+    /// All column panels of `rows` (≤ 6) rows.
+    ///
+    /// # Safety
+    /// NEON and FEAT_DotProd present; q is rows × kp bytes, out rows × N.
+    #[target_feature(enable = "dotprod")]
+    pub(super) unsafe fn rows(w: &QuantWeights, q: &[i8], kp: usize, rows: usize, out: &mut [f32]) {
+        let (qp, op) = (q.as_ptr(), out.as_mut_ptr());
+        for p in 0..w.n.div_ceil(PANEL) {
+            let cols = (w.n - p * PANEL).min(PANEL);
+            // SAFETY: rows ≤ 6 rows of q and out; panel p exists; cols ≤ 16 are left.
+            unsafe {
+                with_rows!(rows, tile, (w, qp, kp, p, op, cols), [1, 2, 3, 4, 5, 6]);
+            }
+        }
+    }
+}
+
 /// The paths this CPU runs: what tests compare bitwise.
 pub fn paths() -> Vec<Int8Path> {
-    [Int8Path::Portable, Int8Path::Avx2, Int8Path::Avx512Vnni]
-        .into_iter()
-        .filter(|p| p.supported())
-        .collect()
+    [
+        Int8Path::Portable,
+        Int8Path::Avx2,
+        Int8Path::Avx512Vnni,
+        Int8Path::NeonDot,
+    ]
+    .into_iter()
+    .filter(|p| p.supported())
+    .collect()
 }

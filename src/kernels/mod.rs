@@ -3,7 +3,7 @@
 
 /// Expands `$tile::<R>(args)` for the runtime row count `$rows` among the listed values
 /// (the register-tile kernels are generic over their row count).
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! with_rows {
     ($rows:expr, $tile:ident, $args:tt, [$($r:literal),*]) => {
         match $rows {

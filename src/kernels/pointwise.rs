@@ -13,10 +13,11 @@
 //!   Add does). Pixels past the last whole tile go through the same sum one at a time with
 //!   a fused multiply-add, so every pixel of the AVX2 path has the same bits whatever its
 //!   position.
-//! * Three builds, the widest the CPU runs chosen at run time ([`KernelPath::detect`]):
+//! * Four builds, the widest the CPU runs chosen at run time ([`KernelPath::detect`]):
 //!   AVX-512 (ROWS × 48 pixels, then the AVX2 tiles and the tail for the rest), AVX2+FMA,
-//!   and a scalar loop of the same order (a multiply and an add: not the same bits as the
-//!   FMA paths, but fixed on a given machine). The two SIMD paths give the same bits.
+//!   aarch64 NEON (ROWS × 16 pixels, then the tail) and a portable loop of the same order
+//!   with `mul_add`. Every path forms each pixel with the same fused multiply-adds in the
+//!   same order: they all give the same bits (tested).
 
 /// Output channels per register tile.
 const ROWS: usize = 4;
@@ -127,6 +128,11 @@ pub fn pointwise(
             // SAFETY: the CPU supports AVX2 and FMA (what `detect` found); shapes as above.
             unsafe { avx2::run(w, x, pixels, out, 0) }
         }
+        #[cfg(target_arch = "aarch64")]
+        KernelPath::Neon => {
+            // SAFETY: NEON is present (what `detect` found); shapes as above.
+            unsafe { neon::run(w, x, pixels, out) }
+        }
         _ => scalar_run(w, x, pixels, out),
     }
     Ok(())
@@ -154,7 +160,7 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
 /// stays in L1 across the output blocks) and output blocks, calling the `tile` of the module
 /// it expands in; evaluates to the end of the last whole tile. Its unsafe block relies on
 /// that module's `run` contract (x is I × pixels, out O × pixels, the CPU has the features).
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! tile_loop {
     ($w:ident, $x:ident, $pixels:ident, $out:ident, $from:expr, $width:expr) => {{
         let (outputs, inputs) = ($w.outputs, $w.inputs);
@@ -247,6 +253,81 @@ mod avx2 {
     ) {
         let (outputs, inputs) = (w.outputs, w.inputs);
         let whole = tile_loop!(w, x, pixels, out, from, TILE);
+        for p in whole..pixels {
+            for o in 0..outputs {
+                let mut acc = 0f32;
+                for i in 0..inputs {
+                    acc = w.w(o, i).mul_add(x[i * pixels + p], acc);
+                }
+                out[o * pixels + p] = acc + w.bias[o];
+            }
+        }
+    }
+}
+
+/// The aarch64 NEON register tile: ROWS output channels × 16 pixels (four 4-lane registers
+/// each: 16 accumulators), the same fused multiply-adds per pixel in the same order as the
+/// x86 tiles and the portable loop.
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::*;
+    use std::arch::aarch64::*;
+
+    const WIDE: usize = 16;
+
+    /// One ROWS × WIDE tile: outputs `o0..o0+rows`, pixels `p0..p0+WIDE`.
+    ///
+    /// # Safety
+    /// `x` holds I × pixels floats and `out` O × pixels; p0 + WIDE ≤ pixels; o0 + rows ≤ O
+    /// with rows ≤ ROWS; `packed` is block o0/ROWS (I·ROWS floats).
+    #[inline]
+    unsafe fn tile(
+        packed: *const f32,
+        bias: &[f32],
+        inputs: usize,
+        x: *const f32,
+        pixels: usize,
+        p0: usize,
+        out: *mut f32,
+        o0: usize,
+        rows: usize,
+    ) {
+        // SAFETY: every pointer below stays inside the buffers described in the contract.
+        unsafe {
+            let mut acc = [[vdupq_n_f32(0.0); 4]; ROWS];
+            for i in 0..inputs {
+                let xr = x.add(i * pixels + p0);
+                let xv = [
+                    vld1q_f32(xr),
+                    vld1q_f32(xr.add(4)),
+                    vld1q_f32(xr.add(8)),
+                    vld1q_f32(xr.add(12)),
+                ];
+                let wr = packed.add(i * ROWS);
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let wv = vld1q_dup_f32(wr.add(r));
+                    for (ai, xi) in a.iter_mut().zip(&xv) {
+                        *ai = vfmaq_f32(*ai, wv, *xi);
+                    }
+                }
+            }
+            for (r, a) in acc.iter().enumerate().take(rows) {
+                let b = vdupq_n_f32(bias[o0 + r]);
+                let dst = out.add((o0 + r) * pixels + p0);
+                for (j, aj) in a.iter().enumerate() {
+                    vst1q_f32(dst.add(4 * j), vaddq_f32(*aj, b));
+                }
+            }
+        }
+    }
+
+    /// Whole WIDE tiles, then the last pixels one at a time.
+    ///
+    /// # Safety
+    /// `x` is I × pixels and `out` O × pixels (checked by `pointwise`).
+    pub(super) unsafe fn run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
+        let (outputs, inputs) = (w.outputs, w.inputs);
+        let whole = tile_loop!(w, x, pixels, out, 0, WIDE);
         for p in whole..pixels {
             for o in 0..outputs {
                 let mut acc = 0f32;

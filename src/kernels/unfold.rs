@@ -97,17 +97,7 @@ fn unfold_body(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
                     if sw == 1 {
                         out[lo..hi].copy_from_slice(&src[x0..x0 + (hi - lo)]);
                     } else if sw == 2 {
-                        // Pairs, so that the compiler sees a fixed-stride gather.
-                        let n = hi - lo;
-                        let (pairs, _) = src[x0..].as_chunks::<2>();
-                        let full = n.min(pairs.len());
-                        for (o, pair) in out[lo..lo + full].iter_mut().zip(pairs) {
-                            *o = pair[0];
-                        }
-                        if full < n {
-                            // The last element has no partner inside the row.
-                            out[lo + full] = src[x0 + 2 * full];
-                        }
+                        gather_even(&mut out[lo..hi], &src[x0..]);
                     } else {
                         for (o, s) in out[lo..hi].iter_mut().zip(src[x0..].iter().step_by(sw)) {
                             *o = *s;
@@ -116,6 +106,55 @@ fn unfold_body(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
                 }
             }
         }
+    }
+}
+
+/// `dst[i] = src[2i]`; `src` holds at least `2·dst.len() − 1` floats (the last one may
+/// have no partner). NEON's de-interleaving load on aarch64; elsewhere pairs, so that the
+/// compiler sees a fixed-stride gather (AVX2 shuffles in `unfold_avx2`).
+#[inline(always)]
+fn gather_even(dst: &mut [f32], src: &[f32]) {
+    #[cfg(target_arch = "aarch64")]
+    gather_even_neon(dst, src);
+    #[cfg(not(target_arch = "aarch64"))]
+    {
+        let n = dst.len();
+        let (pairs, _) = src.as_chunks::<2>();
+        let full = n.min(pairs.len());
+        for (o, pair) in dst[..full].iter_mut().zip(pairs) {
+            *o = pair[0];
+        }
+        if full < n {
+            // The last element has no partner inside the row.
+            dst[full] = src[2 * full];
+        }
+    }
+}
+
+/// `dst[i] = src[2i]` with NEON's de-interleaving load (`ld2`: 8 floats into the even and
+/// the odd lanes, the even ones stored), the last elements one at a time. `src` holds at
+/// least `2·dst.len() − 1` floats (the last one may have no partner).
+#[cfg(target_arch = "aarch64")]
+fn gather_even_neon(dst: &mut [f32], src: &[f32]) {
+    use std::arch::aarch64::{vld2q_f32, vst1q_f32};
+    let n = dst.len();
+    assert!(
+        n == 0 || src.len() >= 2 * n - 1,
+        "stride-2 source too short"
+    );
+    let mut i = 0;
+    // Whole groups of 4 whose 8 source floats are inside `src`.
+    while i + 4 <= n && 2 * i + 8 <= src.len() {
+        // SAFETY: src[2i .. 2i + 8] and dst[i .. i + 4] are inside their slices (the loop
+        // condition); NEON is part of the aarch64 baseline.
+        unsafe {
+            let pair = vld2q_f32(src.as_ptr().add(2 * i));
+            vst1q_f32(dst.as_mut_ptr().add(i), pair.0);
+        }
+        i += 4;
+    }
+    for (d, s) in dst[i..].iter_mut().zip(src[2 * i..].iter().step_by(2)) {
+        *d = *s;
     }
 }
 
@@ -132,6 +171,9 @@ mod tests {
             (1, 5, 8, [3, 3], [2, 2], [1, 1]),
             (3, 6, 5, [2, 3], [1, 1], [0, 1]),
             (1, 9, 11, [5, 3], [3, 2], [2, 1]),
+            // Rows long enough for several 4-wide NEON groups, with and without a tail.
+            (2, 4, 37, [3, 3], [2, 2], [1, 1]),
+            (1, 3, 40, [1, 2], [1, 2], [0, 0]),
         ] {
             let oh = (h + 2 * p[0] - k[0]) / s[0] + 1;
             let ow = (w + 2 * p[1] - k[1]) / s[1] + 1;

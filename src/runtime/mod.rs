@@ -63,9 +63,10 @@ pub struct RuntimeInfo {
     pub fused_linear_nodes: usize,
     pub fused_layer_norm_nodes: usize,
     /// Of the `NexoLinear` nodes, the quantized products of an int8 model that run on
-    /// integer kernels, and which kernel (`avx512-vnni`, `avx2`; `none` when there are none:
-    /// an f32 model, or a CPU without a SIMD integer path, where the quantized products run
-    /// the f32 kernels on the same weights instead of a scalar integer loop).
+    /// integer kernels, and which kernel (`avx512-vnni`, `avx2`, `neon-dotprod`; `none` when
+    /// there are none: an f32 model, or a CPU without a SIMD integer path, where the
+    /// quantized products run the f32 kernels on the same weights instead of a scalar
+    /// integer loop).
     pub int8_linears: usize,
     pub int8_kernel: &'static str,
     /// The SIMD build nexo's kernels run (chosen at run time for this CPU).

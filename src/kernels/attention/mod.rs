@@ -9,9 +9,10 @@
 //! * Per problem K is packed once into column panels of Kᵀ ([`PANEL`] keys × d) and V into
 //!   a dense Lk × dv block; per row block Q is gathered into ROWS × d. All of it lives in an
 //!   [`AttentionScratch`] reserved (and prefaulted) up front: a call allocates nothing.
-//! * Three builds of the same loop: AVX-512 (`avx512.rs`, 16 lanes, value dims that are a
-//!   multiple of 16), AVX2+FMA (`avx2.rs`, 8 lanes) and scalar. The widest one the CPU runs
-//!   is chosen at run time ([`KernelPath::detect`]; `NEXO_AVX512=0` rules AVX-512 out).
+//! * Four builds of the same loop: AVX-512 (`avx512.rs`, 16 lanes, value dims that are a
+//!   multiple of 16), AVX2+FMA (`avx2.rs`, 8 lanes), aarch64 NEON (`neon.rs`, 4 lanes, value
+//!   dims that are a multiple of 4) and scalar. The widest one the CPU runs is chosen at run
+//!   time ([`KernelPath::detect`]; `NEXO_AVX512=0` rules AVX-512 out, `NEXO_NEON=0` NEON).
 //!   Each sums in a fixed order, so a given machine gives the same bits on every run (not
 //!   necessarily the same bits as another path: AVX-512 and AVX2 differ by rounding in the
 //!   row sums only).
@@ -236,11 +237,12 @@ impl AttentionScratch {
 pub use super::cpu::{uses_avx2, uses_avx512, KernelPath};
 
 /// The path a problem with value dim `dv` takes when at most `path` is allowed: AVX-512
-/// needs dv a multiple of 16, AVX2 a multiple of 8.
+/// needs dv a multiple of 16, AVX2 a multiple of 8, NEON a multiple of 4.
 fn for_value_dim(path: KernelPath, dv: usize) -> KernelPath {
     match path {
         KernelPath::Avx512 if dv.is_multiple_of(16) => KernelPath::Avx512,
         KernelPath::Avx512 | KernelPath::Avx2 if dv.is_multiple_of(8) => KernelPath::Avx2,
+        KernelPath::Neon if dv.is_multiple_of(4) => KernelPath::Neon,
         _ => KernelPath::Scalar,
     }
 }
@@ -317,6 +319,12 @@ pub fn attention_on(
             // SAFETY: the CPU supports AVX2 and FMA (`path.supported()` above; AVX-512 CPUs
             // have both) and dv is a multiple of 8; views and scratch as above.
             unsafe { avx2::run(&q, bias.as_ref(), out, scratch, lk) }
+        }
+        #[cfg(target_arch = "aarch64")]
+        KernelPath::Neon => {
+            // SAFETY: NEON is present (`path.supported()` above) and dv is a multiple of 4;
+            // views and scratch as above.
+            unsafe { neon::run(&q, bias.as_ref(), out, scratch, lk) }
         }
         _ => scalar_run(&q, bias.as_ref(), out, scratch, lk),
     }
@@ -494,9 +502,11 @@ fn scalar_run(
                 for j in 0..cols {
                     let key = c0 + j;
                     let panel = &kt[(key / PANEL) * d * PANEL..];
+                    // Fused multiply-adds in order of d, as the SIMD paths and tract's
+                    // matmul kernels form the dots (the same scores to the last bit).
                     let mut acc = 0f32;
                     for kk in 0..d {
-                        acc += qb[r * d + kk] * panel[kk * PANEL + key % PANEL];
+                        acc = qb[r * d + kk].mul_add(panel[kk * PANEL + key % PANEL], acc);
                     }
                     sc[r * BLOCK_K + j] = acc;
                 }
@@ -514,7 +524,7 @@ fn scalar_run(
                     let p = sc[r * BLOCK_K + j];
                     let vrow = &v[(c0 + j) * dv..(c0 + j + 1) * dv];
                     for (x, y) in orow.iter_mut().zip(vrow) {
-                        *x += p * *y;
+                        *x = p.mul_add(*y, *x);
                     }
                 }
             }
@@ -531,7 +541,7 @@ fn scalar_run(
 /// module's features; K and V are packed into the scratch for `lk` keys; dv is a multiple of
 /// the module's width; the views are in bounds and the scratch fits (what `attention`
 /// checks).
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! blocked_loop {
     ($q:ident, $bias:ident, $out:ident, $s:ident, $lk:ident) => {{
         let (lq, d, dv) = ($q.rows, $q.cols, $out.cols);
@@ -591,3 +601,5 @@ macro_rules! blocked_loop {
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+#[cfg(target_arch = "aarch64")]
+mod neon;
