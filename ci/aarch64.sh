@@ -8,7 +8,7 @@
 #   ci/aarch64.sh --test attention  # one suite (any cargo test arguments)
 #   ci/aarch64.sh --instructions    # instructions per frame, NEON and portable paths
 #
-# Needs root once (apt-get) on a Debian 12 x86-64 machine. A cold cross-build takes ~20 min
+# Needs root once (apt-get) on a Debian 12 x86-64 machine. A cold cross-build takes ~35 min
 # on 2 cores; qemu emulates, so nothing here measures speed (instructions are counted by
 # the TCG plugin in ci/qemu-insn, not timed).
 # Not run under qemu: the sidecar and transport tests (iceoryx2 between qemu processes), the
