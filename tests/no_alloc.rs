@@ -180,9 +180,10 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
         native_depth: native.as_mut_ptr(),
         native_capacity: native.len(),
     };
+    // Read before the counters start: reading the variable allocates its value.
+    let n = frame_count(1000);
     let before = nexo::alloc::thread_counters();
     let mut stats = nexo_frame_stats::default();
-    let n = frame_count(1000);
     for i in 0..n {
         let f = &frames[i % 2];
         let frame = nexo_frame {
