@@ -156,6 +156,22 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
     }
 }
 
+/// Pixels `from..` one at a time, with the fused multiply-adds of the tiles in their order
+/// (so a pixel has the same bits in the tail as inside a tile): the SIMD paths' last
+/// partial tile.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+fn tail_pixels(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], from: usize) {
+    for p in from..pixels {
+        for o in 0..w.outputs {
+            let mut acc = 0f32;
+            for i in 0..w.inputs {
+                acc = w.w(o, i).mul_add(x[i * pixels + p], acc);
+            }
+            out[o * pixels + p] = acc + w.bias[o];
+        }
+    }
+}
+
 /// The loop over whole pixel tiles of `$width` from pixel `$from` on (outer, so a tile of x
 /// stays in L1 across the output blocks) and output blocks, calling the `tile` of the module
 /// it expands in; evaluates to the end of the last whole tile. Its unsafe block relies on
@@ -251,17 +267,8 @@ mod avx2 {
         out: &mut [f32],
         from: usize,
     ) {
-        let (outputs, inputs) = (w.outputs, w.inputs);
         let whole = tile_loop!(w, x, pixels, out, from, TILE);
-        for p in whole..pixels {
-            for o in 0..outputs {
-                let mut acc = 0f32;
-                for i in 0..inputs {
-                    acc = w.w(o, i).mul_add(x[i * pixels + p], acc);
-                }
-                out[o * pixels + p] = acc + w.bias[o];
-            }
-        }
+        tail_pixels(w, x, pixels, out, whole);
     }
 }
 
@@ -326,17 +333,8 @@ mod neon {
     /// # Safety
     /// `x` is I × pixels and `out` O × pixels (checked by `pointwise`).
     pub(super) unsafe fn run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
-        let (outputs, inputs) = (w.outputs, w.inputs);
         let whole = tile_loop!(w, x, pixels, out, 0, WIDE);
-        for p in whole..pixels {
-            for o in 0..outputs {
-                let mut acc = 0f32;
-                for i in 0..inputs {
-                    acc = w.w(o, i).mul_add(x[i * pixels + p], acc);
-                }
-                out[o * pixels + p] = acc + w.bias[o];
-            }
-        }
+        tail_pixels(w, x, pixels, out, whole);
     }
 }
 
