@@ -52,7 +52,7 @@ if [ "${1:-}" = --instructions ]; then
   # points) for 1 and 3 frames: the difference / 2 is one frame, start-up cancelled. The
   # dev profile (opt-level 3 with debug assertions), so a ratio between the paths rather
   # than the release build's count.
-  ci/qemu-insn/build.sh "$CARGO_TARGET_DIR/qemu-insn/libinsncount.so" >/dev/null
+  ci/qemu-insn/build.sh "$CARGO_TARGET_DIR/qemu-insn" >/dev/null
   cargo build --target $T --bin nexo
   bin="$CARGO_TARGET_DIR/$T/debug/nexo"
   count() { # $1: NEXO_NEON value, $2: frames
@@ -73,14 +73,23 @@ if [ $# -gt 0 ]; then
 fi
 for t in --lib "--test attention" "--test linear" "--test linear_int8" "--test conv" \
          "--test anchor_prior" "--test erpe" "--test anchors" "--test calib" "--test lens" \
-         "--test runtime" "--test degraded" "--test no_alloc" "--test model_parity" \
-         "--test ffi_pointers" "--test pool"; do
+         "--test runtime" "--test degraded" "--test model_parity" "--test ffi_pointers" \
+         "--test pool"; do
   echo "== cargo test $t (qemu-aarch64)"
-  # no_alloc checks its invariants over 40 frames per test here instead of 400–1,000
-  # (a frame of the shipped network takes seconds under emulation).
   # shellcheck disable=SC2086
   NEXO_TEST_FRAMES=40 cargo test --target $T $t
 done
+echo "== cargo test --test no_alloc (qemu-aarch64 with the pagetouch plugin)"
+# 40 frames per test here instead of 400–1,000 (a frame of the shipped network takes seconds
+# under emulation). getrusage counts qemu's host threads, translation included, so the
+# page-fault half is the guest's own first touches of memory, counted by the plugin; one
+# test at a time, since the plugin's stretches are process-wide.
+ci/qemu-insn/build.sh "$CARGO_TARGET_DIR/qemu-insn" >/dev/null
+pages=$(mktemp) plugin=$(realpath "$CARGO_TARGET_DIR/qemu-insn/libpagetouch.so")
+NEXO_TEST_FRAMES=40 NEXO_PAGETOUCH_REPORT="$pages" \
+  CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -plugin $plugin,out=$pages" \
+  cargo test --target $T --test no_alloc -- --test-threads=1 --nocapture
+rm -f "$pages"
 echo "== cargo test --test c_abi (aarch64-linux-gnu-gcc/g++, programs under qemu-aarch64)"
 skip=(under_address_and_undefined_behaviour_sanitizers valgrind_infer_c valgrind_infer_cpp
       valgrind_bad_input cmake_package_is_found_by_a_consumer_project

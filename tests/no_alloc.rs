@@ -3,6 +3,11 @@
 //! are all served by the prefaulted pool (no system-allocator call, hence no mmap/munmap/brk
 //! from the heap), and the frame's threads take no minor page faults — at one thread and at
 //! two.
+//!
+//! Under qemu-user (`ci/aarch64.sh`), `getrusage` reports the faults of qemu's host threads,
+//! its code translation included, so there the page-fault half is asserted on the guest's
+//! own first touches of memory, counted by the `pagetouch` plugin of `ci/qemu-insn` (see
+//! [`guest_pages`]); the host count is printed beside it.
 
 use nexo::calib::{shipped_rig, Rig};
 use nexo::synth::native::native_frames;
@@ -16,6 +21,134 @@ fn frame_count(n: usize) -> usize {
         .ok()
         .and_then(|v| v.parse::<usize>().ok())
         .map_or(n, |m| m.clamp(1, n))
+}
+
+/// The guest's own page faults under qemu-user: when `NEXO_PAGETOUCH_REPORT` names the
+/// report file of the `pagetouch` plugin that qemu runs this test with, a stretch of the
+/// test is bracketed by the plugin's marker system call and the plugin's line for it says
+/// how many guest pages the stretch touched for the first time (where the kernel faults for
+/// the guest), apart from the faults of qemu's own work. Natively nothing is called.
+mod guest_pages {
+    use std::path::PathBuf;
+
+    /// The marker: a system-call number no kernel has, and nexo's magic as its first
+    /// argument (the plugin's contract; the call returns ENOSYS).
+    const MARKER: libc::c_long = 0x4e58;
+    const MAGIC: libc::c_long = 0x6e65_786f;
+
+    /// An open stretch.
+    pub struct Stretch {
+        report: PathBuf,
+    }
+
+    /// The plugin's counts for one stretch.
+    #[derive(Debug)]
+    pub struct Touches {
+        pub first_touches: u64,
+        pub translations: u64,
+        pub line: String,
+    }
+
+    fn mark(what: libc::c_long) {
+        // SAFETY: an unknown system call takes no pointer and changes nothing; it returns
+        // ENOSYS (qemu's plugin sees its arguments on the way).
+        unsafe { libc::syscall(MARKER, MAGIC, what) };
+    }
+
+    /// Opens a stretch when the plugin is there (call it before the counters start: it
+    /// reads the environment).
+    pub fn begin() -> Option<Stretch> {
+        let report = PathBuf::from(std::env::var_os("NEXO_PAGETOUCH_REPORT")?);
+        mark(1);
+        Some(Stretch { report })
+    }
+
+    impl Touches {
+        /// The lines of `/proc/self/maps` (qemu's view of the guest's) that hold the pages
+        /// the plugin showed: which mapping a first touch was in.
+        pub fn mappings(&self) -> String {
+            let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
+            let pages: Vec<u64> = self
+                .line
+                .split_whitespace()
+                .filter_map(|w| u64::from_str_radix(w.strip_prefix("0x")?, 16).ok())
+                .collect();
+            maps.lines()
+                .filter(|l| {
+                    let Some((a, b)) = l.split_whitespace().next().and_then(|r| r.split_once('-'))
+                    else {
+                        return false;
+                    };
+                    let (Ok(a), Ok(b)) = (u64::from_str_radix(a, 16), u64::from_str_radix(b, 16))
+                    else {
+                        return false;
+                    };
+                    pages.iter().any(|p| (a..b).contains(p))
+                })
+                .collect::<Vec<_>>()
+                .join("\n")
+        }
+    }
+
+    impl Stretch {
+        /// Closes the stretch and reads the plugin's line for it (the plugin appends it
+        /// before the marker call returns).
+        pub fn end(self) -> Touches {
+            mark(2);
+            let text = std::fs::read_to_string(&self.report)
+                .unwrap_or_else(|e| panic!("pagetouch report {}: {e}", self.report.display()));
+            let line = text
+                .lines()
+                .last()
+                .expect("pagetouch wrote no line")
+                .to_string();
+            let field = |name: &str| -> u64 {
+                let mut it = line.split_whitespace();
+                it.position(|w| w == name)
+                    .and_then(|_| it.next())
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or_else(|| panic!("no {name} in pagetouch line {line:?}"))
+            };
+            assert_eq!(
+                field("overlapped"),
+                0,
+                "two stretches overlapped: run this suite with --test-threads=1 under the plugin"
+            );
+            Touches {
+                first_touches: field("first_touches"),
+                translations: field("translations"),
+                line,
+            }
+        }
+    }
+}
+
+/// The page-fault verdict of a measured stretch: the guest's first touches where the
+/// plugin counted them (qemu), else the frame threads' minor faults.
+fn assert_no_page_faults(touches: Option<guest_pages::Touches>, host_faults: Option<u64>) {
+    match touches {
+        Some(t) => {
+            eprintln!(
+                "  under qemu: guest first touches {}, blocks translated by qemu {}, host \
+                 minor faults of qemu's threads {} (qemu's work included)",
+                t.first_touches,
+                t.translations,
+                host_faults.map_or("not counted".into(), |f| f.to_string())
+            );
+            assert_eq!(
+                t.first_touches,
+                0,
+                "the frames touched guest memory for the first time: {}\nin the mappings:\n{}",
+                t.line,
+                t.mappings()
+            );
+        }
+        None => {
+            if let Some(f) = host_faults {
+                assert_eq!(f, 0, "a frame thread took page faults");
+            }
+        }
+    }
 }
 
 /// `n` frames of `cameras` cameras on `threads` threads: the counters summed over the
@@ -55,6 +188,7 @@ fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
         })
         .collect();
     let pool0 = nexo::alloc::pool_stats();
+    let stretch = guest_pages::begin();
     let (mut own, mut tract, mut system, mut faults) = (0u64, 0u64, 0u64, 0u64);
     for i in 0..n {
         let f = &frames[i % frames.len()];
@@ -76,6 +210,8 @@ fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
         system += st.allocations.system;
         faults += st.minor_faults;
     }
+    // The stretch ends with the frames (the report below formats and writes).
+    let touches = stretch.map(|s| s.end());
     let pool1 = nexo::alloc::pool_stats();
     eprintln!(
         "{threads} thread(s), {cameras} camera(s), {n} frames: nexo allocations {own}, tract \
@@ -91,7 +227,7 @@ fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
         "an allocation reached the system allocator (possible mmap/brk)"
     );
     assert_eq!(pool1.fallbacks, pool0.fallbacks);
-    assert_eq!(faults, 0, "a frame thread took page faults");
+    assert_no_page_faults(touches, Some(faults));
     assert!(
         tract > 0,
         "tract's allocations are counted (the counter works)"
@@ -182,6 +318,7 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
     };
     // Read before the counters start: reading the variable allocates its value.
     let n = frame_count(1000);
+    let stretch = guest_pages::begin();
     let before = nexo::alloc::thread_counters();
     let mut stats = nexo_frame_stats::default();
     for i in 0..n {
@@ -199,6 +336,10 @@ fn the_c_abi_frame_path_does_not_allocate_either() {
         assert_eq!(s, nexo_status::Ok);
     }
     let d = nexo::alloc::thread_counters().since(&before);
+    let touches = stretch.map(|s| s.end());
+    // The runtime's fault counts are not read here (the C ABI path is what is measured);
+    // under qemu the plugin still says whether the frames touched new memory.
+    assert_no_page_faults(touches, None);
     // SAFETY: handle from nexo_runtime_new, freed once.
     unsafe { nexo_runtime_free(rt) };
     assert_eq!(
