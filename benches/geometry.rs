@@ -4,6 +4,9 @@
 //! 6-camera frame at 288×160 (data generation; the tiled renderer and the per-ray reference
 //! side by side).
 
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use nexo::anchors::{AnchorConfig, AnchorProjector, BeamFilter, PointCloud};
 use nexo::calib::{shipped_rig, Lens, LensModel};
@@ -63,6 +66,48 @@ fn benches(c: &mut Criterion) {
         });
     }
 
+    // Side by side: a lens rig and the same cameras as pinholes projected alternately, call
+    // by call, so that the host's load changes both alike; the ratio of the two sums is
+    // printed (what the anchor stage costs through the lens against its pinhole cost).
+    for (name, lens_rig, pinhole_rig) in [
+        ("plumb_bob_6cam", &distorted, &rig),
+        ("fisheye_4cam", &fish, &fish_pinhole),
+    ] {
+        let mut pl = AnchorProjector::new(lens_rig, 288, 160, AnchorConfig::default()).unwrap();
+        let mut pp = AnchorProjector::new(pinhole_rig, 288, 160, AnchorConfig::default()).unwrap();
+        let (mut lens_t, mut pin_t) = (Duration::ZERO, Duration::ZERO);
+        let seen = (
+            pl.project(cloud, BeamFilter::All).stats.in_view,
+            pp.project(cloud, BeamFilter::All).stats.in_view,
+        );
+        c.bench_function(&format!("anchors_{name}_alternating_with_pinholes"), |b| {
+            b.iter_custom(|iters| {
+                let mut t = Duration::ZERO;
+                for _ in 0..iters {
+                    let t0 = Instant::now();
+                    black_box(pl.project(cloud, BeamFilter::All).stats.selected);
+                    let t1 = Instant::now();
+                    black_box(pp.project(cloud, BeamFilter::All).stats.selected);
+                    t += t1 - t0;
+                    pin_t += t1.elapsed();
+                }
+                lens_t += t;
+                t
+            })
+        });
+        if pin_t > Duration::ZERO {
+            eprintln!(
+                "anchors {name}: {:.2}x its pinhole cost (alternating calls, {} and {} in \
+                 all; {} and {} point-camera pairs in view)",
+                lens_t.as_secs_f64() / pin_t.as_secs_f64(),
+                fmt_ms(lens_t),
+                fmt_ms(pin_t),
+                seen.0,
+                seen.1
+            );
+        }
+    }
+
     let mut g = c.benchmark_group("synth");
     g.sample_size(10);
     let mut i = 0u64;
@@ -117,6 +162,10 @@ fn benches(c: &mut Criterion) {
         });
     }
     g.finish();
+}
+
+fn fmt_ms(d: Duration) -> String {
+    format!("{:.0} ms", d.as_secs_f64() * 1e3)
 }
 
 criterion_group!(geometry, benches);

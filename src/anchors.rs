@@ -20,6 +20,8 @@
 use heapless::Vec as HVec;
 
 use crate::calib::{Rig, MAX_CAMERAS};
+use crate::kernels::cpu::KernelPath;
+use crate::kernels::lens_project::{project_block, CameraProjection, PointBlock, Projected, BLOCK};
 
 /// Compile-time maximum of anchors per camera.
 pub const MAX_ANCHORS: usize = 512;
@@ -153,26 +155,6 @@ impl BeamFilter {
     }
 }
 
-/// Per-camera projection constants at the network input size, in f32.
-#[derive(Debug, Clone, Copy)]
-struct CamProj {
-    /// Rows of R_ego→cam = R_cam→egoᵀ.
-    r: [[f32; 3]; 3],
-    t: [f32; 3],
-    fx: f32,
-    fy: f32,
-    cx: f32,
-    cy: f32,
-    /// The lens of a camera that is not a pinhole.
-    lens: Option<crate::calib::LensF32>,
-    /// For a lens: the cosine of the largest angle from the optical axis at which a ray
-    /// can still land in the image (its corners, with a margin), so that most points
-    /// outside the view are rejected before the lens's formulas.
-    view_cos: f32,
-    /// Its anchors' depth is range along the ray (else z).
-    range: bool,
-}
-
 /// The cosine of the widest angle from the optical axis among the rays of the image's
 /// border pixels (sampled along every edge), widened by 1°: a conservative cone around
 /// every ray that lands in the image.
@@ -252,11 +234,17 @@ struct CellGrid {
 }
 
 impl CellGrid {
-    fn new(count: usize, width: u32, height: u32) -> CellGrid {
+    /// Cells per row and rows for `count` anchors on a `width × height` image.
+    fn dims(count: usize, width: u32, height: u32) -> (usize, usize) {
         let cells = (CELLS_PER_ANCHOR * count) as f64;
         let aspect = width as f64 / height as f64;
         let gx = ((cells * aspect).sqrt().round() as usize).clamp(1, CELLS_PER_ANCHOR * count);
         let gy = ((CELLS_PER_ANCHOR * count) / gx).max(1);
+        (gx, gy)
+    }
+
+    fn new(count: usize, width: u32, height: u32) -> CellGrid {
+        let (gx, gy) = CellGrid::dims(count, width, height);
         CellGrid {
             gx,
             gy,
@@ -269,17 +257,22 @@ impl CellGrid {
         self.depth[..self.gx * self.gy].fill(f32::INFINITY);
     }
 
-    /// Offers a candidate at normalized (un, vn) ∈ [0, 1) with depth d.
+    /// Offers a candidate at normalized (un, vn) ∈ [0, 1) with depth d: its cell keeps
+    /// the nearest (the first of equals).
     #[inline]
-    fn offer(&mut self, un: f32, vn: f32, d: f32) -> bool {
+    fn offer(&mut self, un: f32, vn: f32, d: f32) {
         let cx = ((un * self.gx as f32) as usize).min(self.gx - 1);
         let cy = ((vn * self.gy as f32) as usize).min(self.gy - 1);
-        let c = cy * self.gx + cx;
+        self.offer_cell(cy * self.gx + cx, un, vn, d);
+    }
+
+    /// [`CellGrid::offer`] with the cell already computed (row-major, inside the grid).
+    #[inline]
+    fn offer_cell(&mut self, c: usize, un: f32, vn: f32, d: f32) {
         if d < self.depth[c] {
             self.depth[c] = d;
             self.uv[c] = [un, vn];
         }
-        true
     }
 
     /// Picks at most `count` occupied cells, evenly over the row-major order.
@@ -364,7 +357,9 @@ impl AnchorSet {
 /// calibration; [`AnchorProjector::project`] allocates nothing.
 pub struct AnchorProjector {
     config: AnchorConfig,
-    cams: HVec<CamProj, MAX_CAMERAS>,
+    cams: HVec<CameraProjection, MAX_CAMERAS>,
+    /// The projection kernel's path ([`KernelPath::detect`]; every path gives the same bits).
+    path: KernelPath,
     width: u32,
     height: u32,
     grids: Box<[CellGrid]>,
@@ -392,6 +387,7 @@ impl AnchorProjector {
             return Err(AnchorError::Cameras(rig.len()));
         }
         let mut cams = HVec::new();
+        let (gx, gy) = CellGrid::dims(config.count, width, height);
         for cam in &rig.cameras {
             let c = cam.resized(width, height);
             let m = c.rotation.matrix();
@@ -406,13 +402,22 @@ impl AnchorProjector {
                 c.translation.y as f32,
                 c.translation.z as f32,
             ];
-            let _ = cams.push(CamProj {
+            let _ = cams.push(CameraProjection {
                 r,
                 t,
                 fx: c.fx as f32,
                 fy: c.fy as f32,
                 cx: c.cx as f32,
                 cy: c.cy as f32,
+                width: width as f32,
+                height: height as f32,
+                min_depth: config.min_depth,
+                max_depth: config.max_depth,
+                cells_x: gx as u32,
+                cells_y: gy as u32,
+                // For a lens: a cone around the rays that land in the image, so that most
+                // points outside a narrow lens's view are no candidates whatever its
+                // formulas give.
                 lens: (c.lens.model() != crate::calib::LensModel::Pinhole)
                     .then_some(c.lens.to_f32()),
                 view_cos: view_cos(&c),
@@ -429,11 +434,23 @@ impl AnchorProjector {
         Ok(AnchorProjector {
             config,
             cams,
+            path: KernelPath::detect(),
             width,
             height,
             grids,
             set: AnchorSet::with_cameras(rig.len()),
         })
+    }
+
+    /// The projection kernel's path.
+    pub fn kernel_path(&self) -> KernelPath {
+        self.path
+    }
+
+    /// Runs the projection on `path` (tests and benches compare paths; one this CPU does
+    /// not run falls back to the portable body, which gives the same bits).
+    pub fn set_kernel_path(&mut self, path: KernelPath) {
+        self.path = path;
     }
 
     pub fn config(&self) -> &AnchorConfig {
@@ -465,18 +482,29 @@ impl AnchorProjector {
             points: cloud.len() as u32,
             ..Default::default()
         };
-        let (w, h) = (self.width as f32, self.height as f32);
-        let (zmin, zmax) = (self.config.min_depth, self.config.max_depth);
-        for i in 0..cloud.len() {
-            let p = cloud.point(i);
-            let (x, y, z) = (p[0], p[1], p[2]);
-            if !(x.is_finite() && y.is_finite() && z.is_finite()) {
-                stats.nonfinite += 1;
-                continue;
-            }
-            if !filter.keeps(p, 1.84) {
-                stats.filtered += 1;
-                continue;
+        // Blocks of the points that pass the filters, projected into one camera at a time
+        // (`kernels::lens_project`); each camera's grid still sees its points in cloud
+        // order, so the selection is the point-by-point one.
+        let mut block = PointBlock::default();
+        let mut projected = Projected::default();
+        let mut i = 0;
+        while i < cloud.len() {
+            block.len = 0;
+            while block.len < BLOCK && i < cloud.len() {
+                let p = cloud.point(i);
+                i += 1;
+                let (x, y, z) = (p[0], p[1], p[2]);
+                if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+                    stats.nonfinite += 1;
+                    continue;
+                }
+                if !filter.keeps(p, 1.84) {
+                    stats.filtered += 1;
+                    continue;
+                }
+                let j = block.len;
+                (block.x[j], block.y[j], block.z[j]) = (x, y, z);
+                block.len += 1;
             }
             for ((cam, grid), _) in self
                 .cams
@@ -485,50 +513,19 @@ impl AnchorProjector {
                 .zip(present)
                 .filter(|(_, p)| **p)
             {
-                let (dx, dy, dz) = (x - cam.t[0], y - cam.t[1], z - cam.t[2]);
-                let pz = cam.r[2][0] * dx + cam.r[2][1] * dy + cam.r[2][2] * dz;
-                let px = cam.r[0][0] * dx + cam.r[0][1] * dy + cam.r[0][2] * dz;
-                let py = cam.r[1][0] * dx + cam.r[1][1] * dy + cam.r[1][2] * dz;
-                let d = if cam.range {
-                    (px * px + py * py + pz * pz).sqrt()
-                } else {
-                    pz
-                };
-                if d <= zmin || d > zmax {
-                    continue;
+                project_block(self.path, cam, &block, &mut projected);
+                // The candidates' indices first (no branch per point), then their offers.
+                let mut hits = [0u8; BLOCK];
+                let mut m = 0;
+                for (j, &ok) in projected.ok[..block.len].iter().enumerate() {
+                    hits[m] = j as u8;
+                    m += ok as usize;
                 }
-                let (un, vn) = match &cam.lens {
-                    // Pinhole: in front of the camera (z > 0; with range depth, z may be
-                    // below the minimum depth).
-                    None if pz > 1e-6 => (
-                        (cam.fx * px / pz + cam.cx + 0.5) / w,
-                        (cam.fy * py / pz + cam.cy + 0.5) / h,
-                    ),
-                    None => continue,
-                    // A lens: visible where it has an image (for a fisheye, by the angle
-                    // from the axis, not z > 0).
-                    Some(lens) => {
-                        // Outside the cone that holds the image: no lens formula needed.
-                        // (A lens wider than a hemisphere sees most points: the test
-                        // would cost more than it saves.)
-                        if cam.view_cos > 0.0 {
-                            let n2 = px * px + py * py + pz * pz;
-                            if pz <= 0.0 || pz * pz < cam.view_cos * cam.view_cos * n2 {
-                                continue;
-                            }
-                        }
-                        let Some((xd, yd)) = lens.project(px, py, pz) else {
-                            continue;
-                        };
-                        (
-                            (cam.fx * xd + cam.cx + 0.5) / w,
-                            (cam.fy * yd + cam.cy + 0.5) / h,
-                        )
-                    }
-                };
-                if (0.0..1.0).contains(&un) && (0.0..1.0).contains(&vn) {
-                    stats.in_view += 1;
-                    grid.offer(un, vn, d);
+                stats.in_view += m as u32;
+                for &j in &hits[..m] {
+                    let j = j as usize;
+                    let c = projected.cell[j] as usize;
+                    grid.offer_cell(c, projected.u[j], projected.v[j], projected.depth[j]);
                 }
             }
         }

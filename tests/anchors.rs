@@ -305,3 +305,180 @@ fn random_pixel_prompts() {
     assert_eq!(set.cameras[0].len(), 16);
     assert!(set.cameras[1..].iter().all(|c| c.is_empty()));
 }
+
+/// The rigs of the lens cases: pinholes, radial–tangential, rational and fisheyes.
+fn lens_rigs() -> Vec<(&'static str, nexo::calib::Rig)> {
+    use nexo::calib::{Lens, LensModel};
+    let pinhole = shipped_rig("nuscenes").unwrap();
+    let mut plumb = pinhole.clone();
+    for c in plumb.cameras.iter_mut() {
+        c.lens = Lens::new(LensModel::PlumbBob, &[-0.12, 0.03, 0.0004, -0.0003, -0.002]).unwrap();
+    }
+    let mut rational = pinhole.clone();
+    for c in rational.cameras.iter_mut() {
+        c.lens = Lens::new(
+            LensModel::RationalPolynomial,
+            &[0.3, -0.05, 0.0002, 0.0001, 0.001, 0.35, -0.03, 0.002],
+        )
+        .unwrap();
+    }
+    vec![
+        ("pinhole", pinhole),
+        ("plumb_bob", plumb),
+        ("rational_polynomial", rational),
+        ("fisheye4", shipped_rig("fisheye4").unwrap()),
+    ]
+}
+
+/// The anchor candidates of one camera, point by point in cloud order: the f32 formulas
+/// with early exits (what the block kernel computes branch-free, and without its view
+/// cone).
+fn candidates(
+    c: &nexo::calib::Camera,
+    cloud: &[f32],
+    cfg: &AnchorConfig,
+    range: bool,
+) -> Vec<(f32, f32, f32)> {
+    let c = c.resized(W, H);
+    let m = c.rotation.matrix();
+    let r = [
+        [m[(0, 0)] as f32, m[(1, 0)] as f32, m[(2, 0)] as f32],
+        [m[(0, 1)] as f32, m[(1, 1)] as f32, m[(2, 1)] as f32],
+        [m[(0, 2)] as f32, m[(1, 2)] as f32, m[(2, 2)] as f32],
+    ];
+    let t = [
+        c.translation.x as f32,
+        c.translation.y as f32,
+        c.translation.z as f32,
+    ];
+    let (fx, fy, cx, cy) = (c.fx as f32, c.fy as f32, c.cx as f32, c.cy as f32);
+    let (w, h) = (W as f32, H as f32);
+    let lens = (c.lens.model() != nexo::calib::LensModel::Pinhole).then(|| c.lens.to_f32());
+    let mut out = Vec::new();
+    for p in cloud.chunks_exact(5) {
+        let (x, y, z) = (p[0], p[1], p[2]);
+        if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+            continue;
+        }
+        let (dx, dy, dz) = (x - t[0], y - t[1], z - t[2]);
+        let pz = r[2][0] * dx + r[2][1] * dy + r[2][2] * dz;
+        let px = r[0][0] * dx + r[0][1] * dy + r[0][2] * dz;
+        let py = r[1][0] * dx + r[1][1] * dy + r[1][2] * dz;
+        let d = if range {
+            (px * px + py * py + pz * pz).sqrt()
+        } else {
+            pz
+        };
+        if d <= cfg.min_depth || d > cfg.max_depth {
+            continue;
+        }
+        let (un, vn) = match &lens {
+            None if pz > 1e-6 => ((fx * px / pz + cx + 0.5) / w, (fy * py / pz + cy + 0.5) / h),
+            None => continue,
+            Some(l) => match l.project(px, py, pz) {
+                Some((xd, yd)) => ((fx * xd + cx + 0.5) / w, (fy * yd + cy + 0.5) / h),
+                None => continue,
+            },
+        };
+        if (0.0..1.0).contains(&un) && (0.0..1.0).contains(&vn) {
+            out.push((un, vn, d));
+        }
+    }
+    out
+}
+
+/// Every kernel path selects bit for bit the anchors the point-by-point formulas give, on
+/// every lens model and depth quantity: each anchor is a candidate, the nearest of its cell
+/// (the first such in cloud order), one per occupied cell up to the count; the number of
+/// in-view points is the candidates' (so the view cone drops no point that lands in the
+/// image).
+#[test]
+fn every_kernel_path_gives_the_point_by_point_anchors_bit_for_bit() {
+    use nexo::anchors::AnchorDepth;
+    use nexo::kernels::cpu::KernelPath;
+    // Points all around and above/below (fisheyes see behind their axis), and an odd count
+    // so that the last block is partial.
+    let mut cloud = random_cloud(20_001, 11);
+    cloud.extend(
+        random_cloud(3_001, 12)
+            .chunks_exact(5)
+            .flat_map(|p| [p[0] * 0.05, p[1] * 0.05, p[2] * 2.0 - 4.0, p[3], p[4]]),
+    );
+    let paths: Vec<KernelPath> = KernelPath::all()
+        .into_iter()
+        .filter(|p| p.supported())
+        .collect();
+    for (name, rig) in lens_rigs() {
+        for depth in [AnchorDepth::Z, AnchorDepth::Range, AnchorDepth::PerCamera] {
+            let cfg = AnchorConfig {
+                depth,
+                ..Default::default()
+            };
+            let mut first: Option<Vec<Vec<[u32; 3]>>> = None;
+            for &path in &paths {
+                let mut proj = AnchorProjector::new(&rig, W, H, cfg).unwrap();
+                proj.set_kernel_path(path);
+                let (gx, gy) = proj.cell_grid();
+                let set = proj.project(PointCloud::new(&cloud, 5).unwrap(), BeamFilter::All);
+                let mut in_view = 0;
+                let mut bits = Vec::new();
+                for (ci, (cam, anchors)) in rig.cameras.iter().zip(&set.cameras).enumerate() {
+                    let range = match depth {
+                        AnchorDepth::Z => false,
+                        AnchorDepth::Range => true,
+                        AnchorDepth::PerCamera => cam.depth_is_range(),
+                    };
+                    let cands = candidates(cam, &cloud, &cfg, range);
+                    in_view += cands.len();
+                    let cell = |u: f32, v: f32| {
+                        (
+                            ((u * gx as f32) as usize).min(gx - 1),
+                            ((v * gy as f32) as usize).min(gy - 1),
+                        )
+                    };
+                    let mut nearest = std::collections::BTreeMap::new();
+                    for &(u, v, d) in &cands {
+                        let e = nearest.entry(cell(u, v)).or_insert((u, v, d));
+                        if d < e.2 {
+                            *e = (u, v, d);
+                        }
+                    }
+                    let what = format!("{name}, {depth:?}, {path:?}, camera {ci}");
+                    assert_eq!(
+                        anchors.len(),
+                        nearest.len().min(cfg.count),
+                        "{what}: anchor count"
+                    );
+                    for a in anchors {
+                        let want = nearest
+                            .get(&cell(a.u, a.v))
+                            .unwrap_or_else(|| panic!("{what}: {a:?} in an empty cell"));
+                        assert_eq!(
+                            [a.u.to_bits(), a.v.to_bits(), a.depth.to_bits()],
+                            [want.0.to_bits(), want.1.to_bits(), want.2.to_bits()],
+                            "{what}: not the cell's nearest candidate"
+                        );
+                    }
+                    bits.push(
+                        anchors
+                            .iter()
+                            .map(|a| [a.u.to_bits(), a.v.to_bits(), a.depth.to_bits()])
+                            .collect(),
+                    );
+                }
+                assert_eq!(
+                    set.stats.in_view as usize, in_view,
+                    "{name}, {depth:?}, {path:?}: in view"
+                );
+                match &first {
+                    None => first = Some(bits),
+                    Some(f) => assert_eq!(
+                        f, &bits,
+                        "{name}, {depth:?}: {path:?} differs from {:?}",
+                        paths[0]
+                    ),
+                }
+            }
+        }
+    }
+}

@@ -430,58 +430,81 @@ pub struct LensF32 {
 }
 
 impl LensF32 {
+    /// The model.
+    pub fn model(&self) -> LensModel {
+        self.model
+    }
+
     /// Camera-frame point → distorted normalized image coordinates; `None` outside the
     /// valid domain.
     #[inline]
     pub fn project(&self, x: f32, y: f32, z: f32) -> Option<(f32, f32)> {
+        let (xd, yd, ok) = match self.model {
+            LensModel::Pinhole => (x / z, y / z, z > 0.0),
+            LensModel::PlumbBob => self.radial_lane::<false>(x, y, z),
+            LensModel::RationalPolynomial => self.radial_lane::<true>(x, y, z),
+            LensModel::Equidistant => self.equidistant_lane(x, y, z),
+        };
+        ok.then_some((xd, yd))
+    }
+
+    /// [`LensF32::project`] for radial–tangential models (`RATIONAL`: with the rational
+    /// denominator), without a branch: the coordinates and whether they are in the domain
+    /// (the coordinates are meaningless where not). Branch-free so that a loop over points
+    /// maps to SIMD lanes (`kernels::lens_project`); the same operations as a scalar
+    /// evaluation, so every lane width gives the same bits.
+    #[inline(always)]
+    pub fn radial_lane<const RATIONAL: bool>(&self, x: f32, y: f32, z: f32) -> (f32, f32, bool) {
         let k = &self.k;
-        match self.model {
-            LensModel::Pinhole => (z > 0.0).then(|| (x / z, y / z)),
-            LensModel::PlumbBob | LensModel::RationalPolynomial => {
-                if z <= 0.0 {
-                    return None;
-                }
-                let iz = 1.0 / z;
-                let (xn, yn) = (x * iz, y * iz);
-                let r2 = xn * xn + yn * yn;
-                if r2 >= self.limit * self.limit {
-                    return None;
-                }
-                let num = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * k[4]));
-                let f = if self.model == LensModel::RationalPolynomial {
-                    num / (1.0 + r2 * (k[5] + r2 * (k[6] + r2 * k[7])))
-                } else {
-                    num
-                };
-                let (p1, p2) = (k[2], k[3]);
-                Some((
-                    xn * f + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn),
-                    yn * f + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn,
-                ))
-            }
-            LensModel::Equidistant => {
-                let r2 = x * x + y * y;
-                // θ < limit ⇔ the ray's angle from +z is below it: compare cosines first.
-                let n2 = r2 + z * z;
-                let c = self.limit_cos;
-                if c >= 0.0 {
-                    if z <= 0.0 || z * z < c * c * n2 {
-                        return None;
-                    }
-                } else if z < 0.0 && z * z > c * c * n2 {
-                    return None;
-                }
-                let rxy = r2.sqrt();
-                if rxy == 0.0 {
-                    return Some((0.0, 0.0));
-                }
-                let t = angle_from_axis(rxy, z);
-                let t2 = t * t;
-                let td = t * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))));
-                let s = td / rxy;
-                Some((x * s, y * s))
-            }
-        }
+        let iz = 1.0 / z;
+        let (xn, yn) = (x * iz, y * iz);
+        let r2 = xn * xn + yn * yn;
+        let ok = z > 0.0 && r2 < self.limit * self.limit;
+        let num = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * k[4]));
+        let f = if RATIONAL {
+            num / (1.0 + r2 * (k[5] + r2 * (k[6] + r2 * k[7])))
+        } else {
+            num
+        };
+        let (p1, p2) = (k[2], k[3]);
+        (
+            xn * f + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn),
+            yn * f + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn,
+            ok,
+        )
+    }
+
+    /// [`LensF32::project`] for the equidistant fisheye, without a branch (see
+    /// [`LensF32::radial_lane`]).
+    #[inline(always)]
+    pub fn equidistant_lane(&self, x: f32, y: f32, z: f32) -> (f32, f32, bool) {
+        let k = &self.k;
+        let r2 = x * x + y * y;
+        // θ < limit ⇔ the ray's angle from +z is below it: compared through cosines.
+        let n2 = r2 + z * z;
+        let c = self.limit_cos;
+        let ok = if c >= 0.0 {
+            !(z <= 0.0 || z * z < c * c * n2)
+        } else {
+            !(z < 0.0 && z * z > c * c * n2)
+        };
+        let rxy = r2.sqrt();
+        // One division for the two quotients the formula needs, min/max of (rxy, |z|) for
+        // the angle and 1/rxy for the scale (the divider is what the anchor stage waits on
+        // with fisheyes): a few ulps, far below the angle polynomial's 2e-6 rad.
+        let (near_axis, num, den) = octant(rxy, z);
+        let inv = 1.0 / (den * rxy);
+        let t = angle_from_quotient(num * rxy * inv, near_axis, z);
+        let t2 = t * t;
+        let td = t * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))));
+        let s = td * (den * inv);
+        // On the axis (rxy = 0) the image point is the centre (s would be 0/0).
+        let on_axis = rxy == 0.0;
+        (
+            if on_axis { 0.0 } else { x * s },
+            if on_axis { 0.0 } else { y * s },
+            ok,
+        )
     }
 }
 
@@ -489,13 +512,32 @@ impl LensF32 {
 /// libm: an odd minimax polynomial for atan on [0, 1] after folding the octant, within
 /// 2e-6 rad of the exact angle (tested) — a thousandth of a pixel for any fisheye focal
 /// length, at a fraction of `atan2f`'s cost on the path that runs for every LiDAR point
-/// and camera.
-#[inline]
+/// and camera. (The anchor path computes the quotient its own way: see
+/// [`LensF32::equidistant_lane`].)
+#[cfg(test)]
 fn angle_from_axis(r: f32, z: f32) -> f32 {
-    use std::f32::consts::{FRAC_PI_2, PI};
+    let (near_axis, num, den) = octant(r, z);
+    angle_from_quotient(num / den, near_axis, z)
+}
+
+/// The octant fold of [`angle_from_axis`]: whether the ray is within 45° of the axis line,
+/// and min(r, |z|), max(r, |z|). Selects rather than branches (SIMD lanes; see
+/// [`LensF32::radial_lane`]).
+#[inline(always)]
+fn octant(r: f32, z: f32) -> (bool, f32, f32) {
     let az = z.abs();
-    let (num, den) = if r <= az { (r, az) } else { (az, r) };
-    let q = num / den;
+    let near_axis = r <= az;
+    (
+        near_axis,
+        if near_axis { r } else { az },
+        if near_axis { az } else { r },
+    )
+}
+
+/// [`angle_from_axis`] from the folded quotient q = min/max ∈ [0, 1].
+#[inline(always)]
+fn angle_from_quotient(q: f32, near_axis: bool, z: f32) -> f32 {
+    use std::f32::consts::{FRAC_PI_2, PI};
     let q2 = q * q;
     let a = q
         * (0.999_977_3
@@ -503,7 +545,7 @@ fn angle_from_axis(r: f32, z: f32) -> f32 {
                 + q2 * (0.193_543_5
                     + q2 * (-0.116_432_9 + q2 * (0.052_653_3 + q2 * -0.011_721_2)))));
     // a = atan(min/max) ∈ [0, π/4]; unfold to the angle of (z, r) from +z.
-    let a = if r <= az { a } else { FRAC_PI_2 - a };
+    let a = if near_axis { a } else { FRAC_PI_2 - a };
     if z >= 0.0 {
         a
     } else {
@@ -514,6 +556,73 @@ fn angle_from_axis(r: f32, z: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The f32 lenses of the per-frame path against the f64 models: the same domain away
+    /// from its bound, and coordinates within 1e-5 (normalized units, relative beyond 1)
+    /// over directions all around the camera, for every model.
+    #[test]
+    fn f32_projection_matches_the_f64_model() {
+        let lenses = [
+            Lens::new(LensModel::PlumbBob, &[-0.12, 0.03, 0.0004, -0.0003, -0.002]).unwrap(),
+            Lens::new(
+                LensModel::RationalPolynomial,
+                &[0.3, -0.05, 0.0002, 0.0001, 0.001, 0.35, -0.03, 0.002],
+            )
+            .unwrap(),
+            Lens::new(LensModel::Equidistant, &[0.02, -0.004, 0.0006, -0.00005]).unwrap(),
+            Lens::new(LensModel::Equidistant, &[-0.03, 0.002, 0.0, 0.0]).unwrap(),
+        ];
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut uniform = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for lens in lenses {
+            let l32 = lens.to_f32();
+            let (mut compared, mut worst) = (0, 0f64);
+            for _ in 0..100_000 {
+                // A direction on the sphere at a distance of 0.5–80 m.
+                let (zc, az) = (2.0 * uniform() - 1.0, std::f64::consts::TAU * uniform());
+                let rc = (1.0 - zc * zc).sqrt();
+                let dist = 0.5 + 79.5 * uniform();
+                let d = Vector3::new(rc * az.cos(), rc * az.sin(), zc) * dist;
+                let want = lens.project(&d);
+                let got = l32.project(d.x as f32, d.y as f32, d.z as f32);
+                // The domain's bound, in the model's own measure: agreement is asked for
+                // away from it (f32 rounding decides right on it).
+                let theta = d.x.hypot(d.y).atan2(d.z);
+                let edge = match lens.model() {
+                    LensModel::Equidistant => (theta - lens.limit).abs() < 1e-4,
+                    _ => {
+                        d.z > 0.0
+                            && (d.x.hypot(d.y) / d.z - lens.limit).abs() < 1e-4 * (1.0 + lens.limit)
+                    }
+                };
+                match (want, got) {
+                    (Some((x, y)), Some((xf, yf))) => {
+                        let e = ((xf as f64 - x).abs() / (1.0 + x.abs()))
+                            .max((yf as f64 - y).abs() / (1.0 + y.abs()));
+                        worst = worst.max(e);
+                        compared += 1;
+                    }
+                    (None, None) => {}
+                    _ => assert!(
+                        edge,
+                        "{:?}: domains differ at {d:?}: {want:?} vs {got:?}",
+                        lens.model()
+                    ),
+                }
+            }
+            assert!(
+                compared > 10_000,
+                "{:?}: only {compared} points compared",
+                lens.model()
+            );
+            assert!(worst <= 1e-5, "{:?}: worst {worst:e}", lens.model());
+        }
+    }
 
     /// The polynomial angle against f64's atan2 over every direction of a half plane,
     /// including the octant boundaries and rays behind the camera.

@@ -1,0 +1,234 @@
+//! LiDAR points into one camera, a block at a time: the per-frame half of anchor
+//! extraction (every point of the sweep against every camera). The body has no early exit:
+//! every lane transforms its point, applies the camera's lens and computes whether the
+//! result is an anchor candidate (depth range, the lens's domain, inside the image), so
+//! the compiler maps the loop to the path's lanes (16 with AVX-512, 8 with AVX2, 4 with
+//! NEON or SSE2) instead of branching per point and camera. The arithmetic is the scalar
+//! formulas' operation for operation (no contraction; IEEE division and square root), so
+//! every path gives the same bits — tested in `tests/anchors.rs`.
+
+use super::cpu::KernelPath;
+use crate::calib::{LensF32, LensModel};
+
+/// Points per block.
+pub const BLOCK: usize = 256;
+// Indices within a block fit a byte (the caller compacts candidates into `u8`s).
+const _: () = assert!(BLOCK <= 256);
+
+/// One camera at the network's input size, in the form the kernel reads.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraProjection {
+    /// Rows of R_ego→cam.
+    pub r: [[f32; 3]; 3],
+    /// The camera's position in the ego frame.
+    pub t: [f32; 3],
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+    /// Image size (normalized coordinates are pixel / size).
+    pub width: f32,
+    pub height: f32,
+    /// Depths outside `(min_depth, max_depth]` are no anchors.
+    pub min_depth: f32,
+    pub max_depth: f32,
+    /// The anchor depth is the range along the ray (else z).
+    pub range: bool,
+    /// The lens of a camera that is not a pinhole.
+    pub lens: Option<LensF32>,
+    /// The anchor-selection grid (cells per row and rows): each candidate's cell is
+    /// computed with it.
+    pub cells_x: u32,
+    pub cells_y: u32,
+    /// For a lens narrower than a hemisphere: the cosine of a cone around every ray that
+    /// lands in the image (points outside it are no candidates); 0 or below: no cone.
+    pub view_cos: f32,
+}
+
+/// A block of ego-frame points (the first `len` entries are used).
+#[derive(Debug, Clone)]
+pub struct PointBlock {
+    pub x: [f32; BLOCK],
+    pub y: [f32; BLOCK],
+    pub z: [f32; BLOCK],
+    pub len: usize,
+}
+
+impl Default for PointBlock {
+    fn default() -> Self {
+        PointBlock {
+            x: [0.0; BLOCK],
+            y: [0.0; BLOCK],
+            z: [0.0; BLOCK],
+            len: 0,
+        }
+    }
+}
+
+/// Per point of a block: normalized image coordinates `(u, v)`, the anchor depth, its
+/// selection cell (row-major), and whether the point is a candidate (the other values are
+/// meaningless where not).
+#[derive(Debug, Clone)]
+pub struct Projected {
+    pub u: [f32; BLOCK],
+    pub v: [f32; BLOCK],
+    pub depth: [f32; BLOCK],
+    pub cell: [u32; BLOCK],
+    pub ok: [bool; BLOCK],
+}
+
+impl Default for Projected {
+    fn default() -> Self {
+        Projected {
+            u: [0.0; BLOCK],
+            v: [0.0; BLOCK],
+            depth: [0.0; BLOCK],
+            cell: [0; BLOCK],
+            ok: [false; BLOCK],
+        }
+    }
+}
+
+/// Projects the block's points into `cam` on `path` (a path this CPU does not run, or one
+/// this target does not have, runs the portable body).
+pub fn project_block(
+    path: KernelPath,
+    cam: &CameraProjection,
+    pts: &PointBlock,
+    out: &mut Projected,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if path == KernelPath::Avx512 && path.supported() {
+            // SAFETY: the CPU supports AVX-512F (checked just above); the body is safe code.
+            unsafe { project_avx512(cam, pts, out) };
+            return;
+        }
+        if path >= KernelPath::Avx2 && path != KernelPath::Neon && KernelPath::Avx2.supported() {
+            // SAFETY: the CPU supports AVX2 (checked just above); the body is safe code.
+            unsafe { project_avx2(cam, pts, out) };
+            return;
+        }
+    }
+    // aarch64: Advanced SIMD is the target's baseline, so the portable body is the NEON
+    // path; elsewhere it gets the baseline's lanes.
+    let _ = path;
+    by_camera(cam, pts, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn project_avx512(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
+    by_camera(cam, pts, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn project_avx2(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
+    by_camera(cam, pts, out)
+}
+
+/// One loop per lens model and depth quantity (the choice made once per block, not per
+/// lane).
+#[inline(always)]
+fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
+    match (cam.lens, cam.range) {
+        (None, false) => body::<false>(cam, pts, out, pinhole(cam)),
+        (None, true) => body::<true>(cam, pts, out, pinhole(cam)),
+        (Some(l), range) => {
+            let (fx, fy) = (cam.fx, cam.fy);
+            // The view cone: cos² compared with z²/‖p‖² (no square root).
+            let cone = cam.view_cos > 0.0;
+            let vc2 = cam.view_cos * cam.view_cos;
+            let in_cone = move |x: f32, y: f32, z: f32| {
+                !cone || !(z <= 0.0 || z * z < vc2 * (x * x + y * y + z * z))
+            };
+            macro_rules! lens {
+                ($lane:expr) => {{
+                    let f = move |x: f32, y: f32, z: f32| {
+                        let (xd, yd, ok) = $lane(x, y, z);
+                        (fx * xd, fy * yd, ok && in_cone(x, y, z))
+                    };
+                    if range {
+                        body::<true>(cam, pts, out, f)
+                    } else {
+                        body::<false>(cam, pts, out, f)
+                    }
+                }};
+            }
+            match l.model() {
+                LensModel::Pinhole => lens!(|x: f32, y: f32, z: f32| (x / z, y / z, z > 0.0)),
+                LensModel::PlumbBob => lens!(|x, y, z| l.radial_lane::<false>(x, y, z)),
+                LensModel::RationalPolynomial => lens!(|x, y, z| l.radial_lane::<true>(x, y, z)),
+                LensModel::Equidistant => lens!(|x, y, z| l.equidistant_lane(x, y, z)),
+            }
+        }
+    }
+}
+
+/// A pinhole's image-plane offsets `(fx·x/z, fy·y/z)` in front of the camera (z above
+/// 1e-6: with range depth z may be below the minimum depth).
+#[inline(always)]
+fn pinhole(cam: &CameraProjection) -> impl Fn(f32, f32, f32) -> (f32, f32, bool) {
+    let (fx, fy) = (cam.fx, cam.fy);
+    move |x, y, z| (fx * x / z, fy * y / z, z > 1e-6)
+}
+
+/// The block loop: `lane(x, y, z)` gives the offsets from the principal point in pixels
+/// and whether the lens images the point.
+#[inline(always)]
+fn body<const RANGE: bool>(
+    cam: &CameraProjection,
+    pts: &PointBlock,
+    out: &mut Projected,
+    lane: impl Fn(f32, f32, f32) -> (f32, f32, bool),
+) {
+    let n = pts.len.min(BLOCK);
+    let (r, t) = (&cam.r, &cam.t);
+    let (w, h) = (cam.width, cam.height);
+    let (zmin, zmax) = (cam.min_depth, cam.max_depth);
+    let (xs, ys, zs) = (&pts.x[..n], &pts.y[..n], &pts.z[..n]);
+    let (gx, gy) = (cam.cells_x.max(1), cam.cells_y.max(1));
+    let (gxf, gyf) = (gx as f32, gy as f32);
+    let (us, vs, ds, cells, oks) = (
+        &mut out.u[..n],
+        &mut out.v[..n],
+        &mut out.depth[..n],
+        &mut out.cell[..n],
+        &mut out.ok[..n],
+    );
+    for i in 0..n {
+        let (dx, dy, dz) = (xs[i] - t[0], ys[i] - t[1], zs[i] - t[2]);
+        let pz = r[2][0] * dx + r[2][1] * dy + r[2][2] * dz;
+        let px = r[0][0] * dx + r[0][1] * dy + r[0][2] * dz;
+        let py = r[1][0] * dx + r[1][1] * dy + r[1][2] * dz;
+        let d = if RANGE {
+            (px * px + py * py + pz * pz).sqrt()
+        } else {
+            pz
+        };
+        let (ox, oy, imaged) = lane(px, py, pz);
+        let un = (ox + cam.cx + 0.5) / w;
+        let vn = (oy + cam.cy + 0.5) / h;
+        us[i] = un;
+        vs[i] = vn;
+        ds[i] = d;
+        // The cell of (u, v) ∈ [0, 1)², clamped in floats (max/min return the number where
+        // the other is NaN) so that every lane's conversion is in range: a checked or
+        // saturating conversion is one scalar instruction sequence per lane on x86.
+        let fx_cell = (un * gxf).max(0.0).min(gxf - 1.0);
+        let fy_cell = (vn * gyf).max(0.0).min(gyf - 1.0);
+        // SAFETY: both values are finite and in [0, cells − 1] (just above), which i32
+        // represents: the conversion is defined (truncation, i.e. floor here).
+        let (cx, cy) = unsafe {
+            (
+                fx_cell.to_int_unchecked::<i32>() as u32,
+                fy_cell.to_int_unchecked::<i32>() as u32,
+            )
+        };
+        cells[i] = cy * gx + cx;
+        // Non-short-circuit `&` between the conditions: every lane evaluates all of them.
+        oks[i] =
+            !(d <= zmin || d > zmax) & imaged & (0.0..1.0).contains(&un) & (0.0..1.0).contains(&vn);
+    }
+}
