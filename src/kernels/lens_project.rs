@@ -11,7 +11,7 @@ use super::cpu::KernelPath;
 use crate::calib::{LensF32, LensModel};
 
 /// Points per block.
-pub const BLOCK: usize = 256;
+pub(crate) const BLOCK: usize = 256;
 // Indices within a block fit a byte (the caller compacts candidates into `u8`s).
 const _: () = assert!(BLOCK <= 256);
 
