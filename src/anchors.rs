@@ -469,6 +469,8 @@ impl AnchorProjector {
 
     /// [`AnchorProjector::project`] into the cameras with `present[c]` only (a missing
     /// camera gets no anchors); `present` has at least one entry per camera.
+    // Not inlined: `nexo gate` finds the anchor stage's instructions by this symbol.
+    #[inline(never)]
     pub fn project_into(
         &mut self,
         cloud: PointCloud<'_>,

@@ -35,7 +35,7 @@ const STAGES: [(&str, &str); 4] = [
         "tract_core::plan::SimpleState<F,O>::run_plan_with_eval",
     ),
     ("preprocess", "nexo::runtime::resample::ImageResampler::run"),
-    ("anchors", "nexo::anchors::AnchorProjector::project"),
+    ("anchors", "nexo::anchors::AnchorProjector::project_into"),
 ];
 
 fn measure(model: &str, frames: usize) -> Result<BTreeMap<String, u64>, String> {
