@@ -489,6 +489,7 @@ impl AnchorProjector {
         // order, so the selection is the point-by-point one.
         let mut block = PointBlock::default();
         let mut projected = Projected::default();
+        let mut hits = [0u8; BLOCK];
         let mut i = 0;
         while i < cloud.len() {
             block.len = 0;
@@ -517,7 +518,6 @@ impl AnchorProjector {
             {
                 project_block(self.path, cam, &block, &mut projected);
                 // The candidates' indices first (no branch per point), then their offers.
-                let mut hits = [0u8; BLOCK];
                 let mut m = 0;
                 for (j, &ok) in projected.ok[..block.len].iter().enumerate() {
                     hits[m] = j as u8;

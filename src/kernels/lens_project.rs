@@ -104,7 +104,7 @@ pub fn project_block(
             unsafe { project_avx512(cam, pts, out) };
             return;
         }
-        if path >= KernelPath::Avx2 && path != KernelPath::Neon && KernelPath::Avx2.supported() {
+        if matches!(path, KernelPath::Avx2 | KernelPath::Avx512) && KernelPath::Avx2.supported() {
             // SAFETY: the CPU supports AVX2 (checked just above); the body is safe code.
             unsafe { project_avx2(cam, pts, out) };
             return;
