@@ -177,7 +177,7 @@ fn callgrind_ir(a: &BenchArgs, points: usize, frames: usize) -> Result<u64, Stri
     ));
     let st = Command::new("valgrind")
         .arg("--tool=callgrind")
-        .arg("--toggle-collect=*Runtime*infer*")
+        .arg(super::CALLGRIND_TOGGLE)
         .arg(format!("--callgrind-out-file={}", out.display()))
         .arg(&exe)
         .args(["frames", "--model", &a.model, "--rig", &a.rig])
@@ -501,6 +501,9 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         j["ort_p999_ms"] = json!(o.p999_ms);
         j["ort_max_ms"] = json!(o.max_ms);
         j["ort_providers"] = json!(ort.as_ref().map(|p| p.providers.clone()));
+        // The peer's workers spin inside its runs only (`session.force_spinning_stop`):
+        // spinning between runs would take cores from the runtime under measurement.
+        j["ort_spinning"] = json!("within runs only");
         // Model execution against model execution: nexo's inference stage vs one
         // onnxruntime run on the same tensors.
         j["vs_onnxruntime_p50"] = json!(inference.p50_ms / o.p50_ms);
