@@ -42,7 +42,7 @@ fn measure(model: &str, frames: usize) -> Result<BTreeMap<String, u64>, String> 
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
     let out = std::env::temp_dir().join(format!("nexo-gate-{}-{frames}.out", std::process::id()));
     let st = Command::new("valgrind")
-        .args(["--tool=callgrind", "--toggle-collect=*Runtime*infer*"])
+        .args(["--tool=callgrind", super::CALLGRIND_TOGGLE])
         .arg(format!("--callgrind-out-file={}", out.display()))
         .arg(&exe)
         .args([

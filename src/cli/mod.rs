@@ -12,6 +12,12 @@ mod soak_cmd;
 mod synth_cmd;
 mod transport_cmd;
 
+/// callgrind's collection switch for instruction counts: on inside `Runtime::infer`, off
+/// outside. The exact name, not a pattern: entering a function whose name matches toggles
+/// collection, so `*Runtime*infer*` also matched the closures inside `infer` (the
+/// preprocessing's task on the worker pool) and switched collection *off* for them.
+const CALLGRIND_TOGGLE: &str = "--toggle-collect=nexo::runtime::Runtime::infer";
+
 /// nexo — surround-view metric depth runtime (SurroundNEXO on tract).
 #[derive(Parser, Debug)]
 #[command(name = "nexo", version, about)]
