@@ -20,9 +20,8 @@ so.inter_op_num_threads = 1
 so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
 so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
 # onnxruntime's intra-op workers spin for new work after a run (its default). Between its
-# blocks of runs that spinning lands on the cores nexo is being measured on; with two
-# threads on two cores it took one from nexo's pool and made nexo's 2-thread figure slower
-# than its 1-thread one. Spin within a run (onnxruntime's own speed), stop when it returns.
+# blocks of runs that spinning would land on the cores nexo is being timed on. Spin within
+# a run (onnxruntime's own speed), stop when it returns.
 so.add_session_config_entry("session.force_spinning_stop", "1")
 sess = ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
 feeds = {i.name: np.load(f"{inputs_dir}/{i.name}.npy") for i in sess.get_inputs()}

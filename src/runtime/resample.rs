@@ -98,8 +98,7 @@ impl ImageResampler {
     }
 
     /// `img` must have been validated for this resampler's source size.
-    // Not inlined: `nexo gate` finds the preprocess stage's instructions by this symbol
-    // (inlined, it disappears into the worker pool's task closure).
+    // Not inlined: `nexo gate` finds the preprocess stage's instructions by this symbol.
     #[inline(never)]
     pub fn run(&mut self, img: &CameraImage<'_>, mean: [f32; 3], std: [f32; 3], out: &mut [f32]) {
         let plane = self.dst_w * self.dst_h;
