@@ -1,23 +1,25 @@
 //! The runtime's worker threads: created once at start-up, then lent to nexo's operators for
 //! one data-parallel job at a time.
 //!
-//! * **Deterministic partition.** A job is `tasks` independent pieces of work; thread `t` of
-//!   `T` (0 is the caller, the inference thread) runs tasks `t·n/T .. (t+1)·n/T`. The ops
-//!   choose their tasks from shapes alone and every output element is computed by one task
-//!   with the same arithmetic as on one thread, so the output is bitwise identical whatever
-//!   the thread count.
+//! * **Deterministic work, claimed by whoever is running.** A job is `tasks` independent
+//!   pieces of work, chosen by the ops from shapes alone; every output element is computed
+//!   by one task with the same arithmetic as on one thread, so the output is bitwise
+//!   identical whatever the thread count and whichever thread runs a task. Threads claim
+//!   tasks from one counter: a worker that the OS or the hypervisor has descheduled holds
+//!   nothing up — the caller (the inference thread) takes its tasks, and returns once every
+//!   task has run, without waiting for the late worker to check in.
 //! * **No blocking locks, no allocation per job.** The caller publishes the job through
 //!   atomics, wakes a parked worker with `Thread::unpark` (a futex wake, only when that
-//!   worker is asleep), runs its own share, then spins until the workers are done. Workers
-//!   spin for [`Workers::spin`] after a job, so the next job of a frame finds them awake, and
-//!   then park: an idle runtime burns no CPU.
+//!   worker is asleep), claims and runs tasks, then spins until every claimed task is done.
+//!   Workers spin for [`Workers::spin`] after a job, so the next job of a frame finds them
+//!   awake, and then park: an idle runtime burns no CPU.
 //! * **Nested jobs run inline.** A task that starts a job (an op inside another op's task)
 //!   runs it on its own thread, so the pool cannot deadlock on itself.
 //! * **Panics stay contained.** A panicking task is caught on its worker, the job still
 //!   completes, and [`Workers::run`] reports it as an error.
 
 use std::cell::Cell;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::{JoinHandle, Thread};
 use std::time::{Duration, Instant};
@@ -40,22 +42,41 @@ impl std::fmt::Display for TaskPanicked {
 
 impl std::error::Error for TaskPanicked {}
 
-/// What the caller hands the workers: the closure (its lifetime erased; `run` does not
-/// return before every worker is done with it) and the task count.
-#[derive(Clone, Copy)]
-struct Job {
-    f: *const (dyn Fn(usize) + Sync),
-    tasks: usize,
+/// Where the caller publishes a job: the closure (a pointer to the caller's `Task`
+/// reference, its lifetime erased: `run` does not return before every task has run), the
+/// task count, and whether thread `t` must run task `t` itself ([`Workers::on_each_thread`]).
+/// Two of them, alternating by job number, so that a worker still reading the last job's
+/// fields never reads the fields being written for the next one (see [`Shared::claim`]).
+struct JobSlot {
+    f: AtomicPtr<()>,
+    tasks: AtomicUsize,
+    each_thread: AtomicBool,
+}
+
+impl JobSlot {
+    fn new() -> JobSlot {
+        JobSlot {
+            f: AtomicPtr::new(std::ptr::null_mut()),
+            tasks: AtomicUsize::new(0),
+            each_thread: AtomicBool::new(false),
+        }
+    }
 }
 
 struct Shared {
     threads: usize,
-    /// Bumped once per job (and once to stop); a worker runs a job when it sees a new value.
+    /// Bumped once per job (and once to stop): wakes the workers (see `sleeping`).
     epoch: AtomicU64,
-    /// The current job; written by the caller before the epoch is bumped.
-    job: std::sync::atomic::AtomicPtr<Job>,
-    /// Workers still running the current job.
-    pending: AtomicUsize,
+    /// The job number (high 32 bits, the epoch's low 32) and the next unclaimed task (low
+    /// 32). A task is claimed by a compare-exchange of this word, so a claim succeeds only
+    /// while its job is the current one: a worker that read a finished job's fields fails
+    /// its claim instead of running anything. (A claim could only be fooled by a worker
+    /// stalled between its load and its exchange for exactly 2³² jobs.)
+    claim: AtomicU64,
+    /// The current and the previous job, by the job number's parity.
+    slots: [JobSlot; 2],
+    /// Tasks of the current job that have run.
+    done: AtomicUsize,
     /// Per worker: parked (or about to park) and waiting for an unpark.
     sleeping: Vec<AtomicBool>,
     stop: AtomicBool,
@@ -76,14 +97,6 @@ struct Tally {
     faults: AtomicU64,
 }
 
-// SAFETY: `job` points to a `Job` on the caller's stack whose closure is `Sync`; it is only
-// dereferenced by workers between the epoch bump and their `pending` decrement, while the
-// caller waits in `run` (so the pointee is alive and not mutated). Everything else is
-// atomics.
-unsafe impl Sync for Shared {}
-// SAFETY: as above; the raw pointer is the only non-Send field.
-unsafe impl Send for Shared {}
-
 thread_local! {
     /// Set while this thread runs a task (nested jobs then run inline).
     static IN_TASK: Cell<bool> = const { Cell::new(false) };
@@ -100,6 +113,9 @@ pub struct Workers {
     handles: Vec<JoinHandle<()>>,
     /// The workers' CPU-time clocks (see [`Workers::cpu_ns`]).
     clocks: Vec<libc::clockid_t>,
+    /// The epoch after the last [`Workers::tallies`] synchronization: while no job has run
+    /// since, the published counters are current.
+    synced: AtomicU64,
 }
 
 /// Why the pool could not start.
@@ -131,8 +147,9 @@ impl Workers {
         let shared = Arc::new(Shared {
             threads,
             epoch: AtomicU64::new(0),
-            job: std::sync::atomic::AtomicPtr::new(std::ptr::null_mut()),
-            pending: AtomicUsize::new(0),
+            claim: AtomicU64::new(0),
+            slots: [JobSlot::new(), JobSlot::new()],
+            done: AtomicUsize::new(0),
             sleeping: (1..threads).map(|_| AtomicBool::new(false)).collect(),
             stop: AtomicBool::new(false),
             panicked: AtomicBool::new(false),
@@ -145,6 +162,7 @@ impl Workers {
             workers: Vec::with_capacity(threads - 1),
             handles: Vec::with_capacity(threads - 1),
             clocks: Vec::with_capacity(threads - 1),
+            synced: AtomicU64::new(u64::MAX),
         };
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<(usize, Result<(), String>)>();
         for index in 1..threads {
@@ -208,8 +226,19 @@ impl Workers {
     }
 
     /// The workers' allocation counters (own, tract, system; `ipc` and `bytes` are not
-    /// tracked) and minor page faults, summed, as of the end of their last job.
+    /// tracked) and minor page faults, summed, as of now: when a job has run since the last
+    /// reading, every worker publishes its counters first (a job of one task per thread:
+    /// a worker may still be finishing the last job after the caller has moved on). An
+    /// error means a worker could not take part; the counters are then those it published
+    /// last.
     pub fn tallies(&self) -> (crate::alloc::ThreadCounters, u64) {
+        if self.shared.threads > 1
+            && self.synced.load(Ordering::Relaxed) != self.shared.epoch.load(Ordering::Relaxed)
+        {
+            let _ = self.on_each_thread(&|_| {});
+            self.synced
+                .store(self.shared.epoch.load(Ordering::Relaxed), Ordering::Relaxed);
+        }
         let mut c = crate::alloc::ThreadCounters::ZERO;
         let mut faults = 0;
         for t in &self.shared.tallies {
@@ -221,57 +250,82 @@ impl Workers {
         (c, faults)
     }
 
-    /// Runs `f(0..tasks)` across the threads: thread `t` takes tasks `t·n/T .. (t+1)·n/T`.
-    /// Returns when every task has run. Inline (on this thread, in order) with one thread,
-    /// one task, or when called from inside a task.
+    /// Runs `f(0..tasks)` across the threads, each task once, on whichever thread claims it
+    /// first. Returns when every task has run. Inline (on this thread, in order) with one
+    /// thread, one task, or when called from inside a task.
     pub fn run(&self, tasks: usize, f: Task<'_>) -> Result<(), TaskPanicked> {
-        let t = self.shared.threads;
-        if t == 1 || tasks <= 1 || IN_TASK.with(Cell::get) {
-            for i in 0..tasks {
-                f(i);
-            }
-            return Ok(());
+        if self.shared.threads == 1 || tasks <= 1 || IN_TASK.with(Cell::get) {
+            return run_inline(f, tasks);
         }
-        let sh = &*self.shared;
-        // SAFETY: only the lifetime is erased (same fat-pointer layout); the pointer is
-        // dereferenced by workers only until `pending` reaches 0, and this function does not
-        // return before then, so the closure outlives every use.
-        let f_static: *const (dyn Fn(usize) + Sync + 'static) = unsafe { std::mem::transmute(f) };
-        let mut job = Job { f: f_static, tasks };
-        sh.panicked.store(false, Ordering::Relaxed);
-        sh.job.store(&mut job, Ordering::Relaxed);
-        sh.pending.store(t - 1, Ordering::Relaxed);
-        // SeqCst pairs with the worker's SeqCst `sleeping` store then epoch load: either it
-        // sees the new epoch, or this thread sees it asleep and unparks it.
-        sh.epoch.fetch_add(1, Ordering::SeqCst);
-        for (w, thread) in self.workers.iter().enumerate() {
-            if sh.sleeping[w].load(Ordering::SeqCst) {
-                thread.unpark();
-            }
-        }
-        let own = run_share(f, tasks, 0, t);
-        let mut spins = 0u32;
-        while sh.pending.load(Ordering::Acquire) != 0 {
-            spins = spins.wrapping_add(1);
-            if spins & 4095 == 0 {
-                // A worker was descheduled: give the core back rather than spin on it.
-                std::thread::yield_now();
-            } else {
-                std::hint::spin_loop();
-            }
-        }
-        sh.job.store(std::ptr::null_mut(), Ordering::Relaxed);
-        if own.is_err() || sh.panicked.load(Ordering::Acquire) {
-            return Err(TaskPanicked);
-        }
-        Ok(())
+        self.publish_and_wait(tasks, f, false)
     }
 
     /// Runs `f(t)` once on each thread `t` of the pool (0 = the caller), e.g. to read
     /// per-thread counters. Not from inside a task (it would run inline, all on one thread).
     pub fn on_each_thread(&self, f: Task<'_>) -> Result<(), TaskPanicked> {
-        // With tasks = threads, the partition gives thread t exactly task t.
-        self.run(self.shared.threads, f)
+        let t = self.shared.threads;
+        if t == 1 || IN_TASK.with(Cell::get) {
+            return run_inline(f, t);
+        }
+        self.publish_and_wait(t, f, true)
+    }
+
+    /// Publishes a job, takes part in it and returns when all its tasks have run.
+    fn publish_and_wait(
+        &self,
+        tasks: usize,
+        f: Task<'_>,
+        each_thread: bool,
+    ) -> Result<(), TaskPanicked> {
+        if tasks > u32::MAX as usize {
+            // More tasks than the claim word counts: not a size any op asks for.
+            return run_inline(f, tasks);
+        }
+        let sh = &*self.shared;
+        let epoch = sh.epoch.load(Ordering::Relaxed) + 1;
+        let job = epoch as u32;
+        // The workers find the closure through this reference, which lives on this stack
+        // frame until every task has run (below).
+        let task_ref: Task<'_> = f;
+        let slot = &sh.slots[(job & 1) as usize];
+        // Release: a worker that reads any of these fields of a later job also sees the claim
+        // word moved past the job it loaded (see `take_part`).
+        slot.f
+            .store(&task_ref as *const Task<'_> as *mut (), Ordering::Release);
+        slot.tasks.store(tasks, Ordering::Release);
+        slot.each_thread.store(each_thread, Ordering::Release);
+        sh.panicked.store(false, Ordering::Relaxed);
+        sh.done.store(0, Ordering::Relaxed);
+        // Release: a worker that reads this job number in the claim word sees the fields.
+        sh.claim.store(u64::from(job) << 32, Ordering::Release);
+        // SeqCst pairs with the worker's SeqCst `sleeping` store then epoch load: either it
+        // sees the new epoch, or this thread sees it asleep and unparks it.
+        sh.epoch.store(epoch, Ordering::SeqCst);
+        for (w, thread) in self.workers.iter().enumerate() {
+            if sh.sleeping[w].load(Ordering::SeqCst) {
+                thread.unpark();
+            }
+        }
+        if each_thread {
+            run_task(sh, f, 0, 0);
+        } else {
+            claim_loop(sh, job, tasks, |i| run_task(sh, f, i, 0));
+        }
+        let mut spins = 0u32;
+        while sh.done.load(Ordering::Acquire) != tasks {
+            spins = spins.wrapping_add(1);
+            if spins & 4095 == 0 {
+                // A worker holding a task was descheduled: give the core back rather than
+                // spin on it.
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+        if sh.panicked.load(Ordering::Acquire) {
+            return Err(TaskPanicked);
+        }
+        Ok(())
     }
 
     /// Runs `f` with this pool as the calling thread's current pool, which nexo's ops find
@@ -454,19 +508,87 @@ pub fn current_threads() -> usize {
     }
 }
 
-/// Thread `t`'s share of a job; a panic is caught and reported.
-fn run_share(f: Task<'_>, tasks: usize, t: usize, threads: usize) -> Result<(), TaskPanicked> {
-    let (from, to) = (t * tasks / threads, (t + 1) * tasks / threads);
-    IN_TASK.with(|c| c.set(true));
-    THREAD_INDEX.with(|c| c.set(t));
-    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        for i in from..to {
+/// A job on the calling thread alone, in task order; a panic is caught and reported.
+fn run_inline(f: Task<'_>, tasks: usize) -> Result<(), TaskPanicked> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        for i in 0..tasks {
             f(i);
         }
-    }));
+    }))
+    .map_err(|_| TaskPanicked)
+}
+
+/// Runs task `i` of the current job as thread `t` (nested jobs inline, `t`'s per-thread
+/// slots), records a panic, and counts the task done — the last access to the job.
+fn run_task(sh: &Shared, f: Task<'_>, i: usize, t: usize) {
+    IN_TASK.with(|c| c.set(true));
+    THREAD_INDEX.with(|c| c.set(t));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(i)));
     THREAD_INDEX.with(|c| c.set(0));
     IN_TASK.with(|c| c.set(false));
-    r.map_err(|_| TaskPanicked)
+    if r.is_err() {
+        sh.panicked.store(true, Ordering::Release);
+    }
+    sh.done.fetch_add(1, Ordering::AcqRel);
+}
+
+/// Claims tasks of job `job` (of `tasks`) one at a time and calls `run(task)` for each,
+/// until none is left or the job is no longer the current one.
+fn claim_loop(sh: &Shared, job: u32, tasks: usize, mut run: impl FnMut(usize)) {
+    let mut c = sh.claim.load(Ordering::Acquire);
+    loop {
+        let next = (c & u64::from(u32::MAX)) as usize;
+        if (c >> 32) as u32 != job || next >= tasks {
+            return;
+        }
+        match sh
+            .claim
+            .compare_exchange_weak(c, c + 1, Ordering::AcqRel, Ordering::Acquire)
+        {
+            Ok(_) => {
+                run(next);
+                c = sh.claim.load(Ordering::Acquire);
+            }
+            Err(now) => c = now,
+        }
+    }
+}
+
+/// A worker's part in the job the claim word shows, if any: its own task of an
+/// each-thread job (once per job: `ran_each` is the last one it ran), or claimed tasks.
+fn take_part(sh: &Shared, index: usize, ran_each: &mut Option<u32>) {
+    let job = (sh.claim.load(Ordering::Acquire) >> 32) as u32;
+    let slot = &sh.slots[(job & 1) as usize];
+    let f = slot.f.load(Ordering::Acquire) as *const Task<'static>;
+    let tasks = slot.tasks.load(Ordering::Acquire);
+    let each_thread = slot.each_thread.load(Ordering::Acquire);
+    // The slot is rewritten for the job after next only once the claim word has moved on
+    // (and the stores are Release): the same job number after the reads means the fields
+    // read are this job's.
+    if f.is_null() || (sh.claim.load(Ordering::Acquire) >> 32) as u32 != job {
+        return;
+    }
+    if each_thread {
+        if *ran_each == Some(job) || index >= tasks {
+            return;
+        }
+        *ran_each = Some(job);
+        // SAFETY: the caller does not return before this worker's task is counted done, so
+        // the job is live and the caller's `Task` reference that `f` points to is alive
+        // (only its lifetime was erased).
+        let f: Task<'_> = unsafe { *f };
+        // Publish before the task counts as done: the caller reads the tallies next.
+        sh.tallies[index - 1].publish();
+        run_task(sh, f, index, index);
+        return;
+    }
+    claim_loop(sh, job, tasks, |i| {
+        // SAFETY: the claim of task i succeeded, so job `job` is current and unfinished (task
+        // i is not counted done yet): the caller is inside `run` and the `Task` reference `f`
+        // points to is alive.
+        let f: Task<'_> = unsafe { *f };
+        run_task(sh, f, i, index);
+    });
 }
 
 impl Tally {
@@ -484,6 +606,7 @@ impl Tally {
 fn worker_loop(sh: &Shared, index: usize) {
     let slot = index - 1;
     let mut seen = 0u64;
+    let mut ran_each = None;
     loop {
         // Wait for a new epoch: spin for `spin`, then park until unparked.
         let since = Instant::now();
@@ -508,20 +631,7 @@ fn worker_loop(sh: &Shared, index: usize) {
         if sh.stop.load(Ordering::Acquire) {
             return;
         }
-        let job = sh.job.load(Ordering::Relaxed);
-        if !job.is_null() {
-            // SAFETY: the caller stored the job before bumping the epoch (SeqCst, seen with
-            // Acquire) and keeps it alive until `pending` reaches 0, which this worker has
-            // not yet signalled; the closure is Sync.
-            let Job { f, tasks } = unsafe { *job };
-            // SAFETY: as above: the closure outlives this use.
-            let f: Task<'_> = unsafe { &*f };
-            if run_share(f, tasks, index, sh.threads).is_err() {
-                sh.panicked.store(true, Ordering::Release);
-            }
-        }
-        sh.tallies[slot].publish();
-        sh.pending.fetch_sub(1, Ordering::AcqRel);
+        take_part(sh, index, &mut ran_each);
     }
 }
 
@@ -544,5 +654,113 @@ impl std::fmt::Debug for Workers {
             .field("threads", &self.shared.threads)
             .field("spin", &self.shared.spin)
             .finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pool(threads: usize) -> Workers {
+        Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap()
+    }
+
+    #[test]
+    fn every_task_runs_exactly_once_across_many_jobs() {
+        for threads in [2, 3] {
+            let p = pool(threads);
+            let counts: Vec<AtomicUsize> = (0..257).map(|_| AtomicUsize::new(0)).collect();
+            for job in 0..2000usize {
+                let tasks = 2 + job % 255;
+                p.run(tasks, &|i| {
+                    counts[i].fetch_add(1, Ordering::Relaxed);
+                })
+                .unwrap();
+                // Park the workers now and then, so that jobs also start from asleep.
+                if job % 500 == 499 {
+                    std::thread::sleep(Duration::from_millis(2));
+                }
+            }
+            let expected: Vec<usize> = (0..257)
+                .map(|i| (0..2000usize).filter(|j| i < 2 + j % 255).count())
+                .collect();
+            let got: Vec<usize> = counts.iter().map(|c| c.load(Ordering::Relaxed)).collect();
+            assert_eq!(got, expected, "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn each_thread_jobs_run_once_on_every_thread_between_claimed_jobs() {
+        let p = pool(3);
+        let seen: Vec<AtomicUsize> = (0..3).map(|_| AtomicUsize::new(0)).collect();
+        for _ in 0..500 {
+            p.run(7, &|_| {}).unwrap();
+            p.on_each_thread(&|t| {
+                assert_eq!(THREAD_INDEX.with(Cell::get), t, "task t on thread t");
+                seen[t].fetch_add(1, Ordering::Relaxed);
+            })
+            .unwrap();
+        }
+        for s in &seen {
+            assert_eq!(s.load(Ordering::Relaxed), 500);
+        }
+    }
+
+    #[test]
+    fn the_caller_finishes_a_job_whose_worker_is_held_up() {
+        // The worker's first task blocks until the caller has run every other task: with
+        // tasks handed out in fixed shares the caller could not get at the worker's share,
+        // and the job would never finish.
+        let p = pool(2);
+        let finished = AtomicUsize::new(0);
+        let worker_blocked = AtomicBool::new(false);
+        let tasks = 64;
+        p.run(tasks, &|_| {
+            let t0 = Instant::now();
+            if THREAD_INDEX.with(Cell::get) == 1 {
+                if !worker_blocked.swap(true, Ordering::AcqRel) {
+                    while finished.load(Ordering::Acquire) < tasks - 1 {
+                        assert!(
+                            t0.elapsed() < Duration::from_secs(20),
+                            "caller did not take over"
+                        );
+                        std::hint::spin_loop();
+                    }
+                }
+            } else {
+                // The caller's tasks wait until the worker holds one, so that the worker
+                // surely takes part.
+                while !worker_blocked.load(Ordering::Acquire) {
+                    assert!(
+                        t0.elapsed() < Duration::from_secs(20),
+                        "the worker never came"
+                    );
+                    std::hint::spin_loop();
+                }
+            }
+            finished.fetch_add(1, Ordering::AcqRel);
+        })
+        .unwrap();
+        assert!(worker_blocked.load(Ordering::Relaxed));
+        assert_eq!(finished.load(Ordering::Relaxed), tasks);
+    }
+
+    #[test]
+    fn a_panicking_task_is_reported_and_the_pool_keeps_working() {
+        let p = pool(2);
+        assert_eq!(
+            p.run(16, &|i| {
+                if i == 11 {
+                    panic!("task 11");
+                }
+            }),
+            Err(TaskPanicked)
+        );
+        let n = AtomicUsize::new(0);
+        p.run(16, &|_| {
+            n.fetch_add(1, Ordering::Relaxed);
+        })
+        .unwrap();
+        assert_eq!(n.load(Ordering::Relaxed), 16);
     }
 }
