@@ -30,7 +30,7 @@ pub const DEFAULT_SPIN: Duration = Duration::from_micros(200);
 /// A job's closure: called once per task index.
 pub type Task<'a> = &'a (dyn Fn(usize) + Sync);
 
-/// A task panicked (on a worker or on the caller's share).
+/// A task panicked (on a worker or on the caller).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TaskPanicked;
 
@@ -82,9 +82,9 @@ struct Shared {
     stop: AtomicBool,
     panicked: AtomicBool,
     spin: Duration,
-    /// Per worker, published after each job: its allocation counters (own, tract, system)
-    /// and minor page faults, so that the frame loop's allocations and faults are counted
-    /// on every thread.
+    /// Per worker, published when [`Workers::tallies`] asks: its allocation counters (own,
+    /// tract, system) and minor page faults, so that the frame loop's allocations and
+    /// faults are counted on every thread.
     tallies: Vec<Tally>,
 }
 
