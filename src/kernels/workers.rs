@@ -532,13 +532,18 @@ fn run_task(sh: &Shared, f: Task<'_>, i: usize, t: usize) {
     sh.done.fetch_add(1, Ordering::AcqRel);
 }
 
+/// The job number and the next unclaimed task of a claim word ([`Shared::claim`]).
+fn split_claim(c: u64) -> (u32, usize) {
+    ((c >> 32) as u32, (c & u64::from(u32::MAX)) as usize)
+}
+
 /// Claims tasks of job `job` (of `tasks`) one at a time and calls `run(task)` for each,
 /// until none is left or the job is no longer the current one.
 fn claim_loop(sh: &Shared, job: u32, tasks: usize, mut run: impl FnMut(usize)) {
     let mut c = sh.claim.load(Ordering::Acquire);
     loop {
-        let next = (c & u64::from(u32::MAX)) as usize;
-        if (c >> 32) as u32 != job || next >= tasks {
+        let (current, next) = split_claim(c);
+        if current != job || next >= tasks {
             return;
         }
         match sh
@@ -557,7 +562,7 @@ fn claim_loop(sh: &Shared, job: u32, tasks: usize, mut run: impl FnMut(usize)) {
 /// A worker's part in the job the claim word shows, if any: its own task of an
 /// each-thread job (once per job: `ran_each` is the last one it ran), or claimed tasks.
 fn take_part(sh: &Shared, index: usize, ran_each: &mut Option<u32>) {
-    let job = (sh.claim.load(Ordering::Acquire) >> 32) as u32;
+    let (job, _) = split_claim(sh.claim.load(Ordering::Acquire));
     let slot = &sh.slots[(job & 1) as usize];
     let f = slot.f.load(Ordering::Acquire) as *const Task<'static>;
     let tasks = slot.tasks.load(Ordering::Acquire);
@@ -565,7 +570,7 @@ fn take_part(sh: &Shared, index: usize, ran_each: &mut Option<u32>) {
     // The slot is rewritten for the job after next only once the claim word has moved on
     // (and the stores are Release): the same job number after the reads means the fields
     // read are this job's.
-    if f.is_null() || (sh.claim.load(Ordering::Acquire) >> 32) as u32 != job {
+    if f.is_null() || split_claim(sh.claim.load(Ordering::Acquire)).0 != job {
         return;
     }
     if each_thread {
