@@ -7,7 +7,9 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use clap::Args;
-use nexo::bench::{histogram, peer, plot, record, roofline, summary, Summary};
+use nexo::bench::{
+    histogram, local_ratios, peer, plot, quantile, record, roofline, summary, Summary,
+};
 use nexo::calib::{resolve_rig, Rig};
 use nexo::synth::native::native_frames;
 use nexo::{CameraImage, DepthOut, FrameView, ModelSource, Runtime, RuntimeConfig};
@@ -80,7 +82,14 @@ pub struct BenchArgs {
     /// car (e.g. 300000: the runtime's cap, the worst case of the anchor stage).
     #[arg(long)]
     points: Option<usize>,
+    /// Write one CSV line per measured frame of the first runtime (wall and CPU time per
+    /// stage, in ns): the order of the slow frames, which percentiles do not show.
+    #[arg(long)]
+    trace: Option<PathBuf>,
 }
+
+/// Frames on each side of the window `cpu_time_vs_neighbours` compares a frame with.
+const NEIGHBOURS: usize = 4;
 
 /// Hidden helper run under callgrind: K frames with P synthetic LiDAR points.
 #[derive(Args, Debug)]
@@ -356,6 +365,10 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let (mut e2e_ms, mut ort_ms) = (Vec::new(), Vec::new());
     let (mut allocs, mut tract_allocs, mut system, mut faults) = (0u64, 0u64, 0u64, 0u64);
     let mut anchors_selected = (u32::MAX, 0u32);
+    // Reserved before the loop: the trace is written after it.
+    let mut trace: Vec<nexo::FrameStats> =
+        Vec::with_capacity(if a.trace.is_some() { a.frames } else { 0 });
+    let mut cpu_ns: Vec<u64> = Vec::with_capacity(a.frames);
     let block = 10;
     let t0 = std::time::Instant::now();
     let mut nexo_time = 0f64;
@@ -391,6 +404,10 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             }
             record(&mut e2e, st.total_ns);
             record(&mut e2e_cpu, st.cpu.total_ns);
+            cpu_ns.push(st.cpu.total_ns);
+            if a.trace.is_some() {
+                trace.push(st);
+            }
             e2e_ms.push(st.total_ns as f64 / 1e6);
             nexo_time += st.total_ns as f64 / 1e9;
             allocs += st.allocations.own;
@@ -418,11 +435,15 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         done += k;
     }
     let wall = t0.elapsed().as_secs_f64();
+    if let Some(path) = &a.trace {
+        write_trace(path, &trace)?;
+    }
     let frames_n = a.frames.max(1) as f64;
     let stages: Vec<Summary> = stage_h.iter().map(summary).collect();
     let stages_cpu: Vec<Summary> = stage_cpu.iter().map(summary).collect();
     let total = summary(&e2e);
     let total_cpu = summary(&e2e_cpu);
+    let local = local_ratios(&cpu_ns, NEIGHBOURS);
     let stage_json = |i: usize| {
         let mut v = s_json(&stages[i]);
         v["cpu_time"] = s_json(&stages_cpu[i]);
@@ -461,6 +482,11 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             "capacity": info.anchors * rig.len()},
         "cpu_time": s_json(&total_cpu),
         "cpu_tail_ratio_p999_p50": total_cpu.p999_ms / total_cpu.p50_ms,
+        "cpu_time_vs_neighbours": {
+            "window_frames": 2 * NEIGHBOURS + 1,
+            "p50": quantile(&local, 0.5), "p99": quantile(&local, 0.99),
+            "p999": quantile(&local, 0.999), "max": quantile(&local, 1.0),
+        },
         "stages": {
             "preprocess": stage_json(0), "anchors": stage_json(1),
             "inference": stage_json(2), "postprocess": stage_json(3),
@@ -582,6 +608,13 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "cpu_time_p999_over_p50_le_1.05".into(),
         json!({"met": cpu_tail <= 1.05, "value": cpu_tail}),
     );
+    // The same spread with the host's slow regimes taken out (`local_ratios`): a frame
+    // against the 9 around it.
+    let local_max = quantile(&local, 1.0);
+    goals.insert(
+        "cpu_time_vs_neighbours_max_le_1.05".into(),
+        json!({"met": local_max <= 1.05, "value": local_max}),
+    );
     goals.insert(
         "zero_allocations".into(),
         json!({"met": allocs == 0, "value": allocs as f64 / frames_n}),
@@ -647,6 +680,32 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn write_trace(path: &std::path::Path, frames: &[nexo::FrameStats]) -> Result<(), String> {
+    use std::fmt::Write as _;
+    let mut out = String::from(
+        "frame,preprocess_ns,anchors_ns,inference_ns,postprocess_ns,total_ns,\
+         cpu_preprocess_ns,cpu_anchors_ns,cpu_inference_ns,cpu_postprocess_ns,cpu_total_ns\n",
+    );
+    for (i, s) in frames.iter().enumerate() {
+        let c = &s.cpu;
+        let _ = writeln!(
+            out,
+            "{i},{},{},{},{},{},{},{},{},{},{}",
+            s.preprocess_ns,
+            s.anchors_ns,
+            s.inference_ns,
+            s.postprocess_ns,
+            s.total_ns,
+            c.preprocess_ns,
+            c.anchors_ns,
+            c.inference_ns,
+            c.postprocess_ns,
+            c.total_ns
+        );
+    }
+    std::fs::write(path, out).map_err(|e| format!("writing the trace {}: {e}", path.display()))
+}
+
 fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
     println!(
         "{} ({}), {} cameras at {}, {} thread(s), {} frames",
@@ -706,6 +765,17 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
         j["tract_allocs_per_frame"].as_f64().unwrap_or(0.0),
         j["system_allocs_per_frame"],
         j["minor_faults_per_frame"]
+    );
+    println!(
+        "CPU time: p99.9/p50 {:.3}; a frame against the {} around it: p99 {:.3}, max {:.3}",
+        j["cpu_tail_ratio_p999_p50"].as_f64().unwrap_or(0.0),
+        j["cpu_time_vs_neighbours"]["window_frames"],
+        j["cpu_time_vs_neighbours"]["p99"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        j["cpu_time_vs_neighbours"]["max"]
+            .as_f64()
+            .unwrap_or(f64::NAN)
     );
     println!(
         "model {:.2} GFLOP; achieved {:.1} GFLOP/s; tract matmul peak f32 {:.1} GFLOP/s, int8 {} GOP/s; roofline fraction {}",
