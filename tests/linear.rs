@@ -10,6 +10,7 @@ use nexo::kernels::cpu::KernelPath;
 use nexo::kernels::linear::{self, LayerNorm, Linear, LinearWeights, Step, Weights};
 use nexo::kernels::workers::Workers;
 use nexo::model::linear::{fused_layer_norm, fused_linear, reference_subgraph, NexoLinear};
+use nexo::model::product_layout::plain_products;
 use nexo::model::{Network, EMBEDDED_F32};
 use tract_onnx::prelude::*;
 
@@ -186,6 +187,70 @@ fn op_is_bitwise_equal_to_tracts_subgraph() {
     }
 }
 
+/// A 1×1 convolution read channels-last and written channels-first, with its bias: the
+/// product is rewritten with the channels last, its bias Add moved before the axis move,
+/// and the op takes both — the same bits as tract's graph. Outputs whose rows are not x's
+/// leading axes in order are left alone.
+#[test]
+fn channels_first_products_become_linears_with_their_bias() {
+    use tract_onnx::tract_core::ops::einsum::EinSum;
+    let build = |spec: &str, bias_shape: &[usize]| {
+        let mut m = TypedModel::default();
+        let x = m.add_source("x", f32::fact([2, 3, 5, 8])).unwrap();
+        let w = m
+            .add_const("w", Tensor::from_shape(&[6, 8], &values(48, 3)).unwrap())
+            .unwrap();
+        let axes = spec.parse().unwrap();
+        let y = m
+            .wire_node("conv", EinSum::new(axes, f32::datum_type()), &[x, w])
+            .unwrap();
+        let n: usize = bias_shape.iter().product();
+        let b = m
+            .add_const("b", Tensor::from_shape(bias_shape, &values(n, 4)).unwrap())
+            .unwrap();
+        let z = m
+            .wire_node("bias", tract_onnx::tract_core::ops::math::add(), &[y[0], b])
+            .unwrap();
+        m.select_output_outlets(&z).unwrap();
+        m
+    };
+    let x = Tensor::from_shape(&[2, 3, 5, 8], &values(240, 5)).unwrap();
+    // (Typed binary ops take operands of one rank: tract's importer adds the unit axes.)
+    {
+        let bias_shape = &[1, 6, 1, 1][..];
+        let model = build("nhwc,oc->nohw", bias_shape);
+        let want = run_model(model.clone(), std::slice::from_ref(&x));
+        let mut m = model.into_decluttered().unwrap();
+        assert_eq!(plain_products(&mut m).unwrap(), 1);
+        assert_eq!(fused_linear(&mut m).unwrap(), 1);
+        let optimized = m.clone().into_optimized().unwrap();
+        let ops: Vec<String> = optimized
+            .nodes()
+            .iter()
+            .filter(|n| !n.op.name().contains("Source") && !n.op.name().contains("Const"))
+            .map(|n| n.op.name().to_string())
+            .collect();
+        assert_eq!(ops, ["NexoLinear", "MoveAxis"], "bias {bias_shape:?}");
+        assert_eq!(
+            bits(&run_model(m, std::slice::from_ref(&x))),
+            bits(&want),
+            "bias {bias_shape:?}"
+        );
+    }
+    // A bias per spatial position is not the product's epilogue: the move stays after the
+    // Add, which stays tract's; the values are unchanged.
+    let model = build("nhwc,oc->nohw", &[1, 1, 1, 5]);
+    let want = run_model(model.clone(), std::slice::from_ref(&x));
+    let mut m = model.into_decluttered().unwrap();
+    assert_eq!(plain_products(&mut m).unwrap(), 1);
+    assert_eq!(bits(&run_model(m, std::slice::from_ref(&x))), bits(&want));
+    // Rows out of x's order, or the weight's axis already last: left alone.
+    for spec in ["nhwc,oc->nowh", "nhwc,oc->nhwo"] {
+        let mut m = build(spec, &[1, 1, 1, 1]).into_decluttered().unwrap();
+        assert_eq!(plain_products(&mut m).unwrap(), 0, "{spec}");
+    }
+}
+
 #[test]
 fn pass_leaves_activation_products_and_other_contractions_alone() {
     use tract_onnx::tract_core::ops::einsum::EinSum;
@@ -215,12 +280,14 @@ fn passes_take_every_weight_product_of_the_shipped_and_tiny_networks() {
         let (_, mut model) = common::decluttered(&bytes, v);
         nexo::model::passes::fused_attention(&mut model).unwrap();
         nexo::model::pointwise::fused_pointwise(&mut model).unwrap();
+        let taps = plain_products(&mut model).unwrap();
+        assert_eq!(taps, 4, "the head's four taps, channels-first");
         let n = fused_linear(&mut model).unwrap();
         let normed = fused_layer_norm(&mut model).unwrap();
         // Per block: q, k, v, proj, fc1, fc2 (8 blocks); per SMA: 4 pos + 3 dep pieces,
-        // vis, 3 fuse pieces, fuse.2, q, 2 kv, o (2 SMAs).
+        // vis, 3 fuse pieces, fuse.2, q, 2 kv, o (2 SMAs); the head's 4 taps.
         eprintln!("V {v}: {n} linear, {normed} with their layer norm");
-        assert_eq!(n, 8 * 6 + 2 * 15, "linear nodes");
+        assert_eq!(n, 8 * 6 + 2 * 15 + 4, "linear nodes");
         // Shipped: q, k, v and fc1 of each block read a layer norm that feeds only them.
         // The untrained tiny model's norms are γ = 1, β = 0, which tract folds away and then
         // shares one norm between a block and a head tap: those stay tract's.
@@ -230,8 +297,8 @@ fn passes_take_every_weight_product_of_the_shipped_and_tiny_networks() {
             assert!(normed >= 16, "layer norms taken in: {normed}");
         }
         // What stays EinSum: the SMA tent sampling (activation × activation), the
-        // K = 1 products of the depth encoder (rank-1 weights), the head's NHWC taps, the
-        // anchor prior's product (the prior's own op takes it).
+        // K = 1 products of the depth encoder (rank-1 weights), the anchor prior's product
+        // (the prior's own op takes it).
         let left: Vec<String> = model
             .nodes()
             .iter()
@@ -240,7 +307,7 @@ fn passes_take_every_weight_product_of_the_shipped_and_tiny_networks() {
             .collect();
         assert!(
             left.iter()
-                .all(|n| n.contains("/sma.") || n.contains("tap_proj") || n.contains("/prior/")),
+                .all(|n| n.contains("/sma.") || n.contains("/prior/")),
             "{left:?}"
         );
     }
@@ -259,7 +326,7 @@ fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
     let (n0, d0, c0) = run(false, 1);
     let (n1, d1, c1) = run(true, 1);
     let (n2, d2, c2) = run(true, 2);
-    assert_eq!((n0, n1, n2), (0, 78, 78));
+    assert_eq!((n0, n1, n2), (0, 82, 82));
     assert!(
         d0 == d1 && c0 == c1,
         "NexoLinear changed the network's output"

@@ -331,6 +331,10 @@ impl Network {
                     .map_err(tract_err(name, "transposed convolution pass"))?;
         }
         if options.fused_linear {
+            // Products writing their weight's axis mid-output take that axis last first, so
+            // that the next pass takes them with their bias.
+            super::product_layout::plain_products(&mut typed)
+                .map_err(tract_err(name, "product layout pass"))?;
             // After the attention pass, which matches the projections' consumers.
             linear.0 =
                 super::linear::fused_linear(&mut typed).map_err(tract_err(name, "linear pass"))?;

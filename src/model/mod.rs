@@ -10,6 +10,7 @@ pub mod linear;
 mod load;
 pub mod passes;
 pub mod pointwise;
+pub mod product_layout;
 
 pub use contract::{DepthQuantity, ModelContract, Precision};
 pub use load::{by_op, ErpeMlp, Network, NetworkPlan, NodeProfile, OpProfile, PlanOptions};
