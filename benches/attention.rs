@@ -254,7 +254,6 @@ fn main() {
                 v,
                 None,
                 &PlanOptions {
-                    threads: 1,
                     fused_attention: f,
                     fused_prior: false,
                     fused_conv: false,

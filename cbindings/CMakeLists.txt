@@ -9,6 +9,7 @@ project(nexo_cbindings VERSION 0.1.0 LANGUAGES C CXX)
 get_filename_component(NEXO_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/.." ABSOLUTE)
 set(NEXO_CARGO_PROFILE "dist" CACHE STRING "cargo profile whose library to use: dist (LTO, stripped: what users link), release or debug")
 option(NEXO_RUN_CARGO "build the nexo library with cargo as part of this build" ON)
+option(NEXO_EMBED_NETWORKS "embed the shipped networks in the library (3.3 MB; OFF: networks come from files or model_data)" ON)
 set(NEXO_LIB_DIR "${NEXO_ROOT}/target/${NEXO_CARGO_PROFILE}" CACHE PATH "where libnexo.a / libnexo.so are")
 
 if(NEXO_RUN_CARGO)
@@ -17,6 +18,9 @@ if(NEXO_RUN_CARGO)
     set(_profile_flag)
   else()
     set(_profile_flag --profile ${NEXO_CARGO_PROFILE})
+  endif()
+  if(NOT NEXO_EMBED_NETWORKS)
+    list(APPEND _profile_flag --no-default-features --features pool-allocator)
   endif()
   add_custom_target(nexo_cargo ALL
     COMMAND ${CARGO} build --lib ${_profile_flag}

@@ -143,7 +143,6 @@ fn whole_network_with_the_fused_prior_matches_tract() {
     let inputs = common::network_inputs(&net);
     let run = |fused_prior: bool| {
         let options = PlanOptions {
-            threads: 1,
             fused_attention: true,
             fused_prior,
             fused_conv: false,

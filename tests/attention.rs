@@ -617,7 +617,6 @@ fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
     let inputs = common::network_inputs(&net);
     let run = |fused: bool| {
         let options = PlanOptions {
-            threads: 1,
             fused_attention: fused,
             fused_prior: false,
             fused_conv: false,

@@ -160,7 +160,6 @@ fn whole_network_with_the_fused_convolutions_is_bitwise_unchanged() {
     let inputs = common::network_inputs(&net);
     let run = |fused_conv: bool| {
         let options = PlanOptions {
-            threads: 1,
             fused_attention: true,
             fused_prior: true,
             fused_conv,

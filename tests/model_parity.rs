@@ -30,7 +30,7 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 /// Runs `bytes` in tract on the parity inputs; returns (depth, confidence).
 fn run_network(bytes: &[u8], erpe: Tensor) -> (Vec<f32>, Vec<f32>) {
     let net = Network::decode("parity", bytes).unwrap();
-    let mut plan = net.plan(2, 1, None).unwrap();
+    let mut plan = net.plan(2, None).unwrap();
     let mut inputs = network_inputs(&net);
     inputs[1] = erpe.into();
     let out = plan.state.run(inputs).unwrap();

@@ -411,7 +411,7 @@ fn a_masked_camera_never_reaches_the_other_cameras() {
     assert!(net.contract.camera_mask && net.contract.streaming);
     let v = 4;
     let plane = (net.contract.width * net.contract.height) as usize;
-    let mut plan = net.plan(v, 1, None).unwrap();
+    let mut plan = net.plan(v, None).unwrap();
     let mut x = tiny_inputs(&net, v, 11);
     x[8][2] = 0.0; // camera 2 masked
     let a = run_tiny(&mut plan, &net, &x);

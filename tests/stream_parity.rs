@@ -75,7 +75,7 @@ fn tract_runs_two_consecutive_frames_like_onnxruntime() {
     );
     // The shipped streaming network has the camera mask (format version 2).
     assert!(net.contract.camera_mask);
-    let mut plan = net.plan(2, 1, None).unwrap();
+    let mut plan = net.plan(2, None).unwrap();
     let zeros = |shape: &[usize]| Tensor::zero::<f32>(shape).unwrap();
     let pair = |a: f32, b: f32| -> TValue { Tensor::from_shape(&[2], &[a, b]).unwrap().into() };
     let out0 = plan

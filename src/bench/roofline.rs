@@ -1,12 +1,14 @@
 //! The machine's matmul peak as tract reaches it: one large MatMul (f32, and i8×i8→i32),
-//! planned and run by tract on this CPU with the same thread count as the model.
+//! planned and run by tract on this CPU. With `threads` > 1 each thread runs its own plan
+//! at the same time and the throughputs add up: nexo's threads split its own operators,
+//! and the library is built without tract's executor threads.
 
 use std::time::Instant;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 
-fn run_peak(dt: DatumType, n: usize, threads: usize, reps: usize) -> TractResult<f64> {
+fn plan(dt: DatumType, n: usize) -> TractResult<(Arc<TypedSimplePlan>, TValue)> {
     let mut m = TypedModel::default();
     let a = m.add_source("a", dt.fact([n, n]))?;
     let b = Tensor::zero_dt(dt, &[n, n])?;
@@ -19,14 +21,7 @@ fn run_peak(dt: DatumType, n: usize, threads: usize, reps: usize) -> TractResult
     let axes: tract_onnx::tract_core::axes::AxesMapping = "mk,kn->mn".parse()?;
     let c = m.wire_node("mm", EinSum::new(axes, operating), &[a, b])?;
     m.select_output_outlets(&c)?;
-    let executor = (threads > 1)
-        .then(|| tract_onnx::tract_core::tract_linalg::multithread::Executor::multithread(threads));
-    let plan = m
-        .into_optimized()?
-        .into_runnable_with_options(&RunOptions {
-            executor,
-            ..Default::default()
-        })?;
+    let plan = m.into_optimized()?.into_runnable()?;
     let mut input = Tensor::zero_dt(dt, &[n, n])?;
     if dt == f32::datum_type() {
         input
@@ -36,23 +31,48 @@ fn run_peak(dt: DatumType, n: usize, threads: usize, reps: usize) -> TractResult
             .enumerate()
             .for_each(|(i, x)| *x = (i % 7) as f32);
     }
-    let input = input.into_tvalue();
+    Ok((plan, input.into_tvalue()))
+}
+
+/// Best-of-`reps` seconds of one n×n×n product on this thread.
+fn best_seconds(plan: &Arc<TypedSimplePlan>, input: &TValue, reps: usize) -> TractResult<f64> {
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let t = Instant::now();
         plan.run(tvec![input.clone()])?;
         best = best.min(t.elapsed().as_secs_f64());
     }
-    Ok(2.0 * (n * n * n) as f64 / best / 1e9)
+    Ok(best)
 }
 
-/// Best-of-`reps` GFLOP/s of an n×n×n f32 matmul.
+fn run_peak(dt: DatumType, n: usize, threads: usize, reps: usize) -> TractResult<f64> {
+    let ops = 2.0 * (n * n * n) as f64;
+    let plans = (0..threads.max(1))
+        .map(|_| plan(dt, n))
+        .collect::<TractResult<Vec<_>>>()?;
+    let seconds: Vec<f64> = std::thread::scope(|s| {
+        let handles: Vec<_> = plans
+            .iter()
+            .map(|(p, x)| s.spawn(move || best_seconds(p, x, reps)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("probe thread panicked")))
+            })
+            .collect::<TractResult<Vec<f64>>>()
+    })?;
+    Ok(seconds.iter().map(|s| ops / s / 1e9).sum())
+}
+
+/// Best-of-`reps` GFLOP/s of an n×n×n f32 matmul (summed over `threads` at once).
 pub fn f32_peak_gflops(threads: usize) -> Option<f64> {
     run_peak(f32::datum_type(), 512, threads, 12).ok()
 }
 
 /// Best-of-`reps` GOP/s of an n×n×n i8 matmul accumulating in i32 (`None` when tract
-/// cannot plan it on this build).
+/// cannot plan it on this build), summed over `threads` at once.
 pub fn int8_peak_gops(threads: usize) -> Option<f64> {
     run_peak(i8::datum_type(), 512, threads, 12).ok()
 }

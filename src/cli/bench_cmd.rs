@@ -465,7 +465,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "host": nexo::bench::host::describe(),
         "threads": a.threads,
         "pin": info.pin,
-        "tract_threads": std::env::var("NEXO_TRACT_MULTITHREAD").map_or("1 (tract's executor single-threaded)".to_string(), |v| v),
+        "tract_threads": "1 (tract's executor single-threaded; nexo's operators on the pool)",
         "erpe_mode": format!("{:?}", info.erpe_mode).to_lowercase(),
         "frames": a.frames,
         "lidar_points": a.points.map_or("the synthetic frames' sweeps (~34k)".to_string(), |p| p.to_string()),

@@ -34,20 +34,14 @@ fn tract_err(name: &str, stage: &str) -> impl Fn(anyhow::Error) -> Error {
     }
 }
 
-fn run_options(threads: usize) -> RunOptions {
-    let executor = (threads > 1)
-        .then(|| tract_onnx::tract_core::tract_linalg::multithread::Executor::multithread(threads));
-    RunOptions {
-        executor,
-        ..Default::default()
-    }
-}
-
 /// How [`Network::plan_with`] prepares a plan.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+///
+/// tract's executor runs single-threaded on the thread that runs the plan: nexo's operators
+/// split their work over the runtime's worker pool, and tract's own threads (its rayon
+/// executor) measured slower beside it (`docs/performance.md`, lever 5b), so the library
+/// is built without them.
 pub struct PlanOptions {
-    /// Intra-op threads.
-    pub threads: usize,
     /// Replace attention subgraphs by nexo's fused operator
     /// ([`super::passes::fused_attention`]).
     pub fused_attention: bool,
@@ -66,7 +60,6 @@ pub struct PlanOptions {
 impl Default for PlanOptions {
     fn default() -> Self {
         PlanOptions {
-            threads: 1,
             fused_attention: crate::runtime::RuntimeConfig::default().fused_attention,
             fused_prior: crate::runtime::RuntimeConfig::default().fused_prior,
             fused_conv: crate::runtime::RuntimeConfig::default().fused_conv,
@@ -265,12 +258,8 @@ impl Network {
     /// Plans the network for `v` cameras. With `erpe` given, the table becomes a constant
     /// of the graph (folded before optimization) and the plan has three inputs. The other
     /// options are the defaults ([`PlanOptions`]).
-    pub fn plan(&self, v: usize, threads: usize, erpe: Option<Arc<Tensor>>) -> Result<NetworkPlan> {
-        let options = PlanOptions {
-            threads,
-            ..Default::default()
-        };
-        self.plan_with(v, erpe, &options)
+    pub fn plan(&self, v: usize, erpe: Option<Arc<Tensor>>) -> Result<NetworkPlan> {
+        self.plan_with(v, erpe, &PlanOptions::default())
     }
 
     /// [`Network::plan`] with every option given.
@@ -280,7 +269,6 @@ impl Network {
         erpe: Option<Arc<Tensor>>,
         options: &PlanOptions,
     ) -> Result<NetworkPlan> {
-        let threads = options.threads;
         let t0 = Instant::now();
         let name = self.name.as_str();
         let (n, ch) = (self.contract.tokens(), self.contract.channels);
@@ -352,7 +340,7 @@ impl Network {
         let rewritten = super::passes::trailing_softmax(&mut optimized)
             .map_err(tract_err(name, "softmax pass"))?;
         let plan = optimized
-            .into_runnable_with_options(&run_options(threads))
+            .into_runnable()
             .map_err(tract_err(name, "planning"))?;
         let state = plan.spawn().map_err(tract_err(name, "spawning state"))?;
         Ok(NetworkPlan {

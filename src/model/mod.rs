@@ -33,12 +33,16 @@ pub enum ModelSource {
     },
 }
 
-/// The shipped f32 network.
+/// The shipped f32 network (empty in a build without the `embedded-networks` feature).
+#[cfg(feature = "embedded-networks")]
 pub static EMBEDDED_F32: &[u8] = include_bytes!("../../models/nexo-small.onnx");
-/// The shipped int8 network (empty when the build had none).
-#[cfg(nexo_int8)]
+#[cfg(not(feature = "embedded-networks"))]
+pub static EMBEDDED_F32: &[u8] = &[];
+/// The shipped int8 network (empty when the build had none, or without the
+/// `embedded-networks` feature).
+#[cfg(all(nexo_int8, feature = "embedded-networks"))]
 pub static EMBEDDED_INT8: &[u8] = include_bytes!("../../models/nexo-small-int8.onnx");
-#[cfg(not(nexo_int8))]
+#[cfg(not(all(nexo_int8, feature = "embedded-networks")))]
 pub static EMBEDDED_INT8: &[u8] = &[];
 /// The shipped ERPE MLP.
 pub static EMBEDDED_ERPE_MLP: &[u8] = include_bytes!("../../models/erpe_mlp.onnx");
@@ -88,9 +92,15 @@ impl ModelSource {
                     Precision::Int8 => EMBEDDED_INT8,
                 };
                 if net.is_empty() {
+                    let reason = if cfg!(feature = "embedded-networks") {
+                        "this build ships no int8 model (models/nexo-small-int8.onnx was absent)"
+                    } else {
+                        "this build has no embedded networks (built without the \
+                         `embedded-networks` feature): give the network as a file or as bytes"
+                    };
                     return Err(crate::Error::Model {
                         path: format!("<embedded {}>", p.name()),
-                        reason: "this build ships no int8 model (models/nexo-small-int8.onnx was absent)".into(),
+                        reason: reason.into(),
                     });
                 }
                 Ok((
@@ -113,5 +123,38 @@ impl ModelSource {
                 },
             )),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// With the `embedded-networks` feature the shipped f32 network is in the library;
+    /// without it, asking for it is a typed model error that says why, and the ERPE MLP is
+    /// still there for networks given as bytes.
+    #[test]
+    fn the_embedded_networks_follow_the_feature() {
+        let embedded = ModelSource::Embedded(Precision::F32).read();
+        if cfg!(feature = "embedded-networks") {
+            let ((_, net), _) = embedded.unwrap();
+            assert_eq!(net, EMBEDDED_F32);
+            assert!(!net.is_empty());
+        } else {
+            assert!(EMBEDDED_F32.is_empty() && EMBEDDED_INT8.is_empty());
+            match embedded {
+                Err(crate::Error::Model { reason, .. }) => {
+                    assert!(reason.contains("embedded-networks"), "{reason}")
+                }
+                other => panic!("expected a model error, got {:?}", other.map(|_| ())),
+            }
+        }
+        let bytes = ModelSource::Bytes {
+            network: Arc::from(&b"not onnx"[..]),
+            erpe_mlp: None,
+        };
+        let (_, (_, mlp)) = bytes.read().unwrap();
+        assert!(!mlp.is_empty());
+        assert_eq!(mlp, EMBEDDED_ERPE_MLP);
     }
 }

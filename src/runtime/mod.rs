@@ -117,17 +117,6 @@ pub struct Runtime {
     last_decision: Option<stream::Decision>,
 }
 
-/// tract's own executor threads for `threads` frame threads. nexo's operators split their
-/// work across the runtime's worker pool; tract's remaining operators run on the inference
-/// thread (see `docs/performance.md`, threads). `NEXO_TRACT_MULTITHREAD=1` also gives
-/// tract's executor `threads` threads of its own, so that both can be measured.
-fn tract_threads(threads: usize) -> usize {
-    match std::env::var("NEXO_TRACT_MULTITHREAD").as_deref() {
-        Ok("1" | "on" | "true") => threads,
-        _ => 1,
-    }
-}
-
 /// Refuses a thread count or pin list this process cannot honour, naming the value.
 pub fn check_threads(threads: usize, pin: &[usize]) -> Result<()> {
     let allowed = cpu::allowed_cores();
@@ -247,7 +236,6 @@ impl Runtime {
             network: network.clone(),
             mode: config.erpe_mode,
             plan: crate::model::PlanOptions {
-                threads: tract_threads(config.threads),
                 fused_attention: config.fused_attention,
                 fused_prior: config.fused_prior,
                 fused_conv: config.fused_conv,
