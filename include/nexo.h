@@ -577,7 +577,8 @@ typedef struct nexo_runtime_config {
    */
   size_t struct_size;
   /**
-   * Network ONNX file, or NULL for the embedded model of `precision`.
+   * Network ONNX file, or NULL for the embedded model of `precision`
+   * (`NEXO_STATUS_MODEL` from a library built without the embedded networks).
    */
   const char *model_path;
   /**

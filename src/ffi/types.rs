@@ -136,7 +136,8 @@ pub enum nexo_camera_status {
 pub struct nexo_runtime_config {
     /// `sizeof(nexo_runtime_config)` as the caller knows it.
     pub struct_size: usize,
-    /// Network ONNX file, or NULL for the embedded model of `precision`.
+    /// Network ONNX file, or NULL for the embedded model of `precision`
+    /// (`NEXO_STATUS_MODEL` from a library built without the embedded networks).
     pub model_path: *const c_char,
     /// ERPE MLP ONNX file, or NULL for `erpe_mlp.onnx` beside `model_path` (or the
     /// embedded one when `model_path` is NULL).
