@@ -22,11 +22,12 @@ if(NEXO_RUN_CARGO)
   if(NOT NEXO_EMBED_NETWORKS)
     list(APPEND _profile_flag --no-default-features --features pool-allocator)
   endif()
+  string(JOIN " " _profile_text ${_profile_flag})
   add_custom_target(nexo_cargo ALL
     COMMAND ${CARGO} build --lib ${_profile_flag}
     WORKING_DIRECTORY "${NEXO_ROOT}"
     BYPRODUCTS "${NEXO_LIB_DIR}/libnexo.a" "${NEXO_LIB_DIR}/libnexo.so"
-    COMMENT "cargo build --lib ${_profile_flag}"
+    COMMENT "cargo build --lib ${_profile_text}"
     USES_TERMINAL)
 endif()
 
