@@ -225,8 +225,8 @@ fn whole_int8_network_is_bitwise_tracts_and_thread_count_independent() {
     // tract splits the fused q/k/v products (and two more) into one EinSum per output
     // slice: quantize.py's 44 quantized MatMuls are 62 products, every one of them taken
     // (on the f32 kernels of the same weights where the CPU has no SIMD integer path);
-    // 12 of the f32 ones too.
-    assert_eq!(n1, 74, "linears taken");
+    // 16 of the f32 ones too (the head's 4 channels-first taps among them).
+    assert_eq!(n1, 78, "linears taken");
     if Int8Path::detect().is_fast() {
         assert_eq!(i1, 62, "quantized linears on integer kernels");
         assert!(
