@@ -194,11 +194,14 @@ fn op_is_bitwise_equal_to_tracts_subgraph() {
 #[test]
 fn channels_first_products_become_linears_with_their_bias() {
     use tract_onnx::tract_core::ops::einsum::EinSum;
-    let build = |spec: &str, bias_shape: &[usize]| {
+    let build_w = |spec: &str, w_shape: &[usize], bias_shape: &[usize]| {
         let mut m = TypedModel::default();
         let x = m.add_source("x", f32::fact([2, 3, 5, 8])).unwrap();
         let w = m
-            .add_const("w", Tensor::from_shape(&[6, 8], &values(48, 3)).unwrap())
+            .add_const(
+                "w",
+                Tensor::from_shape(w_shape, &values(w_shape.iter().product(), 3)).unwrap(),
+            )
             .unwrap();
         let axes = spec.parse().unwrap();
         let y = m
@@ -214,6 +217,7 @@ fn channels_first_products_become_linears_with_their_bias() {
         m.select_output_outlets(&z).unwrap();
         m
     };
+    let build = |spec: &str, bias_shape: &[usize]| build_w(spec, &[6, 8], bias_shape);
     let x = Tensor::from_shape(&[2, 3, 5, 8], &values(240, 5)).unwrap();
     // (Typed binary ops take operands of one rank: tract's importer adds the unit axes.)
     {
@@ -249,6 +253,11 @@ fn channels_first_products_become_linears_with_their_bias() {
         let mut m = build(spec, &[1, 1, 1, 1]).into_decluttered().unwrap();
         assert_eq!(plain_products(&mut m).unwrap(), 0, "{spec}");
     }
+    // A weight with an axis of the rows (a batched product): not NexoLinear's, left alone.
+    let mut m = build_w("nhwc,noc->nohw", &[2, 6, 8], &[1, 1, 1, 1])
+        .into_decluttered()
+        .unwrap();
+    assert_eq!(plain_products(&mut m).unwrap(), 0, "batched weight");
 }
 
 #[test]

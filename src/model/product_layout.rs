@@ -56,6 +56,13 @@ pub fn plain_products(model: &mut TypedModel) -> TractResult<usize> {
         if x.len() <= rows || x[..rows] != plain[..] || x[rows..].iter().any(|c| out.contains(c)) {
             continue;
         }
+        // And the weight holds only contracted axes and `n`.
+        if ins[1 - x_slot]
+            .chars()
+            .any(|c| c != out[p] && (!x.contains(&c) || out.contains(&c)))
+        {
+            continue;
+        }
         plain.push(out[p]);
         let Some(y_shape) = model
             .outlet_fact(OutletId::new(id, 0))?
