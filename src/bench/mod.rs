@@ -42,9 +42,9 @@ pub fn summary(h: &Histogram<u64>) -> Summary {
 
 /// Each frame's time over the median of the `2·half + 1` frames around it (the window
 /// slides inward at the ends), sorted ascending. On a shared host the same work runs at
-/// one speed for seconds and at another, ~20 % slower, for the next seconds (another
-/// tenant on the core, not nexo: it happens with the thread pinned, and the frame's stages
-/// slow down together); percentiles over a whole run mix those regimes. Against its
+/// one speed for seconds and at another, ~20 % slower, for the next seconds (the host's
+/// doing as far as traces show: it happens with the thread pinned, and every stage of the
+/// frame slows down together); percentiles over a whole run mix those regimes. Against its
 /// neighbours a frame shows what varies from one frame to the next — the software's own
 /// spread and the host's short hiccups together, so it is an upper bound on the former.
 /// Empty when there are fewer frames than one window.

@@ -610,11 +610,14 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     );
     // The same spread with the host's slow regimes taken out (`local_ratios`): a frame
     // against the 9 around it.
-    let local_max = quantile(&local, 1.0);
-    goals.insert(
-        "cpu_time_vs_neighbours_max_le_1.05".into(),
-        json!({"met": local_max <= 1.05, "value": local_max}),
-    );
+    // (No verdict from a run shorter than one window.)
+    if !local.is_empty() {
+        let local_max = quantile(&local, 1.0);
+        goals.insert(
+            "cpu_time_vs_neighbours_max_le_1.05".into(),
+            json!({"met": local_max <= 1.05, "value": local_max}),
+        );
+    }
     goals.insert(
         "zero_allocations".into(),
         json!({"met": allocs == 0, "value": allocs as f64 / frames_n}),
@@ -767,15 +770,21 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
         j["minor_faults_per_frame"]
     );
     println!(
-        "CPU time: p99.9/p50 {:.3}; a frame against the {} around it: p99 {:.3}, max {:.3}",
+        "CPU time: p99.9/p50 {:.3}; {}",
         j["cpu_tail_ratio_p999_p50"].as_f64().unwrap_or(0.0),
-        j["cpu_time_vs_neighbours"]["window_frames"],
-        j["cpu_time_vs_neighbours"]["p99"]
-            .as_f64()
-            .unwrap_or(f64::NAN),
-        j["cpu_time_vs_neighbours"]["max"]
-            .as_f64()
-            .unwrap_or(f64::NAN)
+        match (
+            j["cpu_time_vs_neighbours"]["p99"].as_f64(),
+            j["cpu_time_vs_neighbours"]["max"].as_f64(),
+        ) {
+            (Some(p99), Some(max)) => format!(
+                "a frame against the {} around it: p99 {p99:.3}, max {max:.3}",
+                j["cpu_time_vs_neighbours"]["window_frames"]
+            ),
+            _ => format!(
+                "too few frames to compare each with the {} around it",
+                j["cpu_time_vs_neighbours"]["window_frames"]
+            ),
+        }
     );
     println!(
         "model {:.2} GFLOP; achieved {:.1} GFLOP/s; tract matmul peak f32 {:.1} GFLOP/s, int8 {} GOP/s; roofline fraction {}",

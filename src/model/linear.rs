@@ -17,7 +17,7 @@ use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Add, Mul};
 use tract_onnx::tract_core::ops::nn::{GeluExact, LayerNorm as TractLayerNorm};
 
-use super::passes::{concrete, plain_einsum, pos, sole_consumer};
+use super::passes::{binary_with, concrete, plain_einsum, pos, sole_consumer};
 use crate::kernels::linear::{
     linear, LayerNorm, Linear, LinearWeights, Step, Weights, MAX_NORM_LEN,
 };
@@ -399,13 +399,6 @@ fn match_product<T: Datum + Copy>(
         n,
         w: dense,
     }))
-}
-
-/// A binary node `op(outlet, other)` consuming `outlet`: (the op, the other input).
-fn binary_with(model: &TypedModel, inlet: InletId) -> Option<(&TypedBinOp, OutletId)> {
-    let node = model.node(inlet.node);
-    let bin = node.op_as::<TypedBinOp>()?;
-    (bin.1.is_none() && node.inputs.len() == 2).then(|| (bin, node.inputs[1 - inlet.slot]))
 }
 
 /// The values of a constant f32 tensor that broadcasts along the last of `rank` axes only

@@ -35,12 +35,12 @@ fn tract_err(name: &str, stage: &str) -> impl Fn(anyhow::Error) -> Error {
 }
 
 /// How [`Network::plan_with`] prepares a plan.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 ///
 /// tract's executor runs single-threaded on the thread that runs the plan: nexo's operators
 /// split their work over the runtime's worker pool, and tract's own threads (its rayon
 /// executor) measured slower beside it (`docs/performance.md`, lever 5b), so the library
 /// is built without them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PlanOptions {
     /// Replace attention subgraphs by nexo's fused operator
     /// ([`super::passes::fused_attention`]).

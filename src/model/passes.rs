@@ -102,6 +102,14 @@ pub(super) fn plain_einsum(node: &TypedNode) -> Option<&EinSum> {
         .then_some(e)
 }
 
+/// A binary node `op(outlet, other)` consuming `outlet` at `inlet`: (the op, the other
+/// input).
+pub(super) fn binary_with(model: &TypedModel, inlet: InletId) -> Option<(&TypedBinOp, OutletId)> {
+    let node = model.node(inlet.node);
+    let bin = node.op_as::<TypedBinOp>()?;
+    (bin.1.is_none() && node.inputs.len() == 2).then(|| (bin, node.inputs[1 - inlet.slot]))
+}
+
 /// The single consumer of `outlet` (and it is not a model output).
 pub(super) fn sole_consumer(model: &TypedModel, outlet: OutletId) -> Option<InletId> {
     let succ = model.outlet_successors(outlet);

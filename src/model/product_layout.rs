@@ -4,7 +4,8 @@
 //! The depth head's 1×1 convolutions read channels-last tokens and write channels-first
 //! maps (`[V, H, W, C] → [V, C', H, W]`), and their per-channel bias is an Add on the
 //! channels-first map — a broadcast over the two spatial axes that tract runs as a generic
-//! strided loop (0.4 ms for 4 × 10 × 18 × 64 × 6 values, as long as the product itself).
+//! loop (0.40 ms per tap for its 6 × 64 × 10 × 18 values in `nexo bench --profile
+//! --profile-nodes`, AMD EPYC Zen 4).
 //! With the weight's axis last, the product is one `NexoLinear` takes, and the bias Add,
 //! moved in front of the axis move, becomes its epilogue. The values are the same bit for
 //! bit: the products are unchanged, and an Add of one value per element commutes with
@@ -16,7 +17,7 @@ use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::Add;
 
-use super::passes::{plain_einsum, sole_consumer};
+use super::passes::{binary_with, plain_einsum, sole_consumer};
 
 /// Rewrites, in a **decluttered** model, each f32 EinSum of one constant input whose output
 /// is `rows…, n, rows…` (the constant's axis `n` not last, the other input's leading axes
@@ -129,13 +130,12 @@ fn per_channel_add(
         return Ok(None);
     };
     let next = model.node(inlet.node);
-    let Some(bin) = next.op_as::<TypedBinOp>() else {
+    let Some((bin, other)) = binary_with(model, inlet) else {
         return Ok(None);
     };
-    if !bin.0.is::<Add>() || bin.1.is_some() || next.inputs.len() != 2 {
+    if !bin.0.is::<Add>() {
         return Ok(None);
     }
-    let other = next.inputs[1 - inlet.slot];
     let Some(k) = model.outlet_fact(other)?.konst.clone() else {
         return Ok(None);
     };
