@@ -1,6 +1,6 @@
 //! Throughput micro-benches of the geometry layer: ERPE precompute (per calibration),
 //! anchor projection of a 34k-point HDL-32E sweep (per frame) — pinhole, radial–tangential
-//! and fisheye rigs — and rendering one synthetic
+//! and fisheye rigs —, the depth head's anchor prior on that sweep's anchors, and rendering one synthetic
 //! 6-camera frame at 288×160 (data generation; the tiled renderer and the per-ray reference
 //! side by side).
 
@@ -36,6 +36,38 @@ fn benches(c: &mut Criterion) {
     c.bench_function(&format!("anchors_project_{n}_points_6cam"), |b| {
         b.iter(|| proj.project(cloud, BeamFilter::All).stats.selected)
     });
+
+    // The depth head's anchor prior on this sweep's anchors (6 cameras, 1 thread): the
+    // kernel of `NexoAnchorPrior`, one camera after the other.
+    {
+        use nexo::kernels::anchor_prior::{anchor_prior, PriorScratch};
+        use nexo::model::anchor_prior::NexoAnchorPrior;
+        const A: usize = 256;
+        let set = proj.project(cloud, BeamFilter::All);
+        let (mut anchors, mut mask) = (vec![0f32; 6 * A * 3], vec![0f32; 6 * A]);
+        set.write_tensors(A, &mut anchors, &mut mask);
+        let op = NexoAnchorPrior::for_network(6, A, 288, 160, 16, 0.1);
+        let q = op.geometry.cells();
+        let mut scratch = PriorScratch::new(A);
+        let (mut prior, mut near) = (vec![0f32; q], vec![0f32; q]);
+        let valid = mask.iter().filter(|&&m| m > 0.0).count();
+        c.bench_function(&format!("anchor_prior_6cam_{valid}_anchors"), |b| {
+            b.iter(|| {
+                for cam in 0..6 {
+                    anchor_prior(
+                        &op.geometry,
+                        &anchors[cam * A * 3..(cam + 1) * A * 3],
+                        &mask[cam * A..(cam + 1) * A],
+                        &mut scratch,
+                        &mut prior,
+                        &mut near,
+                    )
+                    .unwrap();
+                }
+                black_box(prior[0])
+            })
+        });
+    }
 
     // The same with lens models: the nuScenes rig with radial–tangential distortion on
     // every camera, and the four fisheyes of `fisheye4` (each ray through Newton's

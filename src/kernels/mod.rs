@@ -17,6 +17,7 @@ pub mod anchor_prior;
 pub mod attention;
 pub mod cpu;
 pub mod deconv;
+pub mod expf;
 pub mod lens_project;
 pub mod linear;
 pub mod linear_int8;

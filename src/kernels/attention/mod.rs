@@ -21,6 +21,9 @@
 //!   `o = o·exp(m − m') + Σ p_j v_j`; at the end `O = o · (1/l)`. `exp` is a Cephes-style
 //!   polynomial (≈1 ulp on the softmax range x ≤ 0), exactly 0 below ln(FLT_MIN).
 
+// The polynomial and its constants, shared with the SIMD twins (`use super::*`).
+pub(crate) use super::expf::*;
+
 /// Query rows per block (the register tile height of both micro-kernels).
 pub const ROWS: usize = 6;
 /// Keys per online-softmax block.
@@ -410,43 +413,6 @@ fn write_out(o: &[f32], l: &[f32; ROWS], r0: usize, rows: usize, out: &mut MatMu
             out.set(r0 + r, e, *x * inv);
         }
     }
-}
-
-// Cephes expf constants.
-const EXP_HI: f32 = 88.376_26;
-/// ln(FLT_MIN): below this exp is a denormal or 0; the kernels return exactly 0.
-const EXP_LO: f32 = -87.336_55;
-const LOG2E: f32 = std::f32::consts::LOG2_E;
-const LN2_HI: f32 = 0.693_359_4;
-const LN2_LO: f32 = -2.121_944_4e-4;
-const P0: f32 = 1.987_569_1e-4;
-const P1: f32 = 1.398_199_9e-3;
-const P2: f32 = 8.333_452e-3;
-const P3: f32 = 4.166_579_6e-2;
-const P4: f32 = 0.166_666_65;
-const P5: f32 = 0.5;
-
-/// The scalar twin of the AVX2 `exp` (same polynomial).
-#[inline]
-fn exp_scalar(x: f32) -> f32 {
-    if x.is_nan() {
-        return x;
-    }
-    if x < EXP_LO {
-        return 0.0;
-    }
-    let x = x.min(EXP_HI);
-    let fx = (x * LOG2E).round_ties_even();
-    let r = x - fx * LN2_HI - fx * LN2_LO;
-    let r2 = r * r;
-    let mut y = P0;
-    y = y * r + P1;
-    y = y * r + P2;
-    y = y * r + P3;
-    y = y * r + P4;
-    y = y * r + P5;
-    y = y * r2 + r + 1.0;
-    y * f32::from_bits((((fx as i32) + 127) as u32) << 23)
 }
 
 /// Updates the running max/sum of `rows` rows for one score block (keys 0..cols valid);
