@@ -4,13 +4,17 @@
 //! multiple of the register tile, rank 3, no bias), the pass leaves alone what is not a
 //! 1×1 convolution, the op allocates only its output. `NexoConv`: equals tract's Conv on
 //! random windows (kernel, stride, padding, odd sizes), takes `stem2` and leaves `stem1`
-//! and the patch embedding to tract. The whole network is unchanged within rounding.
+//! and the patch embedding to tract. `NexoPlaneDeconv`: equals tract's one-channel
+//! transposed convolutions with overlapping taps bit for bit (the prior's ×4 upsampling,
+//! borders, uneven axes, 1–3 threads) and takes the network's one. The whole network is
+//! unchanged within rounding.
 
 mod common;
 
 use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
 use nexo::model::conv::{self, fused_conv, NexoConv};
 use nexo::model::deconv::{self, fused_deconv, NexoDeconv};
+use nexo::model::plane_deconv::{self, fused_plane_deconv, NexoPlaneDeconv};
 use nexo::model::pointwise::{self, fused_pointwise, NexoPointwiseConv};
 use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
 use tract_onnx::prelude::*;
@@ -175,8 +179,9 @@ fn whole_network_with_the_fused_convolutions_is_bitwise_unchanged() {
     };
     let (n0, d0, c0) = run(false);
     let (n1, d1, c1) = run(true);
-    // The seven 1×1 convolutions of the head, stem2 and three of its four upsamplings.
-    assert_eq!((n0, n1), (0, 11));
+    // The seven 1×1 convolutions of the head, stem2, the head's three ×2 upsamplings and
+    // the prior's ×4 one.
+    assert_eq!((n0, n1), (0, 12));
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert!(
         bits(&d0) == bits(&d1),
@@ -352,6 +357,68 @@ fn deconv_is_bitwise_equal_to_tract_with_its_skip_and_relu() {
     }
 }
 
+// NexoPlaneDeconv: one-channel transposed convolutions whose taps overlap.
+
+#[test]
+fn plane_deconv_is_bitwise_equal_to_tract() {
+    // (input, kernel, stride, pad): the prior's ×4 bilinear upsampling of a padded
+    // [V, 1, 42, 74] map, a small one with every pixel near a border, and uneven axes.
+    type Case = ([usize; 4], [usize; 2], [usize; 2], [usize; 2]);
+    let cases: [Case; 4] = [
+        ([6, 1, 42, 74], [8, 8], [4, 4], [6, 6]),
+        ([2, 1, 3, 4], [8, 8], [4, 4], [6, 6]),
+        ([1, 1, 5, 9], [3, 5], [2, 3], [1, 0]),
+        ([3, 1, 7, 6], [4, 2], [2, 2], [0, 0]),
+    ];
+    for (c, &(x, k, s, p)) in cases.iter().enumerate() {
+        let w =
+            Tensor::from_shape(&[1, 1, k[0], k[1]], &values(k[0] * k[1], 40 + c as u64)).unwrap();
+        let model = plane_deconv::reference_subgraph(x, &w, 0.25 * c as f32, s, p).unwrap();
+        let input = Tensor::from_shape(&x, &values(x.iter().product(), 70 + c as u64)).unwrap();
+        let run = |m: TypedModel| {
+            let plan = m.into_optimized().unwrap().into_runnable().unwrap();
+            common::f32s(&plan.run(tvec![input.clone().into_tvalue()]).unwrap()[0])
+        };
+        let want = run(model.clone());
+        let mut fused = model.into_decluttered().unwrap();
+        assert_eq!(fused_plane_deconv(&mut fused).unwrap(), 1, "case {c}");
+        assert!(fused.nodes().iter().any(|n| n.op_is::<NexoPlaneDeconv>()));
+        let got = run(fused.clone());
+        assert_eq!(got.len(), want.len(), "case {c}");
+        assert!(
+            got.iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "case {c}: {x:?}, kernel {k:?}, stride {s:?}, pad {p:?}"
+        );
+        for threads in [2, 3] {
+            let pool = Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap();
+            let par = pool.enter(|| run(fused.clone()));
+            assert!(
+                par.iter()
+                    .zip(&got)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "case {c}: {threads} threads"
+            );
+        }
+    }
+}
+
+#[test]
+fn plane_deconv_leaves_other_transposed_convolutions() {
+    // Kernel = stride (no overlap: NexoDeconv's), and two channels.
+    let w = Tensor::from_shape(&[1, 1, 2, 2], &values(4, 1)).unwrap();
+    let mut m = plane_deconv::reference_subgraph([1, 1, 4, 4], &w, 0.0, [2, 2], [0, 0])
+        .unwrap()
+        .into_decluttered()
+        .unwrap();
+    assert_eq!(fused_plane_deconv(&mut m).unwrap(), 0);
+    let mut m = deconv_model([1, 2, 3, 3], 1, [2, 2], false, false, 5)
+        .into_decluttered()
+        .unwrap();
+    assert_eq!(fused_plane_deconv(&mut m).unwrap(), 0);
+}
+
 #[test]
 fn deconv_pass_takes_the_heads_three_upsamplings() {
     let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
@@ -365,4 +432,7 @@ fn deconv_pass_takes_the_heads_three_upsamplings() {
         .map(|n| n.name.as_str())
         .collect();
     assert_eq!(left, ["/up/ConvTranspose"]);
+    // That one is NexoPlaneDeconv's.
+    assert_eq!(fused_plane_deconv(&mut net).unwrap(), 1);
+    assert!(!net.nodes().iter().any(|n| n.op.name() == "Deconv"));
 }

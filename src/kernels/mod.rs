@@ -21,6 +21,7 @@ pub mod expf;
 pub mod lens_project;
 pub mod linear;
 pub mod linear_int8;
+pub mod plane_deconv;
 pub mod pointwise;
 pub mod rows;
 pub mod unfold;

@@ -316,7 +316,9 @@ impl Network {
                 + super::conv::fused_conv(&mut typed)
                     .map_err(tract_err(name, "convolution pass"))?
                 + super::deconv::fused_deconv(&mut typed)
-                    .map_err(tract_err(name, "transposed convolution pass"))?;
+                    .map_err(tract_err(name, "transposed convolution pass"))?
+                + super::plane_deconv::fused_plane_deconv(&mut typed)
+                    .map_err(tract_err(name, "one-channel transposed convolution pass"))?;
         }
         if options.fused_linear {
             // Products writing their weight's axis mid-output take that axis last first, so
