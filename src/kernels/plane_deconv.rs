@@ -7,7 +7,7 @@
 //! tract's bit for bit.
 
 /// Most taps along one axis: a kernel at most this many strides long.
-pub const MAX_TAPS: usize = 4;
+pub(crate) const MAX_TAPS: usize = 4;
 
 /// The taps one output row (or column) receives: kernel index and input index, ascending in
 /// the kernel index (tract's order).

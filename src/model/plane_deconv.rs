@@ -115,7 +115,7 @@ impl EvalOp for NexoPlaneDeconv {
 /// Replaces each f32 `Deconv` of a **decluttered** model that is 2-D, NCHW, of one group,
 /// one input and one output channel, without dilation or adjustment, with constant weights
 /// and bias, whose taps overlap (a kernel longer than its stride on some axis: the ones
-/// [`super::deconv::fused_deconv`] leaves) and at most [`crate::kernels::plane_deconv::MAX_TAPS`]
+/// [`super::deconv::fused_deconv`] leaves) and at most 4 taps
 /// per output pixel and axis — by [`NexoPlaneDeconv`]. Returns the number replaced.
 pub fn fused_plane_deconv(model: &mut TypedModel) -> TractResult<usize> {
     let mut fused = 0;
