@@ -6,6 +6,8 @@
 use std::arch::x86_64::*;
 
 use super::{Candidates, PriorGeometry, LANES, SKIP_BELOW_MAX};
+// The attention's horizontal sum adds the lanes in `halving_sum`'s order.
+use crate::kernels::attention::avx2::hsum;
 use crate::kernels::expf::{
     EXP_HI, EXP_LO, LN2_HI, LN2_LO, LOG2E, P0, P1, P2, P3, P4, P5, SHIFTER,
 };
@@ -54,18 +56,6 @@ fn hmax(v: __m256) -> f32 {
     let s = _mm_blendv_ps(s, t, _mm_cmpgt_ps(t, s));
     let t = _mm_movehdup_ps(s);
     let s = _mm_blendv_ps(s, t, _mm_cmpgt_ps(t, s));
-    _mm_cvtss_f32(s)
-}
-
-/// `halving_sum` of the eight lanes.
-#[inline]
-#[target_feature(enable = "avx2")]
-fn hsum(v: __m256) -> f32 {
-    let lo = _mm256_castps256_ps128(v);
-    let hi = _mm256_extractf128_ps::<1>(v);
-    let s = _mm_add_ps(lo, hi);
-    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    let s = _mm_add_ss(s, _mm_movehdup_ps(s));
     _mm_cvtss_f32(s)
 }
 

@@ -35,8 +35,8 @@ fn exp8(x: __m256) -> __m256 {
 
 /// Horizontal sum in a fixed order.
 #[inline]
-#[target_feature(enable = "avx2,fma")]
-fn hsum(v: __m256) -> f32 {
+#[target_feature(enable = "avx2")]
+pub(crate) fn hsum(v: __m256) -> f32 {
     let lo = _mm256_castps256_ps128(v);
     let hi = _mm256_extractf128_ps::<1>(v);
     let s = _mm_add_ps(lo, hi);
