@@ -278,6 +278,22 @@ fn unfolded_conv_allocates_only_its_output() {
     assert_eq!(d.system, 0);
 }
 
+/// `run` on pools of 2 and 3 threads gives `one_thread`'s bits.
+fn same_bits_on_2_and_3_threads(one_thread: &[f32], run: impl Fn() -> Vec<f32>, case: usize) {
+    for threads in [2, 3] {
+        let pool = Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap();
+        let par = pool.enter(&run);
+        assert!(
+            par.len() == one_thread.len()
+                && par
+                    .iter()
+                    .zip(one_thread)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "case {case}: {threads} threads"
+        );
+    }
+}
+
 // ---------------------------------------------------------------------------------------
 // NexoDeconv: transposed convolutions with kernel = stride, with their skips and ReLU.
 
@@ -344,16 +360,7 @@ fn deconv_is_bitwise_equal_to_tract_with_its_skip_and_relu() {
             same && got.len() == want.len(),
             "case {c}: {x:?} → {o}, kernel {k:?}"
         );
-        for threads in [2, 3] {
-            let pool = Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap();
-            let par = pool.enter(|| run(fused.clone()));
-            assert!(
-                par.iter()
-                    .zip(&got)
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
-                "case {c}: {threads} threads"
-            );
-        }
+        same_bits_on_2_and_3_threads(&got, || run(fused.clone()), c);
     }
 }
 
@@ -391,16 +398,7 @@ fn plane_deconv_is_bitwise_equal_to_tract() {
                 .all(|(a, b)| a.to_bits() == b.to_bits()),
             "case {c}: {x:?}, kernel {k:?}, stride {s:?}, pad {p:?}"
         );
-        for threads in [2, 3] {
-            let pool = Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap();
-            let par = pool.enter(|| run(fused.clone()));
-            assert!(
-                par.iter()
-                    .zip(&got)
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
-                "case {c}: {threads} threads"
-            );
-        }
+        same_bits_on_2_and_3_threads(&got, || run(fused.clone()), c);
     }
 }
 

@@ -59,9 +59,9 @@ pub(crate) fn exp_lanes<const L: usize>(x: [f32; L]) -> [f32; L] {
     let mut y = [0f32; L];
     for k in 0..L {
         let keep = x[k] >= EXP_LO;
-        // A lane that is not kept goes through the polynomial as 0, not as EXP_LO: there
-        // the product is a denormal, which costs a hundred cycles per lane on x86 unless
-        // the thread flushes denormals (the anchor prior puts many lanes there).
+        // A lane that is not kept goes through the polynomial as 0, not as EXP_LO, where the
+        // final product is a denormal (slow on x86 cores that take a microcode assist for
+        // it when the thread does not flush denormals; the prior puts many lanes there).
         let e = exp_in_range(if keep { x[k].min(EXP_HI) } else { 0.0 });
         y[k] = if keep { e } else { 0.0 };
     }
@@ -101,6 +101,9 @@ mod tests {
             exp_lanes([f32::NEG_INFINITY, f32::NAN, -88.0, 0.0]),
             [0.0, 0.0, 0.0, 1.0]
         );
-        assert!(exp_scalar(1000.0).is_finite() || exp_scalar(1000.0) == f32::INFINITY);
+        // Saturates at EXP_HI: past it, exp(EXP_HI) (finite, near f32::MAX), not inf or NaN.
+        assert_eq!(exp_scalar(1000.0), exp_scalar(EXP_HI));
+        assert!(exp_scalar(EXP_HI).is_finite() && exp_scalar(EXP_HI) > 1e38);
+        assert_eq!(exp_lanes([1000.0])[0], exp_scalar(EXP_HI));
     }
 }

@@ -272,7 +272,18 @@ pub fn fused_deconv(model: &mut TypedModel) -> TractResult<usize> {
     Ok(fused)
 }
 
-fn match_deconv(model: &TypedModel, id: usize) -> TractResult<Option<NexoDeconv>> {
+/// A `Deconv` node both transposed-convolution passes can take: 2-D, NCHW, one group, OIHW
+/// weights, no dilation or adjustment, a concrete input, f32 constant weights and bias
+/// (OIHW: tract-onnx regroups ONNX's [C_in, C_out, kh, kw] weights to [C_out, C_in, kh, kw],
+/// checked here against the spec's channels). Each pass adds its own conditions.
+pub(super) struct DeconvNode<'a> {
+    pub deconv: &'a Deconv,
+    pub input: [usize; 4],
+    pub weights: Arc<Tensor>,
+    pub bias: Arc<Tensor>,
+}
+
+pub(super) fn deconv_node(model: &TypedModel, id: usize) -> TractResult<Option<DeconvNode<'_>>> {
     let node = model.node(id);
     let Some(deconv) = node.op_as::<Deconv>() else {
         return Ok(None);
@@ -285,36 +296,59 @@ fn match_deconv(model: &TypedModel, id: usize) -> TractResult<Option<NexoDeconv>
         || node.inputs.len() != 3
         || deconv.adjustments.iter().any(|&a| a != 0)
         || spec.dilations().iter().any(|&d| d != 1)
-        || (0..2)
-            .any(|a| spec.kernel_shape[a] != spec.strides()[a] || !spec.padding.valid_dim(a, false))
     {
         return Ok(None);
     }
-    let Some(x) = concrete(model, node.inputs[0])? else {
-        return Ok(None);
-    };
-    let [n, c, h, w] = x[..] else {
+    let Some(&[n, c, h, w]) = concrete(model, node.inputs[0])?.as_deref() else {
         return Ok(None);
     };
     let (wk, b) = (
         model.outlet_fact(node.inputs[1])?.konst.clone(),
         model.outlet_fact(node.inputs[2])?.konst.clone(),
     );
-    let (Some(wk), Some(b)) = (wk, b) else {
+    let (Some(weights), Some(bias)) = (wk, b) else {
         return Ok(None);
     };
-    let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
-    let o = spec.output_channels;
-    // tract-onnx regroups ONNX's [C_in, C_out, kh, kw] ConvTranspose weights to OIHW:
-    // [C_out, C_in, kh, kw].
-    if wk.datum_type() != f32::datum_type()
-        || wk.shape() != [o, c, kh, kw]
-        || spec.input_channels != c
-        || b.datum_type() != f32::datum_type()
-        || b.len() != o
+    let (o, kh, kw) = (
+        spec.output_channels,
+        spec.kernel_shape[0],
+        spec.kernel_shape[1],
+    );
+    if spec.input_channels != c
+        || weights.datum_type() != f32::datum_type()
+        || weights.shape() != [o, c, kh, kw]
+        || bias.datum_type() != f32::datum_type()
+        || bias.len() != o
     {
         return Ok(None);
     }
+    Ok(Some(DeconvNode {
+        deconv,
+        input: [n, c, h, w],
+        weights,
+        bias,
+    }))
+}
+
+fn match_deconv(model: &TypedModel, id: usize) -> TractResult<Option<NexoDeconv>> {
+    let Some(DeconvNode {
+        deconv,
+        input: [n, c, h, w],
+        weights: wk,
+        bias: b,
+    }) = deconv_node(model, id)?
+    else {
+        return Ok(None);
+    };
+    let node = model.node(id);
+    let spec = &deconv.pool_spec;
+    if (0..2)
+        .any(|a| spec.kernel_shape[a] != spec.strides()[a] || !spec.padding.valid_dim(a, false))
+    {
+        return Ok(None);
+    }
+    let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
+    let o = spec.output_channels;
     let op = NexoDeconv {
         input_shape: [n, c, h, w],
         kernel: [kh, kw],

@@ -1,16 +1,17 @@
 //! `NexoPlaneDeconv`: a transposed convolution of one channel into one channel whose taps
 //! overlap (the anchor prior's exact ×4 bilinear upsampling, 8×8 at stride 4), as one tract
 //! op. tract plans it as a one-channel matmul into `[kh·kw, H·W]` columns and a
-//! `DeconvSum` that adds the 64 kernel positions onto the output one after the other (2 ms
-//! of a frame on one thread, outside nexo's worker pool); here each image gathers its output
-//! pixels' taps directly ([`crate::kernels::plane_deconv`]), in tract's order: bitwise equal.
-//! Images are the tasks of the worker pool.
+//! `DeconvSum` that adds the 64 kernel positions onto the output one after the other
+//! (1.2–3.4 ms of a frame on one thread of a Zen 4, outside nexo's worker pool); here each
+//! image gathers its output pixels' taps directly ([`crate::kernels::plane_deconv`]), in
+//! tract's order: bitwise equal. Images are the tasks of the worker pool.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Deconv, KernelFormat};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
+use super::deconv::{deconv_node, DeconvNode};
 use super::passes::concrete;
 use crate::kernels::plane_deconv::{axis_taps, plane_deconv, Taps};
 use crate::kernels::workers::par_chunks_mut;
@@ -136,42 +137,21 @@ pub fn fused_plane_deconv(model: &mut TypedModel) -> TractResult<usize> {
 }
 
 fn match_plane_deconv(model: &TypedModel, id: usize) -> TractResult<Option<NexoPlaneDeconv>> {
-    let node = model.node(id);
-    let Some(deconv) = node.op_as::<Deconv>() else {
+    let Some(DeconvNode {
+        deconv,
+        input: [n, c, h, w],
+        weights: wk,
+        bias: b,
+    }) = deconv_node(model, id)?
+    else {
         return Ok(None);
     };
     let spec = &deconv.pool_spec;
-    if deconv.group != 1
-        || deconv.kernel_format != KernelFormat::OIHW
-        || spec.data_format != DataFormat::NCHW
-        || spec.kernel_shape.len() != 2
-        || spec.input_channels != 1
-        || spec.output_channels != 1
-        || node.inputs.len() != 3
-        || deconv.adjustments.iter().any(|&a| a != 0)
-        || spec.dilations().iter().any(|&d| d != 1)
-        || (0..2).all(|a| spec.kernel_shape[a] <= spec.strides()[a])
-    {
-        return Ok(None);
-    }
-    let Some(x) = concrete(model, node.inputs[0])? else {
-        return Ok(None);
-    };
-    let [n, 1, h, w] = x[..] else {
-        return Ok(None);
-    };
-    let (wk, b) = (
-        model.outlet_fact(node.inputs[1])?.konst.clone(),
-        model.outlet_fact(node.inputs[2])?.konst.clone(),
-    );
-    let (Some(wk), Some(b)) = (wk, b) else {
-        return Ok(None);
-    };
     let [kh, kw] = [spec.kernel_shape[0], spec.kernel_shape[1]];
-    if wk.datum_type() != f32::datum_type()
-        || wk.shape() != [1, 1, kh, kw]
-        || b.datum_type() != f32::datum_type()
-        || b.len() != 1
+    // One channel in and out, taps overlapping on some axis (the others are NexoDeconv's).
+    if c != 1
+        || spec.output_channels != 1
+        || (0..2).all(|a| spec.kernel_shape[a] <= spec.strides()[a])
     {
         return Ok(None);
     }

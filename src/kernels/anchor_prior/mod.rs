@@ -355,9 +355,8 @@ fn halving_max(mut x: [f32; LANES]) -> f32 {
     x[0]
 }
 
-/// The lanes' sum in a fixed order, halving the vector each step (what a horizontal add
-/// of vector registers does; summed lane after lane, the compiler pairs the two sums of the
-/// loop above in one vector instead of keeping the lanes of each in one).
+/// The lanes' sum in a fixed order, halving the vector each step: the order of the AVX2
+/// body's horizontal add, so that both bodies give the same bits.
 #[inline(always)]
 fn halving_sum(mut x: [f32; LANES]) -> f32 {
     let mut half = LANES / 2;
