@@ -6,7 +6,8 @@
 //! 2. the whole network (tract inference only, 6 cameras, fixed inputs), with the fused op
 //!    and without.
 //!
-//! `cargo bench --bench attention [-- --rounds N]`. Prints medians and the min, in ms.
+//! `cargo bench --bench attention [-- --rounds N] [--kernels-only]` (`--kernels-only`: nexo's
+//! kernel paths alone, at each kind's shapes). Prints medians and the min, in ms.
 
 use std::time::Instant;
 
@@ -56,10 +57,12 @@ fn time<F: FnMut()>(mut f: F) -> f64 {
 /// problems as dense matrices.
 fn kernel_paths(kinds: &[Kind], rounds: usize) {
     use nexo::kernels::attention::{attention_on, AttentionScratch, KernelPath, Mat, MatMut};
-    if !KernelPath::Avx512.supported() {
-        println!("kernel paths: this CPU has no AVX-512; skipped");
+    if !KernelPath::Avx2.supported() {
+        println!("kernel paths: this CPU has no AVX2; skipped");
         return;
     }
+    // Without AVX-512 the AVX2 path is timed alone (what an AVX2-only host runs).
+    let wide = KernelPath::Avx512.supported();
     let (mut sum2, mut sum5) = (0.0, 0.0);
     for kind in kinds {
         let rank = kind.q.len();
@@ -91,10 +94,17 @@ fn kernel_paths(kinds: &[Kind], rounds: usize) {
         let (mut t2, mut t5) = (vec![], vec![]);
         for _ in 0..rounds.max(3) * 4 {
             t2.push(run(KernelPath::Avx2));
-            t5.push(run(KernelPath::Avx512));
+            if wide {
+                t5.push(run(KernelPath::Avx512));
+            }
         }
-        let (m2, m5) = (median(&mut t2), median(&mut t5));
+        let m2 = median(&mut t2);
         sum2 += m2 * kind.nodes as f64;
+        if !wide {
+            println!("{:<42} kernel AVX2 {:7.3} ({:7.3})", kind.name, m2, t2[0]);
+            continue;
+        }
+        let m5 = median(&mut t5);
         sum5 += m5 * kind.nodes as f64;
         println!(
             "{:<42} kernel AVX2 {:7.3} ({:7.3})  AVX-512 {:7.3} ({:7.3})  x{:.2}",
@@ -105,6 +115,10 @@ fn kernel_paths(kinds: &[Kind], rounds: usize) {
             t5[0],
             m2 / m5
         );
+    }
+    if !wide {
+        println!("kernel, all attention nodes of a frame: AVX2 {sum2:.2} ms (no AVX-512 here)");
+        return;
     }
     println!(
         "kernel, all attention nodes of a frame: AVX2 {sum2:.2} ms, AVX-512 {sum5:.2} ms (x{:.2})",
@@ -125,6 +139,7 @@ fn main() {
         "AVX2+FMA kernels: {}; {rounds} interleaved rounds; median (min) ms",
         nexo::kernels::attention::uses_avx2()
     );
+    let kernels_only = args.iter().any(|a| a == "--kernels-only");
     let kinds = [
         Kind {
             name: "local  (6x2 heads, Lq=Lk=180)",
@@ -167,6 +182,10 @@ fn main() {
             nodes: 2,
         },
     ];
+    if kernels_only {
+        kernel_paths(&kinds, rounds);
+        return;
+    }
     let (mut sum_t, mut sum_f) = (0.0, 0.0);
     for kind in &kinds {
         let m = model(kind).unwrap();

@@ -189,6 +189,9 @@ struct TractKernels {
     sum: Box<dyn tract_onnx::tract_core::tract_linalg::reduce::Reduce<f32>>,
     rms_norm: fn(&mut [f32], f32),
     erf: Box<dyn tract_onnx::tract_core::tract_linalg::element_wise::ElementWise<f32>>,
+    /// Whether the sum and RMS kernels are tract's generic ones (which
+    /// [`super::layer_norm`] reproduces several rows at a time).
+    rows: super::layer_norm::TractRowKernels,
 }
 
 fn tract_kernels() -> Result<&'static TractKernels, LinearError> {
@@ -199,6 +202,7 @@ fn tract_kernels() -> Result<&'static TractKernels, LinearError> {
             sum: Func::ReduceSum.reduce_f32().ok()?,
             rms_norm: rms_norm_f32().ok()?,
             erf: Func::Erf.ew_f32().ok()?,
+            rows: super::layer_norm::TractRowKernels::detect(),
         })
     })
     .as_ref()
@@ -295,13 +299,27 @@ fn block_rows(
                 let src = &x[t0 * k..(t0 + tr) * k];
                 let shift = (src.as_ptr() as usize % 64) / 4;
                 let s = &mut scratch.0[shift..shift + tr * k];
-                for (d, v) in s.iter_mut().zip(src) {
-                    d.write(*v);
+                let lanes = super::layer_norm::normalize_rows(
+                    src,
+                    s,
+                    tr,
+                    k,
+                    norm,
+                    kernels.rows,
+                    kernels.rms_norm,
+                );
+                if !lanes {
+                    for (d, v) in s.iter_mut().zip(src) {
+                        d.write(*v);
+                    }
                 }
-                // SAFETY: every one of the tr·k elements was written just above.
+                // SAFETY: every one of the tr·k elements was written, by the lanes or just
+                // above.
                 let s = unsafe { &mut *(s as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
-                for row in s.chunks_exact_mut(k) {
-                    normalize(row, norm, kernels)?;
+                if !lanes {
+                    for row in s.chunks_exact_mut(k) {
+                        normalize(row, norm, kernels)?;
+                    }
                 }
                 s
             }
@@ -327,7 +345,8 @@ fn block_rows(
 }
 
 /// tract's `LayerNorm` row (sum kernel, mean, centre, RMS-norm kernel), then the affine
-/// Mul and Add as tract's separate nodes round them.
+/// Mul and Add as tract's separate nodes round them. (What [`super::layer_norm`] does for
+/// several rows at once where tract's kernels are the generic ones.)
 fn normalize(row: &mut [f32], norm: &LayerNorm, kernels: &TractKernels) -> Result<(), LinearError> {
     let sum = kernels
         .sum
@@ -733,5 +752,177 @@ pub fn product_on(w: &LinearWeights, path: KernelPath, x: &[f32], m: usize, out:
             tr,
             &mut out[t0 * n..(t0 + tr) * n],
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::layer_norm::{normalize_rows, TractRowKernels, LANES};
+
+    fn rand(n: usize, seed: &mut u64) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                *seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((*seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 6.0
+            })
+            .collect()
+    }
+
+    /// The lanes give the bits of tract's kernels row by row, on every split of the sum
+    /// (row starts at each 4-byte offset of a 64-byte line), with and without the affine
+    /// terms, at 1..=8 rows, with tails past the last whole 8 columns, at magnitudes whose
+    /// order of summation shows, and with NaN and infinities in a row.
+    #[test]
+    fn lanes_layer_norm_is_tracts_row_by_row() {
+        let kernels = tract_kernels().unwrap();
+        let host = TractRowKernels::detect();
+        if !(host.generic_sum && crate::kernels::cpu::uses_avx2()) {
+            eprintln!("tract's sum kernel is not the generic one here, or no AVX2: skipped");
+            return;
+        }
+        // Where tract's RMS kernel is generic, also the path that calls it row by row.
+        let modes = if host.generic_rms {
+            vec![
+                host,
+                TractRowKernels {
+                    generic_rms: false,
+                    ..host
+                },
+            ]
+        } else {
+            vec![host]
+        };
+        let mut seed = 7u64;
+        let mut checked = 0;
+        for k in [4usize, 8, 12, 20, 64, 100, 256] {
+            let gamma = rand(k, &mut seed);
+            let beta = rand(k, &mut seed);
+            let norms = [
+                LayerNorm {
+                    eps: 1e-5,
+                    gamma: None,
+                    beta: None,
+                },
+                LayerNorm {
+                    eps: 1e-6,
+                    gamma: Some(gamma.clone()),
+                    beta: Some(beta.clone()),
+                },
+                LayerNorm {
+                    eps: 0.0,
+                    gamma: Some(gamma),
+                    beta: None,
+                },
+            ];
+            for rows in 1..=LANES {
+                for offset in 0..16 {
+                    let mut x = rand(offset + rows * k + 16, &mut seed);
+                    // Large and small values side by side, so that order changes the sum.
+                    for (i, v) in x.iter_mut().enumerate() {
+                        if i % 5 == 0 {
+                            *v *= 1e6;
+                        }
+                    }
+                    if rows > 2 && k > 8 {
+                        x[offset + k + 3] = f32::NAN;
+                        x[offset + 2 * k + 1] = f32::INFINITY;
+                    }
+                    let src = &x[offset..offset + rows * k];
+                    // Where a buffer must start to sit at src's address modulo 64 bytes
+                    // (tract's sum splits a row by its address).
+                    let like_src = |base: usize| {
+                        (16 - (base % 64) / 4 + (src.as_ptr() as usize % 64) / 4) % 16
+                    };
+                    for norm in &norms {
+                        let mut wbuf = vec![0f32; rows * k + 32];
+                        let shift = like_src(wbuf.as_ptr() as usize);
+                        let want = &mut wbuf[shift..shift + rows * k];
+                        want.copy_from_slice(src);
+                        for row in want.chunks_exact_mut(k) {
+                            normalize(row, norm, kernels).unwrap();
+                        }
+                        for &mode in &modes {
+                            let mut buf =
+                                vec![std::mem::MaybeUninit::<f32>::uninit(); rows * k + 32];
+                            let shift = like_src(buf.as_ptr() as usize);
+                            let dst = &mut buf[shift..shift + rows * k];
+                            let ok =
+                                normalize_rows(src, dst, rows, k, norm, mode, kernels.rms_norm);
+                            assert!(ok, "k {k} rows {rows}: the lanes refused");
+                            // SAFETY: normalize_rows wrote every element (it returned true).
+                            let got: Vec<f32> =
+                                dst.iter().map(|v| unsafe { v.assume_init() }).collect();
+                            for (i, (g, w)) in got.iter().zip(want.iter()).enumerate() {
+                                assert!(
+                                    g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()),
+                                    "k {k} rows {rows} offset {offset} mode {mode:?} element {i}: {g} vs {w}"
+                                );
+                            }
+                            checked += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked > 0);
+    }
+
+    /// Shapes the lanes do not take are refused without a write (the caller then runs the
+    /// row-by-row path).
+    #[test]
+    fn lanes_layer_norm_refuses_what_it_does_not_reproduce() {
+        let kernels = tract_kernels().unwrap();
+        let host = TractRowKernels::detect();
+        let norm = LayerNorm {
+            eps: 1e-5,
+            gamma: None,
+            beta: None,
+        };
+        let x = vec![1f32; 9 * 6];
+        let mut d = vec![std::mem::MaybeUninit::<f32>::uninit(); 9 * 6];
+        // K not a multiple of 4, more rows than lanes, no rows.
+        assert!(!normalize_rows(
+            &x[..6 * 3],
+            &mut d[..6 * 3],
+            3,
+            6,
+            &norm,
+            host,
+            kernels.rms_norm
+        ));
+        assert!(!normalize_rows(
+            &x[..9 * 4],
+            &mut d[..9 * 4],
+            9,
+            4,
+            &norm,
+            host,
+            kernels.rms_norm
+        ));
+        assert!(!normalize_rows(
+            &x[..0],
+            &mut d[..0],
+            0,
+            4,
+            &norm,
+            host,
+            kernels.rms_norm
+        ));
+        let off = TractRowKernels {
+            generic_sum: false,
+            generic_rms: false,
+        };
+        assert!(!normalize_rows(
+            &x[..8],
+            &mut d[..8],
+            2,
+            4,
+            &norm,
+            off,
+            kernels.rms_norm
+        ));
     }
 }

@@ -18,6 +18,7 @@ pub mod attention;
 pub mod cpu;
 pub mod deconv;
 pub mod expf;
+pub mod layer_norm;
 pub mod lens_project;
 pub mod linear;
 pub mod linear_int8;
