@@ -158,8 +158,8 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
 
 /// Pixels `from..` one at a time, with the fused multiply-adds of the tiles in their order
 /// (so a pixel has the same bits in the tail as inside a tile): the SIMD paths' last
-/// partial tile.
-#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+/// partial tile on aarch64.
+#[cfg(target_arch = "aarch64")]
 fn tail_pixels(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], from: usize) {
     for p in from..pixels {
         for o in 0..w.outputs {
@@ -253,9 +253,51 @@ mod avx2 {
         }
     }
 
+    /// The pixels after the last whole tile, eight at a time (the last group masked), ROWS
+    /// outputs at a time: per lane the same fused multiply-adds in the same order as a tile
+    /// and as the portable loop (one pixel at a time, a tail waits on each FMA's latency: on
+    /// the head's 10×18 maps it took a third of the transposed convolution).
+    ///
+    /// # Safety
+    /// AVX2+FMA present; `x` is I × pixels and `out` O × pixels; from ≤ pixels.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tail(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], from: usize) {
+        let (outputs, inputs) = (w.outputs, w.inputs);
+        let (xp, op) = (x.as_ptr(), out.as_mut_ptr());
+        for p0 in (from..pixels).step_by(8) {
+            let n = (pixels - p0).min(8) as i32;
+            let mask = _mm256_cmpgt_epi32(
+                _mm256_set1_epi32(n),
+                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+            );
+            for o0 in (0..outputs).step_by(ROWS) {
+                // SAFETY: lanes past `n` are masked off, so every load and store stays in
+                // pixels p0..p0+n of a row of x or out; block o0/ROWS of `packed` holds
+                // I·ROWS floats; bias has O values and r < rows ≤ O − o0.
+                unsafe {
+                    let packed = w.packed.as_ptr().add(o0 * inputs);
+                    let mut acc = [_mm256_setzero_ps(); ROWS];
+                    for i in 0..inputs {
+                        let xv = _mm256_maskload_ps(xp.add(i * pixels + p0), mask);
+                        for (r, a) in acc.iter_mut().enumerate() {
+                            let wv = _mm256_broadcast_ss(&*packed.add(i * ROWS + r));
+                            *a = _mm256_fmadd_ps(wv, xv, *a);
+                        }
+                    }
+                    for (r, a) in acc.iter().enumerate().take(ROWS.min(outputs - o0)) {
+                        let b = _mm256_set1_ps(*w.bias.get_unchecked(o0 + r));
+                        let dst = op.add((o0 + r) * pixels + p0);
+                        _mm256_maskstore_ps(dst, mask, _mm256_add_ps(*a, b));
+                    }
+                }
+            }
+        }
+    }
+
     /// The loop over pixel tiles from pixel `from` on (outer, so a tile of x stays in L1
-    /// across the output blocks) and output blocks; the last partial tile one pixel at a
-    /// time.
+    /// across the output blocks) and output blocks; the pixels after the last whole tile
+    /// eight at a time.
     ///
     /// # Safety
     /// AVX2+FMA present; `x` is I × pixels and `out` O × pixels (checked by `pointwise`).
@@ -268,7 +310,8 @@ mod avx2 {
         from: usize,
     ) {
         let whole = tile_loop!(w, x, pixels, out, from, TILE);
-        tail_pixels(w, x, pixels, out, whole);
+        // SAFETY: the same contract; whole ≤ pixels.
+        unsafe { tail(w, x, pixels, out, whole) };
     }
 }
 
@@ -511,21 +554,31 @@ mod tests {
     #[test]
     fn tail_pixels_have_the_bits_of_the_tiles() {
         // The same pixel column placed inside a whole tile and in the tail.
+        // Tails shorter than, as long as and longer than one 8-pixel group; the column at
+        // each position of the tail.
         let (o, i) = (5, 9);
         let w = values(o * i, 4);
         let b = values(o, 5);
         let packed = PointwiseWeights::new(&w, o, i, Some(&b)).unwrap();
-        let p = TILE + 3;
         let col = values(i, 6);
-        let mut x = vec![0f32; i * p];
-        for ii in 0..i {
-            x[ii * p] = col[ii];
-            x[ii * p + TILE + 1] = col[ii];
-        }
-        let mut out = vec![0f32; o * p];
-        pointwise(&packed, &x, p, &mut out).unwrap();
-        for oo in 0..o {
-            assert_eq!(out[oo * p].to_bits(), out[oo * p + TILE + 1].to_bits());
+        for t in [1, 3, 7, 8, 9, 16, 17, TILE - 1] {
+            let p = TILE + t;
+            for at in TILE..p {
+                let mut x = vec![0f32; i * p];
+                for ii in 0..i {
+                    x[ii * p] = col[ii];
+                    x[ii * p + at] = col[ii];
+                }
+                let mut out = vec![0f32; o * p];
+                pointwise(&packed, &x, p, &mut out).unwrap();
+                for oo in 0..o {
+                    assert_eq!(
+                        out[oo * p].to_bits(),
+                        out[oo * p + at].to_bits(),
+                        "tail {t}, pixel {at}, output {oo}"
+                    );
+                }
+            }
         }
     }
 }
