@@ -882,47 +882,34 @@ mod tests {
             beta: None,
         };
         let x = vec![1f32; 9 * 6];
-        let mut d = vec![std::mem::MaybeUninit::<f32>::uninit(); 9 * 6];
-        // K not a multiple of 4, more rows than lanes, no rows.
-        assert!(!normalize_rows(
-            &x[..6 * 3],
-            &mut d[..6 * 3],
-            3,
-            6,
-            &norm,
-            host,
-            kernels.rms_norm
-        ));
-        assert!(!normalize_rows(
-            &x[..9 * 4],
-            &mut d[..9 * 4],
-            9,
-            4,
-            &norm,
-            host,
-            kernels.rms_norm
-        ));
-        assert!(!normalize_rows(
-            &x[..0],
-            &mut d[..0],
-            0,
-            4,
-            &norm,
-            host,
-            kernels.rms_norm
-        ));
+        // Refused, and the destination (a sentinel) left as it was.
+        let refuses = |rows: usize, k: usize, mode: TractRowKernels| {
+            let mut d = vec![std::mem::MaybeUninit::new(-7f32); rows * k];
+            let ok = normalize_rows(
+                &x[..rows * k],
+                &mut d,
+                rows,
+                k,
+                &norm,
+                mode,
+                kernels.rms_norm,
+            );
+            // SAFETY: every element was initialized with the sentinel.
+            !ok && d.iter().all(|v| unsafe { v.assume_init() } == -7.0)
+        };
+        // K not a multiple of 4, more rows than lanes, no rows, a tract without the generic
+        // sum.
+        assert!(refuses(3, 6, host));
+        assert!(refuses(9, 4, host));
+        assert!(refuses(0, 4, host));
         let off = TractRowKernels {
             generic_sum: false,
             generic_rms: false,
         };
-        assert!(!normalize_rows(
-            &x[..8],
-            &mut d[..8],
-            2,
-            4,
-            &norm,
-            off,
-            kernels.rms_norm
-        ));
+        assert!(refuses(2, 4, off));
+        // The same shape is taken where the host has what the lanes reproduce.
+        if host.generic_sum && crate::kernels::cpu::uses_avx2() {
+            assert!(!refuses(2, 4, host));
+        }
     }
 }
