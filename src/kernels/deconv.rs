@@ -33,8 +33,13 @@ pub fn scatter(
 ) {
     let (oh, ow) = (h * kh, w * kw);
     let p = h * w;
+    // The AVX2 rows read the extra inputs unchecked: taken only when every one covers the
+    // output (the scalar loop below checks each index).
     #[cfg(target_arch = "x86_64")]
-    let wide = kw == 2 && super::cpu::uses_avx2();
+    let wide = kw == 2
+        && super::cpu::uses_avx2()
+        && extra.iter().all(|e| e.len() >= out.len())
+        && out.len() >= bias.len() * oh * ow;
     for (o, &b) in bias.iter().enumerate() {
         for i in 0..h {
             for a in 0..kh {
@@ -43,8 +48,9 @@ pub fn scatter(
                 let tap = |bb: usize| &cols[((o * kh + a) * kw + bb) * p + i * w..][..w];
                 #[cfg(target_arch = "x86_64")]
                 if wide {
-                    // SAFETY: the CPU has AVX2 (checked above); the two taps hold w floats,
-                    // the row and every extra row 2·w.
+                    // SAFETY: the CPU has AVX2 (checked above); the two taps hold w floats
+                    // and the row 2·w (slices); every extra input holds at least out's
+                    // length (checked above), so 2·w floats from `at`.
                     unsafe { avx2::row2(tap(0), tap(1), b, steps, extra, at, row) };
                     continue;
                 }
