@@ -119,4 +119,32 @@ fn main() {
         "all eight convolutions of a frame: tract {sum_t:.2} ms, nexo {sum_f:.2} ms (x{:.2})",
         sum_t / sum_f
     );
+    kernel_rate(&mut seed);
+}
+
+/// The 1×1 kernel alone on operands that stay in L1/L2 (stem2's product for one band of
+/// 144 pixels: 32 outputs × 144 inputs), in GFLOP/s: the figure to compare with the
+/// roofline probe's matmul peak, free of the convolutions' memory traffic.
+fn kernel_rate(seed: &mut u64) {
+    use nexo::kernels::pointwise::{pointwise, PointwiseWeights};
+    let (o, i, p) = (32, 144, 144);
+    let w = PointwiseWeights::new(&rand(o * i, seed), o, i, None).unwrap();
+    let x = rand(i * p, seed);
+    let mut out = vec![0f32; o * p];
+    let reps = 2000;
+    let mut best = f64::INFINITY;
+    for _ in 0..7 {
+        let t = Instant::now();
+        for _ in 0..reps {
+            pointwise(&w, &x, p, &mut out).unwrap();
+            std::hint::black_box(&mut out);
+        }
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    let flop = 2.0 * (o * i * p * reps) as f64;
+    println!(
+        "1×1 kernel {o}×{i} on {p} pixels in cache ({:?}): {:.1} GFLOP/s (best of 7)",
+        nexo::kernels::cpu::KernelPath::detect(),
+        flop / best / 1e9
+    );
 }

@@ -8,11 +8,14 @@
 //! 16→16 convolution of six 144×80 maps that is ~35 MFLOP and a few MB of memory traffic.
 //! Here the weights are packed once (at load time) and the activations are read in place.
 //!
-//! * Register tile: `ROWS` output channels × `TILE` pixels (three AVX registers), the
-//!   sum over input channels in ascending order, the bias added last (as tract's separate
-//!   Add does). Pixels past the last whole tile go through the same sum one at a time with
-//!   a fused multiply-add, so every pixel of the AVX2 path has the same bits whatever its
-//!   position.
+//! * Register tile: `ROWS` output channels × `TILE` pixels (two AVX registers: eight
+//!   accumulators), the sum over input channels in ascending order, the bias added last (as
+//!   tract's separate Add does). Pixels past the last whole tile go through the same sum
+//!   eight at a time with a fused multiply-add per lane, so every pixel of the AVX2 path
+//!   has the same bits whatever its position. A 24-pixel tile (twelve accumulators, the
+//!   three x registers and the broadcast: all sixteen) had the compiler spill an
+//!   accumulator to the stack in the inner loop, which put a store-to-load round trip on
+//!   its chain: 41 GFLOP/s against 62–68 with this tile (Zen 3, in L1).
 //! * Four builds, the widest the CPU runs chosen at run time ([`KernelPath::detect`]):
 //!   AVX-512 (ROWS × 48 pixels, then the AVX2 tiles and the tail for the rest), AVX2+FMA,
 //!   aarch64 NEON (ROWS × 16 pixels, then the tail) and a portable loop of the same order
@@ -23,7 +26,7 @@
 const ROWS: usize = 4;
 /// Pixels per register tile of the AVX2 path.
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-const TILE: usize = 24;
+const TILE: usize = 16;
 
 /// Why a call or a weight set was refused (checked before anything is written).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -107,42 +110,68 @@ pub fn pointwise(
     pixels: usize,
     out: &mut [f32],
 ) -> Result<(), PointwiseError> {
+    if w.outputs.checked_mul(pixels) != Some(out.len()) {
+        return Err(PointwiseError("output is not O × pixels"));
+    }
+    pointwise_strided(w, x, pixels, out, pixels)
+}
+
+/// `out = w · x + b` for a run of `pixels` pixels: `x` is I × `pixels` (dense), and output
+/// channel o's pixels start at `out[o · out_stride]` (a band of columns of a wider O-row
+/// image, as `model::conv` writes one band of output rows at a time). Each pixel gets the
+/// bits [`pointwise`] gives it. Allocates nothing; checks everything before writing.
+pub fn pointwise_strided(
+    w: &PointwiseWeights,
+    x: &[f32],
+    pixels: usize,
+    out: &mut [f32],
+    out_stride: usize,
+) -> Result<(), PointwiseError> {
     if w.inputs.checked_mul(pixels) != Some(x.len()) {
         return Err(PointwiseError("input is not I × pixels"));
     }
-    if w.outputs.checked_mul(pixels) != Some(out.len()) {
-        return Err(PointwiseError("output is not O × pixels"));
+    if out_stride < pixels
+        || (w.outputs - 1)
+            .checked_mul(out_stride)
+            .and_then(|n| n.checked_add(pixels))
+            .is_none_or(|n| n > out.len())
+    {
+        return Err(PointwiseError(
+            "output rows do not fit O × pixels at the stride",
+        ));
     }
     if pixels == 0 {
         return Ok(());
     }
+    let os = out_stride;
     match KernelPath::detect() {
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 => {
-            // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (what `detect` found); x and
-            // out were checked to be I × pixels and O × pixels, all the kernel relies on.
-            unsafe { avx512::run(w, x, pixels, out) }
+            // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (what `detect` found); x was
+            // checked to be I × pixels and out to hold O rows of `pixels` at stride `os`,
+            // all the kernel relies on.
+            unsafe { avx512::run(w, x, pixels, out, os) }
         }
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx2 => {
             // SAFETY: the CPU supports AVX2 and FMA (what `detect` found); shapes as above.
-            unsafe { avx2::run(w, x, pixels, out, 0) }
+            unsafe { avx2::run(w, x, pixels, out, os, 0) }
         }
         #[cfg(target_arch = "aarch64")]
         KernelPath::Neon => {
             // SAFETY: NEON is present (what `detect` found); shapes as above.
-            unsafe { neon::run(w, x, pixels, out) }
+            unsafe { neon::run(w, x, pixels, out, os) }
         }
-        _ => scalar_run(w, x, pixels, out),
+        _ => scalar_run(w, x, pixels, out, os),
     }
     Ok(())
 }
 
 /// The portable path: the same fused multiply-adds in the same order of inputs as the SIMD
 /// paths and tract's kernels (`mul_add` rounds once; native on aarch64), so the same bits.
-fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
+fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], os: usize) {
     for o in 0..w.outputs {
-        let row = &mut out[o * pixels..(o + 1) * pixels];
+        let row = &mut out[o * os..o * os + pixels];
         row.fill(0.0);
         for i in 0..w.inputs {
             let wi = w.w(o, i);
@@ -160,14 +189,21 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
 /// (so a pixel has the same bits in the tail as inside a tile): the SIMD paths' last
 /// partial tile on aarch64.
 #[cfg(target_arch = "aarch64")]
-fn tail_pixels(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], from: usize) {
+fn tail_pixels(
+    w: &PointwiseWeights,
+    x: &[f32],
+    pixels: usize,
+    out: &mut [f32],
+    os: usize,
+    from: usize,
+) {
     for p in from..pixels {
         for o in 0..w.outputs {
             let mut acc = 0f32;
             for i in 0..w.inputs {
                 acc = w.w(o, i).mul_add(x[i * pixels + p], acc);
             }
-            out[o * pixels + p] = acc + w.bias[o];
+            out[o * os + p] = acc + w.bias[o];
         }
     }
 }
@@ -175,10 +211,11 @@ fn tail_pixels(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], 
 /// The loop over whole pixel tiles of `$width` from pixel `$from` on (outer, so a tile of x
 /// stays in L1 across the output blocks) and output blocks, calling the `tile` of the module
 /// it expands in; evaluates to the end of the last whole tile. Its unsafe block relies on
-/// that module's `run` contract (x is I × pixels, out O × pixels, the CPU has the features).
+/// that module's `run` contract (x is I × pixels, out O rows of pixels at stride `os`, the
+/// CPU has the features).
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! tile_loop {
-    ($w:ident, $x:ident, $pixels:ident, $out:ident, $from:expr, $width:expr) => {{
+    ($w:ident, $x:ident, $pixels:ident, $out:ident, $os:ident, $from:expr, $width:expr) => {{
         let (outputs, inputs) = ($w.outputs, $w.inputs);
         let whole = $from + ($pixels - $from) / $width * $width;
         for p0 in ($from..whole).step_by($width) {
@@ -194,6 +231,7 @@ macro_rules! tile_loop {
                         $pixels,
                         p0,
                         $out.as_mut_ptr(),
+                        $os,
                         o0,
                         ROWS.min(outputs - o0),
                     )
@@ -212,8 +250,9 @@ mod avx2 {
     /// One ROWS × TILE tile: outputs `o0..o0+rows`, pixels `p0..p0+TILE`.
     ///
     /// # Safety
-    /// AVX2+FMA present; `x` holds I × pixels floats and `out` O × pixels; p0 + TILE ≤
-    /// pixels; o0 + rows ≤ O with rows ≤ ROWS; `packed` is block o0/ROWS (I·ROWS floats).
+    /// AVX2+FMA present; `x` holds I × pixels floats and `out` O rows of pixels at stride
+    /// `os`; p0 + TILE ≤ pixels; o0 + rows ≤ O with rows ≤ ROWS; `packed` is block o0/ROWS
+    /// (I·ROWS floats).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tile(
@@ -224,31 +263,29 @@ mod avx2 {
         pixels: usize,
         p0: usize,
         out: *mut f32,
+        os: usize,
         o0: usize,
         rows: usize,
     ) {
         // SAFETY: every pointer below stays inside the buffers described in the contract.
         unsafe {
-            let mut acc = [[_mm256_setzero_ps(); 3]; ROWS];
+            let mut acc = [[_mm256_setzero_ps(); 2]; ROWS];
             for i in 0..inputs {
                 let xr = x.add(i * pixels + p0);
                 let x0 = _mm256_loadu_ps(xr);
                 let x1 = _mm256_loadu_ps(xr.add(8));
-                let x2 = _mm256_loadu_ps(xr.add(16));
                 let wr = packed.add(i * ROWS);
                 for (r, a) in acc.iter_mut().enumerate() {
                     let wv = _mm256_broadcast_ss(&*wr.add(r));
                     a[0] = _mm256_fmadd_ps(wv, x0, a[0]);
                     a[1] = _mm256_fmadd_ps(wv, x1, a[1]);
-                    a[2] = _mm256_fmadd_ps(wv, x2, a[2]);
                 }
             }
             for (r, a) in acc.iter().enumerate().take(rows) {
                 let b = _mm256_set1_ps(bias[o0 + r]);
-                let dst = out.add((o0 + r) * pixels + p0);
+                let dst = out.add((o0 + r) * os + p0);
                 _mm256_storeu_ps(dst, _mm256_add_ps(a[0], b));
                 _mm256_storeu_ps(dst.add(8), _mm256_add_ps(a[1], b));
-                _mm256_storeu_ps(dst.add(16), _mm256_add_ps(a[2], b));
             }
         }
     }
@@ -259,10 +296,18 @@ mod avx2 {
     /// the head's 10×18 maps it took a third of the transposed convolution).
     ///
     /// # Safety
-    /// AVX2+FMA present; `x` is I × pixels and `out` O × pixels; from ≤ pixels.
+    /// AVX2+FMA present; `x` is I × pixels and `out` O rows of pixels at stride `os`;
+    /// from ≤ pixels.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn tail(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], from: usize) {
+    unsafe fn tail(
+        w: &PointwiseWeights,
+        x: &[f32],
+        pixels: usize,
+        out: &mut [f32],
+        os: usize,
+        from: usize,
+    ) {
         let (outputs, inputs) = (w.outputs, w.inputs);
         let (xp, op) = (x.as_ptr(), out.as_mut_ptr());
         for p0 in (from..pixels).step_by(8) {
@@ -287,7 +332,7 @@ mod avx2 {
                     }
                     for (r, a) in acc.iter().enumerate().take(ROWS.min(outputs - o0)) {
                         let b = _mm256_set1_ps(*w.bias.get_unchecked(o0 + r));
-                        let dst = op.add((o0 + r) * pixels + p0);
+                        let dst = op.add((o0 + r) * os + p0);
                         _mm256_maskstore_ps(dst, mask, _mm256_add_ps(*a, b));
                     }
                 }
@@ -300,18 +345,20 @@ mod avx2 {
     /// eight at a time.
     ///
     /// # Safety
-    /// AVX2+FMA present; `x` is I × pixels and `out` O × pixels (checked by `pointwise`).
+    /// AVX2+FMA present; `x` is I × pixels and `out` O rows of pixels at stride `os`
+    /// (checked by `pointwise_strided`).
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn run(
         w: &PointwiseWeights,
         x: &[f32],
         pixels: usize,
         out: &mut [f32],
+        os: usize,
         from: usize,
     ) {
-        let whole = tile_loop!(w, x, pixels, out, from, TILE);
+        let whole = tile_loop!(w, x, pixels, out, os, from, TILE);
         // SAFETY: the same contract; whole ≤ pixels.
-        unsafe { tail(w, x, pixels, out, whole) };
+        unsafe { tail(w, x, pixels, out, os, whole) };
     }
 }
 
@@ -328,7 +375,8 @@ mod neon {
     /// One ROWS × WIDE tile: outputs `o0..o0+rows`, pixels `p0..p0+WIDE`.
     ///
     /// # Safety
-    /// `x` holds I × pixels floats and `out` O × pixels; p0 + WIDE ≤ pixels; o0 + rows ≤ O
+    /// `x` holds I × pixels floats and `out` O rows of pixels at stride `os`; p0 + WIDE ≤
+    /// pixels; o0 + rows ≤ O
     /// with rows ≤ ROWS; `packed` is block o0/ROWS (I·ROWS floats).
     #[inline]
     unsafe fn tile(
@@ -339,6 +387,7 @@ mod neon {
         pixels: usize,
         p0: usize,
         out: *mut f32,
+        os: usize,
         o0: usize,
         rows: usize,
     ) {
@@ -363,7 +412,7 @@ mod neon {
             }
             for (r, a) in acc.iter().enumerate().take(rows) {
                 let b = vdupq_n_f32(bias[o0 + r]);
-                let dst = out.add((o0 + r) * pixels + p0);
+                let dst = out.add((o0 + r) * os + p0);
                 for (j, aj) in a.iter().enumerate() {
                     vst1q_f32(dst.add(4 * j), vaddq_f32(*aj, b));
                 }
@@ -374,10 +423,17 @@ mod neon {
     /// Whole WIDE tiles, then the last pixels one at a time.
     ///
     /// # Safety
-    /// `x` is I × pixels and `out` O × pixels (checked by `pointwise`).
-    pub(super) unsafe fn run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
-        let whole = tile_loop!(w, x, pixels, out, 0, WIDE);
-        tail_pixels(w, x, pixels, out, whole);
+    /// `x` is I × pixels and `out` O rows of pixels at stride `os` (checked by
+    /// `pointwise_strided`).
+    pub(super) unsafe fn run(
+        w: &PointwiseWeights,
+        x: &[f32],
+        pixels: usize,
+        out: &mut [f32],
+        os: usize,
+    ) {
+        let whole = tile_loop!(w, x, pixels, out, os, 0, WIDE);
+        tail_pixels(w, x, pixels, out, os, whole);
     }
 }
 
@@ -405,6 +461,7 @@ mod avx512 {
         pixels: usize,
         p0: usize,
         out: *mut f32,
+        os: usize,
         o0: usize,
         rows: usize,
     ) {
@@ -426,7 +483,7 @@ mod avx512 {
             }
             for (r, a) in acc.iter().enumerate().take(rows) {
                 let b = _mm512_set1_ps(bias[o0 + r]);
-                let dst = out.add((o0 + r) * pixels + p0);
+                let dst = out.add((o0 + r) * os + p0);
                 _mm512_storeu_ps(dst, _mm512_add_ps(a[0], b));
                 _mm512_storeu_ps(dst.add(16), _mm512_add_ps(a[1], b));
                 _mm512_storeu_ps(dst.add(32), _mm512_add_ps(a[2], b));
@@ -437,12 +494,19 @@ mod avx512 {
     /// Whole WIDE tiles, then the AVX2 loop for the rest.
     ///
     /// # Safety
-    /// AVX-512F, AVX2 and FMA present; `x` is I × pixels and `out` O × pixels.
+    /// AVX-512F, AVX2 and FMA present; `x` is I × pixels and `out` O rows of pixels at
+    /// stride `os`.
     #[target_feature(enable = "avx512f,avx2,fma")]
-    pub(super) unsafe fn run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32]) {
-        let whole = tile_loop!(w, x, pixels, out, 0, WIDE);
+    pub(super) unsafe fn run(
+        w: &PointwiseWeights,
+        x: &[f32],
+        pixels: usize,
+        out: &mut [f32],
+        os: usize,
+    ) {
+        let whole = tile_loop!(w, x, pixels, out, os, 0, WIDE);
         // SAFETY: AVX2 and FMA present (this function's features); shapes as above.
-        unsafe { avx2::run(w, x, pixels, out, whole) };
+        unsafe { avx2::run(w, x, pixels, out, os, whole) };
     }
 }
 
@@ -513,7 +577,7 @@ mod tests {
             let packed = PointwiseWeights::new(&w, o, i, Some(&b)).unwrap();
             let (mut simd, mut portable) = (vec![f32::NAN; o * p], vec![f32::NAN; o * p]);
             pointwise(&packed, &x, p, &mut simd).unwrap();
-            scalar_run(&packed, &x, p, &mut portable);
+            scalar_run(&packed, &x, p, &mut portable, p);
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&simd), bits(&portable), "O {o} I {i} P {p}");
         }
@@ -528,6 +592,44 @@ mod tests {
         assert!(out.iter().all(|&v| v == 7.0));
         assert!(PointwiseWeights::new(&[1.0; 5], 2, 3, None).is_err());
         assert!(PointwiseWeights::new(&[1.0; 6], 2, 3, Some(&[0.0; 3])).is_err());
+    }
+
+    /// A band of columns written at the image's stride has the bits the whole image has in
+    /// those columns, on every path; the pixels outside the band are left as they were.
+    #[test]
+    fn strided_band_is_that_band_of_the_whole() {
+        let (o, i, p) = (6, 19, 100);
+        let packed = PointwiseWeights::new(&values(o * i, 10), o, i, Some(&values(o, 11))).unwrap();
+        let x = values(i * p, 12);
+        let mut whole = vec![0f32; o * p];
+        pointwise(&packed, &x, p, &mut whole).unwrap();
+        for (start, n) in [(0, 100), (0, 33), (16, 48), (37, 63), (99, 1)] {
+            let band: Vec<f32> = (0..i)
+                .flat_map(|ii| x[ii * p + start..ii * p + start + n].iter().copied())
+                .collect();
+            let mut out = vec![f32::NAN; o * p];
+            pointwise_strided(&packed, &band, n, &mut out[start..], p).unwrap();
+            let mut portable = vec![f32::NAN; o * p];
+            scalar_run(&packed, &band, n, &mut portable[start..], p);
+            for oo in 0..o {
+                for pp in 0..p {
+                    let (got, port) = (out[oo * p + pp], portable[oo * p + pp]);
+                    if (start..start + n).contains(&pp) {
+                        let want = whole[oo * p + pp].to_bits();
+                        assert_eq!(got.to_bits(), want, "band {start}+{n}, {oo}, {pp}");
+                        assert_eq!(port.to_bits(), want, "portable, band {start}+{n}");
+                    } else {
+                        assert!(got.is_nan() && port.is_nan(), "wrote outside the band");
+                    }
+                }
+            }
+        }
+        // Rows that would not fit at the stride, and a stride shorter than the band.
+        let mut out = vec![7f32; o * p];
+        let band = &x[..i * 10];
+        assert!(pointwise_strided(&packed, band, 10, &mut out[p - 9..], p).is_err());
+        assert!(pointwise_strided(&packed, band, 10, &mut out, 9).is_err());
+        assert!(out.iter().all(|&v| v == 7.0));
     }
 
     /// The AVX-512 and AVX2 tiles form each pixel with the same fused multiply-adds in the
@@ -545,8 +647,8 @@ mod tests {
         // SAFETY: the CPU has AVX-512F (checked above), hence AVX2 and FMA; x is I × P and
         // the outputs O × P.
         unsafe {
-            avx512::run(&packed, &x, p, &mut a);
-            avx2::run(&packed, &x, p, &mut b, 0);
+            avx512::run(&packed, &x, p, &mut a, p);
+            avx2::run(&packed, &x, p, &mut b, p, 0);
         }
         assert!(a.iter().zip(&b).all(|(u, v)| u.to_bits() == v.to_bits()));
     }
@@ -561,7 +663,7 @@ mod tests {
         let b = values(o, 5);
         let packed = PointwiseWeights::new(&w, o, i, Some(&b)).unwrap();
         let col = values(i, 6);
-        for t in [1, 3, 7, 8, 9, 16, 17, TILE - 1] {
+        for t in [1, 3, 7, 8, 9, TILE - 1] {
             let p = TILE + t;
             for at in TILE..p {
                 let mut x = vec![0f32; i * p];

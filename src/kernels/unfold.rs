@@ -38,12 +38,29 @@ pub fn unfold(
     win: &Window,
     cols: &mut [f32],
 ) -> Result<(), PointwiseError> {
+    unfold_rows(x, channels, win, 0..win.output[0], cols)
+}
+
+/// [`unfold`] of the output rows `rows` only: `cols` is C·taps × (rows.len()·OW), column
+/// `(oy − rows.start)·OW + ox`. A band of a few rows stays in the L2 cache for the product
+/// that reads it (the whole matrix of `stem2` is 1.7 MB per image, and each of its 144
+/// rows on a page of its own).
+pub fn unfold_rows(
+    x: &[f32],
+    channels: usize,
+    win: &Window,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) -> Result<(), PointwiseError> {
     let [h, w] = win.input;
     let [oh, ow] = win.output;
     if channels.checked_mul(h * w) != Some(x.len()) {
         return Err(PointwiseError("input is not C × H × W"));
     }
-    if channels.checked_mul(win.taps() * oh * ow) != Some(cols.len()) {
+    if rows.start > rows.end || rows.end > oh {
+        return Err(PointwiseError("output rows outside the image"));
+    }
+    if channels.checked_mul(win.taps() * rows.len() * ow) != Some(cols.len()) {
         return Err(PointwiseError("unfolded buffer is not C·taps × pixels"));
     }
     if win.stride.contains(&0) {
@@ -52,10 +69,10 @@ pub fn unfold(
     #[cfg(target_arch = "x86_64")]
     if super::cpu::uses_avx2() {
         // SAFETY: the CPU supports AVX2 and FMA (checked just above); the body is safe code.
-        unsafe { unfold_avx2(x, channels, win, cols) };
+        unsafe { unfold_avx2(x, channels, win, rows, cols) };
         return Ok(());
     }
-    unfold_body(x, channels, win, cols);
+    unfold_body(x, channels, win, rows, cols);
     Ok(())
 }
 
@@ -63,28 +80,44 @@ pub fn unfold(
 /// shuffles (the crate is built for baseline x86-64).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn unfold_avx2(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
-    unfold_body(x, channels, win, cols)
+fn unfold_avx2(
+    x: &[f32],
+    channels: usize,
+    win: &Window,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) {
+    unfold_body(x, channels, win, rows, cols)
 }
 
 #[inline(always)]
-fn unfold_body(x: &[f32], channels: usize, win: &Window, cols: &mut [f32]) {
+fn unfold_body(
+    x: &[f32],
+    channels: usize,
+    win: &Window,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) {
     let [h, w] = win.input;
-    let [oh, ow] = win.output;
+    let ow = win.output[1];
     let [kh, kw] = win.kernel;
     let [sh, sw] = win.stride;
     let [ph, pw] = win.pad;
+    let band = rows.len() * ow;
+    if band == 0 {
+        return;
+    }
     for c in 0..channels {
         let plane = &x[c * h * w..(c + 1) * h * w];
         for ky in 0..kh {
             for kx in 0..kw {
                 let row = (c * kh + ky) * kw + kx;
-                let dst = &mut cols[row * oh * ow..(row + 1) * oh * ow];
+                let dst = &mut cols[row * band..(row + 1) * band];
                 // Output columns whose input column is inside the image: ox·sw + kx ≥ pw
                 // and ox·sw + kx − pw < w.
                 let lo = pw.saturating_sub(kx).div_ceil(sw).min(ow);
                 let hi = (w + pw).saturating_sub(kx).div_ceil(sw).clamp(lo, ow);
-                for (oy, out) in dst.chunks_exact_mut(ow).enumerate() {
+                for (oy, out) in rows.clone().zip(dst.chunks_exact_mut(ow)) {
                     let iy = (oy * sh + ky).wrapping_sub(ph);
                     if iy >= h {
                         out.fill(0.0);
@@ -209,6 +242,41 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A band of output rows is that band of the whole matrix, for every band of 1–3 rows
+    /// (the last one shorter) and an empty one.
+    #[test]
+    fn a_band_of_rows_is_that_part_of_the_whole() {
+        let (c, h, w) = (2, 9, 11);
+        let win = Window {
+            kernel: [3, 3],
+            stride: [2, 2],
+            pad: [1, 1],
+            input: [h, w],
+            output: [5, 6],
+        };
+        let x: Vec<f32> = (0..c * h * w).map(|i| i as f32 * 0.5 - 7.0).collect();
+        let (oh, ow, rows) = (5, 6, c * win.taps());
+        let mut whole = vec![f32::NAN; rows * oh * ow];
+        unfold(&x, c, &win, &mut whole).unwrap();
+        for band in 1..=3 {
+            for oy in (0..oh).step_by(band) {
+                let r = oy..(oy + band).min(oh);
+                let n = r.len() * ow;
+                let mut cols = vec![f32::NAN; rows * n];
+                unfold_rows(&x, c, &win, r.clone(), &mut cols).unwrap();
+                for row in 0..rows {
+                    let want = &whole[row * oh * ow + oy * ow..][..n];
+                    assert_eq!(&cols[row * n..(row + 1) * n], want, "band {r:?}, row {row}");
+                }
+            }
+        }
+        unfold_rows(&x, c, &win, 2..2, &mut []).unwrap();
+        let mut cols = vec![7f32; rows * ow];
+        assert!(unfold_rows(&x, c, &win, 4..6, &mut cols).is_err());
+        assert!(unfold_rows(&x, c, &win, 1..3, &mut cols).is_err());
+        assert!(cols.iter().all(|&v| v == 7.0));
     }
 
     #[test]

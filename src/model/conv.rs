@@ -14,13 +14,16 @@ use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
 use tract_onnx::tract_core::ops::cnn::Conv;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::kernels::pointwise::{pointwise, PointwiseWeights};
-use crate::kernels::unfold::{unfold, Window};
+use crate::kernels::pointwise::{pointwise_strided, PointwiseWeights};
+use crate::kernels::unfold::{unfold_rows, Window};
 
 /// The smallest unfolded depth (C·kh·kw) the pass takes: below it tract's direct
 /// convolution (`stem1`: 3 channels × 3×3 = 27) has too little work per pixel for a
 /// matmul-shaped kernel to pay.
 pub const MIN_DEPTH: usize = 64;
+
+/// Output pixels per band of the unfolded matrix (see [`NexoConv::band_rows`]).
+const BAND_PIXELS: usize = 256;
 
 /// `[N, C, H, W]` → `[N, O, OH, OW]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -46,9 +49,17 @@ impl NexoConv {
         [self.batch, self.weights.outputs(), oh, ow]
     }
 
-    /// Floats of the unfolded matrix of one image.
+    /// Output rows per band: the unfolded matrix is built and multiplied one band of
+    /// about [`BAND_PIXELS`] output pixels at a time, so that it is read back from the L2
+    /// cache (and from few pages) instead of memory.
+    pub fn band_rows(&self) -> usize {
+        let [oh, ow] = self.window.output;
+        (BAND_PIXELS / ow.max(1)).clamp(1, oh.max(1))
+    }
+
+    /// Floats of the unfolded matrix of one band.
     pub fn scratch_len(&self) -> usize {
-        self.channels * self.window.taps() * self.window.pixels()
+        self.channels * self.window.taps() * self.band_rows() * self.window.output[1]
     }
 
     /// Runs the op with `cols` as the unfolded matrix (no allocation besides the output).
@@ -69,7 +80,9 @@ impl NexoConv {
         );
         let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
         let [h, w] = self.window.input;
+        let [oh, ow] = self.window.output;
         let (c, p, o) = (self.channels, self.window.pixels(), self.weights.outputs());
+        let band = self.band_rows();
         let mut output = crate::kernels::output_for_overwrite(&self.output_shape())?;
         {
             let mut plain = output.try_as_plain_ram_mut()?;
@@ -77,11 +90,17 @@ impl NexoConv {
             let failed = std::sync::atomic::AtomicBool::new(false);
             par_chunks_with_slots(out, o * p, cols, &|i, ys, cols| {
                 let xs = &x[i * c * h * w..(i + 1) * c * h * w];
-                let r = unfold(xs, c, &self.window, cols)
-                    .map_err(|e| e.to_string())
-                    .and_then(|_| pointwise(&self.weights, cols, p, ys).map_err(|e| e.to_string()));
-                if r.is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                for oy in (0..oh).step_by(band) {
+                    let rows = oy..(oy + band).min(oh);
+                    let n = rows.len() * ow;
+                    let cols = &mut cols[..c * self.window.taps() * n];
+                    let r = unfold_rows(xs, c, &self.window, rows, cols).and_then(|_| {
+                        pointwise_strided(&self.weights, cols, n, &mut ys[oy * ow..], p)
+                    });
+                    if r.is_err() {
+                        failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                        return;
+                    }
                 }
             })
             .map_err(|e| format_err!("NexoConv: {e}"))?;
