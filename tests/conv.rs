@@ -3,11 +3,13 @@
 //! EinSum + bias Add on random shapes (odd pixel counts, channel counts that are not a
 //! multiple of the register tile, rank 3, no bias), the pass leaves alone what is not a
 //! 1×1 convolution, the op allocates only its output. `NexoConv`: equals tract's Conv on
-//! random windows (kernel, stride, padding, odd sizes), takes `stem2` and leaves `stem1`
-//! and the patch embedding to tract. `NexoPlaneDeconv`: equals tract's one-channel
-//! transposed convolutions with overlapping taps bit for bit (the prior's ×4 upsampling,
-//! borders, uneven axes, 1–3 threads) and takes the network's one. The whole network is
-//! unchanged within rounding.
+//! random windows (kernel, stride, padding, odd sizes), takes `stem1` and `stem2` and leaves
+//! the patch embedding to tract; on `stem1`, which tract runs as its direct convolution, it
+//! rounds differently, within 1e-6 of the terms' magnitude. `NexoPlaneDeconv`: equals
+//! tract's one-channel transposed convolutions with overlapping taps bit for bit (the
+//! prior's ×4 upsampling, borders, uneven axes, 1–3 threads) and takes the network's one.
+//! The whole network is tract's bit for bit with every pass but `stem1`'s, and within 1e-5
+//! with it.
 
 mod common;
 
@@ -158,8 +160,11 @@ fn op_run_allocates_only_its_output() {
     assert_eq!(d.system, 0);
 }
 
+/// The plan with and without the convolution passes: the same network up to the rounding
+/// of `stem1` (the one convolution tract runs as its direct convolution; see
+/// `direct_convolution_passes_aside_the_network_is_bitwise_tracts` for the others).
 #[test]
-fn whole_network_with_the_fused_convolutions_is_bitwise_unchanged() {
+fn whole_network_with_the_fused_convolutions_is_tracts_up_to_stem1s_rounding() {
     let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
     let run = |fused_conv: bool| {
@@ -179,9 +184,38 @@ fn whole_network_with_the_fused_convolutions_is_bitwise_unchanged() {
     };
     let (n0, d0, c0) = run(false);
     let (n1, d1, c1) = run(true);
-    // The seven 1×1 convolutions of the head, stem2, the head's three ×2 upsamplings and
-    // the prior's ×4 one.
-    assert_eq!((n0, n1), (0, 12));
+    // The seven 1×1 convolutions of the head, stem1, stem2, the head's three ×2
+    // upsamplings and the prior's ×4 one.
+    assert_eq!((n0, n1), (0, 13));
+    let relative = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| ((x - y).abs() / y.abs().max(1e-3)) as f64)
+            .fold(0f64, f64::max)
+    };
+    let (dd, dc) = (relative(&d1, &d0), relative(&c1, &c0));
+    eprintln!("stem1's rounding through the network: depth {dd:e}, confidence {dc:e} relative");
+    assert!(dd <= 1e-5 && dc <= 1e-5, "depth {dd}, confidence {dc}");
+}
+
+/// Every convolution pass but `stem1`'s (windows deeper than tract's direct convolution
+/// takes) leaves the network's output bit for bit as tract computes it.
+#[test]
+fn direct_convolution_passes_aside_the_network_is_bitwise_tracts() {
+    let (net, model) = common::decluttered(EMBEDDED_F32, 2);
+    let inputs = common::network_inputs(&net);
+    let mut fused = model.clone();
+    let n = fused_pointwise(&mut fused).unwrap()
+        + conv::fused_conv_from(&mut fused, conv::TRACT_DIRECT_MAX_DEPTH + 1).unwrap()
+        + fused_deconv(&mut fused).unwrap()
+        + fused_plane_deconv(&mut fused).unwrap();
+    assert_eq!(n, 12);
+    let run = |m: TypedModel| {
+        let plan = m.into_optimized().unwrap().into_runnable().unwrap();
+        let out = plan.run(inputs.clone()).unwrap();
+        (common::f32s(&out[0]), common::f32s(&out[1]))
+    };
+    let ((d0, c0), (d1, c1)) = (run(model), run(fused));
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert!(
         bits(&d0) == bits(&d1),
@@ -191,6 +225,68 @@ fn whole_network_with_the_fused_convolutions_is_bitwise_unchanged() {
         bits(&c0) == bits(&c1),
         "the fused convolutions changed the confidence"
     );
+}
+
+/// `stem1` (3 → 16 channels, 3×3, stride 2, on the network's 160 × 288 images) against
+/// tract's direct convolution, which rounds differently: every output within 1e-6 of the
+/// magnitude of its terms (Σ|w·x| + |b|), both within 1e-6 of an f64 reference; the same
+/// bits on 1, 2 and 3 threads.
+#[test]
+fn shallow_conv_is_tracts_direct_convolution_within_rounding() {
+    let (x, o, k, st, pad) = ([2, 3, 160, 288], 16, [3, 3], [2, 2], [1, 1, 1, 1]);
+    let model = window_model(x, o, k, st, pad, 41);
+    // window_model's weights and bias.
+    let (w, b) = (values(o * x[1] * 9, 41), values(o, 42));
+    let n: usize = x.iter().product();
+    let input = Tensor::from_shape(&x, &values(n, 43)).unwrap();
+    let tract = run(model.clone(), &input);
+    let mut fused = model.into_decluttered().unwrap();
+    assert_eq!(fused_conv(&mut fused).unwrap(), 1);
+    let plan = fused.into_optimized().unwrap().into_runnable().unwrap();
+    let go = || common::f32s(&plan.run(tvec![input.clone().into_tvalue()]).unwrap()[0]);
+    let got = go();
+    let xs = common::f32s(&input);
+    let (c, h, wd, oh, ow) = (x[1], x[2], x[3], 80, 144);
+    let (mut worst_tract, mut worst_exact, mut differing) = (0f64, 0f64, 0usize);
+    for img in 0..x[0] {
+        for oc in 0..o {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let (mut exact, mut mag) = (b[oc] as f64, (b[oc] as f64).abs());
+                    for ci in 0..c {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (iy, ix) =
+                                    ((2 * oy + ky) as isize - 1, (2 * ox + kx) as isize - 1);
+                                if iy < 0 || ix < 0 || iy >= h as isize || ix >= wd as isize {
+                                    continue;
+                                }
+                                let t = w[((oc * c + ci) * 3 + ky) * 3 + kx] as f64
+                                    * xs[((img * c + ci) * h + iy as usize) * wd + ix as usize]
+                                        as f64;
+                                exact += t;
+                                mag += t.abs();
+                            }
+                        }
+                    }
+                    let at = ((img * o + oc) * oh + oy) * ow + ox;
+                    let (g, t) = (got[at] as f64, tract[at] as f64);
+                    differing += usize::from(got[at].to_bits() != tract[at].to_bits());
+                    worst_tract = worst_tract.max((g - t).abs() / mag);
+                    worst_exact = worst_exact
+                        .max((g - exact).abs() / mag)
+                        .max((t - exact).abs() / mag);
+                }
+            }
+        }
+    }
+    eprintln!(
+        "stem1: {differing} of {} outputs differ from tract's; worst |nexo − tract| {worst_tract:e}, \
+         worst |· − f64| {worst_exact:e} of the terms' magnitude",
+        got.len()
+    );
+    assert!(worst_tract <= 1e-6 && worst_exact <= 1e-6);
+    same_bits_on_2_and_3_threads(&got, go, 0);
 }
 
 fn window_model(
@@ -238,24 +334,23 @@ fn unfolded_conv_matches_tract_on_random_windows() {
 
 #[test]
 fn unfolded_conv_pass_leaves_shallow_and_non_overlapping_windows_to_tract() {
-    // stem1's 3 channels × 3×3 = 27 < MIN_DEPTH; a 4×4 stride-4 patch embedding does not
-    // overlap.
+    // 2 channels × 3×3 = 18 < MIN_DEPTH; a 4×4 stride-4 patch embedding does not overlap.
     for model in [
-        window_model([1, 3, 16, 16], 16, [3, 3], [2, 2], [1, 1, 1, 1], 1),
+        window_model([1, 2, 16, 16], 16, [3, 3], [2, 2], [1, 1, 1, 1], 1),
         window_model([1, 32, 16, 16], 64, [4, 4], [4, 4], [0, 0, 0, 0], 2),
     ] {
         let mut d = model.into_decluttered().unwrap();
         assert_eq!(fused_conv(&mut d).unwrap(), 0);
     }
     let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
-    assert_eq!(fused_conv(&mut net).unwrap(), 1);
+    assert_eq!(fused_conv(&mut net).unwrap(), 2);
     let names: Vec<&str> = net
         .nodes()
         .iter()
         .filter(|n| n.op_is::<NexoConv>())
         .map(|n| n.name.as_str())
         .collect();
-    assert_eq!(names, ["/stem2/Conv.nexo_conv"]);
+    assert_eq!(names, ["/stem1/Conv.nexo_conv", "/stem2/Conv.nexo_conv"]);
 }
 
 #[test]

@@ -5,6 +5,15 @@
 //! stride 2, 16 → 32 channels) as `Im2col` into its matmul's packed layout, then the
 //! matmul: 8.5 ms of a ~90 ms network, 5.9 of them in `Im2col` (`docs/performance.md`,
 //! lever 2e). The ONNX file is unchanged.
+//!
+//! Rounding: each output is the fused multiply-adds of its window in (c, ky, kx) order from
+//! zero, then the bias — what tract's im2col + matmul does, so for windows tract runs that
+//! way (an unfolded depth above [`TRACT_DIRECT_MAX_DEPTH`], like `stem2`) the op is tract's
+//! bit for bit. Shallower windows on wide rows (`stem1`: 3 × 3×3 = 27) tract runs as its
+//! direct convolution, which starts from the bias and rounds the last points of each run
+//! with a separate multiply and add; there the op differs from tract by that rounding
+//! (tested against tract within 1e-6 of the terms' magnitude, and the same bits whatever
+//! the thread count).
 
 use tract_onnx::prelude::*;
 
@@ -17,10 +26,16 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 use crate::kernels::pointwise::{pointwise_strided, PointwiseWeights};
 use crate::kernels::unfold::{unfold_rows, Window};
 
-/// The smallest unfolded depth (C·kh·kw) the pass takes: below it tract's direct
-/// convolution (`stem1`: 3 channels × 3×3 = 27) has too little work per pixel for a
-/// matmul-shaped kernel to pay.
-pub const MIN_DEPTH: usize = 64;
+/// The smallest unfolded depth (C·kh·kw) the pass takes by default: `stem1`'s 27 (3
+/// channels × 3×3), which the unfold and the 1×1 kernel run in 1.7 ms against 2.9–3.6 ms
+/// for tract's direct convolution (Zen 3, one thread) and on every thread of the pool.
+pub const MIN_DEPTH: usize = 27;
+
+/// The deepest window tract runs as its direct convolution (tract-core's
+/// `MAX_DIRECT_SPATIAL_K`); deeper ones it runs as im2col + matmul, which [`NexoConv`]
+/// reproduces bit for bit. `fused_conv_from(model, TRACT_DIRECT_MAX_DEPTH + 1)` takes
+/// only those.
+pub const TRACT_DIRECT_MAX_DEPTH: usize = 64;
 
 /// Output pixels per band of the unfolded matrix (see [`NexoConv::band_rows`]).
 const BAND_PIXELS: usize = 256;
@@ -205,9 +220,14 @@ impl EvalOp for NexoConv {
 /// group, without dilation, with constant weights and bias, overlapping windows and an
 /// unfolded depth of at least [`MIN_DEPTH`] by [`NexoConv`]. Returns the number replaced.
 pub fn fused_conv(model: &mut TypedModel) -> TractResult<usize> {
+    fused_conv_from(model, MIN_DEPTH)
+}
+
+/// [`fused_conv`] with another smallest unfolded depth.
+pub fn fused_conv_from(model: &mut TypedModel, min_depth: usize) -> TractResult<usize> {
     let mut fused = 0;
     for id in model.eval_order()? {
-        let Some(op) = match_conv(model, id)? else {
+        let Some(op) = match_conv(model, id, min_depth)? else {
             continue;
         };
         let node = model.node(id);
@@ -222,7 +242,7 @@ pub fn fused_conv(model: &mut TypedModel) -> TractResult<usize> {
     Ok(fused)
 }
 
-fn match_conv(model: &TypedModel, id: usize) -> TractResult<Option<NexoConv>> {
+fn match_conv(model: &TypedModel, id: usize, min_depth: usize) -> TractResult<Option<NexoConv>> {
     let node = model.node(id);
     let Some(conv) = node.op_as::<Conv>() else {
         return Ok(None);
@@ -260,7 +280,7 @@ fn match_conv(model: &TypedModel, id: usize) -> TractResult<Option<NexoConv>> {
         || b.len() != o
         || spec.input_channels != c
         || (kh <= sh && kw <= sw)
-        || c * kh * kw < MIN_DEPTH
+        || c * kh * kw < min_depth
     {
         return Ok(None);
     }
