@@ -268,33 +268,10 @@ fn prior_output(
     sources: [OutletId; 2],
     shape: &[usize],
 ) -> TractResult<Option<OutletId>> {
-    #[derive(Clone, Copy, PartialEq)]
-    enum Kind {
-        Other,
-        Constant,
-        FromSources,
-    }
-    let mut kind = vec![Kind::Other; model.nodes().len()];
+    let from_sources = super::passes::computed_from(model, &sources)?;
     for id in model.eval_order()? {
         let node = model.node(id);
-        kind[id] = if sources.iter().any(|s| s.node == id) {
-            Kind::FromSources
-        } else if node.op_is::<tract_onnx::tract_core::ops::konst::Const>() {
-            Kind::Constant
-        } else if node.inputs.is_empty() || node.inputs.iter().any(|i| kind[i.node] == Kind::Other)
-        {
-            // Another source (images, ERPE), or computed from one.
-            Kind::Other
-        } else if node
-            .inputs
-            .iter()
-            .any(|i| kind[i.node] == Kind::FromSources)
-        {
-            Kind::FromSources
-        } else {
-            Kind::Constant
-        };
-        if kind[id] == Kind::FromSources && node.outputs.len() == 1 && !node.inputs.is_empty() {
+        if from_sources[id] && node.outputs.len() == 1 && !node.inputs.is_empty() {
             let fact = &node.outputs[0].fact;
             if fact.datum_type == f32::datum_type() && fact.shape.as_concrete() == Some(shape) {
                 return Ok(Some(OutletId::new(id, 0)));

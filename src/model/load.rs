@@ -45,8 +45,9 @@ pub struct PlanOptions {
     /// Replace attention subgraphs by nexo's fused operator
     /// ([`super::passes::fused_attention`]).
     pub fused_attention: bool,
-    /// Replace the depth head's anchor prior by nexo's fused operator
-    /// ([`super::anchor_prior::fused_anchor_prior`]).
+    /// Replace the depth head's anchor prior and SMA's bilinear sampling of the tokens at
+    /// the anchors by nexo's operators ([`super::anchor_prior::fused_anchor_prior`],
+    /// [`super::tent_sample::fused_tent_sample`]).
     pub fused_prior: bool,
     /// Replace 1×1 convolutions (and their bias) and overlapping-window convolutions by
     /// nexo's operators ([`super::pointwise::fused_pointwise`], [`super::conv::fused_conv`]).
@@ -90,6 +91,8 @@ pub struct NetworkPlan {
     /// How far the fused prior was from tract's subgraph in the load-time check (relative),
     /// when the pass found one.
     pub fused_prior_difference: Option<f32>,
+    /// SMA's sampling products replaced by [`super::tent_sample::NexoTentSample`].
+    pub fused_tent_sample: usize,
     /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1) and
     /// [`super::conv::NexoConv`] (overlapping windows).
     pub fused_conv: usize,
@@ -292,6 +295,7 @@ impl Network {
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
         let (mut fused, mut prior, mut pointwise, mut linear) = (0, (0, None), 0, (0, 0));
+        let mut tent = 0;
         let mut int8_linears = 0;
         if options.fused_attention
             || options.fused_prior
@@ -309,6 +313,14 @@ impl Network {
         if options.fused_prior {
             prior = super::anchor_prior::fused_anchor_prior(&mut typed, &self.contract)
                 .map_err(tract_err(name, "anchor prior pass"))?;
+            let c = &self.contract;
+            tent = super::tent_sample::fused_tent_sample(
+                &mut typed,
+                (c.width / c.patch) as usize,
+                (c.height / c.patch) as usize,
+            )
+            .map_err(tract_err(name, "anchor sampling pass"))?
+            .0;
         }
         if options.fused_conv {
             pointwise = super::pointwise::fused_pointwise(&mut typed)
@@ -353,6 +365,7 @@ impl Network {
             fused_attention: fused,
             fused_prior: prior.0,
             fused_prior_difference: prior.1,
+            fused_tent_sample: tent,
             fused_conv: pointwise,
             fused_linear: linear.0,
             fused_layer_norm: linear.1,

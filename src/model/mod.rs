@@ -12,6 +12,7 @@ pub mod passes;
 pub mod plane_deconv;
 pub mod pointwise;
 pub mod product_layout;
+pub mod tent_sample;
 
 pub use contract::{DepthQuantity, ModelContract, Precision};
 pub use load::{by_op, ErpeMlp, Network, NetworkPlan, NodeProfile, OpProfile, PlanOptions};

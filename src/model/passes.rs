@@ -12,6 +12,39 @@ use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
 use super::attention::{NexoAttention, Role, MAX_BATCH_AXES};
 
+/// For each node of `model`, whether it is computed from `sources` and constants alone,
+/// and from at least one of them (the sources themselves included).
+pub(crate) fn computed_from(model: &TypedModel, sources: &[OutletId]) -> TractResult<Vec<bool>> {
+    #[derive(Clone, Copy, PartialEq)]
+    enum Kind {
+        Other,
+        Constant,
+        FromSources,
+    }
+    let mut kind = vec![Kind::Other; model.nodes().len()];
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        kind[id] = if sources.iter().any(|s| s.node == id) {
+            Kind::FromSources
+        } else if node.op_is::<tract_onnx::tract_core::ops::konst::Const>() {
+            Kind::Constant
+        } else if node.inputs.is_empty() || node.inputs.iter().any(|i| kind[i.node] == Kind::Other)
+        {
+            // Another source, or computed from one.
+            Kind::Other
+        } else if node
+            .inputs
+            .iter()
+            .any(|i| kind[i.node] == Kind::FromSources)
+        {
+            Kind::FromSources
+        } else {
+            Kind::Constant
+        };
+    }
+    Ok(kind.into_iter().map(|k| k == Kind::FromSources).collect())
+}
+
 /// tract's Softmax has a vectorized fast path only when the reduced axis is the trailing
 /// axis of a contiguous tensor; any other axis falls to a per-row ndarray loop that was
 /// 50–100× slower here (SMA's softmax over the anchors axis, [V, h, A, N] reduced over A:

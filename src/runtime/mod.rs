@@ -55,6 +55,9 @@ pub struct RuntimeInfo {
     /// Whether the anchor prior runs as nexo's fused operator (0 or 1 node; 0 when
     /// `RuntimeConfig::fused_prior` is off or the load-time check refused it).
     pub fused_prior_nodes: usize,
+    /// SMA's sampling products running as nexo's operator (0 when
+    /// `RuntimeConfig::fused_prior` is off or the load-time check refused them).
+    pub fused_sample_nodes: usize,
     /// Convolutions running as nexo's operators (0 when `RuntimeConfig::fused_conv` is
     /// off).
     pub fused_conv_nodes: usize,
@@ -287,6 +290,7 @@ impl Runtime {
             pool_locked,
             fused_attention_nodes: 0,
             fused_prior_nodes: 0,
+            fused_sample_nodes: 0,
             fused_conv_nodes: 0,
             fused_linear_nodes: 0,
             int8_linears: 0,
@@ -359,6 +363,7 @@ impl Runtime {
         if let (Some(p), _) | (None, Some(p)) = (&rt.calib.baked, &rt.engine) {
             rt.info.fused_attention_nodes = p.fused_attention;
             rt.info.fused_prior_nodes = p.fused_prior;
+            rt.info.fused_sample_nodes = p.fused_tent_sample;
             rt.info.fused_conv_nodes = p.fused_conv;
             rt.info.fused_linear_nodes = p.fused_linear;
             rt.info.fused_layer_norm_nodes = p.fused_layer_norm;
