@@ -8,8 +8,10 @@
 //! rounds differently, within 1e-6 of the terms' magnitude. `NexoPlaneDeconv`: equals
 //! tract's one-channel transposed convolutions with overlapping taps bit for bit (the
 //! prior's ×4 upsampling, borders, uneven axes, 1–3 threads) and takes the network's one.
-//! The whole network is tract's bit for bit with every pass but `stem1`'s, and within 1e-5
-//! with it.
+//! `NexoPatchEmbed`: the patch embedding to token rows, tract's bit for bit on the network's
+//! and on uneven windows, at 1–3 threads; overlapping, padded and untransposed
+//! convolutions are left alone. The whole network is tract's bit for bit with every pass
+//! but `stem1`'s, and within 1e-5 with it.
 
 mod common;
 
@@ -184,9 +186,9 @@ fn whole_network_with_the_fused_convolutions_is_tracts_up_to_stem1s_rounding() {
     };
     let (n0, d0, c0) = run(false);
     let (n1, d1, c1) = run(true);
-    // The seven 1×1 convolutions of the head, stem1, stem2, the head's three ×2
-    // upsamplings and the prior's ×4 one.
-    assert_eq!((n0, n1), (0, 13));
+    // The seven 1×1 convolutions of the head, stem1, stem2, the patch embedding, the head's
+    // three ×2 upsamplings and the prior's ×4 one.
+    assert_eq!((n0, n1), (0, 14));
     let relative = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
@@ -207,9 +209,10 @@ fn direct_convolution_passes_aside_the_network_is_bitwise_tracts() {
     let mut fused = model.clone();
     let n = fused_pointwise(&mut fused).unwrap()
         + conv::fused_conv_from(&mut fused, conv::TRACT_DIRECT_MAX_DEPTH + 1).unwrap()
+        + nexo::model::patch_embed::fused_patch_embed(&mut fused).unwrap()
         + fused_deconv(&mut fused).unwrap()
         + fused_plane_deconv(&mut fused).unwrap();
-    assert_eq!(n, 12);
+    assert_eq!(n, 13);
     let run = |m: TypedModel| {
         let plan = m.into_optimized().unwrap().into_runnable().unwrap();
         let out = plan.run(inputs.clone()).unwrap();
@@ -369,6 +372,90 @@ fn unfolded_conv_allocates_only_its_output() {
         .into_tvalue();
     let mut cols = [vec![0f32; op.scratch_len()]];
     let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut cols).unwrap()));
+    assert_eq!(d.own + d.tract, 20, "{d:?}");
+    assert_eq!(d.system, 0);
+}
+
+// ---------------------------------------------------------------------------------------
+// NexoPatchEmbed: non-overlapping windows to channels-last token rows.
+
+/// A convolution without padding, reshaped to [N, O, OH·OW] and transposed to tokens: the
+/// patch embedding as the decluttered network has it.
+fn patch_model(x: [usize; 4], o: usize, k: [usize; 2], s: [usize; 2], seed: u64) -> TypedModel {
+    use tract_onnx::tract_core::ops::change_axes::AxisOp;
+    let mut m = window_model(x, o, k, s, [0, 0, 0, 0], seed);
+    let (oh, ow) = ((x[2] - k[0]) / s[0] + 1, (x[3] - k[1]) / s[1] + 1);
+    let y = m.output_outlets().unwrap()[0];
+    let r = m
+        .wire_node(
+            "reshape",
+            AxisOp::Reshape(2, tvec![oh.into(), ow.into()], tvec![(oh * ow).into()]),
+            &[y],
+        )
+        .unwrap();
+    let t = m.wire_node("tokens", AxisOp::Move(1, 2), &r).unwrap();
+    m.select_output_outlets(&t).unwrap();
+    m
+}
+
+#[test]
+fn patch_embedding_is_tracts_bit_for_bit() {
+    use nexo::model::patch_embed::{fused_patch_embed, NexoPatchEmbed};
+    // (input, outputs, kernel, stride): the network's, a gap between windows, odd sizes.
+    let cases: [([usize; 4], usize, [usize; 2], [usize; 2]); 3] = [
+        ([2, 32, 40, 72], 64, [4, 4], [4, 4]),
+        ([1, 5, 11, 13], 7, [2, 3], [3, 3]),
+        ([3, 3, 9, 10], 20, [3, 2], [3, 2]),
+    ];
+    for (k, &(x, o, kernel, stride)) in cases.iter().enumerate() {
+        let model = patch_model(x, o, kernel, stride, 60 + k as u64);
+        let n: usize = x.iter().product();
+        let input = Tensor::from_shape(&x, &values(n, 70 + k as u64)).unwrap();
+        let want = run(model.clone(), &input);
+        let mut fused = model.into_decluttered().unwrap();
+        assert_eq!(fused_patch_embed(&mut fused).unwrap(), 1, "{x:?}");
+        assert!(fused.nodes().iter().any(|n| n.op_is::<NexoPatchEmbed>()));
+        let plan = fused.into_optimized().unwrap().into_runnable().unwrap();
+        let go = || common::f32s(&plan.run(tvec![input.clone().into_tvalue()]).unwrap()[0]);
+        let got = go();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&got),
+            bits(&want),
+            "{x:?} → {o}, {kernel:?}/{stride:?}"
+        );
+        same_bits_on_2_and_3_threads(&got, go, k);
+    }
+    // Overlapping or padded windows, and a convolution whose output is not transposed to
+    // tokens, are left alone.
+    for mut m in [
+        window_model([1, 4, 8, 8], 8, [3, 3], [2, 2], [0, 0, 0, 0], 1),
+        window_model([1, 4, 8, 8], 8, [2, 2], [2, 2], [1, 1, 1, 1], 2),
+        window_model([1, 4, 8, 8], 8, [2, 2], [2, 2], [0, 0, 0, 0], 3),
+    ] {
+        m = m.into_decluttered().unwrap();
+        assert_eq!(fused_patch_embed(&mut m).unwrap(), 0);
+    }
+    // The network's patch embedding.
+    let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+    assert_eq!(fused_patch_embed(&mut net).unwrap(), 1);
+    // Allocations of one run: its output only.
+    let op = patch_model([6, 32, 40, 72], 64, [4, 4], [4, 4], 9)
+        .into_decluttered()
+        .map(|mut m| {
+            fused_patch_embed(&mut m).unwrap();
+            m.nodes()
+                .iter()
+                .find_map(|n| n.op_as::<NexoPatchEmbed>())
+                .unwrap()
+                .clone()
+        })
+        .unwrap();
+    let x = Tensor::from_shape(&[6, 32, 40, 72], &values(6 * 32 * 2880, 5))
+        .unwrap()
+        .into_tvalue();
+    let mut rows = vec![0f32; op.scratch_len()];
+    let d = common::allocations_in_ten_calls(|| drop(op.run(&x, &mut rows).unwrap()));
     assert_eq!(d.own + d.tract, 20, "{d:?}");
     assert_eq!(d.system, 0);
 }

@@ -76,6 +76,49 @@ pub fn unfold_rows(
     Ok(())
 }
 
+/// Unfolds one C × H × W image for a convolution without padding as token rows: row
+/// `oy·OW + ox` (an output pixel), column `(c·kh + ky)·kw + kx` holds
+/// `x[c, oy·sh + ky, ox·sw + kx]` — the transpose of [`unfold`]'s matrix, so that the
+/// convolution is a linear layer over the rows (`kernels::linear`) whose output is already
+/// channels-last (the patch embedding's tokens). `rows` is OH·OW × C·kh·kw.
+pub fn unfold_tokens(
+    x: &[f32],
+    channels: usize,
+    win: &Window,
+    rows: &mut [f32],
+) -> Result<(), PointwiseError> {
+    let [h, w] = win.input;
+    let [oh, ow] = win.output;
+    let [kh, kw] = win.kernel;
+    let [sh, sw] = win.stride;
+    if channels.checked_mul(h * w) != Some(x.len()) {
+        return Err(PointwiseError("input is not C × H × W"));
+    }
+    let depth = channels * kh * kw;
+    if depth.checked_mul(oh * ow) != Some(rows.len()) {
+        return Err(PointwiseError("token rows are not pixels × C·taps"));
+    }
+    if win.pad != [0, 0] || oh > 0 && (oh - 1) * sh + kh > h || ow > 0 && (ow - 1) * sw + kw > w {
+        return Err(PointwiseError(
+            "window reaches past the image (padding is not taken)",
+        ));
+    }
+    if depth == 0 {
+        return Ok(());
+    }
+    for (t, row) in rows.chunks_exact_mut(depth).enumerate() {
+        let (oy, ox) = (t / ow, t % ow);
+        for c in 0..channels {
+            for ky in 0..kh {
+                let src = (c * h + oy * sh + ky) * w + ox * sw;
+                let dst = (c * kh + ky) * kw;
+                row[dst..dst + kw].copy_from_slice(&x[src..src + kw]);
+            }
+        }
+    }
+    Ok(())
+}
+
 /// [`unfold_body`] compiled with AVX2, so that the stride-2 gathers can become vector
 /// shuffles (the crate is built for baseline x86-64).
 #[cfg(target_arch = "x86_64")]
@@ -277,6 +320,48 @@ mod tests {
         assert!(unfold_rows(&x, c, &win, 4..6, &mut cols).is_err());
         assert!(unfold_rows(&x, c, &win, 1..3, &mut cols).is_err());
         assert!(cols.iter().all(|&v| v == 7.0));
+    }
+
+    /// Token rows are the transpose of the unfolded matrix, for windows without padding
+    /// (the patch embedding's 4×4 / 4 and an uneven one with a gap between windows);
+    /// padding and windows past the image are refused.
+    #[test]
+    fn token_rows_are_the_unfolded_matrix_transposed() {
+        for (c, h, w, k, s) in [(3, 8, 12, [4, 4], [4, 4]), (2, 7, 9, [2, 3], [3, 2])] {
+            let oh = (h - k[0]) / s[0] + 1;
+            let ow = (w - k[1]) / s[1] + 1;
+            let win = Window {
+                kernel: k,
+                stride: s,
+                pad: [0, 0],
+                input: [h, w],
+                output: [oh, ow],
+            };
+            let x: Vec<f32> = (0..c * h * w).map(|i| i as f32 - 3.5).collect();
+            let depth = c * win.taps();
+            let mut cols = vec![f32::NAN; depth * oh * ow];
+            unfold(&x, c, &win, &mut cols).unwrap();
+            let mut rows = vec![f32::NAN; depth * oh * ow];
+            unfold_tokens(&x, c, &win, &mut rows).unwrap();
+            for p in 0..oh * ow {
+                for d in 0..depth {
+                    assert_eq!(
+                        rows[p * depth + d],
+                        cols[d * oh * ow + p],
+                        "pixel {p}, row {d}"
+                    );
+                }
+            }
+            let padded = Window { pad: [1, 0], ..win };
+            assert!(unfold_tokens(&x, c, &padded, &mut rows).is_err());
+            let past = Window {
+                output: [oh + 1, ow],
+                ..win
+            };
+            let mut more = vec![0f32; depth * (oh + 1) * ow];
+            assert!(unfold_tokens(&x, c, &past, &mut more).is_err());
+            assert!(unfold_tokens(&x, c, &win, &mut rows[1..]).is_err());
+        }
     }
 
     #[test]

@@ -93,8 +93,9 @@ pub struct NetworkPlan {
     pub fused_prior_difference: Option<f32>,
     /// SMA's sampling products replaced by [`super::tent_sample::NexoTentSample`].
     pub fused_tent_sample: usize,
-    /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1) and
-    /// [`super::conv::NexoConv`] (overlapping windows).
+    /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1),
+    /// [`super::conv::NexoConv`] (overlapping windows), [`super::patch_embed::NexoPatchEmbed`]
+    /// (the patch embedding) and the transposed-convolution ops.
     pub fused_conv: usize,
     /// Matrix products replaced by [`super::linear::NexoLinear`], and how many of them took
     /// the layer norm before them into their prologue.
@@ -327,6 +328,8 @@ impl Network {
                 .map_err(tract_err(name, "pointwise convolution pass"))?
                 + super::conv::fused_conv(&mut typed)
                     .map_err(tract_err(name, "convolution pass"))?
+                + super::patch_embed::fused_patch_embed(&mut typed)
+                    .map_err(tract_err(name, "patch embedding pass"))?
                 + super::deconv::fused_deconv(&mut typed)
                     .map_err(tract_err(name, "transposed convolution pass"))?
                 + super::plane_deconv::fused_plane_deconv(&mut typed)

@@ -9,6 +9,7 @@ pub mod deconv;
 pub mod linear;
 mod load;
 pub mod passes;
+pub mod patch_embed;
 pub mod plane_deconv;
 pub mod pointwise;
 pub mod product_layout;

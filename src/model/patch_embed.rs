@@ -1,0 +1,314 @@
+//! `NexoPatchEmbed`: the patch embedding — a convolution whose windows do not overlap
+//! (4×4, stride 4, 32 → 64 channels), reshaped and transposed to token rows — as one tract
+//! op: each image is unfolded into token rows ([`crate::kernels::unfold::unfold_tokens`])
+//! and multiplied by the weights with nexo's linear kernel, which writes the tokens
+//! channels-last directly. tract ran it as `Im2col` into its matmul's packed layout, the
+//! matmul and a `MoveAxis` to tokens, serially (~2 ms per frame on Zen 3, one thread).
+//!
+//! Rounding: each output is the fused multiply-adds of its window in (c, ky, kx) order from
+//! zero, then the bias — tract's im2col + matmul, so the op is tract's bit for bit where
+//! tract runs the convolution that way (tested on random windows and on the whole network).
+//! That is every window but a shallow one (depth ≤ 64) with a stride of at most 2 along
+//! rows of 128 outputs or more, which tract runs as its direct convolution; there the op
+//! differs by rounding, as `NexoConv` does on `stem1`.
+
+use tract_onnx::prelude::*;
+
+use crate::kernels::linear::{linear, Linear, LinearWeights, Weights};
+use crate::kernels::unfold::{unfold_tokens, Window};
+use crate::kernels::workers::par_chunks_mut;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::change_axes::AxisOp;
+use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
+use tract_onnx::tract_core::ops::cnn::Conv;
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+/// `[N, C, H, W]` → `[N, OH·OW, O]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NexoPatchEmbed {
+    pub batch: usize,
+    pub channels: usize,
+    pub window: Window,
+    pub weights: Arc<Weights>,
+}
+
+// The weights are finite model constants (never NaN), so equality is an equivalence.
+impl Eq for NexoPatchEmbed {}
+
+impl NexoPatchEmbed {
+    fn input_shape(&self) -> [usize; 4] {
+        let [h, w] = self.window.input;
+        [self.batch, self.channels, h, w]
+    }
+
+    /// The output shape.
+    pub fn output_shape(&self) -> [usize; 3] {
+        [self.batch, self.window.pixels(), self.weights.n()]
+    }
+
+    /// Floats of the token rows of all images.
+    pub fn scratch_len(&self) -> usize {
+        self.batch * self.window.pixels() * self.weights.k()
+    }
+
+    /// Runs the op with `rows` as the token rows' scratch: the images are unfolded one task
+    /// each, then the rows multiplied in the linear kernel's row blocks, both on the
+    /// current worker pool (no allocation besides the output).
+    pub fn run(&self, input: &TValue, rows: &mut [f32]) -> TractResult<TVec<TValue>> {
+        ensure!(
+            input.datum_type() == f32::datum_type() && input.shape() == self.input_shape(),
+            "NexoPatchEmbed: input {:?} {:?}, expected f32 {:?}",
+            input.datum_type(),
+            input.shape(),
+            self.input_shape()
+        );
+        ensure!(
+            rows.len() == self.scratch_len(),
+            "NexoPatchEmbed: scratch of {} floats, expected {}",
+            rows.len(),
+            self.scratch_len()
+        );
+        let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
+        let [h, w] = self.window.input;
+        let (c, p, k) = (self.channels, self.window.pixels(), self.weights.k());
+        let failed = std::sync::atomic::AtomicBool::new(false);
+        par_chunks_mut(rows, p * k, &|i, image_rows| {
+            let xs = &x[i * c * h * w..(i + 1) * c * h * w];
+            if unfold_tokens(xs, c, &self.window, image_rows).is_err() {
+                failed.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        })
+        .map_err(|e| format_err!("NexoPatchEmbed: {e}"))?;
+        ensure!(
+            !failed.load(std::sync::atomic::Ordering::Relaxed),
+            "NexoPatchEmbed: an image's buffers did not fit"
+        );
+        let mut output = crate::kernels::output_for_overwrite(&self.output_shape())?;
+        {
+            let mut plain = output.try_as_plain_ram_mut()?;
+            let out = plain.as_slice_mut::<f32>()?;
+            let layer = Linear {
+                weights: &self.weights,
+                norm: None,
+                steps: &[],
+            };
+            linear(&layer, rows, None, self.batch * p, out)
+                .map_err(|e| format_err!("NexoPatchEmbed: {e}"))?;
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl Op for NexoPatchEmbed {
+    fn name(&self) -> StaticName {
+        "NexoPatchEmbed".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let w = &self.window;
+        Ok(vec![format!(
+            "{} → {} channels, kernel {:?}, stride {:?}, {:?} → {} tokens",
+            self.channels,
+            self.weights.n(),
+            w.kernel,
+            w.stride,
+            w.input,
+            w.pixels()
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl TypedOp for NexoPatchEmbed {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        super::pointwise::check_single_input(inputs, &self.input_shape())?;
+        Ok(tvec!(f32::fact(self.output_shape())))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let fma = self.batch * self.window.pixels() * self.weights.k() * self.weights.n();
+        Ok(tvec!((Cost::FMA(f32::datum_type()), fma.into())))
+    }
+
+    as_op!();
+}
+
+/// The op's token-row scratch, reserved when tract spawns the state.
+#[derive(Debug, Clone)]
+pub struct NexoPatchEmbedState {
+    rows: Vec<f32>,
+}
+
+impl OpState for NexoPatchEmbedState {
+    fn eval(
+        &mut self,
+        _ctx: &EvalContext,
+        op: &dyn Op,
+        inputs: TVec<TValue>,
+    ) -> TractResult<TVec<TValue>> {
+        let op = op
+            .downcast_ref::<NexoPatchEmbed>()
+            .context("NexoPatchEmbedState with another op")?;
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        op.run(&inputs[0], &mut self.rows)
+    }
+
+    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
+        // Scratch only: nothing is carried from one turn to the next.
+        Ok(())
+    }
+}
+
+impl EvalOp for NexoPatchEmbed {
+    op_out_of_plan!();
+
+    /// Out of a plan (constant folding, tests): scratch for this one call.
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        self.run(&inputs[0], &mut vec![0.0; self.scratch_len()])
+    }
+
+    fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
+        Ok(Some(Box::new(NexoPatchEmbedState {
+            rows: vec![0.0; self.scratch_len()],
+        })))
+    }
+}
+
+/// Replaces, in a **decluttered** model, each f32 2-D NCHW/OIHW `Conv` of one group without
+/// dilation or padding, with constant weights and bias and windows that do not overlap,
+/// whose output goes only through a reshape to `[N, O, OH·OW]` and a swap of the last two
+/// axes, by [`NexoPatchEmbed`]. Returns the number replaced.
+pub fn fused_patch_embed(model: &mut TypedModel) -> TractResult<usize> {
+    let mut fused = 0;
+    for id in model.eval_order()? {
+        let Some((op, out)) = match_patch_embed(model, id)? else {
+            continue;
+        };
+        crate::kernels::linear::prepare().map_err(|e| format_err!("{e}"))?;
+        let node = model.node(id);
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, node.inputs[0])?;
+        let name = format!("{}.nexo_patch_embed", node.name);
+        let wired = patch.wire_node(name, op, &[x])?;
+        patch.shunt_outside(model, out, wired[0])?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}
+
+/// The single consumer of `id`'s only output, if it has exactly one.
+fn only_successor(model: &TypedModel, id: usize) -> Option<usize> {
+    let node = model.node(id);
+    match (
+        &node.outputs[..],
+        node.outputs.first().map(|o| &o.successors[..]),
+    ) {
+        ([_], Some([s])) => Some(s.node),
+        _ => None,
+    }
+}
+
+fn match_patch_embed(
+    model: &TypedModel,
+    id: usize,
+) -> TractResult<Option<(NexoPatchEmbed, OutletId)>> {
+    let node = model.node(id);
+    let Some(conv) = node.op_as::<Conv>() else {
+        return Ok(None);
+    };
+    let spec = &conv.pool_spec;
+    if conv.q_params.is_some()
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || spec.data_format != DataFormat::NCHW
+        || spec.kernel_shape.len() != 2
+        || spec.dilations().iter().any(|&d| d != 1)
+        || node.inputs.len() != 3
+    {
+        return Ok(None);
+    }
+    let Some(x) = super::passes::concrete(model, node.inputs[0])? else {
+        return Ok(None);
+    };
+    let (Some(w), Some(b)) = (
+        model.outlet_fact(node.inputs[1])?.konst.clone(),
+        model.outlet_fact(node.inputs[2])?.konst.clone(),
+    ) else {
+        return Ok(None);
+    };
+    let [n, c, h, wd] = x[..] else {
+        return Ok(None);
+    };
+    let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
+    let (sh, sw) = (spec.stride(0), spec.stride(1));
+    let o = spec.output_channels;
+    if w.datum_type() != f32::datum_type()
+        || w.shape() != [o, c, kh, kw]
+        || b.datum_type() != f32::datum_type()
+        || b.len() != o
+        || spec.input_channels != c
+        || kh > sh
+        || kw > sw
+    {
+        return Ok(None);
+    }
+    let pads = spec.computed_padding(&[h, wd]);
+    if pads.iter().any(|p| p.pad_before != 0 || p.pad_after != 0) {
+        return Ok(None);
+    }
+    let window = Window {
+        kernel: [kh, kw],
+        stride: [sh, sw],
+        pad: [0, 0],
+        input: [h, wd],
+        output: [pads[0].convoluted, pads[1].convoluted],
+    };
+    let p = window.pixels();
+    // The reshape to [N, O, P], then the swap to [N, P, O], each the only consumer.
+    let Some(reshape) = only_successor(model, id) else {
+        return Ok(None);
+    };
+    let Some(moved) = only_successor(model, reshape) else {
+        return Ok(None);
+    };
+    let is_reshape = matches!(
+        model.node(reshape).op_as::<AxisOp>(),
+        Some(AxisOp::Reshape(..))
+    );
+    let is_swap = matches!(
+        model.node(moved).op_as::<AxisOp>(),
+        Some(AxisOp::Move(1, 2) | AxisOp::Move(2, 1))
+    );
+    let (Some(conv_out), Some(r), Some(m)) = (
+        super::passes::concrete(model, OutletId::new(id, 0))?,
+        super::passes::concrete(model, OutletId::new(reshape, 0))?,
+        super::passes::concrete(model, OutletId::new(moved, 0))?,
+    ) else {
+        return Ok(None);
+    };
+    if !is_reshape
+        || !is_swap
+        || conv_out[..] != [n, o, window.output[0], window.output[1]]
+        || r[..] != [n, o, p]
+        || m[..] != [n, p, o]
+    {
+        return Ok(None);
+    }
+    let (w_plain, b_plain) = (w.try_as_plain_ram()?, b.try_as_plain_ram()?);
+    let (ws, bs) = (w_plain.as_slice::<f32>()?, b_plain.as_slice::<f32>()?);
+    let depth = c * kh * kw;
+    // K × N with K in the OIHW weights' (c, ky, kx) order, the token rows' column order.
+    let Ok(weights) = LinearWeights::new(depth, o, |k, j| ws[j * depth + k], Some(bs)) else {
+        return Ok(None);
+    };
+    let op = NexoPatchEmbed {
+        batch: n,
+        channels: c,
+        window,
+        weights: Arc::new(Weights::F32(weights)),
+    };
+    Ok(Some((op, OutletId::new(moved, 0))))
+}
