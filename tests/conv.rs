@@ -402,7 +402,8 @@ fn patch_model(x: [usize; 4], o: usize, k: [usize; 2], s: [usize; 2], seed: u64)
 fn patch_embedding_is_tracts_bit_for_bit() {
     use nexo::model::patch_embed::{fused_patch_embed, NexoPatchEmbed};
     // (input, outputs, kernel, stride): the network's, a gap between windows, odd sizes.
-    let cases: [([usize; 4], usize, [usize; 2], [usize; 2]); 3] = [
+    type Case = ([usize; 4], usize, [usize; 2], [usize; 2]);
+    let cases: [Case; 3] = [
         ([2, 32, 40, 72], 64, [4, 4], [4, 4]),
         ([1, 5, 11, 13], 7, [2, 3], [3, 3]),
         ([3, 3, 9, 10], 20, [3, 2], [3, 2]),
