@@ -330,12 +330,14 @@ fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
     let inputs = common::network_inputs(&net);
     let run = |fused_linear: bool, threads: usize| {
         let (plan, d, c) = common::run_two_cameras(&net, &inputs, fused_linear, threads);
-        (plan.fused_linear, d, c)
+        ((plan.fused_linear, plan.fused_standalone_norms), d, c)
     };
     let (n0, d0, c0) = run(false, 1);
     let (n1, d1, c1) = run(true, 1);
     let (n2, d2, c2) = run(true, 2);
-    assert_eq!((n0, n1, n2), (0, 82, 82));
+    // 82 linear layers; the six layer norms left outside them (SMA's two `norm_x`, the
+    // head's four tap norms) as nexo's standalone op.
+    assert_eq!((n0, n1, n2), ((0, 0), (82, 6), (82, 6)));
     assert!(
         d0 == d1 && c0 == c1,
         "NexoLinear changed the network's output"
@@ -344,6 +346,101 @@ fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
         d1 == d2 && c1 == c2,
         "two threads changed the network's output"
     );
+}
+
+/// `LayerNorm → Mul(γ) → Add(β)` (or a part of it) over the last axis of `shape`.
+fn norm_model(shape: &[usize], gamma: bool, beta: bool, seed: u64) -> TypedModel {
+    use tract_onnx::tract_core::ops::math::{add, mul};
+    use tract_onnx::tract_core::ops::nn::LayerNorm as TractLayerNorm;
+    let k = *shape.last().unwrap();
+    let rank = shape.len();
+    let mut m = TypedModel::default();
+    let mut x = m.add_source("x", f32::fact(shape)).unwrap();
+    let eps = tensor0(1e-5f32).into_arc_tensor();
+    x = m
+        .wire_node(
+            "ln",
+            TractLayerNorm {
+                axis: rank - 1,
+                eps,
+            },
+            &[x],
+        )
+        .unwrap()[0];
+    let mut per_k = vec![1; rank];
+    per_k[rank - 1] = k;
+    if gamma {
+        let g = m
+            .add_const("g", Tensor::from_shape(&per_k, &values(k, seed)).unwrap())
+            .unwrap();
+        x = m.wire_node("ln.gamma", mul(), &[x, g]).unwrap()[0];
+    }
+    if beta {
+        let b = m
+            .add_const(
+                "b",
+                Tensor::from_shape(&per_k, &values(k, seed + 1)).unwrap(),
+            )
+            .unwrap();
+        x = m.wire_node("ln.beta", add(), &[x, b]).unwrap()[0];
+    }
+    m.select_output_outlets(&[x]).unwrap();
+    m
+}
+
+/// The standalone layer norm against tract's `LayerNorm` and affine nodes, bit for bit: the
+/// network's rows (lanes), a K that is not a multiple of 4 (row by row), without γ or β,
+/// rows of large and of equal values, at 1 and 3 threads.
+#[test]
+fn standalone_layer_norm_is_tracts_bit_for_bit() {
+    use nexo::model::layer_norm::{fused_standalone_layer_norm, NexoLayerNorm};
+    let cases: [(&[usize], bool, bool); 4] = [
+        (&[6, 180, 64], true, true),
+        (&[2, 37, 36], true, true),
+        (&[3, 13, 64], false, true),
+        (&[50, 20], true, false),
+    ];
+    for (i, &(shape, gamma, beta)) in cases.iter().enumerate() {
+        let model = norm_model(shape, gamma, beta, 20 + i as u64);
+        let n: usize = shape.iter().product();
+        let k = *shape.last().unwrap();
+        let mut x = values(n, 30 + i as u64);
+        // A row of large values around an offset, and a row of equal values.
+        for (j, v) in x[..k].iter_mut().enumerate() {
+            *v = 3e4 + j as f32 * 0.5;
+        }
+        x[k..2 * k].fill(7.0);
+        let input = Tensor::from_shape(shape, &x).unwrap().into_tvalue();
+        let want = {
+            let plan = model
+                .clone()
+                .into_optimized()
+                .unwrap()
+                .into_runnable()
+                .unwrap();
+            plan.run(tvec![input.clone()]).unwrap()[0].clone()
+        };
+        let mut fused = model.into_decluttered().unwrap();
+        assert_eq!(
+            fused_standalone_layer_norm(&mut fused).unwrap(),
+            1,
+            "{shape:?}"
+        );
+        assert!(fused.nodes().iter().any(|n| n.op_is::<NexoLayerNorm>()));
+        let plan = fused.into_optimized().unwrap().into_runnable().unwrap();
+        let bits = |t: &Tensor| {
+            common::f32s(t)
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+        };
+        for threads in [1, 3] {
+            let pool =
+                Workers::start(threads, nexo::kernels::workers::DEFAULT_SPIN, |_| Ok(())).unwrap();
+            let got = pool.enter(|| plan.run(tvec![input.clone()]).unwrap());
+            assert_eq!(bits(&got[0]), bits(&want), "{shape:?} at {threads} threads");
+        }
+    }
 }
 
 #[test]

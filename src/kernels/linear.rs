@@ -264,6 +264,68 @@ pub fn linear(
     .map_err(|_| LinearError("a row block panicked"))
 }
 
+/// The layer norm alone (tract's `LayerNorm` and its affine Mul and Add, for a norm whose
+/// output goes elsewhere than into linear layers): `x` and `out` are rows × K, dense. Row
+/// blocks of [`ROW_BLOCK`] go to the current worker pool, each normalized eight rows at a
+/// time in SIMD lanes where [`super::layer_norm`] applies and row by row with tract's
+/// kernels otherwise — tract's bits either way, with the rows' sums split where tract splits
+/// them in its own tensor (which sits where `out` does, modulo 16 bytes, in nexo's
+/// allocations). Allocates nothing.
+pub fn layer_norm(
+    norm: &LayerNorm,
+    x: &[f32],
+    k: usize,
+    out: &mut [f32],
+) -> Result<(), LinearError> {
+    if k == 0 || k > MAX_NORM_LEN || !x.len().is_multiple_of(k) {
+        return Err(LinearError("rows are not K floats (0 < K ≤ MAX_NORM_LEN)"));
+    }
+    if out.len() != x.len() {
+        return Err(LinearError("output is not rows × K"));
+    }
+    if norm.gamma.as_ref().is_some_and(|g| g.len() != k)
+        || norm.beta.as_ref().is_some_and(|b| b.len() != k)
+    {
+        return Err(LinearError("layer-norm gamma or beta is not K values"));
+    }
+    let kernels = tract_kernels()?;
+    let failed = std::sync::atomic::AtomicBool::new(false);
+    super::workers::par_chunks_mut(out, ROW_BLOCK * k, &|block, out_rows| {
+        let r0 = block * ROW_BLOCK;
+        let rows = out_rows.len() / k;
+        let xs = &x[r0 * k..(r0 + rows) * k];
+        for t0 in (0..rows).step_by(super::layer_norm::LANES) {
+            let tr = super::layer_norm::LANES.min(rows - t0);
+            let src = &xs[t0 * k..(t0 + tr) * k];
+            let dst = &mut out_rows[t0 * k..(t0 + tr) * k];
+            // SAFETY: f32 and MaybeUninit<f32> have the same layout; the lanes only write.
+            let uninit = unsafe { &mut *(dst as *mut [f32] as *mut [std::mem::MaybeUninit<f32>]) };
+            let lanes = super::layer_norm::normalize_rows(
+                src,
+                uninit,
+                tr,
+                k,
+                norm,
+                kernels.rows,
+                kernels.rms_norm,
+            );
+            if !lanes {
+                dst.copy_from_slice(src);
+                for row in dst.chunks_exact_mut(k) {
+                    if normalize(row, norm, kernels).is_err() {
+                        failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                    }
+                }
+            }
+        }
+    })
+    .map_err(|_| LinearError("a row block panicked"))?;
+    if failed.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(LinearError("tract's row kernels failed"));
+    }
+    Ok(())
+}
+
 /// One row block: the product tile by tile (with the layer norm of each tile's rows first),
 /// then the steps over the block.
 fn block_rows(

@@ -403,7 +403,12 @@ fn match_product<T: Datum + Copy>(
 
 /// The values of a constant f32 tensor that broadcasts along the last of `rank` axes only
 /// (shape `[1, …, 1, len]` or shorter), when it has `len` values.
-fn per_last_axis(model: &TypedModel, o: OutletId, rank: usize, len: usize) -> Option<Vec<f32>> {
+pub(super) fn per_last_axis(
+    model: &TypedModel,
+    o: OutletId,
+    rank: usize,
+    len: usize,
+) -> Option<Vec<f32>> {
     let k = model.outlet_fact(o).ok()?.konst.clone()?;
     let s = k.shape();
     let ok = k.datum_type() == f32::datum_type()
@@ -582,12 +587,16 @@ pub fn int8_linears(model: &TypedModel) -> usize {
 }
 
 /// A layer norm chain `LayerNorm(last axis) [→ Mul(γ)] [→ Add(β)]` ending at `end`.
-struct NormChain {
-    input: OutletId,
-    norm: LayerNorm,
+pub(super) struct NormChain {
+    pub(super) input: OutletId,
+    pub(super) norm: LayerNorm,
 }
 
-fn match_norm(model: &TypedModel, end: OutletId, k: usize) -> TractResult<Option<NormChain>> {
+pub(super) fn match_norm(
+    model: &TypedModel,
+    end: OutletId,
+    k: usize,
+) -> TractResult<Option<NormChain>> {
     let mut at = end;
     let (mut gamma, mut beta) = (None, None);
     // Walk back over the affine part, each node consumed only by the next.

@@ -101,6 +101,9 @@ pub struct NetworkPlan {
     /// the layer norm before them into their prologue.
     pub fused_linear: usize,
     pub fused_layer_norm: usize,
+    /// Layer norms whose output goes elsewhere, replaced by
+    /// [`super::layer_norm::NexoLayerNorm`].
+    pub fused_standalone_norms: usize,
     /// Of them, the quantized products that run on integer kernels
     /// ([`crate::kernels::linear_int8`]).
     pub int8_linears: usize,
@@ -296,7 +299,7 @@ impl Network {
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
         let (mut fused, mut prior, mut pointwise, mut linear) = (0, (0, None), 0, (0, 0));
-        let mut tent = 0;
+        let (mut tent, mut standalone_norms) = (0, 0);
         let mut int8_linears = 0;
         if options.fused_attention
             || options.fused_prior
@@ -345,6 +348,9 @@ impl Network {
                 super::linear::fused_linear(&mut typed).map_err(tract_err(name, "linear pass"))?;
             linear.1 = super::linear::fused_layer_norm(&mut typed)
                 .map_err(tract_err(name, "layer norm pass"))?;
+            // The norms left (their output goes elsewhere than into linear layers).
+            standalone_norms = super::layer_norm::fused_standalone_layer_norm(&mut typed)
+                .map_err(tract_err(name, "standalone layer norm pass"))?;
             int8_linears = super::linear::int8_linears(&typed);
             crate::kernels::linear::prepare().map_err(|e| Error::Model {
                 path: name.into(),
@@ -369,6 +375,7 @@ impl Network {
             fused_prior: prior.0,
             fused_prior_difference: prior.1,
             fused_tent_sample: tent,
+            fused_standalone_norms: standalone_norms,
             fused_conv: pointwise,
             fused_linear: linear.0,
             fused_layer_norm: linear.1,

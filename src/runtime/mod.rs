@@ -58,6 +58,9 @@ pub struct RuntimeInfo {
     /// SMA's sampling products running as nexo's operator (0 when
     /// `RuntimeConfig::fused_prior` is off or the load-time check refused them).
     pub fused_sample_nodes: usize,
+    /// Layer norms running as nexo's standalone op (their output goes elsewhere than into
+    /// linear layers; 0 when `RuntimeConfig::fused_linear` is off).
+    pub standalone_layer_norm_nodes: usize,
     /// Convolutions running as nexo's operators (0 when `RuntimeConfig::fused_conv` is
     /// off).
     pub fused_conv_nodes: usize,
@@ -291,6 +294,7 @@ impl Runtime {
             fused_attention_nodes: 0,
             fused_prior_nodes: 0,
             fused_sample_nodes: 0,
+            standalone_layer_norm_nodes: 0,
             fused_conv_nodes: 0,
             fused_linear_nodes: 0,
             int8_linears: 0,
@@ -364,6 +368,7 @@ impl Runtime {
             rt.info.fused_attention_nodes = p.fused_attention;
             rt.info.fused_prior_nodes = p.fused_prior;
             rt.info.fused_sample_nodes = p.fused_tent_sample;
+            rt.info.standalone_layer_norm_nodes = p.fused_standalone_norms;
             rt.info.fused_conv_nodes = p.fused_conv;
             rt.info.fused_linear_nodes = p.fused_linear;
             rt.info.fused_layer_norm_nodes = p.fused_layer_norm;
