@@ -213,6 +213,8 @@ fn direct_convolution_passes_aside_the_network_is_bitwise_tracts() {
         + fused_deconv(&mut fused).unwrap()
         + fused_plane_deconv(&mut fused).unwrap();
     assert_eq!(n, 13);
+    // The ReLUs after stem2 and the head's conv8.pw, conv4.pw and conv2 join those ops.
+    assert_eq!(pointwise::fused_relu(&mut fused).unwrap(), 4);
     let run = |m: TypedModel| {
         let plan = m.into_optimized().unwrap().into_runnable().unwrap();
         let out = plan.run(inputs.clone()).unwrap();

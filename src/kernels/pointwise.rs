@@ -16,6 +16,8 @@
 //!   three x registers and the broadcast: all sixteen) had the compiler spill an
 //!   accumulator to the stack in the inner loop, which put a store-to-load round trip on
 //!   its chain: 41 GFLOP/s against 62–68 with this tile (Zen 3, in L1).
+//! * An optional ReLU after the bias ([`PointwiseWeights::with_relu`]: `y > 0 ? y : 0`,
+//!   x86's `maxps(y, 0)`, so −0 and NaN give +0 on every path), where the graph had one.
 //! * Four builds, the widest the CPU runs chosen at run time ([`KernelPath::detect`]):
 //!   AVX-512 (ROWS × 48 pixels, then the AVX2 tiles and the tail for the rest), AVX2+FMA,
 //!   aarch64 NEON (ROWS × 16 pixels, then the tail) and a portable loop of the same order
@@ -49,6 +51,9 @@ pub struct PointwiseWeights {
     /// past O): `packed[(b·I + i)·ROWS + r] = w[b·ROWS + r, i]`.
     packed: Vec<f32>,
     bias: Vec<f32>,
+    /// Whether `max(·, 0)` follows the bias (x86's `maxps(y, 0)`: `y > 0 ? y : 0`, so −0
+    /// and NaN give +0 on every path), as a ReLU node after the convolution would.
+    relu: bool,
 }
 
 impl PointwiseWeights {
@@ -81,7 +86,19 @@ impl PointwiseWeights {
             inputs,
             packed,
             bias: bias.map_or_else(|| vec![0.0; outputs], <[f32]>::to_vec),
+            relu: false,
         })
+    }
+
+    /// The same weights with a ReLU after the bias.
+    pub fn with_relu(mut self) -> PointwiseWeights {
+        self.relu = true;
+        self
+    }
+
+    /// Whether a ReLU follows the bias.
+    pub fn relu(&self) -> bool {
+        self.relu
     }
 
     /// Output channels.
@@ -167,6 +184,17 @@ pub fn pointwise_strided(
     Ok(())
 }
 
+/// x86's `maxps(y, 0)`: `y > 0 ? y : 0` (−0 and NaN give +0), what tract's ReLU gives on
+/// x86 and what every path here gives.
+#[inline]
+fn relu(y: f32) -> f32 {
+    if y > 0.0 {
+        y
+    } else {
+        0.0
+    }
+}
+
 /// The portable path: the same fused multiply-adds in the same order of inputs as the SIMD
 /// paths and tract's kernels (`mul_add` rounds once; native on aarch64), so the same bits.
 fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], os: usize) {
@@ -181,6 +209,9 @@ fn scalar_run(w: &PointwiseWeights, x: &[f32], pixels: usize, out: &mut [f32], o
         }
         for y in row.iter_mut() {
             *y += w.bias[o];
+            if w.relu {
+                *y = relu(*y);
+            }
         }
     }
 }
@@ -203,7 +234,8 @@ fn tail_pixels(
             for i in 0..w.inputs {
                 acc = w.w(o, i).mul_add(x[i * pixels + p], acc);
             }
-            out[o * os + p] = acc + w.bias[o];
+            let y = acc + w.bias[o];
+            out[o * os + p] = if w.relu { relu(y) } else { y };
         }
     }
 }
@@ -232,6 +264,7 @@ macro_rules! tile_loop {
                         p0,
                         $out.as_mut_ptr(),
                         $os,
+                        $w.relu,
                         o0,
                         ROWS.min(outputs - o0),
                     )
@@ -264,6 +297,7 @@ mod avx2 {
         p0: usize,
         out: *mut f32,
         os: usize,
+        relu: bool,
         o0: usize,
         rows: usize,
     ) {
@@ -284,8 +318,14 @@ mod avx2 {
             for (r, a) in acc.iter().enumerate().take(rows) {
                 let b = _mm256_set1_ps(bias[o0 + r]);
                 let dst = out.add((o0 + r) * os + p0);
-                _mm256_storeu_ps(dst, _mm256_add_ps(a[0], b));
-                _mm256_storeu_ps(dst.add(8), _mm256_add_ps(a[1], b));
+                let (mut y0, mut y1) = (_mm256_add_ps(a[0], b), _mm256_add_ps(a[1], b));
+                if relu {
+                    // maxps(y, 0) returns its second operand for zeros and NaN: y > 0 ? y : 0.
+                    y0 = _mm256_max_ps(y0, _mm256_setzero_ps());
+                    y1 = _mm256_max_ps(y1, _mm256_setzero_ps());
+                }
+                _mm256_storeu_ps(dst, y0);
+                _mm256_storeu_ps(dst.add(8), y1);
             }
         }
     }
@@ -333,7 +373,13 @@ mod avx2 {
                     for (r, a) in acc.iter().enumerate().take(ROWS.min(outputs - o0)) {
                         let b = _mm256_set1_ps(*w.bias.get_unchecked(o0 + r));
                         let dst = op.add((o0 + r) * os + p0);
-                        _mm256_maskstore_ps(dst, mask, _mm256_add_ps(*a, b));
+                        let y = _mm256_add_ps(*a, b);
+                        let y = if w.relu {
+                            _mm256_max_ps(y, _mm256_setzero_ps())
+                        } else {
+                            y
+                        };
+                        _mm256_maskstore_ps(dst, mask, y);
                     }
                 }
             }
@@ -388,6 +434,7 @@ mod neon {
         p0: usize,
         out: *mut f32,
         os: usize,
+        relu: bool,
         o0: usize,
         rows: usize,
     ) {
@@ -414,7 +461,14 @@ mod neon {
                 let b = vdupq_n_f32(bias[o0 + r]);
                 let dst = out.add((o0 + r) * os + p0);
                 for (j, aj) in a.iter().enumerate() {
-                    vst1q_f32(dst.add(4 * j), vaddq_f32(*aj, b));
+                    let y = vaddq_f32(*aj, b);
+                    // y > 0 ? y : 0 (vmaxq would keep a NaN).
+                    let y = if relu {
+                        vbslq_f32(vcgtq_f32(y, vdupq_n_f32(0.0)), y, vdupq_n_f32(0.0))
+                    } else {
+                        y
+                    };
+                    vst1q_f32(dst.add(4 * j), y);
                 }
             }
         }
@@ -462,6 +516,7 @@ mod avx512 {
         p0: usize,
         out: *mut f32,
         os: usize,
+        relu: bool,
         o0: usize,
         rows: usize,
     ) {
@@ -484,9 +539,20 @@ mod avx512 {
             for (r, a) in acc.iter().enumerate().take(rows) {
                 let b = _mm512_set1_ps(bias[o0 + r]);
                 let dst = out.add((o0 + r) * os + p0);
-                _mm512_storeu_ps(dst, _mm512_add_ps(a[0], b));
-                _mm512_storeu_ps(dst.add(16), _mm512_add_ps(a[1], b));
-                _mm512_storeu_ps(dst.add(32), _mm512_add_ps(a[2], b));
+                let mut y = [
+                    _mm512_add_ps(a[0], b),
+                    _mm512_add_ps(a[1], b),
+                    _mm512_add_ps(a[2], b),
+                ];
+                if relu {
+                    // maxps(y, 0): y > 0 ? y : 0, as on the AVX2 path.
+                    for v in y.iter_mut() {
+                        *v = _mm512_max_ps(*v, _mm512_setzero_ps());
+                    }
+                }
+                _mm512_storeu_ps(dst, y[0]);
+                _mm512_storeu_ps(dst.add(16), y[1]);
+                _mm512_storeu_ps(dst.add(32), y[2]);
             }
         }
     }
@@ -592,6 +658,35 @@ mod tests {
         assert!(out.iter().all(|&v| v == 7.0));
         assert!(PointwiseWeights::new(&[1.0; 5], 2, 3, None).is_err());
         assert!(PointwiseWeights::new(&[1.0; 6], 2, 3, Some(&[0.0; 3])).is_err());
+    }
+
+    /// With the ReLU, every path gives the bits of the product without it followed by
+    /// `y > 0 ? y : 0` (NaN, −0 and negative outputs give +0), tiles and tails alike.
+    #[test]
+    fn relu_is_applied_after_the_bias_on_every_path() {
+        for &(o, i, p) in &[(16, 16, 240), (7, 33, 101), (9, 5, 48 * 2 + 16 + 3)] {
+            let w = values(o * i, 13);
+            let b = values(o, 14);
+            let mut x = values(i * p, 15);
+            // A NaN in pixel 0 and zeros in pixel 1 (the output there is the bias, some of
+            // them negative).
+            x[0] = f32::NAN;
+            for ii in 0..i {
+                x[ii * p + 1] = 0.0;
+            }
+            let plain = PointwiseWeights::new(&w, o, i, Some(&b)).unwrap();
+            let relu_w = plain.clone().with_relu();
+            let mut want = vec![0f32; o * p];
+            pointwise(&plain, &x, p, &mut want).unwrap();
+            want.iter_mut().for_each(|v| *v = relu(*v));
+            let (mut simd, mut portable) = (vec![f32::NAN; o * p], vec![f32::NAN; o * p]);
+            pointwise(&relu_w, &x, p, &mut simd).unwrap();
+            scalar_run(&relu_w, &x, p, &mut portable, p);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&simd), bits(&want), "O {o} I {i} P {p}");
+            assert_eq!(bits(&portable), bits(&want), "portable, O {o} I {i} P {p}");
+            assert!(simd.iter().all(|v| *v >= 0.0 && v.to_bits() >> 31 == 0));
+        }
     }
 
     /// A band of columns written at the image's stride has the bits the whole image has in

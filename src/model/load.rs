@@ -337,6 +337,8 @@ impl Network {
                     .map_err(tract_err(name, "transposed convolution pass"))?
                 + super::plane_deconv::fused_plane_deconv(&mut typed)
                     .map_err(tract_err(name, "one-channel transposed convolution pass"))?;
+            // Not counted: the ReLUs join ops counted above.
+            super::pointwise::fused_relu(&mut typed).map_err(tract_err(name, "ReLU pass"))?;
         }
         if options.fused_linear {
             // Products writing their weight's axis mid-output take that axis last first, so

@@ -288,3 +288,62 @@ pub fn reference_subgraph(
     m.select_output_outlets(&y)?;
     Ok(m)
 }
+
+/// Moves each ReLU (`Max(·, 0)`) that is the only consumer of a [`NexoPointwiseConv`] or a
+/// [`super::conv::NexoConv`] into that op (after its bias, as the node did: the same bits,
+/// without another pass over the tensor). Runs after the convolution passes of a
+/// **decluttered** model; returns the number of ReLUs taken.
+pub fn fused_relu(model: &mut TypedModel) -> TractResult<usize> {
+    use tract_onnx::tract_core::ops::math::Max;
+    let mut fused = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let relu_weights =
+            |w: &PointwiseWeights| (!w.relu()).then(|| Arc::new(w.clone().with_relu()));
+        let op: Box<dyn TypedOp> = if let Some(op) = node.op_as::<NexoPointwiseConv>() {
+            let Some(weights) = relu_weights(&op.weights) else {
+                continue;
+            };
+            Box::new(NexoPointwiseConv {
+                weights,
+                ..op.clone()
+            })
+        } else if let Some(op) = node.op_as::<super::conv::NexoConv>() {
+            let Some(weights) = relu_weights(&op.weights) else {
+                continue;
+            };
+            Box::new(super::conv::NexoConv {
+                weights,
+                ..op.clone()
+            })
+        } else {
+            continue;
+        };
+        let y = OutletId::new(id, 0);
+        let Some(next) = sole_consumer(model, y) else {
+            continue;
+        };
+        let max = model.node(next.node);
+        let is_relu = max
+            .op_as::<TypedBinOp>()
+            .is_some_and(|b| b.0.is::<Max>() && b.1.is_none())
+            && max.inputs.len() == 2
+            && model
+                .outlet_fact(max.inputs[1 - next.slot])?
+                .konst
+                .as_ref()
+                .is_some_and(|k| k.len() == 1 && k.cast_to_scalar::<f32>().ok() == Some(0.0))
+            && concrete(model, OutletId::new(next.node, 0))? == concrete(model, y)?;
+        if !is_relu {
+            continue;
+        }
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, node.inputs[0])?;
+        let name = format!("{}.relu", node.name);
+        let wired = patch.wire_node(name, op, &[x])?;
+        patch.shunt_outside(model, OutletId::new(next.node, 0), wired[0])?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}
