@@ -242,7 +242,21 @@ pub fn fused_conv_from(model: &mut TypedModel, min_depth: usize) -> TractResult<
     Ok(fused)
 }
 
-fn match_conv(model: &TypedModel, id: usize, min_depth: usize) -> TractResult<Option<NexoConv>> {
+/// A plain convolution as both convolution passes take it: f32, 2-D, NCHW / OIHW, one
+/// group, no dilation, constant weights and bias, concrete shapes.
+pub(super) struct PlainConv {
+    pub batch: usize,
+    pub channels: usize,
+    pub outputs: usize,
+    pub window: Window,
+    /// Padding after the image, per axis (the window's `pad` is the one before).
+    pub pad_after: [usize; 2],
+    /// O × (C·kh·kw), row major (the OIHW tensor's layout), and O values.
+    pub weights: Arc<Tensor>,
+    pub bias: Arc<Tensor>,
+}
+
+pub(super) fn match_plain_conv(model: &TypedModel, id: usize) -> TractResult<Option<PlainConv>> {
     let node = model.node(id);
     let Some(conv) = node.op_as::<Conv>() else {
         return Ok(None);
@@ -273,21 +287,18 @@ fn match_conv(model: &TypedModel, id: usize, min_depth: usize) -> TractResult<Op
     };
     let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
     let o = spec.output_channels;
-    let (sh, sw) = (spec.stride(0), spec.stride(1));
     if w.datum_type() != f32::datum_type()
         || w.shape() != [o, c, kh, kw]
         || b.datum_type() != f32::datum_type()
         || b.len() != o
         || spec.input_channels != c
-        || (kh <= sh && kw <= sw)
-        || c * kh * kw < min_depth
     {
         return Ok(None);
     }
     let pads = spec.computed_padding(&[h, wd]);
     let window = Window {
         kernel: [kh, kw],
-        stride: [sh, sw],
+        stride: [spec.stride(0), spec.stride(1)],
         pad: [pads[0].pad_before, pads[1].pad_before],
         input: [h, wd],
         output: [pads[0].convoluted, pads[1].convoluted],
@@ -298,20 +309,40 @@ fn match_conv(model: &TypedModel, id: usize, min_depth: usize) -> TractResult<Op
     if y[..] != [n, o, window.output[0], window.output[1]] {
         return Ok(None);
     }
-    let w_plain = w.try_as_plain_ram()?;
-    let b_plain = b.try_as_plain_ram()?;
+    Ok(Some(PlainConv {
+        batch: n,
+        channels: c,
+        outputs: o,
+        window,
+        pad_after: [pads[0].pad_after, pads[1].pad_after],
+        weights: w,
+        bias: b,
+    }))
+}
+
+fn match_conv(model: &TypedModel, id: usize, min_depth: usize) -> TractResult<Option<NexoConv>> {
+    let Some(conv) = match_plain_conv(model, id)? else {
+        return Ok(None);
+    };
+    let w = &conv.window;
+    let depth = conv.channels * w.taps();
+    if (w.kernel[0] <= w.stride[0] && w.kernel[1] <= w.stride[1]) || depth < min_depth {
+        return Ok(None);
+    }
+    let w_plain = conv.weights.try_as_plain_ram()?;
+    let b_plain = conv.bias.try_as_plain_ram()?;
     let Ok(weights) = PointwiseWeights::new(
         w_plain.as_slice::<f32>()?,
-        o,
-        c * kh * kw,
+        conv.outputs,
+        depth,
         Some(b_plain.as_slice::<f32>()?),
     ) else {
         return Ok(None);
     };
     Ok(Some(NexoConv {
-        batch: n,
-        channels: c,
-        window,
+        batch: conv.batch,
+        channels: conv.channels,
+        window: conv.window,
         weights: Arc::new(weights),
     }))
 }

@@ -19,9 +19,6 @@ use crate::kernels::unfold::{unfold_tokens, Window};
 use crate::kernels::workers::par_chunks_mut;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::change_axes::AxisOp;
-use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
-use tract_onnx::tract_core::ops::cnn::Conv;
-use tract_onnx::tract_core::ops::nn::DataFormat;
 
 /// `[N, C, H, W]` → `[N, OH·OW, O]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -215,57 +212,15 @@ fn match_patch_embed(
     model: &TypedModel,
     id: usize,
 ) -> TractResult<Option<(NexoPatchEmbed, OutletId)>> {
-    let node = model.node(id);
-    let Some(conv) = node.op_as::<Conv>() else {
+    let Some(conv) = super::conv::match_plain_conv(model, id)? else {
         return Ok(None);
     };
-    let spec = &conv.pool_spec;
-    if conv.q_params.is_some()
-        || conv.group != 1
-        || conv.kernel_fmt != KernelFormat::OIHW
-        || spec.data_format != DataFormat::NCHW
-        || spec.kernel_shape.len() != 2
-        || spec.dilations().iter().any(|&d| d != 1)
-        || node.inputs.len() != 3
-    {
+    let window = conv.window;
+    let ([kh, kw], [sh, sw]) = (window.kernel, window.stride);
+    let (n, c, o) = (conv.batch, conv.channels, conv.outputs);
+    if kh > sh || kw > sw || window.pad != [0, 0] || conv.pad_after != [0, 0] {
         return Ok(None);
     }
-    let Some(x) = super::passes::concrete(model, node.inputs[0])? else {
-        return Ok(None);
-    };
-    let (Some(w), Some(b)) = (
-        model.outlet_fact(node.inputs[1])?.konst.clone(),
-        model.outlet_fact(node.inputs[2])?.konst.clone(),
-    ) else {
-        return Ok(None);
-    };
-    let [n, c, h, wd] = x[..] else {
-        return Ok(None);
-    };
-    let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
-    let (sh, sw) = (spec.stride(0), spec.stride(1));
-    let o = spec.output_channels;
-    if w.datum_type() != f32::datum_type()
-        || w.shape() != [o, c, kh, kw]
-        || b.datum_type() != f32::datum_type()
-        || b.len() != o
-        || spec.input_channels != c
-        || kh > sh
-        || kw > sw
-    {
-        return Ok(None);
-    }
-    let pads = spec.computed_padding(&[h, wd]);
-    if pads.iter().any(|p| p.pad_before != 0 || p.pad_after != 0) {
-        return Ok(None);
-    }
-    let window = Window {
-        kernel: [kh, kw],
-        stride: [sh, sw],
-        pad: [0, 0],
-        input: [h, wd],
-        output: [pads[0].convoluted, pads[1].convoluted],
-    };
     let p = window.pixels();
     // The reshape to [N, O, P], then the swap to [N, P, O], each the only consumer.
     let Some(reshape) = only_successor(model, id) else {
@@ -282,22 +237,20 @@ fn match_patch_embed(
         model.node(moved).op_as::<AxisOp>(),
         Some(AxisOp::Move(1, 2) | AxisOp::Move(2, 1))
     );
-    let (Some(conv_out), Some(r), Some(m)) = (
-        super::passes::concrete(model, OutletId::new(id, 0))?,
+    // (The convolution's own output shape was checked by the shared matcher.)
+    let (Some(r), Some(m)) = (
         super::passes::concrete(model, OutletId::new(reshape, 0))?,
         super::passes::concrete(model, OutletId::new(moved, 0))?,
     ) else {
         return Ok(None);
     };
-    if !is_reshape
-        || !is_swap
-        || conv_out[..] != [n, o, window.output[0], window.output[1]]
-        || r[..] != [n, o, p]
-        || m[..] != [n, p, o]
-    {
+    if !is_reshape || !is_swap || r[..] != [n, o, p] || m[..] != [n, p, o] {
         return Ok(None);
     }
-    let (w_plain, b_plain) = (w.try_as_plain_ram()?, b.try_as_plain_ram()?);
+    let (w_plain, b_plain) = (
+        conv.weights.try_as_plain_ram()?,
+        conv.bias.try_as_plain_ram()?,
+    );
     let (ws, bs) = (w_plain.as_slice::<f32>()?, b_plain.as_slice::<f32>()?);
     let depth = c * kh * kw;
     // K × N with K in the OIHW weights' (c, ky, kx) order, the token rows' column order.
