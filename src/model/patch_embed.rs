@@ -196,18 +196,6 @@ pub fn fused_patch_embed(model: &mut TypedModel) -> TractResult<usize> {
     Ok(fused)
 }
 
-/// The single consumer of `id`'s only output, if it has exactly one.
-fn only_successor(model: &TypedModel, id: usize) -> Option<usize> {
-    let node = model.node(id);
-    match (
-        &node.outputs[..],
-        node.outputs.first().map(|o| &o.successors[..]),
-    ) {
-        ([_], Some([s])) => Some(s.node),
-        _ => None,
-    }
-}
-
 fn match_patch_embed(
     model: &TypedModel,
     id: usize,
@@ -223,10 +211,11 @@ fn match_patch_embed(
     }
     let p = window.pixels();
     // The reshape to [N, O, P], then the swap to [N, P, O], each the only consumer.
-    let Some(reshape) = only_successor(model, id) else {
+    let sole = |node: usize| super::passes::sole_consumer(model, OutletId::new(node, 0));
+    let Some(reshape) = sole(id).map(|i| i.node) else {
         return Ok(None);
     };
-    let Some(moved) = only_successor(model, reshape) else {
+    let Some(moved) = sole(reshape).map(|i| i.node) else {
         return Ok(None);
     };
     let is_reshape = matches!(
