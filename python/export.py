@@ -54,6 +54,17 @@ def dummy_inputs(v, seed=0):
     return images, fourier, anchors, mask
 
 
+STREAM_ONLY = ("net.past_enc.", "net.cross_frame.")
+
+
+def checkpoint_depth_quantity(ckpt):
+    """What the checkpoint's network predicts: `range` when it was trained on
+    `nexo synth --depth-range` data, else `z` (every checkpoint before that option)."""
+    if not ckpt:
+        return "z"
+    return torch.load(ckpt, map_location="cpu").get("depth_quantity", "z")
+
+
 def load_full(ckpt, streaming=False, camera_mask=False):
     torch.manual_seed(0)
     full = M.Full(streaming, camera_mask)
@@ -62,6 +73,10 @@ def load_full(ckpt, streaming=False, camera_mask=False):
         sd = sd["model"] if "model" in sd else sd
         if streaming and not any(k.startswith("net.cross_frame.") for k in sd):
             full.warm_start(sd)  # a single-frame checkpoint: the past starts unused
+        elif not streaming and any(k.startswith(STREAM_ONLY) for k in sd):
+            # A streaming checkpoint as the single-frame network: its shared weights are
+            # exactly what the streaming network runs with the past absent (past_valid 0).
+            full.load_state_dict({k: v for k, v in sd.items() if not k.startswith(STREAM_ONLY)})
         else:
             full.load_state_dict(sd)
     elif streaming:
@@ -210,7 +225,9 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(2)
     full = load_full(args.ckpt, args.streaming, args.camera_mask)
-    net_path, mlp_path = export(full, args.out)
+    quantity = checkpoint_depth_quantity(args.ckpt)
+    net_path, mlp_path = export(full, args.out, {"nexo.depth_quantity": quantity})
+    print(f"depth quantity: {quantity}")
     worst = check_ort(full, net_path, mlp_path)
     assert worst <= 1e-3, worst
     print("wrote", net_path, f"({net_path.stat().st_size / 1e6:.2f} MB)", mlp_path)

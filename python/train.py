@@ -100,6 +100,7 @@ def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None):
         gt=gt,
         K=torch.from_numpy(f["K"][idx]), R=torch.from_numpy(f["R"][idx]), t=torch.from_numpy(f["t"][idx]),
         pinhole=f["pinhole"][idx] if "pinhole" in f else np.ones(len(idx), bool),
+        range=bool(f.get("range", False)),
     )
 
 
@@ -131,16 +132,19 @@ def _pix_grid(h, w, step, offset):
     return torch.stack([xs.reshape(-1) + offset, ys.reshape(-1) + offset], dim=1)  # [M, 2]
 
 
-def _transfer(d, uv, Ki, Ri, ti, Kj, Rj, tj):
-    """Pixels uv [M,2] of cam i at z-depth d [M] -> (uv in cam j [M,2], z in cam j [M])."""
+def _transfer(d, uv, Ki, Ri, ti, Kj, Rj, tj, is_range=False):
+    """Pixels uv [M,2] of cam i at depth d [M] (z, or range along the ray with `is_range`)
+    -> (uv in cam j [M,2], depth in cam j in the same quantity [M], z in cam j [M])."""
     ones = torch.ones_like(uv[:, :1])
     rays = torch.cat([uv, ones], 1) @ torch.linalg.inv(Ki).T  # [M, 3], z = 1
+    if is_range:
+        rays = rays / rays.norm(dim=1, keepdim=True)
     pe = (rays * d[:, None]) @ Ri.T + ti
     pj = (pe - tj) @ Rj  # Rjᵀ (pe - tj) as row vectors
     z = pj[:, 2]
     proj = pj @ Kj.T
     uvj = proj[:, :2] / z.clamp(min=1e-3)[:, None]
-    return uvj, z
+    return uvj, (pj.norm(dim=1) if is_range else z), z
 
 
 def _sample(img, uv, w, h, mode):
@@ -149,7 +153,7 @@ def _sample(img, uv, w, h, mode):
     return F.grid_sample(img, g, mode=mode, padding_mode="border", align_corners=False).view(-1)
 
 
-def pair_consistency(ld_i, gt_i, cam_i, ld_j, gt_j, cam_j, H, W):
+def pair_consistency(ld_i, gt_i, cam_i, ld_j, gt_j, cam_j, H, W, is_range=False):
     """Reprojection consistency of camera i's predicted log-depth into camera j (half res),
     on pixels whose ground-truth point lands in j, in front of it and unoccluded (GT
     transferred into j agrees with j's GT within 5 %: moving objects drop out too).
@@ -161,22 +165,23 @@ def pair_consistency(ld_i, gt_i, cam_i, ld_j, gt_j, cam_j, H, W):
         gvalid = (gi > GT_MIN) & (gi < GT_MAX)
         if gvalid.sum() == 0:
             return None, 0
-        uvj, zj = _transfer(gi.clamp(min=GT_MIN), uv_gt, *cam_i, *cam_j)
+        uvj, dj, zj = _transfer(gi.clamp(min=GT_MIN), uv_gt, *cam_i, *cam_j, is_range)
         inside = (uvj[:, 0] >= 0) & (uvj[:, 0] <= W - 1) & (uvj[:, 1] >= 0) & (uvj[:, 1] <= H - 1)
         gj = _sample(gt_j[None], uvj, W, H, "nearest")
         ok = gvalid & inside & (zj > GT_MIN) & (gj > GT_MIN) & (gj < GT_MAX)
-        ok &= (torch.log(zj.clamp(min=GT_MIN)) - torch.log(gj.clamp(min=GT_MIN))).abs() < 0.05
+        ok &= (torch.log(dj.clamp(min=GT_MIN)) - torch.log(gj.clamp(min=GT_MIN))).abs() < 0.05
     if ok.sum() < 16:
         return None, 0
     di = torch.exp(ld_i.reshape(-1)[ok].clamp(math.log(M.DEPTH_MIN), math.log(M.DEPTH_MAX)))
-    uvp, zp = _transfer(di, uv_pred[ok], *cam_i, *cam_j)
+    uvp, dp, _ = _transfer(di, uv_pred[ok], *cam_i, *cam_j, is_range)
     lj = _sample(ld_j[None], uvp, W, H, "bilinear")
-    return (torch.log(zp.clamp(min=GT_MIN)) - lj).abs().mean(), int(ok.sum())
+    return (torch.log(dp.clamp(min=GT_MIN)) - lj).abs().mean(), int(ok.sum())
 
 
-def cross_view_loss(logd, gt, K, R, t, pinhole):
+def cross_view_loss(logd, gt, K, R, t, pinhole, is_range=False):
     """Reprojection consistency between ring neighbours (both directions), at half res.
-    Only undistorted cameras take part (the transfer projects through K)."""
+    Only undistorted cameras take part (the transfer projects through K); depth is z, or
+    range along the ray with `is_range`."""
     V, _, H, W = logd.shape
     if V < 2:
         return logd.sum() * 0, 0
@@ -188,7 +193,7 @@ def cross_view_loss(logd, gt, K, R, t, pinhole):
             continue
         for i, j in ((a, b), (b, a)):
             l, n = pair_consistency(ld_half[i], gt[i], (K[i], R[i], t[i]), ld_half[j], gt[j],
-                                    (K[j], R[j], t[j]), H, W)
+                                    (K[j], R[j], t[j]), H, W, is_range)
             if l is not None:
                 losses.append(l)
                 npix += n
@@ -211,7 +216,8 @@ def temporal_loss(logd, gt, b, logd_past, gt_past, bp, T_past_cur):
             continue
         cam_cur = (b["K"][v], Rm @ b["R"][v], Rm @ b["t"][v] + tm)  # camera(t) -> ego(t-1)
         cam_past = (bp["K"][v], bp["R"][v], bp["t"][v])
-        l, n = pair_consistency(ld_half[v], gt[v], cam_cur, lp_half[v], gt_past[v], cam_past, H, W)
+        l, n = pair_consistency(ld_half[v], gt[v], cam_cur, lp_half[v], gt_past[v], cam_past, H, W,
+                                b["range"])
         if l is not None:
             losses.append(l)
             npix += n
@@ -229,12 +235,22 @@ def conf_loss(logd, cl, loggt, valid, alpha=0.2):
     return (c * e - alpha * torch.log(c)).mean()
 
 
+def absrel_loss(logd, loggt, valid, max_log_ratio=3.0):
+    """Mean |d/gt - 1|, the held-out metric itself: unlike the log losses it weighs an
+    overestimate of a near surface (the frames' largest errors) far more than the same log
+    error the other way. The log ratio is clamped so one wild pixel cannot dominate."""
+    r = (logd - loggt)[valid]
+    if r.numel() == 0:
+        return logd.sum() * 0
+    return (torch.exp(r.clamp(-max_log_ratio, max_log_ratio)) - 1).abs().mean()
+
+
 def camera_valid(model, b):
     """The batch's camera_valid for a network with the camera mask, else None."""
     return b["valid"] if model.net.camera_mask else None
 
 
-def compute_losses(model, b, w_cv, past=None, w_tc=0.0, tc=None):
+def compute_losses(model, b, w_cv, past=None, w_tc=0.0, tc=None, w_rel=0.0):
     logd, cl, _ = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past,
                                     camera_valid(model, b))
     gt = b["gt"]
@@ -243,17 +259,19 @@ def compute_losses(model, b, w_cv, past=None, w_tc=0.0, tc=None):
     l_si = silog_loss(logd, loggt, valid)
     l_gr = grad_loss(logd, loggt, valid)
     l_cf = conf_loss(logd, cl, loggt, valid)
+    l_rel = absrel_loss(logd, loggt, valid) if w_rel > 0 else logd.sum() * 0
     if w_cv > 0:
-        l_cv, npix = cross_view_loss(logd, gt, b["K"], b["R"], b["t"], b["pinhole"])
+        l_cv, npix = cross_view_loss(logd, gt, b["K"], b["R"], b["t"], b["pinhole"], b["range"])
     else:
         l_cv, npix = logd.sum() * 0, 0
     if w_tc > 0 and tc is not None:
         l_tc, _ = temporal_loss(logd, gt, b, *tc)
     else:
         l_tc = logd.sum() * 0
-    total = 1.0 * l_si + 0.5 * l_gr + w_cv * l_cv + 0.05 * l_cf + w_tc * l_tc
+    total = 1.0 * l_si + 0.5 * l_gr + w_cv * l_cv + 0.05 * l_cf + w_tc * l_tc + w_rel * l_rel
     f = lambda x: float(x.detach())  # noqa: E731
-    return total, dict(silog=f(l_si), grad=f(l_gr), cv=f(l_cv), conf=f(l_cf), tc=f(l_tc), cv_px=npix)
+    return total, dict(silog=f(l_si), grad=f(l_gr), cv=f(l_cv), conf=f(l_cf), tc=f(l_tc), rel=f(l_rel),
+                       cv_px=npix)
 
 
 def past_pairs(frames, max_gap=2):
@@ -367,6 +385,11 @@ def main():
     ap.add_argument("--camera-mask", action="store_true",
                     help="the network with the camera_valid input (missing cameras masked out of "
                          "cross-view and global attention); pair with --drop-camera-p")
+    ap.add_argument("--absrel-weight", type=float, default=0.0,
+                    help="weight of a direct AbsRel term (the metric; punishes near-field overestimates)")
+    ap.add_argument("--past-no-anchors-p", type=float, default=0.0,
+                    help="streaming: share of the steps with a past whose current frame has no anchors "
+                         "at all (a dropped LiDAR sweep), so that the past has to carry metric depth")
     ap.add_argument("--state", default=None,
                     help="training state (weights, EMA, optimizer, step, elapsed time), saved every "
                          "--state-every minutes and at the end; resumed from when it exists")
@@ -395,10 +418,15 @@ def main():
             f["scene"] = f["scene"] + 1_000_000 * len(frames) if f["scene"] >= 0 else f["scene"]
         frames += fs
     val = load_dataset(args.val)[: args.val_frames] if args.val else []
+    quantities = {bool(f["range"]) for f in frames + val}
+    if len(quantities) != 1:
+        raise SystemExit("training and validation sets mix depth quantities (z and range): "
+                         "render them all with or all without `nexo synth --depth-range`")
+    depth_quantity = "range" if quantities.pop() else "z"
     ncams = sum(len(f["images"]) for f in frames)
     pasts = past_pairs(frames) if args.streaming else [[] for _ in frames]
     log(f"train frames {len(frames)} ({ncams} images, {sum(1 for p in pasts if p)} with a past) from "
-        f"{args.train}; val frames {len(val)}; loaded in {time.time() - t0:.0f} s")
+        f"{args.train}; val frames {len(val)}; depth quantity {depth_quantity}; loaded in {time.time() - t0:.0f} s")
 
     model = M.Full(streaming=args.streaming, camera_mask=args.camera_mask)
     if args.init:
@@ -469,7 +497,10 @@ def main():
             four, motion, valid, T_past_cur = streaming_inputs(fp, f, idx, drop)
             past = (tokens_p, four, motion, valid)
             tc = (logd_p, bp["gt"], bp, T_past_cur)
-        loss, parts = compute_losses(model, b, w_cv, past, args.tc_weight, tc)
+            if rng.random() < args.past_no_anchors_p:
+                b["mask"] = torch.zeros_like(b["mask"])
+                b["anchors"] = torch.zeros_like(b["anchors"])
+        loss, parts = compute_losses(model, b, w_cv, past, args.tc_weight, tc, args.absrel_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -506,7 +537,7 @@ def main():
         log(eval_line(ema, val, args, "final eval"))
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     torch.save({"model": ema.state_dict(), "steps": steps_done, "args": vars(args),
-                "streaming": args.streaming}, args.out)
+                "streaming": args.streaming, "depth_quantity": depth_quantity}, args.out)
     log(f"saved EMA weights to {args.out}; wall time {(time.time() - t0) / 60:.1f} min "
         f"(training {(time.time() - t_train) / 60:.1f} min)")
 

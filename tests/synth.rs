@@ -200,3 +200,105 @@ fn tiled_lidar_matches_the_per_ray_reference() {
         );
     }
 }
+
+/// `--depth-range` datasets: every camera's depth and anchors are range along the ray, the
+/// same frame's z-depth divided by the cosine of each pixel's ray (independently taken here
+/// through `ray_cam`), a fisheye's unchanged; pixels without a hit stay 0.
+#[test]
+fn range_datasets_hold_range_along_the_ray_for_every_lens() {
+    use nexo::npy;
+    use nexo::synth::dataset::{write_dataset, DatasetOptions};
+    let rig = shipped_rig("nuscenes").unwrap();
+    // Scene 0 of seed 4 draws plumb_bob lenses (share 0), scene 0 of seed 5 a fisheye rig.
+    for (seed, fisheye_share) in [(4u64, 0.0), (5, 1.0)] {
+        let cfg = SynthConfig {
+            size: Some((144, 80)),
+            jitter: true,
+            lenses: true,
+            fisheye_share,
+            ..Default::default()
+        };
+        let synth = Synth::new(rig.clone(), seed, cfg.clone());
+        let root = std::env::temp_dir().join(format!("nexo_range_{}_{seed}", std::process::id()));
+        let mut dirs = Vec::new();
+        for range in [false, true] {
+            let out = root.join(if range { "range" } else { "camera" });
+            let opts = DatasetOptions {
+                frames: 1,
+                patch: 16,
+                anchors: 256,
+                threads: 1,
+                range,
+            };
+            write_dataset(&synth, &out, &opts, seed, &|| {}).unwrap();
+            let manifest = std::fs::read_to_string(out.join("manifest.json")).unwrap();
+            let want = if range { "\"range\"" } else { "\"camera\"" };
+            assert!(manifest.contains(&format!("\"depth_quantity\": {want}")));
+            dirs.push(out.join("frames/000000"));
+        }
+        let f = Synth::new(rig.clone(), seed, cfg).frame(0);
+        let mut lensed = 0;
+        for cam in &f.rig.cameras {
+            let load = |d: &std::path::Path| {
+                npy::load::<f32>(&d.join(format!("{}.depth.npy", cam.name)))
+                    .unwrap()
+                    .1
+            };
+            let (own, range) = (load(&dirs[0]), load(&dirs[1]));
+            lensed += usize::from(cam.lens.model() != nexo::calib::LensModel::Pinhole);
+            let w = cam.width as usize;
+            let mut hits = 0;
+            for (i, (&d, &r)) in own.iter().zip(&range).enumerate() {
+                if d == 0.0 {
+                    assert_eq!(r, 0.0, "{}: pixel {i} has no hit", cam.name);
+                    continue;
+                }
+                hits += 1;
+                let ray = cam.ray_cam((i % w) as f64, (i / w) as f64).unwrap();
+                let want = if cam.depth_is_range() {
+                    d as f64
+                } else {
+                    d as f64 / (ray.z / ray.norm())
+                };
+                assert!(
+                    (r as f64 - want).abs() <= 1e-5 * want,
+                    "{}: pixel {i}: range {r}, expected {want}",
+                    cam.name
+                );
+            }
+            assert!(hits > 1000, "{}: {hits} hits", cam.name);
+        }
+        assert!(lensed > 0, "seed {seed} drew no lens");
+        // The anchors ((pixel + ½) / size, the pixel-edge convention of the network's
+        // sampling): where both datasets hold an anchor at the
+        // same pixel, its range is its z over the cosine of that pixel's ray.
+        let a = |d: &std::path::Path| npy::load::<f32>(&d.join("anchors.npy")).unwrap().1;
+        let (own, range) = (a(&dirs[0]), a(&dirs[1]));
+        let per_cam = own.len() / f.rig.len();
+        let mut matched = 0;
+        for (c, cam) in f.rig.cameras.iter().enumerate() {
+            let slot = |t: &[f32]| t[c * per_cam..(c + 1) * per_cam].to_vec();
+            let (own, range) = (slot(&own), slot(&range));
+            for q in range.chunks(3).filter(|q| q[2] > 0.0) {
+                let Some(p) = own.chunks(3).find(|p| p[2] > 0.0 && (p[0], p[1]) == (q[0], q[1]))
+                else {
+                    continue;
+                };
+                matched += 1;
+                let u = q[0] as f64 * cam.width as f64 - 0.5;
+                let v = q[1] as f64 * cam.height as f64 - 0.5;
+                let ray = cam.ray_cam(u, v).unwrap();
+                let cos = if cam.depth_is_range() { 1.0 } else { ray.z / ray.norm() };
+                let want = p[2] as f64 / cos;
+                assert!(
+                    (q[2] as f64 - want).abs() <= 1e-5 * want,
+                    "{}: anchor at ({u}, {v}): range {}, expected {want}",
+                    cam.name,
+                    q[2]
+                );
+            }
+        }
+        assert!(matched > 100, "seed {seed}: {matched} anchors matched");
+        std::fs::remove_dir_all(&root).ok();
+    }
+}

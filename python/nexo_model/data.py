@@ -1,6 +1,7 @@
 """Reading `nexo synth` datasets (format: src/synth/dataset.rs) into RAM, in ring order.
 
-Per frame we keep: images u8 [V,H,W,3], depth f16 [V,H,W] (0 = sky), anchors f32 [V,A,3],
+Per frame we keep: images u8 [V,H,W,3], depth f16 [V,H,W] (0 = sky; z, or range along the ray
+where `range` is set: `nexo synth --depth-range`), anchors f32 [V,A,3] (the same quantity),
 anchor_mask f32 [V,A], fourier f32 [V,N,24] (from erpe_angles.npy), K [V,3,3],
 R [V,3,3] (camera->ego), t [V,3] (camera->ego, m), pinhole [V] (no distortion: the
 geometric losses, which project through K, use only these). Per frame also scene (int),
@@ -86,6 +87,13 @@ def frame_dirs(root):
     return [root / f["dir"] for f in man["frame_list"]]
 
 
+def depth_quantity(root):
+    """`range` when the dataset's depth and anchors are range along the ray for every camera
+    (`nexo synth --depth-range`), else `camera` (each camera's own: z, range for a fisheye)."""
+    man = json.loads((pathlib.Path(root) / "manifest.json").read_text())
+    return man.get("depth_quantity", "camera")
+
+
 def frame_meta(root):
     """Per frame: scene, timestamp (s), world_to_ego [4,4] (identity where the manifest
     predates ego poses: such frames are never paired)."""
@@ -107,10 +115,12 @@ def load_dataset(root, limit=None, cache_dir=None):
     cache = pathlib.Path(cache_dir) / (root.name + (f"_{limit}" if limit else "") + ".npz")
     keys = ("images", "depth", "anchors", "mask", "fourier", "angles", "K", "R", "t", "pinhole")
     scene, ts, pose = frame_meta(root)
+    is_range = depth_quantity(root) == "range"
 
     def with_meta(frames):
         for i, f in enumerate(frames):
             f["scene"], f["ts"], f["world_to_ego"] = int(scene[i]), float(ts[i]), pose[i]
+            f["range"] = is_range
         return frames
 
     if cache.exists():

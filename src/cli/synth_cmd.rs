@@ -71,6 +71,11 @@ pub struct SynthArgs {
     /// Skip shadow rays (faster, flatter images).
     #[arg(long)]
     no_shadows: bool,
+    /// Write ground-truth depth and anchors as range along the ray for every camera
+    /// (training data of a network whose depth quantity is range), not in each camera's
+    /// own quantity.
+    #[arg(long)]
+    depth_range: bool,
 }
 
 pub fn run(a: SynthArgs) -> Result<(), String> {
@@ -111,6 +116,9 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
         ..SynthConfig::default()
     };
     if a.format == "mcap" {
+        if a.depth_range {
+            return Err("--depth-range applies to --format dataset only (a recording's depth topics are in each camera's quantity)".into());
+        }
         return run_mcap(&a, rig, cfg);
     }
     let synth = Synth::new(rig, a.seed, cfg);
@@ -119,6 +127,7 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
         patch: a.patch,
         anchors: a.anchors,
         threads: a.threads,
+        range: a.depth_range,
     };
     let bar = progress(a.frames)?;
     let t0 = std::time::Instant::now();

@@ -1,7 +1,7 @@
 //! The runtime: calibration-time preparation, then frames → depth with no heap allocation
 //! in nexo's code and tract's intermediates served from a prefaulted pool.
 
-mod calibration;
+pub(crate) mod calibration;
 mod config;
 mod frame;
 mod frozen;

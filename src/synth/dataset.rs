@@ -15,10 +15,11 @@
 //!                          included (`distortion_model`, `distortion`)
 //!     <CAM>.png            RGB u8 (black outside a fisheye's field of view)
 //!     <CAM>.depth.npy      float32 [H, W] metres in the camera's quantity: z-depth along
-//!                          the optical axis, range along the ray for a fisheye; 0 = sky
-//!                          or no ray
+//!                          the optical axis, range along the ray for a fisheye (range
+//!                          for every camera with `--depth-range`, manifest
+//!                          `depth_quantity`); 0 = sky or no ray
 //!     lidar.npy            float32 [P, 5]: x, y, z (ego frame, m), intensity 0–255, ring
-//!     anchors.npy          float32 [V, A, 3]: u/W, v/H, depth (m, the camera's quantity)
+//!     anchors.npy          float32 [V, A, 3]: u/W, v/H, depth (m, the depth's quantity)
 //!                          — `anchors` module
 //!     anchor_mask.npy      float32 [V, A]: 1 valid, 0 padding
 //!     erpe_angles.npy      float32 [V, N, 2]: (θ, φ) radians per patch (only when the
@@ -43,6 +44,28 @@ pub struct DatasetOptions {
     pub anchors: usize,
     /// Worker threads rendering frames in parallel.
     pub threads: usize,
+    /// Write depth and anchors as range along the ray for every camera (the quantity of a
+    /// network that serves fisheye and perspective cameras alike), instead of each
+    /// camera's own quantity.
+    pub range: bool,
+}
+
+/// `depth` (in `cam`'s own quantity) as range along each pixel's ray, in place; pixels
+/// without a ray or without a hit stay 0.
+fn depth_to_range(cam: &crate::calib::Camera, depth: &mut [f32]) {
+    use crate::model::DepthQuantity;
+    // The factors from range to the camera's quantity (1 for a fisheye, cos for z).
+    let Some(factors) = crate::runtime::calibration::depth_factors(cam, DepthQuantity::Range)
+    else {
+        return;
+    };
+    for (d, f) in depth.iter_mut().zip(&factors) {
+        *d = if *d > 0.0 && f.is_finite() && *f > 0.0 {
+            *d / f
+        } else {
+            0.0
+        };
+    }
 }
 
 fn io_err(path: &Path, e: std::io::Error) -> String {
@@ -62,7 +85,15 @@ pub fn write_frame(
         let p = dir.join(format!("{}.png", cam.name));
         image::write_png_rgb(&p, cam.width, cam.height, &f.images[i]).map_err(|e| io_err(&p, e))?;
         let p = dir.join(format!("{}.depth.npy", cam.name));
-        npy::save(&p, &[cam.height as usize, cam.width as usize], &f.depths[i])
+        let mut range;
+        let depth = if opts.range {
+            range = f.depths[i].clone();
+            depth_to_range(cam, &mut range);
+            &range
+        } else {
+            &f.depths[i]
+        };
+        npy::save(&p, &[cam.height as usize, cam.width as usize], depth)
             .map_err(|e| io_err(&p, e))?;
     }
     let p = dir.join("lidar.npy");
@@ -74,11 +105,15 @@ pub fn write_frame(
         .iter()
         .all(|c| c.width == c0.width && c.height == c0.height);
     if uniform {
-        // In each camera's own quantity, like its ground-truth depth (z; range for a
-        // fisheye).
+        // In the quantity of the ground-truth depth: each camera's own (z; range for a
+        // fisheye), or range for all.
         let cfg = AnchorConfig {
             count: opts.anchors,
-            depth: crate::anchors::AnchorDepth::PerCamera,
+            depth: if opts.range {
+                crate::anchors::AnchorDepth::Range
+            } else {
+                crate::anchors::AnchorDepth::PerCamera
+            },
             ..Default::default()
         };
         let mut proj =
@@ -197,7 +232,12 @@ pub fn write_dataset(
         "scene_length": synth.cfg.scene_length,
         "frame_dt_s": synth.cfg.frame_dt,
         "rig": "rig.toml",
-        "depth": "float32 [H, W] z-depth in metres along the optical axis; 0 = no hit (sky)",
+        "depth": if opts.range {
+            "float32 [H, W] metres, range along the ray for every camera; 0 = no hit (sky) or no ray"
+        } else {
+            "float32 [H, W] metres in the camera's quantity: z-depth along the optical axis, range along the ray for a fisheye; 0 = no hit (sky) or no ray"
+        },
+        "depth_quantity": if opts.range { "range" } else { "camera" },
         "image": "RGB u8 PNG",
         "lidar": "float32 [P, 5]: x, y, z in the ego frame (m), intensity 0-255, ring (0 = lowest beam)",
         "lidar_model": format!("{:?}", synth.cfg.lidar),
