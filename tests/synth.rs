@@ -280,7 +280,9 @@ fn range_datasets_hold_range_along_the_ray_for_every_lens() {
             let slot = |t: &[f32]| t[c * per_cam..(c + 1) * per_cam].to_vec();
             let (own, range) = (slot(&own), slot(&range));
             for q in range.chunks(3).filter(|q| q[2] > 0.0) {
-                let Some(p) = own.chunks(3).find(|p| p[2] > 0.0 && (p[0], p[1]) == (q[0], q[1]))
+                let Some(p) = own
+                    .chunks(3)
+                    .find(|p| p[2] > 0.0 && (p[0], p[1]) == (q[0], q[1]))
                 else {
                     continue;
                 };
@@ -288,7 +290,11 @@ fn range_datasets_hold_range_along_the_ray_for_every_lens() {
                 let u = q[0] as f64 * cam.width as f64 - 0.5;
                 let v = q[1] as f64 * cam.height as f64 - 0.5;
                 let ray = cam.ray_cam(u, v).unwrap();
-                let cos = if cam.depth_is_range() { 1.0 } else { ray.z / ray.norm() };
+                let cos = if cam.depth_is_range() {
+                    1.0
+                } else {
+                    ray.z / ray.norm()
+                };
                 let want = p[2] as f64 / cos;
                 assert!(
                     (q[2] as f64 - want).abs() <= 1e-5 * want,

@@ -26,8 +26,9 @@ pub struct EvalArgs {
     #[arg(long)]
     pub compare: Option<String>,
     /// Sparse depth given to the runtime: lidar32 (the whole sweep), lidar16, lidar8, lidar4
-    /// (beam subsets), sector90 (a 90° sector blocked), none (no LiDAR), random0.1, random1
-    /// (that percentage of each camera's pixels, drawn among those with ground truth).
+    /// (beam subsets), sector90 (a 90° sector blocked), none (no LiDAR), alternate (the whole
+    /// sweep on even frames, none on odd ones), random0.1, random1 (that percentage of each
+    /// camera's pixels, drawn among those with ground truth).
     #[arg(long, default_value = "lidar32")]
     pub prompt: String,
     /// Ground truth at or below this (metres) is ignored; predictions are clamped to it.

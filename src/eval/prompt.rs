@@ -8,6 +8,10 @@
 //! - `sector90`: the whole sweep but a 90° azimuth sector blocked (the front-left quadrant
 //!   of the ego frame, 0° ≤ atan2(y, x) < 90°: a sensor partly covered);
 //! - `none`: no LiDAR at all (the sensor failed; the network runs without anchors);
+//! - `alternate`: the whole sweep on every other frame of the evaluation (0, 2, 4, …) and no
+//!   LiDAR on the others: sweeps dropped every second frame, or a LiDAR at half the camera
+//!   rate. A streaming network's past carries the last sweep's metric depth into the frames
+//!   without one, which is what this prompt measures;
 //! - `random0.1`, `random1`: 0.1 % / 1 % of each camera's pixels, drawn uniformly (seeded)
 //!   among the pixels that have ground truth, unprojected into the ego frame at their
 //!   ground-truth depth.
@@ -31,16 +35,19 @@ pub enum Prompt {
     Sector(u32),
     /// No points.
     None,
+    /// The whole sweep on even frames, no points on odd ones.
+    Alternate,
 }
 
 impl Prompt {
-    pub const NAMES: [&'static str; 8] = [
+    pub const NAMES: [&'static str; 9] = [
         "lidar32",
         "lidar16",
         "lidar8",
         "lidar4",
         "sector90",
         "none",
+        "alternate",
         "random0.1",
         "random1",
     ];
@@ -51,6 +58,7 @@ impl Prompt {
             "lidar16" => Ok(Prompt::Lidar(16)),
             "sector90" => Ok(Prompt::Sector(90)),
             "none" => Ok(Prompt::None),
+            "alternate" => Ok(Prompt::Alternate),
             "lidar8" => Ok(Prompt::Lidar(8)),
             "lidar4" => Ok(Prompt::Lidar(4)),
             "random0.1" => Ok(Prompt::Random(0.1)),
@@ -62,12 +70,23 @@ impl Prompt {
         }
     }
 
+    /// The prompt of the evaluation's `i`-th frame: `alternate` is the whole sweep on even
+    /// frames and `none` on odd ones; every other prompt is the same on all frames.
+    pub fn at_frame(&self, i: usize) -> Prompt {
+        match self {
+            Prompt::Alternate if i % 2 == 1 => Prompt::None,
+            Prompt::Alternate => Prompt::Lidar(32),
+            p => *p,
+        }
+    }
+
     pub fn name(&self) -> String {
         match self {
             Prompt::Lidar(k) => format!("lidar{k}"),
             Prompt::Random(p) => format!("random{p}"),
             Prompt::Sector(d) => format!("sector{d}"),
             Prompt::None => "none".into(),
+            Prompt::Alternate => "alternate".into(),
         }
     }
 }
@@ -173,6 +192,8 @@ pub fn prompt_cloud(
         Prompt::Random(p) => random_pixels(rig, gt, p, caps, seed),
         Prompt::Sector(deg) => blocked_sector(lidar, stride, deg as f32),
         Prompt::None => Vec::new(),
+        // The caller resolves the frame's prompt first (`Prompt::at_frame`).
+        Prompt::Alternate => beam_subset(lidar, stride, 32),
     }
 }
 
@@ -203,5 +224,8 @@ mod tests {
         };
         let rig = crate::calib::shipped_rig("nuscenes").unwrap();
         assert!(prompt_cloud(&Prompt::None, &rig, &pts, STRIDE, &[], &caps, 0).is_empty());
+        assert_eq!(Prompt::Alternate.at_frame(4), Prompt::Lidar(32));
+        assert_eq!(Prompt::Alternate.at_frame(5), Prompt::None);
+        assert_eq!(Prompt::Lidar(8).at_frame(5), Prompt::Lidar(8));
     }
 }

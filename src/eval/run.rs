@@ -541,7 +541,7 @@ pub fn evaluate(
     for i in 0..total {
         let step = ds.load(i).and_then(|frame| {
             let cloud = prompt_cloud(
-                &opts.prompt,
+                &opts.prompt.at_frame(i),
                 &frame.rig,
                 &frame.lidar,
                 STRIDE,
