@@ -1,13 +1,14 @@
 //! nexo's convolution ops vs tract's own plan of the same convolution, side by side in one
 //! process (interleaved, so that the noise of a shared machine hits both alike), at the
 //! shapes of the shipped model for 6 cameras: each 1×1 convolution of the depth head
-//! (`NexoPointwiseConv` vs EinSum + bias Add) and `stem2` (`NexoConv` vs Im2col + matmul).
+//! (`NexoPointwiseConv` vs EinSum + bias Add), `stem2` (`NexoConv` vs Im2col + matmul) and
+//! the head's two depthwise 3×3 convolutions (`NexoDepthwise` vs `DepthWiseConv`).
 //!
 //! `cargo bench --bench conv [-- --rounds N]`. Prints medians and the min, in ms.
 
 use std::time::Instant;
 
-use nexo::model::{conv, pointwise};
+use nexo::model::{conv, depthwise, pointwise};
 use tract_onnx::prelude::*;
 
 fn rand(n: usize, seed: &mut u64) -> Vec<f32> {
@@ -115,8 +116,18 @@ fn main() {
         "stem2 3×3/2 16→32 at 1/2",
         compare(m, conv::fused_conv, rounds),
     );
+    for (name, x) in [
+        ("conv8.dw 3×3 48 at 1/8", [6, 48, 20, 36]),
+        ("conv4.dw 3×3 32 at 1/4", [6, 32, 40, 72]),
+    ] {
+        let c = x[1];
+        let w = Tensor::from_shape(&[c, 1, 3, 3], &rand(c * 9, &mut seed)).unwrap();
+        let m = depthwise::reference_subgraph(x, &w, &rand(c, &mut seed), [1, 1], [1, 1, 1, 1])
+            .unwrap();
+        row(name, compare(m, depthwise::fused_depthwise, rounds));
+    }
     println!(
-        "all eight convolutions of a frame: tract {sum_t:.2} ms, nexo {sum_f:.2} ms (x{:.2})",
+        "all ten convolutions of a frame: tract {sum_t:.2} ms, nexo {sum_f:.2} ms (x{:.2})",
         sum_t / sum_f
     );
     kernel_rate(&mut seed);

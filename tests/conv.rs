@@ -8,6 +8,9 @@
 //! rounds differently, within 1e-6 of the terms' magnitude. `NexoPlaneDeconv`: equals
 //! tract's one-channel transposed convolutions with overlapping taps bit for bit (the
 //! prior's ×4 upsampling, borders, uneven axes, 1–3 threads) and takes the network's one.
+//! `NexoDepthwise`: tract's depthwise convolutions bit for bit (the head's 3×3 ones, padded
+//! borders, strides, uneven kernels, 1–3 threads), the network's two taken, a grouped
+//! convolution that is not depthwise left alone.
 //! `NexoPatchEmbed`: the patch embedding to token rows, tract's bit for bit on the network's
 //! and on uneven windows, at 1–3 threads; overlapping, padded and untransposed
 //! convolutions are left alone. The whole network is tract's bit for bit with every pass
@@ -18,6 +21,7 @@ mod common;
 use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
 use nexo::model::conv::{self, fused_conv, NexoConv};
 use nexo::model::deconv::{self, fused_deconv, NexoDeconv};
+use nexo::model::depthwise::{self, fused_depthwise, NexoDepthwise};
 use nexo::model::plane_deconv::{self, fused_plane_deconv, NexoPlaneDeconv};
 use nexo::model::pointwise::{self, fused_pointwise, NexoPointwiseConv};
 use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
@@ -187,8 +191,8 @@ fn whole_network_with_the_fused_convolutions_is_tracts_up_to_stem1s_rounding() {
     let (n0, d0, c0) = run(false);
     let (n1, d1, c1) = run(true);
     // The seven 1×1 convolutions of the head, stem1, stem2, the patch embedding, the head's
-    // three ×2 upsamplings and the prior's ×4 one.
-    assert_eq!((n0, n1), (0, 14));
+    // three ×2 upsamplings, the prior's ×4 one and the head's two depthwise 3×3.
+    assert_eq!((n0, n1), (0, 16));
     let relative = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
@@ -211,8 +215,9 @@ fn direct_convolution_passes_aside_the_network_is_bitwise_tracts() {
         + conv::fused_conv_from(&mut fused, conv::TRACT_DIRECT_MAX_DEPTH + 1).unwrap()
         + nexo::model::patch_embed::fused_patch_embed(&mut fused).unwrap()
         + fused_deconv(&mut fused).unwrap()
-        + fused_plane_deconv(&mut fused).unwrap();
-    assert_eq!(n, 13);
+        + fused_plane_deconv(&mut fused).unwrap()
+        + fused_depthwise(&mut fused).unwrap();
+    assert_eq!(n, 15);
     // The ReLUs after stem2 and the head's conv8.pw, conv4.pw and conv2 join those ops.
     assert_eq!(pointwise::fused_relu(&mut fused).unwrap(), 4);
     let run = |m: TypedModel| {
@@ -618,4 +623,108 @@ fn deconv_pass_takes_the_heads_three_upsamplings() {
     // That one is NexoPlaneDeconv's.
     assert_eq!(fused_plane_deconv(&mut net).unwrap(), 1);
     assert!(!net.nodes().iter().any(|n| n.op.name() == "Deconv"));
+}
+
+// ---------------------------------------------------------------------------------------
+// NexoDepthwise: depthwise convolutions (one filter per channel).
+
+#[test]
+fn depthwise_is_bitwise_equal_to_tract() {
+    // (input, kernel, stride, pad before/after as rows, cols, rows, cols): the head's two
+    // 3×3 convolutions, a plane smaller than its kernel, strides, uneven kernels and pads.
+    type Case = ([usize; 4], [usize; 2], [usize; 2], [usize; 4]);
+    let cases: [Case; 6] = [
+        ([6, 48, 20, 36], [3, 3], [1, 1], [1, 1, 1, 1]),
+        ([6, 32, 40, 72], [3, 3], [1, 1], [1, 1, 1, 1]),
+        ([2, 3, 2, 2], [3, 3], [1, 1], [1, 1, 1, 1]),
+        ([1, 5, 9, 13], [5, 3], [2, 1], [2, 1, 2, 1]),
+        ([3, 4, 7, 8], [3, 3], [2, 2], [0, 1, 1, 0]),
+        ([1, 2, 6, 17], [1, 4], [1, 3], [0, 2, 0, 1]),
+    ];
+    for (c, &(x, k, s, p)) in cases.iter().enumerate() {
+        let w = Tensor::from_shape(
+            &[x[1], 1, k[0], k[1]],
+            &values(x[1] * k[0] * k[1], 90 + c as u64),
+        )
+        .unwrap();
+        let b = values(x[1], 95 + c as u64);
+        let model = depthwise::reference_subgraph(x, &w, &b, s, p).unwrap();
+        let input = Tensor::from_shape(&x, &values(x.iter().product(), 99 + c as u64)).unwrap();
+        let run = |m: TypedModel| {
+            let plan = m.into_optimized().unwrap().into_runnable().unwrap();
+            common::f32s(&plan.run(tvec![input.clone().into_tvalue()]).unwrap()[0])
+        };
+        let tract_plan = model.clone().into_optimized().unwrap();
+        assert!(
+            tract_plan
+                .nodes()
+                .iter()
+                .any(|n| n.op.name() == "DepthWiseConv"),
+            "case {c}: tract did not plan a DepthWiseConv"
+        );
+        let want = run(model.clone());
+        let mut fused = model.into_decluttered().unwrap();
+        assert_eq!(fused_depthwise(&mut fused).unwrap(), 1, "case {c}");
+        assert!(fused.nodes().iter().any(|n| n.op_is::<NexoDepthwise>()));
+        let got = run(fused.clone());
+        assert_eq!(got.len(), want.len(), "case {c}");
+        assert!(
+            got.iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "case {c}: {x:?}, kernel {k:?}, stride {s:?}, pad {p:?}"
+        );
+        same_bits_on_2_and_3_threads(&got, || run(fused.clone()), c);
+    }
+}
+
+#[test]
+fn depthwise_pass_takes_the_heads_two_and_leaves_grouped_convolutions() {
+    let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+    assert_eq!(fused_depthwise(&mut net).unwrap(), 2);
+    let names: Vec<&str> = net
+        .nodes()
+        .iter()
+        .filter(|n| n.op_is::<NexoDepthwise>())
+        .map(|n| n.name.as_str())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "/head/conv8/dw/Conv.nexo_depthwise",
+            "/head/conv4/dw/Conv.nexo_depthwise"
+        ]
+    );
+    // Two groups of two channels: grouped, not depthwise (and not a plain convolution).
+    use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
+    use tract_onnx::tract_core::ops::cnn::{Conv, PaddingSpec, PoolSpec};
+    use tract_onnx::tract_core::ops::nn::DataFormat;
+    let mut m = TypedModel::default();
+    let src = m.add_source("x", f32::fact([1, 4, 5, 5])).unwrap();
+    let w = m
+        .add_const(
+            "w",
+            Tensor::from_shape(&[4, 2, 3, 3], &values(72, 3)).unwrap(),
+        )
+        .unwrap();
+    let b = m.add_const("b", tensor1(&[0f32; 4])).unwrap();
+    let op = Conv {
+        pool_spec: PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![3, 3],
+            padding: PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+            dilations: None,
+            strides: None,
+            input_channels: 4,
+            output_channels: 4,
+        },
+        kernel_fmt: KernelFormat::OIHW,
+        group: 2,
+        q_params: None,
+    };
+    let y = m.wire_node("grouped", op, &[src, w, b]).unwrap();
+    m.select_output_outlets(&y).unwrap();
+    let mut m = m.into_decluttered().unwrap();
+    assert_eq!(fused_depthwise(&mut m).unwrap(), 0);
+    assert_eq!(fused_conv(&mut m).unwrap(), 0);
 }

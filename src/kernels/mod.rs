@@ -17,6 +17,7 @@ pub mod anchor_prior;
 pub mod attention;
 pub mod cpu;
 pub mod deconv;
+pub mod depthwise;
 pub mod expf;
 pub mod layer_norm;
 pub mod lens_project;

@@ -242,16 +242,19 @@ pub fn fused_conv_from(model: &mut TypedModel, min_depth: usize) -> TractResult<
     Ok(fused)
 }
 
-/// A plain convolution as both convolution passes take it: f32, 2-D, NCHW / OIHW, one
-/// group, no dilation, constant weights and bias, concrete shapes.
+/// A plain convolution as the convolution passes take it: f32, 2-D, NCHW / OIHW, no
+/// dilation, constant weights and bias, concrete shapes; one group, or (the depthwise
+/// pass's) as many groups as channels.
 pub(super) struct PlainConv {
     pub batch: usize,
     pub channels: usize,
     pub outputs: usize,
+    /// 1, or `channels` (a depthwise convolution: one filter per channel).
+    pub group: usize,
     pub window: Window,
     /// Padding after the image, per axis (the window's `pad` is the one before).
     pub pad_after: [usize; 2],
-    /// O × (C·kh·kw), row major (the OIHW tensor's layout), and O values.
+    /// O × (C/group·kh·kw), row major (the OIHW tensor's layout), and O values.
     pub weights: Arc<Tensor>,
     pub bias: Arc<Tensor>,
 }
@@ -263,7 +266,6 @@ pub(super) fn match_plain_conv(model: &TypedModel, id: usize) -> TractResult<Opt
     };
     let spec = &conv.pool_spec;
     if conv.q_params.is_some()
-        || conv.group != 1
         || conv.kernel_fmt != KernelFormat::OIHW
         || spec.data_format != DataFormat::NCHW
         || spec.kernel_shape.len() != 2
@@ -287,8 +289,10 @@ pub(super) fn match_plain_conv(model: &TypedModel, id: usize) -> TractResult<Opt
     };
     let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
     let o = spec.output_channels;
-    if w.datum_type() != f32::datum_type()
-        || w.shape() != [o, c, kh, kw]
+    let group = conv.group;
+    if !(group == 1 || (group == c && o == c))
+        || w.datum_type() != f32::datum_type()
+        || w.shape() != [o, c / group, kh, kw]
         || b.datum_type() != f32::datum_type()
         || b.len() != o
         || spec.input_channels != c
@@ -313,6 +317,7 @@ pub(super) fn match_plain_conv(model: &TypedModel, id: usize) -> TractResult<Opt
         batch: n,
         channels: c,
         outputs: o,
+        group,
         window,
         pad_after: [pads[0].pad_after, pads[1].pad_after],
         weights: w,
@@ -321,7 +326,7 @@ pub(super) fn match_plain_conv(model: &TypedModel, id: usize) -> TractResult<Opt
 }
 
 fn match_conv(model: &TypedModel, id: usize, min_depth: usize) -> TractResult<Option<NexoConv>> {
-    let Some(conv) = match_plain_conv(model, id)? else {
+    let Some(conv) = match_plain_conv(model, id)?.filter(|c| c.group == 1) else {
         return Ok(None);
     };
     let w = &conv.window;

@@ -95,7 +95,8 @@ pub struct NetworkPlan {
     pub fused_tent_sample: usize,
     /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1),
     /// [`super::conv::NexoConv`] (overlapping windows), [`super::patch_embed::NexoPatchEmbed`]
-    /// (the patch embedding) and the transposed-convolution ops.
+    /// (the patch embedding), [`super::depthwise::NexoDepthwise`] and the
+    /// transposed-convolution ops.
     pub fused_conv: usize,
     /// Matrix products replaced by [`super::linear::NexoLinear`], and how many of them took
     /// the layer norm before them into their prologue.
@@ -336,7 +337,9 @@ impl Network {
                 + super::deconv::fused_deconv(&mut typed)
                     .map_err(tract_err(name, "transposed convolution pass"))?
                 + super::plane_deconv::fused_plane_deconv(&mut typed)
-                    .map_err(tract_err(name, "one-channel transposed convolution pass"))?;
+                    .map_err(tract_err(name, "one-channel transposed convolution pass"))?
+                + super::depthwise::fused_depthwise(&mut typed)
+                    .map_err(tract_err(name, "depthwise convolution pass"))?;
             // Not counted: the ReLUs join ops counted above.
             super::pointwise::fused_relu(&mut typed).map_err(tract_err(name, "ReLU pass"))?;
         }

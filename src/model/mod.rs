@@ -6,6 +6,7 @@ pub mod attention;
 mod contract;
 pub mod conv;
 pub mod deconv;
+pub mod depthwise;
 pub mod layer_norm;
 pub mod linear;
 mod load;

@@ -200,7 +200,7 @@ fn match_patch_embed(
     model: &TypedModel,
     id: usize,
 ) -> TractResult<Option<(NexoPatchEmbed, OutletId)>> {
-    let Some(conv) = super::conv::match_plain_conv(model, id)? else {
+    let Some(conv) = super::conv::match_plain_conv(model, id)?.filter(|c| c.group == 1) else {
         return Ok(None);
     };
     let window = conv.window;
