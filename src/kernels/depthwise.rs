@@ -55,8 +55,8 @@ fn plane_avx512(x: &[f32], weights: &[f32], bias: f32, win: &Window, out: &mut [
     // The AVX2 block (16 lanes in two registers) on AVX-512 hosts too: the rows are 36 and
     // 72 pixels wide, where 32-lane blocks would overlap more than they gain.
     plane::<16>(x, weights, bias, win, out, |x, w, k, b, kys, from| {
-        // SAFETY: AVX-512F hosts run AVX2 (the path's precondition).
-        unsafe { avx2::block3(x, w, k, b, kys, from) }
+        // A safe call: this function enables AVX2 (implied by AVX-512F), which the block needs.
+        avx2::block3(x, w, k, b, kys, from)
     })
 }
 
@@ -64,8 +64,8 @@ fn plane_avx512(x: &[f32], weights: &[f32], bias: f32, win: &Window, out: &mut [
 #[target_feature(enable = "avx2")]
 fn plane_avx2(x: &[f32], weights: &[f32], bias: f32, win: &Window, out: &mut [f32]) {
     plane::<16>(x, weights, bias, win, out, |x, w, k, b, kys, from| {
-        // SAFETY: the CPU supports AVX2 (the path's precondition).
-        unsafe { avx2::block3(x, w, k, b, kys, from) }
+        // A safe call: this function enables AVX2, which the block needs.
+        avx2::block3(x, w, k, b, kys, from)
     })
 }
 
