@@ -1,11 +1,12 @@
 """Parity of the streaming network over two consecutive frames: torch vs onnxruntime, and
 the committed vectors the Rust tests check tract and nexo's own past inputs against.
 
-  python python/parity_stream.py --data $DATA/val_seq_nuscenes_s1001            # check
-  python python/parity_stream.py --data $DATA/val_seq_nuscenes_s1001 --write    # + vectors
+  python python/parity_stream.py --data $DATA/val_seq_range_nuscenes_s1001            # check
+  python python/parity_stream.py --data $DATA/val_seq_range_nuscenes_s1001 --write    # + vectors
 
 Inputs: the first 2 ring-adjacent cameras of frames 0 and 1 of a held-out 10 Hz sequence
-(`nexo synth --rig nuscenes --frames 160 --seed 1001 --size 288x160`), as in parity.py
+in the network's depth quantity (range for the shipped one: `nexo synth --rig nuscenes
+--frames 48 --seed 1001 --size 288x160 --depth-range`), as in parity.py
 (camera 1 of frame 1 keeps only its first 100 anchors). Frame 0 runs as a reset frame
 (past_valid 0); its `tokens` output is frame 1's past, with past_fourier / past_motion from
 the two frames' ego poses (`nexo_model.data.past_inputs`, the formula the runtime
