@@ -572,24 +572,37 @@ fn plane_deconv_is_bitwise_equal_to_tract() {
             Tensor::from_shape(&[1, 1, k[0], k[1]], &values(k[0] * k[1], 40 + c as u64)).unwrap();
         let model = plane_deconv::reference_subgraph(x, &w, 0.25 * c as f32, s, p).unwrap();
         let input = Tensor::from_shape(&x, &values(x.iter().product(), 70 + c as u64)).unwrap();
-        let run = |m: TypedModel| {
-            let plan = m.into_optimized().unwrap().into_runnable().unwrap();
-            common::f32s(&plan.run(tvec![input.clone().into_tvalue()]).unwrap()[0])
-        };
-        let want = run(model.clone());
-        let mut fused = model.into_decluttered().unwrap();
-        assert_eq!(fused_plane_deconv(&mut fused).unwrap(), 1, "case {c}");
-        assert!(fused.nodes().iter().any(|n| n.op_is::<NexoPlaneDeconv>()));
-        let got = run(fused.clone());
-        assert_eq!(got.len(), want.len(), "case {c}");
-        assert!(
-            got.iter()
-                .zip(&want)
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "case {c}: {x:?}, kernel {k:?}, stride {s:?}, pad {p:?}"
-        );
-        same_bits_on_2_and_3_threads(&got, || run(fused.clone()), c);
+        let case = format!("case {c}: {x:?}, kernel {k:?}, stride {s:?}, pad {p:?}");
+        fused_is_tracts_bit_for_bit::<NexoPlaneDeconv>(model, &input, fused_plane_deconv, c, &case);
     }
+}
+
+/// `model` with the pass `fuse` (which must take one node, to op `O`) against tract's own
+/// plan of it, bit for bit, and the fused plan the same on 1, 2 and 3 threads.
+fn fused_is_tracts_bit_for_bit<O: TypedOp>(
+    model: TypedModel,
+    input: &Tensor,
+    fuse: fn(&mut TypedModel) -> TractResult<usize>,
+    c: usize,
+    case: &str,
+) {
+    let run = |m: TypedModel| {
+        let plan = m.into_optimized().unwrap().into_runnable().unwrap();
+        common::f32s(&plan.run(tvec![input.clone().into_tvalue()]).unwrap()[0])
+    };
+    let want = run(model.clone());
+    let mut fused = model.into_decluttered().unwrap();
+    assert_eq!(fuse(&mut fused).unwrap(), 1, "{case}");
+    assert!(fused.nodes().iter().any(|n| n.op_is::<O>()), "{case}");
+    let got = run(fused.clone());
+    assert_eq!(got.len(), want.len(), "{case}");
+    assert!(
+        got.iter()
+            .zip(&want)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "{case}"
+    );
+    same_bits_on_2_and_3_threads(&got, || run(fused.clone()), c);
 }
 
 #[test]
@@ -650,10 +663,6 @@ fn depthwise_is_bitwise_equal_to_tract() {
         let b = values(x[1], 95 + c as u64);
         let model = depthwise::reference_subgraph(x, &w, &b, s, p).unwrap();
         let input = Tensor::from_shape(&x, &values(x.iter().product(), 99 + c as u64)).unwrap();
-        let run = |m: TypedModel| {
-            let plan = m.into_optimized().unwrap().into_runnable().unwrap();
-            common::f32s(&plan.run(tvec![input.clone().into_tvalue()]).unwrap()[0])
-        };
         let tract_plan = model.clone().into_optimized().unwrap();
         assert!(
             tract_plan
@@ -662,19 +671,8 @@ fn depthwise_is_bitwise_equal_to_tract() {
                 .any(|n| n.op.name() == "DepthWiseConv"),
             "case {c}: tract did not plan a DepthWiseConv"
         );
-        let want = run(model.clone());
-        let mut fused = model.into_decluttered().unwrap();
-        assert_eq!(fused_depthwise(&mut fused).unwrap(), 1, "case {c}");
-        assert!(fused.nodes().iter().any(|n| n.op_is::<NexoDepthwise>()));
-        let got = run(fused.clone());
-        assert_eq!(got.len(), want.len(), "case {c}");
-        assert!(
-            got.iter()
-                .zip(&want)
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "case {c}: {x:?}, kernel {k:?}, stride {s:?}, pad {p:?}"
-        );
-        same_bits_on_2_and_3_threads(&got, || run(fused.clone()), c);
+        let case = format!("case {c}: {x:?}, kernel {k:?}, stride {s:?}, pad {p:?}");
+        fused_is_tracts_bit_for_bit::<NexoDepthwise>(model, &input, fused_depthwise, c, &case);
     }
 }
 
@@ -696,34 +694,9 @@ fn depthwise_pass_takes_the_heads_two_and_leaves_grouped_convolutions() {
         ]
     );
     // Two groups of two channels: grouped, not depthwise (and not a plain convolution).
-    use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
-    use tract_onnx::tract_core::ops::cnn::{Conv, PaddingSpec, PoolSpec};
-    use tract_onnx::tract_core::ops::nn::DataFormat;
-    let mut m = TypedModel::default();
-    let src = m.add_source("x", f32::fact([1, 4, 5, 5])).unwrap();
-    let w = m
-        .add_const(
-            "w",
-            Tensor::from_shape(&[4, 2, 3, 3], &values(72, 3)).unwrap(),
-        )
+    let w = Tensor::from_shape(&[4, 2, 3, 3], &values(72, 3)).unwrap();
+    let m = conv::grouped_reference_subgraph([1, 4, 5, 5], &w, &[0.0; 4], [1, 1], [1, 1, 1, 1], 2)
         .unwrap();
-    let b = m.add_const("b", tensor1(&[0f32; 4])).unwrap();
-    let op = Conv {
-        pool_spec: PoolSpec {
-            data_format: DataFormat::NCHW,
-            kernel_shape: tvec![3, 3],
-            padding: PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
-            dilations: None,
-            strides: None,
-            input_channels: 4,
-            output_channels: 4,
-        },
-        kernel_fmt: KernelFormat::OIHW,
-        group: 2,
-        q_params: None,
-    };
-    let y = m.wire_node("grouped", op, &[src, w, b]).unwrap();
-    m.select_output_outlets(&y).unwrap();
     let mut m = m.into_decluttered().unwrap();
     assert_eq!(fused_depthwise(&mut m).unwrap(), 0);
     assert_eq!(fused_conv(&mut m).unwrap(), 0);

@@ -5,9 +5,10 @@
 //! image in kernel row-major order, each with a separate multiply and add (no fused
 //! multiply-add): tract's `DepthWiseConv` does the same, so the sums are tract's bit for
 //! bit. Where all of a row's taps are inside the image (stride 1), a block of 16
-//! (AVX-512) or 8 (AVX2, NEON, SSE2) neighbouring pixels is summed at once, one lane per
-//! pixel, the accumulators in registers and each tap one unaligned load of the input
-//! row; the borders go pixel by pixel. The arithmetic is the same on every path.
+//! neighbouring pixels (AVX2 and AVX-512 hosts: two AVX2 registers, intrinsics) or 8 (the
+//! portable body: NEON, SSE2) is summed at once, one lane per pixel, the accumulators in
+//! registers and each tap one unaligned load of the input row; the borders go pixel by
+//! pixel. The arithmetic is the same on every path.
 
 use super::cpu::KernelPath;
 use super::unfold::Window;
@@ -46,7 +47,9 @@ pub fn depthwise_plane_on(
     // aarch64: Advanced SIMD is the target's baseline, so the portable body is the NEON
     // path; elsewhere it gets the baseline's lanes.
     let _ = path;
-    plane::<8>(x, weights, bias, win, out, block3::<8>)
+    plane::<8>(x, weights, bias, win, out, |x, w, k, b, kys, from| {
+        block::<8>(x, w, k, 3, b, kys, from)
+    })
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -88,30 +91,6 @@ fn valid_columns(
     (lo.min(hi), hi)
 }
 
-/// One output pixel: the bias, then the taps of the rows `kys` whose column is inside the
-/// image, in kernel order.
-#[inline(always)]
-fn pixel(
-    x: &[f32],
-    weights: &[f32],
-    bias: f32,
-    win: &Window,
-    kys: &[(usize, usize)],
-    ox: usize,
-) -> f32 {
-    let kw = win.kernel[1];
-    let (sx, px, w) = (win.stride[1], win.pad[1], win.input[1]);
-    let mut acc = bias;
-    for &(ky, iy) in kys {
-        for kx in 0..kw {
-            if let Some(ix) = (ox * sx + kx).checked_sub(px).filter(|&ix| ix < w) {
-                acc += x[iy * w + ix] * weights[ky * kw + kx];
-            }
-        }
-    }
-    acc
-}
-
 /// The plane, `L` output pixels at a time where every tap of a row is inside the image
 /// (stride 1): each lane's sum is the per-pixel one, operation for operation.
 #[inline(always)]
@@ -149,19 +128,15 @@ fn plane<const L: usize>(
         let kys = &kys[..n];
         if !lanes || kh > MAX_KERNEL_ROWS {
             for (ox, y) in row.iter_mut().enumerate() {
-                *y = if kh > MAX_KERNEL_ROWS {
-                    pixel_any(x, weights, bias, win, oy, ox)
-                } else {
-                    pixel(x, weights, bias, win, kys, ox)
-                };
+                *y = pixel(x, weights, bias, win, oy, ox);
             }
             continue;
         }
         for (ox, y) in row.iter_mut().enumerate().take(full_lo) {
-            *y = pixel(x, weights, bias, win, kys, ox);
+            *y = border(x, weights, bias, win, kys, ox);
         }
         for (ox, y) in row.iter_mut().enumerate().skip(full_hi) {
-            *y = pixel(x, weights, bias, win, kys, ox);
+            *y = border(x, weights, bias, win, kys, ox);
         }
         // Blocks of L from full_lo; the last one ends at full_hi (it may overlap the one
         // before: the same sums, the same bits).
@@ -185,39 +160,8 @@ fn plane<const L: usize>(
     }
 }
 
-/// `L` neighbouring pixels of a row whose taps are all inside the image, a kernel 3
-/// columns wide: per lane the bias, then per kernel row the three taps in order.
-#[inline(always)]
-fn block3<const L: usize>(
-    x: &[f32],
-    w: usize,
-    weights: &[f32],
-    bias: f32,
-    kys: &[(usize, usize)],
-    from: usize,
-) -> [f32; L] {
-    let mut acc = [bias; L];
-    for &(ky, iy) in kys {
-        let xr = &x[iy * w + from..];
-        let k = &weights[ky * 3..ky * 3 + 3];
-        let (Some(a), Some(b), Some(c)) = (lanes::<L>(xr, 0), lanes::<L>(xr, 1), lanes::<L>(xr, 2))
-        else {
-            continue;
-        };
-        for l in 0..L {
-            acc[l] += a[l] * k[0];
-        }
-        for l in 0..L {
-            acc[l] += b[l] * k[1];
-        }
-        for l in 0..L {
-            acc[l] += c[l] * k[2];
-        }
-    }
-    acc
-}
-
-/// [`block3`] for any kernel width.
+/// `L` neighbouring pixels of a row whose taps are all inside the image: per lane the
+/// bias, then per kernel row its taps in order.
 #[inline(always)]
 fn block<const L: usize>(
     x: &[f32],
@@ -248,7 +192,7 @@ fn block<const L: usize>(
 mod avx2 {
     use std::arch::x86_64::*;
 
-    /// [`super::block3`] for 16 lanes in two registers: each tap two unaligned loads, a
+    /// [`super::block`] of a kernel 3 columns wide, for 16 lanes in two registers: each tap two unaligned loads, a
     /// multiply and an add (no fused multiply-add: the same roundings as the other paths).
     #[target_feature(enable = "avx2")]
     pub(super) fn block3(
@@ -298,13 +242,39 @@ fn lanes<const L: usize>(xr: &[f32], at: usize) -> Option<&[f32; L]> {
     xr.get(at..at + L).and_then(|s| s.try_into().ok())
 }
 
+/// A pixel at stride 1 whose row's taps are `kys` (kernel row, input row): the bias, then
+/// per kernel row the taps whose column is inside the image, in order — [`pixel`]'s sum
+/// with the column range computed once instead of a check per tap.
+#[inline(always)]
+fn border(
+    x: &[f32],
+    weights: &[f32],
+    bias: f32,
+    win: &Window,
+    kys: &[(usize, usize)],
+    ox: usize,
+) -> f32 {
+    let (kw, px, w) = (win.kernel[1], win.pad[1], win.input[1]);
+    // Input column ox + kx − px ∈ [0, w).
+    let (lo, hi) = (px.saturating_sub(ox), kw.min((w + px).saturating_sub(ox)));
+    let mut acc = bias;
+    for &(ky, iy) in kys {
+        let (xr, kr) = (&x[iy * w..(iy + 1) * w], &weights[ky * kw..(ky + 1) * kw]);
+        for kx in lo..hi {
+            acc += xr[ox + kx - px] * kr[kx];
+        }
+    }
+    acc
+}
+
 /// Kernel rows the block loop takes (the network's are 3): taller kernels go pixel by
 /// pixel.
 const MAX_KERNEL_ROWS: usize = 16;
 
-/// One output pixel of any window: every tap checked.
+/// One output pixel (the borders, and every pixel of windows the blocks do not take): the
+/// bias, then the taps inside the image in kernel order, each checked.
 #[inline(never)]
-fn pixel_any(x: &[f32], weights: &[f32], bias: f32, win: &Window, oy: usize, ox: usize) -> f32 {
+fn pixel(x: &[f32], weights: &[f32], bias: f32, win: &Window, oy: usize, ox: usize) -> f32 {
     let [kh, kw] = win.kernel;
     let (h, w) = (win.input[0], win.input[1]);
     let mut acc = bias;

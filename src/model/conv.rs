@@ -362,13 +362,26 @@ pub fn reference_subgraph(
     stride: [usize; 2],
     pad: [usize; 4],
 ) -> TractResult<TypedModel> {
+    grouped_reference_subgraph(x, weights, bias, stride, pad, 1)
+}
+
+/// [`reference_subgraph`] with `group` groups: weights `[O, C/group, kh, kw]` (a
+/// depthwise convolution is `group` = C = O).
+pub fn grouped_reference_subgraph(
+    x: [usize; 4],
+    weights: &Tensor,
+    bias: &[f32],
+    stride: [usize; 2],
+    pad: [usize; 4],
+    group: usize,
+) -> TractResult<TypedModel> {
     use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
-    let &[o, c, kh, kw] = weights.shape() else {
+    let &[o, cg, kh, kw] = weights.shape() else {
         bail!("weights {:?} are not OIHW", weights.shape());
     };
     ensure!(
-        c == x[1] && bias.len() == o,
-        "weights {:?}, bias {}",
+        group > 0 && cg * group == x[1] && o % group == 0 && bias.len() == o,
+        "weights {:?}, bias {}, {group} groups",
         weights.shape(),
         bias.len()
     );
@@ -383,11 +396,11 @@ pub fn reference_subgraph(
             padding: PaddingSpec::Explicit(tvec![pad[0], pad[1]], tvec![pad[2], pad[3]]),
             dilations: None,
             strides: Some(tvec![stride[0], stride[1]]),
-            input_channels: c,
+            input_channels: x[1],
             output_channels: o,
         },
         kernel_fmt: KernelFormat::OIHW,
-        group: 1,
+        group,
         q_params: None,
     };
     let y = m.wire_node("conv", op, &[src, w, b])?;

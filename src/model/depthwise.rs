@@ -9,9 +9,6 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
-use tract_onnx::tract_core::ops::cnn::Conv;
-use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use crate::kernels::depthwise::depthwise_plane;
 use crate::kernels::unfold::Window;
@@ -171,35 +168,11 @@ pub fn reference_subgraph(
     stride: [usize; 2],
     pad: [usize; 4],
 ) -> TractResult<TypedModel> {
-    use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
-    let &[c, one, kh, kw] = weights.shape() else {
-        bail!("weights {:?} are not [C, 1, kh, kw]", weights.shape());
-    };
     ensure!(
-        one == 1 && c == x[1] && bias.len() == c,
-        "weights {:?}, bias {}",
+        weights.rank() == 4 && weights.shape()[1] == 1 && weights.shape()[0] == x[1],
+        "weights {:?} are not [C, 1, kh, kw] for {} channels",
         weights.shape(),
-        bias.len()
+        x[1]
     );
-    let mut m = TypedModel::default();
-    let src = m.add_source("x", f32::fact(x))?;
-    let w = m.add_const("w", weights.clone())?;
-    let b = m.add_const("b", Tensor::from_shape(&[c], bias)?)?;
-    let op = Conv {
-        pool_spec: PoolSpec {
-            data_format: DataFormat::NCHW,
-            kernel_shape: tvec![kh, kw],
-            padding: PaddingSpec::Explicit(tvec![pad[0], pad[1]], tvec![pad[2], pad[3]]),
-            dilations: None,
-            strides: Some(tvec![stride[0], stride[1]]),
-            input_channels: c,
-            output_channels: c,
-        },
-        kernel_fmt: KernelFormat::OIHW,
-        group: c,
-        q_params: None,
-    };
-    let y = m.wire_node("depthwise", op, &[src, w, b])?;
-    m.select_output_outlets(&y)?;
-    Ok(m)
+    super::conv::grouped_reference_subgraph(x, weights, bias, stride, pad, x[1])
 }
