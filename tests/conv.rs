@@ -644,10 +644,12 @@ fn deconv_pass_takes_the_heads_three_upsamplings() {
 #[test]
 fn depthwise_is_bitwise_equal_to_tract() {
     // (input, kernel, stride, pad before/after as rows, cols, rows, cols): the head's two
-    // 3×3 convolutions, a plane smaller than its kernel, strides, uneven kernels and pads.
+    // 3×3 convolutions, a 3×5 one on rows wide enough for the kernel's blocks, a plane
+    // smaller than its kernel, strides, uneven kernels and pads.
     type Case = ([usize; 4], [usize; 2], [usize; 2], [usize; 4]);
-    let cases: [Case; 6] = [
+    let cases: [Case; 7] = [
         ([6, 48, 20, 36], [3, 3], [1, 1], [1, 1, 1, 1]),
+        ([2, 3, 7, 41], [3, 5], [1, 1], [1, 2, 1, 2]),
         ([6, 32, 40, 72], [3, 3], [1, 1], [1, 1, 1, 1]),
         ([2, 3, 2, 2], [3, 3], [1, 1], [1, 1, 1, 1]),
         ([1, 5, 9, 13], [5, 3], [2, 1], [2, 1, 2, 1]),

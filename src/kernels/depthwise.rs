@@ -174,12 +174,12 @@ fn block<const L: usize>(
 ) -> [f32; L] {
     let mut acc = [bias; L];
     for &(ky, iy) in kys {
-        let xr = &x[iy * w + from..];
+        // The L lanes' inputs and the kw − 1 to their right (a slice out of range panics,
+        // which the pool reports: the caller's block bounds keep it inside).
+        let xr = &x[iy * w + from..][..L + kw - 1];
         for kx in 0..kw {
             let wk = weights[ky * kw + kx];
-            let Some(xs) = lanes::<L>(xr, kx) else {
-                continue;
-            };
+            let xs = &xr[kx..kx + L];
             for l in 0..L {
                 acc[l] += xs[l] * wk;
             }
@@ -192,8 +192,9 @@ fn block<const L: usize>(
 mod avx2 {
     use std::arch::x86_64::*;
 
-    /// [`super::block`] of a kernel 3 columns wide, for 16 lanes in two registers: each tap two unaligned loads, a
-    /// multiply and an add (no fused multiply-add: the same roundings as the other paths).
+    /// [`super::block`] of a kernel 3 columns wide, for 16 lanes in two registers: each
+    /// tap two unaligned loads, a multiply and an add (no fused multiply-add: the same
+    /// roundings as the other paths).
     #[target_feature(enable = "avx2")]
     pub(super) fn block3(
         x: &[f32],
@@ -206,14 +207,10 @@ mod avx2 {
         let b = _mm256_set1_ps(bias);
         let (mut lo, mut hi) = (b, b);
         for &(ky, iy) in kys {
-            // 18 inputs: the 16 lanes' and the two taps' to their right.
-            let (Some(xr), Some(k)) = (
-                x.get(iy * w + from..iy * w + from + 18),
-                weights.get(ky * 3..ky * 3 + 3),
-            ) else {
-                continue;
-            };
-            for (kx, &wk) in k.iter().enumerate() {
+            // 18 inputs: the 16 lanes' and the two taps' to their right (out of range
+            // panics, which the pool reports; the caller's block bounds keep it inside).
+            let xr = &x[iy * w + from..][..18];
+            for (kx, &wk) in weights[ky * 3..ky * 3 + 3].iter().enumerate() {
                 let kv = _mm256_set1_ps(wk);
                 // SAFETY: xr holds 18 floats, and kx + 8 + 8 ≤ 18.
                 let (a, c) = unsafe {
@@ -234,12 +231,6 @@ mod avx2 {
         }
         out
     }
-}
-
-/// `L` values of `xr` from `at` (always inside for the blocks' callers).
-#[inline(always)]
-fn lanes<const L: usize>(xr: &[f32], at: usize) -> Option<&[f32; L]> {
-    xr.get(at..at + L).and_then(|s| s.try_into().ok())
 }
 
 /// A pixel at stride 1 whose row's taps are `kys` (kernel row, input row): the bias, then
@@ -327,6 +318,8 @@ mod tests {
             window([5, 3], [2, 1], [2, 1], [9, 13]),
             window([3, 3], [2, 2], [0, 1], [7, 8]),
             window([1, 4], [1, 3], [0, 2], [3, 17]),
+            // Five columns wide: the generic block on rows wide enough for it.
+            window([3, 5], [1, 1], [1, 2], [6, 41]),
         ];
         for (c, win) in cases.iter().enumerate() {
             let x: Vec<f32> = (0..win.input[0] * win.input[1])
