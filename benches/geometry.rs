@@ -11,6 +11,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use nexo::anchors::{AnchorConfig, AnchorProjector, BeamFilter, PointCloud};
 use nexo::calib::{shipped_rig, Lens, LensModel};
 use nexo::erpe::{write_features, PatchGrid, FOURIER_DIM};
+use nexo::kernels::cpu::thread_cpu_ns;
 use nexo::synth::{Synth, SynthConfig};
 
 fn benches(c: &mut Criterion) {
@@ -108,6 +109,9 @@ fn benches(c: &mut Criterion) {
         let mut pl = AnchorProjector::new(lens_rig, 288, 160, AnchorConfig::default()).unwrap();
         let mut pp = AnchorProjector::new(pinhole_rig, 288, 160, AnchorConfig::default()).unwrap();
         let (mut lens_t, mut pin_t) = (Duration::ZERO, Duration::ZERO);
+        // The thread's CPU time too: on a shared host a call the scheduler preempts counts
+        // its wait in wall time, not in CPU time.
+        let (mut lens_cpu, mut pin_cpu) = (0u64, 0u64);
         let seen = (
             pl.project(cloud, BeamFilter::All).stats.in_view,
             pp.project(cloud, BeamFilter::All).stats.in_view,
@@ -116,12 +120,14 @@ fn benches(c: &mut Criterion) {
             b.iter_custom(|iters| {
                 let mut t = Duration::ZERO;
                 for _ in 0..iters {
-                    let t0 = Instant::now();
+                    let (t0, c0) = (Instant::now(), thread_cpu_ns());
                     black_box(pl.project(cloud, BeamFilter::All).stats.selected);
-                    let t1 = Instant::now();
+                    let (t1, c1) = (Instant::now(), thread_cpu_ns());
                     black_box(pp.project(cloud, BeamFilter::All).stats.selected);
                     t += t1 - t0;
                     pin_t += t1.elapsed();
+                    lens_cpu += c1 - c0;
+                    pin_cpu += thread_cpu_ns() - c1;
                 }
                 lens_t += t;
                 t
@@ -129,9 +135,10 @@ fn benches(c: &mut Criterion) {
         });
         if pin_t > Duration::ZERO {
             eprintln!(
-                "anchors {name}: {:.2}x its pinhole cost (alternating calls, {} and {} in \
-                 all; {} and {} point-camera pairs in view)",
+                "anchors {name}: {:.2}x its pinhole cost, {:.2}x in thread CPU time \
+                 (alternating calls, {} and {} in all; {} and {} point-camera pairs in view)",
                 lens_t.as_secs_f64() / pin_t.as_secs_f64(),
+                lens_cpu as f64 / pin_cpu.max(1) as f64,
                 fmt_ms(lens_t),
                 fmt_ms(pin_t),
                 seen.0,

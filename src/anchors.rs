@@ -312,6 +312,21 @@ impl CellGrid {
     }
 }
 
+/// Bit j set where `oks[j]` is 1 (at most 64 flags, each 0 or 1): eight at a time, the
+/// bytes of a `u64` gathered into its top byte by one multiplication — the term of byte k
+/// lands on bit 56 + k, and no two terms share a bit, so nothing carries.
+#[inline(always)]
+fn candidate_mask(oks: &[u8]) -> u64 {
+    let mut mask = 0u64;
+    for (b, eight) in oks.chunks(8).enumerate() {
+        let mut bytes = [0u8; 8];
+        bytes[..eight.len()].copy_from_slice(eight);
+        let bits = u64::from_le_bytes(bytes).wrapping_mul(0x0102_0408_1020_4080) >> 56;
+        mask |= bits << (8 * b);
+    }
+    mask
+}
+
 /// Anchors of every camera of one frame, in fixed-capacity storage.
 pub struct AnchorSet {
     pub cameras: HVec<HVec<Anchor, MAX_ANCHORS>, MAX_CAMERAS>,
@@ -489,7 +504,6 @@ impl AnchorProjector {
         // order, so the selection is the point-by-point one.
         let mut block = PointBlock::default();
         let mut projected = Projected::default();
-        let mut hits = [0u8; BLOCK];
         let mut i = 0;
         while i < cloud.len() {
             block.len = 0;
@@ -517,17 +531,17 @@ impl AnchorProjector {
                 .filter(|(_, p)| **p)
             {
                 project_block(self.path, cam, &block, &mut projected);
-                // The candidates' indices first (no branch per point), then their offers.
-                let mut m = 0;
-                for (j, &ok) in projected.ok[..block.len].iter().enumerate() {
-                    hits[m] = j as u8;
-                    m += ok as usize;
-                }
-                stats.in_view += m as u32;
-                for &j in &hits[..m] {
-                    let j = j as usize;
-                    let c = projected.cell[j] as usize;
-                    grid.offer_cell(c, projected.u[j], projected.v[j], projected.depth[j]);
+                // The candidates as bits of 64-point words, then their offers in point
+                // order, one per set bit: the work follows the candidates, not the block.
+                for (w, oks) in projected.ok[..block.len].chunks(64).enumerate() {
+                    let mut mask = candidate_mask(oks);
+                    stats.in_view += mask.count_ones();
+                    while mask != 0 {
+                        let j = w * 64 + mask.trailing_zeros() as usize;
+                        mask &= mask - 1;
+                        let c = projected.cell[j] as usize;
+                        grid.offer_cell(c, projected.u[j], projected.v[j], projected.depth[j]);
+                    }
                 }
             }
         }

@@ -475,35 +475,78 @@ impl LensF32 {
     }
 
     /// [`LensF32::project`] for the equidistant fisheye, without a branch (see
-    /// [`LensF32::radial_lane`]).
+    /// [`LensF32::radial_lane`]): [`LensF32::equidistant_angle`] then
+    /// [`LensF32::equidistant_image`].
     #[inline(always)]
     pub fn equidistant_lane(&self, x: f32, y: f32, z: f32) -> (f32, f32, bool) {
-        let k = &self.k;
-        let r2 = x * x + y * y;
-        // θ < limit ⇔ the ray's angle from +z is below it: compared through cosines.
-        let n2 = r2 + z * z;
-        let c = self.limit_cos;
-        let ok = if c >= 0.0 {
-            !(z <= 0.0 || z * z < c * c * n2)
+        let (t, inv_r) = self.equidistant_angle(x, y, z);
+        let (xd, yd) = self.equidistant_image(x, y, t, inv_r);
+        (xd, yd, self.equidistant_domain(x, y, z))
+    }
+
+    /// Whether the ray's angle θ from the optical axis is inside the lens's domain: θ < limit
+    /// compared through cosines (no square root, no arctangent).
+    #[inline(always)]
+    pub fn equidistant_domain(&self, x: f32, y: f32, z: f32) -> bool {
+        if self.beyond_hemisphere() {
+            self.equidistant_domain_in::<true>(x, y, z)
         } else {
+            self.equidistant_domain_in::<false>(x, y, z)
+        }
+    }
+
+    /// Whether the domain reaches past 90° from the axis (an equidistant lens wider than
+    /// 180°).
+    pub fn beyond_hemisphere(&self) -> bool {
+        self.limit_cos < 0.0
+    }
+
+    /// [`LensF32::equidistant_domain`] with [`LensF32::beyond_hemisphere`] given (`WIDE`),
+    /// so that a loop over points has no select between the two tests.
+    #[inline(always)]
+    pub fn equidistant_domain_in<const WIDE: bool>(&self, x: f32, y: f32, z: f32) -> bool {
+        let n2 = (x * x + y * y) + z * z;
+        let c = self.limit_cos;
+        if WIDE {
             !(z < 0.0 && z * z > c * c * n2)
-        };
-        let rxy = r2.sqrt();
+        } else {
+            !(z <= 0.0 || z * z < c * c * n2)
+        }
+    }
+
+    /// The first half of [`LensF32::equidistant_lane`]: the ray's angle θ from the optical
+    /// axis and 1/√(x² + y²). In parts so that the anchor kernel can run them as passes over
+    /// a block (`kernels::lens_project`): the whole chain in one loop is too long for the
+    /// core to overlap iterations.
+    #[inline(always)]
+    pub fn equidistant_angle(&self, x: f32, y: f32, z: f32) -> (f32, f32) {
+        let rxy = (x * x + y * y).sqrt();
         // One division for the two quotients the formula needs, min/max of (rxy, |z|) for
         // the angle and 1/rxy for the scale (the divider is what the anchor stage waits on
         // with fisheyes): a few ulps, far below the angle polynomial's 2e-6 rad.
         let (near_axis, num, den) = octant(rxy, z);
         let inv = 1.0 / (den * rxy);
         let t = angle_from_quotient(num * rxy * inv, near_axis, z);
+        (t, den * inv)
+    }
+
+    /// The second half of [`LensF32::equidistant_lane`]: θ_d = θ(1 + k1θ² + … + k4θ⁸) along
+    /// the ray's direction in the image plane.
+    #[inline(always)]
+    pub fn equidistant_image(&self, x: f32, y: f32, t: f32, inv_r: f32) -> (f32, f32) {
+        let k = &self.k;
         let t2 = t * t;
-        let td = t * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))));
-        let s = td * (den * inv);
-        // On the axis (rxy = 0) the image point is the centre (s would be 0/0).
-        let on_axis = rxy == 0.0;
+        // Estrin's scheme rather than Horner's: three dependent multiply-adds instead of
+        // five on the path every LiDAR point takes through every fisheye.
+        let t4 = t2 * t2;
+        let td = t * ((1.0 + k[0] * t2) + t4 * ((k[1] + k[2] * t2) + t4 * k[3]));
+        let s = td * inv_r;
+        // On the axis (x = y = 0) the image point is the centre (s would be 0/0). The same
+        // sum as the first half's, so the same zero (DAZ or not).
+        let on_axis = x * x + y * y == 0.0;
         (
             if on_axis { 0.0 } else { x * s },
             if on_axis { 0.0 } else { y * s },
-            ok,
         )
     }
 }
@@ -539,11 +582,14 @@ fn octant(r: f32, z: f32) -> (bool, f32, f32) {
 fn angle_from_quotient(q: f32, near_axis: bool, z: f32) -> f32 {
     use std::f32::consts::{FRAC_PI_2, PI};
     let q2 = q * q;
+    // Estrin's scheme (pairs in q², then q⁴ and q⁸): a chain of four multiply-adds where
+    // Horner's has six, on the path that the anchor stage's latency follows.
+    let q4 = q2 * q2;
+    let q8 = q4 * q4;
     let a = q
-        * (0.999_977_3
-            + q2 * (-0.332_623_5
-                + q2 * (0.193_543_5
-                    + q2 * (-0.116_432_9 + q2 * (0.052_653_3 + q2 * -0.011_721_2)))));
+        * ((0.999_977_3 + q2 * -0.332_623_5)
+            + q4 * (0.193_543_5 + q2 * -0.116_432_9)
+            + q8 * (0.052_653_3 + q2 * -0.011_721_2));
     // a = atan(min/max) ∈ [0, π/4]; unfold to the angle of (z, r) from +z.
     let a = if near_axis { a } else { FRAC_PI_2 - a };
     if z >= 0.0 {

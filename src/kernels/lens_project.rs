@@ -74,7 +74,13 @@ pub struct Projected {
     pub v: [f32; BLOCK],
     pub depth: [f32; BLOCK],
     pub cell: [u32; BLOCK],
-    pub ok: [bool; BLOCK],
+    /// 1 where a candidate, else 0 (bytes, so that the caller reads eight flags at once).
+    pub ok: [u8; BLOCK],
+    /// Scratch: the points' z in the camera frame, and a two-pass lens's values between
+    /// its passes.
+    pub cam_z: [f32; BLOCK],
+    pub first_a: [f32; BLOCK],
+    pub first_b: [f32; BLOCK],
 }
 
 impl Default for Projected {
@@ -84,7 +90,10 @@ impl Default for Projected {
             v: [0.0; BLOCK],
             depth: [0.0; BLOCK],
             cell: [0; BLOCK],
-            ok: [false; BLOCK],
+            ok: [0; BLOCK],
+            cam_z: [0.0; BLOCK],
+            first_a: [0.0; BLOCK],
+            first_b: [0.0; BLOCK],
         }
     }
 }
@@ -133,8 +142,8 @@ fn project_avx2(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
 #[inline(always)]
 fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
     match (cam.lens, cam.range) {
-        (None, false) => body::<false>(cam, pts, out, pinhole(cam)),
-        (None, true) => body::<true>(cam, pts, out, pinhole(cam)),
+        (None, false) => body::<false, false>(cam, pts, out, pinhole(cam), no_second_half),
+        (None, true) => body::<true, false>(cam, pts, out, pinhole(cam), no_second_half),
         (Some(l), range) => {
             let (fx, fy) = (cam.fx, cam.fy);
             // The view cone: cos² compared with z²/‖p‖² (no square root).
@@ -150,9 +159,9 @@ fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
                         (fx * xd, fy * yd, ok && in_cone(x, y, z))
                     };
                     if range {
-                        body::<true>(cam, pts, out, f)
+                        body::<true, false>(cam, pts, out, f, no_second_half)
                     } else {
-                        body::<false>(cam, pts, out, f)
+                        body::<false, false>(cam, pts, out, f, no_second_half)
                     }
                 }};
             }
@@ -160,10 +169,44 @@ fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
                 LensModel::Pinhole => lens!(|x: f32, y: f32, z: f32| (x / z, y / z, z > 0.0)),
                 LensModel::PlumbBob => lens!(|x, y, z| l.radial_lane::<false>(x, y, z)),
                 LensModel::RationalPolynomial => lens!(|x, y, z| l.radial_lane::<true>(x, y, z)),
-                LensModel::Equidistant => lens!(|x, y, z| l.equidistant_lane(x, y, z)),
+                LensModel::Equidistant => {
+                    // Two passes: the angle, then the image point (see `body`), with the
+                    // domain's and the cone's tests chosen here rather than per lane.
+                    let first = move |x: f32, y: f32, z: f32| {
+                        let (t, inv_r) = l.equidistant_angle(x, y, z);
+                        (t, inv_r, true)
+                    };
+                    macro_rules! fisheye {
+                        ($wide:literal, $cone:literal) => {{
+                            let second = move |x: f32, y: f32, z: f32, t: f32, inv_r: f32| {
+                                let (xd, yd) = l.equidistant_image(x, y, t, inv_r);
+                                let ok = l.equidistant_domain_in::<$wide>(x, y, z)
+                                    && (!$cone || in_cone(x, y, z));
+                                (fx * xd, fy * yd, ok)
+                            };
+                            if range {
+                                body::<true, true>(cam, pts, out, first, second)
+                            } else {
+                                body::<false, true>(cam, pts, out, first, second)
+                            }
+                        }};
+                    }
+                    match (l.beyond_hemisphere(), cone) {
+                        (true, false) => fisheye!(true, false),
+                        (true, true) => fisheye!(true, true),
+                        (false, false) => fisheye!(false, false),
+                        (false, true) => fisheye!(false, true),
+                    }
+                }
             }
         }
     }
+}
+
+/// The second lens pass of a lens whose formula runs in one.
+#[inline(always)]
+fn no_second_half(_: f32, _: f32, _: f32, a: f32, b: f32) -> (f32, f32, bool) {
+    (a, b, true)
 }
 
 /// A pinhole's image-plane offsets `(fx·x/z, fy·y/z)` in front of the camera (z above
@@ -175,13 +218,23 @@ fn pinhole(cam: &CameraProjection) -> impl Fn(f32, f32, f32) -> (f32, f32, bool)
 }
 
 /// The block loop: `lane(x, y, z)` gives the offsets from the principal point in pixels
-/// and whether the lens images the point.
+/// and whether the lens images the point; with `SPLIT`, `lane` gives two intermediate
+/// values `a`, `b` instead (its flag unused) and `second(x, y, z, a, b)` the offsets and
+/// the flag.
+///
+/// Passes over the block rather than one loop: the fisheye's chain per lane (square root,
+/// division, two polynomials, the divisions by the image size) is ~200 cycles of latency,
+/// and one loop of it, its constants spilled, kept only about two vectors in flight. Each
+/// pass is short enough for the core to overlap many iterations, and its values go through
+/// the output arrays in L1. The operations and their order per lane are those of one
+/// loop, so the bits are too.
 #[inline(always)]
-fn body<const RANGE: bool>(
+fn body<const RANGE: bool, const SPLIT: bool>(
     cam: &CameraProjection,
     pts: &PointBlock,
     out: &mut Projected,
     lane: impl Fn(f32, f32, f32) -> (f32, f32, bool),
+    second: impl Fn(f32, f32, f32, f32, f32) -> (f32, f32, bool),
 ) {
     let n = pts.len.min(BLOCK);
     let (r, t) = (&cam.r, &cam.t);
@@ -190,29 +243,69 @@ fn body<const RANGE: bool>(
     let (xs, ys, zs) = (&pts.x[..n], &pts.y[..n], &pts.z[..n]);
     let (gx, gy) = (cam.cells_x.max(1), cam.cells_y.max(1));
     let (gxf, gyf) = (gx as f32, gy as f32);
-    let (us, vs, ds, cells, oks) = (
-        &mut out.u[..n],
-        &mut out.v[..n],
-        &mut out.depth[..n],
-        &mut out.cell[..n],
-        &mut out.ok[..n],
+    let Projected {
+        u,
+        v,
+        depth,
+        cell,
+        ok,
+        cam_z,
+        first_a,
+        first_b,
+    } = out;
+    let (us, vs, ds, cells, oks, czs) = (
+        &mut u[..n],
+        &mut v[..n],
+        &mut depth[..n],
+        &mut cell[..n],
+        &mut ok[..n],
+        &mut cam_z[..n],
     );
+    // Pass 1: into the camera frame (x, y in `u`, `v` until the lens pass) and the depth.
     for i in 0..n {
         let (dx, dy, dz) = (xs[i] - t[0], ys[i] - t[1], zs[i] - t[2]);
         let pz = r[2][0] * dx + r[2][1] * dy + r[2][2] * dz;
         let px = r[0][0] * dx + r[0][1] * dy + r[0][2] * dz;
         let py = r[1][0] * dx + r[1][1] * dy + r[1][2] * dz;
-        let d = if RANGE {
+        ds[i] = if RANGE {
             (px * px + py * py + pz * pz).sqrt()
         } else {
             pz
         };
-        let (ox, oy, imaged) = lane(px, py, pz);
-        let un = (ox + cam.cx + 0.5) / w;
-        let vn = (oy + cam.cy + 0.5) / h;
+        us[i] = px;
+        vs[i] = py;
+        czs[i] = pz;
+    }
+    if SPLIT {
+        // Pass 2: the lens's first half, then its second (offsets in `u`, `v`).
+        let (fa, fb) = (&mut first_a[..n], &mut first_b[..n]);
+        for i in 0..n {
+            let (a, b, _) = lane(us[i], vs[i], czs[i]);
+            fa[i] = a;
+            fb[i] = b;
+        }
+        for i in 0..n {
+            let (ox, oy, imaged) = second(us[i], vs[i], czs[i], fa[i], fb[i]);
+            us[i] = ox;
+            vs[i] = oy;
+            oks[i] = imaged as u8;
+        }
+    } else {
+        // Pass 2: the lens (offsets from the principal point in `u`, `v`).
+        for i in 0..n {
+            let (ox, oy, imaged) = lane(us[i], vs[i], czs[i]);
+            us[i] = ox;
+            vs[i] = oy;
+            oks[i] = imaged as u8;
+        }
+    }
+    // Pass 3: normalized coordinates, the selection cell and whether it is a candidate.
+    for i in 0..n {
+        let un = (us[i] + cam.cx + 0.5) / w;
+        let vn = (vs[i] + cam.cy + 0.5) / h;
         us[i] = un;
         vs[i] = vn;
-        ds[i] = d;
+        let d = ds[i];
         // The cell of (u, v) ∈ [0, 1)², clamped in floats (max/min return the number where
         // the other is NaN) so that every lane's conversion is in range: a checked or
         // saturating conversion is one scalar instruction sequence per lane on x86.
@@ -228,7 +321,9 @@ fn body<const RANGE: bool>(
         };
         cells[i] = cy * gx + cx;
         // Non-short-circuit `&` between the conditions: every lane evaluates all of them.
-        oks[i] =
-            !(d <= zmin || d > zmax) & imaged & (0.0..1.0).contains(&un) & (0.0..1.0).contains(&vn);
+        oks[i] = (!(d <= zmin || d > zmax)
+            & (oks[i] != 0)
+            & (0.0..1.0).contains(&un)
+            & (0.0..1.0).contains(&vn)) as u8;
     }
 }
