@@ -404,6 +404,14 @@ fn every_kernel_path_gives_the_point_by_point_anchors_bit_for_bit() {
             .chunks_exact(5)
             .flat_map(|p| [p[0] * 0.05, p[1] * 0.05, p[2] * 2.0 - 4.0, p[3], p[4]]),
     );
+    // And points in azimuth order, as a LiDAR gives them: whole runs of a block fall outside
+    // a lens's domain, which the kernel skips.
+    let mut sorted: Vec<[f32; 5]> = random_cloud(8_003, 13)
+        .chunks_exact(5)
+        .map(|p| [p[0], p[1], p[2], p[3], p[4]])
+        .collect();
+    sorted.sort_by(|a, b| a[1].atan2(a[0]).total_cmp(&b[1].atan2(b[0])));
+    cloud.extend(sorted.iter().flatten());
     let paths: Vec<KernelPath> = KernelPath::all()
         .into_iter()
         .filter(|p| p.supported())

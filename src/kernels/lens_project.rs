@@ -12,6 +12,9 @@ use crate::calib::{LensF32, LensModel};
 
 /// Points per block.
 pub(crate) const BLOCK: usize = 256;
+/// Points per run that a split lens's passes skip when none of them is in its domain (two
+/// AVX2 vectors, one AVX-512 vector, four NEON vectors).
+const CHUNK: usize = 16;
 // Indices within a block fit a byte (the caller compacts candidates into `u8`s).
 const _: () = assert!(BLOCK <= 256);
 
@@ -142,8 +145,10 @@ fn project_avx2(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
 #[inline(always)]
 fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
     match (cam.lens, cam.range) {
-        (None, false) => body::<false, false>(cam, pts, out, pinhole(cam), no_second_half),
-        (None, true) => body::<true, false>(cam, pts, out, pinhole(cam), no_second_half),
+        (None, false) => {
+            body::<false, false>(cam, pts, out, pinhole(cam), no_second_half, no_domain)
+        }
+        (None, true) => body::<true, false>(cam, pts, out, pinhole(cam), no_second_half, no_domain),
         (Some(l), range) => {
             let (fx, fy) = (cam.fx, cam.fy);
             // The view cone: cos² compared with z²/‖p‖² (no square root).
@@ -159,9 +164,9 @@ fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
                         (fx * xd, fy * yd, ok && in_cone(x, y, z))
                     };
                     if range {
-                        body::<true, false>(cam, pts, out, f, no_second_half)
+                        body::<true, false>(cam, pts, out, f, no_second_half, no_domain)
                     } else {
-                        body::<false, false>(cam, pts, out, f, no_second_half)
+                        body::<false, false>(cam, pts, out, f, no_second_half, no_domain)
                     }
                 }};
             }
@@ -178,16 +183,18 @@ fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
                     };
                     macro_rules! fisheye {
                         ($wide:literal, $cone:literal) => {{
-                            let second = move |x: f32, y: f32, z: f32, t: f32, inv_r: f32| {
+                            let domain = move |x: f32, y: f32, z: f32| {
+                                l.equidistant_domain_in::<$wide>(x, y, z)
+                                    && (!$cone || in_cone(x, y, z))
+                            };
+                            let second = move |x: f32, y: f32, t: f32, inv_r: f32| {
                                 let (xd, yd) = l.equidistant_image(x, y, t, inv_r);
-                                let ok = l.equidistant_domain_in::<$wide>(x, y, z)
-                                    && (!$cone || in_cone(x, y, z));
-                                (fx * xd, fy * yd, ok)
+                                (fx * xd, fy * yd)
                             };
                             if range {
-                                body::<true, true>(cam, pts, out, first, second)
+                                body::<true, true>(cam, pts, out, first, second, domain)
                             } else {
-                                body::<false, true>(cam, pts, out, first, second)
+                                body::<false, true>(cam, pts, out, first, second, domain)
                             }
                         }};
                     }
@@ -203,10 +210,16 @@ fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
     }
 }
 
-/// The second lens pass of a lens whose formula runs in one.
+/// The second lens pass of a lens whose formula runs in one (unused).
 #[inline(always)]
-fn no_second_half(_: f32, _: f32, _: f32, a: f32, b: f32) -> (f32, f32, bool) {
-    (a, b, true)
+fn no_second_half(_: f32, _: f32, a: f32, b: f32) -> (f32, f32) {
+    (a, b)
+}
+
+/// The domain test of a lens whose formula runs in one pass (unused: its lane says).
+#[inline(always)]
+fn no_domain(_: f32, _: f32, _: f32) -> bool {
+    true
 }
 
 /// A pinhole's image-plane offsets `(fx·x/z, fy·y/z)` in front of the camera (z above
@@ -218,9 +231,9 @@ fn pinhole(cam: &CameraProjection) -> impl Fn(f32, f32, f32) -> (f32, f32, bool)
 }
 
 /// The block loop: `lane(x, y, z)` gives the offsets from the principal point in pixels
-/// and whether the lens images the point; with `SPLIT`, `lane` gives two intermediate
-/// values `a`, `b` instead (its flag unused) and `second(x, y, z, a, b)` the offsets and
-/// the flag.
+/// and whether the lens images the point. With `SPLIT` (a lens in two passes), `domain(x,
+/// y, z)` says whether the lens images the point, `lane` gives two intermediate values
+/// `a`, `b` (its flag unused), and `second(x, y, a, b)` the offsets.
 ///
 /// Passes over the block rather than one loop: the fisheye's chain per lane (square root,
 /// division, two polynomials, the divisions by the image size) is ~200 cycles of latency,
@@ -228,13 +241,19 @@ fn pinhole(cam: &CameraProjection) -> impl Fn(f32, f32, f32) -> (f32, f32, bool)
 /// pass is short enough for the core to overlap many iterations, and its values go through
 /// the output arrays in L1. The operations and their order per lane are those of one
 /// loop, so the bits are too.
+///
+/// A split lens's passes skip each run of [`CHUNK`] points of which none is in its domain
+/// and depth range (a fisheye's rays behind it, about half of a sweep for a 195° lens:
+/// LiDAR points come in firing order, so neighbours share a direction). The skipped points'
+/// offsets are left as they are; they are no candidates whatever pass 3 computes from them.
 #[inline(always)]
 fn body<const RANGE: bool, const SPLIT: bool>(
     cam: &CameraProjection,
     pts: &PointBlock,
     out: &mut Projected,
     lane: impl Fn(f32, f32, f32) -> (f32, f32, bool),
-    second: impl Fn(f32, f32, f32, f32, f32) -> (f32, f32, bool),
+    second: impl Fn(f32, f32, f32, f32) -> (f32, f32),
+    domain: impl Fn(f32, f32, f32) -> bool,
 ) {
     let n = pts.len.min(BLOCK);
     let (r, t) = (&cam.r, &cam.t);
@@ -261,34 +280,45 @@ fn body<const RANGE: bool, const SPLIT: bool>(
         &mut ok[..n],
         &mut cam_z[..n],
     );
-    // Pass 1: into the camera frame (x, y in `u`, `v` until the lens pass) and the depth.
+    // Pass 1: into the camera frame (x, y in `u`, `v` until the lens pass) and the depth;
+    // for a split lens, whether the point is in its domain and depth range.
     for i in 0..n {
         let (dx, dy, dz) = (xs[i] - t[0], ys[i] - t[1], zs[i] - t[2]);
         let pz = r[2][0] * dx + r[2][1] * dy + r[2][2] * dz;
         let px = r[0][0] * dx + r[0][1] * dy + r[0][2] * dz;
         let py = r[1][0] * dx + r[1][1] * dy + r[1][2] * dz;
-        ds[i] = if RANGE {
+        let d = if RANGE {
             (px * px + py * py + pz * pz).sqrt()
         } else {
             pz
         };
+        ds[i] = d;
         us[i] = px;
         vs[i] = py;
         czs[i] = pz;
+        if SPLIT {
+            oks[i] = (!(d <= zmin || d > zmax) & domain(px, py, pz)) as u8;
+        }
     }
     if SPLIT {
-        // Pass 2: the lens's first half, then its second (offsets in `u`, `v`).
+        // Pass 2: per run of points with one in the domain, the lens's first half, then its
+        // second (offsets in `u`, `v`). Runs of a constant length, so that each loop is
+        // whole vectors.
         let (fa, fb) = (&mut first_a[..n], &mut first_b[..n]);
-        for i in 0..n {
-            let (a, b, _) = lane(us[i], vs[i], czs[i]);
-            fa[i] = a;
-            fb[i] = b;
-        }
-        for i in 0..n {
-            let (ox, oy, imaged) = second(us[i], vs[i], czs[i], fa[i], fb[i]);
-            us[i] = ox;
-            vs[i] = oy;
-            oks[i] = imaged as u8;
+        let runs = n / CHUNK;
+        for c in 0..runs + 1 {
+            let (lo, hi) = (c * CHUNK, ((c + 1) * CHUNK).min(n));
+            if no_flag(&oks[lo..hi]) {
+                continue;
+            }
+            let (u, v, z) = (&mut us[lo..hi], &mut vs[lo..hi], &czs[lo..hi]);
+            let (a, b) = (&mut fa[lo..hi], &mut fb[lo..hi]);
+            for i in 0..hi - lo {
+                (a[i], b[i], _) = lane(u[i], v[i], z[i]);
+            }
+            for i in 0..hi - lo {
+                (u[i], v[i]) = second(u[i], v[i], a[i], b[i]);
+            }
         }
     } else {
         // Pass 2: the lens (offsets from the principal point in `u`, `v`).
@@ -326,4 +356,11 @@ fn body<const RANGE: bool, const SPLIT: bool>(
             & (0.0..1.0).contains(&un)
             & (0.0..1.0).contains(&vn)) as u8;
     }
+}
+
+/// Whether a whole run of [`CHUNK`] flags is zero, read as one integer; a partial run (a
+/// block's last) counts as flagged and runs.
+#[inline(always)]
+fn no_flag(flags: &[u8]) -> bool {
+    <[u8; CHUNK]>::try_from(flags).is_ok_and(|f| u128::from_le_bytes(f) == 0)
 }
