@@ -1,9 +1,10 @@
 //! LiDAR points into one camera, a block at a time: the per-frame half of anchor
-//! extraction (every point of the sweep against every camera). The body has no early exit:
-//! every lane transforms its point, applies the camera's lens and computes whether the
-//! result is an anchor candidate (depth range, the lens's domain, inside the image), so
-//! the compiler maps the loop to the path's lanes (16 with AVX-512, 8 with AVX2, 4 with
-//! NEON or SSE2) instead of branching per point and camera. The arithmetic is the scalar
+//! extraction (every point of the sweep against every camera). The passes have no early
+//! exit per point: every lane transforms its point, applies the camera's lens and computes
+//! whether the result is an anchor candidate (depth range, the lens's domain, inside the
+//! image), so the compiler maps each loop to the path's lanes (16 with AVX-512, 8 with
+//! AVX2, 4 with NEON or SSE2) instead of branching per point and camera; a two-pass lens
+//! skips whole runs of points outside its domain (`body`). The arithmetic is the scalar
 //! formulas' operation for operation (no contraction; IEEE division and square root), so
 //! every path gives the same bits — tested in `tests/anchors.rs`.
 
