@@ -536,8 +536,8 @@ impl LensF32 {
     pub fn equidistant_image(&self, x: f32, y: f32, t: f32, inv_r: f32) -> (f32, f32) {
         let k = &self.k;
         let t2 = t * t;
-        // Estrin's scheme rather than Horner's: three dependent multiply-adds instead of
-        // five on the path every LiDAR point takes through every fisheye.
+        // Estrin's scheme rather than Horner's: five dependent operations after t² instead
+        // of eight, on the path every LiDAR point takes through every fisheye.
         let t4 = t2 * t2;
         let td = t * ((1.0 + k[0] * t2) + t4 * ((k[1] + k[2] * t2) + t4 * k[3]));
         let s = td * inv_r;
@@ -582,8 +582,8 @@ fn octant(r: f32, z: f32) -> (bool, f32, f32) {
 fn angle_from_quotient(q: f32, near_axis: bool, z: f32) -> f32 {
     use std::f32::consts::{FRAC_PI_2, PI};
     let q2 = q * q;
-    // Estrin's scheme (pairs in q², then q⁴ and q⁸): a chain of four multiply-adds where
-    // Horner's has six, on the path that the anchor stage's latency follows.
+    // Estrin's scheme (pairs in q², then q⁴ and q⁸): four dependent operations after q²
+    // where Horner's has ten, on the path that the anchor stage's latency follows.
     let q4 = q2 * q2;
     let q8 = q4 * q4;
     let a = q

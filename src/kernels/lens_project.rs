@@ -155,9 +155,9 @@ fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
             // The view cone: cos² compared with z²/‖p‖² (no square root).
             let cone = cam.view_cos > 0.0;
             let vc2 = cam.view_cos * cam.view_cos;
-            let in_cone = move |x: f32, y: f32, z: f32| {
-                !cone || !(z <= 0.0 || z * z < vc2 * (x * x + y * y + z * z))
-            };
+            let cone_test =
+                move |x: f32, y: f32, z: f32| !(z <= 0.0 || z * z < vc2 * (x * x + y * y + z * z));
+            let in_cone = move |x: f32, y: f32, z: f32| !cone || cone_test(x, y, z);
             macro_rules! lens {
                 ($lane:expr) => {{
                     let f = move |x: f32, y: f32, z: f32| {
@@ -186,7 +186,7 @@ fn by_camera(cam: &CameraProjection, pts: &PointBlock, out: &mut Projected) {
                         ($wide:literal, $cone:literal) => {{
                             let domain = move |x: f32, y: f32, z: f32| {
                                 l.equidistant_domain_in::<$wide>(x, y, z)
-                                    && (!$cone || in_cone(x, y, z))
+                                    && (!$cone || cone_test(x, y, z))
                             };
                             let second = move |x: f32, y: f32, t: f32, inv_r: f32| {
                                 let (xd, yd) = l.equidistant_image(x, y, t, inv_r);
@@ -237,7 +237,8 @@ fn pinhole(cam: &CameraProjection) -> impl Fn(f32, f32, f32) -> (f32, f32, bool)
 /// `a`, `b` (its flag unused), and `second(x, y, a, b)` the offsets.
 ///
 /// Passes over the block rather than one loop: the fisheye's chain per lane (square root,
-/// division, two polynomials, the divisions by the image size) is ~200 cycles of latency,
+/// division, two polynomials, the divisions by the image size) is ~200 cycles of latency
+/// (estimated for Zen 3; measured there, not on AVX-512 or NEON hosts),
 /// and one loop of it, its constants spilled, kept only about two vectors in flight. Each
 /// pass is short enough for the core to overlap many iterations, and its values go through
 /// the output arrays in L1. The operations and their order per lane are those of one
