@@ -426,8 +426,13 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
         }
         let rss = rss_kib(pid);
         let shm = shm_usage();
-        // The first publisher is the warm-up: the baseline is what is resident after it.
-        warm.get_or_insert((rss, shm));
+        // The first two publishers are the warm-up: the baseline is what is resident after
+        // the second. Whether the sidecar has one more small iceoryx2 file (a few hundred
+        // bytes) after its first reconnection varies from run to run; from the second
+        // publisher on the count is steady, so only growth after it is a leak.
+        if segments.len() < 2 {
+            warm = Some((rss, shm));
+        }
         segments.push(
             json!({"frames": c.sent, "rss_kib": rss.total, "rss_anon_kib": rss.anon,
             "rss_shmem_kib": rss.shmem, "shm_files": shm.0, "shm_bytes": shm.1, "killed": killed}),
