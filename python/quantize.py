@@ -12,6 +12,11 @@ convolutions and everything else stay f32. The small anchor-encoding Linears of 
 (φ_pos, φ_dep: log-depth features, where int8 steps would cost ~4 % depth resolution)
 stay f32 too.
 
+Weights are symmetric per output column at `--weight-bits` (7 by default: |w| ≤ 63). Seven
+bits let AVX2 hosts without VNNI take the activations as u8 (q + 128) against the weights in
+`vpmaddubsw`, whose i16 pair sums hold 255·63·2 but not 255·127·2; VNNI and aarch64 `sdot`
+run either. `--weight-bits 8` (|w| ≤ 127) is the previous form, slower on AVX2.
+
 sx = max |x| over the calibration frames (or a percentile with --percentile), measured with
 onnxruntime on the f32 model with those tensors exposed as extra outputs.
 Writes models/nexo-small-int8.onnx with the same inputs/outputs/metadata (nexo.precision=int8).
@@ -73,7 +78,7 @@ def calibrate(f32_path, mlp_path, names, frames, percentile=None):
     return {nm: max(v) for nm, v in stats.items()}
 
 
-def quantize(f32_path, mlp_path, out_path, frames, percentile=None):
+def quantize(f32_path, mlp_path, out_path, frames, percentile=None, weight_bits=7):
     model = onnx.load(str(f32_path))
     mms = weight_matmuls(model)
     amax = calibrate(f32_path, mlp_path, sorted({n.input[0] for n, _ in mms}), frames, percentile)
@@ -83,8 +88,9 @@ def quantize(f32_path, mlp_path, out_path, frames, percentile=None):
     replaced = {}
     for k, (n, w) in enumerate(mms):
         sx = max(amax[n.input[0]], 1e-8) / 127.0
-        sw = np.maximum(np.abs(w).max(axis=0), 1e-12) / 127.0  # per output column
-        wq = np.clip(np.round(w / sw[None, :]), -127, 127).astype(np.int8)
+        top = float(2 ** (weight_bits - 1) - 1)
+        sw = np.maximum(np.abs(w).max(axis=0), 1e-12) / top  # per output column
+        wq = np.clip(np.round(w / sw[None, :]), -top, top).astype(np.int8)
         p = f"q{k}"
         new_inits += [numpy_helper.from_array(np.array(sx, dtype=np.float32), p + "_sx"),
                       numpy_helper.from_array(wq, p + "_wq"),
@@ -123,13 +129,15 @@ def main():
     ap.add_argument("--calib", required=True, help="calibration frames of another seed, e.g. $DATA/calib_s901")
     ap.add_argument("--frames", type=int, default=32)
     ap.add_argument("--percentile", type=float, default=None, help="e.g. 99.99 instead of max-abs")
+    ap.add_argument("--weight-bits", type=int, choices=(7, 8), default=7,
+                    help="7: |w| <= 63 (AVX2 multiplies u8 activations against them exactly); 8: |w| <= 127")
     ap.add_argument("--model", default=str(ROOT / "models" / "nexo-small.onnx"))
     ap.add_argument("--out", default=str(ROOT / "models" / "nexo-small-int8.onnx"))
     args = ap.parse_args()
     frames = [load_frame(d) for d in frame_dirs(args.calib)[: args.frames]]
     mlp = pathlib.Path(args.model).with_name("erpe_mlp.onnx")
-    n, amax = quantize(args.model, mlp, args.out, frames, args.percentile)
-    print(f"rewrote {n} weight MatMuls; calibrated on {len(frames)} frames of {args.calib}; wrote {args.out} "
+    n, amax = quantize(args.model, mlp, args.out, frames, args.percentile, args.weight_bits)
+    print(f"rewrote {n} weight MatMuls ({args.weight_bits}-bit weights); calibrated on {len(frames)} frames of {args.calib}; wrote {args.out} "
           f"({pathlib.Path(args.out).stat().st_size / 1e6:.2f} MB)")
     # Quick check against f32 on the calibration frames' first 4.
     so = ort.SessionOptions()

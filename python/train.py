@@ -371,6 +371,8 @@ def main():
     ap.add_argument("--ema", type=float, default=0.999)
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2,
+                    help="torch's intra-op threads (1 leaves a core of a 2-core host for other work)")
     ap.add_argument("--budget-minutes", type=float, default=None,
                     help="time-budgeted schedule: progress = max(step/steps, elapsed/budget); the cosine "
                          "schedule and the cv ramp follow progress and training stops when it reaches 1")
@@ -398,7 +400,7 @@ def main():
     ap.add_argument("--log", default=str(ROOT / "models" / "train_log.txt"))
     args = ap.parse_args()
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     resume = args.state and pathlib.Path(args.state).exists()

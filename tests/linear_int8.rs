@@ -1,8 +1,9 @@
 //! The integer path of `NexoLinear`. The kernel on every path this CPU runs against an
-//! exact reference (i64 sums, then tract's f32 rescale and bias) on odd shapes, at the
-//! worst case of the AVX2 kernel's i16 pairs, with NaN and infinities in x and with −128
-//! weights; the whole int8 network bitwise equal with and without the op at one and two
-//! threads; refusals of scales that are not finite and positive.
+//! exact reference (i64 sums, then tract's f32 rescale and bias) on odd shapes, with 8-bit
+//! and with 7-bit weights (AVX2's two schemes), at the worst case of the AVX2 kernels' i16
+//! pairs, with NaN and infinities in x and with −128 weights; the whole int8 network
+//! bitwise equal with and without the op at one and two threads; refusals of scales that
+//! are not finite and positive.
 
 mod common;
 
@@ -100,7 +101,42 @@ fn every_path_equals_the_exact_reference_on_odd_shapes() {
             .collect();
         check(m, k, n, &x, &w, 12.7, true);
         check(m, k, n, &x, &w, 12.7, false);
+        // 7-bit weights (|w| ≤ 63): AVX2 takes the activations as u8.
+        let w: Vec<i8> = (0..k * n)
+            .map(|_| ((next() % 127) as i32 - 63) as i8)
+            .collect();
+        check(m, k, n, &x, &w, 12.7, true);
+        check(m, k, n, &x, &w, 12.7, false);
     }
+}
+
+/// Which AVX2 scheme a layer gets: u8 activations where every |w| ≤ 63, the sign trick
+/// where some weight is wider, the portable kernel where one is −128; other paths as asked.
+#[test]
+fn avx2_scheme_follows_the_weights_width() {
+    let layer = |top: i8| {
+        QuantWeights::new(
+            8,
+            4,
+            |k, n| if k + n == 3 { top } else { 1 },
+            1.0,
+            &[1.0; 4],
+            None,
+        )
+        .unwrap()
+    };
+    assert_eq!(layer(63).path_for(Int8Path::Avx2), Int8Path::Avx2U8);
+    assert_eq!(layer(-63).path_for(Int8Path::Avx2), Int8Path::Avx2U8);
+    assert!(layer(-63).is_narrow());
+    assert_eq!(layer(64).path_for(Int8Path::Avx2), Int8Path::Avx2);
+    assert_eq!(layer(-64).path_for(Int8Path::Avx2U8), Int8Path::Avx2);
+    assert!(!layer(-64).is_narrow());
+    assert_eq!(layer(-128).path_for(Int8Path::Avx2), Int8Path::Portable);
+    assert_eq!(
+        layer(63).path_for(Int8Path::Avx512Vnni),
+        Int8Path::Avx512Vnni
+    );
+    assert_eq!(layer(63).path_for(Int8Path::Portable), Int8Path::Portable);
 }
 
 /// Every x at −128 (and at +127) against weights all at ±127, at the longest rows: the
@@ -121,6 +157,13 @@ fn worst_case_magnitudes_are_exact() {
         .map(|i| if i % 3 == 0 { -127 } else { 127 })
         .collect();
     check(m, 64, n, &x, &w, 1.0, false);
+    // 7-bit weights at ±63 against x at its bounds: the u8 scheme's pairs at their largest
+    // (q + 128 = 255: 255·63·2 = 32130) and smallest (q + 128 = 0).
+    for (xv, wv) in [(1e9f32, 63i8), (1e9, -63), (-1e9, 63), (-1e9, -63)] {
+        let x = vec![xv; m * k];
+        let w = vec![wv; k * n];
+        check(m, k, n, &x, &w, 1.0, true);
+    }
 }
 
 /// NaN quantizes to 0 and ±∞ to the bounds, as tract's QuantizeLinear does; the SIMD
@@ -133,7 +176,7 @@ fn special_values_and_ties_quantize_as_tract_does() {
     assert_eq!(quantize(2.5, 1.0), 2);
     assert_eq!(quantize(-2.5, 1.0), -2);
     assert_eq!(quantize(3.5, 1.0), 4);
-    let (m, k, n) = (5, 19, 18);
+    let (m, n) = (5, 18);
     let specials = [
         f32::NAN,
         f32::INFINITY,
@@ -152,9 +195,15 @@ fn special_values_and_ties_quantize_as_tract_does() {
         -0.0,
         1e-40,
     ];
-    let x: Vec<f32> = (0..m * k).map(|i| specials[i % specials.len()]).collect();
-    let w: Vec<i8> = (0..k * n).map(|i| ((i * 37) % 255) as i8).collect();
-    check(m, k, n, &x, &w, 1.0, true);
+    // Rows of 19 (the quantization's 8-wide loop and its tail) and 67 (its 32-wide loop
+    // too), against 8-bit and 7-bit weights.
+    for k in [19, 67] {
+        let x: Vec<f32> = (0..m * k).map(|i| specials[i % specials.len()]).collect();
+        let w: Vec<i8> = (0..k * n).map(|i| ((i * 37) % 255) as i8).collect();
+        check(m, k, n, &x, &w, 1.0, true);
+        let w: Vec<i8> = (0..k * n).map(|i| ((i * 37) % 127) as i8 - 63).collect();
+        check(m, k, n, &x, &w, 1.0, true);
+    }
 }
 
 /// A layer with a −128 weight: the AVX2 kernel's sign trick does not hold for it, so it
@@ -229,6 +278,9 @@ fn whole_int8_network_is_bitwise_tracts_and_thread_count_independent() {
     assert_eq!(n1, 78, "linears taken");
     if Int8Path::detect().is_fast() {
         assert_eq!(i1, 62, "quantized linears on integer kernels");
+        // quantize.py's default: every layer's weights fit 7 bits.
+        let narrow = net.plan(2, None).unwrap().int8_narrow_linears;
+        assert_eq!(narrow, 62, "quantized linears with 7-bit weights");
         assert!(
             d0 == d1 && c0 == c1,
             "the integer NexoLinear changed the int8 network's output"

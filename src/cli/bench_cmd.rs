@@ -311,8 +311,23 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
 
     say("probing the matmul peak ...");
     let peak_f32 = roofline::f32_peak_gflops(a.threads);
-    let peak_i8 = roofline::int8_peak_gops(a.threads);
-    let gflop = rt.network().flops(rig.len()).map_err(|e| e.to_string())? / 1e9;
+    // nexo's integer kernel, probed only where an int8 network runs on it, with the weight
+    // width of the network's layers (AVX2 runs 7- and 8-bit weights differently).
+    let peak_i8 = (info.int8_linears > 0)
+        .then(|| {
+            let bits = if info.int8_narrow_linears == info.int8_linears {
+                7
+            } else {
+                8
+            };
+            roofline::int8_peak_gops(a.threads, bits)
+        })
+        .flatten();
+    let (f32_ops, int_ops) = rt
+        .network()
+        .operations(rig.len())
+        .map_err(|e| e.to_string())?;
+    let gflop = (f32_ops + int_ops) / 1e9;
 
     // The onnxruntime peer on the same file and the same input tensors.
     let mut peer_note = None;
@@ -451,11 +466,13 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     };
     let inference = stages[2];
     let achieved = gflop / (inference.p50_ms / 1e3);
-    let peak = if info.precision == nexo::Precision::Int8 {
-        peak_i8
-    } else {
-        peak_f32
-    };
+    // The time the network's operations would take at the probed peaks (the integer ones at
+    // nexo's int8 kernel's, or at the f32 peak where they run the f32 kernels), over the
+    // measured inference time.
+    let roofline_fraction = peak_f32.map(|pf| {
+        let int_peak = peak_i8.unwrap_or(pf);
+        (f32_ops / (pf * 1e9) + int_ops / (int_peak * 1e9)) / (inference.p50_ms / 1e3)
+    });
     let mut j = json!({
         "model": source.describe(),
         "precision": info.precision.name(),
@@ -495,7 +512,8 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "achieved_gflops": achieved,
         "peak_f32_gflops": peak_f32,
         "peak_int8_gops": peak_i8,
-        "roofline_fraction": peak.map(|p| achieved / p),
+        "roofline_fraction": roofline_fraction,
+        "model_int_gop": int_ops / 1e9,
         "row_kernels_avx2": nexo::kernels::rows::uses_avx2(),
         // The SIMD build of nexo's kernels (attention, anchor prior, convolutions, linear),
         // chosen at run time for this CPU.
@@ -512,6 +530,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "fused_layer_norm_nodes": info.fused_layer_norm_nodes,
         "int8_linears": info.int8_linears,
         "int8_kernel": info.int8_kernel,
+        "int8_narrow_linears": info.int8_narrow_linears,
         // A streaming network: the past's memory, and the frames that used it (all of the
         // timed ones unless --no-temporal).
         "streaming": info.streaming,
@@ -724,8 +743,9 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
     if j["precision"].as_str() == Some("int8") {
         match j["int8_linears"].as_u64() {
             Some(n) if n > 0 => println!(
-                "int8: {n} quantized products on the {} integer kernel",
-                j["int8_kernel"].as_str().unwrap_or("")
+                "int8: {n} quantized products on the {} integer kernel, {} of them with 7-bit weights",
+                j["int8_kernel"].as_str().unwrap_or(""),
+                j["int8_narrow_linears"]
             ),
             _ => println!(
                 "int8: no SIMD integer kernel on this CPU (or NEXO_FUSED_LINEAR=0): the \
@@ -789,7 +809,7 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
         }
     );
     println!(
-        "model {:.2} GFLOP; achieved {:.1} GFLOP/s; tract matmul peak f32 {:.1} GFLOP/s, int8 {} GOP/s; roofline fraction {}",
+        "model {:.2} GFLOP; achieved {:.1} GFLOP/s; matmul peak f32 (tract) {:.1} GFLOP/s, int8 (nexo's kernel) {} GOP/s; roofline fraction {}",
         j["model_gflop"].as_f64().unwrap_or(0.0),
         j["achieved_gflops"].as_f64().unwrap_or(0.0),
         j["peak_f32_gflops"].as_f64().unwrap_or(0.0),

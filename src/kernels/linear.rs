@@ -339,7 +339,7 @@ fn block_rows(
 ) -> Result<(), LinearError> {
     let (k, n) = (layer.weights.k(), layer.weights.n());
     let tile = match (layer.weights, path) {
-        (Weights::Int8(_), _) => int8.tile(),
+        (Weights::Int8(w), _) => w.path_for(int8).tile(),
         (_, KernelPath::Avx512) => 8,
         (_, KernelPath::Avx2 | KernelPath::Neon) => 6,
         _ => MAX_TILE_ROWS,

@@ -12,11 +12,18 @@
 //!   activations are shifted to u8 (`q + 128`) and `128 · Σ_k w[k, n]` is taken off in the
 //!   epilogue — exact. 8 rows × 32 columns (16 accumulators).
 //! * **AVX2** (`vpmaddubsw` then `vpmaddwd`): `vpmaddubsw` adds two u8 × s8 products into
-//!   a *saturating* i16, so the u8 shift would overflow (255·127·2 > 32767). Instead the
-//!   sign of x moves onto w (`vpsignb`) and |x| ≤ 128 is the unsigned operand: a pair is at
-//!   most 128·127·2 = 32512, exact — when no weight is −128 (`quantize.py` clips to ±127;
-//!   a layer with a −128 weight runs the portable path, checked at load). 4 rows × 16
-//!   columns.
+//!   a *saturating* i16, so with 8-bit weights the u8 shift would overflow (255·127·2 >
+//!   32767). Two schemes, chosen per layer at load from its weights:
+//!   - **7-bit weights** (every |w| ≤ 63, what `quantize.py --weight-bits 7` writes):
+//!     the activations as u8 (`q + 128`, as for VNNI) against w, a pair at most
+//!     255·63·2 = 32130, exact; `128 · Σ_k w` comes off in the epilogue. Per four k of a
+//!     row and 16 columns: one broadcast, two `vpmaddubsw`, two `vpmaddwd`, two adds.
+//!     6 rows × 16 columns (`Int8Path::Avx2U8`).
+//!   - **8-bit weights**: the sign of x moves onto w (`vpsignb`) and |x| ≤ 128 is the
+//!     unsigned operand: a pair is at most 128·127·2 = 32512, exact — when no weight is
+//!     −128 (`quantize.py` clips to ±127; a layer with a −128 weight runs the portable
+//!     path, checked at load). A `vpabsb` per row and a `vpsignb` per register more than
+//!     the 7-bit scheme. 4 rows × 16 columns.
 //! * **aarch64 dot product** (`sdot`, FEAT_DotProd: s8 × s8, four products into each i32
 //!   lane): the signed operands as they are, no shift, 6 rows × 16 columns (24
 //!   accumulators). CPUs without FEAT_DotProd (Cortex-A72 and older) run the portable path.
@@ -33,6 +40,8 @@ const PANEL: usize = 16;
 const GROUP: usize = 4;
 /// Rows of the largest tile.
 pub(crate) const MAX_TILE_ROWS: usize = 8;
+/// The largest |w| of 7-bit weights: 255 · 63 · 2 = 32130 fits `vpmaddubsw`'s i16.
+const NARROW_MAX: i8 = 63;
 /// Longest row (K) the quantized scratch of a tile holds.
 pub(crate) const MAX_K: usize = 4096;
 
@@ -41,6 +50,9 @@ pub(crate) const MAX_K: usize = 4096;
 pub enum Int8Path {
     Portable,
     Avx2,
+    /// AVX2 on a layer whose weights all fit 7 bits (chosen per layer by
+    /// [`QuantWeights::path_for`], never detected as a CPU's path).
+    Avx2U8,
     Avx512Vnni,
     NeonDot,
 }
@@ -61,7 +73,7 @@ impl Int8Path {
     pub fn supported(self) -> bool {
         match self {
             Int8Path::Portable => true,
-            Int8Path::Avx2 => super::cpu::uses_avx2(),
+            Int8Path::Avx2 | Int8Path::Avx2U8 => super::cpu::uses_avx2(),
             Int8Path::Avx512Vnni => super::cpu::uses_avx512() && vnni(),
             Int8Path::NeonDot => super::cpu::uses_neon() && super::cpu::uses_dotprod(),
         }
@@ -72,6 +84,7 @@ impl Int8Path {
         match self {
             Int8Path::Portable => "portable",
             Int8Path::Avx2 => "avx2",
+            Int8Path::Avx2U8 => "avx2-u8",
             Int8Path::Avx512Vnni => "avx512-vnni",
             Int8Path::NeonDot => "neon-dotprod",
         }
@@ -88,6 +101,7 @@ impl Int8Path {
             Int8Path::Avx512Vnni => 8,
             Int8Path::NeonDot => 6,
             Int8Path::Avx2 => 4,
+            Int8Path::Avx2U8 => 6,
             Int8Path::Portable => MAX_TILE_ROWS,
         }
     }
@@ -122,6 +136,8 @@ pub struct QuantWeights {
     bias: Option<Vec<f32>>,
     /// Some weight is −128 (the AVX2 kernel's sign trick would overflow).
     has_min: bool,
+    /// Every weight fits 7 bits (|w| ≤ 63): AVX2 can take the activations as u8.
+    narrow: bool,
 }
 
 impl QuantWeights {
@@ -153,12 +169,14 @@ impl QuantWeights {
         let mut panels = vec![0i8; pn * g * PANEL * GROUP];
         let mut shift = vec![0i32; pn * PANEL];
         let mut has_min = false;
+        let mut narrow = true;
         for c in 0..n {
             let (p, j) = (c / PANEL, c % PANEL);
             let mut sum = 0i32;
             for kk in 0..k {
                 let v = w(kk, c);
                 has_min |= v == i8::MIN;
+                narrow &= (-NARROW_MAX..=NARROW_MAX).contains(&v);
                 sum += v as i32;
                 panels[((p * g + kk / GROUP) * PANEL + j) * GROUP + kk % GROUP] = v;
             }
@@ -178,6 +196,7 @@ impl QuantWeights {
             scale: pad(scale),
             bias: bias.map(pad),
             has_min,
+            narrow,
         })
     }
 
@@ -210,14 +229,21 @@ impl QuantWeights {
         self.bias.as_deref().map(|b| &b[..self.n])
     }
 
-    /// The kernel this layer runs on `path`: the portable one when AVX2's sign trick does
-    /// not hold for its weights.
+    /// The kernel this layer runs on `path`: on AVX2 the u8 scheme when its weights fit 7
+    /// bits, the sign trick otherwise, and the portable kernel when the sign trick does
+    /// not hold for its weights (a −128).
     pub fn path_for(&self, path: Int8Path) -> Int8Path {
-        if path == Int8Path::Avx2 && self.has_min {
-            Int8Path::Portable
-        } else {
-            path
+        match path {
+            Int8Path::Avx2 | Int8Path::Avx2U8 if self.narrow => Int8Path::Avx2U8,
+            Int8Path::Avx2 | Int8Path::Avx2U8 if self.has_min => Int8Path::Portable,
+            Int8Path::Avx2U8 => Int8Path::Avx2,
+            _ => path,
         }
+    }
+
+    /// Whether every weight fits 7 bits (|w| ≤ 63).
+    pub fn is_narrow(&self) -> bool {
+        self.narrow
     }
 }
 
@@ -267,6 +293,12 @@ pub fn product(w: &QuantWeights, path: Int8Path, x: &[f32], m: usize, out: &mut 
                 // qt is tr ≤ 4 rows of kp bytes, o tr rows of N.
                 unsafe { avx2::rows(w, qt, kp, tr, o) }
             }
+            #[cfg(target_arch = "x86_64")]
+            Int8Path::Avx2U8 => {
+                // SAFETY: the CPU has AVX2 (`supported`); every |w| ≤ 63 (`path_for`); qt
+                // is tr ≤ 6 rows of kp bytes holding q + 128, o tr rows of N.
+                unsafe { avx2::rows_u8(w, qt, kp, tr, o) }
+            }
             #[cfg(target_arch = "aarch64")]
             Int8Path::NeonDot => {
                 // SAFETY: the CPU has NEON and FEAT_DotProd (`supported`); qt is tr ≤ 6 rows
@@ -288,9 +320,9 @@ fn quantize_rows(
     s: f32,
     q: &mut [MaybeUninit<i8>],
 ) {
-    // VNNI reads u8 = q + 128 (the sign bit flipped; its zero padding then reads 128,
-    // against zero weights).
-    let flip = if path == Int8Path::Avx512Vnni {
+    // VNNI and AVX2's u8 scheme read u8 = q + 128 (the sign bit flipped; the zero padding
+    // then reads 128, against zero weights).
+    let flip = if matches!(path, Int8Path::Avx512Vnni | Int8Path::Avx2U8) {
         0x80u8
     } else {
         0
@@ -298,7 +330,7 @@ fn quantize_rows(
     for (xr, qr) in x.chunks_exact(k).zip(q.chunks_exact_mut(kp)) {
         match path {
             #[cfg(target_arch = "x86_64")]
-            Int8Path::Avx512Vnni | Int8Path::Avx2 => {
+            Int8Path::Avx512Vnni | Int8Path::Avx2 | Int8Path::Avx2U8 => {
                 // SAFETY: both paths imply AVX2 on this CPU; xr has k floats, qr kp ≥ k bytes.
                 unsafe { avx2::quantize_row(xr, s, qr, flip) }
             }
@@ -344,6 +376,40 @@ mod avx2 {
     use super::*;
     use std::arch::x86_64::*;
 
+    /// The epilogue of a tile in registers: tract's Cast, Mul and Add, then the store of
+    /// `cols` floats per row. A macro, not a function: the accumulators stay in registers.
+    macro_rules! store {
+        ($w:expr, $acc:expr, $p:expr, $out:expr, $cols:expr) => {{
+            let (n, c0) = ($w.n, $p * PANEL);
+            let s0 = _mm256_loadu_ps($w.scale.as_ptr().add(c0));
+            let s1 = _mm256_loadu_ps($w.scale.as_ptr().add(c0 + 8));
+            let b = $w.bias.as_ref().map(|b| {
+                (
+                    _mm256_loadu_ps(b.as_ptr().add(c0)),
+                    _mm256_loadu_ps(b.as_ptr().add(c0 + 8)),
+                )
+            });
+            for (r, a) in $acc.iter().enumerate() {
+                let mut y0 = _mm256_mul_ps(_mm256_cvtepi32_ps(a[0]), s0);
+                let mut y1 = _mm256_mul_ps(_mm256_cvtepi32_ps(a[1]), s1);
+                if let Some((b0, b1)) = b {
+                    y0 = _mm256_add_ps(y0, b0);
+                    y1 = _mm256_add_ps(y1, b1);
+                }
+                let dst = $out.as_mut_ptr().add(r * n + c0);
+                if $cols == PANEL {
+                    _mm256_storeu_ps(dst, y0);
+                    _mm256_storeu_ps(dst.add(8), y1);
+                } else {
+                    let mut tmp = [0f32; PANEL];
+                    _mm256_storeu_ps(tmp.as_mut_ptr(), y0);
+                    _mm256_storeu_ps(tmp.as_mut_ptr().add(8), y1);
+                    std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, $cols);
+                }
+            }
+        }};
+    }
+
     /// q = clamp(round_half_even(x · s)) for one row, 8 at a time. tract rounds with the
     /// `x + 2²³ − 2²³` trick, which is round-half-even under the default rounding mode —
     /// what `vcvtps2dq` does; the clamp happens in f32 first (so that out-of-range values
@@ -354,24 +420,52 @@ mod avx2 {
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn quantize_row(x: &[f32], s: f32, q: &mut [MaybeUninit<i8>], flip: u8) {
         let k = x.len();
-        let full = k / 8 * 8;
-        // SAFETY: loads read x[i..i + 8] with i + 8 ≤ full ≤ k; stores write 8 bytes of q
-        // at i + 8 ≤ k ≤ q.len().
+        let (wide, full) = (k / 32 * 32, k / 8 * 8);
+        // SAFETY: loads read x[i..i + 32] (i + 32 ≤ wide) or x[i..i + 8] (i + 8 ≤ full ≤ k);
+        // stores write 32 or 8 bytes of q below the same bounds, and k ≤ q.len().
         unsafe {
             let sv = _mm256_set1_ps(s);
             let (lo, hi) = (_mm256_set1_ps(-128.0), _mm256_set1_ps(127.0));
-            for i in (0..full).step_by(8) {
-                let v = _mm256_mul_ps(_mm256_loadu_ps(x.as_ptr().add(i)), sv);
+            let to_i32 = |v: __m256| {
+                let v = _mm256_mul_ps(v, sv);
                 let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(v, v);
-                let v = _mm256_andnot_ps(nan, _mm256_min_ps(_mm256_max_ps(v, lo), hi));
-                let i32s = _mm256_cvtps_epi32(v);
-                // 8 × i32 → 8 × i8 (values already in range: the packs do not saturate).
+                _mm256_cvtps_epi32(_mm256_andnot_ps(
+                    nan,
+                    _mm256_min_ps(_mm256_max_ps(v, lo), hi),
+                ))
+            };
+            // 32 at a time: two packs to i16 and one to i8 (values in range: no saturation)
+            // interleave the four registers' halves, one permute puts them in order.
+            let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+            let fv = _mm256_set1_epi8(flip as i8);
+            let mut i = 0;
+            while i < wide {
+                let p = x.as_ptr().add(i);
+                let a = _mm256_packs_epi32(
+                    to_i32(_mm256_loadu_ps(p)),
+                    to_i32(_mm256_loadu_ps(p.add(8))),
+                );
+                let b = _mm256_packs_epi32(
+                    to_i32(_mm256_loadu_ps(p.add(16))),
+                    to_i32(_mm256_loadu_ps(p.add(24))),
+                );
+                let bytes = _mm256_permutevar8x32_epi32(_mm256_packs_epi16(a, b), order);
+                _mm256_storeu_si256(
+                    q.as_mut_ptr().add(i) as *mut __m256i,
+                    _mm256_xor_si256(bytes, fv),
+                );
+                i += 32;
+            }
+            while i < full {
+                let i32s = to_i32(_mm256_loadu_ps(x.as_ptr().add(i)));
+                // 8 × i32 → 8 × i8.
                 let w16 = _mm256_packs_epi32(i32s, i32s);
                 let w16 = _mm256_permute4x64_epi64::<0b1000>(w16);
                 let b8 = _mm256_packs_epi16(w16, w16);
                 let lo64 =
                     _mm_cvtsi128_si64(_mm256_castsi256_si128(b8)) ^ i64::from_ne_bytes([flip; 8]);
                 std::ptr::write_unaligned(q.as_mut_ptr().add(i) as *mut i64, lo64);
+                i += 8;
             }
         }
         for i in full..k {
@@ -414,33 +508,77 @@ mod avx2 {
                     a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(p1, ones));
                 }
             }
-            // Epilogue in registers: tract's Cast, Mul and Add.
-            let (n, c0) = (w.n, p * PANEL);
-            let s0 = _mm256_loadu_ps(w.scale.as_ptr().add(c0));
-            let s1 = _mm256_loadu_ps(w.scale.as_ptr().add(c0 + 8));
-            let b = w.bias.as_ref().map(|b| {
-                (
-                    _mm256_loadu_ps(b.as_ptr().add(c0)),
-                    _mm256_loadu_ps(b.as_ptr().add(c0 + 8)),
-                )
-            });
-            for (r, a) in acc.iter().enumerate() {
-                let mut y0 = _mm256_mul_ps(_mm256_cvtepi32_ps(a[0]), s0);
-                let mut y1 = _mm256_mul_ps(_mm256_cvtepi32_ps(a[1]), s1);
-                if let Some((b0, b1)) = b {
-                    y0 = _mm256_add_ps(y0, b0);
-                    y1 = _mm256_add_ps(y1, b1);
+            // The panel's 16 scale and bias values exist (padded); the stores write `cols`
+            // floats of each of the R rows of out.
+            store!(w, acc, p, out, cols);
+        }
+    }
+
+    /// R rows × one panel (16 columns) of a layer with 7-bit weights: `Σ (q + 128)·w` in
+    /// pairs (exact: ≤ 255·63·2), pairs of pairs into i32, then `− 128·Σw`.
+    ///
+    /// # Safety
+    /// AVX2 present; q holds R rows of kp bytes (q + 128); panel p exists; every |w| ≤ 63.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn tile_u8<const R: usize>(
+        w: &QuantWeights,
+        q: *const i8,
+        kp: usize,
+        p: usize,
+        out: &mut [f32],
+        cols: usize,
+    ) {
+        let g = kp / GROUP;
+        // SAFETY: every pointer stays inside the buffers of the contract.
+        unsafe {
+            let base = w.panels.as_ptr().add(p * g * PANEL * GROUP);
+            let ones = _mm256_set1_epi16(1);
+            let mut acc = [[_mm256_setzero_si256(); 2]; R];
+            for gg in 0..g {
+                let w0 = _mm256_loadu_si256(base.add(gg * PANEL * GROUP) as *const __m256i);
+                let w1 = _mm256_loadu_si256(base.add(gg * PANEL * GROUP + 32) as *const __m256i);
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm256_set1_epi32(std::ptr::read_unaligned(
+                        q.add(r * kp + gg * GROUP) as *const i32,
+                    ));
+                    let p0 = _mm256_maddubs_epi16(xv, w0);
+                    let p1 = _mm256_maddubs_epi16(xv, w1);
+                    a[0] = _mm256_add_epi32(a[0], _mm256_madd_epi16(p0, ones));
+                    a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(p1, ones));
                 }
-                let dst = out.as_mut_ptr().add(r * n + c0);
-                if cols == PANEL {
-                    _mm256_storeu_ps(dst, y0);
-                    _mm256_storeu_ps(dst.add(8), y1);
-                } else {
-                    let mut tmp = [0f32; PANEL];
-                    _mm256_storeu_ps(tmp.as_mut_ptr(), y0);
-                    _mm256_storeu_ps(tmp.as_mut_ptr().add(8), y1);
-                    std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, cols);
-                }
+            }
+            let c0 = p * PANEL;
+            let sh0 = _mm256_loadu_si256(w.shift.as_ptr().add(c0) as *const __m256i);
+            let sh1 = _mm256_loadu_si256(w.shift.as_ptr().add(c0 + 8) as *const __m256i);
+            for a in acc.iter_mut() {
+                a[0] = _mm256_sub_epi32(a[0], sh0);
+                a[1] = _mm256_sub_epi32(a[1], sh1);
+            }
+            // The panel's 16 scale and bias values exist (padded); the stores write `cols`
+            // floats of each of the R rows of out.
+            store!(w, acc, p, out, cols);
+        }
+    }
+
+    /// All panels of `rows` (≤ 6) rows of a layer with 7-bit weights.
+    ///
+    /// # Safety
+    /// AVX2 present; q is rows × kp bytes (q + 128), out rows × N; every |w| ≤ 63.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn rows_u8(
+        w: &QuantWeights,
+        q: &[i8],
+        kp: usize,
+        rows: usize,
+        out: &mut [f32],
+    ) {
+        let qp = q.as_ptr();
+        for p in 0..w.n.div_ceil(PANEL) {
+            let cols = (w.n - p * PANEL).min(PANEL);
+            // SAFETY: rows ≤ 6 rows of q and out; panel p exists.
+            unsafe {
+                with_rows!(rows, tile_u8, (w, qp, kp, p, out, cols), [1, 2, 3, 4, 5, 6]);
             }
         }
     }

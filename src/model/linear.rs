@@ -586,6 +586,19 @@ pub fn int8_linears(model: &TypedModel) -> usize {
         .count()
 }
 
+/// Of [`int8_linears`], those whose weights all fit 7 bits (AVX2 multiplies u8 activations
+/// against them: `python/quantize.py --weight-bits 7`).
+pub fn int8_narrow_linears(model: &TypedModel) -> usize {
+    model
+        .nodes()
+        .iter()
+        .filter(|n| {
+            n.op_as::<NexoLinear>()
+                .is_some_and(|o| matches!(&*o.weights, Weights::Int8(w) if w.is_narrow()))
+        })
+        .count()
+}
+
 /// A layer norm chain `LayerNorm(last axis) [→ Mul(γ)] [→ Add(β)]` ending at `end`.
 pub(super) struct NormChain {
     pub(super) input: OutletId,

@@ -108,6 +108,8 @@ pub struct NetworkPlan {
     /// Of them, the quantized products that run on integer kernels
     /// ([`crate::kernels::linear_int8`]).
     pub int8_linears: usize,
+    /// Of those, the ones with 7-bit weights.
+    pub int8_narrow_linears: usize,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -240,13 +242,19 @@ impl Network {
     /// Floating-point (or integer) operations of one run for `v` cameras, from tract's cost
     /// model of the decluttered graph: 2 per multiply-accumulate.
     pub fn flops(&self, v: usize) -> Result<f64> {
+        self.operations(v).map(|(f, i)| f + i)
+    }
+
+    /// [`Network::flops`] split into floating-point operations and integer ones (the
+    /// quantized products of an int8 network: i8 × i8 → i32 multiply-adds, two each).
+    pub fn operations(&self, v: usize) -> Result<(f64, f64)> {
         let name = self.name.as_str();
         let typed = self
             .inference_model(v)?
             .into_typed()
             .and_then(|m| m.into_decluttered())
             .map_err(tract_err(name, "typing"))?;
-        let mut fma = 0f64;
+        let (mut fma, mut int) = (0f64, 0f64);
         for node in typed.nodes() {
             let inputs: Vec<&TypedFact> = node
                 .inputs
@@ -255,12 +263,17 @@ impl Network {
                 .collect::<TractResult<_>>()
                 .map_err(tract_err(name, "facts"))?;
             for (cost, count) in node.op.cost(&inputs).map_err(tract_err(name, "cost"))? {
-                if let tract_onnx::tract_core::ops::Cost::FMA(_) = cost {
-                    fma += count.to_i64().unwrap_or(0) as f64;
+                if let tract_onnx::tract_core::ops::Cost::FMA(dt) = cost {
+                    let count = count.to_i64().unwrap_or(0) as f64;
+                    if dt.is_float() {
+                        fma += count;
+                    } else {
+                        int += count;
+                    }
                 }
             }
         }
-        Ok(2.0 * fma)
+        Ok((2.0 * fma, 2.0 * int))
     }
 
     /// Plans the network for `v` cameras. With `erpe` given, the table becomes a constant
@@ -302,6 +315,7 @@ impl Network {
         let (mut fused, mut prior, mut pointwise, mut linear) = (0, (0, None), 0, (0, 0));
         let (mut tent, mut standalone_norms) = (0, 0);
         let mut int8_linears = 0;
+        let mut int8_narrow_linears = 0;
         if options.fused_attention
             || options.fused_prior
             || options.fused_conv
@@ -357,6 +371,7 @@ impl Network {
             standalone_norms = super::layer_norm::fused_standalone_layer_norm(&mut typed)
                 .map_err(tract_err(name, "standalone layer norm pass"))?;
             int8_linears = super::linear::int8_linears(&typed);
+            int8_narrow_linears = super::linear::int8_narrow_linears(&typed);
             crate::kernels::linear::prepare().map_err(|e| Error::Model {
                 path: name.into(),
                 reason: e.to_string(),
@@ -385,6 +400,7 @@ impl Network {
             fused_linear: linear.0,
             fused_layer_norm: linear.1,
             int8_linears,
+            int8_narrow_linears,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

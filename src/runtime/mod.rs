@@ -75,6 +75,9 @@ pub struct RuntimeInfo {
     /// integer loop).
     pub int8_linears: usize,
     pub int8_kernel: &'static str,
+    /// Of `int8_linears`, those whose weights fit 7 bits: on AVX2 they take the activations
+    /// as u8 (`vpmaddubsw` without the sign trick).
+    pub int8_narrow_linears: usize,
     /// The SIMD build nexo's kernels run (chosen at run time for this CPU).
     pub kernel_path: cpu::KernelPath,
     /// Cores the frame's threads are pinned to (entry t: thread t; empty: none).
@@ -299,6 +302,7 @@ impl Runtime {
             fused_linear_nodes: 0,
             int8_linears: 0,
             int8_kernel: "none",
+            int8_narrow_linears: 0,
             fused_layer_norm_nodes: 0,
             kernel_path: cpu::KernelPath::detect(),
             pin: config.pin.clone(),
@@ -373,6 +377,7 @@ impl Runtime {
             rt.info.fused_linear_nodes = p.fused_linear;
             rt.info.fused_layer_norm_nodes = p.fused_layer_norm;
             rt.info.int8_linears = p.int8_linears;
+            rt.info.int8_narrow_linears = p.int8_narrow_linears;
             if p.int8_linears > 0 {
                 rt.info.int8_kernel = crate::kernels::linear_int8::Int8Path::detect().name();
             }
