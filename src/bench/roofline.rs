@@ -10,29 +10,21 @@ use std::time::Instant;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 
-fn plan(dt: DatumType, n: usize) -> TractResult<(Arc<TypedSimplePlan>, TValue)> {
+fn plan(n: usize) -> TractResult<(Arc<TypedSimplePlan>, TValue)> {
     let mut m = TypedModel::default();
-    let a = m.add_source("a", dt.fact([n, n]))?;
-    let b = Tensor::zero_dt(dt, &[n, n])?;
-    let b = m.add_const("b", b)?;
-    let operating = if dt == f32::datum_type() {
-        f32::datum_type()
-    } else {
-        i32::datum_type()
-    };
+    let a = m.add_source("a", f32::fact([n, n]))?;
+    let b = m.add_const("b", Tensor::zero::<f32>(&[n, n])?)?;
     let axes: tract_onnx::tract_core::axes::AxesMapping = "mk,kn->mn".parse()?;
-    let c = m.wire_node("mm", EinSum::new(axes, operating), &[a, b])?;
+    let c = m.wire_node("mm", EinSum::new(axes, f32::datum_type()), &[a, b])?;
     m.select_output_outlets(&c)?;
     let plan = m.into_optimized()?.into_runnable()?;
-    let mut input = Tensor::zero_dt(dt, &[n, n])?;
-    if dt == f32::datum_type() {
-        input
-            .try_as_plain_ram_mut()?
-            .as_slice_mut::<f32>()?
-            .iter_mut()
-            .enumerate()
-            .for_each(|(i, x)| *x = (i % 7) as f32);
-    }
+    let mut input = Tensor::zero::<f32>(&[n, n])?;
+    input
+        .try_as_plain_ram_mut()?
+        .as_slice_mut::<f32>()?
+        .iter_mut()
+        .enumerate()
+        .for_each(|(i, x)| *x = (i % 7) as f32);
     Ok((plan, input.into_tvalue()))
 }
 
@@ -47,10 +39,10 @@ fn best_seconds(plan: &Arc<TypedSimplePlan>, input: &TValue, reps: usize) -> Tra
     Ok(best)
 }
 
-fn run_peak(dt: DatumType, n: usize, threads: usize, reps: usize) -> TractResult<f64> {
+fn run_peak(n: usize, threads: usize, reps: usize) -> TractResult<f64> {
     let ops = 2.0 * (n * n * n) as f64;
     let plans = (0..threads.max(1))
-        .map(|_| plan(dt, n))
+        .map(|_| plan(n))
         .collect::<TractResult<Vec<_>>>()?;
     let seconds: Vec<f64> = std::thread::scope(|s| {
         let handles: Vec<_> = plans
@@ -70,7 +62,7 @@ fn run_peak(dt: DatumType, n: usize, threads: usize, reps: usize) -> TractResult
 
 /// Best-of-`reps` GFLOP/s of an n×n×n f32 matmul (summed over `threads` at once).
 pub fn f32_peak_gflops(threads: usize) -> Option<f64> {
-    run_peak(f32::datum_type(), 512, threads, 12).ok()
+    run_peak(512, threads, 12).ok()
 }
 
 /// Best-of-`reps` GOP/s of an n×n×n integer product on nexo's int8 kernel for this CPU
