@@ -3,7 +3,8 @@
 //!
 //! 1. the bare product (`linear::product_on` against `linear_int8::product`, which also
 //!    quantizes the activations) at the weight shapes of the shipped network for 6 cameras
-//!    (1,080 token rows) and at one large square shape (the kernels' own ceiling);
+//!    (1,080 token rows), at one large square shape (the kernels' own ceiling) and at the
+//!    shapes of one global-attention head's QKᵀ and PV;
 //! 2. the whole layer as the network runs it (`linear::linear`: the layer norm before the
 //!    product, GELU or the residual after it), f32 and int8 weights of the same values.
 //!
@@ -98,13 +99,18 @@ fn main() {
             "{:<28} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8} {:>7}",
             "shape M×K×N", "f32 p50", "min", "int8 p50", "min", "f32 MAC", "i8 MAC", "i8/f32"
         );
-        let shapes: [(&str, usize, usize, usize); 6] = [
+        // The last two: the global attention's products per head (QKᵀ over d = 32, PV over
+        // 1,080 keys) as weight products — what int8 attention would multiply, without its
+        // softmax.
+        let shapes: [(&str, usize, usize, usize); 8] = [
             ("qkv 1080×64×192", 1080, 64, 192),
             ("proj 1080×64×64", 1080, 64, 64),
             ("mlp.0 1080×64×256", 1080, 64, 256),
             ("mlp.2 1080×256×64", 1080, 256, 64),
             ("SMA keys 1536×64×128", 1536, 64, 128),
             ("square 1024×512×512", 1024, 512, 512),
+            ("QKᵀ-shaped 1080×32×1080", 1080, 32, 1080),
+            ("PV-shaped 1080×1080×32", 1080, 1080, 32),
         ];
         for (name, m, k, n) in shapes {
             let (wf, wi) = weights(k, n, true, bits, &mut seed);
