@@ -655,6 +655,42 @@ fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
     assert!(vs_ort <= 1e-3, "fused vs onnxruntime: {vs_ort} m");
 }
 
+/// One camera: tract's declutter leaves the camera axis of size 1 on one side of the
+/// attention products only (`mbk,anbk->bmn`, `->abmn`); every attention is still taken
+/// and matches tract's graph.
+#[test]
+fn one_camera_network_takes_every_attention() {
+    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let inputs = common::first_camera(&common::network_inputs(&net));
+    let run = |fused: bool| {
+        let options = PlanOptions {
+            fused_attention: fused,
+            fused_prior: false,
+            fused_conv: false,
+            fused_linear: false,
+        };
+        let (plan, d, c) = common::run_planned(&net, 1, &options, &inputs, 1);
+        let f = |b: Vec<u32>| b.into_iter().map(f32::from_bits).collect::<Vec<f32>>();
+        (plan.fused_attention, f(d), f(c))
+    };
+    let (n0, d0, c0) = run(false);
+    let (n1, d1, c1) = run(true);
+    assert_eq!((n0, n1), (0, 10), "fused attention nodes at one camera");
+    let dd = d0
+        .iter()
+        .zip(&d1)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    let dc = c0
+        .iter()
+        .zip(&c1)
+        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+        .fold(0f32, f32::max);
+    eprintln!("one camera, fused vs tract: max |Δdepth| {dd:e} m, max relative Δconfidence {dc:e}");
+    assert!(dd <= 1e-4, "max |Δdepth| = {dd} m");
+    assert!(dc <= 1e-4, "max relative Δconfidence = {dc}");
+}
+
 /// `cargo test --test attention -- --ignored --nocapture dump_nodes` (STAGE=opt for the
 /// optimized graph, FUSED=1 to apply the pass): the network's node list as tract sees it.
 #[test]

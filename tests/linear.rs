@@ -349,6 +349,42 @@ fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
 }
 
 /// `LayerNorm → Mul(γ) → Add(β)` (or a part of it) over the last axis of `shape`.
+/// One camera: tract's declutter drops the camera axis of size 1 from one side of the
+/// products (`amk,kn->mn`, `mk,kn->amn`). Every weight product is still taken (the f32 and
+/// the int8 network), bitwise as tract's graph.
+#[test]
+fn one_camera_network_takes_every_product_bitwise() {
+    let mut nets = vec![(
+        Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap(),
+        82,
+        0,
+    )];
+    if !nexo::model::EMBEDDED_INT8.is_empty() {
+        let int8 = Network::decode("nexo-small-int8.onnx", nexo::model::EMBEDDED_INT8).unwrap();
+        let fast = nexo::kernels::linear_int8::Int8Path::detect().is_fast();
+        nets.push((int8, 78, if fast { 62 } else { 0 }));
+    }
+    for (net, linears, int8) in nets {
+        let inputs = common::first_camera(&common::network_inputs(&net));
+        let run = |fused_linear: bool| {
+            let options = nexo::model::PlanOptions {
+                fused_linear,
+                ..Default::default()
+            };
+            let (plan, d, c) = common::run_planned(&net, 1, &options, &inputs, 1);
+            ((plan.fused_linear, plan.int8_linears), d, c)
+        };
+        let (n0, d0, c0) = run(false);
+        let (n1, d1, c1) = run(true);
+        assert_eq!((n0, n1), ((0, 0), (linears, int8)), "{}", net.name);
+        assert!(
+            d0 == d1 && c0 == c1,
+            "NexoLinear changed the one-camera output of {}",
+            net.name
+        );
+    }
+}
+
 fn norm_model(shape: &[usize], gamma: bool, beta: bool, seed: u64) -> TypedModel {
     use tract_onnx::tract_core::ops::math::{add, mul};
     use tract_onnx::tract_core::ops::nn::LayerNorm as TractLayerNorm;

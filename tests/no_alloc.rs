@@ -151,9 +151,9 @@ fn assert_no_page_faults(touches: Option<guest_pages::Touches>, host_faults: Opt
     }
 }
 
-/// `n` frames of `cameras` cameras on `threads` threads: the counters summed over the
-/// frames (the workers' included).
-fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
+/// `n` frames of `cameras` cameras on `threads` threads of the embedded network of
+/// `precision`: the counters summed over the frames (the workers' included).
+fn frames_without_allocation(precision: nexo::Precision, threads: usize, cameras: usize, n: usize) {
     let n = frame_count(n);
     assert!(
         nexo::alloc::installed(),
@@ -174,7 +174,7 @@ fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
         warmup_frames: 3,
         ..Default::default()
     };
-    let mut rt = Runtime::new(&ModelSource::Embedded(nexo::Precision::F32), &rig, config).unwrap();
+    let mut rt = Runtime::new(&ModelSource::Embedded(precision), &rig, config).unwrap();
     let mut depth = vec![0f32; rt.output_len()];
     let mut conf = vec![0f32; rt.output_len()];
     let mut native = vec![0f32; rt.native_output_len()];
@@ -214,9 +214,11 @@ fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
     let touches = stretch.map(|s| s.end());
     let pool1 = nexo::alloc::pool_stats();
     eprintln!(
-        "{threads} thread(s), {cameras} camera(s), {n} frames: nexo allocations {own}, tract \
+        "{precision:?}, {threads} thread(s), {cameras} camera(s), {n} frames: int8 products on \
+         integer kernels {}, nexo allocations {own}, tract \
          allocations {tract} ({:.0}/frame, all from the pool), system-allocator calls {system}, \
          minor faults {faults}, pool peak {} MiB of {} MiB",
+        rt.info().int8_linears,
         tract as f64 / n as f64,
         pool1.peak >> 20,
         pool1.reserved >> 20
@@ -236,14 +238,26 @@ fn frames_without_allocation(threads: usize, cameras: usize, n: usize) {
 
 #[test]
 fn a_thousand_frames_without_allocation_page_faults_or_memory_syscalls() {
-    frames_without_allocation(1, 1, 1000);
+    frames_without_allocation(nexo::Precision::F32, 1, 1, 1000);
 }
 
 /// The same on two threads (the inference thread and a worker), two cameras so that the
 /// per-camera tasks split too: the workers' counters are part of each frame's.
 #[test]
 fn two_threads_without_allocation_page_faults_or_memory_syscalls() {
-    frames_without_allocation(2, 2, 400);
+    frames_without_allocation(nexo::Precision::F32, 2, 2, 400);
+}
+
+/// The int8 network (its quantized products on the integer kernels, the activations
+/// quantized in the products' prologue on the stack) at one and two threads.
+#[test]
+fn int8_frames_without_allocation_page_faults_or_memory_syscalls() {
+    if nexo::model::EMBEDDED_INT8.is_empty() {
+        eprintln!("no embedded int8 model in this build");
+        return;
+    }
+    frames_without_allocation(nexo::Precision::Int8, 1, 1, 300);
+    frames_without_allocation(nexo::Precision::Int8, 2, 2, 200);
 }
 
 /// The same guarantee through the C ABI, counting around the whole `nexo_runtime_infer`

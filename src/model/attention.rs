@@ -40,6 +40,10 @@ pub enum Role {
     Dim,
     /// The value (output feature) dim.
     ValueDim,
+    /// An axis of size 1 that only some of the tensors have: tract's declutter drops or adds
+    /// the camera axis of a one-camera network on one side of an EinSum. It addresses
+    /// nothing (its stride is never used).
+    Unit,
 }
 
 /// Most batch axes the op handles (the model has one or two: cameras, heads).
@@ -70,6 +74,7 @@ impl NexoAttention {
             Role::Key => self.lk,
             Role::Dim => self.d,
             Role::ValueDim => self.dv,
+            Role::Unit => 1,
         }
     }
 
@@ -96,7 +101,10 @@ impl NexoAttention {
                 "axis {role:?} has {dim} elements, expected {want}"
             );
             if dim != 1 {
-                strides[role_index(*role)] = s;
+                // A Unit axis has one element (checked above), so it never gets here.
+                if let Some(i) = role_slot(*role) {
+                    strides[i] = s;
+                }
             }
             s *= dim;
         }
@@ -276,8 +284,13 @@ pub fn role_index(r: Role) -> usize {
         Role::Query => MAX_BATCH_AXES,
         Role::Key => MAX_BATCH_AXES + 1,
         Role::Dim => MAX_BATCH_AXES + 2,
-        Role::ValueDim => MAX_BATCH_AXES + 3,
+        Role::ValueDim | Role::Unit => MAX_BATCH_AXES + 3,
     }
+}
+
+/// [`role_index`] of the roles that address memory (not [`Role::Unit`]).
+fn role_slot(r: Role) -> Option<usize> {
+    (r != Role::Unit).then(|| role_index(r))
 }
 
 impl Op for NexoAttention {

@@ -327,18 +327,23 @@ fn match_product<T: Datum + Copy>(
         return Ok(None);
     };
     let (rx, ry, rw) = (x_shape.len(), y_shape.len(), w.rank());
-    if rw < 2 || rx < 2 {
+    if rw < 2 || rx < 2 || ry < 1 {
         return Ok(None);
     }
     let contracted = rw - 1;
-    if rx <= contracted || ry != rx - contracted + 1 {
+    if rx <= contracted {
         return Ok(None);
     }
     let lead = rx - contracted;
     // Axis roles. Contracted: x position lead + i ↔ W position wpos[i]; the output axis: W
-    // position w_n ↔ output position lead; rows: x position a ↔ output position a.
+    // position w_n ↔ the last output position; rows: x position a ↔ output position c, in
+    // the same order on both sides. An axis of size 1 may be on one side only: tract's
+    // declutter drops or adds the camera axis of a one-camera network that way
+    // (`amk,kn->mn`, `mk,kn->amn`); it changes nothing in the dense rows × K → rows × N
+    // layout the op reads and writes.
     let mut w_of_x = vec![usize::MAX; contracted];
     let mut w_n = None;
+    let mut rows_xy: TVec<(usize, usize)> = tvec!();
     for axis in einsum.axes.iter_all_axes() {
         let (Ok(px), Ok(pw), Ok(py)) = (
             pos(axis, InOut::In(x_slot)),
@@ -349,8 +354,10 @@ fn match_product<T: Datum + Copy>(
         };
         match (px, pw, py) {
             (Some(a), Some(b), None) if a >= lead => w_of_x[a - lead] = b,
-            (None, Some(b), Some(c)) if c == lead && w_n.is_none() => w_n = Some(b),
-            (Some(a), None, Some(c)) if a == c && a < lead => {}
+            (None, Some(b), Some(c)) if c == ry - 1 && w_n.is_none() => w_n = Some(b),
+            (Some(a), None, Some(c)) if a < lead && c < ry - 1 => rows_xy.push((a, c)),
+            (Some(a), None, None) if a < lead && x_shape[a] == 1 => {}
+            (None, None, Some(c)) if c < ry - 1 && y_shape[c] == 1 => {}
             _ => return Ok(None),
         }
     }
@@ -361,7 +368,12 @@ fn match_product<T: Datum + Copy>(
         return Ok(None);
     }
     let n = w.shape()[w_n];
-    if y_shape[lead] != n || x_shape[..lead] != y_shape[..lead] {
+    rows_xy.sort_unstable();
+    let in_order = rows_xy.windows(2).all(|p| p[0].1 < p[1].1);
+    let rows_match = rows_xy.iter().all(|&(a, c)| x_shape[a] == y_shape[c]);
+    let y_rows: usize = y_shape[..ry - 1].iter().product();
+    let x_rows: usize = x_shape[..lead].iter().product();
+    if y_shape[ry - 1] != n || !in_order || !rows_match || x_rows != y_rows {
         return Ok(None);
     }
     for (i, &b) in w_of_x.iter().enumerate() {

@@ -263,6 +263,29 @@ fn match_attention(model: &TypedModel, sm_id: usize) -> TractResult<Option<Found
         ) else {
             return Ok(None);
         };
+        // A size-1 axis missing from q, k or the scores (a one-camera network's camera
+        // axis, dropped or added on one side by tract's declutter) is a Unit; one that all
+        // three have stays a batch axis.
+        let sizes = [
+            pq.map(|p| q_shape[p]),
+            pk.map(|p| k_shape[p]),
+            ps.map(|p| s_shape[p]),
+        ];
+        if sizes.iter().any(Option::is_none)
+            && sizes.iter().flatten().all(|&n| n == 1)
+            && ps != Some(key_axis)
+        {
+            if let Some(p) = pq {
+                q_roles[p] = Some(Role::Unit);
+            }
+            if let Some(p) = pk {
+                k_roles[p] = Some(Role::Unit);
+            }
+            if let Some(p) = ps {
+                s_roles[p] = Some(Role::Unit);
+            }
+            continue;
+        }
         match (pq, pk, ps) {
             (Some(pq), Some(pk), Some(ps)) => batch_axes.push((ps, pq, pk)),
             (Some(pq), None, Some(ps)) if lq.is_none() => {
@@ -318,7 +341,23 @@ fn match_attention(model: &TypedModel, sm_id: usize) -> TractResult<Option<Found
         ) else {
             return Ok(None);
         };
-        match (pp.map(|p| s_roles[p]), pv_, po) {
+        let p_role = pp.map(|p| s_roles[p]);
+        // Size-1 axes on one side only, as in the QK product.
+        let unit_p = matches!(p_role, None | Some(Some(Role::Unit)));
+        let sizes = [pv_.map(|p| v_shape[p]), po.map(|p| o_shape[p])];
+        if unit_p
+            && (pp.is_some() || sizes.iter().any(Option::is_none))
+            && sizes.iter().flatten().all(|&n| n == 1)
+        {
+            if let Some(p) = pv_ {
+                v_roles[p] = Some(Role::Unit);
+            }
+            if let Some(p) = po {
+                o_roles[p] = Some(Role::Unit);
+            }
+            continue;
+        }
+        match (p_role, pv_, po) {
             (Some(Some(Role::Key)), Some(pv_), None) => v_roles[pv_] = Some(Role::Key),
             (Some(Some(Role::Query)), None, Some(po)) => o_roles[po] = Some(Role::Query),
             (Some(Some(r @ Role::Batch(_))), Some(pv_), Some(po)) => {

@@ -106,7 +106,29 @@ pub fn run_two_cameras(
         fused_linear,
         ..Default::default()
     };
-    let mut plan = net.plan_with(2, None, &options).unwrap();
+    run_planned(net, 2, &options, inputs, threads)
+}
+
+/// The first camera of each of the parity inputs (each has the camera axis first).
+#[allow(dead_code)]
+pub fn first_camera(inputs: &TVec<TValue>) -> TVec<TValue> {
+    inputs
+        .iter()
+        .map(|t| t.slice(0, 0, 1).unwrap().into_tvalue())
+        .collect()
+}
+
+/// `net` planned for `v` cameras with `options`, run once on `inputs` on a pool of
+/// `threads`: the plan (for its counters) and the bits of depth and confidence.
+#[allow(dead_code)]
+pub fn run_planned(
+    net: &Network,
+    v: usize,
+    options: &nexo::model::PlanOptions,
+    inputs: &TVec<TValue>,
+    threads: usize,
+) -> (nexo::model::NetworkPlan, Vec<u32>, Vec<u32>) {
+    let mut plan = net.plan_with(v, None, options).unwrap();
     let pool = nexo::kernels::workers::Workers::start(
         threads,
         nexo::kernels::workers::DEFAULT_SPIN,
