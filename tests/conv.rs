@@ -217,7 +217,8 @@ fn direct_convolution_passes_aside_the_network_is_bitwise_tracts() {
         + fused_deconv(&mut fused).unwrap()
         + fused_plane_deconv(&mut fused).unwrap()
         + fused_depthwise(&mut fused).unwrap();
-    assert_eq!(n, 15);
+    // (The head's two depthwise convolutions stay tract's on aarch64.)
+    assert_eq!(n, if cfg!(target_arch = "aarch64") { 13 } else { 15 });
     // The ReLUs after stem2 and the head's conv8.pw, conv4.pw and conv2 join those ops.
     assert_eq!(pointwise::fused_relu(&mut fused).unwrap(), 4);
     let run = |m: TypedModel| {
@@ -643,6 +644,10 @@ fn deconv_pass_takes_the_heads_three_upsamplings() {
 
 #[test]
 fn depthwise_is_bitwise_equal_to_tract() {
+    if cfg!(target_arch = "aarch64") {
+        eprintln!("the depthwise pass is off on aarch64 (not tract's bits there)");
+        return;
+    }
     // (input, kernel, stride, pad before/after as rows, cols, rows, cols): the head's two
     // 3×3 convolutions, a 3×5 one on rows wide enough for the kernel's blocks, a plane
     // smaller than its kernel, strides, uneven kernels and pads.
@@ -680,6 +685,11 @@ fn depthwise_is_bitwise_equal_to_tract() {
 
 #[test]
 fn depthwise_pass_takes_the_heads_two_and_leaves_grouped_convolutions() {
+    if cfg!(target_arch = "aarch64") {
+        let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+        assert_eq!(fused_depthwise(&mut net).unwrap(), 0, "off on aarch64");
+        return;
+    }
     let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
     assert_eq!(fused_depthwise(&mut net).unwrap(), 2);
     let names: Vec<&str> = net

@@ -128,6 +128,13 @@ impl EvalOp for NexoDepthwise {
 /// many groups as input and output channels, without dilation, with constant weights and
 /// bias and concrete shapes, by [`NexoDepthwise`]. Returns the number replaced.
 pub fn fused_depthwise(model: &mut TypedModel) -> TractResult<usize> {
+    // On aarch64 the op is not tract's bits: the aarch64 check (tests/conv.rs under qemu)
+    // finds its output and tract's `DepthWiseConv` apart, though both add the bias and then
+    // the taps' products in the same order here and on x86-64, where they agree bit for
+    // bit. Until the difference is found, tract keeps these convolutions on aarch64.
+    if cfg!(target_arch = "aarch64") {
+        return Ok(0);
+    }
     let mut fused = 0;
     for id in model.eval_order()? {
         let Some(conv) = super::conv::match_plain_conv(model, id)? else {
