@@ -28,6 +28,9 @@ fn rand(n: usize, seed: &mut u64, scale: f32) -> Vec<f32> {
         .collect()
 }
 
+/// A layer of the network: name, M, K, N, whether a layer norm comes first, the steps after.
+type Layer = (&'static str, usize, usize, usize, bool, &'static [Step]);
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -142,7 +145,7 @@ fn main() {
             "{:<28} {:>9} {:>9} {:>9} {:>9} {:>7}",
             "layer", "f32 p50", "min", "int8 p50", "min", "i8/f32"
         );
-        let layers: [(&str, usize, usize, usize, bool, &[Step]); 3] = [
+        let layers: [Layer; 3] = [
             ("norm → qkv", 1080, 64, 192, true, &[]),
             ("norm → mlp.0 → GELU", 1080, 64, 256, true, &[Step::Gelu]),
             ("mlp.2 → residual", 1080, 256, 64, false, &[Step::Residual]),

@@ -218,7 +218,14 @@ fn direct_convolution_passes_aside_the_network_is_bitwise_tracts() {
         + fused_plane_deconv(&mut fused).unwrap()
         + fused_depthwise(&mut fused).unwrap();
     // (The head's two depthwise convolutions stay tract's on aarch64.)
-    assert_eq!(n, if cfg!(target_arch = "aarch64") { 13 } else { 15 });
+    assert_eq!(
+        n,
+        if cfg!(target_arch = "aarch64") {
+            13
+        } else {
+            15
+        }
+    );
     // The ReLUs after stem2 and the head's conv8.pw, conv4.pw and conv2 join those ops.
     assert_eq!(pointwise::fused_relu(&mut fused).unwrap(), 4);
     let run = |m: TypedModel| {
