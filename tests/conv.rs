@@ -192,7 +192,13 @@ fn whole_network_with_the_fused_convolutions_is_tracts_up_to_stem1s_rounding() {
     let (n1, d1, c1) = run(true);
     // The seven 1×1 convolutions of the head, stem1, stem2, the patch embedding, the head's
     // three ×2 upsamplings, the prior's ×4 one and the head's two depthwise 3×3.
-    assert_eq!((n0, n1), (0, 16));
+    // (The head's two depthwise convolutions stay tract's on aarch64.)
+    let want = if cfg!(target_arch = "aarch64") {
+        14
+    } else {
+        16
+    };
+    assert_eq!((n0, n1), (0, want));
     let relative = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
