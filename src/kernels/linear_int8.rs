@@ -473,14 +473,16 @@ mod avx2 {
         }
     }
 
-    /// R rows × one panel (16 columns): `Σ |x|·(w·sign x)` in pairs (exact: |x| ≤ 128,
-    /// |w| ≤ 127), then pairs of pairs into i32.
+    /// R rows × one panel (16 columns), pairs of products into i16 and pairs of pairs into
+    /// i32. With `U8` (7-bit weights): `Σ (q + 128)·w` (exact: ≤ 255·63·2), then `− 128·Σw`;
+    /// without: `Σ |x|·(w·sign x)` (exact: |x| ≤ 128, |w| ≤ 127).
     ///
     /// # Safety
-    /// AVX2 present; q holds R rows of kp bytes; panel p exists; no weight is −128.
+    /// AVX2 present; q holds R rows of kp bytes (q + 128 with `U8`); panel p exists; every
+    /// |w| ≤ 63 with `U8`, no weight −128 without.
     #[inline]
     #[target_feature(enable = "avx2")]
-    unsafe fn tile<const R: usize>(
+    unsafe fn tile<const R: usize, const U8: bool>(
         w: &QuantWeights,
         q: *const i8,
         kp: usize,
@@ -501,11 +503,26 @@ mod avx2 {
                     let xv = _mm256_set1_epi32(std::ptr::read_unaligned(
                         q.add(r * kp + gg * GROUP) as *const i32,
                     ));
-                    let ax = _mm256_abs_epi8(xv);
-                    let p0 = _mm256_maddubs_epi16(ax, _mm256_sign_epi8(w0, xv));
-                    let p1 = _mm256_maddubs_epi16(ax, _mm256_sign_epi8(w1, xv));
+                    let (p0, p1) = if U8 {
+                        (_mm256_maddubs_epi16(xv, w0), _mm256_maddubs_epi16(xv, w1))
+                    } else {
+                        let ax = _mm256_abs_epi8(xv);
+                        (
+                            _mm256_maddubs_epi16(ax, _mm256_sign_epi8(w0, xv)),
+                            _mm256_maddubs_epi16(ax, _mm256_sign_epi8(w1, xv)),
+                        )
+                    };
                     a[0] = _mm256_add_epi32(a[0], _mm256_madd_epi16(p0, ones));
                     a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(p1, ones));
+                }
+            }
+            if U8 {
+                let c0 = p * PANEL;
+                let sh0 = _mm256_loadu_si256(w.shift.as_ptr().add(c0) as *const __m256i);
+                let sh1 = _mm256_loadu_si256(w.shift.as_ptr().add(c0 + 8) as *const __m256i);
+                for a in acc.iter_mut() {
+                    a[0] = _mm256_sub_epi32(a[0], sh0);
+                    a[1] = _mm256_sub_epi32(a[1], sh1);
                 }
             }
             // The panel's 16 scale and bias values exist (padded); the stores write `cols`
@@ -514,12 +531,6 @@ mod avx2 {
         }
     }
 
-    /// R rows × one panel (16 columns) of a layer with 7-bit weights: `Σ (q + 128)·w` in
-    /// pairs (exact: ≤ 255·63·2), pairs of pairs into i32, then `− 128·Σw`.
-    ///
-    /// # Safety
-    /// AVX2 present; q holds R rows of kp bytes (q + 128); panel p exists; every |w| ≤ 63.
-    #[inline]
     #[target_feature(enable = "avx2")]
     unsafe fn tile_u8<const R: usize>(
         w: &QuantWeights,
@@ -529,36 +540,21 @@ mod avx2 {
         out: &mut [f32],
         cols: usize,
     ) {
-        let g = kp / GROUP;
-        // SAFETY: every pointer stays inside the buffers of the contract.
-        unsafe {
-            let base = w.panels.as_ptr().add(p * g * PANEL * GROUP);
-            let ones = _mm256_set1_epi16(1);
-            let mut acc = [[_mm256_setzero_si256(); 2]; R];
-            for gg in 0..g {
-                let w0 = _mm256_loadu_si256(base.add(gg * PANEL * GROUP) as *const __m256i);
-                let w1 = _mm256_loadu_si256(base.add(gg * PANEL * GROUP + 32) as *const __m256i);
-                for (r, a) in acc.iter_mut().enumerate() {
-                    let xv = _mm256_set1_epi32(std::ptr::read_unaligned(
-                        q.add(r * kp + gg * GROUP) as *const i32,
-                    ));
-                    let p0 = _mm256_maddubs_epi16(xv, w0);
-                    let p1 = _mm256_maddubs_epi16(xv, w1);
-                    a[0] = _mm256_add_epi32(a[0], _mm256_madd_epi16(p0, ones));
-                    a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(p1, ones));
-                }
-            }
-            let c0 = p * PANEL;
-            let sh0 = _mm256_loadu_si256(w.shift.as_ptr().add(c0) as *const __m256i);
-            let sh1 = _mm256_loadu_si256(w.shift.as_ptr().add(c0 + 8) as *const __m256i);
-            for a in acc.iter_mut() {
-                a[0] = _mm256_sub_epi32(a[0], sh0);
-                a[1] = _mm256_sub_epi32(a[1], sh1);
-            }
-            // The panel's 16 scale and bias values exist (padded); the stores write `cols`
-            // floats of each of the R rows of out.
-            store!(w, acc, p, out, cols);
-        }
+        // SAFETY: as for `tile` with 7-bit weights.
+        unsafe { tile::<R, true>(w, q, kp, p, out, cols) }
+    }
+
+    #[target_feature(enable = "avx2")]
+    unsafe fn tile_sign<const R: usize>(
+        w: &QuantWeights,
+        q: *const i8,
+        kp: usize,
+        p: usize,
+        out: &mut [f32],
+        cols: usize,
+    ) {
+        // SAFETY: as for `tile` with 8-bit weights.
+        unsafe { tile::<R, false>(w, q, kp, p, out, cols) }
     }
 
     /// All panels of `rows` (≤ 6) rows of a layer with 7-bit weights.
@@ -594,7 +590,7 @@ mod avx2 {
             let cols = (w.n - p * PANEL).min(PANEL);
             // SAFETY: rows ≤ 4 rows of q and out; panel p exists.
             unsafe {
-                with_rows!(rows, tile, (w, qp, kp, p, out, cols), [1, 2, 3, 4]);
+                with_rows!(rows, tile_sign, (w, qp, kp, p, out, cols), [1, 2, 3, 4]);
             }
         }
     }
