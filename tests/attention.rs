@@ -609,6 +609,21 @@ fn op_run_allocates_only_its_output() {
 }
 
 // ---------------------------------------------------------------------------------------
+/// Max |Δdepth| (m) and max relative Δconfidence between two runs of the network.
+fn depth_and_confidence_apart(d0: &[f32], d1: &[f32], c0: &[f32], c1: &[f32]) -> (f32, f32) {
+    let dd = d0
+        .iter()
+        .zip(d1)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    let dc = c0
+        .iter()
+        .zip(c1)
+        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+        .fold(0f32, f32::max);
+    (dd, dc)
+}
+
 // The shipped network with and without the fused op.
 
 #[test]
@@ -633,16 +648,7 @@ fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
     assert_eq!(n0, 0);
     // 8 transformer blocks (local, cross, global) and the 2 SMA cross-attentions.
     assert_eq!(n1, 10, "fused attention nodes");
-    let dd = d0
-        .iter()
-        .zip(&d1)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
-    let dc = c0
-        .iter()
-        .zip(&c1)
-        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
-        .fold(0f32, f32::max);
+    let (dd, dc) = depth_and_confidence_apart(&d0, &d1, &c0, &c1);
     eprintln!("fused vs tract: max |Δdepth| {dd:e} m, max relative Δconfidence {dc:e}");
     assert!(dd <= 1e-4, "max |Δdepth| = {dd} m");
     assert!(dc <= 1e-4, "max relative Δconfidence = {dc}");
@@ -676,16 +682,7 @@ fn one_camera_network_takes_every_attention() {
     let (n0, d0, c0) = run(false);
     let (n1, d1, c1) = run(true);
     assert_eq!((n0, n1), (0, 10), "fused attention nodes at one camera");
-    let dd = d0
-        .iter()
-        .zip(&d1)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
-    let dc = c0
-        .iter()
-        .zip(&c1)
-        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
-        .fold(0f32, f32::max);
+    let (dd, dc) = depth_and_confidence_apart(&d0, &d1, &c0, &c1);
     eprintln!("one camera, fused vs tract: max |Δdepth| {dd:e} m, max relative Δconfidence {dc:e}");
     assert!(dd <= 1e-4, "max |Δdepth| = {dd} m");
     assert!(dc <= 1e-4, "max relative Δconfidence = {dc}");
