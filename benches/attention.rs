@@ -9,6 +9,8 @@
 //! `cargo bench --bench attention [-- --rounds N] [--kernels-only]` (`--kernels-only`: nexo's
 //! kernel paths alone, at each kind's shapes). Prints medians and the min, in ms.
 
+mod common;
+use common::{median, rand};
 use std::time::Instant;
 
 use nexo::model::attention::reference_subgraph;
@@ -29,22 +31,6 @@ struct Kind {
 
 fn model(p: &Kind) -> TractResult<TypedModel> {
     reference_subgraph([&p.q, &p.k, &p.k], p.bias.as_deref(), p.qk, p.pv, p.axis)
-}
-
-fn rand(n: usize, seed: &mut u64, scale: f32) -> Vec<f32> {
-    (0..n)
-        .map(|_| {
-            *seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((*seed >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
-        })
-        .collect()
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 fn time<F: FnMut()>(mut f: F) -> f64 {

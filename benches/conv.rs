@@ -6,26 +6,12 @@
 //!
 //! `cargo bench --bench conv [-- --rounds N]`. Prints medians and the min, in ms.
 
+mod common;
+use common::{median, rand};
 use std::time::Instant;
 
 use nexo::model::{conv, depthwise, pointwise};
 use tract_onnx::prelude::*;
-
-fn rand(n: usize, seed: &mut u64) -> Vec<f32> {
-    (0..n)
-        .map(|_| {
-            *seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (*seed >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-        })
-        .collect()
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 /// Median (and min) ms of tract's plan and of the fused one, interleaved.
 fn compare(
@@ -41,7 +27,7 @@ fn compare(
         .unwrap()
         .to_vec();
     let mut seed = 5u64;
-    let input: TValue = Tensor::from_shape(&x, &rand(x.iter().product(), &mut seed))
+    let input: TValue = Tensor::from_shape(&x, &rand(x.iter().product(), &mut seed, 1.0))
         .unwrap()
         .into();
     let tract = reference
@@ -98,16 +84,16 @@ fn main() {
         );
     };
     for (name, x, o) in pointwise_convs {
-        let w = rand(o * x[1], &mut seed);
-        let b = rand(o, &mut seed);
+        let w = rand(o * x[1], &mut seed, 1.0);
+        let b = rand(o, &mut seed, 1.0);
         let m = pointwise::reference_subgraph(&x, &w, Some(&b)).unwrap();
         row(name, compare(m, pointwise::fused_pointwise, rounds));
     }
-    let w = Tensor::from_shape(&[32, 16, 3, 3], &rand(32 * 16 * 9, &mut seed)).unwrap();
+    let w = Tensor::from_shape(&[32, 16, 3, 3], &rand(32 * 16 * 9, &mut seed, 1.0)).unwrap();
     let m = conv::reference_subgraph(
         [6, 16, 80, 144],
         &w,
-        &rand(32, &mut seed),
+        &rand(32, &mut seed, 1.0),
         [2, 2],
         [1, 1, 1, 1],
     )
@@ -121,9 +107,10 @@ fn main() {
         ("conv4.dw 3×3 32 at 1/4", [6, 32, 40, 72]),
     ] {
         let c = x[1];
-        let w = Tensor::from_shape(&[c, 1, 3, 3], &rand(c * 9, &mut seed)).unwrap();
-        let m = depthwise::reference_subgraph(x, &w, &rand(c, &mut seed), [1, 1], [1, 1, 1, 1])
-            .unwrap();
+        let w = Tensor::from_shape(&[c, 1, 3, 3], &rand(c * 9, &mut seed, 1.0)).unwrap();
+        let m =
+            depthwise::reference_subgraph(x, &w, &rand(c, &mut seed, 1.0), [1, 1], [1, 1, 1, 1])
+                .unwrap();
         row(name, compare(m, depthwise::fused_depthwise, rounds));
     }
     println!(
@@ -139,8 +126,8 @@ fn main() {
 fn kernel_rate(seed: &mut u64) {
     use nexo::kernels::pointwise::{pointwise, PointwiseWeights};
     let (o, i, p) = (32, 144, 144);
-    let w = PointwiseWeights::new(&rand(o * i, seed), o, i, None).unwrap();
-    let x = rand(i * p, seed);
+    let w = PointwiseWeights::new(&rand(o * i, seed, 1.0), o, i, None).unwrap();
+    let x = rand(i * p, seed, 1.0);
     let mut out = vec![0f32; o * p];
     let reps = 2000;
     let mut best = f64::INFINITY;

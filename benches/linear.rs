@@ -11,30 +11,16 @@
 //! Prints, per shape, the median and min ms of each, the multiply-accumulates per ns of each
 //! and the ratio int8 / f32 of the medians. `cargo bench --bench linear [-- --rounds N]`.
 
+mod common;
+use common::{median, rand};
 use std::time::Instant;
 
 use nexo::kernels::cpu::KernelPath;
 use nexo::kernels::linear::{self, LayerNorm, Linear, LinearWeights, Step, Weights};
 use nexo::kernels::linear_int8::{self, Int8Path, QuantWeights};
 
-fn rand(n: usize, seed: &mut u64, scale: f32) -> Vec<f32> {
-    (0..n)
-        .map(|_| {
-            *seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((*seed >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
-        })
-        .collect()
-}
-
 /// A layer of the network: name, M, K, N, whether a layer norm comes first, the steps after.
 type Layer = (&'static str, usize, usize, usize, bool, &'static [Step]);
-
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 /// Median and min ms of each closure, run alternately `rounds` times.
 fn interleaved(rounds: usize, a: &mut dyn FnMut(), b: &mut dyn FnMut()) -> [(f64, f64); 2] {

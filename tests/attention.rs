@@ -609,6 +609,26 @@ fn op_run_allocates_only_its_output() {
 }
 
 // ---------------------------------------------------------------------------------------
+/// `net` for `v` cameras without and with the fused op (the other passes off), run once on
+/// `inputs`: the fused attention count, depth and confidence of each.
+fn attention_off_and_on(
+    net: &Network,
+    v: usize,
+    inputs: &TVec<TValue>,
+) -> [(usize, Vec<f32>, Vec<f32>); 2] {
+    [false, true].map(|fused| {
+        let options = PlanOptions {
+            fused_attention: fused,
+            fused_prior: false,
+            fused_conv: false,
+            fused_linear: false,
+        };
+        let (plan, d, c) = common::run_planned(net, v, &options, inputs, 1);
+        let f = |b: Vec<u32>| b.into_iter().map(f32::from_bits).collect::<Vec<f32>>();
+        (plan.fused_attention, f(d), f(c))
+    })
+}
+
 /// Max |Δdepth| (m) and max relative Δconfidence between two runs of the network.
 fn depth_and_confidence_apart(d0: &[f32], d1: &[f32], c0: &[f32], c1: &[f32]) -> (f32, f32) {
     let dd = d0
@@ -630,21 +650,7 @@ fn depth_and_confidence_apart(d0: &[f32], d1: &[f32], c0: &[f32], c1: &[f32]) ->
 fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
     let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
-    let run = |fused: bool| {
-        let options = PlanOptions {
-            fused_attention: fused,
-            fused_prior: false,
-            fused_conv: false,
-            fused_linear: false,
-        };
-        let mut plan = net.plan_with(2, None, &options).unwrap();
-        let out = plan.state.run(inputs.clone()).unwrap();
-        let depth = f32s(&out[0]).to_vec();
-        let conf = f32s(&out[1]).to_vec();
-        (plan.fused_attention, depth, conf)
-    };
-    let (n0, d0, c0) = run(false);
-    let (n1, d1, c1) = run(true);
+    let [(n0, d0, c0), (n1, d1, c1)] = attention_off_and_on(&net, 2, &inputs);
     assert_eq!(n0, 0);
     // 8 transformer blocks (local, cross, global) and the 2 SMA cross-attentions.
     assert_eq!(n1, 10, "fused attention nodes");
@@ -668,19 +674,7 @@ fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
 fn one_camera_network_takes_every_attention() {
     let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
     let inputs = common::first_camera(&common::network_inputs(&net));
-    let run = |fused: bool| {
-        let options = PlanOptions {
-            fused_attention: fused,
-            fused_prior: false,
-            fused_conv: false,
-            fused_linear: false,
-        };
-        let (plan, d, c) = common::run_planned(&net, 1, &options, &inputs, 1);
-        let f = |b: Vec<u32>| b.into_iter().map(f32::from_bits).collect::<Vec<f32>>();
-        (plan.fused_attention, f(d), f(c))
-    };
-    let (n0, d0, c0) = run(false);
-    let (n1, d1, c1) = run(true);
+    let [(n0, d0, c0), (n1, d1, c1)] = attention_off_and_on(&net, 1, &inputs);
     assert_eq!((n0, n1), (0, 10), "fused attention nodes at one camera");
     let (dd, dc) = depth_and_confidence_apart(&d0, &d1, &c0, &c1);
     eprintln!("one camera, fused vs tract: max |Δdepth| {dd:e} m, max relative Δconfidence {dc:e}");

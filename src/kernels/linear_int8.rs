@@ -531,32 +531,6 @@ mod avx2 {
         }
     }
 
-    #[target_feature(enable = "avx2")]
-    unsafe fn tile_u8<const R: usize>(
-        w: &QuantWeights,
-        q: *const i8,
-        kp: usize,
-        p: usize,
-        out: &mut [f32],
-        cols: usize,
-    ) {
-        // SAFETY: as for `tile` with 7-bit weights.
-        unsafe { tile::<R, true>(w, q, kp, p, out, cols) }
-    }
-
-    #[target_feature(enable = "avx2")]
-    unsafe fn tile_sign<const R: usize>(
-        w: &QuantWeights,
-        q: *const i8,
-        kp: usize,
-        p: usize,
-        out: &mut [f32],
-        cols: usize,
-    ) {
-        // SAFETY: as for `tile` with 8-bit weights.
-        unsafe { tile::<R, false>(w, q, kp, p, out, cols) }
-    }
-
     /// All panels of `rows` (≤ 6) rows of a layer with 7-bit weights.
     ///
     /// # Safety
@@ -574,7 +548,12 @@ mod avx2 {
             let cols = (w.n - p * PANEL).min(PANEL);
             // SAFETY: rows ≤ 6 rows of q and out; panel p exists.
             unsafe {
-                with_rows!(rows, tile_u8, (w, qp, kp, p, out, cols), [1, 2, 3, 4, 5, 6]);
+                with_rows!(
+                    rows,
+                    tile::<_, true>,
+                    (w, qp, kp, p, out, cols),
+                    [1, 2, 3, 4, 5, 6]
+                );
             }
         }
     }
@@ -590,7 +569,12 @@ mod avx2 {
             let cols = (w.n - p * PANEL).min(PANEL);
             // SAFETY: rows ≤ 4 rows of q and out; panel p exists.
             unsafe {
-                with_rows!(rows, tile_sign, (w, qp, kp, p, out, cols), [1, 2, 3, 4]);
+                with_rows!(
+                    rows,
+                    tile::<_, false>,
+                    (w, qp, kp, p, out, cols),
+                    [1, 2, 3, 4]
+                );
             }
         }
     }
@@ -680,7 +664,7 @@ mod vnni {
                 if p + 1 < pn {
                     with_rows!(
                         rows,
-                        tile2,
+                        tile::<_, true>,
                         (w, qp, kp, p, out, cols),
                         [1, 2, 3, 4, 5, 6, 7, 8]
                     );
@@ -688,7 +672,7 @@ mod vnni {
                 } else {
                     with_rows!(
                         rows,
-                        tile1,
+                        tile::<_, false>,
                         (w, qp, kp, p, out, cols),
                         [1, 2, 3, 4, 5, 6, 7, 8]
                     );
@@ -696,32 +680,6 @@ mod vnni {
                 }
             }
         }
-    }
-
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn tile2<const R: usize>(
-        w: &QuantWeights,
-        q: *const i8,
-        kp: usize,
-        p: usize,
-        out: &mut [f32],
-        cols: usize,
-    ) {
-        // SAFETY: as for `tile` with two panels.
-        unsafe { tile::<R, true>(w, q, kp, p, out, cols) }
-    }
-
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn tile1<const R: usize>(
-        w: &QuantWeights,
-        q: *const i8,
-        kp: usize,
-        p: usize,
-        out: &mut [f32],
-        cols: usize,
-    ) {
-        // SAFETY: as for `tile` with one panel.
-        unsafe { tile::<R, false>(w, q, kp, p, out, cols) }
     }
 }
 

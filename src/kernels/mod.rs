@@ -11,6 +11,13 @@ macro_rules! with_rows {
             _ => {}
         }
     };
+    // A tile with one more const parameter after the row count.
+    ($rows:expr, $tile:ident :: <_, $c:tt>, $args:tt, [$($r:literal),*]) => {
+        match $rows {
+            $($r => $tile::<$r, $c> $args,)*
+            _ => {}
+        }
+    };
 }
 
 pub mod anchor_prior;

@@ -100,11 +100,9 @@ impl NexoAttention {
                 dim == want || dim == 1,
                 "axis {role:?} has {dim} elements, expected {want}"
             );
-            if dim != 1 {
-                // A Unit axis has one element (checked above), so it never gets here.
-                if let Some(i) = role_slot(*role) {
-                    strides[i] = s;
-                }
+            // (A Unit axis has one element, checked above: it has no slot.)
+            if let (true, Some(i)) = (dim != 1, role_index(*role)) {
+                strides[i] = s;
             }
             s *= dim;
         }
@@ -178,12 +176,7 @@ impl NexoAttention {
             let out = plain.as_slice_mut::<f32>()?;
             let (out_ptr, out_len) = (SharedOut(out.as_mut_ptr()), out.len());
             let nb: usize = self.batch.iter().product();
-            let (q, k, d, e) = (
-                role_index(Role::Query),
-                role_index(Role::Key),
-                role_index(Role::Dim),
-                role_index(Role::ValueDim),
-            );
+            let (q, k, d, e) = (QUERY, KEY, DIM, VALUE_DIM);
             let chunk = self.query_chunk();
             let chunks = self.lq.div_ceil(chunk).max(1);
             let failed = std::sync::atomic::AtomicBool::new(false);
@@ -277,20 +270,23 @@ impl NexoAttention {
     }
 }
 
-/// Index of a role in the per-role stride arrays: batch axes first, then the four others.
-pub fn role_index(r: Role) -> usize {
-    match r {
-        Role::Batch(i) => i as usize,
-        Role::Query => MAX_BATCH_AXES,
-        Role::Key => MAX_BATCH_AXES + 1,
-        Role::Dim => MAX_BATCH_AXES + 2,
-        Role::ValueDim | Role::Unit => MAX_BATCH_AXES + 3,
-    }
-}
+/// Slots of the four non-batch roles in the per-role stride arrays (after the batch axes).
+const QUERY: usize = MAX_BATCH_AXES;
+const KEY: usize = MAX_BATCH_AXES + 1;
+const DIM: usize = MAX_BATCH_AXES + 2;
+const VALUE_DIM: usize = MAX_BATCH_AXES + 3;
 
-/// [`role_index`] of the roles that address memory (not [`Role::Unit`]).
-fn role_slot(r: Role) -> Option<usize> {
-    (r != Role::Unit).then(|| role_index(r))
+/// Index of a role in the per-role stride arrays: batch axes first, then the four others;
+/// none for [`Role::Unit`], which addresses nothing.
+pub fn role_index(r: Role) -> Option<usize> {
+    match r {
+        Role::Batch(i) => Some(i as usize),
+        Role::Query => Some(QUERY),
+        Role::Key => Some(KEY),
+        Role::Dim => Some(DIM),
+        Role::ValueDim => Some(VALUE_DIM),
+        Role::Unit => None,
+    }
 }
 
 impl Op for NexoAttention {
