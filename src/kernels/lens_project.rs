@@ -260,11 +260,8 @@ fn body<const RANGE: bool, const SPLIT: bool>(
 ) {
     let n = pts.len.min(BLOCK);
     let (r, t) = (&cam.r, &cam.t);
-    let (w, h) = (cam.width, cam.height);
     let (zmin, zmax) = (cam.min_depth, cam.max_depth);
     let (xs, ys, zs) = (&pts.x[..n], &pts.y[..n], &pts.z[..n]);
-    let (gx, gy) = (cam.cells_x.max(1), cam.cells_y.max(1));
-    let (gxf, gyf) = (gx as f32, gy as f32);
     let Projected {
         u,
         v,
@@ -333,17 +330,6 @@ fn body<const RANGE: bool, const SPLIT: bool>(
         }
     }
     // Pass 3: normalized coordinates, the selection cell and whether it is a candidate.
-    let grid = Pass3 {
-        cx: cam.cx,
-        cy: cam.cy,
-        w,
-        h,
-        zmin,
-        zmax,
-        gx,
-        gxf,
-        gyf,
-    };
     if SPLIT {
         // Only the runs pass 2 projected: the others' flags are all zero already, and stay
         // so (a fisheye's rays behind it are about half of a sweep).
@@ -352,70 +338,59 @@ fn body<const RANGE: bool, const SPLIT: bool>(
             let r = c * CHUNK..(c + 1) * CHUNK;
             if !no_flag(&oks[r.clone()]) {
                 let (u, v, d) = (&mut us[r.clone()], &mut vs[r.clone()], &ds[r.clone()]);
-                grid.finish(u, v, d, &mut cells[r.clone()], &mut oks[r]);
+                pixels(cam, u, v, d, &mut cells[r.clone()], &mut oks[r]);
             }
         }
         let r = runs * CHUNK..n;
         let (u, v, d) = (&mut us[r.clone()], &mut vs[r.clone()], &ds[r.clone()]);
-        grid.finish(u, v, d, &mut cells[r.clone()], &mut oks[r]);
+        pixels(cam, u, v, d, &mut cells[r.clone()], &mut oks[r]);
     } else {
-        grid.finish(us, vs, ds, cells, oks);
+        pixels(cam, us, vs, ds, cells, oks);
     }
 }
 
-/// What pass 3 of [`body`] needs of the camera and its selection grid.
-struct Pass3 {
-    cx: f32,
-    cy: f32,
-    w: f32,
-    h: f32,
-    zmin: f32,
-    zmax: f32,
-    gx: u32,
-    gxf: f32,
-    gyf: f32,
-}
-
-impl Pass3 {
-    /// Pass 3 over one run of points (slices of one length).
-    #[inline(always)]
-    fn finish(
-        &self,
-        us: &mut [f32],
-        vs: &mut [f32],
-        ds: &[f32],
-        cells: &mut [u32],
-        oks: &mut [u8],
-    ) {
-        let n = us.len();
-        let (vs, ds, cells, oks) = (&mut vs[..n], &ds[..n], &mut cells[..n], &mut oks[..n]);
-        let (gxf, gyf) = (self.gxf, self.gyf);
-        for i in 0..n {
-            let un = (us[i] + self.cx + 0.5) / self.w;
-            let vn = (vs[i] + self.cy + 0.5) / self.h;
-            us[i] = un;
-            vs[i] = vn;
-            let d = ds[i];
-            // The cell of (u, v) ∈ [0, 1)², clamped in floats (max/min return the number
-            // where the other is NaN) so that every lane's conversion is in range: a checked
-            // or saturating conversion is one scalar instruction sequence per lane on x86.
-            let fx_cell = (un * gxf).max(0.0).min(gxf - 1.0);
-            let fy_cell = (vn * gyf).max(0.0).min(gyf - 1.0);
-            // SAFETY: both values are finite and in [0, cells − 1] (just above), which i32
-            // represents: the conversion is defined (truncation, i.e. floor here).
-            let (cx, cy) = unsafe {
-                (
-                    fx_cell.to_int_unchecked::<i32>() as u32,
-                    fy_cell.to_int_unchecked::<i32>() as u32,
-                )
-            };
-            cells[i] = cy * self.gx + cx;
-            // Non-short-circuit `&` between the conditions: every lane evaluates all of them.
-            oks[i] = (!(d <= self.zmin || d > self.zmax)
-                & (oks[i] != 0)
-                & (0.0..1.0).contains(&un)
-                & (0.0..1.0).contains(&vn)) as u8;
-        }
+/// Pass 3 of [`body`] over one run of points (slices of one length): normalized
+/// coordinates, the selection cell and whether the point is a candidate.
+#[inline(always)]
+fn pixels(
+    cam: &CameraProjection,
+    us: &mut [f32],
+    vs: &mut [f32],
+    ds: &[f32],
+    cells: &mut [u32],
+    oks: &mut [u8],
+) {
+    let n = us.len();
+    let (vs, ds, cells, oks) = (&mut vs[..n], &ds[..n], &mut cells[..n], &mut oks[..n]);
+    let (w, h) = (cam.width, cam.height);
+    let (zmin, zmax) = (cam.min_depth, cam.max_depth);
+    let (gx, gy) = (cam.cells_x.max(1), cam.cells_y.max(1));
+    let (gxf, gyf) = (gx as f32, gy as f32);
+    for i in 0..n {
+        let un = (us[i] + cam.cx + 0.5) / w;
+        let vn = (vs[i] + cam.cy + 0.5) / h;
+        us[i] = un;
+        vs[i] = vn;
+        let d = ds[i];
+        // The cell of (u, v) ∈ [0, 1)², clamped in floats (max/min return the number where
+        // the other is NaN) so that every lane's conversion is in range: a checked or
+        // saturating conversion is one scalar instruction sequence per lane on x86.
+        let fx_cell = (un * gxf).max(0.0).min(gxf - 1.0);
+        let fy_cell = (vn * gyf).max(0.0).min(gyf - 1.0);
+        // SAFETY: both values are finite and in [0, cells − 1] (just above), which i32
+        // represents: the conversion is defined (truncation, i.e. floor here).
+        let (cx, cy) = unsafe {
+            (
+                fx_cell.to_int_unchecked::<i32>() as u32,
+                fy_cell.to_int_unchecked::<i32>() as u32,
+            )
+        };
+        cells[i] = cy * gx + cx;
+        // Non-short-circuit `&` between the conditions: every lane evaluates all of them.
+        oks[i] = (!(d <= zmin || d > zmax)
+            & (oks[i] != 0)
+            & (0.0..1.0).contains(&un)
+            & (0.0..1.0).contains(&vn)) as u8;
     }
 }
 
