@@ -30,11 +30,14 @@ import torch.nn.functional as F
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "python"))
 from nexo_model import model as M  # noqa: E402
-from nexo_model.data import MEAN, STD, load_dataset, past_inputs, relative_motion  # noqa: E402
+from nexo_model.data import (MEAN, STD, load_dataset, load_prompt_anchors, past_inputs,  # noqa: E402
+                             prompt_names, relative_motion)
 
 GT_MIN, GT_MAX = 0.1, 120.0
 AUG_P = (0.50, 0.25, 0.15, 0.05, 0.05)
 AUG_KEEP = (1.0, 0.50, 0.15, 0.03, 0.0)
+# Prompts scored beside the full sweep at each evaluation, where the validation set has them.
+VAL_PROMPTS = ("lidar4", "random0.1")
 
 _MEAN_T = torch.tensor(MEAN).view(1, 3, 1, 1)
 _STD_T = torch.tensor(STD).view(1, 3, 1, 1)
@@ -73,15 +76,20 @@ def view_subset(f, rng, subset_p=0.1):
     return idx
 
 
-def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None):
+def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None, prompt=None):
     """One frame's tensors for cameras `idx` (drawn when None). `drop`: a camera slot
     blanked as the runtime blanks a missing camera (image 0 after normalization, no
-    anchors) and left out of the losses."""
+    anchors) and left out of the losses. `prompt`: the anchors of that prompt (`nexo
+    prompts`) instead of the full sweep's, as they are (no further thinning)."""
     if idx is None:
         idx = view_subset(f, rng, subset_p)
-    anchors, mask = f["anchors"][idx], f["mask"][idx]
-    if rng is not None:
-        anchors, mask = augment_anchors(anchors, mask, rng)
+    if prompt is not None:
+        a, m = f["prompts"][prompt]
+        anchors, mask = a[idx], m[idx]
+    else:
+        anchors, mask = f["anchors"][idx], f["mask"][idx]
+        if rng is not None:
+            anchors, mask = augment_anchors(anchors, mask, rng)
     images = normalize(f["images"][idx])
     gt = torch.from_numpy(f["depth"][idx].astype(np.float32)).unsqueeze(1)
     valid = torch.ones(len(idx))
@@ -298,18 +306,18 @@ def streaming_inputs(fp, f, idx, drop):
 
 
 @torch.no_grad()
-def quick_eval(model, frames, cap=80.0, streaming=False, drop=False, blank=True):
+def quick_eval(model, frames, cap=80.0, streaming=False, drop=False, blank=True, prompt=None):
     """AbsRel, δ1 over the frames' cameras. With `streaming`, each frame whose predecessor in
     the list is the previous frame of its scene gets that frame's tokens as its past. With
     `drop`, frame k is scored without camera k mod V, which runs missing (`blank`) or seen
-    (the full-rig figure on the same cameras)."""
+    (the full-rig figure on the same cameras). `prompt`: that prompt's anchors."""
     model.eval()
     rel, d1, n = 0.0, 0.0, 0
     prev = None  # (frame, tokens)
     for k, f in enumerate(frames):
         idx = np.arange(len(f["images"]))
         gone = k % len(idx) if drop else None
-        b = make_batch(f, idx=idx, drop=gone if blank else None)
+        b = make_batch(f, idx=idx, drop=gone if blank else None, prompt=prompt)
         past = None
         if streaming and prev is not None and prev[0]["scene"] == f["scene"] >= 0 \
                 and prev[0]["images"].shape == f["images"].shape:
@@ -345,6 +353,10 @@ def eval_line(ema, val, args, what="eval"):
         same = quick_eval(ema, val, streaming=args.streaming, drop=True, blank=False)[0]
         gone = quick_eval(ema, val, streaming=args.streaming, drop=True)[0]
         msg += f" | one camera missing AbsRel {gone:.4f} vs {same:.4f} full rig (x{gone / same:.3f})"
+    for p in VAL_PROMPTS:
+        if val and p in val[0].get("prompts", {}):
+            prel = quick_eval(ema, val, streaming=args.streaming, prompt=p)[0]
+            msg += f" | {p} AbsRel {prel:.4f}"
     return msg
 
 
@@ -392,6 +404,12 @@ def main():
     ap.add_argument("--past-no-anchors-p", type=float, default=0.0,
                     help="streaming: share of the steps with a past whose current frame has no anchors "
                          "at all (a dropped LiDAR sweep), so that the past has to carry metric depth")
+    ap.add_argument("--prompts", nargs="*", default=[],
+                    help="prompts whose anchors (`nexo prompts`) the training sets carry: a step "
+                         "takes one of them, for the current and the past frame alike, with --prompt-p")
+    ap.add_argument("--prompt-p", type=float, default=0.0,
+                    help="share of the steps whose anchors are one of --prompts' instead of the "
+                         "full sweep's (thinned at random as above)")
     ap.add_argument("--state", default=None,
                     help="training state (weights, EMA, optimizer, step, elapsed time), saved every "
                          "--state-every minutes and at the end; resumed from when it exists")
@@ -416,10 +434,17 @@ def main():
     frames = []
     for d in args.train:
         fs = load_dataset(d)
+        if args.prompts:
+            for f, pa in zip(fs, load_prompt_anchors(d, sorted(args.prompts))):
+                f["prompts"] = pa
         for f in fs:  # scenes of different datasets never pair
             f["scene"] = f["scene"] + 1_000_000 * len(frames) if f["scene"] >= 0 else f["scene"]
         frames += fs
     val = load_dataset(args.val)[: args.val_frames] if args.val else []
+    if val:
+        have = [p for p in VAL_PROMPTS if p in prompt_names(args.val)]
+        for f, pa in zip(val, load_prompt_anchors(args.val, have, limit=None) or [{}] * len(val)):
+            f["prompts"] = pa
     quantities = {bool(f["range"]) for f in frames + val}
     if len(quantities) != 1:
         raise SystemExit("training and validation sets mix depth quantities (z and range): "
@@ -489,11 +514,14 @@ def main():
         drop = None
         if len(idx) >= 3 and rng.random() < args.drop_camera_p:
             drop = int(rng.integers(0, len(idx)))
-        b = make_batch(f, rng, idx=idx, drop=drop)
+        prompt = None
+        if args.prompts and rng.random() < args.prompt_p:
+            prompt = str(rng.choice(args.prompts))
+        b = make_batch(f, rng, idx=idx, drop=drop, prompt=prompt)
         past, tc = None, None
         if pasts[fi] and rng.random() >= args.reset_p:
             fp = frames[pasts[fi][-1] if rng.random() < 0.8 else int(rng.choice(pasts[fi]))]
-            bp = make_batch(fp, rng, idx=idx)
+            bp = make_batch(fp, rng, idx=idx, prompt=prompt)
             with torch.no_grad():
                 logd_p, _, tokens_p = model.forward_raw(bp["images"], bp["fourier"], bp["anchors"], bp["mask"])
             four, motion, valid, T_past_cur = streaming_inputs(fp, f, idx, drop)
@@ -517,6 +545,7 @@ def main():
         parts["loss"] = float(loss.detach())
         parts["gnorm"] = float(gn)
         parts["past"] = float(past is not None)
+        parts["prompt"] = float(prompt is not None)
         for k, v in parts.items():
             acc[k] = acc.get(k, 0.0) + v
         acc["n"] = acc.get("n", 0) + 1

@@ -312,11 +312,11 @@ fn prompts_subsample_beams_and_pixels() {
     let ds = Dataset::open(synth_data()).unwrap();
     let f = ds.load(0).unwrap();
     let caps = Caps::default();
-    let pts = random_pixels(&f.rig, &f.gt, 1.0, &caps, 9);
+    let pts = random_pixels(&f, 1.0, &caps, 9);
     // 1 % of 288×160 = 461 per camera (every synthetic camera has that much ground truth).
     assert_eq!(pts.len() / 5, 461 * f.rig.len());
-    assert_eq!(pts, random_pixels(&f.rig, &f.gt, 1.0, &caps, 9));
-    assert_ne!(pts, random_pixels(&f.rig, &f.gt, 1.0, &caps, 10));
+    assert_eq!(pts, random_pixels(&f, 1.0, &caps, 9));
+    assert_ne!(pts, random_pixels(&f, 1.0, &caps, 10));
     // Each point lies on the ground truth of the camera it was drawn from.
     let cam = &f.rig.cameras[0];
     for p in pts.chunks_exact(5).take(461) {
@@ -325,6 +325,127 @@ fn prompts_subsample_beams_and_pixels() {
         let g = f.gt[0][(v.round() as usize) * 288 + u.round() as usize];
         assert!(((q.z as f32 - g) / g).abs() < 1e-3, "{} vs {g}", q.z);
     }
+}
+
+/// Reads an npy file of f32.
+fn npy_f32(p: &Path) -> (Vec<usize>, Vec<f32>) {
+    nexo::npy::load::<f32>(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn prompt_anchors_are_the_runtimes_and_lie_on_range_ground_truth() {
+    // A range-quantity training set with lens cameras (fisheye and plumb_bob).
+    let d = tmp("prompts");
+    let out = nexo()
+        .args(["synth", "--rig", "nuscenes", "--frames", "2", "--seed", "6"])
+        .args([
+            "--size",
+            "288x160",
+            "--jitter",
+            "--lenses",
+            "--fisheye-share",
+            "0.5",
+        ])
+        .args(["--depth-range", "--out"])
+        .arg(&d)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = nexo()
+        .args(["prompts", "--data"])
+        .arg(&d)
+        .args([
+            "--prompt", "lidar32", "--prompt", "lidar4", "--prompt", "random1",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ds = Dataset::open(&d).unwrap();
+    assert!(ds.gt_range());
+    for i in 0..ds.len() {
+        let f = ds.load(i).unwrap();
+        let dir = d.join(ds.frame_name(i));
+        // The whole sweep through the prompt path gives the dataset's own anchors, bit for bit.
+        for (own, prompt) in [
+            ("anchors.npy", "anchors.lidar32.npy"),
+            ("anchor_mask.npy", "anchor_mask.lidar32.npy"),
+        ] {
+            assert_eq!(
+                std::fs::read(dir.join(own)).unwrap(),
+                std::fs::read(dir.join(prompt)).unwrap(),
+                "{prompt}"
+            );
+        }
+        let (shape, full) = npy_f32(&dir.join("anchor_mask.npy"));
+        let (shape4, four) = npy_f32(&dir.join("anchor_mask.lidar4.npy"));
+        assert_eq!(shape, shape4);
+        let a = shape[1];
+        for c in 0..shape[0] {
+            let n32: f32 = full[c * a..(c + 1) * a].iter().sum();
+            let n4: f32 = four[c * a..(c + 1) * a].iter().sum();
+            assert!(n4 < n32, "camera {c}: lidar4 {n4} anchors, the sweep {n32}");
+        }
+        // Random pixels: an anchor at a pixel centre was drawn from this camera's own
+        // ground truth, and its depth is that pixel's range (a pinhole's z would be shorter
+        // by the ray's slant off the axis).
+        let (_, anchors) = npy_f32(&dir.join("anchors.random1.npy"));
+        let (_, mask) = npy_f32(&dir.join("anchor_mask.random1.npy"));
+        let (mut own, mut pinhole_off_axis) = (0, 0);
+        for (c, cam) in f.rig.cameras.iter().enumerate() {
+            let (w, h) = (cam.width as f32, cam.height as f32);
+            for k in 0..a {
+                if mask[c * a + k] < 0.5 {
+                    continue;
+                }
+                let q = &anchors[(c * a + k) * 3..(c * a + k) * 3 + 3];
+                let (u, v) = (q[0] * w - 0.5, q[1] * h - 0.5);
+                if (u - u.round()).abs() > 1e-3 || (v - v.round()).abs() > 1e-3 {
+                    continue; // a neighbour's pixel seen by this camera
+                }
+                let g = f.gt[c][v.round() as usize * cam.width as usize + u.round() as usize];
+                assert!(
+                    ((q[2] - g) / g).abs() < 1e-4,
+                    "camera {c} ({u}, {v}): {} vs {g}",
+                    q[2]
+                );
+                own += 1;
+                let r = cam.ray_cam(u as f64, v as f64).unwrap();
+                pinhole_off_axis += usize::from(!cam.depth_is_range() && r.z < 0.95);
+            }
+        }
+        assert!(own > 200 * f.rig.len() / 2, "{own} anchors at own pixels");
+        assert!(pinhole_off_axis > 50, "{pinhole_off_axis}");
+    }
+    // A prompt that changes from frame to frame cannot be one frame's anchors.
+    let out = nexo()
+        .args(["prompts", "--data"])
+        .arg(&d)
+        .args(["--prompt", "alternate"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("alternate"));
+    // nexo eval compares each camera's own quantity: a range set is refused, by name.
+    let e = evaluate(
+        &d,
+        &ModelSource::Embedded(Precision::F32),
+        None,
+        &EvalOptions::default(),
+        &mut |_, _| {},
+    )
+    .unwrap_err();
+    assert!(
+        matches!(e, EvalError::Dataset { .. }) && e.to_string().contains("range"),
+        "{e}"
+    );
 }
 
 // ---- cross-view consistency ------------------------------------------------------------

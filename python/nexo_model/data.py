@@ -140,6 +140,52 @@ def load_dataset(root, limit=None, cache_dir=None):
     return with_meta(frames)
 
 
+def prompt_names(root):
+    """The prompts whose anchors `nexo prompts` wrote into the dataset (found in its first
+    frame folder: `anchors.<prompt>.npy`)."""
+    first = frame_dirs(root)[0]
+    return sorted(p.name[len("anchors."):-len(".npy")] for p in first.glob("anchors.*.npy"))
+
+
+def load_prompt_anchors(root, names, limit=None, cache_dir=None):
+    """Per frame, {prompt: (anchors [V,A,3], mask [V,A])} in ring order, for the prompts
+    `names` (files written by `nexo prompts`); cached beside the dataset cache."""
+    root = pathlib.Path(root)
+    if not names:
+        return None
+    if cache_dir is None:
+        cache_dir = root.resolve().parent / "cache"
+    tag = "-".join(names)
+    cache = pathlib.Path(cache_dir) / (root.name + (f"_{limit}" if limit else "") + f"_prompts_{tag}.npz")
+    dirs = frame_dirs(root)
+    if limit:
+        dirs = dirs[:limit]
+    if cache.exists():
+        z = np.load(cache, allow_pickle=False)
+        off = z["offsets"]
+        arrs = {k: z[k] for k in z.files if k != "offsets"}
+        return [{n: (arrs[f"a_{n}"][off[i]:off[i + 1]], arrs[f"m_{n}"][off[i]:off[i + 1]]) for n in names}
+                for i in range(len(off) - 1)]
+    out = []
+    for d in dirs:
+        order = ring_order(load_rig(d / "rig.toml"))
+        fr = {}
+        for n in names:
+            a, m = d / f"anchors.{n}.npy", d / f"anchor_mask.{n}.npy"
+            if not (a.exists() and m.exists()):
+                raise SystemExit(f"{d}: no anchors of prompt {n} (run `nexo prompts --data {root} --prompt {n}`)")
+            fr[n] = (np.load(a)[order].astype(np.float32), np.load(m)[order].astype(np.float32))
+        out.append(fr)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    off = np.cumsum([0] + [len(fr[names[0]][1]) for fr in out])
+    arrays = {}
+    for n in names:
+        arrays[f"a_{n}"] = np.concatenate([fr[n][0] for fr in out])
+        arrays[f"m_{n}"] = np.concatenate([fr[n][1] for fr in out])
+    np.savez(cache, offsets=off, **arrays)
+    return out
+
+
 def relative_motion(w2e_cur, w2e_past):
     """The transform past ego -> current ego (4x4): p_cur = T · p_past."""
     return w2e_cur @ np.linalg.inv(w2e_past)

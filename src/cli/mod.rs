@@ -5,6 +5,7 @@ mod erpe_cmd;
 mod eval_cmd;
 mod gate_cmd;
 mod infer_cmd;
+mod prompts_cmd;
 mod recording_cmd;
 mod rig_cmd;
 mod sidecar_cmd;
@@ -39,6 +40,10 @@ pub enum Command {
     /// Evaluate depth accuracy, cross-view consistency and 3-D reconstruction on a dataset
     /// (nexo synth or nuScenes format), beside the IDW baseline and optionally a second model.
     Eval(eval_cmd::EvalArgs),
+    /// Write the anchors of sparse prompts (LiDAR beam subsets, random pixels, as `nexo eval
+    /// --prompt` gives them) into a nexo synth dataset, beside its own: for training on the
+    /// prompts' patterns.
+    Prompts(prompts_cmd::PromptsArgs),
     /// Latency per stage and end to end, allocations, page faults, onnxruntime side by
     /// side, roofline, instruction counts.
     Bench(bench_cmd::BenchArgs),
@@ -69,6 +74,7 @@ pub fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
         Command::Synth(a) => synth_cmd::run(a),
         Command::Erpe(a) => erpe_cmd::run(a),
+        Command::Prompts(a) => prompts_cmd::run(a),
         Command::Rig(c) => rig_cmd::run(c),
         Command::Infer(a) => infer_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),

@@ -20,8 +20,12 @@ pub struct Frame {
     pub rig: Rig,
     /// Tightly packed RGB u8.
     pub images: Vec<Vec<u8>>,
-    /// Ground-truth z-depth (metres), 0 = none.
+    /// Ground-truth depth (metres), 0 = none: each camera's own quantity (z; range along
+    /// the ray for a fisheye), or range for every camera where [`Frame::gt_range`] says.
     pub gt: Vec<Vec<f32>>,
+    /// The ground truth is range along the ray for every camera (`nexo synth
+    /// --depth-range`, a training set), not each camera's own quantity.
+    pub gt_range: bool,
     /// Rendered (every pixel) rather than projected LiDAR.
     pub dense_gt: bool,
     /// The sweep in the ego frame, [`super::prompt::STRIDE`] floats per point: x, y, z,
@@ -90,6 +94,11 @@ impl Dataset {
         self.len() == 0
     }
 
+    /// The ground truth is range along the ray for every camera ([`Frame::gt_range`]).
+    pub fn gt_range(&self) -> bool {
+        matches!(self, Dataset::Synth(d) if d.gt_range)
+    }
+
     /// The name of frame `i` (also for frames that fail to load).
     pub fn frame_name(&self, i: usize) -> String {
         match self {
@@ -113,6 +122,10 @@ struct Manifest {
     format: String,
     #[serde(default)]
     frame_list: Vec<ManifestFrame>,
+    /// `camera` (each camera's own quantity) or `range`; datasets before lens support
+    /// have none and are `camera`.
+    #[serde(default)]
+    depth_quantity: Option<String>,
 }
 
 #[derive(Deserialize, Clone)]
@@ -133,6 +146,7 @@ struct ManifestFrame {
 pub struct SynthDataset {
     root: PathBuf,
     frames: Vec<ManifestFrame>,
+    gt_range: bool,
 }
 
 impl SynthDataset {
@@ -146,9 +160,20 @@ impl SynthDataset {
                 format!("format {:?} is not nexo-synth/1", m.format),
             ));
         }
+        let gt_range = match m.depth_quantity.as_deref() {
+            None | Some("camera") => false,
+            Some("range") => true,
+            Some(other) => {
+                return Err(EvalError::dataset(
+                    &p,
+                    format!("depth_quantity {other:?}: expected \"camera\" or \"range\""),
+                ))
+            }
+        };
         Ok(SynthDataset {
             root: root.to_path_buf(),
             frames: m.frame_list,
+            gt_range,
         })
     }
 
@@ -224,6 +249,7 @@ impl SynthDataset {
             rig,
             images,
             gt,
+            gt_range: self.gt_range,
             dense_gt: true,
             lidar,
             timestamp_us: rec.timestamp_us,

@@ -5,6 +5,7 @@
 //! - [`dataset`], [`nuscenes`], [`recording`]: frames from `nexo synth` output,
 //!   nuScenes-format folders and ROS 2 recordings (MCAP) with ground-truth depth topics;
 //! - [`prompt`]: which sparse depth the runtime is given (LiDAR beam subsets, random pixels);
+//!   [`prompt_anchors`] writes those prompts' anchors into a training set;
 //! - [`metrics`]: AbsRel, SqRel, RMSE, RMSElog, δ < 1.25ᵏ;
 //! - [`consistency`]: cross-view consistency between adjacent cameras;
 //! - [`recon`], [`kdtree`]: ICP alignment and accuracy/completeness of the fused cloud;
@@ -20,6 +21,7 @@ pub mod kdtree;
 pub mod metrics;
 pub mod nuscenes;
 pub mod prompt;
+pub mod prompt_anchors;
 pub mod recon;
 pub mod recording;
 pub mod report;

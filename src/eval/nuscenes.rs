@@ -299,6 +299,7 @@ impl NuScenes {
             rig,
             images,
             gt,
+            gt_range: false,
             dense_gt: false,
             lidar,
             timestamp_us: s.timestamp,

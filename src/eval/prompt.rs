@@ -16,8 +16,9 @@
 //!   among the pixels that have ground truth, unprojected into the ego frame at their
 //!   ground-truth depth.
 
-use crate::calib::Rig;
 use crate::rng::Rng;
+
+use super::dataset::Frame;
 
 use super::metrics::Caps;
 
@@ -147,12 +148,12 @@ pub fn blocked_sector(lidar: &[f32], stride: usize, deg: f32) -> Vec<f32> {
     out
 }
 
-/// Draws `fraction` of each camera's pixels among those with ground truth in the caps
-/// (partial Fisher–Yates, seeded per frame and camera) and unprojects them to ego points.
-/// `gt[c]` is camera `c`'s native-size map, 0 = none.
-pub fn random_pixels(rig: &Rig, gt: &[Vec<f32>], percent: f32, caps: &Caps, seed: u64) -> Vec<f32> {
+/// Draws `percent` % of each camera's pixels among those with ground truth in the caps
+/// (partial Fisher–Yates, seeded per frame and camera) and unprojects them to ego points
+/// at their ground-truth depth (in the frame's quantity: [`Frame::gt_range`]).
+pub fn random_pixels(frame: &Frame, percent: f32, caps: &Caps, seed: u64) -> Vec<f32> {
     let mut out = Vec::new();
-    for (c, (cam, map)) in rig.cameras.iter().zip(gt).enumerate() {
+    for (c, (cam, map)) in frame.rig.cameras.iter().zip(&frame.gt).enumerate() {
         let mut valid: Vec<u32> = (0..map.len() as u32)
             .filter(|&i| caps.valid(map[i as usize]))
             .collect();
@@ -167,7 +168,14 @@ pub fn random_pixels(rig: &Rig, gt: &[Vec<f32>], percent: f32, caps: &Caps, seed
                 (i % cam.width as usize) as f64,
                 (i / cam.width as usize) as f64,
             );
-            let Some(p) = cam.point_at(u, v, map[i] as f64) else {
+            let d = map[i] as f64;
+            let p = if frame.gt_range {
+                // The ray is of unit length.
+                cam.ray_cam(u, v).map(|r| r * d)
+            } else {
+                cam.point_at(u, v, d)
+            };
+            let Some(p) = p else {
                 continue;
             };
             let p = cam.cam_to_ego(&p);
@@ -177,23 +185,16 @@ pub fn random_pixels(rig: &Rig, gt: &[Vec<f32>], percent: f32, caps: &Caps, seed
     out
 }
 
-/// The prompt cloud of one frame.
-pub fn prompt_cloud(
-    prompt: &Prompt,
-    rig: &Rig,
-    lidar: &[f32],
-    stride: usize,
-    gt: &[Vec<f32>],
-    caps: &Caps,
-    seed: u64,
-) -> Vec<f32> {
+/// The prompt cloud of one frame ([`STRIDE`] floats per point).
+pub fn prompt_cloud(prompt: &Prompt, frame: &Frame, caps: &Caps, seed: u64) -> Vec<f32> {
+    let lidar = &frame.lidar;
     match *prompt {
-        Prompt::Lidar(keep) => beam_subset(lidar, stride, keep),
-        Prompt::Random(p) => random_pixels(rig, gt, p, caps, seed),
-        Prompt::Sector(deg) => blocked_sector(lidar, stride, deg as f32),
+        Prompt::Lidar(keep) => beam_subset(lidar, STRIDE, keep),
+        Prompt::Random(p) => random_pixels(frame, p, caps, seed),
+        Prompt::Sector(deg) => blocked_sector(lidar, STRIDE, deg as f32),
         Prompt::None => Vec::new(),
         // The caller resolves the frame's prompt first (`Prompt::at_frame`).
-        Prompt::Alternate => beam_subset(lidar, stride, 32),
+        Prompt::Alternate => beam_subset(lidar, STRIDE, 32),
     }
 }
 
@@ -222,8 +223,23 @@ mod tests {
             min: 0.1,
             max: 80.0,
         };
-        let rig = crate::calib::shipped_rig("nuscenes").unwrap();
-        assert!(prompt_cloud(&Prompt::None, &rig, &pts, STRIDE, &[], &caps, 0).is_empty());
+        let frame = Frame {
+            name: "f".into(),
+            rig: crate::calib::shipped_rig("nuscenes").unwrap(),
+            images: Vec::new(),
+            gt: Vec::new(),
+            gt_range: false,
+            dense_gt: true,
+            lidar: pts.clone(),
+            timestamp_us: 0,
+            ego_pose: None,
+            scene: None,
+        };
+        assert!(prompt_cloud(&Prompt::None, &frame, &caps, 0).is_empty());
+        assert_eq!(
+            prompt_cloud(&Prompt::Lidar(16), &frame, &caps, 0).len(),
+            2 * STRIDE
+        );
         assert_eq!(Prompt::Alternate.at_frame(4), Prompt::Lidar(32));
         assert_eq!(Prompt::Alternate.at_frame(5), Prompt::None);
         assert_eq!(Prompt::Lidar(8).at_frame(5), Prompt::Lidar(8));

@@ -104,6 +104,7 @@ impl RecordingDataset {
             rig,
             images,
             gt,
+            gt_range: false,
             dense_gt: true,
             lidar: frame.lidar,
             timestamp_us: frame.stamp_ns / 1000,

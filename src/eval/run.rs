@@ -491,6 +491,16 @@ pub fn evaluate(
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Report, EvalError> {
     let ds = Dataset::open(data)?;
+    if ds.gt_range() {
+        // The runtime's outputs are each camera's own quantity (z for a perspective
+        // camera): against range, every pinhole's error would be off by its ray's slant.
+        return Err(EvalError::dataset(
+            data,
+            "its depth is range along the ray for every camera (depth_quantity \"range\", \
+             a training set); nexo eval compares each camera's own quantity: render the \
+             evaluation set without --depth-range",
+        ));
+    }
     let total = opts.frames.map_or(ds.len(), |n| n.min(ds.len()));
     let temporal_of = [opts.temporal, opts.compare_temporal];
     let mut engines: Vec<Engine> = std::iter::once(model)
@@ -542,10 +552,7 @@ pub fn evaluate(
         let step = ds.load(i).and_then(|frame| {
             let cloud = prompt_cloud(
                 &opts.prompt.at_frame(i),
-                &frame.rig,
-                &frame.lidar,
-                STRIDE,
-                &frame.gt,
+                &frame,
                 &opts.caps,
                 opts.seed.wrapping_add(i as u64),
             );

@@ -1,0 +1,59 @@
+use std::path::PathBuf;
+
+use clap::Args;
+use nexo::eval::prompt_anchors::{prompt_files, write_prompt_anchors};
+use nexo::eval::{Caps, Prompt};
+
+#[derive(Args, Debug)]
+pub struct PromptsArgs {
+    /// A `nexo synth` dataset folder; every frame folder gets the prompts' files.
+    #[arg(long)]
+    data: PathBuf,
+    /// A prompt to write (repeatable): lidar16, lidar8, lidar4, sector90, none, random0.1,
+    /// random1, lidar32 — as `nexo eval --prompt` gives them (not alternate).
+    #[arg(long = "prompt", required = true)]
+    prompts: Vec<String>,
+    /// Random pixels are drawn among ground truth in [min, max] metres.
+    #[arg(long, default_value_t = 0.1)]
+    min_depth: f32,
+    #[arg(long, default_value_t = 80.0)]
+    max_depth: f32,
+    /// Frame i's random pixels use seed + i.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+pub fn run(a: PromptsArgs) -> Result<(), String> {
+    let prompts = a
+        .prompts
+        .iter()
+        .map(|p| Prompt::parse(p).map_err(|e| format!("--prompt: {e}")))
+        .collect::<Result<Vec<_>, _>>()?;
+    if !(a.min_depth.is_finite() && a.max_depth.is_finite())
+        || a.min_depth < 0.0
+        || a.max_depth <= a.min_depth
+    {
+        return Err(format!(
+            "--min-depth {} / --max-depth {}: expected 0 ≤ min < max, both finite",
+            a.min_depth, a.max_depth
+        ));
+    }
+    let caps = Caps {
+        min: a.min_depth,
+        max: a.max_depth,
+    };
+    let t0 = std::time::Instant::now();
+    let s = write_prompt_anchors(&a.data, &prompts, &caps, a.seed).map_err(|e| e.to_string())?;
+    println!(
+        "wrote the anchors of {} prompt(s) into {} frames of {} in {:.1} s",
+        prompts.len(),
+        s.frames,
+        a.data.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    for (p, (name, mean)) in prompts.iter().zip(&s.prompts) {
+        let (fa, fm) = prompt_files(p);
+        println!("  {name:<10} {fa} {fm}: {mean:.1} valid anchors per camera");
+    }
+    Ok(())
+}
