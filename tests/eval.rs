@@ -49,6 +49,16 @@ fn synth_data() -> &'static Path {
     })
 }
 
+/// Runs `nexo` with these arguments and `dir` last; fails the test with its stderr.
+fn run_ok(args: &[&str], dir: &Path) {
+    let out = nexo().args(args).arg(dir).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 fn copy_dir(src: &Path, dst: &Path) {
     std::fs::create_dir_all(dst).unwrap();
     for e in std::fs::read_dir(src).unwrap() {
@@ -336,38 +346,12 @@ fn npy_f32(p: &Path) -> (Vec<usize>, Vec<f32>) {
 fn prompt_anchors_are_the_runtimes_and_lie_on_range_ground_truth() {
     // A range-quantity training set with lens cameras (fisheye and plumb_bob).
     let d = tmp("prompts");
-    let out = nexo()
-        .args(["synth", "--rig", "nuscenes", "--frames", "2", "--seed", "6"])
-        .args([
-            "--size",
-            "288x160",
-            "--jitter",
-            "--lenses",
-            "--fisheye-share",
-            "0.5",
-        ])
-        .args(["--depth-range", "--out"])
-        .arg(&d)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let out = nexo()
-        .args(["prompts", "--data"])
-        .arg(&d)
-        .args([
-            "--prompt", "lidar32", "--prompt", "lidar4", "--prompt", "random1",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    #[rustfmt::skip]
+    run_ok(&["synth", "--rig", "nuscenes", "--frames", "2", "--seed", "6", "--size", "288x160",
+        "--jitter", "--lenses", "--fisheye-share", "0.5", "--depth-range", "--out"], &d);
+    #[rustfmt::skip]
+    run_ok(&["prompts", "--prompt", "lidar32", "--prompt", "lidar4", "--prompt", "random1",
+        "--data"], &d);
     let ds = Dataset::open(&d).unwrap();
     assert!(ds.gt_range());
     for i in 0..ds.len() {

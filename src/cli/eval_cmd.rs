@@ -70,15 +70,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> Result<(), String> {
-    if !(a.min_depth.is_finite() && a.max_depth.is_finite())
-        || a.min_depth < 0.0
-        || a.max_depth <= a.min_depth
-    {
-        return Err(format!(
-            "--min-depth {} / --max-depth {}: need 0 <= min < max, both finite",
-            a.min_depth, a.max_depth
-        ));
-    }
+    let caps = Caps::new(a.min_depth, a.max_depth)?;
     let data = a
         .data
         .clone()
@@ -91,10 +83,7 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
     let model = ModelSource::parse(a.model.as_deref().unwrap_or(&a.precision));
     let compare = a.compare.as_deref().map(ModelSource::parse);
     let opts = EvalOptions {
-        caps: Caps {
-            min: a.min_depth,
-            max: a.max_depth,
-        },
+        caps,
         prompt,
         frames: a.frames,
         vis: a.vis.clone(),

@@ -29,19 +29,7 @@ pub fn run(a: PromptsArgs) -> Result<(), String> {
         .iter()
         .map(|p| Prompt::parse(p).map_err(|e| format!("--prompt: {e}")))
         .collect::<Result<Vec<_>, _>>()?;
-    if !(a.min_depth.is_finite() && a.max_depth.is_finite())
-        || a.min_depth < 0.0
-        || a.max_depth <= a.min_depth
-    {
-        return Err(format!(
-            "--min-depth {} / --max-depth {}: expected 0 ≤ min < max, both finite",
-            a.min_depth, a.max_depth
-        ));
-    }
-    let caps = Caps {
-        min: a.min_depth,
-        max: a.max_depth,
-    };
+    let caps = Caps::new(a.min_depth, a.max_depth)?;
     let t0 = std::time::Instant::now();
     let s = write_prompt_anchors(&a.data, &prompts, &caps, a.seed).map_err(|e| e.to_string())?;
     println!(

@@ -26,6 +26,17 @@ impl Default for Caps {
 }
 
 impl Caps {
+    /// The caps from the command line's `--min-depth` / `--max-depth`: 0 ≤ min < max, both
+    /// finite.
+    pub fn new(min: f32, max: f32) -> Result<Caps, String> {
+        if !(min.is_finite() && max.is_finite()) || min < 0.0 || max <= min {
+            return Err(format!(
+                "--min-depth {min} / --max-depth {max}: need 0 <= min < max, both finite"
+            ));
+        }
+        Ok(Caps { min, max })
+    }
+
     /// Whether a reference depth counts.
     #[inline]
     pub fn valid(&self, d: f32) -> bool {
