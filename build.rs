@@ -44,7 +44,12 @@ fn links_with_rust_lld() -> bool {
         return false;
     }
     let flags = std::env::var("CARGO_ENCODED_RUSTFLAGS").unwrap_or_default();
-    if flags.contains("link") || flags.contains("fuse-ld") {
+    // `-C linker=`, `-C linker-flavor=`, `-C linker-features=`, `-C link-self-contained=`
+    // or a `-fuse-ld=` passed through: the link is not (or may not be) rustc's own lld.
+    if ["linker", "link-self-contained", "fuse-ld"]
+        .iter()
+        .any(|f| flags.contains(f))
+    {
         return false;
     }
     let rustc = std::env::var("RUSTC").unwrap_or_else(|_| "rustc".into());

@@ -417,6 +417,47 @@ fn prompt_anchors_are_the_runtimes_and_lie_on_range_ground_truth() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("alternate"));
+    // A rig whose cameras differ in size has no one anchor grid: refused, naming both.
+    let uneven = tmp("prompts-uneven");
+    let cam = |name: &str, w: u32, yaw_back: bool| {
+        let r = if yaw_back {
+            "0.0, 0.0, -1.0, 1.0, 0.0, 0.0"
+        } else {
+            "0.0, 0.0, 1.0, -1.0, 0.0, 0.0"
+        };
+        format!(
+            "[[camera]]\nname = \"{name}\"\nwidth = {w}\nheight = 64\nfx = 60.0\nfy = 60.0\n\
+             cx = {}\ncy = 31.5\nrotation_matrix = [{r}, 0.0, -1.0, 0.0]\n\
+             translation = [0.0, 0.0, 1.5]\n\n",
+            w as f32 / 2.0 - 0.5
+        )
+    };
+    let rig = uneven.join("rig.toml");
+    std::fs::write(&rig, cam("A", 96, false) + &cam("B", 128, true)).unwrap();
+    let set = uneven.join("set");
+    run_ok(
+        &[
+            "synth",
+            "--frames",
+            "1",
+            "--seed",
+            "1",
+            "--rig",
+            rig.to_str().unwrap(),
+            "--out",
+        ],
+        &set,
+    );
+    let out = nexo()
+        .args(["prompts", "--prompt", "lidar4", "--data"])
+        .arg(&set)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("128x64") && err.contains("96x64"),
+        "{err}"
+    );
     // nexo eval compares each camera's own quantity: a range set is refused, by name.
     let e = evaluate(
         &d,

@@ -126,6 +126,10 @@ struct Manifest {
     /// have none and are `camera`.
     #[serde(default)]
     depth_quantity: Option<String>,
+    /// Anchors per camera of the frames' `anchors.npy` (written only for rigs whose
+    /// cameras share one size).
+    #[serde(default)]
+    anchors: Option<usize>,
 }
 
 #[derive(Deserialize, Clone)]
@@ -147,6 +151,7 @@ pub struct SynthDataset {
     root: PathBuf,
     frames: Vec<ManifestFrame>,
     gt_range: bool,
+    anchors: Option<usize>,
 }
 
 impl SynthDataset {
@@ -174,7 +179,13 @@ impl SynthDataset {
             root: root.to_path_buf(),
             frames: m.frame_list,
             gt_range,
+            anchors: m.anchors,
         })
+    }
+
+    /// The manifest's anchors per camera.
+    pub fn anchor_count(&self) -> Option<usize> {
+        self.anchors
     }
 
     pub fn load(&self, i: usize) -> Result<Frame, EvalError> {

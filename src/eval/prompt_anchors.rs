@@ -45,14 +45,11 @@ pub fn write_prompt_anchors(
             p.name()
         )));
     }
-    let manifest = root.join("manifest.json");
-    let text = std::fs::read_to_string(&manifest).map_err(|e| EvalError::dataset(&manifest, e))?;
-    let count = serde_json::from_str::<serde_json::Value>(&text)
-        .ok()
-        .and_then(|m| m.get("anchors")?.as_u64())
-        .ok_or_else(|| EvalError::dataset(&manifest, "no anchor count (\"anchors\")"))?
-        as usize;
-    let ds = Dataset::Synth(SynthDataset::open(root)?);
+    let synth = SynthDataset::open(root)?;
+    let count = synth.anchor_count().ok_or_else(|| {
+        EvalError::dataset(&root.join("manifest.json"), "no anchor count (\"anchors\")")
+    })?;
+    let ds = Dataset::Synth(synth);
     let depth = if ds.gt_range() {
         AnchorDepth::Range
     } else {
@@ -64,6 +61,23 @@ pub fn write_prompt_anchors(
         let frame = ds.load(i)?;
         let dir = root.join(ds.frame_name(i));
         let c0 = &frame.rig.cameras[0];
+        if let Some(c) = frame
+            .rig
+            .cameras
+            .iter()
+            .find(|c| (c.width, c.height) != (c0.width, c0.height))
+        {
+            // The anchors are those of one network input size; such a set has no
+            // `anchors.npy` of its own either.
+            return Err(EvalError::frame(
+                &frame.name,
+                &dir,
+                format!(
+                    "camera {} is {}x{}, {} is {}x{}: anchors need one image size for every camera",
+                    c.name, c.width, c.height, c0.name, c0.width, c0.height
+                ),
+            ));
+        }
         let cfg = AnchorConfig {
             count,
             depth,
