@@ -1,6 +1,6 @@
 //! Embeds the shipped models when present: `models/nexo-small-int8.onnx` is optional at
-//! build time (cfg `nexo_int8`), the f32 network and the ERPE MLP are required; keeps the
-//! shared library's exports to the C ABI.
+//! build time (cfg `nexo_int8`), the f32 network and the ERPE MLP are required; deflates the
+//! networks the library embeds; keeps the shared library's exports to the C ABI.
 fn main() {
     println!("cargo::rustc-check-cfg=cfg(nexo_int8)");
     // libnexo.so exports the C ABI only. rustc's own version script exports every
@@ -21,9 +21,64 @@ fn main() {
     }
     println!("cargo::rerun-if-changed=models");
     println!("cargo::rerun-if-env-changed=RUSTC_LINKER");
-    if std::path::Path::new("models/nexo-small-int8.onnx").exists() {
+    let int8 = std::path::Path::new("models/nexo-small-int8.onnx").exists();
+    if int8 {
         println!("cargo::rustc-cfg=nexo_int8");
     }
+    if std::env::var_os("CARGO_FEATURE_EMBEDDED_NETWORKS").is_some() {
+        deflate_network("nexo-small.onnx");
+        if int8 {
+            deflate_network("nexo-small-int8.onnx");
+        }
+    }
+}
+
+/// Writes `models/<name>` deflated into `OUT_DIR/<name>.nxz`, the form `model::embedded`
+/// reads: one byte of lanes, the inflated length (u64 little-endian), a zlib stream. The
+/// stream is of the file's bytes regrouped by their position in 4-byte words (lanes 4)
+/// when that deflates smaller, as it does where the file is mostly f32 weights: the
+/// exponent bytes of the weights sit together and repeat. zopfli writes the zlib stream
+/// (3 % smaller than zlib's level 9; the library's inflater reads any zlib stream). The
+/// library is 0.6 MB smaller for it; a load inflates it once (docs/performance.md, lever 7).
+fn deflate_network(name: &str) {
+    let path = std::path::Path::new("models").join(name);
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let best = [1usize, 4]
+        .into_iter()
+        .map(|lanes| {
+            let mut z = Vec::new();
+            zopfli::compress(
+                zopfli::Options {
+                    iteration_count: std::num::NonZeroU64::new(5).expect("5"),
+                    ..Default::default()
+                },
+                zopfli::Format::Zlib,
+                &by_lanes(&bytes, lanes)[..],
+                &mut z,
+            )
+            .expect("deflating into memory");
+            (lanes, z)
+        })
+        .min_by_key(|(_, z)| z.len())
+        .expect("two candidates");
+    let mut out = vec![best.0 as u8];
+    out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
+    out.extend_from_slice(&best.1);
+    let dest = std::path::Path::new(&std::env::var("OUT_DIR").expect("cargo sets OUT_DIR"))
+        .join(format!("{name}.nxz"));
+    std::fs::write(&dest, out).unwrap_or_else(|e| panic!("{}: {e}", dest.display()));
+}
+
+/// The bytes regrouped by lane: every `lanes`-th byte from offset 0, then from 1, …; the
+/// tail that fills no whole word stays at the end as it was.
+fn by_lanes(bytes: &[u8], lanes: usize) -> Vec<u8> {
+    let words = bytes.len() / lanes;
+    let mut out = Vec::with_capacity(bytes.len());
+    for lane in 0..lanes {
+        out.extend((0..words).map(|w| bytes[w * lanes + lane]));
+    }
+    out.extend_from_slice(&bytes[words * lanes..]);
+    out
 }
 
 /// Whether this build is cargo's `dist` profile: its output folder is `<target>/dist/`

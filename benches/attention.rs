@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use nexo::model::attention::reference_subgraph;
 use nexo::model::passes::fused_attention;
-use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
+use nexo::model::{embedded_network, Network, PlanOptions, Precision};
 use tract_onnx::prelude::*;
 
 struct Kind {
@@ -226,7 +226,11 @@ fn main() {
     kernel_paths(&kinds, rounds);
 
     // The whole network, tract inference only.
-    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let net = Network::decode(
+        "nexo-small.onnx",
+        &embedded_network(Precision::F32).unwrap(),
+    )
+    .unwrap();
     let c = &net.contract;
     let (h, w, n, ch, a) = (
         c.height as usize,

@@ -406,7 +406,8 @@ def main():
                          "at all (a dropped LiDAR sweep), so that the past has to carry metric depth")
     ap.add_argument("--prompts", nargs="*", default=[],
                     help="prompts whose anchors (`nexo prompts`) the training sets carry: a step "
-                         "takes one of them, for the current and the past frame alike, with --prompt-p")
+                         "takes one of them, for the current and the past frame alike, with --prompt-p; "
+                         "a prompt named twice is drawn twice as often")
     ap.add_argument("--prompt-p", type=float, default=0.0,
                     help="share of the steps whose anchors are one of --prompts' instead of the "
                          "full sweep's (thinned at random as above)")
@@ -435,7 +436,7 @@ def main():
     for d in args.train:
         fs = load_dataset(d)
         if args.prompts:
-            for f, pa in zip(fs, load_prompt_anchors(d, sorted(args.prompts))):
+            for f, pa in zip(fs, load_prompt_anchors(d, sorted(set(args.prompts)))):
                 f["prompts"] = pa
         for f in fs:  # scenes of different datasets never pair
             f["scene"] = f["scene"] + 1_000_000 * len(frames) if f["scene"] >= 0 else f["scene"]

@@ -5,8 +5,9 @@
 
 mod common;
 
+use common::EMBEDDED_F32;
 use nexo::model::anchor_prior::{fused_anchor_prior, NexoAnchorPrior};
-use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
+use nexo::model::{Network, PlanOptions};
 use tract_onnx::prelude::*;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny.onnx");
@@ -104,7 +105,7 @@ fn pass_finds_the_prior_and_the_op_matches_tract_on_random_anchors() {
 
 #[test]
 fn pass_refuses_a_prior_with_other_constants() {
-    let (net, original) = common::decluttered(EMBEDDED_F32, 2);
+    let (net, original) = common::decluttered(&EMBEDDED_F32, 2);
     let mut contract = net.contract.clone();
     contract.patch *= 2; // a coarser token grid: other distances, another prior
     let mut m = original.clone();
@@ -139,7 +140,7 @@ fn op_run_allocates_only_its_output() {
 
 #[test]
 fn whole_network_with_the_fused_prior_matches_tract() {
-    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let net = Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
     let run = |fused_prior: bool| {
         let options = PlanOptions {

@@ -7,13 +7,14 @@ mod common;
 
 use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
 
+use common::EMBEDDED_F32;
 use nexo::kernels::attention::{
     attention, attention_on, AttentionScratch, KernelPath, Mat, MatMut, BLOCK_K, PANEL, ROWS,
 };
 use nexo::model::attention::reference_subgraph;
 use nexo::model::attention::NexoAttention;
 use nexo::model::passes::fused_attention;
-use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
+use nexo::model::{Network, PlanOptions};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::nn::Softmax;
 
@@ -648,7 +649,7 @@ fn depth_and_confidence_apart(d0: &[f32], d1: &[f32], c0: &[f32], c1: &[f32]) ->
 
 #[test]
 fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
-    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let net = Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
     let [(n0, d0, c0), (n1, d1, c1)] = attention_off_and_on(&net, 2, &inputs);
     assert_eq!(n0, 0);
@@ -672,7 +673,7 @@ fn whole_network_with_the_fused_op_matches_tract_within_0_1_mm() {
 /// and matches tract's graph.
 #[test]
 fn one_camera_network_takes_every_attention() {
-    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let net = Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap();
     let inputs = common::first_camera(&common::network_inputs(&net));
     let [(n0, d0, c0), (n1, d1, c1)] = attention_off_and_on(&net, 1, &inputs);
     assert_eq!((n0, n1), (0, 10), "fused attention nodes at one camera");
@@ -687,7 +688,7 @@ fn one_camera_network_takes_every_attention() {
 #[test]
 #[ignore]
 fn dump_nodes() {
-    let mut r: &[u8] = EMBEDDED_F32;
+    let mut r: &[u8] = &EMBEDDED_F32;
     let mut model = tract_onnx::onnx().model_for_read(&mut r).unwrap();
     let facts: [&[usize]; 4] = [&[6, 3, 160, 288], &[6, 180, 64], &[6, 256, 3], &[6, 256]];
     for (i, s) in facts.iter().enumerate() {

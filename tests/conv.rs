@@ -18,13 +18,14 @@
 
 mod common;
 
+use common::EMBEDDED_F32;
 use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
 use nexo::model::conv::{self, fused_conv, NexoConv};
 use nexo::model::deconv::{self, fused_deconv, NexoDeconv};
 use nexo::model::depthwise::{self, fused_depthwise, NexoDepthwise};
 use nexo::model::plane_deconv::{self, fused_plane_deconv, NexoPlaneDeconv};
 use nexo::model::pointwise::{self, fused_pointwise, NexoPointwiseConv};
-use nexo::model::{Network, PlanOptions, EMBEDDED_F32};
+use nexo::model::{Network, PlanOptions};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 
@@ -171,7 +172,7 @@ fn op_run_allocates_only_its_output() {
 /// `direct_convolution_passes_aside_the_network_is_bitwise_tracts` for the others).
 #[test]
 fn whole_network_with_the_fused_convolutions_is_tracts_up_to_stem1s_rounding() {
-    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let net = Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
     let run = |fused_conv: bool| {
         let options = PlanOptions {
@@ -214,7 +215,7 @@ fn whole_network_with_the_fused_convolutions_is_tracts_up_to_stem1s_rounding() {
 /// takes) leaves the network's output bit for bit as tract computes it.
 #[test]
 fn direct_convolution_passes_aside_the_network_is_bitwise_tracts() {
-    let (net, model) = common::decluttered(EMBEDDED_F32, 2);
+    let (net, model) = common::decluttered(&EMBEDDED_F32, 2);
     let inputs = common::network_inputs(&net);
     let mut fused = model.clone();
     let n = fused_pointwise(&mut fused).unwrap()
@@ -366,7 +367,7 @@ fn unfolded_conv_pass_leaves_shallow_and_non_overlapping_windows_to_tract() {
         let mut d = model.into_decluttered().unwrap();
         assert_eq!(fused_conv(&mut d).unwrap(), 0);
     }
-    let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+    let (_, mut net) = common::decluttered(&EMBEDDED_F32, 6);
     assert_eq!(fused_conv(&mut net).unwrap(), 2);
     let names: Vec<&str> = net
         .nodes()
@@ -459,7 +460,7 @@ fn patch_embedding_is_tracts_bit_for_bit() {
         assert_eq!(fused_patch_embed(&mut m).unwrap(), 0);
     }
     // The network's patch embedding.
-    let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+    let (_, mut net) = common::decluttered(&EMBEDDED_F32, 6);
     assert_eq!(fused_patch_embed(&mut net).unwrap(), 1);
     // Allocations of one run: its output only.
     let op = patch_model([6, 32, 40, 72], 64, [4, 4], [4, 4], 9)
@@ -636,7 +637,7 @@ fn plane_deconv_leaves_other_transposed_convolutions() {
 
 #[test]
 fn deconv_pass_takes_the_heads_three_upsamplings() {
-    let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+    let (_, mut net) = common::decluttered(&EMBEDDED_F32, 6);
     fused_pointwise(&mut net).unwrap();
     assert_eq!(fused_deconv(&mut net).unwrap(), 3);
     // The final 8×8 stride-4 upsampling of the depth overlaps its taps: tract's.
@@ -699,11 +700,11 @@ fn depthwise_is_bitwise_equal_to_tract() {
 #[test]
 fn depthwise_pass_takes_the_heads_two_and_leaves_grouped_convolutions() {
     if cfg!(target_arch = "aarch64") {
-        let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+        let (_, mut net) = common::decluttered(&EMBEDDED_F32, 6);
         assert_eq!(fused_depthwise(&mut net).unwrap(), 0, "off on aarch64");
         return;
     }
-    let (_, mut net) = common::decluttered(EMBEDDED_F32, 6);
+    let (_, mut net) = common::decluttered(&EMBEDDED_F32, 6);
     assert_eq!(fused_depthwise(&mut net).unwrap(), 2);
     let names: Vec<&str> = net
         .nodes()

@@ -6,12 +6,13 @@
 
 mod common;
 
+use common::EMBEDDED_F32;
 use nexo::kernels::cpu::KernelPath;
 use nexo::kernels::linear::{self, LayerNorm, Linear, LinearWeights, Step, Weights};
 use nexo::kernels::workers::Workers;
 use nexo::model::linear::{fused_layer_norm, fused_linear, reference_subgraph, NexoLinear};
 use nexo::model::product_layout::plain_products;
-use nexo::model::{Network, EMBEDDED_F32};
+use nexo::model::Network;
 use tract_onnx::prelude::*;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny/nexo-tiny.onnx");
@@ -326,7 +327,7 @@ fn passes_take_every_weight_product_of_the_shipped_and_tiny_networks() {
 /// tract's graph, and at two threads as at one.
 #[test]
 fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
-    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let net = Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap();
     let inputs = common::network_inputs(&net);
     let run = |fused_linear: bool, threads: usize| {
         let (plan, d, c) = common::run_two_cameras(&net, &inputs, fused_linear, threads);
@@ -355,12 +356,12 @@ fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
 #[test]
 fn one_camera_network_takes_every_product_bitwise() {
     let mut nets = vec![(
-        Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap(),
+        Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap(),
         82,
         0,
     )];
-    if !nexo::model::EMBEDDED_INT8.is_empty() {
-        let int8 = Network::decode("nexo-small-int8.onnx", nexo::model::EMBEDDED_INT8).unwrap();
+    if !common::EMBEDDED_INT8.is_empty() {
+        let int8 = Network::decode("nexo-small-int8.onnx", &common::EMBEDDED_INT8).unwrap();
         let fast = nexo::kernels::linear_int8::Int8Path::detect().is_fast();
         nets.push((int8, 78, if fast { 62 } else { 0 }));
     }

@@ -7,8 +7,9 @@
 
 mod common;
 
+use common::EMBEDDED_INT8;
 use nexo::kernels::linear_int8::{self, paths, quantize, Int8Path, QuantWeights};
-use nexo::model::{Network, EMBEDDED_INT8};
+use nexo::model::Network;
 use tract_onnx::prelude::*;
 
 fn rng(seed: u64) -> impl FnMut() -> u64 {
@@ -256,7 +257,7 @@ fn whole_int8_network_is_bitwise_tracts_and_thread_count_independent() {
         eprintln!("no embedded int8 model in this build");
         return;
     }
-    let net = Network::decode("nexo-small-int8.onnx", EMBEDDED_INT8).unwrap();
+    let net = Network::decode("nexo-small-int8.onnx", &EMBEDDED_INT8).unwrap();
     let inputs = common::network_inputs(&net);
     let run = |fused_linear: bool, threads: usize| {
         let (plan, d, c) = common::run_two_cameras(&net, &inputs, fused_linear, threads);

@@ -6,9 +6,10 @@
 mod common;
 
 use common::{f32s, network_inputs, tensor, vectors};
+use common::{EMBEDDED_F32, EMBEDDED_INT8};
 use nexo::calib::{shipped_rig, Rig};
 use nexo::erpe::{features, PatchGrid};
-use nexo::model::{ErpeMlp, Network, EMBEDDED_ERPE_MLP, EMBEDDED_F32, EMBEDDED_INT8};
+use nexo::model::{ErpeMlp, Network, EMBEDDED_ERPE_MLP};
 use nexo::runtime::ring_order;
 use tract_onnx::prelude::*;
 
@@ -41,7 +42,7 @@ fn run_network(bytes: &[u8], erpe: Tensor) -> (Vec<f32>, Vec<f32>) {
 
 #[test]
 fn rust_fourier_table_matches_the_committed_one() {
-    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let net = Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap();
     let grid = PatchGrid::new(net.contract.width, net.contract.height, net.contract.patch).unwrap();
     let ours = features(&parity_rig(), &grid);
     let (shape, theirs) = vectors("erpe_fourier.npy");
@@ -52,7 +53,7 @@ fn rust_fourier_table_matches_the_committed_one() {
 
 #[test]
 fn tract_erpe_mlp_matches_onnxruntime() {
-    let net = Network::decode("nexo-small.onnx", EMBEDDED_F32).unwrap();
+    let net = Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap();
     let mlp = ErpeMlp::load("erpe_mlp.onnx", EMBEDDED_ERPE_MLP, &net.contract, 2).unwrap();
     let (_, fourier) = vectors("erpe_fourier.npy");
     let table = mlp.run(&fourier).unwrap();
@@ -64,7 +65,7 @@ fn tract_erpe_mlp_matches_onnxruntime() {
 
 #[test]
 fn tract_f32_network_matches_onnxruntime_within_1mm() {
-    let (depth, conf) = run_network(EMBEDDED_F32, tensor("erpe.npy"));
+    let (depth, conf) = run_network(&EMBEDDED_F32, tensor("erpe.npy"));
     let (_, want_depth) = vectors("depth.npy");
     let (_, want_conf) = vectors("confidence.npy");
     let dd = max_abs_diff(&depth, &want_depth);
@@ -88,7 +89,7 @@ fn int8_network_stays_close_to_f32() {
         eprintln!("no int8 model in this build");
         return;
     }
-    let (depth, _) = run_network(EMBEDDED_INT8, tensor("erpe.npy"));
+    let (depth, _) = run_network(&EMBEDDED_INT8, tensor("erpe.npy"));
     let (_, want) = vectors("depth.npy");
     let rel: f64 = depth
         .iter()

@@ -252,7 +252,7 @@ fn two_threads_without_allocation_page_faults_or_memory_syscalls() {
 /// quantized in the products' prologue on the stack) at one and two threads.
 #[test]
 fn int8_frames_without_allocation_page_faults_or_memory_syscalls() {
-    if nexo::model::EMBEDDED_INT8.is_empty() {
+    if !nexo::model::has_embedded_network(nexo::model::Precision::Int8) {
         eprintln!("no embedded int8 model in this build");
         return;
     }

@@ -315,7 +315,7 @@ fn bad_model_files_are_typed_errors() {
     };
     let e = Runtime::new(&missing, &rig, config()).err().unwrap();
     assert!(matches!(e, Error::Model { .. }), "{e}");
-    let full = nexo::model::EMBEDDED_F32;
+    let full = nexo::model::embedded_network(nexo::model::Precision::F32).unwrap();
     let e = Runtime::new(
         &files("truncated.onnx", &full[..full.len() / 3]),
         &rig,

@@ -6,9 +6,9 @@
 
 mod common;
 
+use common::EMBEDDED_F32;
 use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
 use nexo::model::tent_sample::{fused_tent_sample, NexoTentSample};
-use nexo::model::EMBEDDED_F32;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::konst::Const;
 
@@ -32,7 +32,7 @@ fn outputs(model: TypedModel, inputs: &TVec<TValue>) -> (Vec<u32>, Vec<u32>) {
 
 #[test]
 fn the_network_with_the_op_is_tracts_bit_for_bit() {
-    let (net, model) = common::decluttered(EMBEDDED_F32, 2);
+    let (net, model) = common::decluttered(&EMBEDDED_F32, 2);
     let (cols, rows) = grid(&net);
     let mut fused = model.clone();
     assert_eq!(fused_tent_sample(&mut fused, cols, rows).unwrap(), (2, 0));
@@ -97,7 +97,7 @@ fn the_tiny_network_has_its_sampling_taken() {
 
 #[test]
 fn a_sampling_with_other_constants_is_left_to_tract() {
-    let (net, mut model) = common::decluttered(EMBEDDED_F32, 2);
+    let (net, mut model) = common::decluttered(&EMBEDDED_F32, 2);
     let (cols, rows) = grid(&net);
     // The clamp of the column coordinate at cols − 1, moved to cols − 2.
     let mut changed = 0;

@@ -7,6 +7,7 @@ mod contract;
 pub mod conv;
 pub mod deconv;
 pub mod depthwise;
+mod embedded;
 pub mod layer_norm;
 pub mod linear;
 mod load;
@@ -18,6 +19,7 @@ pub mod product_layout;
 pub mod tent_sample;
 
 pub use contract::{DepthQuantity, ModelContract, Precision};
+pub use embedded::{embedded_network, has_embedded_network};
 pub use load::{by_op, ErpeMlp, Network, NetworkPlan, NodeProfile, OpProfile, PlanOptions};
 
 use std::path::{Path, PathBuf};
@@ -38,17 +40,6 @@ pub enum ModelSource {
     },
 }
 
-/// The shipped f32 network (empty in a build without the `embedded-networks` feature).
-#[cfg(feature = "embedded-networks")]
-pub static EMBEDDED_F32: &[u8] = include_bytes!("../../models/nexo-small.onnx");
-#[cfg(not(feature = "embedded-networks"))]
-pub static EMBEDDED_F32: &[u8] = &[];
-/// The shipped int8 network (empty when the build had none, or without the
-/// `embedded-networks` feature).
-#[cfg(all(nexo_int8, feature = "embedded-networks"))]
-pub static EMBEDDED_INT8: &[u8] = include_bytes!("../../models/nexo-small-int8.onnx");
-#[cfg(not(all(nexo_int8, feature = "embedded-networks")))]
-pub static EMBEDDED_INT8: &[u8] = &[];
 /// The shipped ERPE MLP.
 pub static EMBEDDED_ERPE_MLP: &[u8] = include_bytes!("../../models/erpe_mlp.onnx");
 
@@ -92,24 +83,9 @@ impl ModelSource {
         };
         match self {
             ModelSource::Embedded(p) => {
-                let net = match p {
-                    Precision::F32 => EMBEDDED_F32,
-                    Precision::Int8 => EMBEDDED_INT8,
-                };
-                if net.is_empty() {
-                    let reason = if cfg!(feature = "embedded-networks") {
-                        "this build ships no int8 model (models/nexo-small-int8.onnx was absent)"
-                    } else {
-                        "this build has no embedded networks (built without the \
-                         `embedded-networks` feature): give the network as a file or as bytes"
-                    };
-                    return Err(crate::Error::Model {
-                        path: format!("<embedded {}>", p.name()),
-                        reason: reason.into(),
-                    });
-                }
+                let net = embedded_network(*p)?;
                 Ok((
-                    (format!("<embedded {}>", p.name()), net.to_vec()),
+                    (format!("<embedded {}>", p.name()), net),
                     (
                         "<embedded erpe_mlp>".to_string(),
                         EMBEDDED_ERPE_MLP.to_vec(),
@@ -143,10 +119,11 @@ mod tests {
         let embedded = ModelSource::Embedded(Precision::F32).read();
         if cfg!(feature = "embedded-networks") {
             let ((_, net), _) = embedded.unwrap();
-            assert_eq!(net, EMBEDDED_F32);
+            assert_eq!(net, embedded_network(Precision::F32).unwrap());
             assert!(!net.is_empty());
         } else {
-            assert!(EMBEDDED_F32.is_empty() && EMBEDDED_INT8.is_empty());
+            assert!(!has_embedded_network(Precision::F32));
+            assert!(!has_embedded_network(Precision::Int8));
             match embedded {
                 Err(crate::Error::Model { reason, .. }) => {
                     assert!(reason.contains("embedded-networks"), "{reason}")

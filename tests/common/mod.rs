@@ -3,9 +3,22 @@
 #![allow(dead_code)] // each test binary uses its own subset
 
 use std::path::PathBuf;
+use std::sync::LazyLock;
 
-use nexo::model::Network;
+use nexo::model::{embedded_network, has_embedded_network, Network, Precision};
 use tract_onnx::prelude::*;
+
+/// The shipped f32 network's ONNX bytes, inflated once per test binary.
+pub static EMBEDDED_F32: LazyLock<Vec<u8>> =
+    LazyLock::new(|| embedded_network(Precision::F32).unwrap());
+/// The shipped int8 network's ONNX bytes; empty where the build has none.
+pub static EMBEDDED_INT8: LazyLock<Vec<u8>> = LazyLock::new(|| {
+    if has_embedded_network(Precision::Int8) {
+        embedded_network(Precision::Int8).unwrap()
+    } else {
+        Vec::new()
+    }
+});
 
 fn parity_path(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
