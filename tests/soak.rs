@@ -58,8 +58,9 @@ fn soak_answers_every_frame_without_leaks() {
     // The frame loop allocated nothing, in all 1,200 frames.
     assert_eq!(s("loop_allocations"), 0, "{r}");
     assert_eq!(s("failed") + s("rejected_malformed"), 0, "{r}");
-    // Shared memory: no file left behind by a publisher, none by the sidecar after exit.
-    assert_eq!(n("shm_files_end"), n("shm_files_warm"), "{r}");
+    // Shared memory: no file left behind by a publisher (none above the warm-up's most),
+    // none by the sidecar after exit.
+    assert!(n("shm_files_end") <= n("shm_files_warm"), "{r}");
     assert_eq!(n("shm_files_after_exit"), n("shm_files_before"), "{r}");
     // Resident memory after warm-up: flat within 8 MiB over 900 frames (a leak of one
     // small frame's worth per frame would add ~100 MiB).
@@ -135,7 +136,7 @@ fn fault_soak_accounts_for_every_frame() {
     );
     assert!(at("/e2e_under_hog/frames") > 100, "{r}");
     // What killed publishers left in /dev/shm is gone once their dead nodes are cleaned.
-    assert_eq!(at("/shm_files_end"), at("/shm_files_warm"), "{r}");
+    assert!(at("/shm_files_end") <= at("/shm_files_warm"), "{r}");
     assert_eq!(at("/shm_files_after_exit"), at("/shm_files_before"), "{r}");
     assert!(r["rss_delta_kib"].as_i64().unwrap() < 8 << 10, "{r}");
     // The sidecar's private memory (where a leak of its own shows): within 1 MiB.

@@ -426,12 +426,14 @@ fn run_soak(a: &SoakArgs, rig_file: &Path, exe: &Path) -> Result<Value, String> 
         }
         let rss = rss_kib(pid);
         let shm = shm_usage();
-        // The first two publishers are the warm-up: the baseline is what is resident after
-        // the second. Whether the sidecar has one more small iceoryx2 file (a few hundred
-        // bytes) after its first reconnection varies from run to run; from the second
-        // publisher on the count is steady, so only growth after it is a leak.
+        // The first two publishers are the warm-up: the baseline is the memory resident
+        // after the second, and the most iceoryx2 files seen after either. Whether one
+        // more small file (a few hundred bytes) is there when a publisher ends varies from
+        // publisher to publisher (12, 13, 12, 13 in one run), so a leak is a count above
+        // the warm-up's most: one file per publisher would pass it by the third.
         if segments.len() < 2 {
-            warm = Some((rss, shm));
+            let files = warm.map_or(shm, |(_, w)| if w.0 >= shm.0 { w } else { shm });
+            warm = Some((rss, files));
         }
         segments.push(
             json!({"frames": c.sent, "rss_kib": rss.total, "rss_anon_kib": rss.anon,
