@@ -1,6 +1,10 @@
 //! Embeds the shipped models when present: `models/nexo-small-int8.onnx` is optional at
 //! build time (cfg `nexo_int8`), the f32 network and the ERPE MLP are required; deflates the
 //! networks the library embeds; keeps the shared library's exports to the C ABI.
+#[allow(dead_code)] // `ungroup` is the library's
+#[path = "src/model/lanes.rs"]
+mod lanes;
+
 fn main() {
     println!("cargo::rustc-check-cfg=cfg(nexo_int8)");
     // libnexo.so exports the C ABI only. rustc's own version script exports every
@@ -53,7 +57,7 @@ fn deflate_network(name: &str) {
                     ..Default::default()
                 },
                 zopfli::Format::Zlib,
-                &by_lanes(&bytes, lanes)[..],
+                &lanes::group(&bytes, lanes)[..],
                 &mut z,
             )
             .expect("deflating into memory");
@@ -67,18 +71,6 @@ fn deflate_network(name: &str) {
     let dest = std::path::Path::new(&std::env::var("OUT_DIR").expect("cargo sets OUT_DIR"))
         .join(format!("{name}.nxz"));
     std::fs::write(&dest, out).unwrap_or_else(|e| panic!("{}: {e}", dest.display()));
-}
-
-/// The bytes regrouped by lane: every `lanes`-th byte from offset 0, then from 1, …; the
-/// tail that fills no whole word stays at the end as it was.
-fn by_lanes(bytes: &[u8], lanes: usize) -> Vec<u8> {
-    let words = bytes.len() / lanes;
-    let mut out = Vec::with_capacity(bytes.len());
-    for lane in 0..lanes {
-        out.extend((0..words).map(|w| bytes[w * lanes + lane]));
-    }
-    out.extend_from_slice(&bytes[words * lanes..]);
-    out
 }
 
 /// Whether this build is cargo's `dist` profile: its output folder is `<target>/dist/`

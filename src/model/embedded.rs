@@ -2,6 +2,7 @@
 //! size): a load inflates one into the bytes the ONNX parser reads, the copy the load made
 //! from the uncompressed bytes before.
 
+use super::lanes::ungroup;
 use super::Precision;
 
 #[cfg(feature = "embedded-networks")]
@@ -65,24 +66,9 @@ fn unpack(packed: &[u8]) -> Result<Vec<u8>, String> {
     Ok(ungroup(grouped, lanes))
 }
 
-/// The inverse of build.rs's `by_lanes`.
-fn ungroup(grouped: Vec<u8>, lanes: usize) -> Vec<u8> {
-    let words = grouped.len() / lanes;
-    if lanes == 1 || words == 0 {
-        return grouped;
-    }
-    let mut out = vec![0u8; grouped.len()];
-    for (lane, run) in grouped[..words * lanes].chunks_exact(words).enumerate() {
-        for (w, &b) in run.iter().enumerate() {
-            out[w * lanes + lane] = b;
-        }
-    }
-    out[words * lanes..].copy_from_slice(&grouped[words * lanes..]);
-    out
-}
-
 #[cfg(test)]
 mod tests {
+    use super::super::lanes::group;
     use super::*;
 
     /// Each embedded network inflates to the bytes of the file in `models/` it was built
@@ -114,13 +100,13 @@ mod tests {
     fn lanes_regroup_and_back() {
         for n in [0usize, 3, 4, 11, 64] {
             let bytes: Vec<u8> = (0..n).map(|i| (i * 7 % 251) as u8).collect();
-            let words = n / 4;
-            let mut grouped = Vec::new();
-            for lane in 0..4 {
-                grouped.extend((0..words).map(|w| bytes[w * 4 + lane]));
+            for lanes in [1, 4] {
+                let grouped = group(&bytes, lanes);
+                if n >= 8 && lanes == 4 {
+                    assert_eq!(grouped[1], bytes[4], "n = {n}");
+                }
+                assert_eq!(ungroup(grouped, lanes), bytes, "n = {n}, lanes {lanes}");
             }
-            grouped.extend_from_slice(&bytes[words * 4..]);
-            assert_eq!(ungroup(grouped, 4), bytes, "n = {n}");
         }
     }
 

@@ -8,6 +8,7 @@ pub mod conv;
 pub mod deconv;
 pub mod depthwise;
 mod embedded;
+mod lanes;
 pub mod layer_norm;
 pub mod linear;
 mod load;
