@@ -42,7 +42,8 @@ fn main() {
 /// stream is of the file's bytes regrouped by their position in 4-byte words (lanes 4)
 /// when that deflates smaller, as it does where the file is mostly f32 weights: the
 /// exponent bytes of the weights sit together and repeat. zopfli writes the zlib stream
-/// (3 % smaller than zlib's level 9; the library's inflater reads any zlib stream). The
+/// (31 KB smaller over both networks than miniz_oxide's best level; the library's
+/// inflater reads any zlib stream). The
 /// library is 0.6 MB smaller for it; a load inflates it once (docs/performance.md, lever 7).
 fn deflate_network(name: &str) {
     let path = std::path::Path::new("models").join(name);

@@ -138,6 +138,6 @@ mod tests {
         );
         let mut flipped = hello.clone();
         flipped[4] ^= 0x20;
-        assert!(unpack(&blob(1, 12, &flipped)).is_err(), "checksum");
+        assert!(unpack(&blob(1, 12, &flipped)).is_err(), "a flipped bit");
     }
 }
