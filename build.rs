@@ -4,6 +4,8 @@
 #[allow(dead_code)] // `ungroup` is the library's
 #[path = "src/model/lanes.rs"]
 mod lanes;
+#[path = "src/model/patch.rs"]
+mod patch;
 
 fn main() {
     println!("cargo::rustc-check-cfg=cfg(nexo_int8)");
@@ -30,24 +32,39 @@ fn main() {
         println!("cargo::rustc-cfg=nexo_int8");
     }
     if std::env::var_os("CARGO_FEATURE_EMBEDDED_NETWORKS").is_some() {
-        deflate_network("nexo-small.onnx");
+        let f32 = read_model("nexo-small.onnx");
+        write_out("nexo-small.onnx.nxz", deflate(&f32));
         if int8 {
-            deflate_network("nexo-small-int8.onnx");
+            // Most of the int8 network's f32 tensors are the f32 network's, verbatim: the
+            // library embeds it as a patch of the f32 network (`model::patch`), deflated.
+            let int8 = read_model("nexo-small-int8.onnx");
+            write_out(
+                "nexo-small-int8.onnx.nxz",
+                deflate(&patch::diff(&int8, &f32)),
+            );
         }
     }
 }
 
-/// Writes `models/<name>` deflated into `OUT_DIR/<name>.nxz`, the form `model::embedded`
-/// reads: one byte of lanes, the inflated length (u64 little-endian), a zlib stream. The
-/// stream is of the file's bytes regrouped by their position in 4-byte words (lanes 4)
-/// when that deflates smaller, as it does where the file is mostly f32 weights: the
-/// exponent bytes of the weights sit together and repeat. zopfli writes the zlib stream
-/// (31 KB smaller over both networks than miniz_oxide's best level; the library's
-/// inflater reads any zlib stream). The
-/// library is 0.6 MB smaller for it; a load inflates it once (docs/performance.md, lever 7).
-fn deflate_network(name: &str) {
+fn read_model(name: &str) -> Vec<u8> {
     let path = std::path::Path::new("models").join(name);
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn write_out(name: &str, bytes: Vec<u8>) {
+    let dest =
+        std::path::Path::new(&std::env::var("OUT_DIR").expect("cargo sets OUT_DIR")).join(name);
+    std::fs::write(&dest, bytes).unwrap_or_else(|e| panic!("{}: {e}", dest.display()));
+}
+
+/// `bytes` deflated in the form `model::embedded` reads: one byte of lanes, the inflated
+/// length (u64 little-endian), a zlib stream. The stream is of the bytes regrouped by their
+/// position in 4-byte words (lanes 4) when that deflates smaller, as it does where they are
+/// mostly f32 weights: the exponent bytes of the weights sit together and repeat. zopfli
+/// writes the zlib stream (31 KB smaller over both networks than miniz_oxide's best level;
+/// the library's inflater reads any zlib stream). The library is 0.6 MB smaller for it; a
+/// load inflates it once (docs/performance.md, lever 7).
+fn deflate(bytes: &[u8]) -> Vec<u8> {
     let best = [1usize, 4]
         .into_iter()
         .map(|lanes| {
@@ -58,7 +75,7 @@ fn deflate_network(name: &str) {
                     ..Default::default()
                 },
                 zopfli::Format::Zlib,
-                &lanes::group(&bytes, lanes)[..],
+                &lanes::group(bytes, lanes)[..],
                 &mut z,
             )
             .expect("deflating into memory");
@@ -69,9 +86,7 @@ fn deflate_network(name: &str) {
     let mut out = vec![best.0 as u8];
     out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
     out.extend_from_slice(&best.1);
-    let dest = std::path::Path::new(&std::env::var("OUT_DIR").expect("cargo sets OUT_DIR"))
-        .join(format!("{name}.nxz"));
-    std::fs::write(&dest, out).unwrap_or_else(|e| panic!("{}: {e}", dest.display()));
+    out
 }
 
 /// Whether this build is cargo's `dist` profile: its output folder is `<target>/dist/`

@@ -1,9 +1,10 @@
-//! The networks compiled into the library, deflated by build.rs (0.6 MB of the library's
-//! size): a load inflates one into the bytes the ONNX parser reads, the copy the load made
-//! from the uncompressed bytes before.
+//! The networks compiled into the library, deflated by build.rs, the int8 one as a patch of
+//! the f32 one (`model::patch`): 2.3 MB of the library where the files are 3.3 MB. A load
+//! inflates one into the bytes the ONNX parser reads, the copy the load made from the
+//! uncompressed bytes before.
 
 use super::lanes::ungroup;
-use super::Precision;
+use super::{patch, Precision};
 
 #[cfg(feature = "embedded-networks")]
 static F32: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/nexo-small.onnx.nxz"));
@@ -37,7 +38,16 @@ pub fn embedded_network(precision: Precision) -> crate::Result<Vec<u8>> {
                 .into()
         }));
     }
-    unpack(packed).map_err(err)
+    let bytes = unpack(packed).map_err(err)?;
+    match precision {
+        Precision::F32 => Ok(bytes),
+        // The int8 network is a patch of the f32 one (build.rs): most of its f32 tensors are
+        // the f32 network's.
+        Precision::Int8 => {
+            let base = unpack(F32).map_err(err)?;
+            patch::apply(&bytes, &base).map_err(|e| err(format!("patch: {e}")))
+        }
+    }
 }
 
 fn packed(precision: Precision) -> &'static [u8] {
@@ -92,6 +102,16 @@ mod tests {
                 shipped.len()
             );
             assert!(packed(p).len() < shipped.len(), "{file} not deflated");
+            if p == Precision::Int8 {
+                // The f32 tensors it shares with the f32 network (0.36 MB) are copies.
+                let patch = unpack(packed(p)).unwrap();
+                assert!(
+                    patch.len() < shipped.len() * 3 / 4,
+                    "int8 patch {} bytes for a {}-byte network",
+                    patch.len(),
+                    shipped.len()
+                );
+            }
         }
     }
 

@@ -13,6 +13,7 @@ pub mod layer_norm;
 pub mod linear;
 mod load;
 pub mod passes;
+mod patch;
 pub mod patch_embed;
 pub mod plane_deconv;
 pub mod pointwise;
