@@ -133,15 +133,8 @@ mod tests {
     use super::*;
 
     fn noise(n: usize, seed: u64) -> Vec<u8> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                (s >> 56) as u8
-            })
-            .collect()
+        let mut r = crate::rng::Rng::new(seed);
+        (0..n).map(|_| (r.next_u64() >> 56) as u8).collect()
     }
 
     /// A target made of runs of the base (at any alignment, at either end, adjacent) and of
