@@ -4,9 +4,9 @@
 //! as a patch of the f32 one and `model::embedded` applies it to the inflated f32 bytes.
 //! build.rs includes this file.
 //!
-//! Form (little-endian): the target's length (u64), the base's (u64), the number of ops (u32), the ops as
-//! `(literal_len, copy_offset, copy_len)` u32 triples, then every op's literal bytes in
-//! order. An op writes its literal bytes, then `copy_len` bytes of the base from
+//! Form (little-endian): the target's length (u64), the base's (u64), the number of ops
+//! (u32), the ops as `(literal_len, copy_offset, copy_len)` u32 triples, then every op's
+//! literal bytes in order. An op writes its literal bytes, then `copy_len` bytes of the base from
 //! `copy_offset`. The literals sit together after the ops so that they deflate as one run.
 
 /// Shortest run worth a copy: an op costs 12 bytes, and a short run is as likely to be a
