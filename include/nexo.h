@@ -669,6 +669,12 @@ typedef struct nexo_runtime_config {
    * every frame as a reset frame (`NEXO_STREAM_STATUS_DISABLED`).
    */
   uint32_t temporal;
+  /**
+   * With a streaming network: past LiDAR sweeps kept (0 ..= 8; default 1) to fill in the
+   * anchors of cameras that a sparse sweep leaves short, moved into the current ego
+   * frame with the frames' poses; used on frames that use the past only. 0: none.
+   */
+  uint32_t past_sweeps;
 } nexo_runtime_config;
 
 /**

@@ -47,8 +47,13 @@ pub struct AnchorStats {
     pub filtered: u32,
     /// (point, camera) pairs that landed in an image.
     pub in_view: u32,
-    /// Anchors kept over all cameras.
+    /// Anchors kept over all cameras (past sweeps' included).
     pub selected: u32,
+    /// Points of past sweeps offered (after moving them into the current ego frame), and
+    /// the anchors they gave: only cameras the current sweep leaves short of anchors take
+    /// any ([`AnchorProjector::offer_past`]).
+    pub past_points: u32,
+    pub past_selected: u32,
 }
 
 /// A borrowed point cloud: `stride` f32 per point, x, y, z (ego frame, metres) first, then
@@ -225,12 +230,21 @@ pub enum AnchorError {
     Range(f32, f32),
 }
 
-/// The cell grid of one camera: nearest candidate per cell.
+/// The cell grid of one camera: nearest candidate per cell, of the current sweep and,
+/// apart, of past sweeps.
 struct CellGrid {
     gx: usize,
     gy: usize,
     depth: [f32; MAX_CELLS],
     uv: [[f32; 2]; MAX_CELLS],
+    /// Past sweeps' candidates in cells the current sweep leaves empty: the newest sweep's
+    /// nearest point (age 0 = none; sweeps are offered newest first, so an older sweep
+    /// never displaces a newer one).
+    past_age: [u8; MAX_CELLS],
+    past_depth: [f32; MAX_CELLS],
+    past_uv: [[f32; 2]; MAX_CELLS],
+    /// Whether any past candidate was offered since the last clear.
+    past_dirty: bool,
 }
 
 impl CellGrid {
@@ -250,11 +264,35 @@ impl CellGrid {
             gy,
             depth: [f32::INFINITY; MAX_CELLS],
             uv: [[0.0; 2]; MAX_CELLS],
+            past_age: [0; MAX_CELLS],
+            past_depth: [f32::INFINITY; MAX_CELLS],
+            past_uv: [[0.0; 2]; MAX_CELLS],
+            past_dirty: false,
         }
     }
 
     fn clear(&mut self) {
         self.depth[..self.gx * self.gy].fill(f32::INFINITY);
+        if self.past_dirty {
+            self.past_age[..self.gx * self.gy].fill(0);
+            self.past_dirty = false;
+        }
+    }
+
+    /// Offers a past sweep's candidate (age ≥ 1) to cell `c`: taken only where the current
+    /// sweep has none, by the newest sweep, nearest first.
+    #[inline]
+    fn offer_past_cell(&mut self, c: usize, un: f32, vn: f32, d: f32, age: u8) {
+        if self.depth[c].is_finite() {
+            return;
+        }
+        let held = self.past_age[c];
+        if held == 0 || (held == age && d < self.past_depth[c]) {
+            self.past_age[c] = age;
+            self.past_depth[c] = d;
+            self.past_uv[c] = [un, vn];
+            self.past_dirty = true;
+        }
     }
 
     /// Offers a candidate at normalized (un, vn) ∈ [0, 1) with depth d: its cell keeps
@@ -309,6 +347,55 @@ impl CellGrid {
             }
             rank += 1;
         }
+    }
+
+    /// [`CellGrid::select`], then, when the current sweep fills fewer than `count` cells,
+    /// every one of them plus past candidates for the rest, at evenly spaced ranks of the
+    /// row-major order of the cells that hold only a past candidate; all in row-major cell
+    /// order. Returns the anchors taken from past sweeps. A camera the current sweep
+    /// fills gets exactly the anchors it gets without a past.
+    fn select_with_past(&self, count: usize, out: &mut HVec<Anchor, MAX_ANCHORS>) -> usize {
+        let cells = self.gx * self.gy;
+        let current = self.depth[..cells].iter().filter(|d| d.is_finite()).count();
+        if !self.past_dirty || current >= count {
+            self.select(count, out);
+            return 0;
+        }
+        out.clear();
+        let past = (0..cells)
+            .filter(|&c| !self.depth[c].is_finite() && self.past_age[c] != 0)
+            .count();
+        let take = past.min(count - current);
+        let (mut next_k, mut next_rank, mut rank) = (0usize, 0usize, 0usize);
+        for c in 0..cells {
+            let anchor = if self.depth[c].is_finite() {
+                let [u, v] = self.uv[c];
+                Anchor {
+                    u,
+                    v,
+                    depth: self.depth[c],
+                }
+            } else if self.past_age[c] != 0 {
+                let chosen = next_k < take && rank == next_rank;
+                rank += 1;
+                if !chosen {
+                    continue;
+                }
+                next_k += 1;
+                next_rank = next_k * past / take;
+                let [u, v] = self.past_uv[c];
+                Anchor {
+                    u,
+                    v,
+                    depth: self.past_depth[c],
+                }
+            } else {
+                continue;
+            };
+            // current + take ≤ count ≤ MAX_ANCHORS: push cannot fail.
+            let _ = out.push(anchor);
+        }
+        next_k
     }
 }
 
@@ -472,6 +559,11 @@ impl AnchorProjector {
         &self.config
     }
 
+    /// The anchors of the last selection.
+    pub fn anchors(&self) -> &AnchorSet {
+        &self.set
+    }
+
     /// Selection grid (columns, rows) of each camera.
     pub fn cell_grid(&self) -> (usize, usize) {
         (self.grids[0].gx, self.grids[0].gy)
@@ -499,6 +591,21 @@ impl AnchorProjector {
             points: cloud.len() as u32,
             ..Default::default()
         };
+        self.offer_cloud(cloud, filter, present, 0, &mut stats);
+        self.finish(stats)
+    }
+
+    /// Offers the points of `cloud` (after `filter`) to the grids of the cameras with
+    /// `present[c]`: the current sweep's (`age` 0) or a past sweep's.
+    #[inline(always)]
+    fn offer_cloud(
+        &mut self,
+        cloud: PointCloud<'_>,
+        filter: BeamFilter,
+        present: &[bool],
+        age: u8,
+        stats: &mut AnchorStats,
+    ) {
         // Blocks of the points that pass the filters, projected into one camera at a time
         // (`kernels::lens_project`); each camera's grid still sees its points in cloud
         // order, so the selection is the point-by-point one.
@@ -540,12 +647,54 @@ impl AnchorProjector {
                         let j = w * 64 + mask.trailing_zeros() as usize;
                         mask &= mask - 1;
                         let c = projected.cell[j] as usize;
-                        grid.offer_cell(c, projected.u[j], projected.v[j], projected.depth[j]);
+                        let (u, v, d) = (projected.u[j], projected.v[j], projected.depth[j]);
+                        if age == 0 {
+                            grid.offer_cell(c, u, v, d);
+                        } else {
+                            grid.offer_past_cell(c, u, v, d, age);
+                        }
                     }
                 }
             }
         }
-        self.finish(stats)
+    }
+
+    /// Cameras (`out[c]`, slot order) among `present` whose last selection holds fewer
+    /// than A anchors: those a past sweep can add to. Returns whether there is any.
+    pub fn short_cameras(&self, present: &[bool], out: &mut [bool; MAX_CAMERAS]) -> bool {
+        let mut any = false;
+        for (c, list) in self.set.cameras.iter().enumerate() {
+            out[c] = present.get(c).copied().unwrap_or(false) && list.len() < self.config.count;
+            any |= out[c];
+        }
+        any
+    }
+
+    /// After [`AnchorProjector::project_into`]: offers a past sweep's points, already
+    /// moved into the current ego frame, `age` frames old (1 = the previous frame's; offer
+    /// the newest first), to the cameras with `cameras[c]`. Past candidates only fill
+    /// cells the current sweep left empty, and only up to A anchors in all
+    /// ([`AnchorProjector::finish_with_past`] selects them): where the current sweep gives
+    /// a camera its A anchors, the past changes nothing. Allocates nothing.
+    pub fn offer_past(&mut self, cloud: PointCloud<'_>, age: u8, cameras: &[bool]) {
+        let age = age.max(1);
+        let mut stats = AnchorStats::default();
+        self.offer_cloud(cloud, BeamFilter::All, cameras, age, &mut stats);
+        self.set.stats.past_points += cloud.len() as u32 - stats.nonfinite;
+    }
+
+    /// Selects every camera's anchors again, with the past sweeps' candidates offered
+    /// since [`AnchorProjector::project_into`].
+    pub fn finish_with_past(&mut self) -> &AnchorSet {
+        let mut selected = 0u32;
+        let mut past = 0u32;
+        for (grid, out) in self.grids.iter().zip(self.set.cameras.iter_mut()) {
+            past += grid.select_with_past(self.config.count, out) as u32;
+            selected += out.len() as u32;
+        }
+        self.set.stats.selected = selected;
+        self.set.stats.past_selected = past;
+        &self.set
     }
 
     /// Selects anchors from per-camera pixel samples `(u, v, depth)` in network-input

@@ -490,3 +490,86 @@ fn every_kernel_path_gives_the_point_by_point_anchors_bit_for_bit() {
         }
     }
 }
+
+/// The anchors of every camera as (u, v, depth) bit patterns, for exact comparison.
+fn anchor_bits(set: &nexo::anchors::AnchorSet) -> Vec<Vec<[u32; 3]>> {
+    set.cameras
+        .iter()
+        .map(|l| {
+            l.iter()
+                .map(|a| [a.u.to_bits(), a.v.to_bits(), a.depth.to_bits()])
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn past_sweeps_only_fill_cells_a_sparse_sweep_leaves_empty() {
+    let rig = shipped_rig("nuscenes").unwrap();
+    let count = 64;
+    let cfg = AnchorConfig {
+        count,
+        ..Default::default()
+    };
+    let mut proj = AnchorProjector::new(&rig, W, H, cfg).unwrap();
+    let all = [true; nexo::calib::MAX_CAMERAS];
+    // A sparse current sweep, a dense past one.
+    let sparse = random_cloud(150, 41);
+    let past_a = random_cloud(20_000, 42);
+    let past_b = random_cloud(20_000, 43);
+    let alone = anchor_bits(proj.project(PointCloud::new(&sparse, 5).unwrap(), BeamFilter::All));
+    let mut short = [false; nexo::calib::MAX_CAMERAS];
+    assert!(proj.short_cameras(&all[..rig.len()], &mut short));
+    proj.offer_past(PointCloud::new(&past_a, 5).unwrap(), 1, &short[..rig.len()]);
+    proj.offer_past(PointCloud::new(&past_b, 5).unwrap(), 2, &short[..rig.len()]);
+    let set = proj.finish_with_past();
+    let with = anchor_bits(set);
+    let stats = set.stats;
+    assert!(stats.past_selected > 0, "{stats:?}");
+    assert_eq!(stats.past_points, 40_000);
+    let mut added = 0;
+    for (cam, (a, w)) in alone.iter().zip(&with).enumerate() {
+        // Every anchor of the sweep is kept, and the past adds up to A in all.
+        assert!(
+            a.iter().all(|x| w.contains(x)),
+            "camera {cam} lost an anchor"
+        );
+        assert!(w.len() <= count && w.len() >= a.len());
+        if a.len() < count {
+            assert_eq!(w.len(), count, "camera {cam}: a dense past fills it");
+        }
+        added += w.len() - a.len();
+    }
+    assert_eq!(added as u32, stats.past_selected);
+    assert_eq!(
+        stats.selected as usize,
+        with.iter().map(Vec::len).sum::<usize>()
+    );
+    // The past anchors are the past sweeps' points, the newer sweep's first: offering only
+    // the older one gives other anchors in the cells the newer one holds.
+    proj.project(PointCloud::new(&sparse, 5).unwrap(), BeamFilter::All);
+    proj.offer_past(PointCloud::new(&past_b, 5).unwrap(), 2, &short[..rig.len()]);
+    let older_only = anchor_bits(proj.finish_with_past());
+    assert!(older_only != with);
+    // A fresh projection forgets the past candidates.
+    let again = anchor_bits(proj.project(PointCloud::new(&sparse, 5).unwrap(), BeamFilter::All));
+    assert_eq!(again, alone);
+    assert_eq!(proj.anchors().stats.past_selected, 0);
+}
+
+#[test]
+fn a_camera_its_sweep_fills_is_unchanged_by_the_past() {
+    let rig = shipped_rig("nuscenes").unwrap();
+    let mut proj = AnchorProjector::new(&rig, W, H, AnchorConfig::default()).unwrap();
+    let dense = random_cloud(60_000, 51);
+    let past = random_cloud(60_000, 52);
+    let alone = anchor_bits(proj.project(PointCloud::new(&dense, 5).unwrap(), BeamFilter::All));
+    let all = [true; nexo::calib::MAX_CAMERAS];
+    let mut short = [false; nexo::calib::MAX_CAMERAS];
+    assert!(!proj.short_cameras(&all[..rig.len()], &mut short));
+    // Offered to every camera anyway: a full camera keeps exactly its own anchors.
+    proj.offer_past(PointCloud::new(&past, 5).unwrap(), 1, &all[..rig.len()]);
+    let set = proj.finish_with_past();
+    assert_eq!(anchor_bits(set), alone);
+    assert_eq!(set.stats.past_selected, 0);
+}

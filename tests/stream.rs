@@ -514,3 +514,126 @@ fn a_format_version_that_disagrees_with_the_inputs_is_refused() {
     let e = relabel(shipped, "nexo-small/3").err().unwrap();
     assert!(e.to_string().contains("nexo.format"), "{e}");
 }
+
+/// `f` with its sweep thinned to every `k`-th point (a sparse prompt).
+fn thinned(f: &NativeFrame, k: usize) -> NativeFrame {
+    let mut t = f.clone();
+    t.lidar = f
+        .lidar
+        .chunks_exact(5)
+        .step_by(k)
+        .flatten()
+        .copied()
+        .collect();
+    t
+}
+
+#[test]
+fn past_sweeps_fill_in_a_sparse_sweep_on_frames_with_a_past_only() {
+    let rig = rig();
+    let fs: Vec<NativeFrame> = frames(&rig).iter().map(|f| thinned(f, 400)).collect();
+    let mut rt = runtime(&rig, RuntimeConfig::default());
+    let mut none = runtime(
+        &rig,
+        RuntimeConfig {
+            past_sweeps: 0,
+            ..Default::default()
+        },
+    );
+    assert_eq!(rt.info().past_sweeps, nexo::runtime::PAST_SWEEPS_DEFAULT);
+    assert_eq!(
+        rt.info().past_sweep_bytes,
+        4 * 3 * nexo::runtime::SWEEP_POINTS * (nexo::runtime::PAST_SWEEPS_DEFAULT + 1)
+    );
+    assert_eq!(
+        (none.info().past_sweeps, none.info().past_sweep_bytes),
+        (0, 0)
+    );
+    for (i, f) in fs.iter().enumerate() {
+        let (st, d) = run(&mut rt, &rig, f, f.timestamp_us, Some(f.ego_pose));
+        let (st0, d0) = run(&mut none, &rig, f, f.timestamp_us, Some(f.ego_pose));
+        let a = st.anchors;
+        assert_eq!(st0.anchors.past_selected, 0);
+        // The sweep's own anchors are the same either way; the past adds to them.
+        assert_eq!(
+            a.selected - a.past_selected,
+            st0.anchors.selected,
+            "frame {i}"
+        );
+        if i == 0 {
+            assert_eq!(st.stream, StreamStatus::First);
+            assert_eq!((a.past_points, a.past_selected), (0, 0));
+            assert!(d == d0, "a reset frame with past sweeps differs");
+        } else {
+            assert_eq!(st.stream, StreamStatus::Past);
+            assert!(a.past_selected > 0, "frame {i}: {a:?}");
+            // Up to three sweeps of the same thinned size.
+            let n = (fs[0].lidar.len() / 5) as u32;
+            assert!(a.past_points > 0 && a.past_points <= i.min(3) as u32 * n + 3);
+            assert_eq!(st.allocations.own, 0, "frame {i}: {:?}", st.allocations);
+            assert_eq!(st.allocations.system, 0, "frame {i}: {:?}", st.allocations);
+            assert_eq!(st.minor_faults, 0, "frame {i}");
+        }
+    }
+    // A reset forgets the sweeps: the next frame has no past, the one after one sweep.
+    rt.reset_stream();
+    let f = &fs[3];
+    let ts = f.timestamp_us + 100_000;
+    let (st, _) = run(&mut rt, &rig, f, ts, Some(moved(f, 1.0)));
+    assert_eq!(st.stream, StreamStatus::Requested);
+    assert_eq!(st.anchors.past_points, 0);
+    let (st, _) = run(&mut rt, &rig, f, ts + 100_000, Some(moved(f, 2.0)));
+    assert_eq!(st.stream, StreamStatus::Past);
+    assert_eq!(st.anchors.past_points as usize, f.lidar.len() / 5);
+}
+
+#[test]
+fn too_many_past_sweeps_is_a_typed_error() {
+    let rig = rig();
+    let err = Runtime::new(
+        &ModelSource::Files {
+            network: format!("{TINY}/nexo-tiny-stream.onnx").into(),
+            erpe_mlp: format!("{TINY}/erpe_mlp.onnx").into(),
+        },
+        &rig,
+        RuntimeConfig {
+            past_sweeps: nexo::runtime::MAX_PAST_SWEEPS + 1,
+            ..Default::default()
+        },
+    )
+    .err()
+    .expect("refused");
+    assert!(matches!(err, nexo::Error::InvalidArgument(_)), "{err}");
+    assert!(err.to_string().contains("past_sweeps"), "{err}");
+}
+
+#[test]
+fn a_lidar_slower_than_the_cameras_fills_the_frames_between_its_sweeps() {
+    let rig = rig();
+    let fs = frames(&rig);
+    let mut rt = runtime(&rig, RuntimeConfig::default());
+    let no_lidar = |f: &NativeFrame| {
+        let mut t = f.clone();
+        t.lidar.clear();
+        t
+    };
+    // A sweep at frame 0 only; frames come 100 ms apart (the stream's gap limit is 250 ms).
+    let (st, _) = run(
+        &mut rt,
+        &rig,
+        &fs[0],
+        fs[0].timestamp_us,
+        Some(fs[0].ego_pose),
+    );
+    assert!(st.anchors.selected > 0);
+    let mut filled = Vec::new();
+    for f in &fs[1..4] {
+        let f = no_lidar(f);
+        let (st, _) = run(&mut rt, &rig, &f, f.timestamp_us, Some(f.ego_pose));
+        assert_eq!(st.stream, StreamStatus::Past);
+        assert_eq!(st.anchors.selected, st.anchors.past_selected);
+        filled.push(st.anchors.past_selected > 0);
+    }
+    // 100 and 200 ms after the sweep its points still fill in; at 300 ms it is too old.
+    assert_eq!(filled, [true, true, false]);
+}

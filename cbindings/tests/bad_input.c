@@ -552,6 +552,13 @@ int main(int argc, char **argv) {
         free(sd2);
         nexo_runtime_free(srt);
       }
+      /* Past sweeps: one by default, at most eight; more is refused and writes nothing. */
+      sc.temporal = 1;
+      CHECK(sc.past_sweeps == 1);
+      sc.past_sweeps = 9;
+      srt = NULL;
+      EXPECT(nexo_runtime_new(&sc, &srt), NEXO_STATUS_INVALID_ARGUMENT);
+      CHECK(srt == NULL);
     }
   }
   free(img);

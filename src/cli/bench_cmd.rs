@@ -78,6 +78,9 @@ pub struct BenchArgs {
     /// that a streaming network uses its past on every frame.
     #[arg(long)]
     no_temporal: bool,
+    /// Past LiDAR sweeps a streaming network keeps to fill in sparse anchors (0 = none).
+    #[arg(long, default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
+    past_sweeps: usize,
     /// Replace each frame's LiDAR sweep by a synthetic cloud of this many points around the
     /// car (e.g. 300000: the runtime's cap, the worst case of the anchor stage).
     #[arg(long)]
@@ -227,6 +230,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let config = RuntimeConfig {
         threads: a.threads,
         temporal: !a.no_temporal,
+        past_sweeps: a.past_sweeps,
         erpe_mode: super::infer_cmd::parse_erpe(&a.erpe)?,
         native_output: a.native,
         pin: a.pin.clone(),
@@ -380,6 +384,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let (mut e2e_ms, mut ort_ms) = (Vec::new(), Vec::new());
     let (mut allocs, mut tract_allocs, mut system, mut faults) = (0u64, 0u64, 0u64, 0u64);
     let mut anchors_selected = (u32::MAX, 0u32);
+    let mut past_selected = (u32::MAX, 0u32);
     // Reserved before the loop: the trace is written after it.
     let mut trace: Vec<nexo::FrameStats> =
         Vec::with_capacity(if a.trace.is_some() { a.frames } else { 0 });
@@ -432,6 +437,10 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             anchors_selected = (
                 anchors_selected.0.min(st.anchors.selected),
                 anchors_selected.1.max(st.anchors.selected),
+            );
+            past_selected = (
+                past_selected.0.min(st.anchors.past_selected),
+                past_selected.1.max(st.anchors.past_selected),
             );
         }
         if let Some(o) = other.as_mut() {
@@ -496,7 +505,9 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         // Anchors taken per frame (all cameras), least and most: with every anchor slot
         // filled the anchor stage and SMA do their most work.
         "anchors_selected": {"min": anchors_selected.0, "max": anchors_selected.1,
-            "capacity": info.anchors * rig.len()},
+            "capacity": info.anchors * rig.len(),
+            // Of them, from past sweeps (a streaming network, cameras the sweep leaves short).
+            "from_past_sweeps": {"min": past_selected.0, "max": past_selected.1}},
         "cpu_time": s_json(&total_cpu),
         "cpu_tail_ratio_p999_p50": total_cpu.p999_ms / total_cpu.p50_ms,
         "cpu_time_vs_neighbours": {
@@ -535,6 +546,8 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         // timed ones unless --no-temporal).
         "streaming": info.streaming,
         "past_bytes": info.past_bytes,
+        "past_sweeps": info.past_sweeps,
+        "past_sweep_bytes": info.past_sweep_bytes,
         "camera_mask": info.camera_mask,
         "stream_frames_with_past": rt.stream_counters().get(nexo::StreamStatus::Past),
         "tract_x86_kind": std::env::var("TRACT_X86_KIND").unwrap_or_else(|_| "auto".into()),

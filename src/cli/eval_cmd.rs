@@ -67,6 +67,13 @@ pub struct EvalArgs {
     /// streaming network with and without its past in one run.
     #[arg(long, requires = "compare")]
     pub compare_no_temporal: bool,
+    /// Past LiDAR sweeps a streaming network keeps to fill in the anchors a sparse sweep
+    /// leaves out (0 = none), for --model.
+    #[arg(long, default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
+    pub past_sweeps: usize,
+    /// The same for --compare.
+    #[arg(long, requires = "compare", default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
+    pub compare_past_sweeps: usize,
 }
 
 pub fn run(a: EvalArgs) -> Result<(), String> {
@@ -93,6 +100,8 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
         drop_cameras: a.drop_cameras,
         temporal: !a.no_temporal,
         compare_temporal: !a.compare_no_temporal,
+        past_sweeps: a.past_sweeps,
+        compare_past_sweeps: a.compare_past_sweeps,
         ..Default::default()
     };
     eprintln!(

@@ -41,6 +41,10 @@ pub struct SidecarArgs {
     /// inference thread).
     #[arg(long, value_delimiter = ',')]
     pin: Vec<usize>,
+    /// With a streaming network: past LiDAR sweeps kept to fill in the anchors of cameras a
+    /// sparse (or absent) sweep leaves short (0 = none).
+    #[arg(long, default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
+    past_sweeps: usize,
 }
 
 pub fn run_sidecar(a: SidecarArgs) -> Result<(), String> {
@@ -51,6 +55,7 @@ pub fn run_sidecar(a: SidecarArgs) -> Result<(), String> {
         native_output: false,
         pool_bytes: a.pool_mib << 20,
         pin: a.pin.clone(),
+        past_sweeps: a.past_sweeps,
         ..Default::default()
     };
     let rt = Runtime::new(&ModelSource::parse(&a.model), &rig, cfg).map_err(|e| e.to_string())?;

@@ -43,6 +43,10 @@ pub struct EvalOptions {
     /// the same network without its past), for the model and for the compared model.
     pub temporal: bool,
     pub compare_temporal: bool,
+    /// Past LiDAR sweeps a streaming network's runtime keeps to fill in sparse anchors
+    /// (`RuntimeConfig::past_sweeps`), for the model and for the compared model.
+    pub past_sweeps: usize,
+    pub compare_past_sweeps: usize,
 }
 
 impl Default for EvalOptions {
@@ -61,6 +65,8 @@ impl Default for EvalOptions {
             drop_cameras: 0,
             temporal: true,
             compare_temporal: true,
+            past_sweeps: crate::runtime::PAST_SWEEPS_DEFAULT,
+            compare_past_sweeps: crate::runtime::PAST_SWEEPS_DEFAULT,
         }
     }
 }
@@ -71,15 +77,17 @@ struct Engine {
     label: String,
     runtime: Option<Runtime>,
     temporal: bool,
+    past_sweeps: usize,
     /// The scene of the last frame (a new scene is a new drive: the stream is reset, as a
     /// user resets at a recording's segment boundary).
     scene: Option<u64>,
 }
 
-fn runtime_config(threads: usize, temporal: bool) -> RuntimeConfig {
+fn runtime_config(threads: usize, temporal: bool, past_sweeps: usize) -> RuntimeConfig {
     RuntimeConfig {
         threads,
         temporal,
+        past_sweeps,
         // Evaluation does not need the prefaulted pool (and two runtimes would each ask
         // for one); the frame loop's zero-allocation property is not what is measured.
         pool_bytes: 0,
@@ -103,7 +111,7 @@ impl Engine {
             self.runtime = Some(Runtime::new(
                 &self.source,
                 rig,
-                runtime_config(threads, self.temporal),
+                runtime_config(threads, self.temporal, self.past_sweeps),
             )?);
         }
         let rt = self
@@ -502,19 +510,25 @@ pub fn evaluate(
         ));
     }
     let total = opts.frames.map_or(ds.len(), |n| n.min(ds.len()));
-    let temporal_of = [opts.temporal, opts.compare_temporal];
+    let temporal_of = [
+        (opts.temporal, opts.past_sweeps),
+        (opts.compare_temporal, opts.compare_past_sweeps),
+    ];
     let mut engines: Vec<Engine> = std::iter::once(model)
         .chain(compare)
         .zip(temporal_of)
-        .map(|(s, temporal)| Engine {
+        .map(|(s, (temporal, past_sweeps))| Engine {
             source: s.clone(),
-            label: if temporal {
-                label(s)
-            } else {
-                format!("{} (no temporal)", label(s))
+            label: match (temporal, past_sweeps) {
+                (false, _) => format!("{} (no temporal)", label(s)),
+                (true, n) if n != crate::runtime::PAST_SWEEPS_DEFAULT => {
+                    format!("{} ({n} past sweeps)", label(s))
+                }
+                _ => label(s),
             },
             runtime: None,
             temporal,
+            past_sweeps,
             scene: None,
         })
         .collect();
@@ -525,6 +539,7 @@ pub fn evaluate(
         label: String::new(),
         runtime: None,
         temporal: opts.temporal,
+        past_sweeps: opts.past_sweeps,
         scene: None,
     };
     // The previous frame (network-size rig, pose, time, ground truth, every method's

@@ -160,6 +160,7 @@ fn defaults() -> nexo_runtime_config {
         frozen_after: d.frozen_after,
         mask_frozen: d.mask_frozen as u32,
         temporal: d.temporal as u32,
+        past_sweeps: d.past_sweeps as u32,
     }
 }
 
@@ -383,6 +384,7 @@ pub unsafe extern "C" fn nexo_runtime_new(
             frozen_after: c.frozen_after,
             mask_frozen: c.mask_frozen != 0,
             temporal: c.temporal != 0,
+            past_sweeps: c.past_sweeps as usize,
             ..d
         };
         let rt = Runtime::new(&source, &rig, cfg)?;

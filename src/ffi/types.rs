@@ -193,6 +193,10 @@ pub struct nexo_runtime_config {
     /// With a streaming network: non-zero (the default) uses the previous frame; 0 runs
     /// every frame as a reset frame (`NEXO_STREAM_STATUS_DISABLED`).
     pub temporal: u32,
+    /// With a streaming network: past LiDAR sweeps kept (0 ..= 8; default 1) to fill in the
+    /// anchors of cameras that a sparse sweep leaves short, moved into the current ego
+    /// frame with the frames' poses; used on frames that use the past only. 0: none.
+    pub past_sweeps: u32,
 }
 
 /// Static information about a runtime.

@@ -72,7 +72,14 @@ pub struct RuntimeConfig {
     /// the frame runs as a reset frame ([`super::StreamStatus::Motion`]).
     pub stream_max_speed: f64,
     pub stream_max_turn_rate: f64,
+    /// With a streaming network: past LiDAR sweeps kept (0 ..= `MAX_PAST_SWEEPS`) to fill
+    /// in anchors a sparse sweep leaves out, moved into the current ego frame with the
+    /// poses; used only on frames that use the past (`runtime::sweeps` says how).
+    pub past_sweeps: usize,
 }
+
+/// The built-in default of [`RuntimeConfig::past_sweeps`].
+pub const PAST_SWEEPS_DEFAULT: usize = 1;
 
 /// The built-in default of [`RuntimeConfig::fused_attention`].
 pub(crate) const FUSED_ATTENTION_DEFAULT: bool = true;
@@ -131,6 +138,7 @@ impl Default for RuntimeConfig {
             stream_max_gap_us: 250_000,
             stream_max_speed: 70.0,
             stream_max_turn_rate: 2.0,
+            past_sweeps: PAST_SWEEPS_DEFAULT,
         }
     }
 }

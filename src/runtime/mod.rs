@@ -8,17 +8,19 @@ mod frozen;
 mod resample;
 mod stats;
 mod stream;
+mod sweeps;
 
 pub use calibration::{
     depth_factors, ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode,
 };
-pub use config::RuntimeConfig;
+pub use config::{RuntimeConfig, PAST_SWEEPS_DEFAULT};
 pub use frame::{rgb_views, CameraImage, CameraState, DepthOut, FrameView, PixelFormat};
 pub use resample::{ImageResampler, MapResampler, Taps};
 pub use stats::{CameraStatus, FrameStats, StageTimes};
 pub use stream::{
     write_past_fourier, EgoPose, StreamCounters, StreamLimits, StreamStatus, STREAM_STATUS_KINDS,
 };
+pub use sweeps::{MAX_PAST_SWEEPS, SWEEP_POINTS};
 
 use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
@@ -88,6 +90,10 @@ pub struct RuntimeInfo {
     /// start-up (0 for a single-frame network).
     pub streaming: bool,
     pub past_bytes: usize,
+    /// Past LiDAR sweeps kept to fill in sparse anchors (0: none, or not a streaming
+    /// network), and the bytes they take, allocated at start-up.
+    pub past_sweeps: usize,
+    pub past_sweep_bytes: usize,
     /// The network takes `camera_valid`: a missing camera's tokens are masked out of
     /// cross-view and global attention (without it, only its image and anchors are blank).
     pub camera_mask: bool,
@@ -124,6 +130,8 @@ pub struct Runtime {
     stream: Option<stream::StreamState>,
     /// The stream decision of the last frame inferred (for `network_inputs`).
     last_decision: Option<stream::Decision>,
+    /// Past LiDAR sweeps of the stream (`None`: a single-frame network or none asked for).
+    sweeps: Option<sweeps::PastSweeps>,
 }
 
 /// Refuses a thread count or pin list this process cannot honour, naming the value.
@@ -208,6 +216,12 @@ impl Runtime {
         let t0 = Instant::now();
         rig.validate()?;
         check_threads(config.threads, &config.pin)?;
+        if config.past_sweeps > MAX_PAST_SWEEPS {
+            return Err(Error::InvalidArgument(format!(
+                "past_sweeps {} is above {MAX_PAST_SWEEPS}",
+                config.past_sweeps
+            )));
+        }
         let ((net_name, net_bytes), (mlp_name, mlp_bytes)) = source.read()?;
         let network = Arc::new(Network::decode(&net_name, &net_bytes)?);
         drop(net_bytes);
@@ -319,6 +333,16 @@ impl Runtime {
             } else {
                 0
             },
+            past_sweeps: if contract.streaming {
+                config.past_sweeps
+            } else {
+                0
+            },
+            past_sweep_bytes: if contract.streaming && config.past_sweeps > 0 {
+                sweeps::PastSweeps::bytes(config.past_sweeps)
+            } else {
+                0
+            },
         };
         let workers = Workers::start(
             config.threads,
@@ -346,8 +370,10 @@ impl Runtime {
         } else {
             None
         };
+        let sweeps = (info.past_sweeps > 0).then(|| sweeps::PastSweeps::new(info.past_sweeps));
         let mut rt = Runtime {
             stream,
+            sweeps,
             contract,
             info,
             engine,
@@ -429,6 +455,9 @@ impl Runtime {
         self.sequence = 0;
         self.last_decision = None;
         if let Some(s) = &mut self.stream {
+            s.clear();
+        }
+        if let Some(s) = &mut self.sweeps {
             s.clear();
         }
         Ok(())
@@ -711,19 +740,6 @@ impl Runtime {
                     .for_each(|(x, p)| *x = if *p { 1.0 } else { 0.0 })
             })?;
         }
-        let set = self
-            .calib
-            .projector
-            .project_into(cloud, BeamFilter::All, &present);
-        stats.anchors = set.stats;
-        let count = self.contract.anchors;
-        let (anchors, mask) = (writable(&mut self.anchors)?, writable(&mut self.mask)?);
-        with_slice_mut(anchors, |a| {
-            with_slice_mut(mask, |m| set.write_tensors(count, a, m))
-        })??;
-        let t2 = Instant::now();
-        let cpu2 = self.workers.cpu_ns();
-
         // The streaming network's past: used, or a reset (and why).
         let decision = match &mut self.stream {
             Some(s) => {
@@ -745,6 +761,38 @@ impl Runtime {
             }
             None => None,
         };
+        self.calib
+            .projector
+            .project_into(cloud, BeamFilter::All, &present);
+        // Past sweeps fill in the anchors of cameras the sweep leaves short.
+        if let (Some(sw), Some(d), Some(now)) = (&mut self.sweeps, &decision, &frame.ego_pose) {
+            let mut short = [false; crate::calib::MAX_CAMERAS];
+            if d.status.used_past()
+                && sw.len() > 0
+                && self
+                    .calib
+                    .projector
+                    .short_cameras(&present[..v], &mut short)
+            {
+                let proj = &mut self.calib.projector;
+                // A sweep older than the longest gap the past may span is not used.
+                let max_age = self.config.stream_max_gap_us;
+                sw.for_each_moved(now, frame.timestamp_us, max_age, |past, age| {
+                    proj.offer_past(past, age, &short[..v])
+                });
+                proj.finish_with_past();
+            }
+        }
+        let set = self.calib.projector.anchors();
+        stats.anchors = set.stats;
+        let count = self.contract.anchors;
+        let (anchors, mask) = (writable(&mut self.anchors)?, writable(&mut self.mask)?);
+        with_slice_mut(anchors, |a| {
+            with_slice_mut(mask, |m| set.write_tensors(count, a, m))
+        })??;
+        let t2 = Instant::now();
+        let cpu2 = self.workers.cpu_ns();
+
         let past = match (&self.stream, &decision) {
             (Some(s), Some(d)) => Some(s.inputs(d).map(TValue::from_const)),
             _ => None,
@@ -858,6 +906,9 @@ impl Runtime {
         if let (Some(s), Some(d)) = (&mut self.stream, decision) {
             s.commit(d, tokens);
             stats.stream = d.status;
+            if let Some(sw) = &mut self.sweeps {
+                sw.commit(d.status.used_past(), d.pose(), frame.timestamp_us, cloud);
+            }
         }
         self.last_decision = decision;
         stats.sequence = self.sequence;

@@ -195,6 +195,13 @@ pub(crate) struct Decision {
     next: Option<Past>,
 }
 
+impl Decision {
+    /// The frame's pose when it is one the stream can go on from (rigid, fusion on).
+    pub fn pose(&self) -> Option<&EgoPose> {
+        self.next.as_ref().map(|n| &n.pose)
+    }
+}
+
 pub(crate) struct StreamState {
     zero_tokens: Arc<Tensor>,
     past_tokens: Arc<Tensor>,
