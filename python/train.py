@@ -436,7 +436,10 @@ def main():
     for d in args.train:
         fs = load_dataset(d)
         if args.prompts:
-            for f, pa in zip(fs, load_prompt_anchors(d, sorted(set(args.prompts)))):
+            # A prompt with past sweeps (`<prompt>+pastK`) also needs its own anchors: a
+            # step without a past takes those, as the runtime's reset frames do.
+            names = set(args.prompts) | {p.split("+past")[0] for p in args.prompts}
+            for f, pa in zip(fs, load_prompt_anchors(d, sorted(names))):
                 f["prompts"] = pa
         for f in fs:  # scenes of different datasets never pair
             f["scene"] = f["scene"] + 1_000_000 * len(frames) if f["scene"] >= 0 else f["scene"]
@@ -518,9 +521,13 @@ def main():
         prompt = None
         if args.prompts and rng.random() < args.prompt_p:
             prompt = str(rng.choice(args.prompts))
-        b = make_batch(f, rng, idx=idx, drop=drop, prompt=prompt)
+        with_past = bool(pasts[fi]) and rng.random() >= args.reset_p
+        # The anchors of past sweeps come only with a past (the runtime uses them on frames
+        # that use the past): a reset step takes the prompt's own.
+        prompt_now = prompt if with_past or prompt is None else prompt.split("+past")[0]
+        b = make_batch(f, rng, idx=idx, drop=drop, prompt=prompt_now)
         past, tc = None, None
-        if pasts[fi] and rng.random() >= args.reset_p:
+        if with_past:
             fp = frames[pasts[fi][-1] if rng.random() < 0.8 else int(rng.choice(pasts[fi]))]
             bp = make_batch(fp, rng, idx=idx, prompt=prompt)
             with torch.no_grad():

@@ -894,3 +894,58 @@ fn eval_library_on_nuscenes_format_with_a_prompt_and_a_bad_model() {
     .to_string();
     assert!(e.contains("/no/such/data"), "{e}");
 }
+
+#[test]
+fn prompt_anchors_with_a_past_sweep_keep_the_prompts_own_and_add_the_last_ones() {
+    let d = tmp("prompts-past");
+    #[rustfmt::skip]
+    run_ok(&["synth", "--rig", "nuscenes", "--frames", "3", "--seed", "8", "--size", "288x160",
+        "--out"], &d);
+    run_ok(&["prompts", "--prompt", "lidar4", "--data"], &d);
+    #[rustfmt::skip]
+    run_ok(&["prompts", "--prompt", "lidar4", "--past-sweeps", "1", "--data"], &d);
+    let ds = Dataset::open(&d).unwrap();
+    let mut added = 0;
+    for i in 0..ds.len() {
+        let dir = d.join(ds.frame_name(i));
+        let (shape, own) = npy_f32(&dir.join("anchors.lidar4.npy"));
+        let (_, own_mask) = npy_f32(&dir.join("anchor_mask.lidar4.npy"));
+        let (_, with) = npy_f32(&dir.join("anchors.lidar4+past1.npy"));
+        let (_, with_mask) = npy_f32(&dir.join("anchor_mask.lidar4+past1.npy"));
+        let a = shape[1];
+        for c in 0..shape[0] {
+            let list = |x: &[f32], m: &[f32]| -> Vec<[u32; 3]> {
+                (0..a)
+                    .filter(|k| m[c * a + k] > 0.5)
+                    .map(|k| [0, 1, 2].map(|j| x[(c * a + k) * 3 + j].to_bits()))
+                    .collect()
+            };
+            let (o, w) = (list(&own, &own_mask), list(&with, &with_mask));
+            if i == 0 {
+                // The first frame of a scene has no past.
+                assert_eq!(o, w, "frame 0 camera {c}");
+            }
+            assert!(
+                o.iter().all(|x| w.contains(x)),
+                "frame {i} camera {c} lost one"
+            );
+            assert!(w.len() <= a);
+            added += w.len() - o.len();
+        }
+    }
+    assert!(added > 0, "the past sweep added no anchor");
+    let out = nexo()
+        .args([
+            "prompts",
+            "--prompt",
+            "lidar4",
+            "--past-sweeps",
+            "9",
+            "--data",
+        ])
+        .arg(&d)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("past sweeps 9"));
+}

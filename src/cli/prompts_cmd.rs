@@ -21,6 +21,11 @@ pub struct PromptsArgs {
     /// Frame i's random pixels use seed + i.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Write the anchors a streaming runtime with this many past sweeps extracts (the
+    /// frames of each scene in order, the prompt's last sweeps moved with the poses), as
+    /// `anchors.<prompt>+past<N>.npy`; 0: the prompt's own anchors.
+    #[arg(long, default_value_t = 0)]
+    past_sweeps: usize,
 }
 
 pub fn run(a: PromptsArgs) -> Result<(), String> {
@@ -31,7 +36,8 @@ pub fn run(a: PromptsArgs) -> Result<(), String> {
         .collect::<Result<Vec<_>, _>>()?;
     let caps = Caps::new(a.min_depth, a.max_depth)?;
     let t0 = std::time::Instant::now();
-    let s = write_prompt_anchors(&a.data, &prompts, &caps, a.seed).map_err(|e| e.to_string())?;
+    let s = write_prompt_anchors(&a.data, &prompts, &caps, a.seed, a.past_sweeps)
+        .map_err(|e| e.to_string())?;
     println!(
         "wrote the anchors of {} prompt(s) into {} frames of {} in {:.1} s",
         prompts.len(),
@@ -40,7 +46,7 @@ pub fn run(a: PromptsArgs) -> Result<(), String> {
         t0.elapsed().as_secs_f64()
     );
     for (p, (name, mean)) in prompts.iter().zip(&s.prompts) {
-        let (fa, fm) = prompt_files(p);
+        let (fa, fm) = prompt_files(p, a.past_sweeps);
         println!("  {name:<10} {fa} {fm}: {mean:.1} valid anchors per camera");
     }
     Ok(())

@@ -5,6 +5,12 @@
 //! training set that has them can teach the network the prompts' own patterns (a 4-beam
 //! sweep's few lines, random pixels above the LiDAR's footprint), which thinning the full
 //! sweep's anchors at random does not show it.
+//!
+//! With `past_sweeps` K > 0 the anchors are those a streaming runtime with K past sweeps
+//! extracts (`RuntimeConfig::past_sweeps`): the frames of a scene in order, each prompt's
+//! last K clouds moved with the poses into the cells the current one leaves empty, from the
+//! second frame of a scene on (consecutive frames, at most 250 ms apart, rigid poses), in
+//! files named `<prompt>+past<K>`.
 
 use std::path::Path;
 
@@ -14,6 +20,7 @@ use super::metrics::Caps;
 use super::prompt::{prompt_cloud, Prompt, STRIDE};
 use crate::anchors::{AnchorConfig, AnchorDepth, AnchorProjector, BeamFilter, PointCloud};
 use crate::npy;
+use crate::runtime::sweeps::PastSweeps;
 
 /// What [`write_prompt_anchors`] wrote.
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -23,11 +30,24 @@ pub struct PromptAnchorsSummary {
     pub prompts: Vec<(String, f64)>,
 }
 
+/// The name of a prompt's anchors with `past_sweeps` past sweeps (the prompt's own name
+/// with none).
+pub fn prompt_file_name(prompt: &Prompt, past_sweeps: usize) -> String {
+    match past_sweeps {
+        0 => prompt.name(),
+        k => format!("{}+past{k}", prompt.name()),
+    }
+}
+
 /// The file names of a prompt's anchors and mask in a frame folder.
-pub fn prompt_files(prompt: &Prompt) -> (String, String) {
-    let n = prompt.name();
+pub fn prompt_files(prompt: &Prompt, past_sweeps: usize) -> (String, String) {
+    let n = prompt_file_name(prompt, past_sweeps);
     (format!("anchors.{n}.npy"), format!("anchor_mask.{n}.npy"))
 }
+
+/// The longest gap between frames across which past sweeps are used (the runtime's
+/// default `stream_max_gap_us`).
+const MAX_GAP_US: u64 = 250_000;
 
 /// Writes every prompt's anchors into every frame folder of the `nexo synth` dataset at
 /// `root`. The anchor count is the manifest's; the depth quantity is the dataset's (range
@@ -38,7 +58,14 @@ pub fn write_prompt_anchors(
     prompts: &[Prompt],
     caps: &Caps,
     seed: u64,
+    past_sweeps: usize,
 ) -> Result<PromptAnchorsSummary, EvalError> {
+    if past_sweeps > crate::runtime::MAX_PAST_SWEEPS {
+        return Err(EvalError::Argument(format!(
+            "past sweeps {past_sweeps} is above {}",
+            crate::runtime::MAX_PAST_SWEEPS
+        )));
+    }
     if let Some(p) = prompts.iter().find(|p| matches!(p, Prompt::Alternate)) {
         return Err(EvalError::Argument(format!(
             "prompt {}: it changes from frame to frame, and a frame's anchors are one prompt's",
@@ -57,8 +84,23 @@ pub fn write_prompt_anchors(
     };
     let mut valid = vec![0u64; prompts.len()];
     let mut cameras = 0u64;
+    // Per prompt, its past clouds; and the previous frame (scene, time) they follow.
+    let mut sweeps: Vec<PastSweeps> = if past_sweeps > 0 {
+        prompts
+            .iter()
+            .map(|_| PastSweeps::new(past_sweeps))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let mut previous: Option<(Option<u64>, u64)> = None;
     for i in 0..ds.len() {
         let frame = ds.load(i)?;
+        let pose = frame.ego_pose.filter(|p| p.is_rigid());
+        let consecutive = previous.is_some_and(|(scene, ts)| {
+            scene == frame.scene && frame.timestamp_us > ts && frame.timestamp_us - ts <= MAX_GAP_US
+        }) && pose.is_some();
+        previous = Some((frame.scene, frame.timestamp_us));
         let dir = root.join(ds.frame_name(i));
         let c0 = &frame.rig.cameras[0];
         if let Some(c) = frame
@@ -91,12 +133,26 @@ pub fn write_prompt_anchors(
             let cloud = prompt_cloud(prompt, &frame, caps, seed.wrapping_add(i as u64));
             let cloud = PointCloud::new(&cloud, STRIDE)
                 .map_err(|e| EvalError::frame(&frame.name, &dir, e))?;
-            let set = proj.project(cloud, BeamFilter::All);
+            proj.project(cloud, BeamFilter::All);
+            if let (Some(sw), Some(now)) = (sweeps.get_mut(k), pose.as_ref()) {
+                let mut short = [false; crate::calib::MAX_CAMERAS];
+                if consecutive
+                    && sw.len() > 0
+                    && proj.short_cameras(&[true; crate::calib::MAX_CAMERAS][..v], &mut short)
+                {
+                    sw.for_each_moved(now, frame.timestamp_us, MAX_GAP_US, |past, age| {
+                        proj.offer_past(past, age, &short[..v])
+                    });
+                    proj.finish_with_past();
+                }
+                sw.commit(consecutive, pose.as_ref(), frame.timestamp_us, cloud);
+            }
+            let set = proj.anchors();
             let mut a = vec![0f32; v * count * 3];
             let mut m = vec![0f32; v * count];
             set.write_tensors(count, &mut a, &mut m);
             valid[k] += m.iter().filter(|&&x| x > 0.5).count() as u64;
-            let (fa, fm) = prompt_files(prompt);
+            let (fa, fm) = prompt_files(prompt, past_sweeps);
             let p = dir.join(fa);
             npy::save(&p, &[v, count, 3], &a).map_err(|e| EvalError::frame(&frame.name, &p, e))?;
             let p = dir.join(fm);
@@ -108,7 +164,12 @@ pub fn write_prompt_anchors(
         prompts: prompts
             .iter()
             .zip(valid)
-            .map(|(p, n)| (p.name(), n as f64 / cameras.max(1) as f64))
+            .map(|(p, n)| {
+                (
+                    prompt_file_name(p, past_sweeps),
+                    n as f64 / cameras.max(1) as f64,
+                )
+            })
             .collect(),
     })
 }

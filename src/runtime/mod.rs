@@ -8,7 +8,7 @@ mod frozen;
 mod resample;
 mod stats;
 mod stream;
-mod sweeps;
+pub(crate) mod sweeps;
 
 pub use calibration::{
     depth_factors, ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode,
