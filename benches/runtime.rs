@@ -1,6 +1,6 @@
 //! Throughput micro-benches of the runtime: one 6-camera `infer` with the ERPE table fed as
 //! an input and baked into the graph (side by side, same frames), and the preprocessing of
-//! one 1600×900 camera. Latency percentiles come from `nexo bench`; these are for
+//! one 1600×900 camera (the same image again, and twelve in turn). Latency percentiles come from `nexo bench`; these are for
 //! comparing code changes.
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -64,6 +64,21 @@ fn benches(c: &mut Criterion) {
     let mut out = vec![0f32; 3 * 288 * 160];
     c.bench_function("preprocess_1600x900_to_288x160", |b| {
         b.iter(|| r.run(&img, [0.485, 0.456, 0.406], [0.229, 0.224, 0.225], &mut out))
+    });
+    // The runtime's case: six cameras of one frame, then the six of the next — images the
+    // caches have not seen (52 MB in all), as a live stream's are.
+    let mut next = 0usize;
+    c.bench_function("preprocess_1600x900_to_288x160_12_images_round", |b| {
+        b.iter(|| {
+            let f = &views[(next / 6) % 2];
+            r.run(
+                &f[next % 6],
+                [0.485, 0.456, 0.406],
+                [0.229, 0.224, 0.225],
+                &mut out,
+            );
+            next += 1;
+        })
     });
 }
 

@@ -32,6 +32,7 @@ pub mod linear;
 pub mod linear_int8;
 pub mod plane_deconv;
 pub mod pointwise;
+pub mod resample;
 pub mod rows;
 pub mod tent_sample;
 pub mod unfold;

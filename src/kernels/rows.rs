@@ -1,28 +1,15 @@
-//! Row kernels for the resamplers: `acc += w · src` over contiguous rows. The same scalar
-//! loop is compiled twice — for the baseline target and with AVX2+FMA enabled — and the
-//! wide version is chosen at run time when the CPU has it (the crate is built for generic
-//! x86-64, which would otherwise stop at SSE2). Results are identical to the last bit only
+//! Row kernel for the depth map's resampler (native-size output): `acc += w · src` over
+//! contiguous rows. The same scalar loop is compiled twice — for the baseline target and
+//! with AVX2+FMA enabled — and the wide version is chosen at run time when the CPU has it
+//! (the crate is built for generic x86-64, which would otherwise stop at SSE2). Results are identical to the last bit only
 //! within one dispatch choice; the choice is fixed per machine, so output stays
 //! deterministic on it.
-
-#[inline(always)]
-fn axpy_u8_body(acc: &mut [f32], src: &[u8], w: f32) {
-    for (a, &p) in acc.iter_mut().zip(src) {
-        *a += w * p as f32;
-    }
-}
 
 #[inline(always)]
 fn axpy_f32_body(acc: &mut [f32], src: &[f32], w: f32) {
     for (a, &p) in acc.iter_mut().zip(src) {
         *a += w * p;
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn axpy_u8_avx2(acc: &mut [f32], src: &[u8], w: f32) {
-    axpy_u8_body(acc, src, w)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -41,17 +28,6 @@ fn wide() -> bool {
     {
         false
     }
-}
-
-/// `acc[i] += w · src[i]` for u8 sources.
-#[inline]
-pub fn axpy_u8(acc: &mut [f32], src: &[u8], w: f32) {
-    #[cfg(target_arch = "x86_64")]
-    if wide() {
-        // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-        return unsafe { axpy_u8_avx2(acc, src, w) };
-    }
-    axpy_u8_body(acc, src, w)
 }
 
 /// `acc[i] += w · src[i]` for f32 sources.

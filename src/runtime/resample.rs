@@ -7,7 +7,8 @@
 //! normalized to sum to 1, clamped at the borders.
 
 use super::frame::{CameraImage, PixelFormat};
-use crate::kernels::rows::{axpy_f32, axpy_u8};
+use crate::kernels::resample::{self, PixelPlan};
+use crate::kernels::rows::axpy_f32;
 
 /// Per output index: first source index and a fixed number of weights (zero-padded).
 #[derive(Debug, Clone)]
@@ -71,7 +72,7 @@ pub struct ImageResampler {
     src_h: usize,
     dst_w: usize,
     dst_h: usize,
-    tx: Taps,
+    plan: PixelPlan,
     ty: Taps,
     row: Vec<f32>,
 }
@@ -84,14 +85,19 @@ impl ImageResampler {
             dst_w as usize,
             dst_h as usize,
         );
-        let mut row = vec![0f32; sw * 3];
+        let tx = Taps::new(sw, dw);
+        let plan = PixelPlan::new(&tx.first, &tx.weights, tx.per_output)
+            .expect("Taps::new gives per_output weights per output");
+        // The vertical pass's sums, then zeros that the horizontal pass's last taps read
+        // (with zero weights) past the source's edge.
+        let mut row = vec![0f32; plan.row_len().max(3 * sw)];
         row.fill(0.0); // prefault
         ImageResampler {
             src_w: sw,
             src_h: sh,
             dst_w: dw,
             dst_h: dh,
-            tx: Taps::new(sw, dw),
+            plan,
             ty: Taps::new(sh, dh),
             row,
         }
@@ -117,26 +123,23 @@ impl ImageResampler {
         let row_len = self.src_w * 3;
         for y in 0..self.dst_h {
             let (fy, wy) = self.ty.span(y, self.src_h);
-            let acc = &mut self.row[..row_len];
-            acc.fill(0.0);
-            for (k, &w) in wy.iter().enumerate() {
-                let off = (fy + k) * img.stride;
-                axpy_u8(acc, &img.data[off..off + row_len], w);
-            }
-            for x in 0..self.dst_w {
-                let (fx, wx) = self.tx.span(x, self.src_w);
-                let mut s = [0f32; 3];
-                for (k, &w) in wx.iter().enumerate() {
-                    let p = &acc[(fx + k) * 3..(fx + k) * 3 + 3];
-                    s[0] += w * p[ch[0]];
-                    s[1] += w * p[ch[1]];
-                    s[2] += w * p[ch[2]];
-                }
-                let o = y * self.dst_w + x;
-                out[o] = s[0] * scale[0] + bias[0];
-                out[plane + o] = s[1] * scale[1] + bias[1];
-                out[2 * plane + o] = s[2] * scale[2] + bias[2];
-            }
+            // The image was validated for this size and the row is sized for these taps at
+            // construction, so neither pass refuses (each checks before it writes).
+            // The rows the next output row adds to the window, fetched while this one runs.
+            let next = self.ty.first.get(y + 1).map_or(0, |&f| f as usize);
+            let ahead = (fy + wy.len()).max(next)..next + self.ty.per_output;
+            let row = &mut self.row[..row_len];
+            let v = resample::tent_rows_u8(img.data, img.stride, fy, wy, row, ahead);
+            let h = resample::tent_pixels_rgb(
+                &self.row,
+                &self.plan,
+                ch,
+                scale,
+                bias,
+                out,
+                y * self.dst_w,
+            );
+            debug_assert!(v.is_ok() && h.is_ok(), "{v:?} {h:?}");
         }
     }
 }

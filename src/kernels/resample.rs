@@ -1,0 +1,531 @@
+//! The image resampler's two passes (`runtime::resample::ImageResampler`): a camera's 8-bit
+//! interleaved rows shrunk to the network size by separable tent taps.
+//!
+//! * [`tent_rows_u8`]: the vertical pass. One output row is `Σ_k w_k · row_{first+k}` over
+//!   the source's interleaved bytes; a block of [`KernelPath`]-wide lanes keeps its sums in
+//!   registers across every tap and is stored once, so the row is read once per tap and the
+//!   sums never go through memory (the pass this replaced added one source row at a time
+//!   into a row-long accumulator: a load and a store of it per tap).
+//! * [`tent_pixels_rgb`]: the horizontal pass over that row. One output pixel's three
+//!   channels sit in the first three lanes of a four-float vector, so each tap is one
+//!   four-wide multiply and add (the scalar loop took three of each).
+//!
+//! Both keep the arithmetic of the plain loop, term by term: a sum starts at 0 and takes
+//! `w · x` (a rounded product, then a rounded add; no fused multiply-add) in tap order. So
+//! every path — AVX-512, AVX2, the baseline build (SSE2 on x86-64, NEON on aarch64, which
+//! LLVM vectorizes the same body for) — gives the same bits, the same as the scalar loop.
+
+use super::cpu::KernelPath;
+
+/// Lanes a vertical block keeps in registers: four vectors of the path's width.
+const BLOCK_AVX512: usize = 64;
+const BLOCK_AVX2: usize = 32;
+const BLOCK_BASE: usize = 16;
+
+/// Why a call was refused (checked before anything is written).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ResampleError(pub &'static str);
+
+impl std::fmt::Display for ResampleError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.0)
+    }
+}
+
+impl std::error::Error for ResampleError {}
+
+/// The path [`tent_rows_u8`] takes on this machine (AVX-512 and AVX2 as
+/// [`KernelPath::detect`] says; otherwise the baseline build, which is NEON on aarch64).
+pub fn path() -> KernelPath {
+    match KernelPath::detect() {
+        p @ (KernelPath::Avx512 | KernelPath::Avx2) => p,
+        _ if cfg!(target_arch = "aarch64") => KernelPath::Neon,
+        _ => KernelPath::Scalar,
+    }
+}
+
+/// `out[i] = Σ_k weights[k] · src[(first + k)·stride + i]` for `i < out.len()`, the sum
+/// taken from 0 in tap order. `src` holds the rows `first..first + weights.len()` of
+/// `stride` bytes each (the last one at least `out.len()` long).
+///
+/// `ahead`: the source rows the next call will read first, fetched into the cache while
+/// this one runs (rows past `src` are skipped). A camera's image comes from memory the
+/// caches have not seen; without the hint the pass waits on those rows (measured: 1.76 ms
+/// against 1.24 ms in cache for one 1600×900 camera before the register blocks).
+pub fn tent_rows_u8(
+    src: &[u8],
+    stride: usize,
+    first: usize,
+    weights: &[f32],
+    out: &mut [f32],
+    ahead: std::ops::Range<usize>,
+) -> Result<(), ResampleError> {
+    tent_rows_u8_on(path(), src, stride, first, weights, out, ahead)
+}
+
+/// [`tent_rows_u8`] on a chosen path (tests and benches compare paths); a path the CPU
+/// does not run is refused.
+pub fn tent_rows_u8_on(
+    path: KernelPath,
+    src: &[u8],
+    stride: usize,
+    first: usize,
+    weights: &[f32],
+    out: &mut [f32],
+    ahead: std::ops::Range<usize>,
+) -> Result<(), ResampleError> {
+    if !path.supported() {
+        return Err(ResampleError("kernel path not supported by this CPU"));
+    }
+    if let Some(last) = weights.len().checked_sub(1) {
+        let end = (first + last)
+            .checked_mul(stride)
+            .and_then(|s| s.checked_add(out.len()));
+        if end.is_none_or(|e| e > src.len()) || out.len() > stride {
+            return Err(ResampleError("source rows shorter than the taps reach"));
+        }
+    }
+    // Whole rows of the source only, each at least as long as `out`.
+    let rows_in_src = (src.len() + stride - out.len().min(stride)) / stride.max(1);
+    let ahead = ahead.start.min(rows_in_src)..ahead.end.min(rows_in_src);
+    let job = Rows {
+        src,
+        stride,
+        first,
+        weights,
+        ahead,
+    };
+    match path {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX-512 F/BW and AVX2 (`supported` above); the body is
+        // safe code.
+        KernelPath::Avx512 => unsafe { rows_avx512(job, out) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX2 and FMA (`supported` above); the body is safe code.
+        KernelPath::Avx2 => unsafe { rows_avx2(job, out) },
+        _ => rows_body::<BLOCK_BASE>(job, out),
+    }
+    Ok(())
+}
+
+/// One vertical pass: its source rows, taps, and the rows to fetch ahead (inside `src`).
+struct Rows<'a> {
+    src: &'a [u8],
+    stride: usize,
+    first: usize,
+    weights: &'a [f32],
+    ahead: std::ops::Range<usize>,
+}
+
+/// Asks for the cache line at `src[at]` (a hint: it changes no value, and does nothing
+/// where the target has no stable prefetch instruction).
+#[inline(always)]
+fn fetch(src: &[u8], at: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(p) = src.get(at) {
+        // SAFETY: a prefetch reads nothing into the program and cannot fault; the pointer
+        // is to a byte of `src`.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                (p as *const u8).cast(),
+            )
+        };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (src, at);
+}
+
+#[inline(always)]
+fn rows_body<const B: usize>(job: Rows<'_>, out: &mut [f32]) {
+    let Rows {
+        src,
+        stride,
+        first,
+        weights: w,
+        ahead,
+    } = job;
+    let len = out.len();
+    let mut blocks = out.chunks_exact_mut(B);
+    for (b, o) in (&mut blocks).enumerate() {
+        // The next call's new rows, one cache line of each per 64 bytes of this block's
+        // columns (a block is 16 to 64 columns).
+        if (b * B).is_multiple_of(64) {
+            for r in ahead.clone() {
+                fetch(src, r * stride + b * B);
+            }
+        }
+        let mut acc = [0f32; B];
+        for (k, &wk) in w.iter().enumerate() {
+            let at = (first + k) * stride + b * B;
+            let row: &[u8; B] = src[at..at + B].try_into().unwrap_or(&[0; B]);
+            for j in 0..B {
+                acc[j] += wk * row[j] as f32;
+            }
+        }
+        o.copy_from_slice(&acc);
+    }
+    let done = len - blocks.into_remainder().len();
+    for (i, o) in out.iter_mut().enumerate().skip(done) {
+        let mut a = 0f32;
+        for (k, &wk) in w.iter().enumerate() {
+            a += wk * src[(first + k) * stride + i] as f32;
+        }
+        *o = a;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+fn rows_avx512(job: Rows<'_>, out: &mut [f32]) {
+    rows_body::<BLOCK_AVX512>(job, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn rows_avx2(job: Rows<'_>, out: &mut [f32]) {
+    rows_body::<BLOCK_AVX2>(job, out)
+}
+
+/// The horizontal taps of an output row, for an interleaved three-channel row (the
+/// vertical pass's sums, source pixel `p`'s channel `c` at `3p + c`), built once per camera
+/// size: per output pixel its first source pixel and `per_output` weights (zero past its
+/// last tap), and the same weights laid out for the AVX2 kernel — for each pair of pixels
+/// and each tap, the first pixel's weight four times, then the second's.
+#[derive(Debug, Clone)]
+pub struct PixelPlan {
+    first: Vec<u32>,
+    weights: Vec<f32>,
+    per_output: usize,
+    pairs: Vec<f32>,
+    row_len: usize,
+}
+
+impl PixelPlan {
+    pub fn new(first: &[u32], weights: &[f32], per_output: usize) -> Result<Self, ResampleError> {
+        let n = per_output;
+        if n == 0 || weights.len() != first.len() * n {
+            return Err(ResampleError("taps are not per_output per output pixel"));
+        }
+        // The last tap of the farthest pixel reads floats 3·(first + n − 1) .. + 4.
+        let reach = first.iter().map(|&f| f as usize).max().unwrap_or(0) + n;
+        let row_len = reach
+            .checked_mul(3)
+            .and_then(|r| r.checked_add(1))
+            .ok_or(ResampleError("taps reach past any row"))?;
+        let mut pairs = Vec::with_capacity(first.len() / 2 * n * 8);
+        for q in 0..first.len() / 2 {
+            for k in 0..n {
+                for x in [2 * q, 2 * q + 1] {
+                    pairs.extend_from_slice(&[weights[x * n + k]; 4]);
+                }
+            }
+        }
+        Ok(PixelPlan {
+            first: first.to_vec(),
+            weights: weights.to_vec(),
+            per_output: n,
+            pairs,
+            row_len,
+        })
+    }
+
+    /// Floats a row must hold for every tap: the source's pixels, then zeros the last taps
+    /// read with zero weights (a zero weight times a finite value adds nothing to the sum).
+    pub fn row_len(&self) -> usize {
+        self.row_len
+    }
+}
+
+/// Output pixel `x`, RGB channel `c`: `s = Σ_k w[x, k] · row[3·(first[x] + k) + ch[c]]`
+/// from 0 in tap order, then `s · scale[c] + bias[c]` into `planes[c·plane + offset + x]`
+/// (`plane = planes.len() / 3`). `row` is at least [`PixelPlan::row_len`] long.
+pub fn tent_pixels_rgb(
+    row: &[f32],
+    plan: &PixelPlan,
+    ch: [usize; 3],
+    scale: [f32; 3],
+    bias: [f32; 3],
+    planes: &mut [f32],
+    offset: usize,
+) -> Result<(), ResampleError> {
+    tent_pixels_rgb_on(path(), row, plan, ch, scale, bias, planes, offset)
+}
+
+/// [`tent_pixels_rgb`] on a chosen path; a path the CPU does not run is refused.
+#[allow(clippy::too_many_arguments)]
+pub fn tent_pixels_rgb_on(
+    path: KernelPath,
+    row: &[f32],
+    plan: &PixelPlan,
+    ch: [usize; 3],
+    scale: [f32; 3],
+    bias: [f32; 3],
+    planes: &mut [f32],
+    offset: usize,
+) -> Result<(), ResampleError> {
+    if !path.supported() {
+        return Err(ResampleError("kernel path not supported by this CPU"));
+    }
+    let dst = plan.first.len();
+    let plane = planes.len() / 3;
+    if ch.iter().any(|&c| c > 2) {
+        return Err(ResampleError("channel index past three"));
+    }
+    if offset.checked_add(dst).is_none_or(|e| e > plane) {
+        return Err(ResampleError("output row outside the planes"));
+    }
+    if row.len() < plan.row_len {
+        return Err(ResampleError("row shorter than the taps reach (pad it)"));
+    }
+    let (r, rest) = planes.split_at_mut(plane);
+    let (g, b) = rest.split_at_mut(plane);
+    let out = Out {
+        planes: [
+            &mut r[offset..offset + dst],
+            &mut g[offset..offset + dst],
+            &mut b[offset..offset + dst],
+        ],
+        ch,
+        scale,
+        bias,
+    };
+    match path {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX2 and FMA (AVX-512 implies them: `supported` above);
+        // the row reaches every tap (checked above).
+        KernelPath::Avx512 | KernelPath::Avx2 => unsafe { pixels_avx2(row, plan, out) },
+        _ => pixels_body(row, plan, out, 0),
+    }
+    Ok(())
+}
+
+/// Where a row's pixels go: the three planes' slices for this row, the RGB order of the
+/// row's channels and the normalization.
+struct Out<'a> {
+    planes: [&'a mut [f32]; 3],
+    ch: [usize; 3],
+    scale: [f32; 3],
+    bias: [f32; 3],
+}
+
+impl Out<'_> {
+    #[inline(always)]
+    fn put(&mut self, x: usize, s: &[f32]) {
+        for c in 0..3 {
+            self.planes[c][x] = s[self.ch[c]] * self.scale[c] + self.bias[c];
+        }
+    }
+}
+
+/// Pixels `from..` one at a time, the three channels (and a fourth, unused) in four lanes.
+fn pixels_body(row: &[f32], plan: &PixelPlan, mut out: Out<'_>, from: usize) {
+    let n = plan.per_output;
+    for x in from..plan.first.len() {
+        let span = &row[3 * plan.first[x] as usize..][..3 * n + 1];
+        let mut s = [0f32; 4];
+        for (p, &wk) in span
+            .windows(4)
+            .step_by(3)
+            .zip(&plan.weights[x * n..(x + 1) * n])
+        {
+            for j in 0..4 {
+                s[j] += wk * p[j];
+            }
+        }
+        out.put(x, &s);
+    }
+}
+
+/// Two pixels per 256-bit vector (one in each half), four vectors at a time: a sum's
+/// taps depend on each other (an add waits for the one before), so eight pixels' sums run
+/// side by side to keep the adders busy.
+///
+/// # Safety
+/// The CPU runs AVX2, and `row.len() >= plan.row_len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pixels_avx2(row: &[f32], plan: &PixelPlan, mut out: Out<'_>) {
+    use std::arch::x86_64::*;
+    const V: usize = 4;
+    let n = plan.per_output;
+    let pairs = plan.first.len() / 2;
+    let base = row.as_ptr();
+    let mut lanes = [0f32; 8 * V];
+    let mut q = 0;
+    while q < pairs {
+        let v = V.min(pairs - q);
+        let mut s = [_mm256_setzero_ps(); V];
+        // SAFETY: pixel x's taps read floats 3·first[x] .. 3·(first[x] + n − 1) + 4, inside
+        // the row (the caller's contract); pair q's weights are floats 8·n·q .. 8·n·(q + 1)
+        // of `pairs` (built so); the stores go to `lanes`, 8·V floats.
+        unsafe {
+            // Vectors past the last pair (when fewer than V are left) repeat it.
+            let pair = |i: usize| (q + i).min(pairs - 1);
+            let lo: [*const f32; V] =
+                std::array::from_fn(|i| base.add(3 * plan.first[2 * pair(i)] as usize));
+            let hi: [*const f32; V] =
+                std::array::from_fn(|i| base.add(3 * plan.first[2 * pair(i) + 1] as usize));
+            let w: [*const f32; V] =
+                std::array::from_fn(|i| plan.pairs.as_ptr().add(8 * n * pair(i)));
+            for k in 0..n {
+                for i in 0..V {
+                    let p = _mm256_insertf128_ps::<1>(
+                        _mm256_castps128_ps256(_mm_loadu_ps(lo[i].add(3 * k))),
+                        _mm_loadu_ps(hi[i].add(3 * k)),
+                    );
+                    let wk = _mm256_loadu_ps(w[i].add(8 * k));
+                    s[i] = _mm256_add_ps(s[i], _mm256_mul_ps(wk, p));
+                }
+            }
+            for (i, si) in s.iter().enumerate() {
+                _mm256_storeu_ps(lanes.as_mut_ptr().add(8 * i), *si);
+            }
+        }
+        for i in 0..v {
+            let x = 2 * (q + i);
+            out.put(x, &lanes[8 * i..8 * i + 4]);
+            out.put(x + 1, &lanes[8 * i + 4..8 * i + 8]);
+        }
+        q += v;
+    }
+    pixels_body(row, plan, out, 2 * pairs);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    /// The loops these passes replaced: a row-long accumulator that takes one source row
+    /// at a time, then three scalar sums per output pixel.
+    fn reference_rows(src: &[u8], stride: usize, first: usize, w: &[f32], len: usize) -> Vec<f32> {
+        let mut acc = vec![0f32; len];
+        for (k, &wk) in w.iter().enumerate() {
+            for (i, a) in acc.iter_mut().enumerate() {
+                *a += wk * src[(first + k) * stride + i] as f32;
+            }
+        }
+        acc
+    }
+
+    fn bytes(rng: &mut Rng, n: usize) -> Vec<u8> {
+        (0..n).map(|_| (rng.next_u64() & 0xff) as u8).collect()
+    }
+
+    #[test]
+    fn every_path_gives_the_bits_of_the_plain_loop_and_the_f64_sum() {
+        let mut rng = Rng::new(11);
+        // Row lengths around each block width, with and without a tail.
+        for &len in &[1usize, 15, 16, 17, 63, 64, 65, 100, 4800] {
+            let stride = len + 5;
+            let taps = 1 + (rng.next_u64() % 13) as usize;
+            let first = (rng.next_u64() % 4) as usize;
+            let src = bytes(&mut rng, (first + taps) * stride);
+            let w: Vec<f32> = (0..taps).map(|_| rng.f64() as f32).collect();
+            let want = reference_rows(&src, stride, first, &w, len);
+            for p in KernelPath::all() {
+                if !p.supported() {
+                    continue;
+                }
+                let mut out = vec![f32::NAN; len];
+                tent_rows_u8_on(
+                    p,
+                    &src,
+                    stride,
+                    first,
+                    &w,
+                    &mut out,
+                    first + taps..first + taps + 9,
+                )
+                .unwrap();
+                assert!(
+                    out.iter()
+                        .zip(&want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{p:?}, len {len}"
+                );
+                for (i, &o) in out.iter().enumerate() {
+                    let exact: f64 = (0..taps)
+                        .map(|k| w[k] as f64 * src[(first + k) * stride + i] as f64)
+                        .sum();
+                    assert!(
+                        (o as f64 - exact).abs() <= 1e-5 * (1.0 + exact),
+                        "{o} vs {exact}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_horizontal_pass_gives_the_bits_of_three_scalar_sums() {
+        let mut rng = Rng::new(12);
+        // Odd and even pixel counts, fewer and more than one vector of pairs.
+        for &(src_w, dst_w) in &[(50usize, 9usize), (1600, 288), (40, 17), (8, 1), (30, 4)] {
+            let n = 2 * src_w.div_ceil(dst_w) + 1;
+            let mut row: Vec<f32> = (0..3 * src_w).map(|_| 255.0 * rng.f64() as f32).collect();
+            let first: Vec<u32> = (0..dst_w).map(|x| (x * src_w / dst_w) as u32).collect();
+            let mut weights = vec![0f32; dst_w * n];
+            for (x, w) in weights.chunks_exact_mut(n).enumerate() {
+                // Taps that stop at the source's edge, as the resampler's do.
+                let live = n.min(src_w - first[x] as usize);
+                for v in &mut w[..live] {
+                    *v = rng.f64() as f32;
+                }
+            }
+            let plan = PixelPlan::new(&first, &weights, n).unwrap();
+            row.resize(plan.row_len(), 0.0);
+            let (ch, scale, bias) = ([2, 1, 0], [0.017, 0.018, 0.019], [-2.1, -2.0, -1.8]);
+            for p in KernelPath::all().into_iter().filter(|p| p.supported()) {
+                let mut planes = vec![f32::NAN; 3 * 2 * dst_w];
+                tent_pixels_rgb_on(p, &row, &plan, ch, scale, bias, &mut planes, dst_w).unwrap();
+                for x in 0..dst_w {
+                    let live = n.min(src_w - first[x] as usize);
+                    for c in 0..3 {
+                        let mut s = 0f32;
+                        for k in 0..live {
+                            s += weights[x * n + k] * row[3 * (first[x] as usize + k) + ch[c]];
+                        }
+                        let want = s * scale[c] + bias[c];
+                        let got = planes[c * 2 * dst_w + dst_w + x];
+                        assert_eq!(
+                            got.to_bits(),
+                            want.to_bits(),
+                            "{p:?} {src_w}→{dst_w} x {x} c {c}"
+                        );
+                    }
+                }
+                let untouched =
+                    (0..3).all(|c| planes[c * 2 * dst_w..][..dst_w].iter().all(|v| v.is_nan()));
+                assert!(untouched, "only the asked row is written");
+            }
+        }
+    }
+
+    #[test]
+    fn short_buffers_are_refused_before_a_write() {
+        let w = [0.5f32, 0.5];
+        let mut out = vec![7f32; 8];
+        assert!(tent_rows_u8(&[0u8; 15], 8, 0, &w, &mut out, 0..0).is_err());
+        assert!(tent_rows_u8(&[0u8; 16], 4, 0, &w, &mut out, 2..3).is_err());
+        assert!(out.iter().all(|&v| v == 7.0));
+        let plan = PixelPlan::new(&[0, 2], &[1.0; 4], 2).unwrap();
+        assert_eq!(plan.row_len(), 13);
+        assert!(PixelPlan::new(&[0, 2], &[1.0; 3], 2).is_err());
+        assert!(PixelPlan::new(&[0, 2], &[], 0).is_err());
+        let mut planes = vec![7f32; 6];
+        let short = vec![0f32; 12];
+        let e = tent_pixels_rgb(&short, &plan, [0, 1, 2], [1.0; 3], [0.0; 3], &mut planes, 0);
+        assert!(e.is_err());
+        let row = vec![0f32; 13];
+        assert!(
+            tent_pixels_rgb(&row, &plan, [0, 1, 2], [1.0; 3], [0.0; 3], &mut planes, 1).is_err()
+        );
+        assert!(
+            tent_pixels_rgb(&row, &plan, [0, 1, 3], [1.0; 3], [0.0; 3], &mut planes, 0).is_err()
+        );
+        assert!(planes.iter().all(|&v| v == 7.0));
+        tent_pixels_rgb(&row, &plan, [0, 1, 2], [1.0; 3], [0.0; 3], &mut planes, 0).unwrap();
+        assert!(planes.iter().all(|&v| v == 0.0));
+    }
+}
