@@ -504,6 +504,9 @@ int main(int argc, char **argv) {
       EXPECT(nexo_runtime_infer_ext(srt, &sf, &ext, &so, NULL), NEXO_STATUS_OK);
       EXPECT(nexo_runtime_stream_status(srt, &ss, NULL, NULL, &bytes), NEXO_STATUS_OK);
       CHECK(ss == NEXO_STREAM_STATUS_FIRST && bytes > 0);
+      /* The past's memory counts the one past LiDAR sweep kept by default: 65,536 points
+         of 24 bytes, more than this network's cached tokens. */
+      CHECK(bytes > (size_t)65536 * 24);
       sf.timestamp_us += 100000;
       pose[3] = -1.0; /* one metre further along x */
       EXPECT(nexo_runtime_infer_ext(srt, &sf, &ext, &so, NULL), NEXO_STATUS_OK);

@@ -831,7 +831,9 @@ pub unsafe extern "C" fn nexo_runtime_reset_stream(runtime: *mut nexo_runtime) -
 /// The streaming state: `*status` (may be NULL) receives the `nexo_stream_status` of the
 /// last frame inferred (`NEXO_STREAM_STATUS_NOT_STREAMING` for a single-frame network or
 /// before the first frame), `*frames_with_past` and `*reset_frames` (may be NULL) the
-/// counts since start-up, `*past_bytes` (may be NULL) the memory the past takes.
+/// counts since start-up, `*past_bytes` (may be NULL) the memory the past takes, reserved at
+/// start-up: the cached tokens and pose-aware inputs, and the past LiDAR sweeps
+/// (`nexo_runtime_config::past_sweeps` of them).
 ///
 /// # Safety
 /// `runtime` must be a live handle; the out pointers NULL or writable.
@@ -865,7 +867,8 @@ pub unsafe extern "C" fn nexo_runtime_stream_status(
                 *reset_frames = resets;
             }
             if !past_bytes.is_null() {
-                *past_bytes = rt.info().past_bytes;
+                let info = rt.info();
+                *past_bytes = info.past_bytes + info.past_sweep_bytes;
             }
         }
         Ok(())
