@@ -525,8 +525,8 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "peak_int8_gops": peak_i8,
         "roofline_fraction": roofline_fraction,
         "model_int_gop": int_ops / 1e9,
-        "row_kernels_avx2": nexo::kernels::rows::uses_avx2(),
-        // The preprocessing's resampling passes (`kernels::resample`).
+        // The resampling passes of the preprocessing and the native-size depth
+        // (`kernels::resample`).
         "resample_kernel": format!("{:?}", nexo::kernels::resample::path()).to_lowercase(),
         // The SIMD build of nexo's kernels (attention, anchor prior, convolutions, linear),
         // chosen at run time for this CPU.

@@ -33,7 +33,6 @@ pub mod linear_int8;
 pub mod plane_deconv;
 pub mod pointwise;
 pub mod resample;
-pub mod rows;
 pub mod tent_sample;
 pub mod unfold;
 pub mod workers;

@@ -74,6 +74,32 @@ pub fn tent_rows_u8_on(
     out: &mut [f32],
     ahead: std::ops::Range<usize>,
 ) -> Result<(), ResampleError> {
+    rows_on(path, src, stride, first, weights, out, ahead)
+}
+
+/// The same pass over a float map (the depth map widened to a camera's width): `out[i] =
+/// Σ_k weights[k] · src[(first + k)·stride + i]` over the nonzero weights, from 0 in tap
+/// order (a NaN sample stays NaN where a nonzero weight takes it).
+pub fn tent_rows_f32_on(
+    path: KernelPath,
+    src: &[f32],
+    stride: usize,
+    first: usize,
+    weights: &[f32],
+    out: &mut [f32],
+) -> Result<(), ResampleError> {
+    rows_on(path, src, stride, first, weights, out, 0..0)
+}
+
+fn rows_on<T: Sample>(
+    path: KernelPath,
+    src: &[T],
+    stride: usize,
+    first: usize,
+    weights: &[f32],
+    out: &mut [f32],
+    ahead: std::ops::Range<usize>,
+) -> Result<(), ResampleError> {
     if !path.supported() {
         return Err(ResampleError("kernel path not supported by this CPU"));
     }
@@ -103,14 +129,33 @@ pub fn tent_rows_u8_on(
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the CPU supports AVX2 and FMA (`supported` above); the body is safe code.
         KernelPath::Avx2 => unsafe { rows_avx2(job, out) },
-        _ => rows_body::<BLOCK_BASE>(job, out),
+        _ => rows_body::<BLOCK_BASE, T>(job, out),
     }
     Ok(())
 }
 
+/// A source sample the vertical pass reads: an image's byte or a map's float.
+trait Sample: Copy {
+    fn value(self) -> f32;
+}
+
+impl Sample for u8 {
+    #[inline(always)]
+    fn value(self) -> f32 {
+        self as f32
+    }
+}
+
+impl Sample for f32 {
+    #[inline(always)]
+    fn value(self) -> f32 {
+        self
+    }
+}
+
 /// One vertical pass: its source rows, taps, and the rows to fetch ahead (inside `src`).
-struct Rows<'a> {
-    src: &'a [u8],
+struct Rows<'a, T> {
+    src: &'a [T],
     stride: usize,
     first: usize,
     weights: &'a [f32],
@@ -120,14 +165,14 @@ struct Rows<'a> {
 /// Asks for the cache line at `src[at]` (a hint: it changes no value, and does nothing
 /// where the target has no stable prefetch instruction).
 #[inline(always)]
-fn fetch(src: &[u8], at: usize) {
+fn fetch<T>(src: &[T], at: usize) {
     #[cfg(target_arch = "x86_64")]
     if let Some(p) = src.get(at) {
         // SAFETY: a prefetch reads nothing into the program and cannot fault; the pointer
-        // is to a byte of `src`.
+        // is to an element of `src`.
         unsafe {
             std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-                (p as *const u8).cast(),
+                (p as *const T).cast(),
             )
         };
     }
@@ -135,8 +180,10 @@ fn fetch(src: &[u8], at: usize) {
     let _ = (src, at);
 }
 
+/// A zero weight is skipped, not multiplied: it adds nothing to a finite sum, and a map's
+/// NaN (a pixel without a value) spreads only as far as its nonzero taps reach.
 #[inline(always)]
-fn rows_body<const B: usize>(job: Rows<'_>, out: &mut [f32]) {
+fn rows_body<const B: usize, T: Sample>(job: Rows<'_, T>, out: &mut [f32]) {
     let Rows {
         src,
         stride,
@@ -149,17 +196,20 @@ fn rows_body<const B: usize>(job: Rows<'_>, out: &mut [f32]) {
     for (b, o) in (&mut blocks).enumerate() {
         // The next call's new rows, one cache line of each per 64 bytes of this block's
         // columns (a block is 16 to 64 columns).
-        if (b * B).is_multiple_of(64) {
+        if (b * B * std::mem::size_of::<T>()).is_multiple_of(64) {
             for r in ahead.clone() {
                 fetch(src, r * stride + b * B);
             }
         }
         let mut acc = [0f32; B];
         for (k, &wk) in w.iter().enumerate() {
+            if wk == 0.0 {
+                continue;
+            }
             let at = (first + k) * stride + b * B;
-            let row: &[u8; B] = src[at..at + B].try_into().unwrap_or(&[0; B]);
+            let row = &src[at..at + B];
             for j in 0..B {
-                acc[j] += wk * row[j] as f32;
+                acc[j] += wk * row[j].value();
             }
         }
         o.copy_from_slice(&acc);
@@ -168,7 +218,9 @@ fn rows_body<const B: usize>(job: Rows<'_>, out: &mut [f32]) {
     for (i, o) in out.iter_mut().enumerate().skip(done) {
         let mut a = 0f32;
         for (k, &wk) in w.iter().enumerate() {
-            a += wk * src[(first + k) * stride + i] as f32;
+            if wk != 0.0 {
+                a += wk * src[(first + k) * stride + i].value();
+            }
         }
         *o = a;
     }
@@ -176,14 +228,14 @@ fn rows_body<const B: usize>(job: Rows<'_>, out: &mut [f32]) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
-fn rows_avx512(job: Rows<'_>, out: &mut [f32]) {
-    rows_body::<BLOCK_AVX512>(job, out)
+fn rows_avx512<T: Sample>(job: Rows<'_, T>, out: &mut [f32]) {
+    rows_body::<BLOCK_AVX512, T>(job, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn rows_avx2(job: Rows<'_>, out: &mut [f32]) {
-    rows_body::<BLOCK_AVX2>(job, out)
+fn rows_avx2<T: Sample>(job: Rows<'_, T>, out: &mut [f32]) {
+    rows_body::<BLOCK_AVX2, T>(job, out)
 }
 
 /// The horizontal taps of an output row, for an interleaved three-channel row (the
@@ -391,6 +443,174 @@ unsafe fn pixels_avx2(row: &[f32], plan: &PixelPlan, mut out: Out<'_>) {
     pixels_body(row, plan, out, 2 * pairs);
 }
 
+/// [`tent_rows_f32_on`] on this machine's path.
+pub fn tent_rows_f32(
+    src: &[f32],
+    stride: usize,
+    first: usize,
+    weights: &[f32],
+    out: &mut [f32],
+) -> Result<(), ResampleError> {
+    tent_rows_f32_on(path(), src, stride, first, weights, out)
+}
+
+/// Output pixels per group of the map's horizontal pass (one AVX2 vector).
+const GROUP: usize = 8;
+
+/// The horizontal taps of a single-channel map's rows (the depth map widened to a
+/// camera's width), built once per size. Where a group of eight output pixels reads at
+/// most eight consecutive source pixels — an enlargement of about 2× or more, as from the
+/// network's 288 columns to a camera's — the group is one vector: the eight source pixels
+/// loaded once, each tap a lane permutation of them, a multiply and an add. Other groups,
+/// and the pixels whose taps stop at the source's edge, are summed one at a time.
+#[derive(Debug, Clone)]
+pub struct MapPlan {
+    src: usize,
+    first: Vec<u32>,
+    weights: Vec<f32>,
+    per_output: usize,
+    /// Per group: its first source pixel, or `u32::MAX` for a group summed pixel by pixel.
+    group_first: Vec<u32>,
+    /// Per group and tap: the eight lanes' source offsets and weights.
+    lanes: Vec<i32>,
+    lane_weights: Vec<f32>,
+}
+
+impl MapPlan {
+    pub fn new(
+        src: usize,
+        first: &[u32],
+        weights: &[f32],
+        per_output: usize,
+    ) -> Result<Self, ResampleError> {
+        let n = per_output;
+        if n == 0 || weights.len() != first.len() * n || first.iter().any(|&f| f as usize >= src) {
+            return Err(ResampleError(
+                "taps are not per_output per output pixel inside the source",
+            ));
+        }
+        let groups = first.len() / GROUP;
+        let (mut group_first, mut lanes, mut lane_weights) = (
+            vec![],
+            vec![0i32; groups * n * GROUP],
+            vec![0f32; groups * n * GROUP],
+        );
+        for g in 0..groups {
+            let xs = g * GROUP..(g + 1) * GROUP;
+            let f0 = first[xs.start] as usize;
+            // Every lane takes all n taps (none stops at the edge), inside the 8 loaded.
+            let fits = f0 + GROUP <= src
+                && xs.clone().all(|x| {
+                    let f = first[x] as usize;
+                    f >= f0 && f + n <= src && f - f0 + n <= GROUP
+                });
+            group_first.push(if fits { f0 as u32 } else { u32::MAX });
+            if fits {
+                for k in 0..n {
+                    for (lane, x) in xs.clone().enumerate() {
+                        let at = (g * n + k) * GROUP + lane;
+                        lanes[at] = (first[x] as usize - f0 + k) as i32;
+                        lane_weights[at] = weights[x * n + k];
+                    }
+                }
+            }
+        }
+        Ok(MapPlan {
+            src,
+            first: first.to_vec(),
+            weights: weights.to_vec(),
+            per_output: n,
+            group_first,
+            lanes,
+            lane_weights,
+        })
+    }
+}
+
+/// `out[x] = Σ_k w[x, k] · row[first[x] + k]` over the pixel's taps that lie inside the
+/// source, from 0 in tap order (zero weights included, so a NaN sample reaches the pixels
+/// whose taps cover it). `row` holds the plan's source width, `out` its output width.
+pub fn tent_map_row(row: &[f32], plan: &MapPlan, out: &mut [f32]) -> Result<(), ResampleError> {
+    tent_map_row_on(path(), row, plan, out)
+}
+
+/// [`tent_map_row`] on a chosen path; a path the CPU does not run is refused.
+pub fn tent_map_row_on(
+    path: KernelPath,
+    row: &[f32],
+    plan: &MapPlan,
+    out: &mut [f32],
+) -> Result<(), ResampleError> {
+    if !path.supported() {
+        return Err(ResampleError("kernel path not supported by this CPU"));
+    }
+    if row.len() != plan.src || out.len() != plan.first.len() {
+        return Err(ResampleError("row or output is not the plan's width"));
+    }
+    let vectors_done = match path {
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx512 | KernelPath::Avx2 => {
+            // SAFETY: the CPU runs AVX2 (`supported` above); the row and output are the
+            // plan's widths (checked above), which its vector groups were built inside.
+            unsafe { map_groups_avx2(row, plan, out) };
+            true
+        }
+        _ => false,
+    };
+    map_pixels(row, plan, out, vectors_done);
+    Ok(())
+}
+
+/// The pixels one at a time: all of them, or (`vectors_done`) those outside the vector
+/// groups.
+fn map_pixels(row: &[f32], plan: &MapPlan, out: &mut [f32], vectors_done: bool) {
+    let n = plan.per_output;
+    for (x, o) in out.iter_mut().enumerate() {
+        let in_vector = plan
+            .group_first
+            .get(x / GROUP)
+            .is_some_and(|&f| f != u32::MAX);
+        if vectors_done && in_vector {
+            continue;
+        }
+        let f = plan.first[x] as usize;
+        let taps = n.min(plan.src - f);
+        let mut s = 0f32;
+        for (k, &w) in plan.weights[x * n..x * n + taps].iter().enumerate() {
+            s += w * row[f + k];
+        }
+        *o = s;
+    }
+}
+
+/// # Safety
+/// The CPU runs AVX2; `row.len() == plan.src` and `out.len() == plan.first.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn map_groups_avx2(row: &[f32], plan: &MapPlan, out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let n = plan.per_output;
+    for (g, &f0) in plan.group_first.iter().enumerate() {
+        if f0 == u32::MAX {
+            continue;
+        }
+        // SAFETY: a vector group's eight source pixels f0 .. f0 + 8 lie inside the row and
+        // its eight outputs inside `out` (`MapPlan::new` and the caller's widths); its
+        // lanes and weights are n·8 entries at (g·n)·8.
+        unsafe {
+            let v = _mm256_loadu_ps(row.as_ptr().add(f0 as usize));
+            let mut s = _mm256_setzero_ps();
+            for k in 0..n {
+                let at = (g * n + k) * GROUP;
+                let idx = _mm256_loadu_si256(plan.lanes.as_ptr().add(at).cast());
+                let w = _mm256_loadu_ps(plan.lane_weights.as_ptr().add(at));
+                s = _mm256_add_ps(s, _mm256_mul_ps(w, _mm256_permutevar8x32_ps(v, idx)));
+            }
+            _mm256_storeu_ps(out.as_mut_ptr().add(g * GROUP), s);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -500,6 +720,74 @@ mod tests {
                 assert!(untouched, "only the asked row is written");
             }
         }
+    }
+
+    #[test]
+    fn the_map_passes_give_the_same_bits_on_every_path() {
+        let mut rng = Rng::new(13);
+        let (sw, dw, n) = (288usize, 1600usize, 3usize);
+        let row: Vec<f32> = (0..sw)
+            .map(|_| {
+                if rng.chance(0.05) {
+                    f32::NAN
+                } else {
+                    50.0 * rng.f64() as f32
+                }
+            })
+            .collect();
+        let first: Vec<u32> = (0..dw)
+            .map(|x| ((x * sw / dw).saturating_sub(1)).min(sw - 1) as u32)
+            .collect();
+        let weights: Vec<f32> = (0..dw * n)
+            .map(|_| {
+                if rng.chance(0.1) {
+                    0.0
+                } else {
+                    rng.f64() as f32
+                }
+            })
+            .collect();
+        let plan = MapPlan::new(sw, &first, &weights, n).unwrap();
+        assert!(
+            plan.group_first.iter().filter(|&&f| f != u32::MAX).count() > 150,
+            "vector groups"
+        );
+        let mut want = vec![0f32; dw];
+        tent_map_row_on(KernelPath::Scalar, &row, &plan, &mut want).unwrap();
+        for x in 0..dw {
+            let f = first[x] as usize;
+            let mut s = 0f32;
+            for k in 0..n.min(sw - f) {
+                s += weights[x * n + k] * row[f + k];
+            }
+            assert_eq!(want[x].to_bits(), s.to_bits(), "x {x}");
+        }
+        let wide: Vec<f32> = (0..4 * 100)
+            .map(|i| if i % 37 == 0 { f32::NAN } else { i as f32 })
+            .collect();
+        let w = [0.25f32, 0.0, 0.75, 0.5];
+        let mut rows_want = vec![0f32; 100];
+        tent_rows_f32_on(KernelPath::Scalar, &wide, 100, 0, &w, &mut rows_want).unwrap();
+        for p in KernelPath::all().into_iter().filter(|p| p.supported()) {
+            let mut got = vec![-1f32; dw];
+            tent_map_row_on(p, &row, &plan, &mut got).unwrap();
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{p:?}"
+            );
+            let mut rows = vec![-1f32; 100];
+            tent_rows_f32_on(p, &wide, 100, 0, &w, &mut rows).unwrap();
+            assert!(
+                rows.iter()
+                    .zip(&rows_want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{p:?}"
+            );
+        }
+        // A zero weight does not take its row's NaN: column 11 is NaN in row 1 only.
+        assert!(rows_want[11].is_finite() && rows_want[0].is_nan());
     }
 
     #[test]

@@ -7,8 +7,7 @@
 //! normalized to sum to 1, clamped at the borders.
 
 use super::frame::{CameraImage, PixelFormat};
-use crate::kernels::resample::{self, PixelPlan};
-use crate::kernels::rows::axpy_f32;
+use crate::kernels::resample::{self, MapPlan, PixelPlan};
 
 /// Per output index: first source index and a fixed number of weights (zero-padded).
 #[derive(Debug, Clone)]
@@ -152,7 +151,7 @@ pub struct MapResampler {
     src_h: usize,
     dst_w: usize,
     dst_h: usize,
-    tx: Taps,
+    plan: MapPlan,
     ty: Taps,
     /// Source rows widened to `dst_w`: [src_h, dst_w].
     wide: Vec<f32>,
@@ -168,12 +167,15 @@ impl MapResampler {
         );
         let mut wide = vec![0f32; sh * dw];
         wide.fill(0.0); // prefault
+        let tx = Taps::new(sw.max(1), dw);
+        let plan = MapPlan::new(sw.max(1), &tx.first, &tx.weights, tx.per_output)
+            .expect("Taps::new gives per_output weights per output, inside the source");
         MapResampler {
             src_w: sw,
             src_h: sh,
             dst_w: dw,
             dst_h: dh,
-            tx: Taps::new(sw, dw),
+            plan,
             ty: Taps::new(sh, dh),
             wide,
         }
@@ -185,31 +187,156 @@ impl MapResampler {
 
     pub fn run(&mut self, src: &[f32], out: &mut [f32]) {
         debug_assert_eq!(src.len(), self.src_w * self.src_h);
-        for sy in 0..self.src_h {
-            let row = &src[sy * self.src_w..(sy + 1) * self.src_w];
-            let dst = &mut self.wide[sy * self.dst_w..(sy + 1) * self.dst_w];
-            for (x, d) in dst.iter_mut().enumerate() {
-                let (fx, wx) = self.tx.span(x, self.src_w);
-                let mut s = 0.0;
-                for (k, &w) in wx.iter().enumerate() {
-                    s += w * row[fx + k];
+        debug_assert_eq!(out.len(), self.dst_w * self.dst_h);
+        if self.src_w == 0 || self.dst_w == 0 {
+            return;
+        }
+        // The sizes were fixed at construction and the caller passes buffers of them, so
+        // neither pass refuses (each checks before it writes).
+        for (row, wide) in src
+            .chunks_exact(self.src_w)
+            .zip(self.wide.chunks_exact_mut(self.dst_w))
+        {
+            let h = resample::tent_map_row(row, &self.plan, wide);
+            debug_assert!(h.is_ok(), "{h:?}");
+        }
+        for (y, o) in out.chunks_exact_mut(self.dst_w).enumerate() {
+            let (fy, wy) = self.ty.span(y, self.src_h);
+            let v = resample::tent_rows_f32(&self.wide, self.dst_w, fy, wy, o);
+            debug_assert!(v.is_ok(), "{v:?}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    /// The resamplers as first written — a row-long accumulator taking one source row at a
+    /// time, scalar sums per pixel — which the kernels must reproduce bit for bit.
+    fn image_reference(img: &CameraImage<'_>, dst: (usize, usize), out: &mut [f32]) {
+        let (sw, sh) = (img.width as usize, img.height as usize);
+        let (tx, ty) = (Taps::new(sw, dst.0), Taps::new(sh, dst.1));
+        let (mean, std) = ([0.485f32, 0.456, 0.406], [0.229f32, 0.224, 0.225]);
+        let ch = match img.format {
+            PixelFormat::Rgb8 => [0usize, 1, 2],
+            PixelFormat::Bgr8 => [2usize, 1, 0],
+        };
+        let scale = [0, 1, 2].map(|c| 1.0 / (255.0 * std[c]));
+        let bias = [0, 1, 2].map(|c| -mean[c] / std[c]);
+        let plane = dst.0 * dst.1;
+        let mut acc = vec![0f32; sw * 3];
+        for y in 0..dst.1 {
+            let (fy, wy) = ty.span(y, sh);
+            acc.fill(0.0);
+            for (k, &w) in wy.iter().enumerate() {
+                let off = (fy + k) * img.stride;
+                for (a, &p) in acc.iter_mut().zip(&img.data[off..off + sw * 3]) {
+                    *a += w * p as f32;
                 }
-                *d = s;
+            }
+            for x in 0..dst.0 {
+                let (fx, wx) = tx.span(x, sw);
+                let mut s = [0f32; 3];
+                for (k, &w) in wx.iter().enumerate() {
+                    for c in 0..3 {
+                        s[c] += w * acc[(fx + k) * 3 + ch[c]];
+                    }
+                }
+                for c in 0..3 {
+                    out[c * plane + y * dst.0 + x] = s[c] * scale[c] + bias[c];
+                }
             }
         }
-        for y in 0..self.dst_h {
-            let (fy, wy) = self.ty.span(y, self.src_h);
-            let o = &mut out[y * self.dst_w..(y + 1) * self.dst_w];
+    }
+
+    fn map_reference(src: &[f32], s: (usize, usize), d: (usize, usize), out: &mut [f32]) {
+        let (tx, ty) = (Taps::new(s.0, d.0), Taps::new(s.1, d.1));
+        let mut wide = vec![0f32; s.1 * d.0];
+        for sy in 0..s.1 {
+            for x in 0..d.0 {
+                let (fx, wx) = tx.span(x, s.0);
+                let mut v = 0.0;
+                for (k, &w) in wx.iter().enumerate() {
+                    v += w * src[sy * s.0 + fx + k];
+                }
+                wide[sy * d.0 + x] = v;
+            }
+        }
+        for y in 0..d.1 {
+            let (fy, wy) = ty.span(y, s.1);
+            let o = &mut out[y * d.0..(y + 1) * d.0];
             o.fill(0.0);
             for (k, &w) in wy.iter().enumerate() {
                 if w != 0.0 {
-                    axpy_f32(
-                        o,
-                        &self.wide[(fy + k) * self.dst_w..(fy + k + 1) * self.dst_w],
-                        w,
-                    );
+                    for (a, &p) in o.iter_mut().zip(&wide[(fy + k) * d.0..(fy + k + 1) * d.0]) {
+                        *a += w * p;
+                    }
                 }
             }
+        }
+    }
+
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
+
+    #[test]
+    fn the_image_resampler_gives_the_first_loops_bits() {
+        let mut rng = Rng::new(21);
+        // Shrinking by 5.6 and 4.4, a stride with padding, BGR, and an enlargement.
+        for &(sw, sh, pad, bgr) in &[
+            (1600usize, 900usize, 0usize, false),
+            (1280, 800, 12, true),
+            (100, 50, 3, false),
+        ] {
+            let stride = 3 * sw + pad;
+            let data: Vec<u8> = (0..stride * sh)
+                .map(|_| (rng.next_u64() & 0xff) as u8)
+                .collect();
+            let mut img = CameraImage::rgb(&data, sw as u32, sh as u32);
+            img.stride = stride;
+            if bgr {
+                img.format = PixelFormat::Bgr8;
+            }
+            let mut want = vec![0f32; 3 * 288 * 160];
+            image_reference(&img, (288, 160), &mut want);
+            let mut r = ImageResampler::new(sw as u32, sh as u32, 288, 160);
+            let mut got = vec![f32::NAN; 3 * 288 * 160];
+            r.run(&img, [0.485, 0.456, 0.406], [0.229, 0.224, 0.225], &mut got);
+            assert!(same_bits(&got, &want), "{sw}x{sh}");
+        }
+    }
+
+    #[test]
+    fn the_map_resampler_gives_the_first_loops_bits_nans_included() {
+        let mut rng = Rng::new(22);
+        let (sw, sh) = (288usize, 160usize);
+        // A depth map with pixels that have no value (NaN), as a fisheye's corners.
+        let src: Vec<f32> = (0..sw * sh)
+            .map(|_| {
+                if rng.chance(0.02) {
+                    f32::NAN
+                } else {
+                    0.1 + 80.0 * rng.f64() as f32
+                }
+            })
+            .collect();
+        for &(dw, dh) in &[
+            (1600usize, 900usize),
+            (1280, 800),
+            (1920, 1208),
+            (200, 100),
+            (288, 160),
+            (1001, 7),
+        ] {
+            let mut want = vec![0f32; dw * dh];
+            map_reference(&src, (sw, sh), (dw, dh), &mut want);
+            let mut up = MapResampler::new(sw as u32, sh as u32, dw as u32, dh as u32);
+            let mut got = vec![-1f32; dw * dh];
+            up.run(&src, &mut got);
+            assert!(same_bits(&got, &want), "{dw}x{dh}");
         }
     }
 }
