@@ -18,7 +18,9 @@
 use super::cpu::KernelPath;
 
 /// Lanes a vertical block keeps in registers: four vectors of the path's width.
+#[cfg(target_arch = "x86_64")]
 const BLOCK_AVX512: usize = 64;
+#[cfg(target_arch = "x86_64")]
 const BLOCK_AVX2: usize = 32;
 const BLOCK_BASE: usize = 16;
 
@@ -248,6 +250,8 @@ pub struct PixelPlan {
     first: Vec<u32>,
     weights: Vec<f32>,
     per_output: usize,
+    // Read by the AVX2 kernel only (other targets sum a pixel at a time).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pairs: Vec<f32>,
     row_len: usize,
 }
@@ -471,8 +475,11 @@ pub struct MapPlan {
     per_output: usize,
     /// Per group: its first source pixel, or `u32::MAX` for a group summed pixel by pixel.
     group_first: Vec<u32>,
-    /// Per group and tap: the eight lanes' source offsets and weights.
+    /// Per group and tap: the eight lanes' source offsets and weights (read by the AVX2
+    /// kernel only; other targets sum a pixel at a time).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     lanes: Vec<i32>,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     lane_weights: Vec<f32>,
 }
 
