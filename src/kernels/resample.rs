@@ -292,30 +292,34 @@ impl PixelPlan {
     }
 }
 
+/// How the horizontal pass writes a pixel: RGB channel `c` is the row's channel `ch[c]`,
+/// its sum `s` written as `s · scale[c] + bias[c]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Normalize {
+    pub ch: [usize; 3],
+    pub scale: [f32; 3],
+    pub bias: [f32; 3],
+}
+
 /// Output pixel `x`, RGB channel `c`: `s = Σ_k w[x, k] · row[3·(first[x] + k) + ch[c]]`
 /// from 0 in tap order, then `s · scale[c] + bias[c]` into `planes[c·plane + offset + x]`
 /// (`plane = planes.len() / 3`). `row` is at least [`PixelPlan::row_len`] long.
 pub fn tent_pixels_rgb(
     row: &[f32],
     plan: &PixelPlan,
-    ch: [usize; 3],
-    scale: [f32; 3],
-    bias: [f32; 3],
+    norm: Normalize,
     planes: &mut [f32],
     offset: usize,
 ) -> Result<(), ResampleError> {
-    tent_pixels_rgb_on(path(), row, plan, ch, scale, bias, planes, offset)
+    tent_pixels_rgb_on(path(), row, plan, norm, planes, offset)
 }
 
 /// [`tent_pixels_rgb`] on a chosen path; a path the CPU does not run is refused.
-#[allow(clippy::too_many_arguments)]
 pub fn tent_pixels_rgb_on(
     path: KernelPath,
     row: &[f32],
     plan: &PixelPlan,
-    ch: [usize; 3],
-    scale: [f32; 3],
-    bias: [f32; 3],
+    norm: Normalize,
     planes: &mut [f32],
     offset: usize,
 ) -> Result<(), ResampleError> {
@@ -324,7 +328,7 @@ pub fn tent_pixels_rgb_on(
     }
     let dst = plan.first.len();
     let plane = planes.len() / 3;
-    if ch.iter().any(|&c| c > 2) {
+    if norm.ch.iter().any(|&c| c > 2) {
         return Err(ResampleError("channel index past three"));
     }
     if offset.checked_add(dst).is_none_or(|e| e > plane) {
@@ -341,9 +345,7 @@ pub fn tent_pixels_rgb_on(
             &mut g[offset..offset + dst],
             &mut b[offset..offset + dst],
         ],
-        ch,
-        scale,
-        bias,
+        norm,
     };
     match path {
         #[cfg(target_arch = "x86_64")]
@@ -355,20 +357,18 @@ pub fn tent_pixels_rgb_on(
     Ok(())
 }
 
-/// Where a row's pixels go: the three planes' slices for this row, the RGB order of the
-/// row's channels and the normalization.
+/// Where a row's pixels go: the three planes' slices for this row, and how.
 struct Out<'a> {
     planes: [&'a mut [f32]; 3],
-    ch: [usize; 3],
-    scale: [f32; 3],
-    bias: [f32; 3],
+    norm: Normalize,
 }
 
 impl Out<'_> {
     #[inline(always)]
     fn put(&mut self, x: usize, s: &[f32]) {
         for c in 0..3 {
-            self.planes[c][x] = s[self.ch[c]] * self.scale[c] + self.bias[c];
+            let n = &self.norm;
+            self.planes[c][x] = s[n.ch[c]] * n.scale[c] + n.bias[c];
         }
     }
 }
@@ -703,9 +703,10 @@ mod tests {
             let plan = PixelPlan::new(&first, &weights, n).unwrap();
             row.resize(plan.row_len(), 0.0);
             let (ch, scale, bias) = ([2, 1, 0], [0.017, 0.018, 0.019], [-2.1, -2.0, -1.8]);
+            let norm = Normalize { ch, scale, bias };
             for p in KernelPath::all().into_iter().filter(|p| p.supported()) {
                 let mut planes = vec![f32::NAN; 3 * 2 * dst_w];
-                tent_pixels_rgb_on(p, &row, &plan, ch, scale, bias, &mut planes, dst_w).unwrap();
+                tent_pixels_rgb_on(p, &row, &plan, norm, &mut planes, dst_w).unwrap();
                 for x in 0..dst_w {
                     let live = n.min(src_w - first[x] as usize);
                     for c in 0..3 {
@@ -810,17 +811,22 @@ mod tests {
         assert!(PixelPlan::new(&[0, 2], &[], 0).is_err());
         let mut planes = vec![7f32; 6];
         let short = vec![0f32; 12];
-        let e = tent_pixels_rgb(&short, &plan, [0, 1, 2], [1.0; 3], [0.0; 3], &mut planes, 0);
+        let unit = Normalize {
+            ch: [0, 1, 2],
+            scale: [1.0; 3],
+            bias: [0.0; 3],
+        };
+        let bad = Normalize {
+            ch: [0, 1, 3],
+            ..unit
+        };
+        let e = tent_pixels_rgb(&short, &plan, unit, &mut planes, 0);
         assert!(e.is_err());
         let row = vec![0f32; 13];
-        assert!(
-            tent_pixels_rgb(&row, &plan, [0, 1, 2], [1.0; 3], [0.0; 3], &mut planes, 1).is_err()
-        );
-        assert!(
-            tent_pixels_rgb(&row, &plan, [0, 1, 3], [1.0; 3], [0.0; 3], &mut planes, 0).is_err()
-        );
+        assert!(tent_pixels_rgb(&row, &plan, unit, &mut planes, 1).is_err());
+        assert!(tent_pixels_rgb(&row, &plan, bad, &mut planes, 0).is_err());
         assert!(planes.iter().all(|&v| v == 7.0));
-        tent_pixels_rgb(&row, &plan, [0, 1, 2], [1.0; 3], [0.0; 3], &mut planes, 0).unwrap();
+        tent_pixels_rgb(&row, &plan, unit, &mut planes, 0).unwrap();
         assert!(planes.iter().all(|&v| v == 0.0));
     }
 }

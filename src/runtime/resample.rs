@@ -7,7 +7,7 @@
 //! normalized to sum to 1, clamped at the borders.
 
 use super::frame::{CameraImage, PixelFormat};
-use crate::kernels::resample::{self, MapPlan, PixelPlan};
+use crate::kernels::resample::{self, MapPlan, Normalize, PixelPlan};
 
 /// Per output index: first source index and a fixed number of weights (zero-padded).
 #[derive(Debug, Clone)]
@@ -108,36 +108,26 @@ impl ImageResampler {
     pub fn run(&mut self, img: &CameraImage<'_>, mean: [f32; 3], std: [f32; 3], out: &mut [f32]) {
         let plane = self.dst_w * self.dst_h;
         debug_assert_eq!(out.len(), 3 * plane);
-        // RGB channel c reads byte `ch[c]` of each pixel.
-        let ch = match img.format {
-            PixelFormat::Rgb8 => [0usize, 1, 2],
-            PixelFormat::Bgr8 => [2usize, 1, 0],
+        let norm = Normalize {
+            // RGB channel c reads byte `ch[c]` of each pixel.
+            ch: match img.format {
+                PixelFormat::Rgb8 => [0, 1, 2],
+                PixelFormat::Bgr8 => [2, 1, 0],
+            },
+            scale: [0, 1, 2].map(|c| 1.0 / (255.0 * std[c])),
+            bias: [0, 1, 2].map(|c| -mean[c] / std[c]),
         };
-        let scale = [
-            1.0 / (255.0 * std[0]),
-            1.0 / (255.0 * std[1]),
-            1.0 / (255.0 * std[2]),
-        ];
-        let bias = [-mean[0] / std[0], -mean[1] / std[1], -mean[2] / std[2]];
         let row_len = self.src_w * 3;
         for y in 0..self.dst_h {
             let (fy, wy) = self.ty.span(y, self.src_h);
-            // The image was validated for this size and the row is sized for these taps at
-            // construction, so neither pass refuses (each checks before it writes).
             // The rows the next output row adds to the window, fetched while this one runs.
             let next = self.ty.first.get(y + 1).map_or(0, |&f| f as usize);
             let ahead = (fy + wy.len()).max(next)..next + self.ty.per_output;
             let row = &mut self.row[..row_len];
             let v = resample::tent_rows_u8(img.data, img.stride, fy, wy, row, ahead);
-            let h = resample::tent_pixels_rgb(
-                &self.row,
-                &self.plan,
-                ch,
-                scale,
-                bias,
-                out,
-                y * self.dst_w,
-            );
+            let h = resample::tent_pixels_rgb(&self.row, &self.plan, norm, out, y * self.dst_w);
+            // The image was validated for this size and the row is sized for these taps at
+            // construction, so neither pass refuses (each checks before it writes).
             debug_assert!(v.is_ok() && h.is_ok(), "{v:?} {h:?}");
         }
     }
