@@ -47,13 +47,14 @@ pub fn path() -> KernelPath {
 }
 
 /// `out[i] = Σ_k weights[k] · src[(first + k)·stride + i]` for `i < out.len()`, the sum
-/// taken from 0 in tap order. `src` holds the rows `first..first + weights.len()` of
-/// `stride` bytes each (the last one at least `out.len()` long).
+/// taken from 0 in tap order over the nonzero weights (a zero one adds nothing to a sum of
+/// bytes). `src` holds the rows `first..first + weights.len()` of `stride` bytes each (the
+/// last one at least `out.len()` long).
 ///
 /// `ahead`: the source rows the next call will read first, fetched into the cache while
 /// this one runs (rows past `src` are skipped). A camera's image comes from memory the
-/// caches have not seen; without the hint the pass waits on those rows (measured: 1.76 ms
-/// against 1.24 ms in cache for one 1600×900 camera before the register blocks).
+/// caches have not seen; without the hint the pass waits on those rows (AMD EPYC Zen 5,
+/// one 1600×900 camera of twelve in turn: 1.16 ms without it, 0.61 ms with it).
 pub fn tent_rows_u8(
     src: &[u8],
     stride: usize,
