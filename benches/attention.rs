@@ -39,17 +39,27 @@ fn time<F: FnMut()>(mut f: F) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// The kernel alone on its AVX2 and AVX-512 paths, interleaved, on each kind's (batch, head)
-/// problems as dense matrices.
+/// The kernel alone on its AVX2 and AVX-512 paths, with f32 and with integer scores
+/// (`Scores::Int8`: the int8 network's), interleaved, on each kind's (batch, head) problems
+/// as dense matrices.
 fn kernel_paths(kinds: &[Kind], rounds: usize) {
-    use nexo::kernels::attention::{attention_on, AttentionScratch, KernelPath, Mat, MatMut};
+    use nexo::kernels::attention::{
+        attention_with, AttentionScratch, KernelPath, Mat, MatMut, Scores,
+    };
     if !KernelPath::Avx2.supported() {
         println!("kernel paths: this CPU has no AVX2; skipped");
         return;
     }
     // Without AVX-512 the AVX2 path is timed alone (what an AVX2-only host runs).
-    let wide = KernelPath::Avx512.supported();
-    let (mut sum2, mut sum5) = (0.0, 0.0);
+    let mut ways = vec![
+        ("AVX2", KernelPath::Avx2, Scores::F32),
+        ("AVX2 int8", KernelPath::Avx2, Scores::Int8),
+    ];
+    if KernelPath::Avx512.supported() {
+        ways.push(("AVX-512", KernelPath::Avx512, Scores::F32));
+        ways.push(("AVX-512 int8", KernelPath::Avx512, Scores::Int8));
+    }
+    let mut sums = vec![0f64; ways.len()];
     for kind in kinds {
         let rank = kind.q.len();
         let (lq, lk, d) = (kind.q[rank - 3], kind.k[rank - 3], kind.q[rank - 1]);
@@ -60,56 +70,47 @@ fn kernel_paths(kinds: &[Kind], rounds: usize) {
         let v = rand(lk * d, &mut seed, 1.0);
         let b = kind.bias.as_ref().map(|_| rand(lq * lk, &mut seed, 3.0));
         let mut out = vec![0f32; lq * d];
-        let mut scratch = AttentionScratch::new(lk, d, d);
-        let mut run = |path: KernelPath| {
+        let mut scratch = [
+            AttentionScratch::new(lk, d, d),
+            AttentionScratch::for_scores(lk, d, d, Scores::Int8),
+        ];
+        let mut run = |path: KernelPath, scores: Scores| {
+            let scratch = &mut scratch[(scores == Scores::Int8) as usize];
             time(|| {
                 for _ in 0..problems {
-                    attention_on(
+                    attention_with(
                         path,
+                        scores,
                         Mat::dense(&q, lq, d),
                         Mat::dense(&k, lk, d),
                         Mat::dense(&v, lk, d),
                         b.as_deref().map(|b| Mat::dense(b, lq, lk)),
                         &mut MatMut::dense(&mut out, lq, d),
-                        &mut scratch,
+                        scratch,
                     )
                     .unwrap();
                 }
             })
         };
-        let (mut t2, mut t5) = (vec![], vec![]);
+        let mut t: Vec<Vec<f64>> = vec![vec![]; ways.len()];
         for _ in 0..rounds.max(3) * 4 {
-            t2.push(run(KernelPath::Avx2));
-            if wide {
-                t5.push(run(KernelPath::Avx512));
+            for (i, (_, path, scores)) in ways.iter().enumerate() {
+                t[i].push(run(*path, *scores));
             }
         }
-        let m2 = median(&mut t2);
-        sum2 += m2 * kind.nodes as f64;
-        if !wide {
-            println!("{:<42} kernel AVX2 {:7.3} ({:7.3})", kind.name, m2, t2[0]);
-            continue;
+        let mut line = format!("{:<42} kernel", kind.name);
+        for (i, (name, _, _)) in ways.iter().enumerate() {
+            let m = median(&mut t[i]);
+            sums[i] += m * kind.nodes as f64;
+            line += &format!("  {name} {m:7.3} ({:7.3})", t[i][0]);
         }
-        let m5 = median(&mut t5);
-        sum5 += m5 * kind.nodes as f64;
-        println!(
-            "{:<42} kernel AVX2 {:7.3} ({:7.3})  AVX-512 {:7.3} ({:7.3})  x{:.2}",
-            kind.name,
-            m2,
-            t2[0],
-            m5,
-            t5[0],
-            m2 / m5
-        );
+        println!("{line}");
     }
-    if !wide {
-        println!("kernel, all attention nodes of a frame: AVX2 {sum2:.2} ms (no AVX-512 here)");
-        return;
+    let mut line = "kernel, all attention nodes of a frame:".to_string();
+    for (i, (name, _, _)) in ways.iter().enumerate() {
+        line += &format!("  {name} {:.2} ms", sums[i]);
     }
-    println!(
-        "kernel, all attention nodes of a frame: AVX2 {sum2:.2} ms, AVX-512 {sum5:.2} ms (x{:.2})",
-        sum2 / sum5
-    );
+    println!("{line}");
 }
 
 fn main() {
@@ -267,6 +268,7 @@ fn main() {
                     fused_prior: false,
                     fused_conv: false,
                     fused_linear: false,
+                    int8_scores: false,
                 },
             )
             .unwrap()

@@ -148,6 +148,7 @@ fn whole_network_with_the_fused_prior_matches_tract() {
             fused_prior,
             fused_conv: false,
             fused_linear: false,
+            int8_scores: false,
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

@@ -9,7 +9,8 @@ use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
 
 use common::EMBEDDED_F32;
 use nexo::kernels::attention::{
-    attention, attention_on, AttentionScratch, KernelPath, Mat, MatMut, BLOCK_K, PANEL, ROWS,
+    attention, attention_on, attention_with, AttentionScratch, KernelPath, Mat, MatMut, Scores,
+    BLOCK_K, PANEL, ROWS,
 };
 use nexo::model::attention::reference_subgraph;
 use nexo::model::attention::NexoAttention;
@@ -215,6 +216,138 @@ fn simd_paths_agree_with_the_portable_path() {
     }
 }
 
+fn run_int8(
+    path: KernelPath,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    b: Option<&[f32]>,
+    (lq, lk, d, dv): (usize, usize, usize, usize),
+) -> Vec<f32> {
+    let mut scratch = AttentionScratch::for_scores(lk, d, dv, Scores::Int8);
+    let mut out = vec![f32::NAN; lq * dv];
+    attention_with(
+        path,
+        Scores::Int8,
+        Mat::dense(q, lq, d),
+        Mat::dense(k, lk, d),
+        Mat::dense(v, lk, dv),
+        b.map(|b| Mat::dense(b, lq, lk)),
+        &mut MatMut::dense(&mut out, lq, dv),
+        &mut scratch,
+    )
+    .unwrap();
+    out
+}
+
+/// Integer scores (8-bit queries, 7-bit smoothed keys) on every path against the f64
+/// reference: within the quantization's error, on the model's shapes and odd ones, with a
+/// key offset that the smoothing takes off (without it the keys' range would double), and
+/// all paths within rounding of each other (the same scores, other row sums).
+#[test]
+fn int8_scores_match_an_f64_reference_to_their_quantization() {
+    let mut rng = Rng(0x51_7cc1_b727_220a);
+    for (lq, lk, d, dv, bias) in [
+        (180, 180, 32, 32, false),
+        (180, 256, 32, 32, true),
+        (1080, 1080, 32, 32, false),
+        (37, 149, 24, 40, true),
+        (7, 17, 13, 8, false),
+    ] {
+        let q = rng.vec(lq * d, 1.5);
+        let k: Vec<f32> = rng.vec(lk * d, 1.5).iter().map(|x| x + 2.0).collect();
+        let v = rng.vec(lk * dv, 1.0);
+        let b = bias.then(|| rng.vec(lq * lk, 3.0));
+        let shape = (lq, lk, d, dv);
+        let want = reference(&q, &k, &v, b.as_deref(), shape, Dots::Exact);
+        let portable = run_int8(KernelPath::Scalar, &q, &k, &v, b.as_deref(), shape);
+        for path in paths() {
+            let got = run_int8(path, &q, &k, &v, b.as_deref(), shape);
+            let apart = rel_err(&got, &portable);
+            assert!(
+                apart <= 1e-5,
+                "{path:?} against the portable loop: {apart:e}"
+            );
+            let e = rel_err(&got, &want);
+            eprintln!("Lq {lq} Lk {lk} d {d} dv {dv}: {path:?} int8 scores {e:e}");
+            // The worst element against the output's scale, on random problems whose
+            // softmax is sharp (scores of ±10): 1.8–5.9 % here; on the shipped int8 network
+            // the depth moves by 2e-5 AbsRel (docs/performance.md). A wrong shift or scale
+            // is off by far more.
+            assert!(e <= 0.1, "{path:?} Lq {lq} Lk {lk} dv {dv}: {e:e}");
+        }
+    }
+}
+
+/// Where quantization loses nothing (queries of whole multiples of their largest |q| / 127
+/// that reach it, keys of a zero mean that reach ±63 of their step), integer scores are the
+/// f32 scores to the last bit, so the whole output equals the f32 path's on each path.
+#[test]
+fn int8_scores_equal_f32_scores_where_quantization_is_exact() {
+    let (lq, lk, d, dv) = (13, 40, 32, 16);
+    let mut rng = Rng(77);
+    let int = |x: f32, m: f32| (x * m).round().clamp(-m, m);
+    let mut q: Vec<f32> = rng
+        .vec(lq * d, 1.0)
+        .iter()
+        .map(|x| int(*x, 127.0) / 64.0)
+        .collect();
+    let mut k = vec![0f32; lk * d];
+    for j in 0..lk / 2 {
+        for t in 0..d {
+            let x = int(rng.next(), 63.0) / 32.0;
+            k[j * d + t] = x;
+            k[(j + lk / 2) * d + t] = -x;
+        }
+    }
+    for i in 0..lq {
+        q[i * d + i % d] = 127.0 / 64.0;
+    }
+    for j in 0..lk / 2 {
+        let t = j % d;
+        k[j * d + t] = 63.0 / 32.0;
+        k[(j + lk / 2) * d + t] = -63.0 / 32.0;
+    }
+    let v = rng.vec(lk * dv, 1.0);
+    let shape = (lq, lk, d, dv);
+    for path in paths() {
+        let f = run_path(path, &q, &k, &v, None, shape);
+        let i8 = run_int8(path, &q, &k, &v, None, shape);
+        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&i8), bits(&f), "{path:?}");
+    }
+}
+
+/// A scratch made for f32 scores is refused for integer ones and the other way round,
+/// before anything is written.
+#[test]
+fn int8_scores_refuse_a_scratch_for_other_scores() {
+    let (lq, lk, d) = (6, 16, 32);
+    let x = vec![0.5f32; lk * d];
+    for (scores, scratch) in [
+        (Scores::Int8, AttentionScratch::new(lk, d, d)),
+        (
+            Scores::F32,
+            AttentionScratch::for_scores(lk, d, d, Scores::Int8),
+        ),
+    ] {
+        let mut scratch = scratch;
+        let mut out = vec![7f32; lq * d];
+        let r = attention_with(
+            KernelPath::detect(),
+            scores,
+            Mat::dense(&x, lq, d),
+            Mat::dense(&x, lk, d),
+            Mat::dense(&x, lk, d),
+            None,
+            &mut MatMut::dense(&mut out, lq, d),
+            &mut scratch,
+        );
+        assert!(r.is_err(), "{scores:?}");
+        assert!(out.iter().all(|v| *v == 7.0));
+    }
+}
+
 #[test]
 fn kernel_matches_an_f64_reference_on_random_shapes() {
     let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
@@ -339,37 +472,41 @@ fn kernel_allocates_nothing_and_is_deterministic() {
     let k = rng.vec(lk * d, 1.0);
     let v = rng.vec(lk * dv, 1.0);
     let b = rng.vec(lq * lk, 1.0);
-    let mut scratch = AttentionScratch::new(lk, d, dv);
-    let mut first = vec![0f32; lq * dv];
-    let mut out = vec![0f32; lq * dv];
-    let call = |out: &mut [f32], scratch: &mut AttentionScratch| {
-        attention(
-            Mat::dense(&q, lq, d),
-            Mat::dense(&k, lk, d),
-            Mat::dense(&v, lk, dv),
-            Some(Mat::dense(&b, lq, lk)),
-            &mut MatMut::dense(out, lq, dv),
-            scratch,
-        )
-        .unwrap()
-    };
-    call(&mut first, &mut scratch);
-    let before = nexo::alloc::thread_counters();
-    for _ in 0..20 {
-        call(&mut out, &mut scratch);
+    for scores in [Scores::F32, Scores::Int8] {
+        let mut scratch = AttentionScratch::for_scores(lk, d, dv, scores);
+        let mut first = vec![0f32; lq * dv];
+        let mut out = vec![0f32; lq * dv];
+        let call = |out: &mut [f32], scratch: &mut AttentionScratch| {
+            attention_with(
+                KernelPath::detect(),
+                scores,
+                Mat::dense(&q, lq, d),
+                Mat::dense(&k, lk, d),
+                Mat::dense(&v, lk, dv),
+                Some(Mat::dense(&b, lq, lk)),
+                &mut MatMut::dense(out, lq, dv),
+                scratch,
+            )
+            .unwrap()
+        };
+        call(&mut first, &mut scratch);
+        let before = nexo::alloc::thread_counters();
+        for _ in 0..20 {
+            call(&mut out, &mut scratch);
+        }
+        let d = nexo::alloc::thread_counters().since(&before);
+        assert_eq!(
+            (d.own, d.tract, d.system),
+            (0, 0, 0),
+            "the kernel allocated ({scores:?} scores): {d:?}"
+        );
+        assert!(
+            out.iter()
+                .zip(&first)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "not bitwise deterministic ({scores:?} scores)"
+        );
     }
-    let d = nexo::alloc::thread_counters().since(&before);
-    assert_eq!(
-        (d.own, d.tract, d.system),
-        (0, 0, 0),
-        "the kernel allocated: {d:?}"
-    );
-    assert!(
-        out.iter()
-            .zip(&first)
-            .all(|(a, b)| a.to_bits() == b.to_bits()),
-        "not bitwise deterministic"
-    );
 }
 
 /// One attention problem as a tract model: `EinSum(q, k) [+ bias] → Softmax → EinSum(·, v)`.
@@ -623,6 +760,7 @@ fn attention_off_and_on(
             fused_prior: false,
             fused_conv: false,
             fused_linear: false,
+            int8_scores: false,
         };
         let (plan, d, c) = common::run_planned(net, v, &options, inputs, 1);
         let f = |b: Vec<u32>| b.into_iter().map(f32::from_bits).collect::<Vec<f32>>();

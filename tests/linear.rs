@@ -368,8 +368,10 @@ fn one_camera_network_takes_every_product_bitwise() {
     for (net, linears, int8) in nets {
         let inputs = common::first_camera(&common::network_inputs(&net));
         let run = |fused_linear: bool| {
+            // (Integer attention scores would leave tract's graph: tested apart.)
             let options = nexo::model::PlanOptions {
                 fused_linear,
+                int8_scores: false,
                 ..Default::default()
             };
             let (plan, d, c) = common::run_planned(&net, 1, &options, &inputs, 1);

@@ -354,3 +354,47 @@ fn bad_quantization_parameters_are_contract_errors_naming_the_tensor() {
         wide_zero.err()
     );
 }
+
+/// The int8 network with integer attention scores (`PlanOptions::int8_scores`, off by
+/// default): every attention node takes them where the CPU has a SIMD kernel for them, the
+/// output is the same bits at one and two threads, and the depth stays within the
+/// quantization's reach of the same network with f32 scores.
+#[test]
+fn int8_attention_scores_are_thread_count_independent_and_close_to_f32_scores() {
+    if EMBEDDED_INT8.is_empty() {
+        eprintln!("no embedded int8 model in this build");
+        return;
+    }
+    let net = Network::decode("nexo-small-int8.onnx", &EMBEDDED_INT8).unwrap();
+    let inputs = common::network_inputs(&net);
+    let run = |int8_scores: bool, threads: usize| {
+        let options = nexo::model::PlanOptions {
+            int8_scores,
+            ..Default::default()
+        };
+        let (plan, d, c) = common::run_planned(&net, 2, &options, &inputs, threads);
+        (plan.fused_attention, plan.int8_attention, d, c)
+    };
+    let (_, none, d0, _) = run(false, 1);
+    let (fused, taken, d1, c1) = run(true, 1);
+    let (_, _, d2, c2) = run(true, 2);
+    assert_eq!(none, 0);
+    if !nexo::kernels::attention::int8_scores_fast() {
+        assert_eq!(taken, 0, "no SIMD integer scores here: the f32 ones stay");
+        return;
+    }
+    assert!(fused > 0);
+    assert_eq!(taken, fused, "attention nodes with integer scores");
+    assert!(d1 == d2 && c1 == c2, "two threads changed the output");
+    let depth = |b: &[u32]| b.iter().map(|x| f32::from_bits(*x)).collect::<Vec<f32>>();
+    let (a, b) = (depth(&d0), depth(&d1));
+    let rel = a
+        .iter()
+        .zip(&b)
+        .filter(|(x, _)| x.is_finite() && **x > 0.0)
+        .map(|(x, y)| ((x - y) / x).abs())
+        .fold(0f32, f32::max);
+    eprintln!("largest relative depth change from integer scores: {rel:e}");
+    assert!(d0 != d1, "integer scores changed nothing: not taken?");
+    assert!(rel < 0.05, "depth moved by {rel} relative");
+}

@@ -544,6 +544,8 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "int8_linears": info.int8_linears,
         "int8_kernel": info.int8_kernel,
         "int8_narrow_linears": info.int8_narrow_linears,
+        "int8_attention_nodes": info.int8_attention_nodes,
+        "int8_scores_kernel": info.int8_scores_kernel,
         // A streaming network: the past's memory, and the frames that used it (all of the
         // timed ones unless --no-temporal).
         "streaming": info.streaming,
@@ -766,6 +768,13 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
                 "int8: no SIMD integer kernel on this CPU (or NEXO_FUSED_LINEAR=0): the \
                  quantized products run the f32 kernels on the int8 weights"
             ),
+        }
+        match j["int8_attention_nodes"].as_u64() {
+            Some(n) if n > 0 => println!(
+                "int8: {n} attention nodes with integer scores on the {} kernel",
+                j["int8_scores_kernel"].as_str().unwrap_or("")
+            ),
+            _ => println!("int8: the attention's scores in f32"),
         }
     }
     println!(

@@ -11,7 +11,9 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
-use crate::kernels::attention::{attention, AttentionScratch, Mat, MatMut, ROWS};
+use crate::kernels::attention::{
+    attention_with, AttentionScratch, KernelPath, Mat, MatMut, Scores, ROWS,
+};
 use crate::kernels::workers::{current_threads, run_with_slots};
 
 /// The output buffer's pointer, shared by the tasks of one run (each writes its own rows).
@@ -64,6 +66,8 @@ pub struct NexoAttention {
     pub v: TVec<Role>,
     pub bias: Option<TVec<Role>>,
     pub out: TVec<Role>,
+    /// How the scores are formed: f32, or integer in an int8 network ([`int8_scores`]).
+    pub scores: Scores,
 }
 
 impl NexoAttention {
@@ -220,7 +224,9 @@ impl NexoAttention {
                         so[e],
                     )
                 };
-                let r = attention(
+                let r = attention_with(
+                    KernelPath::detect(),
+                    self.scores,
                     Mat {
                         data: slices[0],
                         offset: oq + r0 * sq[q],
@@ -266,8 +272,27 @@ impl NexoAttention {
 
     /// Scratch for this op's shapes.
     pub fn scratch(&self) -> AttentionScratch {
-        AttentionScratch::new(self.lk, self.d, self.dv)
+        AttentionScratch::for_scores(self.lk, self.d, self.dv, self.scores)
     }
+}
+
+/// Gives every [`NexoAttention`] of `model` integer scores (the int8 network's attention,
+/// [`crate::kernels::attention::int8`]); returns how many. Where the CPU has no SIMD
+/// integer kernel for them ([`crate::kernels::attention::int8_scores_fast`]), it changes
+/// nothing and returns 0: the portable integer loop would be slower than the f32 SIMD
+/// paths.
+pub fn int8_scores(model: &mut TypedModel) -> usize {
+    if !crate::kernels::attention::int8_scores_fast() {
+        return 0;
+    }
+    let mut n = 0;
+    for node in model.nodes.iter_mut() {
+        if let Some(op) = node.op.downcast_mut::<NexoAttention>() {
+            op.scores = Scores::Int8;
+            n += 1;
+        }
+    }
+    n
 }
 
 /// Slots of the four non-batch roles in the per-role stride arrays (after the batch axes).
@@ -296,13 +321,14 @@ impl Op for NexoAttention {
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "batch {:?}, Lq {}, Lk {}, d {}, dv {}, bias {}",
+            "batch {:?}, Lq {}, Lk {}, d {}, dv {}, bias {}, scores {}",
             self.batch,
             self.lq,
             self.lk,
             self.d,
             self.dv,
-            self.bias.is_some()
+            self.bias.is_some(),
+            self.scores.name()
         )])
     }
 

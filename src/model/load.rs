@@ -56,6 +56,10 @@ pub struct PlanOptions {
     /// and the layer norm before them) by nexo's operator ([`super::linear::fused_linear`],
     /// [`super::linear::fused_layer_norm`]).
     pub fused_linear: bool,
+    /// In an int8 network, integer attention scores where the CPU has a SIMD kernel for
+    /// them ([`super::attention::int8_scores`]; needs `fused_linear`, whose pass finds the
+    /// quantized products).
+    pub int8_scores: bool,
 }
 
 impl Default for PlanOptions {
@@ -65,6 +69,7 @@ impl Default for PlanOptions {
             fused_prior: crate::runtime::RuntimeConfig::default().fused_prior,
             fused_conv: crate::runtime::RuntimeConfig::default().fused_conv,
             fused_linear: crate::runtime::RuntimeConfig::default().fused_linear,
+            int8_scores: crate::runtime::RuntimeConfig::default().int8_scores,
         }
     }
 }
@@ -110,6 +115,9 @@ pub struct NetworkPlan {
     pub int8_linears: usize,
     /// Of those, the ones with 7-bit weights.
     pub int8_narrow_linears: usize,
+    /// Attention nodes with integer scores (an int8 network on a CPU with a SIMD integer
+    /// kernel for them: [`super::attention::int8_scores`]).
+    pub int8_attention: usize,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -316,6 +324,7 @@ impl Network {
         let (mut tent, mut standalone_norms) = (0, 0);
         let mut int8_linears = 0;
         let mut int8_narrow_linears = 0;
+        let mut int8_attention = 0;
         if options.fused_attention
             || options.fused_prior
             || options.fused_conv
@@ -372,6 +381,10 @@ impl Network {
                 .map_err(tract_err(name, "standalone layer norm pass"))?;
             int8_linears = super::linear::int8_linears(&typed);
             int8_narrow_linears = super::linear::int8_narrow_linears(&typed);
+            // The network is quantized: its attention takes integer scores too.
+            if int8_linears > 0 && options.int8_scores {
+                int8_attention = super::attention::int8_scores(&mut typed);
+            }
             crate::kernels::linear::prepare().map_err(|e| Error::Model {
                 path: name.into(),
                 reason: e.to_string(),
@@ -401,6 +414,7 @@ impl Network {
             fused_layer_norm: linear.1,
             int8_linears,
             int8_narrow_linears,
+            int8_attention,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

@@ -11,6 +11,7 @@ use tract_onnx::tract_core::ops::math::Add;
 use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
 use super::attention::{NexoAttention, Role, MAX_BATCH_AXES};
+use crate::kernels::attention::Scores;
 
 /// For each node of `model`, whether it is computed from `sources` and constants alone,
 /// and from at least one of them (the sources themselves included).
@@ -396,6 +397,7 @@ fn match_attention(model: &TypedModel, sm_id: usize) -> TractResult<Option<Found
         v: v_roles,
         bias: bias.map(|_| s_roles),
         out: o_roles,
+        scores: Scores::F32,
     };
     let (q, k) = (qk_node.inputs[q_slot], qk_node.inputs[k_slot]);
     let mut facts = tvec![

@@ -55,6 +55,12 @@ pub struct RuntimeConfig {
     /// pack → matmul and separate element-wise passes (see `docs/performance.md`; bitwise
     /// equal to tract's graph). Overridable with `NEXO_FUSED_LINEAR=0|1`.
     pub fused_linear: bool,
+    /// In an int8 network (whose products run as `NexoLinear`), form the attention's scores
+    /// `Q·Kᵀ` as integer sums (8-bit queries, 7-bit smoothed keys; the softmax and `P·V`
+    /// stay f32) where the CPU has a SIMD integer kernel for them (see
+    /// `docs/performance.md`). No effect on an f32 network. Overridable with
+    /// `NEXO_INT8_SCORES=0|1`.
+    pub int8_scores: bool,
     /// A camera whose image content repeats for this many consecutive frames is reported
     /// frozen (`FrameStats::camera_status`); 0 turns the check off. The check hashes a
     /// fixed sample of 4,096 pixels per image (a frozen camera repeats every byte; a live
@@ -97,6 +103,9 @@ pub(crate) const FUSED_CONV_DEFAULT: bool = true;
 /// The built-in default of [`RuntimeConfig::fused_linear`].
 pub(crate) const FUSED_LINEAR_DEFAULT: bool = true;
 
+/// The built-in default of [`RuntimeConfig::int8_scores`].
+pub(crate) const INT8_SCORES_DEFAULT: bool = false;
+
 /// A boolean default that an environment variable can override (so that one binary can
 /// be measured both ways).
 fn env_switch(name: &str, default: bool) -> bool {
@@ -132,6 +141,7 @@ impl Default for RuntimeConfig {
             fused_prior: env_switch("NEXO_FUSED_PRIOR", FUSED_PRIOR_DEFAULT),
             fused_conv: env_switch("NEXO_FUSED_CONV", FUSED_CONV_DEFAULT),
             fused_linear: env_switch("NEXO_FUSED_LINEAR", FUSED_LINEAR_DEFAULT),
+            int8_scores: env_switch("NEXO_INT8_SCORES", INT8_SCORES_DEFAULT),
             frozen_after: 10,
             mask_frozen: false,
             temporal: true,

@@ -80,6 +80,12 @@ pub struct RuntimeInfo {
     /// Of `int8_linears`, those whose weights fit 7 bits: on AVX2 they take the activations
     /// as u8 (`vpmaddubsw` without the sign trick).
     pub int8_narrow_linears: usize,
+    /// Attention nodes of an int8 model whose scores `Q·Kᵀ` are integer sums (8-bit queries,
+    /// 7-bit smoothed keys; the softmax and `P·V` stay f32), and the kernel they run
+    /// (`avx512-vnni`, `avx2`; `none`: f32 scores, on an f32 model, on a CPU without a SIMD
+    /// integer kernel for them, or with `NEXO_INT8_SCORES=0`).
+    pub int8_attention_nodes: usize,
+    pub int8_scores_kernel: &'static str,
     /// The SIMD build nexo's kernels run (chosen at run time for this CPU).
     pub kernel_path: cpu::KernelPath,
     /// Cores the frame's threads are pinned to (entry t: thread t; empty: none).
@@ -263,6 +269,7 @@ impl Runtime {
                 fused_prior: config.fused_prior,
                 fused_conv: config.fused_conv,
                 fused_linear: config.fused_linear,
+                int8_scores: config.int8_scores,
             },
             generation: AtomicU64::new(0),
             ring: contract.ring_order,
@@ -317,6 +324,8 @@ impl Runtime {
             int8_linears: 0,
             int8_kernel: "none",
             int8_narrow_linears: 0,
+            int8_attention_nodes: 0,
+            int8_scores_kernel: "none",
             fused_layer_norm_nodes: 0,
             kernel_path: cpu::KernelPath::detect(),
             pin: config.pin.clone(),
@@ -406,6 +415,10 @@ impl Runtime {
             rt.info.int8_narrow_linears = p.int8_narrow_linears;
             if p.int8_linears > 0 {
                 rt.info.int8_kernel = crate::kernels::linear_int8::Int8Path::detect().name();
+            }
+            rt.info.int8_attention_nodes = p.int8_attention;
+            if p.int8_attention > 0 {
+                rt.info.int8_scores_kernel = crate::kernels::attention::int8_scores_kernel();
             }
         }
         rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;

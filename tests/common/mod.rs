@@ -115,8 +115,10 @@ pub fn run_two_cameras(
     fused_linear: bool,
     threads: usize,
 ) -> (nexo::model::NetworkPlan, Vec<u32>, Vec<u32>) {
+    // The attention's f32 scores: what tract's graph computes.
     let options = nexo::model::PlanOptions {
         fused_linear,
+        int8_scores: false,
         ..Default::default()
     };
     run_planned(net, 2, &options, inputs, threads)

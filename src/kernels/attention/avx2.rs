@@ -203,6 +203,70 @@ unsafe fn pv(
     }
 }
 
+/// S[ROWS × 16·panels] from the integer buffers (see the `int8` module): per group of four
+/// k, `vpmaddubsw` ((q + 128) × k pairs: at most 255·63·2, exact in i16) then `vpmaddwd`
+/// against ones into i32; `− 128·Σk`, then `(f32(acc) · sq) · sk`; one panel (two
+/// registers per row) at a time, stored with row stride BLOCK_K.
+///
+/// # Safety
+/// AVX2 present; `qq` holds ROWS·4·groups bytes, `kq` panels·groups·64, `ks` and `kc`
+/// 16·panels values, `s` ROWS·BLOCK_K floats with 16·panels ≤ BLOCK_K.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn qk_i8(
+    qq: *const u8,
+    qs: &[f32; ROWS],
+    kq: *const i8,
+    ks: *const f32,
+    kc: *const i32,
+    groups: usize,
+    panels: usize,
+    s: *mut f32,
+) {
+    let gb = groups * int8::GROUP;
+    let ones = _mm256_set1_epi16(1);
+    for p in 0..panels {
+        // SAFETY: panel p exists; rows and columns stay inside qq, s, ks and kc as described
+        // in the contract.
+        unsafe {
+            let bp = kq.add(p * gb * PANEL);
+            let mut acc = [[_mm256_setzero_si256(); 2]; ROWS];
+            for g in 0..groups {
+                let b0 = _mm256_loadu_si256(bp.add(g * 64) as *const _);
+                let b1 = _mm256_loadu_si256(bp.add(g * 64 + 32) as *const _);
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let x = _mm256_set1_epi32(std::ptr::read_unaligned(
+                        qq.add(r * gb + g * int8::GROUP) as *const i32,
+                    ));
+                    let p0 = _mm256_madd_epi16(_mm256_maddubs_epi16(x, b0), ones);
+                    let p1 = _mm256_madd_epi16(_mm256_maddubs_epi16(x, b1), ones);
+                    a[0] = _mm256_add_epi32(a[0], p0);
+                    a[1] = _mm256_add_epi32(a[1], p1);
+                }
+            }
+            let c = p * PANEL;
+            let corr0 = _mm256_loadu_si256(kc.add(c) as *const _);
+            let corr1 = _mm256_loadu_si256(kc.add(c + 8) as *const _);
+            let sc0 = _mm256_loadu_ps(ks.add(c));
+            let sc1 = _mm256_loadu_ps(ks.add(c + 8));
+            for (r, a) in acc.iter().enumerate() {
+                let q = _mm256_set1_ps(qs[r]);
+                let y0 = _mm256_cvtepi32_ps(_mm256_sub_epi32(a[0], corr0));
+                let y1 = _mm256_cvtepi32_ps(_mm256_sub_epi32(a[1], corr1));
+                _mm256_storeu_ps(
+                    s.add(r * BLOCK_K + c),
+                    _mm256_mul_ps(_mm256_mul_ps(y0, q), sc0),
+                );
+                _mm256_storeu_ps(
+                    s.add(r * BLOCK_K + c + 8),
+                    _mm256_mul_ps(_mm256_mul_ps(y1, q), sc1),
+                );
+            }
+        }
+    }
+}
+
 /// The blocked loop over query rows and key blocks.
 ///
 /// # Safety
@@ -216,5 +280,20 @@ pub(super) unsafe fn run(
     s: &mut AttentionScratch,
     lk: usize,
 ) {
-    blocked_loop!(q, bias, out, s, lk)
+    blocked_loop!(q, bias, out, s, lk, false)
+}
+
+/// The blocked loop with integer scores.
+///
+/// # Safety
+/// As [`run`], with the scratch holding the integer buffers, K packed into them.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn run_i8(
+    q: &Mat<'_>,
+    bias: Option<&Mat<'_>>,
+    out: &mut MatMut<'_>,
+    s: &mut AttentionScratch,
+    lk: usize,
+) {
+    blocked_loop!(q, bias, out, s, lk, true)
 }

@@ -89,6 +89,106 @@ unsafe fn qk(q: *const f32, kt: *const f32, d: usize, panels: usize, s: *mut f32
     }
 }
 
+/// Scores of one register tile from the integer buffers (see the `int8` module): ROWS rows
+/// × two panels from panel p (one when `TWO` is false). `Σ (q + 128)·k` by `vpdpbusd`,
+/// `− 128·Σk`, then `(f32(acc) · sq) · sk`, stored with row stride BLOCK_K.
+///
+/// # Safety
+/// AVX-512F and VNNI present; `qq` holds ROWS·4·groups bytes, panel p (and p + 1) exists
+/// in `kq` (groups·64 bytes each) with its scales and corrections in `ks` and `kc`, and
+/// `s` holds ROWS·BLOCK_K floats with (p + 1 + TWO)·16 ≤ BLOCK_K.
+#[inline]
+#[target_feature(enable = "avx512f,avx512vnni")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn qk_i8_tile<const TWO: bool>(
+    qq: *const u8,
+    qs: &[f32; ROWS],
+    kq: *const i8,
+    ks: *const f32,
+    kc: *const i32,
+    groups: usize,
+    p: usize,
+    s: *mut f32,
+) {
+    let gb = groups * int8::GROUP;
+    // SAFETY: every pointer stays inside the buffers of the contract.
+    unsafe {
+        let b0p = kq.add(p * gb * PANEL);
+        let b1p = if TWO { b0p.add(gb * PANEL) } else { b0p };
+        let mut acc = [[_mm512_setzero_si512(); 2]; ROWS];
+        for g in 0..groups {
+            let b0 = _mm512_loadu_si512(b0p.add(g * 64) as *const _);
+            let b1 = _mm512_loadu_si512(b1p.add(g * 64) as *const _);
+            for (r, a) in acc.iter_mut().enumerate() {
+                let x = _mm512_set1_epi32(std::ptr::read_unaligned(
+                    qq.add(r * gb + g * int8::GROUP) as *const i32,
+                ));
+                a[0] = _mm512_dpbusd_epi32(a[0], x, b0);
+                if TWO {
+                    a[1] = _mm512_dpbusd_epi32(a[1], x, b1);
+                }
+            }
+        }
+        let c = p * PANEL;
+        let corr0 = _mm512_loadu_si512(kc.add(c) as *const _);
+        let scale0 = _mm512_loadu_ps(ks.add(c));
+        let (corr1, scale1) = if TWO {
+            (
+                _mm512_loadu_si512(kc.add(c + PANEL) as *const _),
+                _mm512_loadu_ps(ks.add(c + PANEL)),
+            )
+        } else {
+            (corr0, scale0)
+        };
+        for (r, a) in acc.iter().enumerate() {
+            let q = _mm512_set1_ps(qs[r]);
+            let y = _mm512_cvtepi32_ps(_mm512_sub_epi32(a[0], corr0));
+            _mm512_storeu_ps(
+                s.add(r * BLOCK_K + c),
+                _mm512_mul_ps(_mm512_mul_ps(y, q), scale0),
+            );
+            if TWO {
+                let y = _mm512_cvtepi32_ps(_mm512_sub_epi32(a[1], corr1));
+                _mm512_storeu_ps(
+                    s.add(r * BLOCK_K + c + PANEL),
+                    _mm512_mul_ps(_mm512_mul_ps(y, q), scale1),
+                );
+            }
+        }
+    }
+}
+
+/// S[ROWS × 16·panels] from the integer buffers, two panels per register tile (a last odd
+/// panel alone).
+///
+/// # Safety
+/// AVX-512F and VNNI present; `qq` holds ROWS·4·groups bytes, `kq` panels·groups·64, `ks`
+/// and `kc` 16·panels values, `s` ROWS·BLOCK_K floats with 16·panels ≤ BLOCK_K.
+#[inline]
+#[target_feature(enable = "avx512f,avx512vnni")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn qk_i8(
+    qq: *const u8,
+    qs: &[f32; ROWS],
+    kq: *const i8,
+    ks: *const f32,
+    kc: *const i32,
+    groups: usize,
+    panels: usize,
+    s: *mut f32,
+) {
+    let mut p = 0;
+    while p + 2 <= panels {
+        // SAFETY: panels p and p + 1 exist (p + 2 ≤ panels); the rest as in the contract.
+        unsafe { qk_i8_tile::<true>(qq, qs, kq, ks, kc, groups, p, s) };
+        p += 2;
+    }
+    if p < panels {
+        // SAFETY: panel p exists (p < panels).
+        unsafe { qk_i8_tile::<false>(qq, qs, kq, ks, kc, groups, p, s) };
+    }
+}
+
 /// Online-softmax update for one score block (see `softmax_block_scalar`), 16 lanes.
 ///
 /// # Safety
@@ -217,5 +317,21 @@ pub(super) unsafe fn run(
     s: &mut AttentionScratch,
     lk: usize,
 ) {
-    blocked_loop!(q, bias, out, s, lk)
+    blocked_loop!(q, bias, out, s, lk, false)
+}
+
+/// The blocked loop with integer scores.
+///
+/// # Safety
+/// As [`run`], with AVX-512 VNNI present and the scratch holding the integer buffers, K
+/// packed into them.
+#[target_feature(enable = "avx512f,avx512vnni")]
+pub(super) unsafe fn run_i8(
+    q: &Mat<'_>,
+    bias: Option<&Mat<'_>>,
+    out: &mut MatMut<'_>,
+    s: &mut AttentionScratch,
+    lk: usize,
+) {
+    blocked_loop!(q, bias, out, s, lk, true)
 }

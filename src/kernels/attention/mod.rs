@@ -31,6 +31,27 @@ pub const BLOCK_K: usize = 128;
 /// Keys per packed Kᵀ panel (two AVX registers).
 pub const PANEL: usize = 16;
 
+/// How the scores `Q·Kᵀ` are formed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Scores {
+    /// f32 fused multiply-adds.
+    #[default]
+    F32,
+    /// Exact integer sums of 8-bit queries and 7-bit smoothed keys, rescaled to f32
+    /// ([`int8`]'s scheme); the softmax and `P·V` stay f32.
+    Int8,
+}
+
+impl Scores {
+    /// The name the runtime reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scores::F32 => "f32",
+            Scores::Int8 => "int8",
+        }
+    }
+}
+
 /// A read-only strided matrix view: element (r, c) is `data[offset + r·row_stride +
 /// c·col_stride]`.
 #[derive(Debug, Clone, Copy)]
@@ -108,6 +129,18 @@ impl<'a> Mat<'a> {
     #[inline(always)]
     fn at(&self, r: usize, c: usize) -> f32 {
         self.data[self.offset + r * self.row_stride + c * self.col_stride]
+    }
+
+    /// Copies row r into `dst` (`cols` long).
+    fn row_into(&self, r: usize, dst: &mut [f32]) {
+        if self.col_stride == 1 {
+            let o = self.offset + r * self.row_stride;
+            dst.copy_from_slice(&self.data[o..o + self.cols]);
+        } else {
+            for (c, x) in dst.iter_mut().enumerate() {
+                *x = self.at(r, c);
+            }
+        }
     }
 }
 
@@ -208,21 +241,40 @@ pub struct AttentionScratch {
     s: Vec<f32>,
     /// ROWS × dv unnormalized output accumulators.
     o: Vec<f32>,
+    /// The integer scores' buffers, when the scratch is for [`Scores::Int8`].
+    i8s: Option<int8::Int8Scratch>,
 }
 
 impl AttentionScratch {
     /// Scratch for problems with up to `max_lk` keys, query/key dim `d` and value dim `dv`.
     pub fn new(max_lk: usize, d: usize, dv: usize) -> AttentionScratch {
+        AttentionScratch::for_scores(max_lk, d, dv, Scores::F32)
+    }
+
+    /// Scratch as [`AttentionScratch::new`] for problems whose scores are formed as
+    /// `scores` says (only the buffers that takes are reserved).
+    pub fn for_scores(max_lk: usize, d: usize, dv: usize, scores: Scores) -> AttentionScratch {
         let lkp = round_up(max_lk.max(1), PANEL);
+        let int8 = scores == Scores::Int8;
         AttentionScratch {
             max_lk,
             d,
             dv,
-            kt: vec![0.0; lkp * d],
+            kt: vec![0.0; if int8 { 0 } else { lkp * d }],
             v: vec![0.0; lkp * dv],
             q: vec![0.0; ROWS * d],
             s: vec![0.0; ROWS * BLOCK_K],
             o: vec![0.0; ROWS * dv],
+            i8s: int8.then(|| int8::Int8Scratch::new(max_lk, d)),
+        }
+    }
+
+    /// How the problems this scratch is for form their scores.
+    pub fn scores(&self) -> Scores {
+        if self.i8s.is_some() {
+            Scores::Int8
+        } else {
+            Scores::F32
         }
     }
 
@@ -234,6 +286,7 @@ impl AttentionScratch {
     /// Bytes reserved.
     pub fn bytes(&self) -> usize {
         4 * (self.kt.len() + self.v.len() + self.q.len() + self.s.len() + self.o.len())
+            + self.i8s.as_ref().map_or(0, |i| i.bytes())
     }
 }
 
@@ -247,6 +300,48 @@ fn for_value_dim(path: KernelPath, dv: usize) -> KernelPath {
         KernelPath::Avx512 | KernelPath::Avx2 if dv.is_multiple_of(8) => KernelPath::Avx2,
         KernelPath::Neon if dv.is_multiple_of(4) => KernelPath::Neon,
         _ => KernelPath::Scalar,
+    }
+}
+
+/// The path a problem with integer scores takes when at most `path` is allowed: the
+/// AVX-512 loop with `vpdpbusd` where the CPU has VNNI, else the AVX2 loop (`vpmaddubsw`),
+/// else the portable one (correct everywhere, slower than the f32 SIMD paths: see
+/// [`int8_scores_fast`]).
+fn for_int8_scores(path: KernelPath, dv: usize) -> KernelPath {
+    match for_value_dim(path, dv) {
+        KernelPath::Avx512 if vnni() => KernelPath::Avx512,
+        KernelPath::Avx512 | KernelPath::Avx2 => KernelPath::Avx2,
+        _ => KernelPath::Scalar,
+    }
+}
+
+fn vnni() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether this CPU forms integer scores on a SIMD path (x86-64 with AVX2): elsewhere they
+/// would run the portable loop, slower than the f32 SIMD paths, and the runtime keeps f32
+/// scores.
+pub fn int8_scores_fast() -> bool {
+    matches!(
+        for_int8_scores(KernelPath::detect(), 16),
+        KernelPath::Avx512 | KernelPath::Avx2
+    )
+}
+
+/// The integer kernel that [`Scores::Int8`] takes on this CPU (as reported).
+pub fn int8_scores_kernel() -> &'static str {
+    match for_int8_scores(KernelPath::detect(), 16) {
+        KernelPath::Avx512 => "avx512-vnni",
+        KernelPath::Avx2 => "avx2",
+        _ => "portable",
     }
 }
 
@@ -264,10 +359,26 @@ pub fn attention(
     attention_on(KernelPath::detect(), q, k, v, bias, out, scratch)
 }
 
-/// [`attention`] on at most `path` (narrower when the value dim needs it). Refuses a path
-/// this CPU does not run.
+/// [`attention_on`] with f32 scores.
 pub fn attention_on(
     path: KernelPath,
+    q: Mat<'_>,
+    k: Mat<'_>,
+    v: Mat<'_>,
+    bias: Option<Mat<'_>>,
+    out: &mut MatMut<'_>,
+    scratch: &mut AttentionScratch,
+) -> Result<(), AttentionError> {
+    attention_with(path, Scores::F32, q, k, v, bias, out, scratch)
+}
+
+/// [`attention`] on at most `path` (narrower when the value dim needs it, or when the CPU
+/// has no integer kernel of that width), with the scores formed as `scores` says. Refuses
+/// a path this CPU does not run, and a scratch made for other scores.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_with(
+    path: KernelPath,
+    scores: Scores,
     q: Mat<'_>,
     k: Mat<'_>,
     v: Mat<'_>,
@@ -305,10 +416,33 @@ pub fn attention_on(
     if !scratch.fits(lk, d, dv) {
         return Err(AttentionError("scratch too small for this problem"));
     }
+    if scratch.scores() != scores {
+        return Err(AttentionError("scratch made for other scores"));
+    }
     if lq == 0 || dv == 0 {
         return Ok(());
     }
-    pack(&k, &v, scratch);
+    pack_v(&v, scratch);
+    if let Some(i8s) = scratch.i8s.as_mut() {
+        int8::pack_k(&k, i8s);
+        match for_int8_scores(path, dv) {
+            #[cfg(target_arch = "x86_64")]
+            KernelPath::Avx512 => {
+                // SAFETY: the CPU supports AVX-512F (`path.supported()`) and VNNI
+                // (`for_int8_scores`), dv is a multiple of 16; views in bounds, scratch fits
+                // and holds the integer buffers, K and V packed (all checked above).
+                unsafe { avx512::run_i8(&q, bias.as_ref(), out, scratch, lk) }
+            }
+            #[cfg(target_arch = "x86_64")]
+            KernelPath::Avx2 => {
+                // SAFETY: the CPU supports AVX2 and FMA, dv is a multiple of 8; as above.
+                unsafe { avx2::run_i8(&q, bias.as_ref(), out, scratch, lk) }
+            }
+            _ => scalar_run(&q, bias.as_ref(), out, scratch, lk),
+        }
+        return Ok(());
+    }
+    pack_k(&k, scratch);
     match for_value_dim(path, dv) {
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 => {
@@ -334,9 +468,9 @@ pub fn attention_on(
     Ok(())
 }
 
-/// Packs K into Kᵀ panels (zero-padded to a whole panel) and V densely.
-fn pack(k: &Mat<'_>, v: &Mat<'_>, s: &mut AttentionScratch) {
-    let (lk, d, dv) = (k.rows, k.cols, v.cols);
+/// Packs K into Kᵀ panels (zero-padded to a whole panel).
+fn pack_k(k: &Mat<'_>, s: &mut AttentionScratch) {
+    let (lk, d) = (k.rows, k.cols);
     let panels = lk.div_ceil(PANEL);
     for p in 0..panels {
         let panel = &mut s.kt[p * d * PANEL..(p + 1) * d * PANEL];
@@ -353,6 +487,11 @@ fn pack(k: &Mat<'_>, v: &Mat<'_>, s: &mut AttentionScratch) {
             }
         }
     }
+}
+
+/// Packs V densely.
+fn pack_v(v: &Mat<'_>, s: &mut AttentionScratch) {
+    let (lk, dv) = (v.rows, v.cols);
     for j in 0..lk {
         let row = &mut s.v[j * dv..(j + 1) * dv];
         if v.col_stride == 1 {
@@ -454,17 +593,24 @@ fn scalar_run(
         q: qb,
         s: sc,
         o,
+        i8s,
         ..
     } = s;
     for r0 in (0..lq).step_by(ROWS) {
         let rows = ROWS.min(lq - r0);
         gather_q(q, r0, qb);
+        if let Some(i8s) = i8s.as_mut() {
+            int8::quantize_q(qb, d, i8s);
+        }
         let mut m = [f32::NEG_INFINITY; ROWS];
         let mut l = [0f32; ROWS];
         o.fill(0.0);
         for c0 in (0..lk).step_by(BLOCK_K) {
             let cols = BLOCK_K.min(lk - c0);
-            for r in 0..ROWS {
+            if let Some(i8s) = i8s.as_ref() {
+                int8::qk_scalar(i8s, c0, cols, sc);
+            }
+            for r in 0..ROWS * i8s.is_none() as usize {
                 for j in 0..cols {
                     let key = c0 + j;
                     let panel = &kt[(key / PANEL) * d * PANEL..];
@@ -499,6 +645,48 @@ fn scalar_run(
     }
 }
 
+/// One key block's scores in [`blocked_loop`]: `qk` on f32 (`false`), `qk_i8` on the
+/// integer buffers (`true`; only the modules with an integer kernel expand it).
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+macro_rules! score_block {
+    (false, $i8s:ident, $qb:ident, $kt:ident, $d:ident, $c0:ident, $panels:ident, $sc:ident) => {
+        // SAFETY: qb is ROWS·d, kt holds ceil(lk/PANEL) panels of d·PANEL (so the panels
+        // of this block exist: c0 is a multiple of PANEL), sc is ROWS·BLOCK_K and
+        // 16·panels ≤ BLOCK_K.
+        unsafe {
+            qk(
+                $qb.as_ptr(),
+                $kt.as_ptr().add($c0 * $d),
+                $d,
+                $panels,
+                $sc.as_mut_ptr(),
+            )
+        }
+    };
+    (true, $i8s:ident, $qb:ident, $kt:ident, $d:ident, $c0:ident, $panels:ident, $sc:ident) => {
+        // (The f32 panels are empty in an integer scratch.)
+        let _ = &$kt;
+        if let Some(i8s) = $i8s.as_ref() {
+            // SAFETY: the integer scratch holds ceil(lk/PANEL) panels of d4·PANEL bytes and
+            // per-key scales and corrections for them (so those of this block exist: c0 is
+            // a multiple of PANEL); qq is ROWS·d4; sc is ROWS·BLOCK_K and 16·panels ≤
+            // BLOCK_K; the CPU has the integer kernel's features (the `run_i8` contract).
+            unsafe {
+                qk_i8(
+                    i8s.qq.as_ptr(),
+                    &i8s.qs,
+                    i8s.kq.as_ptr().add($c0 * i8s.d4),
+                    i8s.ks.as_ptr().add($c0),
+                    i8s.kc.as_ptr().add($c0),
+                    i8s.d4 / int8::GROUP,
+                    $panels,
+                    $sc.as_mut_ptr(),
+                )
+            }
+        }
+    };
+}
+
 /// The blocked loop over query rows and key blocks, written once for the SIMD builds: it
 /// calls the `qk`, `softmax_block` and `pv` of the module it expands in, inside that
 /// module's `run` (so with its target features).
@@ -509,7 +697,7 @@ fn scalar_run(
 /// checks).
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! blocked_loop {
-    ($q:ident, $bias:ident, $out:ident, $s:ident, $lk:ident) => {{
+    ($q:ident, $bias:ident, $out:ident, $s:ident, $lk:ident, $int8:tt) => {{
         let (lq, d, dv) = ($q.rows, $q.cols, $out.cols);
         let AttentionScratch {
             kt,
@@ -517,29 +705,22 @@ macro_rules! blocked_loop {
             q: qb,
             s: sc,
             o,
+            i8s,
             ..
         } = $s;
         for r0 in (0..lq).step_by(ROWS) {
             let rows = ROWS.min(lq - r0);
             gather_q($q, r0, qb);
+            if let (true, Some(i8s)) = ($int8, i8s.as_mut()) {
+                int8::quantize_q(qb, d, i8s);
+            }
             let mut m = [f32::NEG_INFINITY; ROWS];
             let mut l = [0f32; ROWS];
             o.fill(0.0);
             for c0 in (0..$lk).step_by(BLOCK_K) {
                 let cols = BLOCK_K.min($lk - c0);
                 let panels = cols.div_ceil(PANEL);
-                // SAFETY: qb is ROWS·d, kt holds ceil(lk/PANEL) panels of d·PANEL (so the
-                // panels of this block exist: c0 is a multiple of PANEL), sc is
-                // ROWS·BLOCK_K and 16·panels ≤ BLOCK_K.
-                unsafe {
-                    qk(
-                        qb.as_ptr(),
-                        kt.as_ptr().add(c0 * d),
-                        d,
-                        panels,
-                        sc.as_mut_ptr(),
-                    )
-                };
+                score_block!($int8, i8s, qb, kt, d, c0, panels, sc);
                 if let Some(b) = $bias {
                     add_bias(b, r0, c0, rows, cols, sc);
                 }
@@ -562,6 +743,8 @@ macro_rules! blocked_loop {
         }
     }};
 }
+
+pub(crate) mod int8;
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2;
