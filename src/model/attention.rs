@@ -135,11 +135,16 @@ impl NexoAttention {
         Ok(())
     }
 
-    /// Tasks of a run: every (batch, head) problem in chunks of query rows, enough of them
-    /// to share among a few threads. A function of the shapes only: the rows of a chunk
-    /// start at a multiple of the kernel's row block, so every row is computed as on one
-    /// thread.
-    pub fn query_chunk(&self) -> usize {
+    /// Tasks of a run on `threads` threads: every (batch, head) problem in chunks of query
+    /// rows, enough of them to share among a few threads, or whole problems on one thread
+    /// (each task packs its problem's keys and values again: the two global-attention
+    /// nodes, two problems each, would pack them six times). The rows of a chunk start at a
+    /// multiple of the kernel's row block and every row is computed on its own, so the
+    /// output is the same bits however the rows are chunked.
+    pub fn query_chunk(&self, threads: usize) -> usize {
+        if threads <= 1 {
+            return self.lq.div_ceil(ROWS).max(1) * ROWS;
+        }
         const TARGET_TASKS: usize = 12;
         let problems: usize = self.batch.iter().product::<usize>().max(1);
         let chunks = TARGET_TASKS.div_ceil(problems).max(1);
@@ -181,7 +186,7 @@ impl NexoAttention {
             let (out_ptr, out_len) = (SharedOut(out.as_mut_ptr()), out.len());
             let nb: usize = self.batch.iter().product();
             let (q, k, d, e) = (QUERY, KEY, DIM, VALUE_DIM);
-            let chunk = self.query_chunk();
+            let chunk = self.query_chunk(crate::kernels::workers::current_threads());
             let chunks = self.lq.div_ceil(chunk).max(1);
             let failed = std::sync::atomic::AtomicBool::new(false);
             let task = |t: usize, scratch: &mut AttentionScratch| {
