@@ -233,6 +233,8 @@ mod tests {
     }
 
     /// The scores of every key block of a problem on `path` (None: the portable loop).
+    // (Off x86-64 only the portable loop runs: the SIMD arguments go unused.)
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
     fn scores(path: Option<KernelPath>, q: &[f32], k: &Mat<'_>, d: usize) -> Vec<Vec<f32>> {
         let mut s = Int8Scratch::new(k.rows, d);
         pack_k(k, &mut s);
