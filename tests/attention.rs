@@ -311,7 +311,10 @@ fn int8_scores_equal_f32_scores_where_quantization_is_exact() {
     let v = rng.vec(lk * dv, 1.0);
     let shape = (lq, lk, d, dv);
     for path in paths() {
-        let f = run_path(path, &q, &k, &v, None, shape);
+        // (Where a path has no integer kernel, its integer scores take another loop: the
+        // f32 run takes that loop too.)
+        let same = nexo::kernels::attention::int8_scores_path(path, dv);
+        let f = run_path(same, &q, &k, &v, None, shape);
         let i8 = run_int8(path, &q, &k, &v, None, shape);
         let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&i8), bits(&f), "{path:?}");

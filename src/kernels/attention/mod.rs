@@ -303,11 +303,11 @@ fn for_value_dim(path: KernelPath, dv: usize) -> KernelPath {
     }
 }
 
-/// The path a problem with integer scores takes when at most `path` is allowed: the
-/// AVX-512 loop with `vpdpbusd` where the CPU has VNNI, else the AVX2 loop (`vpmaddubsw`),
-/// else the portable one (correct everywhere, slower than the f32 SIMD paths: see
-/// [`int8_scores_fast`]).
-fn for_int8_scores(path: KernelPath, dv: usize) -> KernelPath {
+/// The path a problem with value dim `dv` and integer scores takes when at most `path` is
+/// allowed: the AVX-512 loop with `vpdpbusd` where the CPU has VNNI, else the AVX2 loop
+/// (`vpmaddubsw`), else the portable one (correct everywhere, slower than the f32 SIMD
+/// paths: see [`int8_scores_fast`]).
+pub fn int8_scores_path(path: KernelPath, dv: usize) -> KernelPath {
     match for_value_dim(path, dv) {
         KernelPath::Avx512 if vnni() => KernelPath::Avx512,
         KernelPath::Avx512 | KernelPath::Avx2 => KernelPath::Avx2,
@@ -331,14 +331,14 @@ fn vnni() -> bool {
 /// scores.
 pub fn int8_scores_fast() -> bool {
     matches!(
-        for_int8_scores(KernelPath::detect(), 16),
+        int8_scores_path(KernelPath::detect(), 16),
         KernelPath::Avx512 | KernelPath::Avx2
     )
 }
 
 /// The integer kernel that [`Scores::Int8`] takes on this CPU (as reported).
 pub fn int8_scores_kernel() -> &'static str {
-    match for_int8_scores(KernelPath::detect(), 16) {
+    match int8_scores_path(KernelPath::detect(), 16) {
         KernelPath::Avx512 => "avx512-vnni",
         KernelPath::Avx2 => "avx2",
         _ => "portable",
@@ -425,11 +425,11 @@ pub fn attention_with(
     pack_v(&v, scratch);
     if let Some(i8s) = scratch.i8s.as_mut() {
         int8::pack_k(&k, i8s);
-        match for_int8_scores(path, dv) {
+        match int8_scores_path(path, dv) {
             #[cfg(target_arch = "x86_64")]
             KernelPath::Avx512 => {
                 // SAFETY: the CPU supports AVX-512F (`path.supported()`) and VNNI
-                // (`for_int8_scores`), dv is a multiple of 16; views in bounds, scratch fits
+                // (`int8_scores_path`), dv is a multiple of 16; views in bounds, scratch fits
                 // and holds the integer buffers, K and V packed (all checked above).
                 unsafe { avx512::run_i8(&q, bias.as_ref(), out, scratch, lk) }
             }
