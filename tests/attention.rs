@@ -9,8 +9,8 @@ use nexo::kernels::workers::{Workers, DEFAULT_SPIN};
 
 use common::EMBEDDED_F32;
 use nexo::kernels::attention::{
-    attention, attention_on, attention_with, AttentionScratch, KernelPath, Mat, MatMut, Scores,
-    BLOCK_K, PANEL, ROWS,
+    attention, attention_with, AttentionScratch, KernelPath, Mat, MatMut, Scores, BLOCK_K, PANEL,
+    ROWS,
 };
 use nexo::model::attention::reference_subgraph;
 use nexo::model::attention::NexoAttention;
@@ -144,12 +144,25 @@ fn run_path(
     k: &[f32],
     v: &[f32],
     b: Option<&[f32]>,
+    shape: (usize, usize, usize, usize),
+) -> Vec<f32> {
+    run_scored(path, Scores::F32, q, k, v, b, shape)
+}
+
+fn run_scored(
+    path: KernelPath,
+    scores: Scores,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    b: Option<&[f32]>,
     (lq, lk, d, dv): (usize, usize, usize, usize),
 ) -> Vec<f32> {
-    let mut scratch = AttentionScratch::new(lk, d, dv);
+    let mut scratch = AttentionScratch::for_scores(lk, d, dv, scores);
     let mut out = vec![f32::NAN; lq * dv];
-    attention_on(
+    attention_with(
         path,
+        scores,
         Mat::dense(q, lq, d),
         Mat::dense(k, lk, d),
         Mat::dense(v, lk, dv),
@@ -222,22 +235,9 @@ fn run_int8(
     k: &[f32],
     v: &[f32],
     b: Option<&[f32]>,
-    (lq, lk, d, dv): (usize, usize, usize, usize),
+    shape: (usize, usize, usize, usize),
 ) -> Vec<f32> {
-    let mut scratch = AttentionScratch::for_scores(lk, d, dv, Scores::Int8);
-    let mut out = vec![f32::NAN; lq * dv];
-    attention_with(
-        path,
-        Scores::Int8,
-        Mat::dense(q, lq, d),
-        Mat::dense(k, lk, d),
-        Mat::dense(v, lk, dv),
-        b.map(|b| Mat::dense(b, lq, lk)),
-        &mut MatMut::dense(&mut out, lq, dv),
-        &mut scratch,
-    )
-    .unwrap();
-    out
+    run_scored(path, Scores::Int8, q, k, v, b, shape)
 }
 
 /// Integer scores (8-bit queries, 7-bit smoothed keys) on every path against the f64
