@@ -229,17 +229,6 @@ fn simd_paths_agree_with_the_portable_path() {
     }
 }
 
-fn run_int8(
-    path: KernelPath,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    b: Option<&[f32]>,
-    shape: (usize, usize, usize, usize),
-) -> Vec<f32> {
-    run_scored(path, Scores::Int8, q, k, v, b, shape)
-}
-
 /// Integer scores (8-bit queries, 7-bit smoothed keys) on every path against the f64
 /// reference: within the quantization's error, on the model's shapes and odd ones, with a
 /// key offset that the smoothing takes off (without it the keys' range would double), and
@@ -260,9 +249,17 @@ fn int8_scores_match_an_f64_reference_to_their_quantization() {
         let b = bias.then(|| rng.vec(lq * lk, 3.0));
         let shape = (lq, lk, d, dv);
         let want = reference(&q, &k, &v, b.as_deref(), shape, Dots::Exact);
-        let portable = run_int8(KernelPath::Scalar, &q, &k, &v, b.as_deref(), shape);
+        let portable = run_scored(
+            KernelPath::Scalar,
+            Scores::Int8,
+            &q,
+            &k,
+            &v,
+            b.as_deref(),
+            shape,
+        );
         for path in paths() {
-            let got = run_int8(path, &q, &k, &v, b.as_deref(), shape);
+            let got = run_scored(path, Scores::Int8, &q, &k, &v, b.as_deref(), shape);
             let apart = rel_err(&got, &portable);
             assert!(
                 apart <= 1e-5,
@@ -315,7 +312,7 @@ fn int8_scores_equal_f32_scores_where_quantization_is_exact() {
         // f32 run takes that loop too.)
         let same = nexo::kernels::attention::int8_scores_path(path, dv);
         let f = run_path(same, &q, &k, &v, None, shape);
-        let i8 = run_int8(path, &q, &k, &v, None, shape);
+        let i8 = run_scored(path, Scores::Int8, &q, &k, &v, None, shape);
         let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&i8), bits(&f), "{path:?}");
     }
