@@ -16,6 +16,9 @@
 //!   Each sums in a fixed order, so a given machine gives the same bits on every run (not
 //!   necessarily the same bits as another path: AVX-512 and AVX2 differ by rounding in the
 //!   row sums only).
+//! * With [`Scores::Int8`] (the int8 network's option, off by default) the scores are exact
+//!   integer sums of 8-bit queries and 7-bit smoothed keys on the AVX-512 VNNI or AVX2 loop
+//!   ([`int8`]); the rest of the loop is the same.
 //! * Online softmax per row: running max `m` and sum `l`; for each key block
 //!   `m' = max(m, max_j s_j)`, `p_j = exp(s_j − m')`, `l = l·exp(m − m') + Σ p_j`,
 //!   `o = o·exp(m − m') + Σ p_j v_j`; at the end `O = o · (1/l)`. `exp` is a Cephes-style
@@ -493,15 +496,7 @@ fn pack_k(k: &Mat<'_>, s: &mut AttentionScratch) {
 fn pack_v(v: &Mat<'_>, s: &mut AttentionScratch) {
     let (lk, dv) = (v.rows, v.cols);
     for j in 0..lk {
-        let row = &mut s.v[j * dv..(j + 1) * dv];
-        if v.col_stride == 1 {
-            let o = v.offset + j * v.row_stride;
-            row.copy_from_slice(&v.data[o..o + dv]);
-        } else {
-            for (e, x) in row.iter_mut().enumerate() {
-                *x = v.at(j, e);
-            }
-        }
+        v.row_into(j, &mut s.v[j * dv..(j + 1) * dv]);
     }
 }
 
@@ -511,14 +506,7 @@ fn gather_q(q: &Mat<'_>, r0: usize, dst: &mut [f32]) {
     for r in 0..ROWS {
         let row = &mut dst[r * d..(r + 1) * d];
         if r0 + r < q.rows {
-            if q.col_stride == 1 {
-                let o = q.offset + (r0 + r) * q.row_stride;
-                row.copy_from_slice(&q.data[o..o + d]);
-            } else {
-                for (kk, x) in row.iter_mut().enumerate() {
-                    *x = q.at(r0 + r, kk);
-                }
-            }
+            q.row_into(r0 + r, row);
         } else {
             row.fill(0.0);
         }
