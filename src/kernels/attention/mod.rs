@@ -426,44 +426,46 @@ pub fn attention_with(
         return Ok(());
     }
     pack_v(&v, scratch);
+    let int8 = scores == Scores::Int8;
     if let Some(i8s) = scratch.i8s.as_mut() {
         int8::pack_k(&k, i8s);
-        match int8_scores_path(path, dv) {
-            #[cfg(target_arch = "x86_64")]
-            KernelPath::Avx512 => {
-                // SAFETY: the CPU supports AVX-512F (`path.supported()`) and VNNI
-                // (`int8_scores_path`), dv is a multiple of 16; views in bounds, scratch fits
-                // and holds the integer buffers, K and V packed (all checked above).
-                unsafe { avx512::run_i8(&q, bias.as_ref(), out, scratch, lk) }
-            }
-            #[cfg(target_arch = "x86_64")]
-            KernelPath::Avx2 => {
-                // SAFETY: the CPU supports AVX2 and FMA, dv is a multiple of 8; as above.
-                unsafe { avx2::run_i8(&q, bias.as_ref(), out, scratch, lk) }
-            }
-            _ => scalar_run(&q, bias.as_ref(), out, scratch, lk),
-        }
-        return Ok(());
+    } else {
+        pack_k(&k, scratch);
     }
-    pack_k(&k, scratch);
-    match for_value_dim(path, dv) {
+    let chosen = if int8 {
+        int8_scores_path(path, dv)
+    } else {
+        for_value_dim(path, dv)
+    };
+    // What every kernel below relies on: the CPU runs the path (`path.supported()` above;
+    // AVX-512 CPUs have AVX2 and FMA; integer scores take AVX-512 only with VNNI, see
+    // `int8_scores_path`), dv is a multiple of the path's width (`for_value_dim`), every view
+    // was checked in bounds, the scratch fits the problem and holds the buffers of its
+    // scores, and K and V are packed into them.
+    match chosen {
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx512 if int8 => {
+            // SAFETY: as said above the match (VNNI present).
+            unsafe { avx512::run_i8(&q, bias.as_ref(), out, scratch, lk) }
+        }
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 => {
-            // SAFETY: the CPU supports AVX-512F (`path.supported()` above) and dv is a
-            // multiple of 16; every view was checked in bounds and the scratch fits the
-            // problem, which is all the kernel relies on.
+            // SAFETY: as said above the match.
             unsafe { avx512::run(&q, bias.as_ref(), out, scratch, lk) }
         }
         #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx2 if int8 => {
+            // SAFETY: as said above the match.
+            unsafe { avx2::run_i8(&q, bias.as_ref(), out, scratch, lk) }
+        }
+        #[cfg(target_arch = "x86_64")]
         KernelPath::Avx2 => {
-            // SAFETY: the CPU supports AVX2 and FMA (`path.supported()` above; AVX-512 CPUs
-            // have both) and dv is a multiple of 8; views and scratch as above.
+            // SAFETY: as said above the match.
             unsafe { avx2::run(&q, bias.as_ref(), out, scratch, lk) }
         }
         #[cfg(target_arch = "aarch64")]
         KernelPath::Neon => {
-            // SAFETY: NEON is present (`path.supported()` above) and dv is a multiple of 4;
-            // views and scratch as above.
+            // SAFETY: as said above the match.
             unsafe { neon::run(&q, bias.as_ref(), out, scratch, lk) }
         }
         _ => scalar_run(&q, bias.as_ref(), out, scratch, lk),
