@@ -39,12 +39,12 @@ fn time<F: FnMut()>(mut f: F) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// The kernel alone on its AVX2 and AVX-512 paths, with f32 and with integer scores
-/// (`Scores::Int8`: the int8 network's), interleaved, on each kind's (batch, head) problems
-/// as dense matrices.
+/// The kernel alone on its AVX2 and AVX-512 paths, with f32 products, integer scores
+/// (`Scores::Int8`) and, where the CPU has AVX-512 BF16, bf16 products (`Scores::Bf16`),
+/// interleaved, on each kind's (batch, head) problems as dense matrices.
 fn kernel_paths(kinds: &[Kind], rounds: usize) {
     use nexo::kernels::attention::{
-        attention_with, AttentionScratch, KernelPath, Mat, MatMut, Scores,
+        attention_with, bf16_fast, AttentionScratch, KernelPath, Mat, MatMut, Scores,
     };
     if !KernelPath::Avx2.supported() {
         println!("kernel paths: this CPU has no AVX2; skipped");
@@ -58,6 +58,9 @@ fn kernel_paths(kinds: &[Kind], rounds: usize) {
     if KernelPath::Avx512.supported() {
         ways.push(("AVX-512", KernelPath::Avx512, Scores::F32));
         ways.push(("AVX-512 int8", KernelPath::Avx512, Scores::Int8));
+    }
+    if bf16_fast() {
+        ways.push(("AVX-512 bf16", KernelPath::Avx512, Scores::Bf16));
     }
     let mut sums = vec![0f64; ways.len()];
     for kind in kinds {
@@ -73,9 +76,10 @@ fn kernel_paths(kinds: &[Kind], rounds: usize) {
         let mut scratch = [
             AttentionScratch::new(lk, d, d),
             AttentionScratch::for_scores(lk, d, d, Scores::Int8),
+            AttentionScratch::for_scores(lk, d, d, Scores::Bf16),
         ];
         let mut run = |path: KernelPath, scores: Scores| {
-            let scratch = &mut scratch[(scores == Scores::Int8) as usize];
+            let scratch = &mut scratch[scores as usize];
             time(|| {
                 for _ in 0..problems {
                     attention_with(
@@ -269,6 +273,7 @@ fn main() {
                     fused_conv: false,
                     fused_linear: false,
                     int8_scores: false,
+                    bf16_attention: Some(false),
                 },
             )
             .unwrap()

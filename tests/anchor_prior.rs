@@ -149,6 +149,7 @@ fn whole_network_with_the_fused_prior_matches_tract() {
             fused_conv: false,
             fused_linear: false,
             int8_scores: false,
+            bf16_attention: Some(false),
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

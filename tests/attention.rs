@@ -318,18 +318,94 @@ fn int8_scores_equal_f32_scores_where_quantization_is_exact() {
     }
 }
 
-/// A scratch made for f32 scores is refused for integer ones and the other way round,
-/// before anything is written.
+/// bf16 products (Q, K, V and P rounded to bf16, pairs summed in f32) on every path against
+/// the f64 reference: within bf16's rounding, on the model's shapes and odd ones (an odd
+/// head dim and key count, a 16-wide value dim); the AVX-512 BF16 loop within rounding of
+/// the portable loop (the same products to the bit, the row sums in another order), with
+/// contiguous rows (packed by the AVX-512 conversions) and with transposed K and V (packed
+/// by the portable code).
 #[test]
-fn int8_scores_refuse_a_scratch_for_other_scores() {
+fn bf16_products_match_an_f64_reference_and_the_portable_loop() {
+    let mut rng = Rng(0xbf16);
+    for (lq, lk, d, dv, bias) in [
+        (180, 180, 32, 32, false),
+        (180, 256, 32, 32, true),
+        (1080, 1080, 32, 32, false),
+        (37, 149, 24, 48, true),
+        (7, 17, 13, 16, false),
+    ] {
+        let q = rng.vec(lq * d, 1.5);
+        let k = rng.vec(lk * d, 1.5);
+        let v = rng.vec(lk * dv, 1.0);
+        let b = bias.then(|| rng.vec(lq * lk, 3.0));
+        let shape = (lq, lk, d, dv);
+        let want = reference(&q, &k, &v, b.as_deref(), shape, Dots::Exact);
+        let portable = run_scored(
+            KernelPath::Scalar,
+            Scores::Bf16,
+            &q,
+            &k,
+            &v,
+            b.as_deref(),
+            shape,
+        );
+        let e = rel_err(&portable, &want);
+        eprintln!("Lq {lq} Lk {lk} d {d} dv {dv}: bf16 products {e:e}");
+        // The worst element against the output's scale, on random problems with sharp
+        // softmaxes (scores of ±10): bf16 keeps 8 significand bits. A product summed in the
+        // wrong order or a pair out of place is off by far more.
+        assert!(e <= 0.03, "Lq {lq} Lk {lk} dv {dv}: {e:e}");
+        for path in paths() {
+            let got = run_scored(path, Scores::Bf16, &q, &k, &v, b.as_deref(), shape);
+            let apart = rel_err(&got, &portable);
+            assert!(apart <= 1e-5, "{path:?} Lq {lq} Lk {lk} dv {dv}: {apart:e}");
+        }
+        // K and V transposed ([d, Lk] and [dv, Lk] in memory): the portable packing.
+        let kt: Vec<f32> = (0..d * lk).map(|i| k[(i % lk) * d + i / lk]).collect();
+        let vt: Vec<f32> = (0..dv * lk).map(|i| v[(i % lk) * dv + i / lk]).collect();
+        fn col(data: &[f32], rows: usize, cols: usize) -> Mat<'_> {
+            Mat {
+                data,
+                offset: 0,
+                rows,
+                cols,
+                row_stride: 1,
+                col_stride: rows,
+            }
+        }
+        for path in paths() {
+            let mut scratch = AttentionScratch::for_scores(lk, d, dv, Scores::Bf16);
+            let mut out = vec![f32::NAN; lq * dv];
+            attention_with(
+                path,
+                Scores::Bf16,
+                Mat::dense(&q, lq, d),
+                col(&kt, lk, d),
+                col(&vt, lk, dv),
+                b.as_deref().map(|b| Mat::dense(b, lq, lk)),
+                &mut MatMut::dense(&mut out, lq, dv),
+                &mut scratch,
+            )
+            .unwrap();
+            let apart = rel_err(&out, &portable);
+            assert!(apart <= 1e-5, "{path:?} transposed K, V: {apart:e}");
+        }
+    }
+}
+
+/// A scratch made for one way of forming the products is refused for another, before
+/// anything is written.
+#[test]
+fn attention_refuses_a_scratch_for_other_scores() {
     let (lq, lk, d) = (6, 16, 32);
     let x = vec![0.5f32; lk * d];
+    let other = |s| AttentionScratch::for_scores(lk, d, d, s);
     for (scores, scratch) in [
         (Scores::Int8, AttentionScratch::new(lk, d, d)),
-        (
-            Scores::F32,
-            AttentionScratch::for_scores(lk, d, d, Scores::Int8),
-        ),
+        (Scores::F32, other(Scores::Int8)),
+        (Scores::Bf16, other(Scores::F32)),
+        (Scores::Int8, other(Scores::Bf16)),
+        (Scores::F32, other(Scores::Bf16)),
     ] {
         let mut scratch = scratch;
         let mut out = vec![7f32; lq * d];
@@ -472,7 +548,7 @@ fn kernel_allocates_nothing_and_is_deterministic() {
     let k = rng.vec(lk * d, 1.0);
     let v = rng.vec(lk * dv, 1.0);
     let b = rng.vec(lq * lk, 1.0);
-    for scores in [Scores::F32, Scores::Int8] {
+    for scores in [Scores::F32, Scores::Int8, Scores::Bf16] {
         let mut scratch = AttentionScratch::for_scores(lk, d, dv, scores);
         let mut first = vec![0f32; lq * dv];
         let mut out = vec![0f32; lq * dv];
@@ -761,6 +837,7 @@ fn attention_off_and_on(
             fused_conv: false,
             fused_linear: false,
             int8_scores: false,
+            bf16_attention: Some(false),
         };
         let (plan, d, c) = common::run_planned(net, v, &options, inputs, 1);
         let f = |b: Vec<u32>| b.into_iter().map(f32::from_bits).collect::<Vec<f32>>();

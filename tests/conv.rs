@@ -181,6 +181,7 @@ fn whole_network_with_the_fused_convolutions_is_tracts_up_to_stem1s_rounding() {
             fused_conv,
             fused_linear: false,
             int8_scores: false,
+            bf16_attention: Some(false),
         };
         let mut plan = net.plan_with(2, None, &options).unwrap();
         let out = plan.state.run(inputs.clone()).unwrap();

@@ -372,6 +372,7 @@ fn one_camera_network_takes_every_product_bitwise() {
             let options = nexo::model::PlanOptions {
                 fused_linear,
                 int8_scores: false,
+                bf16_attention: Some(false),
                 ..Default::default()
             };
             let (plan, d, c) = common::run_planned(&net, 1, &options, &inputs, 1);

@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::EMBEDDED_INT8;
+use common::{EMBEDDED_F32, EMBEDDED_INT8};
 use nexo::kernels::linear_int8::{self, paths, quantize, Int8Path, QuantWeights};
 use nexo::model::Network;
 use tract_onnx::prelude::*;
@@ -370,6 +370,7 @@ fn int8_attention_scores_are_thread_count_independent_and_close_to_f32_scores() 
     let run = |int8_scores: bool, threads: usize| {
         let options = nexo::model::PlanOptions {
             int8_scores,
+            bf16_attention: Some(false),
             ..Default::default()
         };
         let (plan, d, c) = common::run_planned(&net, 2, &options, &inputs, threads);
@@ -397,4 +398,75 @@ fn int8_attention_scores_are_thread_count_independent_and_close_to_f32_scores() 
     eprintln!("largest relative depth change from integer scores: {rel:e}");
     assert!(d0 != d1, "integer scores changed nothing: not taken?");
     assert!(rel < 0.05, "depth moved by {rel} relative");
+}
+
+/// bf16 attention products (`PlanOptions::bf16_attention`; by default on for an int8
+/// network): every attention node takes them where the CPU has AVX-512 BF16 (and none
+/// elsewhere), in place of integer scores; the output is the same bits at one and two
+/// threads, and the depth stays within bf16's reach of the same network with f32 products.
+/// An f32 network keeps f32 products unless asked.
+#[test]
+fn bf16_attention_is_the_int8_default_thread_count_independent_and_close_to_f32() {
+    if EMBEDDED_INT8.is_empty() {
+        eprintln!("no embedded int8 model in this build");
+        return;
+    }
+    let net = Network::decode("nexo-small-int8.onnx", &EMBEDDED_INT8).unwrap();
+    let inputs = common::network_inputs(&net);
+    let run = |bf16_attention: Option<bool>, threads: usize| {
+        let options = nexo::model::PlanOptions {
+            int8_scores: true,
+            bf16_attention,
+            ..Default::default()
+        };
+        let (plan, d, c) = common::run_planned(&net, 2, &options, &inputs, threads);
+        (
+            plan.fused_attention,
+            plan.bf16_attention,
+            plan.int8_attention,
+            d,
+            c,
+        )
+    };
+    let (_, off, int8, d0, _) = run(Some(false), 1);
+    let (fused, taken, int8_beside, d1, c1) = run(None, 1);
+    assert_eq!(off, 0);
+    if !nexo::kernels::attention::bf16_fast() {
+        assert_eq!(taken, 0, "no AVX-512 BF16 here: f32 products stay");
+        assert_eq!(int8_beside, int8, "integer scores stay as they were");
+        return;
+    }
+    let (_, _, _, d2, c2) = run(None, 2);
+    assert!(fused > 0);
+    assert_eq!(taken, fused, "attention nodes with bf16 products");
+    assert_eq!(
+        int8_beside, 0,
+        "bf16 products take the place of integer scores"
+    );
+    assert!(d1 == d2 && c1 == c2, "two threads changed the output");
+    let depth = |b: &[u32]| b.iter().map(|x| f32::from_bits(*x)).collect::<Vec<f32>>();
+    let (a, b) = (depth(&d0), depth(&d1));
+    let rel = a
+        .iter()
+        .zip(&b)
+        .filter(|(x, _)| x.is_finite() && **x > 0.0)
+        .map(|(x, y)| ((x - y) / x).abs())
+        .fold(0f32, f32::max);
+    eprintln!("largest relative depth change from bf16 products: {rel:e}");
+    assert!(d0 != d1, "bf16 products changed nothing: not taken?");
+    assert!(rel < 0.05, "depth moved by {rel} relative");
+    // The f32 network: f32 products by default, bf16 when asked.
+    let f32_net = Network::decode("nexo-small.onnx", &EMBEDDED_F32).unwrap();
+    let f32_inputs = common::network_inputs(&f32_net);
+    for (asked, want) in [(None, 0), (Some(true), fused)] {
+        let options = nexo::model::PlanOptions {
+            bf16_attention: asked,
+            ..Default::default()
+        };
+        let (plan, _, _) = common::run_planned(&f32_net, 2, &options, &f32_inputs, 1);
+        assert_eq!(
+            plan.bf16_attention, want,
+            "f32 network, bf16_attention {asked:?}"
+        );
+    }
 }

@@ -73,6 +73,16 @@ pub struct BenchArgs {
     /// f32's, side by side).
     #[arg(long, conflicts_with = "vs_threads")]
     vs_model: Option<String>,
+    /// The attention's products: `f32`, or `bf16` (where the CPU has AVX-512 BF16; see
+    /// `RuntimeConfig::bf16_attention`). Default: `NEXO_BF16_ATTENTION`, else bf16 for an
+    /// int8 network and f32 for an f32 one.
+    #[arg(long, value_parser = ["f32", "bf16"])]
+    attention: Option<String>,
+    /// Also run a second runtime whose attention takes these products (`f32` or `bf16`): the
+    /// same model, or `--vs-model`'s, interleaved as `--vs-model` is; `vs_model_ratio_*` is
+    /// the first's p50 over the second's.
+    #[arg(long, value_parser = ["f32", "bf16"], conflicts_with = "vs_threads")]
+    vs_attention: Option<String>,
     /// A streaming network runs every frame as a reset frame (the same network without its
     /// past). Frames otherwise come 100 ms apart with an ego pose moving 1 m per frame, so
     /// that a streaming network uses its past on every frame.
@@ -236,6 +246,13 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         pin: a.pin.clone(),
         ..Default::default()
     };
+    let config = RuntimeConfig {
+        bf16_attention: a
+            .attention
+            .as_deref()
+            .map_or(config.bf16_attention, |p| Some(p == "bf16")),
+        ..config
+    };
     let source = ModelSource::parse(&a.model);
     let say = |m: &str| {
         if !a.json {
@@ -261,13 +278,28 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             )
             .map_err(|e| e.to_string())?,
         ),
-        None => match &a.vs_model {
-            Some(m) => Some(
-                Runtime::new(&ModelSource::parse(m), &rig, config.clone())
-                    .map_err(|e| e.to_string())?,
-            ),
-            None => None,
-        },
+        None if a.vs_model.is_some() || a.vs_attention.is_some() => {
+            let model = a
+                .vs_model
+                .as_deref()
+                .map_or(source.clone(), ModelSource::parse);
+            let bf16_attention = a
+                .vs_attention
+                .as_deref()
+                .map_or(config.bf16_attention, |p| Some(p == "bf16"));
+            Some(
+                Runtime::new(
+                    &model,
+                    &rig,
+                    RuntimeConfig {
+                        bf16_attention,
+                        ..config.clone()
+                    },
+                )
+                .map_err(|e| e.to_string())?,
+            )
+        }
+        None => None,
     };
     let mut rt = Runtime::new(&source, &rig, config).map_err(|e| e.to_string())?;
     let info = rt.info().clone();
@@ -546,6 +578,8 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "int8_narrow_linears": info.int8_narrow_linears,
         "int8_attention_nodes": info.int8_attention_nodes,
         "int8_scores_kernel": info.int8_scores_kernel,
+        "bf16_attention_nodes": info.bf16_attention_nodes,
+        "bf16_attention_kernel": info.bf16_attention_kernel,
         // A streaming network: the past's memory, and the frames that used it (all of the
         // timed ones unless --no-temporal).
         "streaming": info.streaming,
@@ -589,11 +623,12 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         j["threads_speedup_inference_p50"] = json!(oi.p50_ms / inference.p50_ms);
         j["threads_speedup_e2e_p50"] = json!(oe.p50_ms / total.p50_ms);
     }
-    if let (Some(m), Some(o)) = (&a.vs_model, other.as_ref()) {
+    if let (None, Some(o)) = (a.vs_threads, other.as_ref()) {
         let (oi, oe) = (summary(&other_inf), summary(&other_e2e));
         j["vs_model"] = json!({
-            "model": m,
+            "model": a.vs_model.as_deref().unwrap_or(&a.model),
             "precision": o.info().precision.name(),
+            "bf16_attention_nodes": o.info().bf16_attention_nodes,
             "inference": s_json(&oi),
             "end_to_end": s_json(&oe),
         });
@@ -776,6 +811,12 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
             ),
             _ => println!("int8: the attention's scores in f32"),
         }
+    }
+    if let Some(n) = j["bf16_attention_nodes"].as_u64().filter(|n| *n > 0) {
+        println!(
+            "attention: {n} nodes with bf16 products on the {} kernel",
+            j["bf16_attention_kernel"].as_str().unwrap_or("")
+        );
     }
     println!(
         "{:<12} {:>9} {:>9} {:>9} {:>9}",

@@ -300,6 +300,24 @@ pub fn int8_scores(model: &mut TypedModel) -> usize {
     n
 }
 
+/// Gives every [`NexoAttention`] of `model` bf16 products
+/// ([`crate::kernels::attention::bfloat16`]); returns how many. Where the CPU has no AVX-512
+/// BF16 ([`crate::kernels::attention::bf16_fast`]) it changes nothing and returns 0: the
+/// portable bf16 loop would be slower than the f32 SIMD paths.
+pub fn bf16_products(model: &mut TypedModel) -> usize {
+    if !crate::kernels::attention::bf16_fast() {
+        return 0;
+    }
+    let mut n = 0;
+    for node in model.nodes.iter_mut() {
+        if let Some(op) = node.op.downcast_mut::<NexoAttention>() {
+            op.scores = Scores::Bf16;
+            n += 1;
+        }
+    }
+    n
+}
+
 /// Slots of the four non-batch roles in the per-role stride arrays (after the batch axes).
 const QUERY: usize = MAX_BATCH_AXES;
 const KEY: usize = MAX_BATCH_AXES + 1;

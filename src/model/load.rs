@@ -60,6 +60,10 @@ pub struct PlanOptions {
     /// them ([`super::attention::int8_scores`]; needs `fused_linear`, whose pass finds the
     /// quantized products).
     pub int8_scores: bool,
+    /// bf16 products in every attention node where the CPU has AVX-512 BF16
+    /// ([`super::attention::bf16_products`]); on an int8 network in place of integer scores.
+    /// `None`: for an int8 network (one whose products run on integer kernels) only.
+    pub bf16_attention: Option<bool>,
 }
 
 impl Default for PlanOptions {
@@ -70,6 +74,7 @@ impl Default for PlanOptions {
             fused_conv: crate::runtime::RuntimeConfig::default().fused_conv,
             fused_linear: crate::runtime::RuntimeConfig::default().fused_linear,
             int8_scores: crate::runtime::RuntimeConfig::default().int8_scores,
+            bf16_attention: crate::runtime::RuntimeConfig::default().bf16_attention,
         }
     }
 }
@@ -118,6 +123,8 @@ pub struct NetworkPlan {
     /// Attention nodes with integer scores (an int8 network on a CPU with a SIMD integer
     /// kernel for them: [`super::attention::int8_scores`]).
     pub int8_attention: usize,
+    /// Attention nodes with bf16 products ([`super::attention::bf16_products`]).
+    pub bf16_attention: usize,
     /// Load + optimize time.
     pub prepare_ms: f64,
 }
@@ -325,6 +332,7 @@ impl Network {
         let mut int8_linears = 0;
         let mut int8_narrow_linears = 0;
         let mut int8_attention = 0;
+        let mut bf16_attention = 0;
         if options.fused_attention
             || options.fused_prior
             || options.fused_conv
@@ -381,8 +389,12 @@ impl Network {
                 .map_err(tract_err(name, "standalone layer norm pass"))?;
             int8_linears = super::linear::int8_linears(&typed);
             int8_narrow_linears = super::linear::int8_narrow_linears(&typed);
-            // The network is quantized: its attention takes integer scores too.
-            if int8_linears > 0 && options.int8_scores {
+            if options.bf16_attention.unwrap_or(int8_linears > 0) {
+                bf16_attention = super::attention::bf16_products(&mut typed);
+            }
+            // The network is quantized: its attention takes integer scores too (unless it
+            // took bf16 products, faster on every attention kind: docs/performance.md).
+            if int8_linears > 0 && options.int8_scores && bf16_attention == 0 {
                 int8_attention = super::attention::int8_scores(&mut typed);
             }
             crate::kernels::linear::prepare().map_err(|e| Error::Model {
@@ -415,6 +427,7 @@ impl Network {
             int8_linears,
             int8_narrow_linears,
             int8_attention,
+            bf16_attention,
             prepare_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }

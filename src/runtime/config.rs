@@ -61,6 +61,13 @@ pub struct RuntimeConfig {
     /// `docs/performance.md`). No effect on an f32 network. Overridable with
     /// `NEXO_INT8_SCORES=0|1`.
     pub int8_scores: bool,
+    /// Whether every fused attention node takes bf16 products: Q, K, V and the
+    /// probabilities rounded to bf16, `Q·Kᵀ` and `P·V` summed in f32 pairs by `vdpbf16ps`
+    /// (the softmax stays f32), where the CPU has AVX-512 BF16 (see `docs/performance.md`);
+    /// elsewhere nothing changes. `None`: by the network's precision, on for an int8
+    /// network (in place of integer scores), off for an f32 one, which keeps f32 products
+    /// end to end. Overridable with `NEXO_BF16_ATTENTION=0|1`.
+    pub bf16_attention: Option<bool>,
     /// A camera whose image content repeats for this many consecutive frames is reported
     /// frozen (`FrameStats::camera_status`); 0 turns the check off. The check hashes a
     /// fixed sample of 4,096 pixels per image (a frozen camera repeats every byte; a live
@@ -106,6 +113,15 @@ pub(crate) const FUSED_LINEAR_DEFAULT: bool = true;
 /// The built-in default of [`RuntimeConfig::int8_scores`].
 pub(crate) const INT8_SCORES_DEFAULT: bool = false;
 
+/// An optional boolean that an environment variable can set.
+fn env_option(name: &str) -> Option<bool> {
+    match std::env::var(name).as_deref() {
+        Ok("0") | Ok("false") | Ok("off") => Some(false),
+        Ok("1") | Ok("true") | Ok("on") => Some(true),
+        _ => None,
+    }
+}
+
 /// A boolean default that an environment variable can override (so that one binary can
 /// be measured both ways).
 fn env_switch(name: &str, default: bool) -> bool {
@@ -142,6 +158,7 @@ impl Default for RuntimeConfig {
             fused_conv: env_switch("NEXO_FUSED_CONV", FUSED_CONV_DEFAULT),
             fused_linear: env_switch("NEXO_FUSED_LINEAR", FUSED_LINEAR_DEFAULT),
             int8_scores: env_switch("NEXO_INT8_SCORES", INT8_SCORES_DEFAULT),
+            bf16_attention: env_option("NEXO_BF16_ATTENTION"),
             frozen_after: 10,
             mask_frozen: false,
             temporal: true,

@@ -86,6 +86,10 @@ pub struct RuntimeInfo {
     /// integer kernel for them, or with `NEXO_INT8_SCORES=0`).
     pub int8_attention_nodes: usize,
     pub int8_scores_kernel: &'static str,
+    /// Attention nodes with bf16 products (`RuntimeConfig::bf16_attention` on a CPU with
+    /// AVX-512 BF16), and their kernel (`avx512-bf16`; `none`: f32 products).
+    pub bf16_attention_nodes: usize,
+    pub bf16_attention_kernel: &'static str,
     /// The SIMD build nexo's kernels run (chosen at run time for this CPU).
     pub kernel_path: cpu::KernelPath,
     /// Cores the frame's threads are pinned to (entry t: thread t; empty: none).
@@ -270,6 +274,7 @@ impl Runtime {
                 fused_conv: config.fused_conv,
                 fused_linear: config.fused_linear,
                 int8_scores: config.int8_scores,
+                bf16_attention: config.bf16_attention,
             },
             generation: AtomicU64::new(0),
             ring: contract.ring_order,
@@ -326,6 +331,8 @@ impl Runtime {
             int8_narrow_linears: 0,
             int8_attention_nodes: 0,
             int8_scores_kernel: "none",
+            bf16_attention_nodes: 0,
+            bf16_attention_kernel: "none",
             fused_layer_norm_nodes: 0,
             kernel_path: cpu::KernelPath::detect(),
             pin: config.pin.clone(),
@@ -419,6 +426,10 @@ impl Runtime {
             rt.info.int8_attention_nodes = p.int8_attention;
             if p.int8_attention > 0 {
                 rt.info.int8_scores_kernel = crate::kernels::attention::int8_scores_kernel();
+            }
+            rt.info.bf16_attention_nodes = p.bf16_attention;
+            if p.bf16_attention > 0 {
+                rt.info.bf16_attention_kernel = crate::kernels::attention::bf16_kernel();
             }
         }
         rt.info.prepare_ms = t0.elapsed().as_secs_f64() * 1e3;

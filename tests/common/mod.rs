@@ -119,6 +119,7 @@ pub fn run_two_cameras(
     let options = nexo::model::PlanOptions {
         fused_linear,
         int8_scores: false,
+        bf16_attention: Some(false),
         ..Default::default()
     };
     run_planned(net, 2, &options, inputs, threads)

@@ -280,7 +280,7 @@ pub(super) unsafe fn run(
     s: &mut AttentionScratch,
     lk: usize,
 ) {
-    blocked_loop!(q, bias, out, s, lk, false)
+    blocked_loop!(q, bias, out, s, lk, f32)
 }
 
 /// The blocked loop with integer scores.
@@ -295,5 +295,5 @@ pub(super) unsafe fn run_i8(
     s: &mut AttentionScratch,
     lk: usize,
 ) {
-    blocked_loop!(q, bias, out, s, lk, true)
+    blocked_loop!(q, bias, out, s, lk, int8)
 }

@@ -189,6 +189,277 @@ pub(super) unsafe fn qk_i8(
     }
 }
 
+/// Lanes of bf16 pairs (an `__m512i`) as the dot product's operand type: the same 512 bits.
+/// A macro, so that it stays one register move inside the loops (a function with target
+/// features cannot be forced inline).
+macro_rules! as_bh {
+    ($x:expr) => {
+        std::mem::transmute::<__m512i, __m512bh>($x)
+    };
+}
+
+/// The lanes below `n` (at most 16) of a 16-lane mask.
+#[inline]
+fn mask16(n: usize) -> __mmask16 {
+    ((1u32 << n.min(16)) - 1) as __mmask16
+}
+
+/// 32 floats from `src` (the first `n` of them; zero past n, never read) rounded into 16
+/// bf16 pairs, as `bfloat16::to_bf16` rounds them.
+///
+/// # Safety
+/// AVX-512F and BF16 present; `src` valid for reads of min(n, 32) floats.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn pairs32(src: *const f32, n: usize) -> __m512i {
+    // SAFETY: the masked loads read the first min(n, 32) floats only (masked-off lanes are
+    // not accessed); the pointer of the second half is formed with wrapping arithmetic.
+    unsafe {
+        let lo = _mm512_maskz_loadu_ps(mask16(n), src);
+        let hi = _mm512_maskz_loadu_ps(mask16(n.saturating_sub(16)), src.wrapping_add(16));
+        std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(hi, lo))
+    }
+}
+
+/// `bfloat16::pack_k` for a K whose rows are contiguous (`col_stride` 1): each key's dims
+/// rounded 32 at a time, then written into its panel column.
+///
+/// # Safety
+/// AVX-512F and BF16 present; `k` in bounds with `col_stride` 1; the scratch fits `k`.
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn pack_k_bf16(k: &Mat<'_>, b: &mut bfloat16::Bf16Scratch) {
+    let (lk, d, d2) = (k.rows, k.cols, b.d2);
+    let mut w = [0u32; 16];
+    for key in 0..lk.div_ceil(PANEL) * PANEL {
+        let (p, j) = (key / PANEL, key % PANEL);
+        let mut c = 0;
+        while c < d.max(1) {
+            if key < lk {
+                // SAFETY: row `key` of k holds d floats from this index (in bounds, columns
+                // contiguous); pairs32 reads d − c of them from c.
+                unsafe {
+                    let row = k.data.as_ptr().add(k.offset + key * k.row_stride);
+                    _mm512_storeu_si512(w.as_mut_ptr() as *mut _, pairs32(row.add(c), d - c));
+                }
+            } else {
+                w = [0; 16];
+            }
+            for (i, x) in w.iter().take(d2 - c / 2).enumerate() {
+                b.kt[(p * d2 + c / 2 + i) * PANEL + j] = *x;
+            }
+            c += 32;
+        }
+    }
+}
+
+/// `bfloat16::pack_v` for a V whose rows are contiguous and whose value dim is a multiple
+/// of 16: each pair of keys rounded and interleaved 16 columns at a time.
+///
+/// # Safety
+/// AVX-512F and BF16 present; `v` in bounds with `col_stride` 1 and cols a multiple of 16;
+/// the scratch fits `v`.
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn pack_v_bf16(v: &Mat<'_>, b: &mut bfloat16::Bf16Scratch) {
+    let (lk, dv) = (v.rows, v.cols);
+    // SAFETY: rows below lk hold dv contiguous floats from their index (in bounds); the
+    // stores write pairs jj·dv + c.. + 16 ≤ (lkp/2)·dv, inside the scratch.
+    unsafe {
+        let row = |j: usize, c: usize| {
+            if j < lk {
+                _mm512_loadu_ps(v.data.as_ptr().add(v.offset + j * v.row_stride + c))
+            } else {
+                _mm512_setzero_ps()
+            }
+        };
+        for jj in 0..lk.div_ceil(PANEL) * PANEL / 2 {
+            for c in (0..dv).step_by(16) {
+                let even: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(row(2 * jj, c)));
+                let odd: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(row(2 * jj + 1, c)));
+                let w = _mm512_or_si512(
+                    _mm512_cvtepu16_epi32(even),
+                    _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(odd)),
+                );
+                _mm512_storeu_si512(b.v.as_mut_ptr().add(jj * dv + c) as *mut _, w);
+            }
+        }
+    }
+}
+
+/// `bfloat16::pack_q` on AVX-512: the gathered ROWS × d block rounded 32 dims at a time.
+///
+/// # Safety
+/// AVX-512F and BF16 present; `qb` holds ROWS·d floats, the scratch's query block ROWS·d2.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn pack_q_bf16(qb: &[f32], d: usize, b: &mut bfloat16::Bf16Scratch) {
+    let d2 = b.d2;
+    for r in 0..ROWS {
+        let mut c = 0;
+        while c < d {
+            // SAFETY: row r of qb holds d floats (pairs32 reads d − c from c); the masked
+            // store writes pairs c/2.. below d2 of row r of qq.
+            unsafe {
+                let w = pairs32(qb.as_ptr().add(r * d + c), d - c);
+                _mm512_mask_storeu_epi32(
+                    b.qq.as_mut_ptr().add(r * d2 + c / 2) as *mut _,
+                    mask16(d2 - c / 2),
+                    w,
+                );
+            }
+            c += 32;
+        }
+    }
+}
+
+/// Scores of one register tile from the bf16 buffers (see the `bfloat16` module): ROWS rows ×
+/// two panels from panel p (one when `TWO` is false), by `vdpbf16ps` over the pairs of
+/// dims, stored with row stride BLOCK_K.
+///
+/// # Safety
+/// AVX-512F and BF16 present; `qq` holds ROWS·d2 pairs, panel p (and p + 1) exists in `kt`
+/// (d2·PANEL pairs each), `s` holds ROWS·BLOCK_K floats with (p + 1 + TWO)·16 ≤ BLOCK_K.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn qk_bf16_tile<const TWO: bool>(
+    qq: *const u32,
+    kt: *const u32,
+    d2: usize,
+    p: usize,
+    s: *mut f32,
+) {
+    // SAFETY: every pointer stays inside the buffers of the contract.
+    unsafe {
+        let b0p = kt.add(p * d2 * PANEL);
+        let b1p = if TWO { b0p.add(d2 * PANEL) } else { b0p };
+        let mut acc = [[_mm512_setzero_ps(); 2]; ROWS];
+        for i in 0..d2 {
+            let b0 = as_bh!(_mm512_loadu_si512(b0p.add(i * PANEL) as *const _));
+            let b1 = as_bh!(_mm512_loadu_si512(b1p.add(i * PANEL) as *const _));
+            for (r, a) in acc.iter_mut().enumerate() {
+                let x = as_bh!(_mm512_set1_epi32(*qq.add(r * d2 + i) as i32));
+                a[0] = _mm512_dpbf16_ps(a[0], x, b0);
+                if TWO {
+                    a[1] = _mm512_dpbf16_ps(a[1], x, b1);
+                }
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            let dst = s.add(r * BLOCK_K + p * PANEL);
+            _mm512_storeu_ps(dst, a[0]);
+            if TWO {
+                _mm512_storeu_ps(dst.add(PANEL), a[1]);
+            }
+        }
+    }
+}
+
+/// S[ROWS × 16·panels] from the bf16 buffers, two panels per register tile (a last odd panel
+/// alone).
+///
+/// # Safety
+/// AVX-512F and BF16 present; `qq` holds ROWS·d2 pairs, `kt` panels·d2·PANEL, `s`
+/// ROWS·BLOCK_K floats with 16·panels ≤ BLOCK_K.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn qk_bf16(
+    qq: *const u32,
+    kt: *const u32,
+    d2: usize,
+    panels: usize,
+    s: *mut f32,
+) {
+    let mut p = 0;
+    while p + 2 <= panels {
+        // SAFETY: panels p and p + 1 exist (p + 2 ≤ panels); the rest as in the contract.
+        unsafe { qk_bf16_tile::<true>(qq, kt, d2, p, s) };
+        p += 2;
+    }
+    if p < panels {
+        // SAFETY: panel p exists (p < panels).
+        unsafe { qk_bf16_tile::<false>(qq, kt, d2, p, s) };
+    }
+}
+
+/// The probabilities of one block (keys 0..cols of each row of `s`) rounded into pairs,
+/// `vcvtne2ps2bf16` 32 at a time (zero past cols): what `bfloat16::pack_p` gives.
+///
+/// # Safety
+/// AVX-512F and BF16 present; `s` holds ROWS·BLOCK_K floats, `pp` ROWS·P_PAIRS pairs,
+/// cols ≤ BLOCK_K.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn pack_p_bf16(s: *const f32, cols: usize, pp: *mut u32) {
+    for r in 0..ROWS {
+        let mut j = 0;
+        while j < cols {
+            // SAFETY: the masked loads read keys j..min(j + 32, cols) of row r only, and the
+            // store writes pairs j/2..j/2 + 16 ≤ P_PAIRS of row r (j < cols ≤ BLOCK_K, j a
+            // multiple of 32).
+            unsafe {
+                let w = pairs32(s.add(r * BLOCK_K + j), cols - j);
+                _mm512_storeu_si512(pp.add(r * bfloat16::P_PAIRS + j / 2) as *mut _, w);
+            }
+            j += 32;
+        }
+    }
+}
+
+/// O[ROWS × dv] = O·alpha + P[ROWS × cols] · V[cols × dv] from the bf16 pairs (dv a multiple
+/// of 16), `vdpbf16ps` over pairs of keys.
+///
+/// # Safety
+/// AVX-512F and BF16 present; `p` holds ROWS·P_PAIRS pairs, `v` ceil(cols/2)·dv, `o` ROWS·dv.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn pv_bf16(
+    p: *const u32,
+    v: *const u32,
+    cols: usize,
+    dv: usize,
+    o: *mut f32,
+    alpha: &[f32; ROWS],
+) {
+    let pairs = cols.div_ceil(2);
+    let mut e0 = 0;
+    while e0 < dv {
+        let two = e0 + 32 <= dv;
+        // SAFETY: columns e0..e0+16 (e0+32 when `two`) of o and v are inside their buffers
+        // (dv is a multiple of 16); pairs 0..pairs of p and v exist (the contract).
+        unsafe {
+            let mut acc = [[_mm512_setzero_ps(); 2]; ROWS];
+            for (r, a) in acc.iter_mut().enumerate() {
+                let al = _mm512_set1_ps(alpha[r]);
+                a[0] = _mm512_mul_ps(_mm512_loadu_ps(o.add(r * dv + e0)), al);
+                if two {
+                    a[1] = _mm512_mul_ps(_mm512_loadu_ps(o.add(r * dv + e0 + 16)), al);
+                }
+            }
+            for jj in 0..pairs {
+                let v0 = as_bh!(_mm512_loadu_si512(v.add(jj * dv + e0) as *const _));
+                let v1 = if two {
+                    as_bh!(_mm512_loadu_si512(v.add(jj * dv + e0 + 16) as *const _))
+                } else {
+                    v0
+                };
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let x = as_bh!(_mm512_set1_epi32(*p.add(r * bfloat16::P_PAIRS + jj) as i32));
+                    a[0] = _mm512_dpbf16_ps(a[0], x, v0);
+                    if two {
+                        a[1] = _mm512_dpbf16_ps(a[1], x, v1);
+                    }
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                _mm512_storeu_ps(o.add(r * dv + e0), a[0]);
+                if two {
+                    _mm512_storeu_ps(o.add(r * dv + e0 + 16), a[1]);
+                }
+            }
+        }
+        e0 += if two { 32 } else { 16 };
+    }
+}
+
 /// Online-softmax update for one score block (see `softmax_block_scalar`), 16 lanes.
 ///
 /// # Safety
@@ -317,7 +588,7 @@ pub(super) unsafe fn run(
     s: &mut AttentionScratch,
     lk: usize,
 ) {
-    blocked_loop!(q, bias, out, s, lk, false)
+    blocked_loop!(q, bias, out, s, lk, f32)
 }
 
 /// The blocked loop with integer scores.
@@ -333,5 +604,21 @@ pub(super) unsafe fn run_i8(
     s: &mut AttentionScratch,
     lk: usize,
 ) {
-    blocked_loop!(q, bias, out, s, lk, true)
+    blocked_loop!(q, bias, out, s, lk, int8)
+}
+
+/// The blocked loop with bf16 products.
+///
+/// # Safety
+/// As [`run`], with AVX-512 BF16 present and the scratch holding the bf16 buffers, K and V
+/// packed into them.
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn run_bf16(
+    q: &Mat<'_>,
+    bias: Option<&Mat<'_>>,
+    out: &mut MatMut<'_>,
+    s: &mut AttentionScratch,
+    lk: usize,
+) {
+    blocked_loop!(q, bias, out, s, lk, bf16)
 }

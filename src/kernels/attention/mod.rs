@@ -19,6 +19,9 @@
 //! * With [`Scores::Int8`] (the int8 network's option, off by default) the scores are exact
 //!   integer sums of 8-bit queries and 7-bit smoothed keys on the AVX-512 VNNI or AVX2 loop
 //!   ([`int8`]); the rest of the loop is the same.
+//! * With [`Scores::Bf16`] (off by default) Q, K, V and the probabilities are rounded to
+//!   bf16 and both products summed two terms per instruction on the AVX-512 BF16 loop
+//!   ([`bfloat16`]); the softmax stays f32.
 //! * Online softmax per row: running max `m` and sum `l`; for each key block
 //!   `m' = max(m, max_j s_j)`, `p_j = exp(s_j − m')`, `l = l·exp(m − m') + Σ p_j`,
 //!   `o = o·exp(m − m') + Σ p_j v_j`; at the end `O = o · (1/l)`. `exp` is a Cephes-style
@@ -43,6 +46,9 @@ pub enum Scores {
     /// Exact integer sums of 8-bit queries and 7-bit smoothed keys, rescaled to f32
     /// ([`int8`]'s scheme); the softmax and `P·V` stay f32.
     Int8,
+    /// Q, K, V and P rounded to bf16, and both products (`Q·Kᵀ` and `P·V`) summed in f32 two
+    /// terms at a time as `vdpbf16ps` sums them ([`bfloat16`]'s scheme); the softmax stays f32.
+    Bf16,
 }
 
 impl Scores {
@@ -51,6 +57,7 @@ impl Scores {
         match self {
             Scores::F32 => "f32",
             Scores::Int8 => "int8",
+            Scores::Bf16 => "bf16",
         }
     }
 }
@@ -246,6 +253,8 @@ pub struct AttentionScratch {
     o: Vec<f32>,
     /// The integer scores' buffers, when the scratch is for [`Scores::Int8`].
     i8s: Option<int8::Int8Scratch>,
+    /// The bf16 buffers (K, V, the query block, P), when the scratch is for [`Scores::Bf16`].
+    bf: Option<bfloat16::Bf16Scratch>,
 }
 
 impl AttentionScratch {
@@ -258,26 +267,27 @@ impl AttentionScratch {
     /// `scores` says (only the buffers that takes are reserved).
     pub fn for_scores(max_lk: usize, d: usize, dv: usize, scores: Scores) -> AttentionScratch {
         let lkp = round_up(max_lk.max(1), PANEL);
-        let int8 = scores == Scores::Int8;
+        let (int8, bf) = (scores == Scores::Int8, scores == Scores::Bf16);
         AttentionScratch {
             max_lk,
             d,
             dv,
-            kt: vec![0.0; if int8 { 0 } else { lkp * d }],
-            v: vec![0.0; lkp * dv],
+            kt: vec![0.0; if scores == Scores::F32 { lkp * d } else { 0 }],
+            v: vec![0.0; if bf { 0 } else { lkp * dv }],
             q: vec![0.0; ROWS * d],
             s: vec![0.0; ROWS * BLOCK_K],
             o: vec![0.0; ROWS * dv],
             i8s: int8.then(|| int8::Int8Scratch::new(max_lk, d)),
+            bf: bf.then(|| bfloat16::Bf16Scratch::new(max_lk, d, dv)),
         }
     }
 
     /// How the problems this scratch is for form their scores.
     pub fn scores(&self) -> Scores {
-        if self.i8s.is_some() {
-            Scores::Int8
-        } else {
-            Scores::F32
+        match (&self.i8s, &self.bf) {
+            (Some(_), _) => Scores::Int8,
+            (_, Some(_)) => Scores::Bf16,
+            _ => Scores::F32,
         }
     }
 
@@ -290,6 +300,7 @@ impl AttentionScratch {
     pub fn bytes(&self) -> usize {
         4 * (self.kt.len() + self.v.len() + self.q.len() + self.s.len() + self.o.len())
             + self.i8s.as_ref().map_or(0, |i| i.bytes())
+            + self.bf.as_ref().map_or(0, |b| b.bytes())
     }
 }
 
@@ -326,6 +337,42 @@ fn vnni() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
+    }
+}
+
+/// The path a problem with value dim `dv` and bf16 products takes when at most `path` is
+/// allowed: the AVX-512 loop where the CPU has AVX-512 BF16, else the portable one (correct
+/// everywhere, far slower than the f32 SIMD paths: see [`bf16_fast`]).
+pub fn bf16_path(path: KernelPath, dv: usize) -> KernelPath {
+    match for_value_dim(path, dv) {
+        KernelPath::Avx512 if has_bf16() => KernelPath::Avx512,
+        _ => KernelPath::Scalar,
+    }
+}
+
+fn has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether this CPU runs [`Scores::Bf16`] on a SIMD path (AVX-512 BF16, and AVX-512 not
+/// ruled out): elsewhere the runtime keeps f32 products.
+pub fn bf16_fast() -> bool {
+    bf16_path(KernelPath::detect(), 16) == KernelPath::Avx512
+}
+
+/// The kernel that [`Scores::Bf16`] takes on this CPU (as reported).
+pub fn bf16_kernel() -> &'static str {
+    if bf16_fast() {
+        "avx512-bf16"
+    } else {
+        "portable"
     }
 }
 
@@ -425,24 +472,33 @@ pub fn attention_with(
     if lq == 0 || dv == 0 {
         return Ok(());
     }
-    pack_v(&v, scratch);
-    let int8 = scores == Scores::Int8;
-    if let Some(i8s) = scratch.i8s.as_mut() {
-        int8::pack_k(&k, i8s);
-    } else {
-        pack_k(&k, scratch);
-    }
-    let chosen = if int8 {
-        int8_scores_path(path, dv)
-    } else {
-        for_value_dim(path, dv)
+    let (int8, bf) = (scores == Scores::Int8, scores == Scores::Bf16);
+    let chosen = match scores {
+        Scores::Int8 => int8_scores_path(path, dv),
+        Scores::Bf16 => bf16_path(path, dv),
+        Scores::F32 => for_value_dim(path, dv),
     };
+    if let Some(b) = scratch.bf.as_mut() {
+        pack_bf16(chosen, &k, &v, b);
+    } else {
+        pack_v(&v, scratch);
+        if let Some(i8s) = scratch.i8s.as_mut() {
+            int8::pack_k(&k, i8s);
+        } else {
+            pack_k(&k, scratch);
+        }
+    }
     // What every kernel below relies on: the CPU runs the path (`path.supported()` above;
     // AVX-512 CPUs have AVX2 and FMA; integer scores take AVX-512 only with VNNI, see
-    // `int8_scores_path`), dv is a multiple of the path's width (`for_value_dim`), every view
+    // `int8_scores_path`, bf16 products only with AVX-512 BF16, see `bf16_path`), dv is a multiple of the path's width (`for_value_dim`), every view
     // was checked in bounds, the scratch fits the problem and holds the buffers of its
     // scores, and K and V are packed into them.
     match chosen {
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx512 if bf => {
+            // SAFETY: as said above the match (BF16 present).
+            unsafe { avx512::run_bf16(&q, bias.as_ref(), out, scratch, lk) }
+        }
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 if int8 => {
             // SAFETY: as said above the match (VNNI present).
@@ -473,7 +529,34 @@ pub fn attention_with(
     Ok(())
 }
 
-/// Packs K into Kᵀ panels (zero-padded to a whole panel).
+/// Rounds K and V into the bf16 scratch: with the AVX-512 BF16 conversions where the kernel
+/// runs there and the rows are contiguous, else the portable code (the same bits).
+fn pack_bf16(chosen: KernelPath, k: &Mat<'_>, v: &Mat<'_>, b: &mut bfloat16::Bf16Scratch) {
+    #[cfg(target_arch = "x86_64")]
+    if chosen == KernelPath::Avx512 {
+        if k.col_stride == 1 {
+            // SAFETY: the AVX-512 path with bf16 is chosen only where the CPU has AVX-512
+            // BF16 (`bf16_path`); k was checked in bounds and the scratch to fit it.
+            unsafe { avx512::pack_k_bf16(k, b) };
+        } else {
+            bfloat16::pack_k(k, b);
+        }
+        if v.col_stride == 1 {
+            // SAFETY: as above; dv is a multiple of 16 on this path (`for_value_dim`).
+            unsafe { avx512::pack_v_bf16(v, b) };
+        } else {
+            bfloat16::pack_v(v, b);
+        }
+        return;
+    }
+    let _ = chosen;
+    bfloat16::pack_k(k, b);
+    bfloat16::pack_v(v, b);
+}
+
+/// Packs K into Kᵀ panels (zero-padded to a whole panel). A key's dims go down one column
+/// of its panel; with contiguous rows each key is one slice, read once (no per-element
+/// address arithmetic or bounds checks: this runs once per problem, on every path).
 fn pack_k(k: &Mat<'_>, s: &mut AttentionScratch) {
     let (lk, d) = (k.rows, k.cols);
     let panels = lk.div_ceil(PANEL);
@@ -481,13 +564,17 @@ fn pack_k(k: &Mat<'_>, s: &mut AttentionScratch) {
         let panel = &mut s.kt[p * d * PANEL..(p + 1) * d * PANEL];
         for j in 0..PANEL {
             let key = p * PANEL + j;
-            if key < lk {
-                for kk in 0..d {
-                    panel[kk * PANEL + j] = k.at(key, kk);
+            let column = panel[j..].iter_mut().step_by(PANEL);
+            if key >= lk {
+                column.for_each(|x| *x = 0.0);
+            } else if k.col_stride == 1 {
+                let o = k.offset + key * k.row_stride;
+                for (x, y) in column.zip(&k.data[o..o + d]) {
+                    *x = *y;
                 }
             } else {
-                for kk in 0..d {
-                    panel[kk * PANEL + j] = 0.0;
+                for (kk, x) in column.enumerate() {
+                    *x = k.at(key, kk);
                 }
             }
         }
@@ -584,6 +671,7 @@ fn scalar_run(
         s: sc,
         o,
         i8s,
+        bf,
         ..
     } = s;
     for r0 in (0..lq).step_by(ROWS) {
@@ -591,6 +679,9 @@ fn scalar_run(
         gather_q(q, r0, qb);
         if let Some(i8s) = i8s.as_mut() {
             int8::quantize_q(qb, d, i8s);
+        }
+        if let Some(b) = bf.as_mut() {
+            bfloat16::pack_q(qb, d, b);
         }
         let mut m = [f32::NEG_INFINITY; ROWS];
         let mut l = [0f32; ROWS];
@@ -600,7 +691,11 @@ fn scalar_run(
             if let Some(i8s) = i8s.as_ref() {
                 int8::qk_scalar(i8s, c0, cols, sc);
             }
-            for r in 0..ROWS * i8s.is_none() as usize {
+            if let Some(b) = bf.as_ref() {
+                bfloat16::qk_scalar(b, c0, cols, sc);
+            }
+            let f32_scores = i8s.is_none() && bf.is_none();
+            for r in 0..ROWS * f32_scores as usize {
                 for j in 0..cols {
                     let key = c0 + j;
                     let panel = &kt[(key / PANEL) * d * PANEL..];
@@ -617,6 +712,11 @@ fn scalar_run(
                 add_bias(b, r0, c0, rows, cols, sc);
             }
             let alpha = softmax_block_scalar(sc, cols, &mut m, &mut l);
+            if let Some(b) = bf.as_mut() {
+                bfloat16::pack_p(sc, cols, &mut b.pp);
+                bfloat16::pv_scalar(b, c0, cols, dv, o, &alpha);
+                continue;
+            }
             for r in 0..ROWS {
                 let orow = &mut o[r * dv..(r + 1) * dv];
                 for x in orow.iter_mut() {
@@ -635,11 +735,33 @@ fn scalar_run(
     }
 }
 
-/// One key block's scores in [`blocked_loop`]: `qk` on f32 (`false`), `qk_i8` on the
-/// integer buffers (`true`; only the modules with an integer kernel expand it).
+/// The query block's rounding in [`blocked_loop`] for the scores of `$kind` (nothing for
+/// f32).
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+macro_rules! prepare_q {
+    (f32, $i8s:ident, $bf:ident, $qb:ident, $d:ident) => {
+        let _ = (&$i8s, &$bf);
+    };
+    (int8, $i8s:ident, $bf:ident, $qb:ident, $d:ident) => {
+        if let Some(i8s) = $i8s.as_mut() {
+            int8::quantize_q($qb, $d, i8s);
+        }
+    };
+    (bf16, $i8s:ident, $bf:ident, $qb:ident, $d:ident) => {
+        let _ = &$i8s;
+        if let Some(b) = $bf.as_mut() {
+            // SAFETY: qb is ROWS·d, the bf16 query block ROWS·d2; the CPU has AVX-512 BF16
+            // (the `run_bf16` contract).
+            unsafe { pack_q_bf16($qb, $d, b) };
+        }
+    };
+}
+
+/// One key block's scores in [`blocked_loop`]: `qk` on f32, `qk_i8` on the integer buffers,
+/// `qk_bf16` on the bf16 ones (only the modules with such a kernel expand those).
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! score_block {
-    (false, $i8s:ident, $qb:ident, $kt:ident, $d:ident, $c0:ident, $panels:ident, $sc:ident) => {
+    (f32, $i8s:ident, $bf:ident, $qb:ident, $kt:ident, $d:ident, $c0:ident, $panels:ident, $sc:ident) => {
         // SAFETY: qb is ROWS·d, kt holds ceil(lk/PANEL) panels of d·PANEL (so the panels
         // of this block exist: c0 is a multiple of PANEL), sc is ROWS·BLOCK_K and
         // 16·panels ≤ BLOCK_K.
@@ -653,7 +775,25 @@ macro_rules! score_block {
             )
         }
     };
-    (true, $i8s:ident, $qb:ident, $kt:ident, $d:ident, $c0:ident, $panels:ident, $sc:ident) => {
+    (bf16, $i8s:ident, $bf:ident, $qb:ident, $kt:ident, $d:ident, $c0:ident, $panels:ident, $sc:ident) => {
+        let _ = (&$i8s, &$kt, &$qb);
+        if let Some(b) = $bf.as_ref() {
+            // SAFETY: the bf16 scratch holds ceil(lk/PANEL) panels of d2·PANEL pairs (so the
+            // panels of this block exist: c0 is a multiple of PANEL); qq is ROWS·d2; sc is
+            // ROWS·BLOCK_K and 16·panels ≤ BLOCK_K; the CPU has AVX-512 BF16 (the
+            // `run_bf16` contract).
+            unsafe {
+                qk_bf16(
+                    b.qq.as_ptr(),
+                    b.kt.as_ptr().add($c0 * b.d2),
+                    b.d2,
+                    $panels,
+                    $sc.as_mut_ptr(),
+                )
+            }
+        }
+    };
+    (int8, $i8s:ident, $bf:ident, $qb:ident, $kt:ident, $d:ident, $c0:ident, $panels:ident, $sc:ident) => {
         // (The f32 panels are empty in an integer scratch.)
         let _ = &$kt;
         if let Some(i8s) = $i8s.as_ref() {
@@ -677,6 +817,47 @@ macro_rules! score_block {
     };
 }
 
+/// One key block's `o = o·alpha + P·V` in [`blocked_loop`]: `pv` on the f32 probabilities,
+/// or (bf16) the probabilities rounded into pairs and `pv_bf16`.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+macro_rules! pv_block {
+    (bf16, $bf:ident, $sc:ident, $v:ident, $c0:ident, $cols:ident, $dv:ident, $o:ident, $alpha:ident) => {
+        let _ = &$v;
+        if let Some(b) = $bf.as_mut() {
+            // SAFETY: sc is ROWS·BLOCK_K and pp ROWS·P_PAIRS, cols ≤ BLOCK_K; the bf16 V holds
+            // the pairs of keys c0..c0+cols (c0 is even, V is padded to whole panels); o is
+            // ROWS·dv; dv is a multiple of 16; the CPU has AVX-512 BF16 (the `run_bf16`
+            // contract).
+            unsafe {
+                pack_p_bf16($sc.as_ptr(), $cols, b.pp.as_mut_ptr());
+                pv_bf16(
+                    b.pp.as_ptr(),
+                    b.v.as_ptr().add($c0 / 2 * $dv),
+                    $cols,
+                    $dv,
+                    $o.as_mut_ptr(),
+                    &$alpha,
+                )
+            }
+        }
+    };
+    ($kind:tt, $bf:ident, $sc:ident, $v:ident, $c0:ident, $cols:ident, $dv:ident, $o:ident, $alpha:ident) => {
+        let _ = &$bf;
+        // SAFETY: v holds lk·dv packed floats, so keys c0..c0+cols exist; o is
+        // ROWS·dv; dv is a multiple of the module's width (the `run` contract).
+        unsafe {
+            pv(
+                $sc.as_ptr(),
+                $v.as_ptr().add($c0 * $dv),
+                $cols,
+                $dv,
+                $o.as_mut_ptr(),
+                &$alpha,
+            )
+        };
+    };
+}
+
 /// The blocked loop over query rows and key blocks, written once for the SIMD builds: it
 /// calls the `qk`, `softmax_block` and `pv` of the module it expands in, inside that
 /// module's `run` (so with its target features).
@@ -687,7 +868,7 @@ macro_rules! score_block {
 /// checks).
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! blocked_loop {
-    ($q:ident, $bias:ident, $out:ident, $s:ident, $lk:ident, $int8:tt) => {{
+    ($q:ident, $bias:ident, $out:ident, $s:ident, $lk:ident, $kind:tt) => {{
         let (lq, d, dv) = ($q.rows, $q.cols, $out.cols);
         let AttentionScratch {
             kt,
@@ -696,44 +877,33 @@ macro_rules! blocked_loop {
             s: sc,
             o,
             i8s,
+            bf,
             ..
         } = $s;
         for r0 in (0..lq).step_by(ROWS) {
             let rows = ROWS.min(lq - r0);
             gather_q($q, r0, qb);
-            if let (true, Some(i8s)) = ($int8, i8s.as_mut()) {
-                int8::quantize_q(qb, d, i8s);
-            }
+            prepare_q!($kind, i8s, bf, qb, d);
             let mut m = [f32::NEG_INFINITY; ROWS];
             let mut l = [0f32; ROWS];
             o.fill(0.0);
             for c0 in (0..$lk).step_by(BLOCK_K) {
                 let cols = BLOCK_K.min($lk - c0);
                 let panels = cols.div_ceil(PANEL);
-                score_block!($int8, i8s, qb, kt, d, c0, panels, sc);
+                score_block!($kind, i8s, bf, qb, kt, d, c0, panels, sc);
                 if let Some(b) = $bias {
                     add_bias(b, r0, c0, rows, cols, sc);
                 }
                 // SAFETY: sc is ROWS·BLOCK_K, cols ≤ BLOCK_K.
                 let alpha = unsafe { softmax_block(sc.as_mut_ptr(), cols, &mut m, &mut l) };
-                // SAFETY: v holds lk·dv packed floats, so keys c0..c0+cols exist; o is
-                // ROWS·dv; dv is a multiple of the module's width (the `run` contract).
-                unsafe {
-                    pv(
-                        sc.as_ptr(),
-                        v.as_ptr().add(c0 * dv),
-                        cols,
-                        dv,
-                        o.as_mut_ptr(),
-                        &alpha,
-                    )
-                };
+                pv_block!($kind, bf, sc, v, c0, cols, dv, o, alpha);
             }
             write_out(o, &l, r0, rows, $out);
         }
     }};
 }
 
+pub(crate) mod bfloat16;
 pub(crate) mod int8;
 
 #[cfg(target_arch = "x86_64")]

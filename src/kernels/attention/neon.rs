@@ -217,5 +217,5 @@ pub(super) unsafe fn run(
     s: &mut AttentionScratch,
     lk: usize,
 ) {
-    blocked_loop!(q, bias, out, s, lk, false)
+    blocked_loop!(q, bias, out, s, lk, f32)
 }
