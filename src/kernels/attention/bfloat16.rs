@@ -227,6 +227,7 @@ pub(crate) fn pv_scalar(
 mod tests {
     use super::*;
 
+    #[cfg(target_arch = "x86_64")]
     fn rng(seed: u64) -> impl FnMut() -> f32 {
         let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
         move || {

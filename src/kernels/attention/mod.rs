@@ -472,7 +472,6 @@ pub fn attention_with(
     if lq == 0 || dv == 0 {
         return Ok(());
     }
-    let (int8, bf) = (scores == Scores::Int8, scores == Scores::Bf16);
     let chosen = match scores {
         Scores::Int8 => int8_scores_path(path, dv),
         Scores::Bf16 => bf16_path(path, dv),
@@ -495,12 +494,12 @@ pub fn attention_with(
     // scores, and K and V are packed into them.
     match chosen {
         #[cfg(target_arch = "x86_64")]
-        KernelPath::Avx512 if bf => {
+        KernelPath::Avx512 if scores == Scores::Bf16 => {
             // SAFETY: as said above the match (BF16 present).
             unsafe { avx512::run_bf16(&q, bias.as_ref(), out, scratch, lk) }
         }
         #[cfg(target_arch = "x86_64")]
-        KernelPath::Avx512 if int8 => {
+        KernelPath::Avx512 if scores == Scores::Int8 => {
             // SAFETY: as said above the match (VNNI present).
             unsafe { avx512::run_i8(&q, bias.as_ref(), out, scratch, lk) }
         }
@@ -510,7 +509,7 @@ pub fn attention_with(
             unsafe { avx512::run(&q, bias.as_ref(), out, scratch, lk) }
         }
         #[cfg(target_arch = "x86_64")]
-        KernelPath::Avx2 if int8 => {
+        KernelPath::Avx2 if scores == Scores::Int8 => {
             // SAFETY: as said above the match.
             unsafe { avx2::run_i8(&q, bias.as_ref(), out, scratch, lk) }
         }
