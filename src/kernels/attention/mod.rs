@@ -219,6 +219,23 @@ impl<'a> MatMut<'a> {
         matches!(last, Some(i) if self.rows == 0 || self.cols == 0 || i < self.len)
     }
 
+    /// Row r (`cols` contiguous elements) as a slice, where the view's columns are
+    /// contiguous (`col_stride` 1); None otherwise.
+    fn row_mut(&mut self, r: usize) -> Option<&mut [f32]> {
+        if self.col_stride != 1 || r >= self.rows {
+            return None;
+        }
+        let start = self.offset + r * self.row_stride;
+        assert!(
+            start + self.cols <= self.len,
+            "attention output row out of its view"
+        );
+        // SAFETY: start + cols ≤ len and the pointer is valid for `len` writes (constructor
+        // contract); no one else touches this view's elements while it lives, and the slice
+        // borrows the view mutably.
+        Some(unsafe { std::slice::from_raw_parts_mut(self.data.add(start), self.cols) })
+    }
+
     /// Writes element (r, c), which `in_bounds` covers.
     #[inline(always)]
     fn set(&mut self, r: usize, c: usize, x: f32) {
@@ -624,8 +641,14 @@ fn write_out(o: &[f32], l: &[f32; ROWS], r0: usize, rows: usize, out: &mut MatMu
     for r in 0..rows {
         let inv = 1.0 / l[r];
         let src = &o[r * dv..(r + 1) * dv];
-        for (e, x) in src.iter().enumerate() {
-            out.set(r0 + r, e, *x * inv);
+        if let Some(dst) = out.row_mut(r0 + r) {
+            for (y, x) in dst.iter_mut().zip(src) {
+                *y = *x * inv;
+            }
+        } else {
+            for (e, x) in src.iter().enumerate() {
+                out.set(r0 + r, e, *x * inv);
+            }
         }
     }
 }
