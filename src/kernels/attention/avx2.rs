@@ -6,7 +6,7 @@ use std::arch::x86_64::*;
 /// exp of 8 lanes (Cephes polynomial; exactly 0 below ln(FLT_MIN)).
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn exp8(x: __m256) -> __m256 {
+pub(super) fn exp8(x: __m256) -> __m256 {
     let keep = _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_set1_ps(EXP_LO));
     let x = _mm256_min_ps(
         _mm256_max_ps(x, _mm256_set1_ps(EXP_LO)),

@@ -30,11 +30,10 @@ fn exp16(x: __m512) -> __m512 {
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(P4));
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(P5));
     y = _mm512_fmadd_ps(y, r2, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
-    let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(
-        _mm512_cvtps_epi32(fx),
-        _mm512_set1_epi32(127),
-    ));
-    _mm512_maskz_mul_ps(keep, y, _mm512_castsi512_ps(e))
+    // y · 2^fx in one `vscalefps`: the AVX2 twin's exponent built in the integer lanes and
+    // multiplied in, to the bit, for every argument ≤ 0 (the softmax's; at the top of the
+    // range the two saturate differently).
+    _mm512_maskz_scalef_ps(keep, y, fx)
 }
 
 /// S[ROWS × 16·panels] = Q[ROWS × d] · Kᵀ panels, two panels per register tile (a last odd
@@ -621,4 +620,44 @@ pub(super) unsafe fn run_bf16(
     lk: usize,
 ) {
     blocked_loop!(q, bias, out, s, lk, bf16)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `exp16` gives `exp8`'s bits on the softmax's arguments (every x ≤ 0, the exact-zero
+    /// range below ln(FLT_MIN) and −∞ included), so the two paths' probabilities agree.
+    #[test]
+    fn exp16_equals_the_avx2_exp8_bit_for_bit_on_non_positive_arguments() {
+        if !(uses_avx512() && uses_avx2()) {
+            eprintln!("no AVX-512 on this CPU: nothing to compare");
+            return;
+        }
+        let mut xs: Vec<f32> = (0..200_000).map(|i| -(i as f32) * 0.000_5).collect();
+        xs.extend([
+            f32::NEG_INFINITY,
+            -0.0,
+            EXP_LO,
+            EXP_LO - 1e-3,
+            -1e-30,
+            -1e30,
+        ]);
+        xs.resize(xs.len().div_ceil(16) * 16, 0.0);
+        for chunk in xs.chunks(16) {
+            let (mut a, mut b) = ([0f32; 16], [0f32; 16]);
+            // SAFETY: the CPU has AVX-512F and AVX2 with FMA (checked above); the buffers
+            // hold 16 floats each.
+            unsafe {
+                _mm512_storeu_ps(a.as_mut_ptr(), exp16(_mm512_loadu_ps(chunk.as_ptr())));
+                for h in 0..2 {
+                    let x = _mm256_loadu_ps(chunk.as_ptr().add(8 * h));
+                    _mm256_storeu_ps(b.as_mut_ptr().add(8 * h), super::super::avx2::exp8(x));
+                }
+            }
+            for i in 0..16 {
+                assert_eq!(a[i].to_bits(), b[i].to_bits(), "exp({})", chunk[i]);
+            }
+        }
+    }
 }
