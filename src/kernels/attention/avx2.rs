@@ -61,7 +61,7 @@ fn hmax(v: __m256) -> f32 {
 /// # Safety
 /// AVX2+FMA present; `q` holds ROWS·d floats, `kt` panels·d·PANEL, `s` ROWS·BLOCK_K
 /// with 16·panels ≤ BLOCK_K.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn qk(q: *const f32, kt: *const f32, d: usize, panels: usize, s: *mut f32) {
     for p in 0..panels {
@@ -87,11 +87,24 @@ unsafe fn qk(q: *const f32, kt: *const f32, d: usize, panels: usize, s: *mut f32
     }
 }
 
-/// Online-softmax update for one score block (see `softmax_block_scalar`).
+/// The lanes below `n` (at most 8) as an all-ones lane mask.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn lanes_below(n: usize) -> __m256i {
+    _mm256_cmpgt_epi32(
+        _mm256_set1_epi32(n.min(8) as i32),
+        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+    )
+}
+
+/// Online-softmax update for one score block (see `softmax_block_scalar`): the last
+/// partial chunk of a row through masked lanes, and the six rows' rescale factors in one
+/// `exp8` (a scalar exp per row, or per tail element, was a dependent chain of scalar
+/// multiply-adds).
 ///
 /// # Safety
 /// AVX2+FMA present; `s` holds ROWS·BLOCK_K floats; cols ≤ BLOCK_K.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn softmax_block(
     s: *mut f32,
@@ -99,10 +112,13 @@ unsafe fn softmax_block(
     m: &mut [f32; ROWS],
     l: &mut [f32; ROWS],
 ) -> [f32; ROWS] {
-    let mut alpha = [0f32; ROWS];
     let full = cols / 8 * 8;
-    for r in 0..ROWS {
-        // SAFETY: row r spans s[r·BLOCK_K .. r·BLOCK_K + cols], inside the buffer.
+    let tail = cols - full;
+    let keep = lanes_below(tail);
+    let mut mn = [0f32; ROWS];
+    for (r, mn) in mn.iter_mut().enumerate() {
+        // SAFETY: row r spans s[r·BLOCK_K .. r·BLOCK_K + cols], inside the buffer; the masked
+        // load reads the tail's lanes only.
         unsafe {
             let row = s.add(r * BLOCK_K);
             let mut vm = _mm256_set1_ps(f32::NEG_INFINITY);
@@ -111,13 +127,28 @@ unsafe fn softmax_block(
                 vm = _mm256_max_ps(vm, _mm256_loadu_ps(row.add(j)));
                 j += 8;
             }
-            let mut bm = hmax(vm);
-            for j in full..cols {
-                bm = bm.max(*row.add(j));
+            if tail > 0 {
+                let x = _mm256_maskload_ps(row.add(full), keep);
+                let x = _mm256_blendv_ps(vm, x, _mm256_castsi256_ps(keep));
+                vm = _mm256_max_ps(vm, x);
             }
-            let mn = m[r].max(bm);
-            alpha[r] = exp_scalar(m[r] - mn);
-            let vmn = _mm256_set1_ps(mn);
+            *mn = m[r].max(hmax(vm));
+        }
+    }
+    let mut shift = [0f32; 8];
+    for r in 0..ROWS {
+        shift[r] = m[r] - mn[r];
+    }
+    let mut alpha8 = [0f32; 8];
+    // SAFETY: both arrays hold 8 floats.
+    unsafe { _mm256_storeu_ps(alpha8.as_mut_ptr(), exp8(_mm256_loadu_ps(shift.as_ptr()))) };
+    let mut alpha = [0f32; ROWS];
+    alpha.copy_from_slice(&alpha8[..ROWS]);
+    for r in 0..ROWS {
+        // SAFETY: as above; the masked load and store touch the tail's lanes only.
+        unsafe {
+            let row = s.add(r * BLOCK_K);
+            let vmn = _mm256_set1_ps(mn[r]);
             let mut vs = _mm256_setzero_ps();
             let mut j = 0;
             while j < full {
@@ -126,14 +157,14 @@ unsafe fn softmax_block(
                 vs = _mm256_add_ps(vs, e);
                 j += 8;
             }
-            let mut sum = hsum(vs);
-            for j in full..cols {
-                let e = exp_scalar(*row.add(j) - mn);
-                *row.add(j) = e;
-                sum += e;
+            if tail > 0 {
+                let x = _mm256_maskload_ps(row.add(full), keep);
+                let e = _mm256_and_ps(exp8(_mm256_sub_ps(x, vmn)), _mm256_castsi256_ps(keep));
+                _mm256_maskstore_ps(row.add(full), keep, e);
+                vs = _mm256_add_ps(vs, e);
             }
-            l[r] = l[r] * alpha[r] + sum;
-            m[r] = mn;
+            l[r] = l[r] * alpha[r] + hsum(vs);
+            m[r] = mn[r];
         }
     }
     alpha
@@ -143,7 +174,7 @@ unsafe fn softmax_block(
 ///
 /// # Safety
 /// AVX2+FMA present; `p` holds ROWS·BLOCK_K floats, `v` cols·dv, `o` ROWS·dv.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pv(
     p: *const f32,
@@ -211,7 +242,7 @@ unsafe fn pv(
 /// # Safety
 /// AVX2 present; `qq` holds ROWS·4·groups bytes, `kq` panels·groups·64, `ks` and `kc`
 /// 16·panels values, `s` ROWS·BLOCK_K floats with 16·panels ≤ BLOCK_K.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn qk_i8(

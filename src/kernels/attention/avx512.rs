@@ -42,7 +42,7 @@ fn exp16(x: __m512) -> __m512 {
 /// # Safety
 /// AVX-512F present; `q` holds ROWS·d floats, `kt` panels·d·PANEL, `s` ROWS·BLOCK_K with
 /// 16·panels ≤ BLOCK_K.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx512f")]
 unsafe fn qk(q: *const f32, kt: *const f32, d: usize, panels: usize, s: *mut f32) {
     let mut p = 0;
@@ -163,7 +163,7 @@ unsafe fn qk_i8_tile<const TWO: bool>(
 /// # Safety
 /// AVX-512F and VNNI present; `qq` holds ROWS·4·groups bytes, `kq` panels·groups·64, `ks`
 /// and `kc` 16·panels values, `s` ROWS·BLOCK_K floats with 16·panels ≤ BLOCK_K.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx512f,avx512vnni")]
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn qk_i8(
@@ -358,7 +358,7 @@ unsafe fn qk_bf16_tile<const TWO: bool>(
 /// # Safety
 /// AVX-512F and BF16 present; `qq` holds ROWS·d2 pairs, `kt` panels·d2·PANEL, `s`
 /// ROWS·BLOCK_K floats with 16·panels ≤ BLOCK_K.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx512f,avx512bf16")]
 pub(super) unsafe fn qk_bf16(
     qq: *const u32,
@@ -385,7 +385,7 @@ pub(super) unsafe fn qk_bf16(
 /// # Safety
 /// AVX-512F and BF16 present; `s` holds ROWS·BLOCK_K floats, `pp` ROWS·P_PAIRS pairs,
 /// cols ≤ BLOCK_K.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx512f,avx512bf16")]
 pub(super) unsafe fn pack_p_bf16(s: *const f32, cols: usize, pp: *mut u32) {
     for r in 0..ROWS {
@@ -408,7 +408,7 @@ pub(super) unsafe fn pack_p_bf16(s: *const f32, cols: usize, pp: *mut u32) {
 ///
 /// # Safety
 /// AVX-512F and BF16 present; `p` holds ROWS·P_PAIRS pairs, `v` ceil(cols/2)·dv, `o` ROWS·dv.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx512f,avx512bf16")]
 pub(super) unsafe fn pv_bf16(
     p: *const u32,
@@ -459,11 +459,14 @@ pub(super) unsafe fn pv_bf16(
     }
 }
 
-/// Online-softmax update for one score block (see `softmax_block_scalar`), 16 lanes.
+/// Online-softmax update for one score block (see `softmax_block_scalar`), 16 lanes: the
+/// last partial chunk of a row through masked lanes, and the six rows' rescale factors in
+/// one `exp16` (a scalar exp per row, or per tail element, was a dependent chain of scalar
+/// multiply-adds).
 ///
 /// # Safety
 /// AVX-512F present; `s` holds ROWS·BLOCK_K floats; cols ≤ BLOCK_K.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx512f")]
 unsafe fn softmax_block(
     s: *mut f32,
@@ -471,10 +474,12 @@ unsafe fn softmax_block(
     m: &mut [f32; ROWS],
     l: &mut [f32; ROWS],
 ) -> [f32; ROWS] {
-    let mut alpha = [0f32; ROWS];
     let full = cols / 16 * 16;
-    for r in 0..ROWS {
-        // SAFETY: row r spans s[r·BLOCK_K .. r·BLOCK_K + cols], inside the buffer.
+    let tail = mask16(cols - full);
+    let mut mn = [0f32; ROWS];
+    for (r, mn) in mn.iter_mut().enumerate() {
+        // SAFETY: row r spans s[r·BLOCK_K .. r·BLOCK_K + cols], inside the buffer; the masked
+        // load reads the tail's lanes only.
         unsafe {
             let row = s.add(r * BLOCK_K);
             let mut vm = _mm512_set1_ps(f32::NEG_INFINITY);
@@ -483,13 +488,27 @@ unsafe fn softmax_block(
                 vm = _mm512_max_ps(vm, _mm512_loadu_ps(row.add(j)));
                 j += 16;
             }
-            let mut bm = _mm512_reduce_max_ps(vm);
-            for j in full..cols {
-                bm = bm.max(*row.add(j));
+            if tail != 0 {
+                let x = _mm512_maskz_loadu_ps(tail, row.add(full));
+                vm = _mm512_mask_max_ps(vm, tail, vm, x);
             }
-            let mn = m[r].max(bm);
-            alpha[r] = exp_scalar(m[r] - mn);
-            let vmn = _mm512_set1_ps(mn);
+            *mn = m[r].max(_mm512_reduce_max_ps(vm));
+        }
+    }
+    let mut shift = [0f32; 16];
+    for r in 0..ROWS {
+        shift[r] = m[r] - mn[r];
+    }
+    let mut alpha16 = [0f32; 16];
+    // SAFETY: both arrays hold 16 floats.
+    unsafe { _mm512_storeu_ps(alpha16.as_mut_ptr(), exp16(_mm512_loadu_ps(shift.as_ptr()))) };
+    let mut alpha = [0f32; ROWS];
+    alpha.copy_from_slice(&alpha16[..ROWS]);
+    for r in 0..ROWS {
+        // SAFETY: as above; the masked load and store touch the tail's lanes only.
+        unsafe {
+            let row = s.add(r * BLOCK_K);
+            let vmn = _mm512_set1_ps(mn[r]);
             let mut vs = _mm512_setzero_ps();
             let mut j = 0;
             while j < full {
@@ -498,14 +517,14 @@ unsafe fn softmax_block(
                 vs = _mm512_add_ps(vs, e);
                 j += 16;
             }
-            let mut sum = _mm512_reduce_add_ps(vs);
-            for j in full..cols {
-                let e = exp_scalar(*row.add(j) - mn);
-                *row.add(j) = e;
-                sum += e;
+            if tail != 0 {
+                let x = _mm512_maskz_loadu_ps(tail, row.add(full));
+                let e = _mm512_maskz_mov_ps(tail, exp16(_mm512_sub_ps(x, vmn)));
+                _mm512_mask_storeu_ps(row.add(full), tail, e);
+                vs = _mm512_add_ps(vs, e);
             }
-            l[r] = l[r] * alpha[r] + sum;
-            m[r] = mn;
+            l[r] = l[r] * alpha[r] + _mm512_reduce_add_ps(vs);
+            m[r] = mn[r];
         }
     }
     alpha
@@ -515,7 +534,7 @@ unsafe fn softmax_block(
 ///
 /// # Safety
 /// AVX-512F present; `p` holds ROWS·BLOCK_K floats, `v` cols·dv, `o` ROWS·dv.
-#[inline]
+#[inline(never)]
 #[target_feature(enable = "avx512f")]
 unsafe fn pv(
     p: *const f32,
