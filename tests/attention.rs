@@ -138,6 +138,20 @@ fn kernel_case(rng: &mut Rng, lq: usize, lk: usize, d: usize, dv: usize, bias: O
     }
 }
 
+/// Q, K, V (and a bias when asked) of one random problem: scores of about ±10, a sharp
+/// softmax.
+fn random_problem(
+    rng: &mut Rng,
+    (lq, lk, d, dv): (usize, usize, usize, usize),
+    bias: bool,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
+    let q = rng.vec(lq * d, 1.5);
+    let k = rng.vec(lk * d, 1.5);
+    let v = rng.vec(lk * dv, 1.0);
+    let b = bias.then(|| rng.vec(lq * lk, 3.0));
+    (q, k, v, b)
+}
+
 fn run_path(
     path: KernelPath,
     q: &[f32],
@@ -190,11 +204,8 @@ fn avx512_and_avx2_paths_agree_to_rounding() {
         (37, 149, 24, 48, true),
         (13, 17, 32, 16, false),
     ] {
-        let q = rng.vec(lq * d, 1.5);
-        let k = rng.vec(lk * d, 1.5);
-        let v = rng.vec(lk * dv, 1.0);
-        let b = bias.then(|| rng.vec(lq * lk, 3.0));
         let shape = (lq, lk, d, dv);
+        let (q, k, v, b) = random_problem(&mut rng, shape, bias);
         let a2 = run_path(KernelPath::Avx2, &q, &k, &v, b.as_deref(), shape);
         let a5 = run_path(KernelPath::Avx512, &q, &k, &v, b.as_deref(), shape);
         let e = rel_err(&a5, &a2);
@@ -214,11 +225,8 @@ fn simd_paths_agree_with_the_portable_path() {
         (37, 149, 24, 20, true),
         (13, 17, 32, 4, false),
     ] {
-        let q = rng.vec(lq * d, 1.5);
-        let k = rng.vec(lk * d, 1.5);
-        let v = rng.vec(lk * dv, 1.0);
-        let b = bias.then(|| rng.vec(lq * lk, 3.0));
         let shape = (lq, lk, d, dv);
+        let (q, k, v, b) = random_problem(&mut rng, shape, bias);
         let portable = run_path(KernelPath::Scalar, &q, &k, &v, b.as_deref(), shape);
         for path in paths().into_iter().filter(|p| *p != KernelPath::Scalar) {
             let got = run_path(path, &q, &k, &v, b.as_deref(), shape);
@@ -334,11 +342,8 @@ fn bf16_products_match_an_f64_reference_and_the_portable_loop() {
         (37, 149, 24, 48, true),
         (7, 17, 13, 16, false),
     ] {
-        let q = rng.vec(lq * d, 1.5);
-        let k = rng.vec(lk * d, 1.5);
-        let v = rng.vec(lk * dv, 1.0);
-        let b = bias.then(|| rng.vec(lq * lk, 3.0));
         let shape = (lq, lk, d, dv);
+        let (q, k, v, b) = random_problem(&mut rng, shape, bias);
         let want = reference(&q, &k, &v, b.as_deref(), shape, Dots::Exact);
         let portable = run_scored(
             KernelPath::Scalar,

@@ -355,6 +355,18 @@ fn bad_quantization_parameters_are_contract_errors_naming_the_tensor() {
     );
 }
 
+/// The largest relative change between two depth maps (as bits), over the finite,
+/// positive depths of the first.
+fn largest_relative_change(d0: &[u32], d1: &[u32]) -> f32 {
+    let depth = |b: &[u32]| b.iter().map(|x| f32::from_bits(*x)).collect::<Vec<f32>>();
+    let (a, b) = (depth(d0), depth(d1));
+    a.iter()
+        .zip(&b)
+        .filter(|(x, _)| x.is_finite() && **x > 0.0)
+        .map(|(x, y)| ((x - y) / x).abs())
+        .fold(0f32, f32::max)
+}
+
 /// The int8 network with integer attention scores (`PlanOptions::int8_scores`, off by
 /// default): every attention node takes them where the CPU has a SIMD kernel for them, the
 /// output is the same bits at one and two threads, and the depth stays within the
@@ -387,14 +399,7 @@ fn int8_attention_scores_are_thread_count_independent_and_close_to_f32_scores() 
     assert!(fused > 0);
     assert_eq!(taken, fused, "attention nodes with integer scores");
     assert!(d1 == d2 && c1 == c2, "two threads changed the output");
-    let depth = |b: &[u32]| b.iter().map(|x| f32::from_bits(*x)).collect::<Vec<f32>>();
-    let (a, b) = (depth(&d0), depth(&d1));
-    let rel = a
-        .iter()
-        .zip(&b)
-        .filter(|(x, _)| x.is_finite() && **x > 0.0)
-        .map(|(x, y)| ((x - y) / x).abs())
-        .fold(0f32, f32::max);
+    let rel = largest_relative_change(&d0, &d1);
     eprintln!("largest relative depth change from integer scores: {rel:e}");
     assert!(d0 != d1, "integer scores changed nothing: not taken?");
     assert!(rel < 0.05, "depth moved by {rel} relative");
@@ -444,14 +449,7 @@ fn bf16_attention_is_the_int8_default_thread_count_independent_and_close_to_f32(
         "bf16 products take the place of integer scores"
     );
     assert!(d1 == d2 && c1 == c2, "two threads changed the output");
-    let depth = |b: &[u32]| b.iter().map(|x| f32::from_bits(*x)).collect::<Vec<f32>>();
-    let (a, b) = (depth(&d0), depth(&d1));
-    let rel = a
-        .iter()
-        .zip(&b)
-        .filter(|(x, _)| x.is_finite() && **x > 0.0)
-        .map(|(x, y)| ((x - y) / x).abs())
-        .fold(0f32, f32::max);
+    let rel = largest_relative_change(&d0, &d1);
     eprintln!("largest relative depth change from bf16 products: {rel:e}");
     assert!(d0 != d1, "bf16 products changed nothing: not taken?");
     assert!(rel < 0.05, "depth moved by {rel} relative");

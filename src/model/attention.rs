@@ -290,10 +290,15 @@ pub fn int8_scores(model: &mut TypedModel) -> usize {
     if !crate::kernels::attention::int8_scores_fast() {
         return 0;
     }
+    set_scores(model, Scores::Int8)
+}
+
+/// Sets how every [`NexoAttention`] of `model` forms its products; returns how many.
+fn set_scores(model: &mut TypedModel, scores: Scores) -> usize {
     let mut n = 0;
     for node in model.nodes.iter_mut() {
         if let Some(op) = node.op.downcast_mut::<NexoAttention>() {
-            op.scores = Scores::Int8;
+            op.scores = scores;
             n += 1;
         }
     }
@@ -308,14 +313,7 @@ pub fn bf16_products(model: &mut TypedModel) -> usize {
     if !crate::kernels::attention::bf16_fast() {
         return 0;
     }
-    let mut n = 0;
-    for node in model.nodes.iter_mut() {
-        if let Some(op) = node.op.downcast_mut::<NexoAttention>() {
-            op.scores = Scores::Bf16;
-            n += 1;
-        }
-    }
-    n
+    set_scores(model, Scores::Bf16)
 }
 
 /// Slots of the four non-batch roles in the per-role stride arrays (after the batch axes).
