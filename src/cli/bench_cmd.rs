@@ -848,6 +848,22 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
             j["vs_onnxruntime_p999"].as_f64().unwrap_or(0.0)
         );
     }
+    if let Some(r) = j["vs_model_ratio_inference_p50"].as_f64() {
+        println!(
+            "the second runtime ({}, {}, {} attention nodes with bf16 products): inference p50 {:.2} ms; this one over it {r:.3}×",
+            j["vs_model"]["model"].as_str().unwrap_or(""),
+            j["vs_model"]["precision"].as_str().unwrap_or(""),
+            j["vs_model"]["bf16_attention_nodes"],
+            j["vs_model"]["inference"]["p50_ms"].as_f64().unwrap_or(0.0)
+        );
+    }
+    if let Some(r) = j["threads_speedup_inference_p50"].as_f64() {
+        println!(
+            "the second runtime ({} thread(s)): inference p50 {:.2} ms; this one is {r:.3}× as fast",
+            j["vs_threads"]["threads"],
+            j["vs_threads"]["inference"]["p50_ms"].as_f64().unwrap_or(0.0)
+        );
+    }
     println!(
         "{:.1} frames/s; allocations/frame {} (tract {:.0}, from the pool; system {}); minor faults/frame {}",
         j["fps"].as_f64().unwrap_or(0.0),
