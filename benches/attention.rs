@@ -79,7 +79,12 @@ fn kernel_paths(kinds: &[Kind], rounds: usize) {
             AttentionScratch::for_scores(lk, d, d, Scores::Bf16),
         ];
         let mut run = |path: KernelPath, scores: Scores| {
-            let scratch = &mut scratch[scores as usize];
+            let i = match scores {
+                Scores::F32 => 0,
+                Scores::Int8 => 1,
+                Scores::Bf16 => 2,
+            };
+            let scratch = &mut scratch[i];
             time(|| {
                 for _ in 0..problems {
                     attention_with(
