@@ -190,6 +190,32 @@ pub fn uses_avx512() -> bool {
     }
 }
 
+/// Whether this machine has AVX-512 VNNI (`vpdpbusd`).
+#[inline]
+pub fn uses_avx512_vnni() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether this machine has AVX-512 BF16 (`vdpbf16ps`, `vcvtne2ps2bf16`).
+#[inline]
+pub fn uses_avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Whether the AVX2+FMA kernels run on this machine.
 #[inline]
 pub fn uses_avx2() -> bool {

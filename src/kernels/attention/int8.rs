@@ -297,7 +297,7 @@ mod tests {
         if super::super::uses_avx2() {
             p.push(KernelPath::Avx2);
         }
-        if super::super::uses_avx512() && super::super::vnni() {
+        if super::super::uses_avx512() && super::super::super::cpu::uses_avx512_vnni() {
             p.push(KernelPath::Avx512);
         }
         p

@@ -340,20 +340,9 @@ fn for_value_dim(path: KernelPath, dv: usize) -> KernelPath {
 /// paths: see [`int8_scores_fast`]).
 pub fn int8_scores_path(path: KernelPath, dv: usize) -> KernelPath {
     match for_value_dim(path, dv) {
-        KernelPath::Avx512 if vnni() => KernelPath::Avx512,
+        KernelPath::Avx512 if super::cpu::uses_avx512_vnni() => KernelPath::Avx512,
         KernelPath::Avx512 | KernelPath::Avx2 => KernelPath::Avx2,
         _ => KernelPath::Scalar,
-    }
-}
-
-fn vnni() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512vnni")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 
@@ -362,19 +351,8 @@ fn vnni() -> bool {
 /// everywhere, far slower than the f32 SIMD paths: see [`bf16_fast`]).
 pub fn bf16_path(path: KernelPath, dv: usize) -> KernelPath {
     match for_value_dim(path, dv) {
-        KernelPath::Avx512 if has_bf16() => KernelPath::Avx512,
+        KernelPath::Avx512 if super::cpu::uses_avx512_bf16() => KernelPath::Avx512,
         _ => KernelPath::Scalar,
-    }
-}
-
-fn has_bf16() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512bf16")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 
