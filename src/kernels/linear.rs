@@ -395,11 +395,11 @@ fn block_rows(
     let mut residual = residual;
     for step in layer.steps {
         match *step {
-            Step::Scale(s) => out.iter_mut().for_each(|v| *v *= s),
-            Step::Gelu => gelu(out, kernels)?,
+            Step::Scale(s) => super::elementwise::scale(out, s, path),
+            Step::Gelu => gelu(out, kernels, path)?,
             Step::Residual => {
                 let r = residual.take().ok_or(LinearError("residual used twice"))?;
-                out.iter_mut().zip(r).for_each(|(v, r)| *v += *r);
+                super::elementwise::add(out, r, path);
             }
         }
     }
@@ -427,7 +427,7 @@ fn normalize(row: &mut [f32], norm: &LayerNorm, kernels: &TractKernels) -> Resul
 }
 
 /// tract's `GeluExact` on f32: `s = y·(1/√2)`, `erf(s)` by tract's kernel, `(y·0.5)·(e + 1)`.
-fn gelu(y: &mut [f32], kernels: &TractKernels) -> Result<(), LinearError> {
+fn gelu(y: &mut [f32], kernels: &TractKernels, path: KernelPath) -> Result<(), LinearError> {
     const CHUNK: usize = 1024;
     let c = 2f32.sqrt().recip();
     #[repr(C, align(64))]
@@ -435,19 +435,14 @@ fn gelu(y: &mut [f32], kernels: &TractKernels) -> Result<(), LinearError> {
     let mut buf = Buf([std::mem::MaybeUninit::uninit(); CHUNK]);
     for chunk in y.chunks_mut(CHUNK) {
         let s = &mut buf.0[..chunk.len()];
-        for (s, x) in s.iter_mut().zip(chunk.iter()) {
-            s.write(*x * c);
-        }
+        super::elementwise::mul_into(s, chunk, c, path);
         // SAFETY: every one of the chunk.len() elements was written just above.
         let s = unsafe { &mut *(s as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
         kernels
             .erf
             .run(s)
             .map_err(|_| LinearError("tract's erf kernel failed"))?;
-        chunk
-            .iter_mut()
-            .zip(s.iter())
-            .for_each(|(x, e)| *x = (*x * 0.5) * (*e + 1.0));
+        super::elementwise::gelu_finish(chunk, s, path);
     }
     Ok(())
 }

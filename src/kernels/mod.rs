@@ -25,6 +25,7 @@ pub mod attention;
 pub mod cpu;
 pub mod deconv;
 pub mod depthwise;
+pub mod elementwise;
 pub mod expf;
 pub mod layer_norm;
 pub mod lens_project;
