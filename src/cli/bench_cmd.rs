@@ -576,6 +576,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "int8_linears": info.int8_linears,
         "int8_kernel": info.int8_kernel,
         "int8_narrow_linears": info.int8_narrow_linears,
+        "int8_convs": info.int8_convs,
         "int8_attention_nodes": info.int8_attention_nodes,
         "int8_scores_kernel": info.int8_scores_kernel,
         "bf16_attention_nodes": info.bf16_attention_nodes,
@@ -795,9 +796,10 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
     if j["precision"].as_str() == Some("int8") {
         match j["int8_linears"].as_u64() {
             Some(n) if n > 0 => println!(
-                "int8: {n} quantized products on the {} integer kernel, {} of them with 7-bit weights",
+                "int8: {n} quantized products on the {} integer kernel, {} of them with 7-bit weights; {} quantized convolutions",
                 j["int8_kernel"].as_str().unwrap_or(""),
-                j["int8_narrow_linears"]
+                j["int8_narrow_linears"],
+                j["int8_convs"]
             ),
             _ => println!(
                 "int8: no SIMD integer kernel on this CPU (or NEXO_FUSED_LINEAR=0): the \

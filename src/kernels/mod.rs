@@ -22,6 +22,7 @@ macro_rules! with_rows {
 
 pub mod anchor_prior;
 pub mod attention;
+pub mod conv_int8;
 pub mod cpu;
 pub mod deconv;
 pub mod depthwise;

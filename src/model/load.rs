@@ -120,6 +120,9 @@ pub struct NetworkPlan {
     pub int8_linears: usize,
     /// Of those, the ones with 7-bit weights.
     pub int8_narrow_linears: usize,
+    /// Quantized convolutions on integer kernels ([`super::conv_int8::NexoConvInt8`];
+    /// counted in `fused_conv` too).
+    pub int8_convs: usize,
     /// Attention nodes with integer scores (an int8 network on a CPU with a SIMD integer
     /// kernel for them: [`super::attention::int8_scores`]).
     pub int8_attention: usize,
@@ -330,6 +333,7 @@ impl Network {
         let (mut fused, mut prior, mut pointwise, mut linear) = (0, (0, None), 0, (0, 0));
         let (mut tent, mut standalone_norms) = (0, 0);
         let mut int8_linears = 0;
+        let mut int8_convs = 0;
         let mut int8_narrow_linears = 0;
         let mut int8_attention = 0;
         let mut bf16_attention = 0;
@@ -359,8 +363,14 @@ impl Network {
             .0;
         }
         if options.fused_conv {
-            pointwise = super::pointwise::fused_pointwise(&mut typed)
-                .map_err(tract_err(name, "pointwise convolution pass"))?
+            // Before the f32 passes: its ConvInteger is no f32 Conv, but its f32 fallback is
+            // a NexoConv, which the ReLU pass then takes like the others.
+            let (convs, integer) = super::conv_int8::fused_conv_int8(&mut typed)
+                .map_err(tract_err(name, "int8 convolution pass"))?;
+            int8_convs = integer;
+            pointwise = convs
+                + super::pointwise::fused_pointwise(&mut typed)
+                    .map_err(tract_err(name, "pointwise convolution pass"))?
                 + super::conv::fused_conv(&mut typed)
                     .map_err(tract_err(name, "convolution pass"))?
                 + super::patch_embed::fused_patch_embed(&mut typed)
@@ -425,6 +435,7 @@ impl Network {
             fused_linear: linear.0,
             fused_layer_norm: linear.1,
             int8_linears,
+            int8_convs,
             int8_narrow_linears,
             int8_attention,
             bf16_attention,

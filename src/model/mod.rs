@@ -5,6 +5,7 @@ pub mod anchor_prior;
 pub mod attention;
 mod contract;
 pub mod conv;
+pub mod conv_int8;
 pub mod deconv;
 pub mod depthwise;
 mod embedded;

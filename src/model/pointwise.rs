@@ -289,8 +289,8 @@ pub fn reference_subgraph(
     Ok(m)
 }
 
-/// Moves each ReLU (`Max(·, 0)`) that is the only consumer of a [`NexoPointwiseConv`] or a
-/// [`super::conv::NexoConv`] into that op (after its bias, as the node did: the same bits,
+/// Moves each ReLU (`Max(·, 0)`) that is the only consumer of a [`NexoPointwiseConv`], a
+/// [`super::conv::NexoConv`] or a [`super::conv_int8::NexoConvInt8`] into that op (after its bias, as the node did: the same bits,
 /// without another pass over the tensor). Runs after the convolution passes of a
 /// **decluttered** model; returns the number of ReLUs taken.
 pub fn fused_relu(model: &mut TypedModel) -> TractResult<usize> {
@@ -306,6 +306,14 @@ pub fn fused_relu(model: &mut TypedModel) -> TractResult<usize> {
             };
             Box::new(NexoPointwiseConv {
                 weights,
+                ..op.clone()
+            })
+        } else if let Some(op) = node.op_as::<super::conv_int8::NexoConvInt8>() {
+            if op.weights.relu() {
+                continue;
+            }
+            Box::new(super::conv_int8::NexoConvInt8 {
+                weights: Arc::new((*op.weights).clone().with_relu()),
                 ..op.clone()
             })
         } else if let Some(op) = node.op_as::<super::conv::NexoConv>() {

@@ -80,6 +80,10 @@ pub struct RuntimeInfo {
     /// Of `int8_linears`, those whose weights fit 7 bits: on AVX2 they take the activations
     /// as u8 (`vpmaddubsw` without the sign trick).
     pub int8_narrow_linears: usize,
+    /// Quantized convolutions (the encoder's stems) on integer kernels, of the same kernel
+    /// as `int8_kernel` (0 on an f32 model, or where the CPU has no SIMD integer kernel for
+    /// them: then they run the f32 convolution on the same weights).
+    pub int8_convs: usize,
     /// Attention nodes of an int8 model whose scores `Q·Kᵀ` are integer sums (8-bit queries,
     /// 7-bit smoothed keys; the softmax and `P·V` stay f32), and the kernel they run
     /// (`avx512-vnni`, `avx2`; `none`: f32 scores, on an f32 model, on a CPU without a SIMD
@@ -327,6 +331,7 @@ impl Runtime {
             fused_conv_nodes: 0,
             fused_linear_nodes: 0,
             int8_linears: 0,
+            int8_convs: 0,
             int8_kernel: "none",
             int8_narrow_linears: 0,
             int8_attention_nodes: 0,
@@ -420,6 +425,7 @@ impl Runtime {
             rt.info.fused_layer_norm_nodes = p.fused_layer_norm;
             rt.info.int8_linears = p.int8_linears;
             rt.info.int8_narrow_linears = p.int8_narrow_linears;
+            rt.info.int8_convs = p.int8_convs;
             if p.int8_linears > 0 {
                 rt.info.int8_kernel = crate::kernels::linear_int8::Int8Path::detect().name();
             }

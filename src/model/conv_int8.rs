@@ -1,0 +1,447 @@
+//! `NexoConvInt8`: the quantized convolution `python/quantize.py` writes for the encoder's
+//! stems — `QuantizeLinear(x) → ConvInteger(·, W int8) → Cast(f32) → Mul(sx·sw) → Add(b)`,
+//! as tract declutters it — as one tract op. Each image is unfolded one band of output rows
+//! at a time ([`crate::kernels::unfold::unfold_rows`], as [`super::conv::NexoConv`] does),
+//! the band is quantized into u8 quads while it is in the L2 cache, and the integer kernel
+//! ([`crate::kernels::conv_int8`]) multiplies it and writes the rescaled, biased output.
+//! No int8 tensor in memory, no standalone quantization, Cast, Mul or Add node: tract ran
+//! them as four passes over the stems' maps (14 ms of a frame on Zen 5, `QuantizeLinearI8`
+//! alone 5.7 ms), beside its im2col and matmul.
+//!
+//! Rounding: the sums are exact integers and the epilogue tract's two f32 roundings, so the
+//! op gives tract's bits (the whole int8 network is compared with and without it).
+//!
+//! Where the CPU has no SIMD integer kernel for it, the pass puts the f32
+//! [`super::conv::NexoConv`] on the same weights (`w · sw`, the activations unquantized) in
+//! its place, as the linear layers do: never the portable integer loop, which would be
+//! slower than the f32 network (`int8_convs` counts only the integer ones).
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cast::Cast;
+use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
+use tract_onnx::tract_core::ops::cnn::Conv;
+use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+use tract_onnx::tract_core::ops::math::{Add, Mul};
+use tract_onnx::tract_core::ops::nn::DataFormat;
+use tract_onnx::tract_core::ops::quant::QuantizeLinearI8;
+
+use super::conv::NexoConv;
+use super::passes::{binary_with, concrete, sole_consumer};
+use crate::kernels::conv_int8::{pack, product, ConvQuantWeights};
+use crate::kernels::linear_int8::Int8Path;
+use crate::kernels::pointwise::PointwiseWeights;
+use crate::kernels::unfold::{unfold_rows, Window};
+use crate::kernels::workers::{current_threads, par_chunks_with_slots};
+
+/// Output pixels per band (as [`NexoConv`]'s).
+const BAND_PIXELS: usize = 256;
+
+/// `[N, C, H, W]` f32 → `[N, O, OH, OW]` f32 through int8.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NexoConvInt8 {
+    pub batch: usize,
+    pub channels: usize,
+    pub window: Window,
+    pub weights: Arc<ConvQuantWeights>,
+}
+
+// The weights are finite model constants (checked at construction), so equality is an
+// equivalence.
+impl Eq for NexoConvInt8 {}
+
+/// One thread's scratch: the unfolded band and its quads.
+#[derive(Debug, Clone)]
+pub struct Scratch {
+    cols: Vec<f32>,
+    quads: Vec<u32>,
+}
+
+impl NexoConvInt8 {
+    fn input_shape(&self) -> [usize; 4] {
+        let [h, w] = self.window.input;
+        [self.batch, self.channels, h, w]
+    }
+
+    pub fn output_shape(&self) -> [usize; 4] {
+        let [oh, ow] = self.window.output;
+        [self.batch, self.weights.outputs(), oh, ow]
+    }
+
+    fn band_rows(&self) -> usize {
+        let [oh, ow] = self.window.output;
+        (BAND_PIXELS / ow.max(1)).clamp(1, oh.max(1))
+    }
+
+    fn scratch(&self) -> Scratch {
+        let n = self.band_rows() * self.window.output[1];
+        Scratch {
+            cols: vec![0.0; self.weights.inputs() * n],
+            quads: vec![0; self.weights.groups() * n],
+        }
+    }
+
+    /// Runs the op with one scratch per thread of the current worker pool, one task per
+    /// image (no allocation besides the output tensor).
+    pub fn run(&self, input: &TValue, scratch: &mut [Scratch]) -> TractResult<TVec<TValue>> {
+        ensure!(
+            input.datum_type() == f32::datum_type() && input.shape() == self.input_shape(),
+            "NexoConvInt8: input {:?} {:?}, expected f32 {:?}",
+            input.datum_type(),
+            input.shape(),
+            self.input_shape()
+        );
+        let want = self.scratch();
+        ensure!(
+            scratch
+                .iter()
+                .all(|s| s.cols.len() == want.cols.len() && s.quads.len() == want.quads.len()),
+            "NexoConvInt8: scratch of another size"
+        );
+        let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
+        let [h, w] = self.window.input;
+        let [oh, ow] = self.window.output;
+        let (c, p, o) = (self.channels, self.window.pixels(), self.weights.outputs());
+        let (band, groups) = (self.band_rows(), self.weights.groups());
+        let path = Int8Path::detect();
+        let mut output = crate::kernels::output_for_overwrite(&self.output_shape())?;
+        {
+            let mut plain = output.try_as_plain_ram_mut()?;
+            let out = plain.as_slice_mut::<f32>()?;
+            let failed = std::sync::atomic::AtomicBool::new(false);
+            par_chunks_with_slots(out, o * p, scratch, &|i, ys, s| {
+                let xs = &x[i * c * h * w..(i + 1) * c * h * w];
+                for oy in (0..oh).step_by(band) {
+                    let rows = oy..(oy + band).min(oh);
+                    let n = rows.len() * ow;
+                    let cols = &mut s.cols[..c * self.window.taps() * n];
+                    let quads = &mut s.quads[..groups * n];
+                    let ok = unfold_rows(xs, c, &self.window, rows, cols).is_ok()
+                        && pack(&self.weights, cols, n, quads).is_ok()
+                        && product(&self.weights, path, quads, n, &mut ys[oy * ow..], p).is_ok();
+                    if !ok {
+                        failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                        return;
+                    }
+                }
+            })
+            .map_err(|e| format_err!("NexoConvInt8: {e}"))?;
+            ensure!(
+                !failed.load(std::sync::atomic::Ordering::Relaxed),
+                "NexoConvInt8: an image's buffers did not fit"
+            );
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl Op for NexoConvInt8 {
+    fn name(&self) -> StaticName {
+        "NexoConvInt8".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let w = &self.window;
+        Ok(vec![format!(
+            "{} → {} channels, kernel {:?}, stride {:?}, pad {:?}, {:?} → {:?}, {} kernel",
+            self.channels,
+            self.weights.outputs(),
+            w.kernel,
+            w.stride,
+            w.pad,
+            w.input,
+            w.output,
+            self.weights.path_for(Int8Path::detect()).name()
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl TypedOp for NexoConvInt8 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        super::pointwise::check_single_input(inputs, &self.input_shape())?;
+        Ok(tvec!(f32::fact(self.output_shape())))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let macs =
+            self.batch * self.weights.outputs() * self.weights.inputs() * self.window.pixels();
+        Ok(tvec!((Cost::FMA(i32::datum_type()), macs.into())))
+    }
+
+    as_op!();
+}
+
+/// The op's scratch, reserved when tract spawns the state.
+#[derive(Debug, Clone)]
+pub struct NexoConvInt8State {
+    /// One per thread of the worker pool (grown on the first run in a larger pool).
+    scratch: Vec<Scratch>,
+}
+
+impl OpState for NexoConvInt8State {
+    fn eval(
+        &mut self,
+        _ctx: &EvalContext,
+        op: &dyn Op,
+        inputs: TVec<TValue>,
+    ) -> TractResult<TVec<TValue>> {
+        let op = op
+            .downcast_ref::<NexoConvInt8>()
+            .context("NexoConvInt8State with another op")?;
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        let threads = current_threads();
+        if self.scratch.len() < threads {
+            self.scratch.resize_with(threads, || op.scratch());
+        }
+        op.run(&inputs[0], &mut self.scratch)
+    }
+
+    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
+        // Scratch only: nothing is carried from one turn to the next.
+        Ok(())
+    }
+}
+
+impl EvalOp for NexoConvInt8 {
+    op_out_of_plan!();
+
+    /// Out of a plan (constant folding, tests): scratch for this one call.
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        let mut scratch: Vec<Scratch> = (0..current_threads()).map(|_| self.scratch()).collect();
+        self.run(&inputs[0], &mut scratch)
+    }
+
+    fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
+        Ok(Some(Box::new(NexoConvInt8State {
+            scratch: vec![self.scratch()],
+        })))
+    }
+}
+
+/// The quantized convolution found at an integer `Conv` node: its f32 input (before the
+/// quantization), the op, and the outlet it replaces (the bias Add, or the Mul).
+struct Found {
+    x: OutletId,
+    batch: usize,
+    channels: usize,
+    window: Window,
+    weights: ConvQuantWeights,
+    end: OutletId,
+}
+
+/// A constant of O values along axis 1 of an NCHW tensor (`[1, O, 1, 1]`, `[O, 1, 1]`).
+fn per_channel(model: &TypedModel, outlet: OutletId, o: usize) -> Option<Vec<f32>> {
+    let k = model.outlet_fact(outlet).ok()?.konst.clone()?;
+    let shape = k.shape();
+    let ok = k.len() == o
+        && k.datum_type() == f32::datum_type()
+        && (shape == [1, o, 1, 1] || shape == [o, 1, 1]);
+    ok.then(|| {
+        k.try_as_plain_ram()
+            .ok()?
+            .as_slice::<f32>()
+            .ok()
+            .map(|s| s.to_vec())
+    })?
+}
+
+/// A constant whose every element is `v` (any shape, any numeric type).
+fn all_equal(model: &TypedModel, outlet: OutletId, v: f32) -> bool {
+    model
+        .outlet_fact(outlet)
+        .ok()
+        .and_then(|f| f.konst.clone())
+        .and_then(|k| k.cast_to::<f32>().ok().map(|t| t.into_owned()))
+        .is_some_and(|t| {
+            t.try_as_plain_ram()
+                .ok()
+                .and_then(|p| p.as_slice::<f32>().ok().map(|s| s.iter().all(|e| *e == v)))
+                .unwrap_or(false)
+        })
+}
+
+fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
+    let node = model.node(id);
+    let Some(conv) = node.op_as::<Conv>() else {
+        return Ok(None);
+    };
+    let spec = &conv.pool_spec;
+    if conv.q_params != Some(i32::datum_type())
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || spec.data_format != DataFormat::NCHW
+        || spec.kernel_shape.len() != 2
+        || spec.dilations().iter().any(|&d| d != 1)
+        || node.inputs.len() != 9
+    {
+        return Ok(None);
+    }
+    // bias, x0, x_scale, k0, k_scale, y0, y_scale: zero points and bias 0, scales 1 (the
+    // ConvInteger of quantize.py: its scales are the Mul after the Cast).
+    const WANT: [f32; 7] = [0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0];
+    if !node.inputs[2..]
+        .iter()
+        .zip(WANT)
+        .all(|(o, v)| all_equal(model, *o, v))
+    {
+        return Ok(None);
+    }
+    // x → QuantizeLinearI8 (zero point 0) → this Conv.
+    let qnode = model.node(node.inputs[0].node);
+    let Some(q) = qnode
+        .op_as::<ElementWiseOp>()
+        .and_then(|e| e.0.downcast_ref::<QuantizeLinearI8>())
+    else {
+        return Ok(None);
+    };
+    if q.zero_point != 0 || qnode.inputs.len() != 1 {
+        return Ok(None);
+    }
+    let x = qnode.inputs[0];
+    let Some(xs) = concrete(model, x)? else {
+        return Ok(None);
+    };
+    if !(q.scale.is_finite() && q.scale > 0.0) {
+        bail!(
+            "quantization {:?}: its scale (1/{}) is not finite and positive",
+            qnode.name,
+            q.scale
+        );
+    }
+    let Some(w) = model.outlet_fact(node.inputs[1])?.konst.clone() else {
+        return Ok(None);
+    };
+    let [n, c, h, wd] = xs[..] else {
+        return Ok(None);
+    };
+    let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
+    let o = spec.output_channels;
+    if w.datum_type() != i8::datum_type() || w.shape() != [o, c, kh, kw] || spec.input_channels != c
+    {
+        return Ok(None);
+    }
+    let pads = spec.computed_padding(&[h, wd]);
+    let window = Window {
+        kernel: [kh, kw],
+        stride: [spec.stride(0), spec.stride(1)],
+        pad: [pads[0].pad_before, pads[1].pad_before],
+        input: [h, wd],
+        output: [pads[0].convoluted, pads[1].convoluted],
+    };
+    // → Cast(f32) → Mul(per channel) [→ Add(per channel)].
+    let Some(cast) = sole_consumer(model, OutletId::new(id, 0)) else {
+        return Ok(None);
+    };
+    if model
+        .node(cast.node)
+        .op_as::<Cast>()
+        .is_none_or(|c| c.to != f32::datum_type())
+    {
+        return Ok(None);
+    }
+    let Some(mul) = sole_consumer(model, OutletId::new(cast.node, 0)) else {
+        return Ok(None);
+    };
+    let Some((bin, other)) = binary_with(model, mul) else {
+        return Ok(None);
+    };
+    if !bin.0.is::<Mul>() {
+        return Ok(None);
+    }
+    let Some(scale) = per_channel(model, other, o) else {
+        return Ok(None);
+    };
+    if let Some(bad) = scale.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+        bail!(
+            "rescale {:?}: a scale ({bad}) is not finite and positive",
+            model.node(mul.node).name
+        );
+    }
+    let mut end = OutletId::new(mul.node, 0);
+    let mut bias = vec![0f32; o];
+    if let Some(add) = sole_consumer(model, end) {
+        if let Some((bin, other)) = binary_with(model, add) {
+            if bin.0.is::<Add>() {
+                if let Some(b) = per_channel(model, other, o) {
+                    bias = b;
+                    end = OutletId::new(add.node, 0);
+                }
+            }
+        }
+    }
+    if concrete(model, end)?.as_deref() != Some(&[n, o, window.output[0], window.output[1]][..]) {
+        return Ok(None);
+    }
+    let wv = w.try_as_plain_ram()?;
+    let weights =
+        ConvQuantWeights::new(o, c * kh * kw, wv.as_slice::<i8>()?, q.scale, &scale, &bias)
+            .map_err(|e| format_err!("convolution {:?}: {e}", node.name))?;
+    Ok(Some(Found {
+        x,
+        batch: n,
+        channels: c,
+        window,
+        weights,
+        end,
+    }))
+}
+
+/// Replaces each quantized convolution of a **decluttered** model (the pattern above:
+/// 2-D, NCHW / OIHW, one group, no dilation, constant int8 weights, every zero point 0) by
+/// [`NexoConvInt8`] — or, where the CPU has no SIMD integer kernel for its weights, by the
+/// f32 [`NexoConv`] on the same weights. Returns (replaced, of them on integer kernels).
+/// Bad scales are errors (the load turns them into contract errors naming the node).
+pub fn fused_conv_int8(model: &mut TypedModel) -> TractResult<(usize, usize)> {
+    let (mut fused, mut integer) = (0, 0);
+    let path = Int8Path::detect();
+    for id in model.eval_order()? {
+        let Some(f) = match_int8_conv(model, id)? else {
+            continue;
+        };
+        let name = model.node(id).name.clone();
+        let fast = f.weights.path_for(path).is_fast();
+        let op: Box<dyn TypedOp> = if fast {
+            Box::new(NexoConvInt8 {
+                batch: f.batch,
+                channels: f.channels,
+                window: f.window,
+                weights: Arc::new(f.weights),
+            })
+        } else {
+            let (o, k) = (f.weights.outputs(), f.weights.inputs());
+            let w: Vec<f32> = (0..o * k)
+                .map(|i| f.weights.dequantized(i / k, i % k))
+                .collect();
+            let Ok(pw) = PointwiseWeights::new(&w, o, k, Some(f.weights.bias())) else {
+                continue;
+            };
+            Box::new(NexoConv {
+                batch: f.batch,
+                channels: f.channels,
+                window: f.window,
+                weights: Arc::new(pw),
+            })
+        };
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, f.x)?;
+        let suffix = if fast { "nexo_conv_int8" } else { "nexo_conv" };
+        let out = patch.wire_node(format!("{name}.{suffix}"), op, &[x])?;
+        patch.shunt_outside(model, f.end, out[0])?;
+        patch.apply(model)?;
+        fused += 1;
+        integer += fast as usize;
+    }
+    Ok((fused, integer))
+}
+
+/// The [`NexoConvInt8`] nodes of `model`.
+pub fn int8_convs(model: &TypedModel) -> usize {
+    model
+        .nodes()
+        .iter()
+        .filter(|n| n.op_is::<NexoConvInt8>())
+        .count()
+}
