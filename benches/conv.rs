@@ -118,6 +118,110 @@ fn main() {
         sum_t / sum_f
     );
     kernel_rate(&mut seed);
+    stems_int8(rounds, &mut seed);
+}
+
+/// The int8 network's stems, stage by stage, on one band loop over 6 images, interleaved:
+/// the f32 convolution (unfold, then the 1×1 kernel), the int8 one in two steps (unfold,
+/// quantize into quads, integer product) and in one (unfold straight into quads, product).
+fn stems_int8(rounds: usize, seed: &mut u64) {
+    use nexo::kernels::conv_int8::{pack, product, quantize_plane, unfold_pack, ConvQuantWeights};
+    use nexo::kernels::linear_int8::Int8Path;
+    use nexo::kernels::pointwise::{pointwise_strided, PointwiseWeights};
+    use nexo::kernels::unfold::{unfold_rows, Window};
+    let stems: [(&str, usize, [usize; 2], usize); 2] = [
+        ("stem1 3×3/2 3→16", 3, [160, 288], 16),
+        ("stem2 3×3/2 16→32", 16, [80, 144], 32),
+    ];
+    println!(
+        "int8 stems ({}), 6 images: median (min) ms",
+        Int8Path::detect().name()
+    );
+    for (name, c, [h, wd], o) in stems {
+        let win = Window {
+            kernel: [3, 3],
+            stride: [2, 2],
+            pad: [1, 1],
+            input: [h, wd],
+            output: [h / 2, wd / 2],
+        };
+        let k = c * 9;
+        let [oh, ow] = win.output;
+        let band = (256 / ow).max(1);
+        let x = rand(6 * c * h * wd, seed, 1.0);
+        let wf = rand(o * k, seed, 0.3);
+        let pw = PointwiseWeights::new(&wf, o, k, Some(&rand(o, seed, 0.1))).unwrap();
+        let wq: Vec<i8> = wf.iter().map(|v| (v / 0.3 * 63.0).round() as i8).collect();
+        let qw =
+            ConvQuantWeights::new(o, k, &wq, 127.0 / 1.0, &vec![1e-4; o], &vec![0.0; o]).unwrap();
+        let mut cols = vec![0f32; k * band * ow];
+        let mut quads = vec![0u32; qw.groups() * band * ow];
+        let mut out = vec![0f32; 6 * o * oh * ow];
+        let mut plane = vec![0u8; c * h * wd];
+        let path = Int8Path::detect();
+        let mut stages = |mode: usize| {
+            for i in 0..6 {
+                let xs = &x[i * c * h * wd..(i + 1) * c * h * wd];
+                let ys = &mut out[i * o * oh * ow..(i + 1) * o * oh * ow];
+                if mode == 2 || mode == 6 {
+                    quantize_plane(&qw, xs, &mut plane).unwrap();
+                }
+                for oy in (0..oh).step_by(band) {
+                    let rows = oy..(oy + band).min(oh);
+                    let n = rows.len() * ow;
+                    let (cols, quads) = (&mut cols[..k * n], &mut quads[..qw.groups() * n]);
+                    match mode {
+                        0 => {
+                            unfold_rows(xs, c, &win, rows, cols).unwrap();
+                            pointwise_strided(&pw, cols, n, &mut ys[oy * ow..], oh * ow).unwrap();
+                        }
+                        1 => {
+                            unfold_rows(xs, c, &win, rows, cols).unwrap();
+                            pack(&qw, cols, n, quads).unwrap();
+                            product(&qw, path, quads, n, &mut ys[oy * ow..], oh * ow).unwrap();
+                        }
+                        3 => {
+                            unfold_pack(&qw, &plane, c, &win, rows.clone(), quads).unwrap();
+                        }
+                        6 => {}
+                        4 => {
+                            product(&qw, path, quads, n, &mut ys[oy * ow..], oh * ow).unwrap();
+                        }
+                        5 => {
+                            unfold_rows(xs, c, &win, rows, cols).unwrap();
+                        }
+                        _ => {
+                            if !unfold_pack(&qw, &plane, c, &win, rows.clone(), quads).unwrap() {
+                                unfold_rows(xs, c, &win, rows, cols).unwrap();
+                                pack(&qw, cols, n, quads).unwrap();
+                            }
+                            product(&qw, path, quads, n, &mut ys[oy * ow..], oh * ow).unwrap();
+                        }
+                    }
+                }
+            }
+        };
+        let mut t = [vec![], vec![], vec![], vec![], vec![], vec![], vec![]];
+        for r in 0..rounds + 3 {
+            for (mode, v) in t.iter_mut().enumerate() {
+                let t0 = Instant::now();
+                stages(mode);
+                if r >= 3 {
+                    v.push(t0.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+        }
+        let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+        let [a, b, cc, d, e, f, qp] = t.map(|mut v| (min(&v), median(&mut v)));
+        println!(
+            "   parts: quantize the image {:.3} ({:.3}), unfold it into quads {:.3} ({:.3}), integer product {:.3} ({:.3}), f32 unfold {:.3} ({:.3})",
+            qp.1, qp.0, d.1, d.0, e.1, e.0, f.1, f.0
+        );
+        println!(
+            "{name:<22} f32 {:7.3} ({:7.3})  int8 two steps {:7.3} ({:7.3})  int8 one pass {:7.3} ({:7.3})",
+            a.1, a.0, b.1, b.0, cc.1, cc.0
+        );
+    }
 }
 
 /// The 1×1 kernel alone on operands that stay in L1/L2 (stem2's product for one band of

@@ -189,30 +189,53 @@ pub fn pack(
     n: usize,
     quads: &mut [u32],
 ) -> Result<(), ConvInt8Error> {
+    pack_on(super::cpu::KernelPath::detect(), w, x, n, quads)
+}
+
+/// [`pack`] on the vector width of `path` (where the CPU has it; the portable loop
+/// otherwise): every path writes the same quads.
+pub fn pack_on(
+    path: super::cpu::KernelPath,
+    w: &ConvQuantWeights,
+    x: &[f32],
+    n: usize,
+    quads: &mut [u32],
+) -> Result<(), ConvInt8Error> {
     let (k, g) = (w.k, w.groups());
     if k.checked_mul(n) != Some(x.len()) || g.checked_mul(n) != Some(quads.len()) {
         return Err(ConvInt8Error(
             "band or quads of another size than K × n / G × n",
         ));
     }
-    #[cfg(target_arch = "x86_64")]
-    if super::cpu::uses_avx512() && std::is_x86_feature_detected!("avx512bw") {
-        // SAFETY: AVX-512F/BW present (checked); lengths checked above.
-        unsafe { avx512::pack(x, k, n, w.x_scale, quads) };
-        return Ok(());
+    let s = w.x_scale;
+    let path = if path.supported() {
+        path
+    } else {
+        super::cpu::KernelPath::Scalar
+    };
+    match path {
+        #[cfg(target_arch = "x86_64")]
+        super::cpu::KernelPath::Avx512 if std::is_x86_feature_detected!("avx512bw") => {
+            // SAFETY: AVX-512F/BW present (checked); lengths checked above.
+            unsafe { avx512::pack(x, k, n, s, quads) };
+            pack_columns(x, k, n, s, quads, n / 16 * 16);
+        }
+        #[cfg(target_arch = "x86_64")]
+        super::cpu::KernelPath::Avx512 | super::cpu::KernelPath::Avx2 => {
+            // SAFETY: AVX2 present (both paths imply it); lengths checked above.
+            unsafe { avx2::pack(x, k, n, s, quads) };
+            pack_columns(x, k, n, s, quads, n / 8 * 8);
+        }
+        _ => pack_columns(x, k, n, s, quads, 0),
     }
-    pack_portable(x, k, n, w.x_scale, quads);
     Ok(())
 }
 
-#[inline(always)]
-fn byte(x: f32, s: f32) -> u32 {
-    (quantize(x, s) as i32 + 128) as u32
-}
-
-fn pack_portable(x: &[f32], k: usize, n: usize, s: f32, quads: &mut [u32]) {
+/// The portable packing of the pixels `from..n` of every quad row (all of them from 0;
+/// the last ones after the vector loops).
+fn pack_columns(x: &[f32], k: usize, n: usize, s: f32, quads: &mut [u32], from: usize) {
     for (gi, row) in quads.chunks_exact_mut(n).enumerate() {
-        for (p, q) in row.iter_mut().enumerate() {
+        for (p, q) in row.iter_mut().enumerate().skip(from) {
             let mut v = 0u32;
             for j in 0..GROUP {
                 let kk = gi * GROUP + j;
@@ -221,6 +244,94 @@ fn pack_portable(x: &[f32], k: usize, n: usize, s: f32, quads: &mut [u32]) {
             }
             *q = v;
         }
+    }
+}
+
+#[inline(always)]
+fn byte(x: f32, s: f32) -> u32 {
+    (quantize(x, s) as i32 + 128) as u32
+}
+
+/// Quantizes a whole image into bytes `q + 128` (the u8 of the quads), for
+/// [`unfold_pack`]: one pass over the f32 image instead of one per kernel tap. Checks the
+/// lengths before writing.
+pub fn quantize_plane(
+    w: &ConvQuantWeights,
+    x: &[f32],
+    plane: &mut [u8],
+) -> Result<(), ConvInt8Error> {
+    if x.len() != plane.len() {
+        return Err(ConvInt8Error("plane of another length than the image"));
+    }
+    #[allow(unused_mut)]
+    let mut from = 0;
+    #[cfg(target_arch = "x86_64")]
+    if super::cpu::KernelPath::detect() == super::cpu::KernelPath::Avx512
+        && std::is_x86_feature_detected!("avx512bw")
+    {
+        // SAFETY: AVX-512F/BW present (checked); lengths equal (checked).
+        unsafe { avx512_unfold::quantize_plane(x, w.x_scale, plane) };
+        from = x.len() / 16 * 16;
+    }
+    for (d, v) in plane[from..].iter_mut().zip(&x[from..]) {
+        *d = byte(*v, w.x_scale) as u8;
+    }
+    Ok(())
+}
+
+/// Unfolds the output rows `rows` of one image, quantized by [`quantize_plane`] (C × H × W
+/// bytes), straight into quads — what [`super::unfold::unfold_rows`] then [`pack`] give
+/// from the f32 image, bit for bit, without the f32 matrix between them (K × pixels floats
+/// through the L2 cache) and without quantizing each pixel once per tap. AVX-512 (F, BW,
+/// VL) where the window's column stride is 1 or 2: each source row is read with masked
+/// byte loads (the padding as byte 128, i.e. q = 0), the stride-2 columns taken by one
+/// narrowing move. Returns `Ok(false)` where it does not run ([`fused_unfold`]), for the
+/// caller to take the two steps. Checks the lengths before writing.
+pub fn unfold_pack(
+    w: &ConvQuantWeights,
+    plane: &[u8],
+    channels: usize,
+    win: &super::unfold::Window,
+    rows: std::ops::Range<usize>,
+    quads: &mut [u32],
+) -> Result<bool, ConvInt8Error> {
+    let [h, wd] = win.input;
+    let [oh, ow] = win.output;
+    if channels.checked_mul(h * wd) != Some(plane.len())
+        || channels.checked_mul(win.taps()) != Some(w.k)
+        || rows.start > rows.end
+        || rows.end > oh
+        || w.groups().checked_mul(rows.len() * ow) != Some(quads.len())
+        || win.stride.contains(&0)
+    {
+        return Err(ConvInt8Error("image, window, rows or quads do not agree"));
+    }
+    #[cfg(target_arch = "x86_64")]
+    if fused_unfold(win) {
+        // SAFETY: AVX-512F/BW/VL present (`fused_unfold`); shapes checked above.
+        unsafe { avx512_unfold::unfold_pack(w, plane, win, rows, quads) };
+        return Ok(true);
+    }
+    Ok(false)
+}
+
+/// Whether [`unfold_pack`] runs for this window on this CPU (what the op checks before
+/// quantizing a plane it would not use).
+pub fn fused_unfold(win: &super::unfold::Window) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        matches!(win.stride[1], 1 | 2)
+            && super::cpu::KernelPath::detect() == super::cpu::KernelPath::Avx512
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vl")
+            // The column arithmetic stays in i64 far from overflow.
+            && win.input[1] < (1 << 30)
+            && win.kernel[1] + win.pad[1] < (1 << 20)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = win;
+        false
     }
 }
 
@@ -290,10 +401,10 @@ mod avx512 {
     use super::*;
     use std::arch::x86_64::*;
 
-    /// 16 pixels at a time: the four rows of a quad quantized as tract rounds (x · s, then
-    /// round half to even: `vcvtps2dq` under the default rounding mode; clamped in f32
-    /// first, NaN to 0 as Rust's `as i32` makes it), shifted to u8 and shifted into their
-    /// bytes.
+    /// 16 pixels at a time (the pixels past the last multiple of 16 are left to the
+    /// caller): the four rows of a quad quantized as tract rounds (x · s, then round half
+    /// to even: `vcvtps2dq` under the default rounding mode; clamped in f32 first, NaN to 0
+    /// as Rust's `as i32` makes it), shifted to u8 and shifted into their bytes.
     ///
     /// # Safety
     /// AVX-512F/BW present; x is k × n, quads G × n.
@@ -333,17 +444,131 @@ mod avx512 {
                 }
             }
         }
-        // The last pixels of each row.
-        if full < n {
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512_unfold {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// `plane[i] = q(x[i]) + 128`, 16 at a time (the last `len % 16` left to the caller),
+    /// rounded as [`super::avx512::pack`] rounds.
+    ///
+    /// # Safety
+    /// AVX-512F/BW present; `plane.len() == x.len()`.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn quantize_plane(x: &[f32], s: f32, plane: &mut [u8]) {
+        let full = x.len() / 16 * 16;
+        // SAFETY: loads read x[i..i + 16] and stores write plane[i..i + 16], i + 16 ≤ full.
+        unsafe {
+            let sv = _mm512_set1_ps(s);
+            let (lo, hi) = (_mm512_set1_ps(-128.0), _mm512_set1_ps(127.0));
+            let off = _mm512_set1_epi32(128);
+            let mut i = 0;
+            while i < full {
+                let f = _mm512_mul_ps(_mm512_loadu_ps(x.as_ptr().add(i)), sv);
+                let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(f, f);
+                let f = _mm512_maskz_mov_ps(!nan, _mm512_min_ps(_mm512_max_ps(f, lo), hi));
+                // q + 128 in [0, 255]: the truncating narrowing keeps the byte.
+                let b = _mm512_cvtepi32_epi8(_mm512_add_epi32(_mm512_cvtps_epi32(f), off));
+                _mm_storeu_si128(plane.as_mut_ptr().add(i) as *mut __m128i, b);
+                i += 16;
+            }
+        }
+    }
+
+    /// See [`super::unfold_pack`]. For each quad row g and output row, the four k of the
+    /// quad (channel, kernel row, kernel column) name a source row of the plane (or none:
+    /// padding rows and k past K give byte 128) and a first column `ox·sx + kx − px`; 16
+    /// output pixels at a time load their source bytes under a mask of the columns inside
+    /// the image (masked-off lanes are neither read nor faulted, and take 128).
+    ///
+    /// # Safety
+    /// AVX-512F/BW/VL present; plane is C × H × W, the window's column stride 1 or 2,
+    /// quads G × (rows.len() · OW), K = C · taps.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn unfold_pack(
+        w: &ConvQuantWeights,
+        plane: &[u8],
+        win: &super::super::unfold::Window,
+        rows: std::ops::Range<usize>,
+        quads: &mut [u32],
+    ) {
+        let [h, wd] = win.input;
+        let ow = win.output[1];
+        let [kh, kw] = win.kernel;
+        let (sy, sx) = (win.stride[0], win.stride[1]);
+        let (py, px) = (win.pad[0] as i64, win.pad[1] as i64);
+        let (k, g) = (w.k, w.groups());
+        let n = rows.len() * ow;
+        // SAFETY: every load is masked to the columns 0 ≤ col < W of a row that exists
+        // (0 ≤ iy < H, c < C), so only bytes of the plane are read; every store writes
+        // quads[gi·n + (oy − rows.start)·OW + ox0 ..] for the valid pixels of the chunk,
+        // inside G × n.
+        unsafe {
+            let pad8 = _mm256_set1_epi8(-128);
+            let pad32 = _mm512_set1_epi32(128);
             for gi in 0..g {
-                for p in full..n {
-                    let mut v = 0u32;
+                for (r, oy) in rows.clone().enumerate() {
+                    // The four source rows (null: byte 128 everywhere) and column offsets.
+                    let mut src = [std::ptr::null::<u8>(); GROUP];
+                    let mut dx = [0i64; GROUP];
                     for j in 0..GROUP {
                         let kk = gi * GROUP + j;
-                        let b = if kk < k { byte(x[kk * n + p], s) } else { 128 };
-                        v |= b << (8 * j);
+                        if kk >= k {
+                            continue;
+                        }
+                        let (c, t) = (kk / (kh * kw), kk % (kh * kw));
+                        let (ky, kx) = (t / kw, t % kw);
+                        let iy = (oy * sy) as i64 + ky as i64 - py;
+                        if (0..h as i64).contains(&iy) {
+                            src[j] = plane.as_ptr().add((c * h + iy as usize) * wd);
+                            dx[j] = kx as i64 - px;
+                        }
                     }
-                    quads[gi * n + p] = v;
+                    let dst = quads.as_mut_ptr().add(gi * n + r * ow);
+                    for ox0 in (0..ow).step_by(16) {
+                        let valid = (ow - ox0).min(16);
+                        let mut v = _mm512_setzero_si512();
+                        for j in 0..GROUP {
+                            let b = if src[j].is_null() {
+                                pad32
+                            } else {
+                                // Source columns base + i for lanes i of the chunk.
+                                let base = (ox0 * sx) as i64 + dx[j];
+                                let span = (valid * sx) as i64;
+                                let bits: u32 = if base >= 0 && base + span <= wd as i64 {
+                                    // Inside the image (every chunk but the edges).
+                                    u32::MAX >> (32 - span)
+                                } else {
+                                    let first = (-base).clamp(0, span);
+                                    let last = (wd as i64 - base).clamp(0, span);
+                                    if last > first {
+                                        (u32::MAX >> (32 - (last - first))) << first
+                                    } else {
+                                        0
+                                    }
+                                };
+                                let p = src[j].wrapping_offset(base as isize) as *const i8;
+                                let bytes = if sx == 1 {
+                                    _mm256_castsi256_si128(_mm256_mask_loadu_epi8(pad8, bits, p))
+                                } else {
+                                    // 32 bytes, the even ones: the low bytes of 16 u16.
+                                    _mm256_cvtepi16_epi8(_mm256_mask_loadu_epi8(pad8, bits, p))
+                                };
+                                _mm512_cvtepu8_epi32(bytes)
+                            };
+                            let b = _mm512_sllv_epi32(b, _mm512_set1_epi32(8 * j as i32));
+                            v = _mm512_or_si512(v, b);
+                        }
+                        let m: __mmask16 = if valid == 16 {
+                            0xffff
+                        } else {
+                            (1u16 << valid) - 1
+                        };
+                        _mm512_mask_storeu_epi32(dst.add(ox0) as *mut i32, m, v);
+                    }
                 }
             }
         }
@@ -456,6 +681,47 @@ mod avx2 {
     use super::*;
     use std::arch::x86_64::*;
 
+    /// [`super::avx512::pack`] 8 pixels at a time (the last `n % 8` left to the caller).
+    ///
+    /// # Safety
+    /// AVX2 present; x is k × n, quads G × n.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn pack(x: &[f32], k: usize, n: usize, s: f32, quads: &mut [u32]) {
+        let g = k.div_ceil(GROUP);
+        let full = n / 8 * 8;
+        // SAFETY: loads read x[kk·n + p .. + 8] with kk < k and p + 8 ≤ full ≤ n; stores
+        // write quads[gi·n + p .. + 8] with gi < G, the same bound.
+        unsafe {
+            let sv = _mm256_set1_ps(s);
+            let (lo, hi) = (_mm256_set1_ps(-128.0), _mm256_set1_ps(127.0));
+            let off = _mm256_set1_epi32(128);
+            let mask8 = _mm256_set1_epi32(0xff);
+            for gi in 0..g {
+                let mut p = 0;
+                while p < full {
+                    let mut v = _mm256_setzero_si256();
+                    for j in 0..GROUP {
+                        let kk = gi * GROUP + j;
+                        let b = if kk < k {
+                            let f = _mm256_mul_ps(_mm256_loadu_ps(x.as_ptr().add(kk * n + p)), sv);
+                            let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(f, f);
+                            let f = _mm256_andnot_ps(nan, _mm256_min_ps(_mm256_max_ps(f, lo), hi));
+                            _mm256_and_si256(_mm256_add_epi32(_mm256_cvtps_epi32(f), off), mask8)
+                        } else {
+                            off
+                        };
+                        v = _mm256_or_si256(
+                            v,
+                            _mm256_sllv_epi32(b, _mm256_set1_epi32(8 * j as i32)),
+                        );
+                    }
+                    _mm256_storeu_si256(quads.as_mut_ptr().add(gi * n + p) as *mut __m256i, v);
+                    p += 8;
+                }
+            }
+        }
+    }
+
     /// R output channels × 16 pixels (two registers of 8), `valid` of them.
     ///
     /// # Safety
@@ -507,17 +773,24 @@ mod avx2 {
                 let o = o0 + r;
                 let shift = _mm256_set1_epi32(w.shift[o]);
                 let (s, b) = (_mm256_set1_ps(w.scale[o]), _mm256_set1_ps(w.bias[o]));
-                let mut ys = [0f32; 16];
-                for h in 0..2 {
-                    let y = _mm256_cvtepi32_ps(_mm256_sub_epi32(a[h], shift));
-                    let mut y = _mm256_add_ps(_mm256_mul_ps(y, s), b);
-                    if w.relu {
-                        y = _mm256_max_ps(y, _mm256_setzero_ps());
-                    }
-                    _mm256_storeu_ps(ys.as_mut_ptr().add(8 * h), y);
-                }
                 let dst = out.as_mut_ptr().add(o * os + p0);
-                std::ptr::copy_nonoverlapping(ys.as_ptr(), dst, valid);
+                let mut ys = [_mm256_setzero_ps(); 2];
+                for (h, y) in ys.iter_mut().enumerate() {
+                    let v = _mm256_cvtepi32_ps(_mm256_sub_epi32(a[h], shift));
+                    *y = _mm256_add_ps(_mm256_mul_ps(v, s), b);
+                    if w.relu {
+                        *y = _mm256_max_ps(*y, _mm256_setzero_ps());
+                    }
+                }
+                if valid == 16 {
+                    _mm256_storeu_ps(dst, ys[0]);
+                    _mm256_storeu_ps(dst.add(8), ys[1]);
+                } else {
+                    let mut tmp = [0f32; 16];
+                    _mm256_storeu_ps(tmp.as_mut_ptr(), ys[0]);
+                    _mm256_storeu_ps(tmp.as_mut_ptr().add(8), ys[1]);
+                    std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, valid);
+                }
             }
         }
     }
@@ -601,6 +874,12 @@ mod tests {
     fn run(w: &ConvQuantWeights, path: Int8Path, x: &[f32], n: usize) -> Vec<f32> {
         let mut q = vec![0x5a5a_5a5a; w.groups() * n];
         pack(w, x, n, &mut q).unwrap();
+        // Every vector width packs the same quads.
+        for kp in super::super::cpu::KernelPath::all() {
+            let mut other = vec![0xa5a5_a5a5; q.len()];
+            pack_on(kp, w, x, n, &mut other).unwrap();
+            assert_eq!(other, q, "pack on {kp:?}");
+        }
         let mut y = vec![f32::NAN; w.o * n];
         product(w, path, &q, n, &mut y, n).unwrap();
         y
@@ -641,6 +920,74 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn unfolding_into_quads_equals_unfolding_then_packing() {
+        use super::super::unfold::{unfold_rows, Window};
+        let mut seed = 21;
+        // (channels, input, kernel, stride, pad): the stems, odd sizes, stride 1, an
+        // asymmetric window, no padding, a column stride the fused loop leaves alone.
+        let cases: [(usize, [usize; 2], [usize; 2], [usize; 2], [usize; 2]); 7] = [
+            (3, [20, 37], [3, 3], [2, 2], [1, 1]),
+            (16, [12, 40], [3, 3], [2, 2], [1, 1]),
+            (5, [9, 13], [3, 3], [1, 1], [1, 1]),
+            (2, [11, 35], [5, 3], [2, 1], [2, 1]),
+            (4, [8, 33], [3, 3], [2, 2], [0, 0]),
+            (3, [7, 70], [2, 4], [1, 2], [0, 3]),
+            (2, [9, 20], [3, 3], [3, 3], [1, 1]),
+        ];
+        for (c, [h, wd], kernel, stride, pad) in cases {
+            let out =
+                |i: usize| (([h, wd][i] + 2 * pad[i]).saturating_sub(kernel[i])) / stride[i] + 1;
+            let win = Window {
+                kernel,
+                stride,
+                pad,
+                input: [h, wd],
+                output: [out(0), out(1)],
+            };
+            let k = c * win.taps();
+            let w = weights(4, k, 63, &mut seed, false);
+            let mut x = rand(c * h * wd, &mut seed, 4.0);
+            x[3] = f32::NAN;
+            x[5] = -1e30;
+            let ow = win.output[1];
+            for rows in [0..win.output[0], 1..win.output[0].min(3)] {
+                let n = rows.len() * ow;
+                let mut cols = vec![0f32; k * n];
+                unfold_rows(&x, c, &win, rows.clone(), &mut cols).unwrap();
+                let mut want = vec![0u32; w.groups() * n];
+                pack(&w, &cols, n, &mut want).unwrap();
+                let mut got = vec![0x5a5a_5a5a; w.groups() * n];
+                let mut plane = vec![0u8; x.len()];
+                quantize_plane(&w, &x, &mut plane).unwrap();
+                let want_plane: Vec<u8> = x.iter().map(|v| byte(*v, w.x_scale) as u8).collect();
+                assert_eq!(plane, want_plane);
+                let ran = unfold_pack(&w, &plane, c, &win, rows.clone(), &mut got).unwrap();
+                if ran {
+                    assert_eq!(
+                        got, want,
+                        "c={c} {h}x{wd} {kernel:?} {stride:?} {pad:?} rows {rows:?}"
+                    );
+                }
+                assert_eq!(ran, fused_unfold(&win));
+            }
+        }
+        let w = weights(4, 27, 63, &mut seed, false);
+        let win = Window {
+            kernel: [3, 3],
+            stride: [2, 2],
+            pad: [1, 1],
+            input: [8, 8],
+            output: [4, 4],
+        };
+        let mut q = vec![0u32; 7 * 8];
+        assert!(unfold_pack(&w, &[0; 3 * 64], 3, &win, 0..2, &mut q).is_ok());
+        assert!(unfold_pack(&w, &[0; 3 * 63], 3, &win, 0..2, &mut q).is_err());
+        assert!(unfold_pack(&w, &[0; 3 * 64], 3, &win, 0..3, &mut q).is_err());
+        assert!(unfold_pack(&w, &[0; 3 * 64], 3, &win, 3..5, &mut q).is_err());
+        assert!(quantize_plane(&w, &[0.0; 5], &mut [0; 4]).is_err());
     }
 
     #[test]

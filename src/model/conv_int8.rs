@@ -1,8 +1,10 @@
 //! `NexoConvInt8`: the quantized convolution `python/quantize.py` writes for the encoder's
 //! stems — `QuantizeLinear(x) → ConvInteger(·, W int8) → Cast(f32) → Mul(sx·sw) → Add(b)`,
 //! as tract declutters it — as one tract op. Each image is unfolded one band of output rows
-//! at a time ([`crate::kernels::unfold::unfold_rows`], as [`super::conv::NexoConv`] does),
-//! the band is quantized into u8 quads while it is in the L2 cache, and the integer kernel
+//! at a time into u8 quads — from the image quantized once into bytes, where the kernels
+//! have the fused unfold (AVX-512), else by [`crate::kernels::unfold::unfold_rows`] (as
+//! [`super::conv::NexoConv`] does) and quantizing the band while it is in the L2 cache —
+//! and the integer kernel
 //! ([`crate::kernels::conv_int8`]) multiplies it and writes the rescaled, biased output.
 //! No int8 tensor in memory, no standalone quantization, Cast, Mul or Add node: tract ran
 //! them as four passes over the stems' maps (14 ms of a frame on Zen 5, `QuantizeLinearI8`
@@ -28,7 +30,9 @@ use tract_onnx::tract_core::ops::quant::QuantizeLinearI8;
 
 use super::conv::NexoConv;
 use super::passes::{binary_with, concrete, sole_consumer};
-use crate::kernels::conv_int8::{pack, product, ConvQuantWeights};
+use crate::kernels::conv_int8::{
+    fused_unfold, pack, product, quantize_plane, unfold_pack, ConvQuantWeights,
+};
 use crate::kernels::linear_int8::Int8Path;
 use crate::kernels::pointwise::PointwiseWeights;
 use crate::kernels::unfold::{unfold_rows, Window};
@@ -50,9 +54,11 @@ pub struct NexoConvInt8 {
 // equivalence.
 impl Eq for NexoConvInt8 {}
 
-/// One thread's scratch: the unfolded band and its quads.
+/// One thread's scratch: the quantized image (where the kernels unfold from it), the
+/// unfolded band (where they do not) and the band's quads.
 #[derive(Debug, Clone)]
 pub struct Scratch {
+    plane: Vec<u8>,
     cols: Vec<f32>,
     quads: Vec<u32>,
 }
@@ -75,8 +81,11 @@ impl NexoConvInt8 {
 
     fn scratch(&self) -> Scratch {
         let n = self.band_rows() * self.window.output[1];
+        let fused = fused_unfold(&self.window);
+        let [h, w] = self.window.input;
         Scratch {
-            cols: vec![0.0; self.weights.inputs() * n],
+            plane: vec![0; if fused { self.channels * h * w } else { 0 }],
+            cols: vec![0.0; if fused { 0 } else { self.weights.inputs() * n }],
             quads: vec![0; self.weights.groups() * n],
         }
     }
@@ -93,9 +102,9 @@ impl NexoConvInt8 {
         );
         let want = self.scratch();
         ensure!(
-            scratch
-                .iter()
-                .all(|s| s.cols.len() == want.cols.len() && s.quads.len() == want.quads.len()),
+            scratch.iter().all(|s| s.plane.len() == want.plane.len()
+                && s.cols.len() == want.cols.len()
+                && s.quads.len() == want.quads.len()),
             "NexoConvInt8: scratch of another size"
         );
         let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
@@ -104,6 +113,7 @@ impl NexoConvInt8 {
         let (c, p, o) = (self.channels, self.window.pixels(), self.weights.outputs());
         let (band, groups) = (self.band_rows(), self.weights.groups());
         let path = Int8Path::detect();
+        let fused = fused_unfold(&self.window);
         let mut output = crate::kernels::output_for_overwrite(&self.output_shape())?;
         {
             let mut plain = output.try_as_plain_ram_mut()?;
@@ -111,13 +121,25 @@ impl NexoConvInt8 {
             let failed = std::sync::atomic::AtomicBool::new(false);
             par_chunks_with_slots(out, o * p, scratch, &|i, ys, s| {
                 let xs = &x[i * c * h * w..(i + 1) * c * h * w];
+                if fused && quantize_plane(&self.weights, xs, &mut s.plane).is_err() {
+                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                    return;
+                }
                 for oy in (0..oh).step_by(band) {
                     let rows = oy..(oy + band).min(oh);
                     let n = rows.len() * ow;
-                    let cols = &mut s.cols[..c * self.window.taps() * n];
                     let quads = &mut s.quads[..groups * n];
-                    let ok = unfold_rows(xs, c, &self.window, rows, cols).is_ok()
-                        && pack(&self.weights, cols, n, quads).is_ok()
+                    // From the quantized plane where the kernels have it, else unfold,
+                    // then quantize.
+                    let packed = if fused {
+                        unfold_pack(&self.weights, &s.plane, c, &self.window, rows, quads)
+                            .is_ok_and(|ran| ran)
+                    } else {
+                        let cols = &mut s.cols[..c * self.window.taps() * n];
+                        unfold_rows(xs, c, &self.window, rows, cols).is_ok()
+                            && pack(&self.weights, cols, n, quads).is_ok()
+                    };
+                    let ok = packed
                         && product(&self.weights, path, quads, n, &mut ys[oy * ow..], p).is_ok();
                     if !ok {
                         failed.store(true, std::sync::atomic::Ordering::Relaxed);
