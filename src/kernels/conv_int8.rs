@@ -928,7 +928,8 @@ mod tests {
         let mut seed = 21;
         // (channels, input, kernel, stride, pad): the stems, odd sizes, stride 1, an
         // asymmetric window, no padding, a column stride the fused loop leaves alone.
-        let cases: [(usize, [usize; 2], [usize; 2], [usize; 2], [usize; 2]); 7] = [
+        type Case = (usize, [usize; 2], [usize; 2], [usize; 2], [usize; 2]);
+        let cases: [Case; 7] = [
             (3, [20, 37], [3, 3], [2, 2], [1, 1]),
             (16, [12, 40], [3, 3], [2, 2], [1, 1]),
             (5, [9, 13], [3, 3], [1, 1], [1, 1]),
