@@ -7,17 +7,15 @@ Every MatMul whose B input is a constant weight [K, N] becomes
     y32 = MatMulInteger(xq, Wq, int8 0, int8 0)      (Wq int8, symmetric per output column)
     y   = Mul(Cast(y32, FLOAT), sx·sw)               (sx·sw a constant [N])
 and the original bias Add follows unchanged. No QDQ pairs around float ops, no contrib ops.
-The convolutions named by `--convs` (by default the two stems, whose windows overlap) become
-the same pattern around ONNX's ConvInteger:
+The convolutions named by `--convs` (by default the encoder's dense ones: the two stems and
+the patch embedding) become the same pattern around ONNX's ConvInteger:
     xq  = QuantizeLinear(x, sx, int8 0)
     y32 = ConvInteger(xq, Wq, int8 0, int8 0)    (Wq int8, symmetric per output channel;
                                                  the Conv's kernel, strides and pads)
     y   = Add(Mul(Cast(y32, FLOAT), sx·sw), b)  (sx·sw and b constants [1, O, 1, 1])
 Activation-by-activation MatMuls (attention, bilinear tent sampling, the anchor prior),
-the patch embedding (nexo's f32 op for it measured as fast as the integer convolution
-followed by tract's transpose to tokens), the head's convolutions (1×1, depthwise and
-transposed, on wide maps whose f32 inputs and outputs cost more than their products) and
-everything else stay f32. The small anchor-encoding Linears of SMA
+the head's convolutions (1×1, depthwise and transposed, on wide maps whose f32 inputs and
+outputs cost more than their products) and everything else stay f32. The small anchor-encoding Linears of SMA
 (φ_pos, φ_dep: log-depth features, where int8 steps would cost ~4 % depth resolution)
 stay f32 too.
 
@@ -44,7 +42,7 @@ sys.path.insert(0, str(ROOT / "python"))
 from nexo_model.data import frame_dirs, load_frame, normalize_u8  # noqa: E402
 
 EXCLUDE = ("/pos/", "/dep/")
-CONVS = ("/stem1/Conv", "/stem2/Conv")
+CONVS = ("/stem1/Conv", "/stem2/Conv", "/patch/Conv")
 
 
 def weight_matmuls(model):

@@ -158,6 +158,16 @@ impl ConvQuantWeights {
         &self.bias
     }
 
+    /// `w[o, k]`.
+    pub fn w(&self, o: usize, k: usize) -> i8 {
+        self.w[o * self.k + k]
+    }
+
+    /// `sx · sw[o]` per output channel.
+    pub fn scale(&self) -> &[f32] {
+        &self.scale
+    }
+
     /// The path these weights run on `path`: AVX2 only with 7-bit weights.
     pub fn path_for(&self, path: Int8Path) -> Int8Path {
         match path {

@@ -245,13 +245,15 @@ impl EvalOp for NexoConvInt8 {
 
 /// The quantized convolution found at an integer `Conv` node: its f32 input (before the
 /// quantization), the op, and the outlet it replaces (the bias Add, or the Mul).
-struct Found {
-    x: OutletId,
-    batch: usize,
-    channels: usize,
-    window: Window,
-    weights: ConvQuantWeights,
-    end: OutletId,
+pub(super) struct Found {
+    pub x: OutletId,
+    pub batch: usize,
+    pub channels: usize,
+    pub window: Window,
+    /// Padding after the image, per axis (the window's `pad` is the one before).
+    pub pad_after: [usize; 2],
+    pub weights: ConvQuantWeights,
+    pub end: OutletId,
 }
 
 /// A constant of O values along axis 1 of an NCHW tensor (`[1, O, 1, 1]`, `[O, 1, 1]`).
@@ -285,7 +287,7 @@ fn all_equal(model: &TypedModel, outlet: OutletId, v: f32) -> bool {
         })
 }
 
-fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
+pub(super) fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
     let node = model.node(id);
     let Some(conv) = node.op_as::<Conv>() else {
         return Ok(None);
@@ -406,6 +408,7 @@ fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Option<Found>> 
         batch: n,
         channels: c,
         window,
+        pad_after: [pads[0].pad_after, pads[1].pad_after],
         weights,
         end,
     }))
@@ -459,11 +462,17 @@ pub fn fused_conv_int8(model: &mut TypedModel) -> TractResult<(usize, usize)> {
     Ok((fused, integer))
 }
 
-/// The [`NexoConvInt8`] nodes of `model`.
+/// The quantized convolutions of `model` on integer kernels: [`NexoConvInt8`] nodes, and
+/// patch embeddings ([`super::patch_embed::NexoPatchEmbed`]) with int8 weights.
 pub fn int8_convs(model: &TypedModel) -> usize {
+    use crate::kernels::linear::Weights;
     model
         .nodes()
         .iter()
-        .filter(|n| n.op_is::<NexoConvInt8>())
+        .filter(|n| {
+            n.op_is::<NexoConvInt8>()
+                || n.op_as::<super::patch_embed::NexoPatchEmbed>()
+                    .is_some_and(|p| matches!(*p.weights, Weights::Int8(_)))
+        })
         .count()
 }

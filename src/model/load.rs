@@ -365,16 +365,19 @@ impl Network {
         if options.fused_conv {
             // Before the f32 passes: its ConvInteger is no f32 Conv, but its f32 fallback is
             // a NexoConv, which the ReLU pass then takes like the others.
-            let (convs, integer) = super::conv_int8::fused_conv_int8(&mut typed)
+            // The patch embedding first: its quantized convolution would match the int8
+            // convolution pass too.
+            let patch = super::patch_embed::fused_patch_embed(&mut typed)
+                .map_err(tract_err(name, "patch embedding pass"))?;
+            let (convs, _) = super::conv_int8::fused_conv_int8(&mut typed)
                 .map_err(tract_err(name, "int8 convolution pass"))?;
-            int8_convs = integer;
-            pointwise = convs
+            int8_convs = super::conv_int8::int8_convs(&typed);
+            pointwise = patch
+                + convs
                 + super::pointwise::fused_pointwise(&mut typed)
                     .map_err(tract_err(name, "pointwise convolution pass"))?
                 + super::conv::fused_conv(&mut typed)
                     .map_err(tract_err(name, "convolution pass"))?
-                + super::patch_embed::fused_patch_embed(&mut typed)
-                    .map_err(tract_err(name, "patch embedding pass"))?
                 + super::deconv::fused_deconv(&mut typed)
                     .map_err(tract_err(name, "transposed convolution pass"))?
                 + super::plane_deconv::fused_plane_deconv(&mut typed)

@@ -180,13 +180,13 @@ impl EvalOp for NexoPatchEmbed {
 pub fn fused_patch_embed(model: &mut TypedModel) -> TractResult<usize> {
     let mut fused = 0;
     for id in model.eval_order()? {
-        let Some((op, out)) = match_patch_embed(model, id)? else {
+        let Some((op, x, out)) = match_patch_embed(model, id)? else {
             continue;
         };
         crate::kernels::linear::prepare().map_err(|e| format_err!("{e}"))?;
         let node = model.node(id);
         let mut patch = TypedModelPatch::default();
-        let x = patch.tap_model(model, node.inputs[0])?;
+        let x = patch.tap_model(model, x)?;
         let name = format!("{}.nexo_patch_embed", node.name);
         let wired = patch.wire_node(name, op, &[x])?;
         patch.shunt_outside(model, out, wired[0])?;
@@ -196,11 +196,95 @@ pub fn fused_patch_embed(model: &mut TypedModel) -> TractResult<usize> {
     Ok(fused)
 }
 
+/// The convolution a patch embedding starts with: tract's f32 one, or the quantized one
+/// of an int8 network (`QuantizeLinear → ConvInteger → Cast → Mul → Add`, what
+/// [`super::conv_int8`] matches), as (f32 input, batch, channels, outputs, window, padding
+/// after, weights, the convolution's last outlet).
+struct PatchConv {
+    x: OutletId,
+    batch: usize,
+    channels: usize,
+    outputs: usize,
+    window: Window,
+    pad_after: [usize; 2],
+    weights: Weights,
+    end: OutletId,
+}
+
+fn match_patch_conv(model: &TypedModel, id: usize) -> TractResult<Option<PatchConv>> {
+    if let Some(conv) = super::conv::match_plain_conv(model, id)?.filter(|c| c.group == 1) {
+        let [kh, kw] = conv.window.kernel;
+        let (w_plain, b_plain) = (
+            conv.weights.try_as_plain_ram()?,
+            conv.bias.try_as_plain_ram()?,
+        );
+        let (ws, bs) = (w_plain.as_slice::<f32>()?, b_plain.as_slice::<f32>()?);
+        let depth = conv.channels * kh * kw;
+        // K × N with K in the OIHW weights' (c, ky, kx) order, the token rows' column order.
+        let Ok(weights) =
+            LinearWeights::new(depth, conv.outputs, |k, j| ws[j * depth + k], Some(bs))
+        else {
+            return Ok(None);
+        };
+        return Ok(Some(PatchConv {
+            x: model.node(id).inputs[0],
+            batch: conv.batch,
+            channels: conv.channels,
+            outputs: conv.outputs,
+            window: conv.window,
+            pad_after: conv.pad_after,
+            weights: Weights::F32(weights),
+            end: OutletId::new(id, 0),
+        }));
+    }
+    let Some(f) = super::conv_int8::match_int8_conv(model, id)? else {
+        return Ok(None);
+    };
+    let (o, depth) = (f.weights.outputs(), f.weights.inputs());
+    // The same integers, scales and bias in the linear layer's K × N form: its integer
+    // kernels quantize the token rows with the same x_scale, so the bits are the same.
+    // Where the CPU has no SIMD integer path, the f32 weights `w · sw`, as the linear
+    // layers take them.
+    let weights = if crate::kernels::linear_int8::Int8Path::detect().is_fast() {
+        let Ok(q) = crate::kernels::linear_int8::QuantWeights::new(
+            depth,
+            o,
+            |k, j| f.weights.w(j, k),
+            f.weights.x_scale(),
+            f.weights.scale(),
+            Some(f.weights.bias()),
+        ) else {
+            return Ok(None);
+        };
+        Weights::Int8(q)
+    } else {
+        let Ok(w) = LinearWeights::new(
+            depth,
+            o,
+            |k, j| f.weights.dequantized(j, k),
+            Some(f.weights.bias()),
+        ) else {
+            return Ok(None);
+        };
+        Weights::F32(w)
+    };
+    Ok(Some(PatchConv {
+        x: f.x,
+        batch: f.batch,
+        channels: f.channels,
+        outputs: o,
+        window: f.window,
+        pad_after: f.pad_after,
+        weights,
+        end: f.end,
+    }))
+}
+
 fn match_patch_embed(
     model: &TypedModel,
     id: usize,
-) -> TractResult<Option<(NexoPatchEmbed, OutletId)>> {
-    let Some(conv) = super::conv::match_plain_conv(model, id)?.filter(|c| c.group == 1) else {
+) -> TractResult<Option<(NexoPatchEmbed, OutletId, OutletId)>> {
+    let Some(conv) = match_patch_conv(model, id)? else {
         return Ok(None);
     };
     let window = conv.window;
@@ -211,10 +295,11 @@ fn match_patch_embed(
     }
     let p = window.pixels();
     // The reshape to [N, O, P], then the swap to [N, P, O], each the only consumer.
-    let sole = |node: usize| super::passes::sole_consumer(model, OutletId::new(node, 0));
-    let Some(reshape) = sole(id).map(|i| i.node) else {
+    let sole = |outlet: OutletId| super::passes::sole_consumer(model, outlet);
+    let Some(reshape) = sole(conv.end).map(|i| i.node) else {
         return Ok(None);
     };
+    let sole = |node: usize| super::passes::sole_consumer(model, OutletId::new(node, 0));
     let Some(moved) = sole(reshape).map(|i| i.node) else {
         return Ok(None);
     };
@@ -236,21 +321,11 @@ fn match_patch_embed(
     if !is_reshape || !is_swap || r[..] != [n, o, p] || m[..] != [n, p, o] {
         return Ok(None);
     }
-    let (w_plain, b_plain) = (
-        conv.weights.try_as_plain_ram()?,
-        conv.bias.try_as_plain_ram()?,
-    );
-    let (ws, bs) = (w_plain.as_slice::<f32>()?, b_plain.as_slice::<f32>()?);
-    let depth = c * kh * kw;
-    // K × N with K in the OIHW weights' (c, ky, kx) order, the token rows' column order.
-    let Ok(weights) = LinearWeights::new(depth, o, |k, j| ws[j * depth + k], Some(bs)) else {
-        return Ok(None);
-    };
     let op = NexoPatchEmbed {
         batch: n,
         channels: c,
         window,
-        weights: Arc::new(Weights::F32(weights)),
+        weights: Arc::new(conv.weights),
     };
-    Ok(Some((op, OutletId::new(moved, 0))))
+    Ok(Some((op, conv.x, OutletId::new(moved, 0))))
 }
