@@ -110,7 +110,9 @@ impl Int8Path {
 fn vnni() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512vnni")
+        std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vl")
+            && std::is_x86_feature_detected!("avx512vnni")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -330,7 +332,13 @@ fn quantize_rows(
     for (xr, qr) in x.chunks_exact(k).zip(q.chunks_exact_mut(kp)) {
         match path {
             #[cfg(target_arch = "x86_64")]
-            Int8Path::Avx512Vnni | Int8Path::Avx2 | Int8Path::Avx2U8 => {
+            Int8Path::Avx512Vnni => {
+                // SAFETY: the path implies AVX-512F/BW/VL on this CPU; xr has k floats, qr
+                // kp ≥ k bytes.
+                unsafe { vnni::quantize_row(xr, s, qr, flip) }
+            }
+            #[cfg(target_arch = "x86_64")]
+            Int8Path::Avx2 | Int8Path::Avx2U8 => {
                 // SAFETY: both paths imply AVX2 on this CPU; xr has k floats, qr kp ≥ k bytes.
                 unsafe { avx2::quantize_row(xr, s, qr, flip) }
             }
@@ -584,6 +592,40 @@ mod avx2 {
 mod vnni {
     use super::*;
     use std::arch::x86_64::*;
+
+    /// [`super::avx2::quantize_row`] 16 at a time, the last `k % 16` under a mask (no
+    /// scalar tail): the same rounding (x · s, clamped in f32, NaN to 0, `vcvtps2dq`), the
+    /// narrowing by `vpmovsdb` (in range after the clamp: it does not saturate).
+    ///
+    /// # Safety
+    /// AVX-512F/BW/VL present (every VNNI CPU has them; `Int8Path::detect` checks);
+    /// `q.len() ≥ x.len()`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn quantize_row(x: &[f32], s: f32, q: &mut [MaybeUninit<i8>], flip: u8) {
+        let k = x.len();
+        // SAFETY: loads and stores cover x[i..i + 16] / q[i..i + 16] for i + 16 ≤ k, and
+        // the last chunk only its k − i valid lanes (masked: the others are neither read
+        // nor written); k ≤ q.len().
+        unsafe {
+            let sv = _mm512_set1_ps(s);
+            let (lo, hi) = (_mm512_set1_ps(-128.0), _mm512_set1_ps(127.0));
+            let fv = _mm_set1_epi8(flip as i8);
+            let mut i = 0;
+            while i < k {
+                let m: __mmask16 = if k - i >= 16 {
+                    0xffff
+                } else {
+                    (1u16 << (k - i)) - 1
+                };
+                let v = _mm512_mul_ps(_mm512_maskz_loadu_ps(m, x.as_ptr().add(i)), sv);
+                let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v);
+                let v = _mm512_maskz_mov_ps(!nan, _mm512_min_ps(_mm512_max_ps(v, lo), hi));
+                let b = _mm_xor_si128(_mm512_cvtsepi32_epi8(_mm512_cvtps_epi32(v)), fv);
+                _mm_mask_storeu_epi8(q.as_mut_ptr().add(i) as *mut i8, m, b);
+                i += 16;
+            }
+        }
+    }
 
     /// R rows × two panels (32 columns) from panel p, or one when `TWO` is false:
     /// `Σ (q + 128)·w` by `vpdpbusd` (q holds q + 128 as u8: `quantize_rows` flipped the
