@@ -10,7 +10,8 @@
 //!
 //! * **AVX-512 VNNI** (`vpdpbusd`: u8 × s8, four products into each i32 lane): the
 //!   activations are shifted to u8 (`q + 128`) and `128 · Σ_k w[k, n]` is taken off in the
-//!   epilogue — exact. 8 rows × 32 columns (16 accumulators).
+//!   epilogue — exact. 8 rows × 32 columns (16 accumulators). The activations are
+//!   quantized 16 at a time (AVX-512F/BW/VL; the other x86 paths 32 at a time with AVX2).
 //! * **AVX2** (`vpmaddubsw` then `vpmaddwd`): `vpmaddubsw` adds two u8 × s8 products into
 //!   a *saturating* i16, so with 8-bit weights the u8 shift would overflow (255·127·2 >
 //!   32767). Two schemes, chosen per layer at load from its weights:
