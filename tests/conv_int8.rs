@@ -11,6 +11,7 @@ use nexo::kernels::linear_int8::Int8Path;
 use nexo::model::conv_int8::{fused_conv_int8, int8_convs};
 use nexo::model::patch_embed::fused_patch_embed;
 use nexo::model::{Network, PlanOptions};
+use tract_onnx::prelude::*;
 
 #[test]
 fn the_int8_network_takes_both_stems() {
@@ -68,4 +69,55 @@ fn the_integer_stems_give_tracts_bits_at_any_thread_count() {
         "nexo's convolutions changed {changed} of {} depths against tract's graph",
         d0.len()
     );
+}
+
+/// The quantized convolutions' parameters: an activation scale that is zero, negative, NaN
+/// or infinite, a rescale (`sx · sw`) that is not positive, a zero point that is not int8 /
+/// uint8 — a contract error at load naming the tensor.
+#[test]
+fn bad_convolution_quantization_is_a_contract_error_naming_the_tensor() {
+    use nexo::Error;
+    if EMBEDDED_INT8.is_empty() {
+        return;
+    }
+    let edit = |f: &dyn Fn(&mut tract_onnx::pb::GraphProto)| {
+        let mut proto = tract_onnx::onnx()
+            .proto_model_for_read(&mut &EMBEDDED_INT8[..])
+            .unwrap();
+        f(proto.graph.as_mut().unwrap());
+        Network::from_proto("edited-int8.onnx", proto)
+    };
+    let set = |name: &'static str, values: Vec<f32>| {
+        move |g: &mut tract_onnx::pb::GraphProto| {
+            let t = g.initializer.iter_mut().find(|t| t.name == name).unwrap();
+            t.float_data.clear();
+            t.raw_data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        }
+    };
+    let expect = |r: Result<Network, Error>, name: &str| match r {
+        Err(Error::Contract { what, .. }) => assert!(what.contains(name), "{name}: {what}"),
+        other => panic!("{name}: {:?}", other.err()),
+    };
+    for v in [0.0f32, -0.01, f32::NAN, f32::INFINITY] {
+        expect(edit(&set("qc1_sx", vec![v])), "qc1_sx");
+        let mut scale = vec![1e-3f32; 32];
+        scale[5] = v;
+        expect(edit(&set("qc1_scale", scale)), "qc1_scale");
+    }
+    // The ConvInteger's weight zero point as an INT16 constant of its own.
+    let wide = edit(&|g| {
+        let mut t = g
+            .initializer
+            .iter()
+            .find(|t| t.name == "q_zero_i8")
+            .unwrap()
+            .clone();
+        t.name = "qc0_wzero".into();
+        t.data_type = 5; // INT16
+        t.raw_data = vec![0, 0];
+        g.initializer.push(t);
+        let conv = g.node.iter_mut().find(|n| n.name == "qc0_convi").unwrap();
+        conv.input[3] = "qc0_wzero".into();
+    });
+    expect(wide, "qc0_wzero");
 }

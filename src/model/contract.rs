@@ -411,8 +411,11 @@ fn const_type(g: &pb::GraphProto, name: &str) -> Option<i32> {
 
 /// The static quantization of an int8 model (what `python/quantize.py` writes): every
 /// QuantizeLinear / DequantizeLinear scale a constant of finite positive floats, every
-/// zero point (theirs and MatMulInteger's) a constant int8 or uint8. Names the tensor.
+/// zero point (theirs, MatMulInteger's and ConvInteger's) a constant int8 or uint8, and the
+/// rescale after an integer product (`MatMulInteger | ConvInteger → Cast → Mul(s)`) a
+/// constant of finite positive floats. Names the tensor.
 fn quantization(g: &pb::GraphProto) -> std::result::Result<(), String> {
+    rescales(g)?;
     for n in &g.node {
         let zero_points: &[usize] = match n.op_type.as_str() {
             "QuantizeLinear" | "DequantizeLinear" => {
@@ -444,7 +447,7 @@ fn quantization(g: &pb::GraphProto) -> std::result::Result<(), String> {
                 }
                 &[2]
             }
-            "MatMulInteger" => &[2, 3],
+            "MatMulInteger" | "ConvInteger" => &[2, 3],
             _ => continue,
         };
         for &i in zero_points {
@@ -464,6 +467,46 @@ fn quantization(g: &pb::GraphProto) -> std::result::Result<(), String> {
                         "{} {:?}: zero point {zp:?} is not a constant",
                         n.op_type, n.name
                     ))
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The Mul after `MatMulInteger | ConvInteger → Cast`: its other input must be a constant
+/// of finite positive floats (the product's scales, `sx · sw`).
+fn rescales(g: &pb::GraphProto) -> std::result::Result<(), String> {
+    let producer = |name: &str| g.node.iter().find(|n| n.output.iter().any(|o| o == name));
+    for mul in g
+        .node
+        .iter()
+        .filter(|n| n.op_type == "Mul" && n.input.len() == 2)
+    {
+        for (i, input) in mul.input.iter().enumerate() {
+            let from_integer = producer(input)
+                .filter(|c| c.op_type == "Cast")
+                .and_then(|c| c.input.first())
+                .and_then(|x| producer(x))
+                .is_some_and(|p| matches!(p.op_type.as_str(), "MatMulInteger" | "ConvInteger"));
+            if !from_integer {
+                continue;
+            }
+            let scale = &mul.input[1 - i];
+            match const_floats(g, scale) {
+                None => {
+                    return Err(format!(
+                        "Mul {:?}: the rescale {scale:?} of an integer product is not a constant                          float tensor",
+                        mul.name
+                    ))
+                }
+                Some(v) => {
+                    if let Some(bad) = v.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+                        return Err(format!(
+                            "Mul {:?}: the rescale {scale:?} of an integer product holds {bad},                              not a finite positive number",
+                            mul.name
+                        ));
+                    }
                 }
             }
         }
