@@ -23,13 +23,11 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cast::Cast;
 use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
 use tract_onnx::tract_core::ops::cnn::Conv;
-use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Add, Mul};
 use tract_onnx::tract_core::ops::nn::DataFormat;
-use tract_onnx::tract_core::ops::quant::QuantizeLinearI8;
 
 use super::conv::NexoConv;
-use super::passes::{binary_with, concrete, sole_consumer};
+use super::passes::{binary_with, concrete, plain_quant_params, quantized_input, sole_consumer};
 use crate::kernels::conv_int8::{
     fused_unfold, pack, product, quantize_plane, unfold_pack, ConvQuantWeights,
 };
@@ -272,21 +270,6 @@ fn per_channel(model: &TypedModel, outlet: OutletId, o: usize) -> Option<Vec<f32
     })?
 }
 
-/// A constant whose every element is `v` (any shape, any numeric type).
-fn all_equal(model: &TypedModel, outlet: OutletId, v: f32) -> bool {
-    model
-        .outlet_fact(outlet)
-        .ok()
-        .and_then(|f| f.konst.clone())
-        .and_then(|k| k.cast_to::<f32>().ok().map(|t| t.into_owned()))
-        .is_some_and(|t| {
-            t.try_as_plain_ram()
-                .ok()
-                .and_then(|p| p.as_slice::<f32>().ok().map(|s| s.iter().all(|e| *e == v)))
-                .unwrap_or(false)
-        })
-}
-
 pub(super) fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
     let node = model.node(id);
     let Some(conv) = node.op_as::<Conv>() else {
@@ -303,38 +286,16 @@ pub(super) fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Opti
     {
         return Ok(None);
     }
-    // bias, x0, x_scale, k0, k_scale, y0, y_scale: zero points and bias 0, scales 1 (the
-    // ConvInteger of quantize.py: its scales are the Mul after the Cast).
-    const WANT: [f32; 7] = [0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0];
-    if !node.inputs[2..]
-        .iter()
-        .zip(WANT)
-        .all(|(o, v)| all_equal(model, *o, v))
-    {
+    if !plain_quant_params(model, &node.inputs[2..]) {
         return Ok(None);
     }
     // x → QuantizeLinearI8 (zero point 0) → this Conv.
-    let qnode = model.node(node.inputs[0].node);
-    let Some(q) = qnode
-        .op_as::<ElementWiseOp>()
-        .and_then(|e| e.0.downcast_ref::<QuantizeLinearI8>())
-    else {
+    let Some((x, x_scale)) = quantized_input(model, model.node(node.inputs[0].node))? else {
         return Ok(None);
     };
-    if q.zero_point != 0 || qnode.inputs.len() != 1 {
-        return Ok(None);
-    }
-    let x = qnode.inputs[0];
     let Some(xs) = concrete(model, x)? else {
         return Ok(None);
     };
-    if !(q.scale.is_finite() && q.scale > 0.0) {
-        bail!(
-            "quantization {:?}: its scale (1/{}) is not finite and positive",
-            qnode.name,
-            q.scale
-        );
-    }
     let Some(w) = model.outlet_fact(node.inputs[1])?.konst.clone() else {
         return Ok(None);
     };
@@ -401,7 +362,7 @@ pub(super) fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Opti
     }
     let wv = w.try_as_plain_ram()?;
     let weights =
-        ConvQuantWeights::new(o, c * kh * kw, wv.as_slice::<i8>()?, q.scale, &scale, &bias)
+        ConvQuantWeights::new(o, c * kh * kw, wv.as_slice::<i8>()?, x_scale, &scale, &bias)
             .map_err(|e| format_err!("convolution {:?}: {e}", node.name))?;
     Ok(Some(Found {
         x,

@@ -17,7 +17,9 @@ use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Add, Mul};
 use tract_onnx::tract_core::ops::nn::{GeluExact, LayerNorm as TractLayerNorm};
 
-use super::passes::{binary_with, concrete, plain_einsum, pos, sole_consumer};
+use super::passes::{
+    binary_with, concrete, plain_einsum, plain_quant_params, pos, quantized_input, sole_consumer,
+};
 use crate::kernels::linear::{
     linear, LayerNorm, Linear, LinearWeights, Step, Weights, MAX_NORM_LEN,
 };
@@ -187,23 +189,13 @@ struct Quantized {
 /// a0, a_scale, b0, b_scale, c0, c_scale) with the seven trailing ones constant 0 / 1.
 fn integer_einsum<'m>(model: &'m TypedModel, node: &'m TypedNode) -> Option<&'m EinSum> {
     let e = node.op_as::<EinSum>()?;
-    // bias, a0, a_scale, b0, b_scale, c0, c_scale: zero points and bias 0, scales 1.
-    const WANT: [f32; 7] = [0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0];
-    let trailing_ok = node.inputs.len() == 9
-        && node.inputs[2..].iter().zip(WANT).all(|(o, want)| {
-            model
-                .outlet_fact(*o)
-                .ok()
-                .and_then(|f| f.konst.clone())
-                .is_some_and(|k| k.len() == 1 && k.cast_to_scalar::<f32>().is_ok_and(|v| v == want))
-        });
+    let trailing_ok = node.inputs.len() == 9 && plain_quant_params(model, &node.inputs[2..]);
     (e.q_params == Some(i32::datum_type()) && e.axes.output_count() == 1 && trailing_ok)
         .then_some(e)
 }
 
 fn match_quantized(model: &TypedModel, id: usize) -> TractResult<Option<Quantized>> {
     use tract_onnx::tract_core::ops::cast::Cast;
-    use tract_onnx::tract_core::ops::quant::QuantizeLinearI8;
     let node = model.node(id);
     if integer_einsum(model, node).is_none() {
         return Ok(None);
@@ -221,29 +213,13 @@ fn match_quantized(model: &TypedModel, id: usize) -> TractResult<Option<Quantize
             _ => break n,
         }
     };
-    let Some(q) = qnode
-        .op_as::<ElementWiseOp>()
-        .and_then(|e| e.0.downcast_ref::<QuantizeLinearI8>())
-    else {
+    let Some((x, x_scale)) = quantized_input(model, qnode)? else {
         return Ok(None);
     };
-    if q.zero_point != 0 || qnode.inputs.len() != 1 {
-        return Ok(None);
-    }
-    if model.outlet_fact(qnode.inputs[0])?.datum_type != f32::datum_type() {
-        return Ok(None);
-    }
-    if !(q.scale.is_finite() && q.scale > 0.0) {
-        bail!(
-            "quantization {:?}: its scale (1/{}) is not finite and positive",
-            qnode.name,
-            q.scale
-        );
-    }
     let Some(mut product) = match_product::<i8>(model, id, |_| Some(()))? else {
         return Ok(None);
     };
-    product.x = qnode.inputs[0];
+    product.x = x;
     match concrete(model, product.x)? {
         Some(s) if s.iter().product::<usize>() == product.rows * product.k => {
             product.input_shape = s
@@ -282,7 +258,7 @@ fn match_quantized(model: &TypedModel, id: usize) -> TractResult<Option<Quantize
     }
     Ok(Some(Quantized {
         product,
-        x_scale: q.scale,
+        x_scale,
         scale,
         end: OutletId::new(mul.node, 0),
     }))

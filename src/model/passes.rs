@@ -144,6 +144,63 @@ pub(super) fn binary_with(model: &TypedModel, inlet: InletId) -> Option<(&TypedB
     (bin.1.is_none() && node.inputs.len() == 2).then(|| (bin, node.inputs[1 - inlet.slot]))
 }
 
+/// Whether the seven trailing inputs of a tract integer product (an EinSum or Conv with
+/// `q_params`: bias, a0, a_scale, b0, b_scale, c0, c_scale) are what `python/quantize.py`
+/// writes: the bias and every zero point 0, every scale 1 (its scales are the Mul after
+/// the product's Cast). Each a constant whose every element is that value.
+pub(super) fn plain_quant_params(model: &TypedModel, trailing: &[OutletId]) -> bool {
+    const WANT: [f32; 7] = [0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0];
+    trailing.len() == WANT.len()
+        && trailing.iter().zip(WANT).all(|(o, want)| {
+            model
+                .outlet_fact(*o)
+                .ok()
+                .and_then(|f| f.konst.clone())
+                .and_then(|k| k.cast_to::<f32>().ok().map(|t| t.into_owned()))
+                .is_some_and(|t| {
+                    t.try_as_plain_ram()
+                        .ok()
+                        .and_then(|p| {
+                            p.as_slice::<f32>()
+                                .ok()
+                                .map(|s| s.iter().all(|e| *e == want))
+                        })
+                        .unwrap_or(false)
+                })
+        })
+}
+
+/// `node` as the quantization of an integer product's input: a `QuantizeLinearI8` with
+/// zero point 0 of one f32 input. Returns that input and tract's multiplier of it (1/sx);
+/// an error for a multiplier that is not finite and positive.
+pub(super) fn quantized_input(
+    model: &TypedModel,
+    node: &TypedNode,
+) -> TractResult<Option<(OutletId, f32)>> {
+    use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+    use tract_onnx::tract_core::ops::quant::QuantizeLinearI8;
+    let Some(q) = node
+        .op_as::<ElementWiseOp>()
+        .and_then(|e| e.0.downcast_ref::<QuantizeLinearI8>())
+    else {
+        return Ok(None);
+    };
+    if q.zero_point != 0
+        || node.inputs.len() != 1
+        || model.outlet_fact(node.inputs[0])?.datum_type != f32::datum_type()
+    {
+        return Ok(None);
+    }
+    if !(q.scale.is_finite() && q.scale > 0.0) {
+        tract_onnx::tract_core::internal::bail!(
+            "quantization {:?}: its scale (1/{}) is not finite and positive",
+            node.name,
+            q.scale
+        );
+    }
+    Ok(Some((node.inputs[0], q.scale)))
+}
+
 /// The single consumer of `outlet` (and it is not a model output).
 pub(super) fn sole_consumer(model: &TypedModel, outlet: OutletId) -> Option<InletId> {
     let succ = model.outlet_successors(outlet);
