@@ -145,11 +145,6 @@ impl ConvQuantWeights {
         self.x_scale
     }
 
-    /// Every weight fits 7 bits.
-    pub fn is_narrow(&self) -> bool {
-        self.narrow
-    }
-
     /// The real weight `w[o, k] · sw[o]` (`s[o] · x_scale`, since s = sx · sw and x_scale =
     /// 1/sx): what the f32 convolution on the same weights multiplies by.
     pub fn dequantized(&self, o: usize, k: usize) -> f32 {
@@ -984,7 +979,16 @@ mod tests {
                         "c={c} {h}x{wd} {kernel:?} {stride:?} {pad:?} rows {rows:?}"
                     );
                 }
-                assert_eq!(ran, fused_unfold(&win));
+                // The fused loop must not step aside where it claims to run: every stride
+                // ≤ 2 on an AVX-512 F/BW/VL CPU (the kernel path not ruled out).
+                #[cfg(target_arch = "x86_64")]
+                {
+                    let avx512 = super::super::cpu::KernelPath::detect()
+                        == super::super::cpu::KernelPath::Avx512
+                        && std::is_x86_feature_detected!("avx512bw")
+                        && std::is_x86_feature_detected!("avx512vl");
+                    assert_eq!(ran, avx512 && stride[1] <= 2, "{stride:?}");
+                }
             }
         }
         let w = weights(4, 27, 63, &mut seed, false);

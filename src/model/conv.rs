@@ -40,6 +40,13 @@ pub const TRACT_DIRECT_MAX_DEPTH: usize = 64;
 /// Output pixels per band of the unfolded matrix (see [`NexoConv::band_rows`]).
 const BAND_PIXELS: usize = 256;
 
+/// Output rows per band of about [`BAND_PIXELS`] output pixels for a window (what
+/// [`NexoConv`] and the int8 convolution both unfold at a time).
+pub(super) fn band_rows(window: &Window) -> usize {
+    let [oh, ow] = window.output;
+    (BAND_PIXELS / ow.max(1)).clamp(1, oh.max(1))
+}
+
 /// `[N, C, H, W]` → `[N, O, OH, OW]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NexoConv {
@@ -68,8 +75,7 @@ impl NexoConv {
     /// about [`BAND_PIXELS`] output pixels at a time, so that it is read back from the L2
     /// cache (and from few pages) instead of memory.
     pub fn band_rows(&self) -> usize {
-        let [oh, ow] = self.window.output;
-        (BAND_PIXELS / ow.max(1)).clamp(1, oh.max(1))
+        band_rows(&self.window)
     }
 
     /// Floats of the unfolded matrix of one band.

@@ -36,9 +36,6 @@ use crate::kernels::pointwise::PointwiseWeights;
 use crate::kernels::unfold::{unfold_rows, Window};
 use crate::kernels::workers::{current_threads, par_chunks_with_slots};
 
-/// Output pixels per band (as [`NexoConv`]'s).
-const BAND_PIXELS: usize = 256;
-
 /// `[N, C, H, W]` f32 → `[N, O, OH, OW]` f32 through int8.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NexoConvInt8 {
@@ -73,8 +70,7 @@ impl NexoConvInt8 {
     }
 
     fn band_rows(&self) -> usize {
-        let [oh, ow] = self.window.output;
-        (BAND_PIXELS / ow.max(1)).clamp(1, oh.max(1))
+        super::conv::band_rows(&self.window)
     }
 
     fn scratch(&self) -> Scratch {
