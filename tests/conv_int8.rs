@@ -121,3 +121,157 @@ fn bad_convolution_quantization_is_a_contract_error_naming_the_tensor() {
     });
     expect(wide, "qc0_wzero");
 }
+
+/// The embedded int8 network with the named f32 1×1 convolutions of the head rewritten as
+/// `python/quantize.py --convs` writes them (`QuantizeLinear → ConvInteger → Cast → Mul →
+/// Add`, 7-bit weights per output channel, the activation scale `sx`).
+fn with_quantized_pointwise(names: &[&str], sx: f32) -> Network {
+    use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, NodeProto, TensorProto};
+    let mut proto = tract_onnx::onnx()
+        .proto_model_for_read(&mut &EMBEDDED_INT8[..])
+        .unwrap();
+    let g = proto.graph.as_mut().unwrap();
+    let floats = |g: &tract_onnx::pb::GraphProto, name: &str| -> (Vec<i64>, Vec<f32>) {
+        let t = g.initializer.iter().find(|t| t.name == name).unwrap();
+        let v = if t.raw_data.is_empty() {
+            t.float_data.clone()
+        } else {
+            t.raw_data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                .collect()
+        };
+        (t.dims.clone(), v)
+    };
+    let tensor = |name: String, dims: Vec<i64>, dt: DataType, raw: Vec<u8>| TensorProto {
+        name,
+        dims,
+        data_type: dt as i32,
+        raw_data: raw,
+        ..Default::default()
+    };
+    let node = |op: &str, name: String, input: Vec<String>, output: String| NodeProto {
+        op_type: op.into(),
+        name,
+        input,
+        output: vec![output],
+        ..Default::default()
+    };
+    for (k, conv_name) in names.iter().enumerate() {
+        let at = g.node.iter().position(|n| n.name == *conv_name).unwrap();
+        let conv = g.node[at].clone();
+        let (dims, w) = floats(g, &conv.input[1]);
+        let (_, b) = floats(g, &conv.input[2]);
+        let (o, i) = (dims[0] as usize, dims[1] as usize);
+        assert_eq!(dims[2..], [1, 1], "{conv_name}: not 1×1");
+        let p = format!("qp{k}");
+        let mut wq = vec![0u8; o * i];
+        let mut scale = vec![0f32; o];
+        for oc in 0..o {
+            let row = &w[oc * i..(oc + 1) * i];
+            let sw = row.iter().fold(1e-12f32, |m, v| m.max(v.abs())) / 63.0;
+            for (q, v) in wq[oc * i..].iter_mut().zip(row) {
+                *q = (v / sw).round().clamp(-63.0, 63.0) as i8 as u8;
+            }
+            scale[oc] = sx * sw;
+        }
+        let le = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let per_channel = vec![1, o as i64, 1, 1];
+        g.initializer.extend([
+            tensor(format!("{p}_sx"), vec![], DataType::Float, le(&[sx])),
+            tensor(format!("{p}_wq"), dims.clone(), DataType::Int8, wq),
+            tensor(
+                format!("{p}_scale"),
+                per_channel.clone(),
+                DataType::Float,
+                le(&scale),
+            ),
+            tensor(format!("{p}_bias"), per_channel, DataType::Float, le(&b)),
+        ]);
+        let s = |x: &str| format!("{p}_{x}");
+        let mut convi = node(
+            "ConvInteger",
+            s("convi"),
+            vec![s("xq"), s("wq"), "q_zero_i8".into(), "q_zero_i8".into()],
+            s("y32"),
+        );
+        convi.attribute = conv
+            .attribute
+            .iter()
+            .filter(|a| a.name != "group")
+            .cloned()
+            .collect();
+        let mut cast = node("Cast", s("cast"), vec![s("y32")], s("yf"));
+        cast.attribute = vec![AttributeProto {
+            name: "to".into(),
+            r#type: 2, // INT
+            i: DataType::Float as i64,
+            ..Default::default()
+        }];
+        let nodes = [
+            node(
+                "QuantizeLinear",
+                s("quant"),
+                vec![conv.input[0].clone(), s("sx"), "q_zero_i8".into()],
+                s("xq"),
+            ),
+            convi,
+            cast,
+            node("Mul", s("rescale"), vec![s("yf"), s("scale")], s("ys")),
+            node(
+                "Add",
+                s("bias_add"),
+                vec![s("ys"), s("bias")],
+                conv.output[0].clone(),
+            ),
+        ];
+        g.node.splice(at..at + 1, nodes);
+    }
+    Network::from_proto("pointwise-int8.onnx", proto).unwrap()
+}
+
+/// A quantized 1×1 convolution (tract declutters it into an integer EinSum) is taken by
+/// `NexoConvInt8` as well, packed from its image in place, and gives tract's bits at one
+/// and at two threads. The head's are not quantized in the shipped file: with f32 maps
+/// between the ops they do not pay (docs/performance.md, lever 3f); a file that quantizes
+/// them must not fall back on tract's integer path, which is several times slower.
+#[test]
+fn quantized_pointwise_convolutions_give_tracts_bits_at_any_thread_count() {
+    if EMBEDDED_INT8.is_empty() || !Int8Path::detect().is_fast() {
+        eprintln!("no embedded int8 model or no SIMD integer kernel here");
+        return;
+    }
+    // skip2 reads stem1's map (16 channels, 80 × 144), conv2 the ReLU after the last
+    // deconvolution; a small scale saturates some activations.
+    let net = with_quantized_pointwise(&["/head/skip2/Conv", "/head/conv2/Conv"], 0.02);
+    let inputs = common::network_inputs(&net);
+    let options = |fused_conv: bool| PlanOptions {
+        fused_conv,
+        fused_linear: false,
+        fused_attention: false,
+        fused_prior: false,
+        int8_scores: false,
+        bf16_attention: Some(false),
+    };
+    let (p0, d0, c0) = common::run_planned(&net, 2, &options(false), &inputs, 1);
+    let (p1, d1, c1) = common::run_planned(&net, 2, &options(true), &inputs, 1);
+    let (p2, d2, c2) = common::run_planned(&net, 2, &options(true), &inputs, 2);
+    assert_eq!(p0.int8_convs, 0);
+    assert_eq!((p1.int8_convs, p2.int8_convs), (5, 5));
+    assert!(d1 == d2 && c1 == c2, "two threads changed the output");
+    let changed = d0.iter().zip(&d1).filter(|(a, b)| a != b).count();
+    assert!(
+        d0 == d1 && c0 == c1,
+        "nexo's convolutions changed {changed} of {} depths against tract's graph",
+        d0.len()
+    );
+    // And the 1×1s are not what tract's graph computes without them: the depth moves.
+    let (_, f32_depth, _) = common::run_planned(
+        &Network::decode("nexo-small-int8.onnx", &EMBEDDED_INT8).unwrap(),
+        2,
+        &options(true),
+        &inputs,
+        1,
+    );
+    assert_ne!(f32_depth, d1, "the quantized 1×1s changed nothing");
+}

@@ -196,22 +196,40 @@ pub fn pack(
     n: usize,
     quads: &mut [u32],
 ) -> Result<(), ConvInt8Error> {
-    pack_on(super::cpu::KernelPath::detect(), w, x, n, quads)
+    pack_on(super::cpu::KernelPath::detect(), w, x, n, n, quads)
 }
 
-/// [`pack`] on the vector width of `path` (where the CPU has it; the portable loop
+/// [`pack`] of `n` pixels of K rows that lie `stride` floats apart: a 1×1 convolution's
+/// band read in place from its image (`x` starts at the band's first pixel of channel 0).
+pub fn pack_rows(
+    w: &ConvQuantWeights,
+    x: &[f32],
+    n: usize,
+    stride: usize,
+    quads: &mut [u32],
+) -> Result<(), ConvInt8Error> {
+    pack_on(super::cpu::KernelPath::detect(), w, x, n, stride, quads)
+}
+
+/// [`pack_rows`] on the vector width of `path` (where the CPU has it; the portable loop
 /// otherwise): every path writes the same quads.
 pub fn pack_on(
     path: super::cpu::KernelPath,
     w: &ConvQuantWeights,
     x: &[f32],
     n: usize,
+    stride: usize,
     quads: &mut [u32],
 ) -> Result<(), ConvInt8Error> {
     let (k, g) = (w.k, w.groups());
-    if k.checked_mul(n) != Some(x.len()) || g.checked_mul(n) != Some(quads.len()) {
+    // The last row's n pixels end at (K − 1) · stride + n.
+    let end = k
+        .checked_sub(1)
+        .and_then(|r| r.checked_mul(stride))
+        .and_then(|e| e.checked_add(n));
+    if stride < n || end.is_none_or(|e| e > x.len()) || g.checked_mul(n) != Some(quads.len()) {
         return Err(ConvInt8Error(
-            "band or quads of another size than K × n / G × n",
+            "band or quads of another size than K rows of n (at the stride) / G × n",
         ));
     }
     let s = w.x_scale;
@@ -224,29 +242,41 @@ pub fn pack_on(
         #[cfg(target_arch = "x86_64")]
         super::cpu::KernelPath::Avx512 if std::is_x86_feature_detected!("avx512bw") => {
             // SAFETY: AVX-512F/BW present (checked); lengths checked above.
-            unsafe { avx512::pack(x, k, n, s, quads) };
-            pack_columns(x, k, n, s, quads, n / 16 * 16);
+            unsafe { avx512::pack(x, k, n, stride, s, quads) };
+            pack_columns(x, k, n, stride, s, quads, n / 16 * 16);
         }
         #[cfg(target_arch = "x86_64")]
         super::cpu::KernelPath::Avx512 | super::cpu::KernelPath::Avx2 => {
             // SAFETY: AVX2 present (both paths imply it); lengths checked above.
-            unsafe { avx2::pack(x, k, n, s, quads) };
-            pack_columns(x, k, n, s, quads, n / 8 * 8);
+            unsafe { avx2::pack(x, k, n, stride, s, quads) };
+            pack_columns(x, k, n, stride, s, quads, n / 8 * 8);
         }
-        _ => pack_columns(x, k, n, s, quads, 0),
+        _ => pack_columns(x, k, n, stride, s, quads, 0),
     }
     Ok(())
 }
 
 /// The portable packing of the pixels `from..n` of every quad row (all of them from 0;
 /// the last ones after the vector loops).
-fn pack_columns(x: &[f32], k: usize, n: usize, s: f32, quads: &mut [u32], from: usize) {
+fn pack_columns(
+    x: &[f32],
+    k: usize,
+    n: usize,
+    stride: usize,
+    s: f32,
+    quads: &mut [u32],
+    from: usize,
+) {
     for (gi, row) in quads.chunks_exact_mut(n).enumerate() {
         for (p, q) in row.iter_mut().enumerate().skip(from) {
             let mut v = 0u32;
             for j in 0..GROUP {
                 let kk = gi * GROUP + j;
-                let b = if kk < k { byte(x[kk * n + p], s) } else { 128 };
+                let b = if kk < k {
+                    byte(x[kk * stride + p], s)
+                } else {
+                    128
+                };
                 v |= b << (8 * j);
             }
             *q = v;
@@ -414,13 +444,20 @@ mod avx512 {
     /// as Rust's `as i32` makes it), shifted to u8 and shifted into their bytes.
     ///
     /// # Safety
-    /// AVX-512F/BW present; x is k × n, quads G × n.
+    /// AVX-512F/BW present; x holds k rows of n at `stride` ≥ n, quads G × n.
     #[target_feature(enable = "avx512f,avx512bw")]
-    pub(super) unsafe fn pack(x: &[f32], k: usize, n: usize, s: f32, quads: &mut [u32]) {
+    pub(super) unsafe fn pack(
+        x: &[f32],
+        k: usize,
+        n: usize,
+        stride: usize,
+        s: f32,
+        quads: &mut [u32],
+    ) {
         let g = k.div_ceil(GROUP);
         let full = n / 16 * 16;
-        // SAFETY: loads read x[kk·n + p .. + 16] with kk < k and p + 16 ≤ full ≤ n; stores
-        // write quads[gi·n + p .. + 16] with gi < G, the same bound.
+        // SAFETY: loads read x[kk·stride + p .. + 16] with kk < k and p + 16 ≤ full ≤ n;
+        // stores write quads[gi·n + p .. + 16] with gi < G, the same bound.
         unsafe {
             let sv = _mm512_set1_ps(s);
             let (lo, hi) = (_mm512_set1_ps(-128.0), _mm512_set1_ps(127.0));
@@ -433,7 +470,8 @@ mod avx512 {
                     for j in 0..GROUP {
                         let kk = gi * GROUP + j;
                         let b = if kk < k {
-                            let f = _mm512_mul_ps(_mm512_loadu_ps(x.as_ptr().add(kk * n + p)), sv);
+                            let f =
+                                _mm512_mul_ps(_mm512_loadu_ps(x.as_ptr().add(kk * stride + p)), sv);
                             let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(f, f);
                             let f =
                                 _mm512_maskz_mov_ps(!nan, _mm512_min_ps(_mm512_max_ps(f, lo), hi));
@@ -691,13 +729,20 @@ mod avx2 {
     /// [`super::avx512::pack`] 8 pixels at a time (the last `n % 8` left to the caller).
     ///
     /// # Safety
-    /// AVX2 present; x is k × n, quads G × n.
+    /// AVX2 present; x holds k rows of n at `stride` ≥ n, quads G × n.
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn pack(x: &[f32], k: usize, n: usize, s: f32, quads: &mut [u32]) {
+    pub(super) unsafe fn pack(
+        x: &[f32],
+        k: usize,
+        n: usize,
+        stride: usize,
+        s: f32,
+        quads: &mut [u32],
+    ) {
         let g = k.div_ceil(GROUP);
         let full = n / 8 * 8;
-        // SAFETY: loads read x[kk·n + p .. + 8] with kk < k and p + 8 ≤ full ≤ n; stores
-        // write quads[gi·n + p .. + 8] with gi < G, the same bound.
+        // SAFETY: loads read x[kk·stride + p .. + 8] with kk < k and p + 8 ≤ full ≤ n;
+        // stores write quads[gi·n + p .. + 8] with gi < G, the same bound.
         unsafe {
             let sv = _mm256_set1_ps(s);
             let (lo, hi) = (_mm256_set1_ps(-128.0), _mm256_set1_ps(127.0));
@@ -710,7 +755,8 @@ mod avx2 {
                     for j in 0..GROUP {
                         let kk = gi * GROUP + j;
                         let b = if kk < k {
-                            let f = _mm256_mul_ps(_mm256_loadu_ps(x.as_ptr().add(kk * n + p)), sv);
+                            let f =
+                                _mm256_mul_ps(_mm256_loadu_ps(x.as_ptr().add(kk * stride + p)), sv);
                             let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(f, f);
                             let f = _mm256_andnot_ps(nan, _mm256_min_ps(_mm256_max_ps(f, lo), hi));
                             _mm256_and_si256(_mm256_add_epi32(_mm256_cvtps_epi32(f), off), mask8)
@@ -884,7 +930,7 @@ mod tests {
         // Every vector width packs the same quads.
         for kp in super::super::cpu::KernelPath::all() {
             let mut other = vec![0xa5a5_a5a5; q.len()];
-            pack_on(kp, w, x, n, &mut other).unwrap();
+            pack_on(kp, w, x, n, n, &mut other).unwrap();
             assert_eq!(other, q, "pack on {kp:?}");
         }
         let mut y = vec![f32::NAN; w.o * n];
@@ -926,6 +972,39 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// A band read in place at its image's row stride packs as the same band copied out
+    /// (every path; the band's last row ending at the image's end), and a stride below n or
+    /// rows past the image are refused before anything is written.
+    #[test]
+    fn packing_rows_at_a_stride_equals_packing_the_band() {
+        let mut seed = 33;
+        for (k, n, stride, at) in [(16, 69, 200, 131), (5, 16, 16, 0), (9, 33, 40, 3)] {
+            let w = weights(4, k, 63, &mut seed, false);
+            let image = rand(k * stride, &mut seed, 4.0);
+            let band: Vec<f32> = (0..k)
+                .flat_map(|r| image[r * stride + at..r * stride + at + n].to_vec())
+                .collect();
+            let mut want = vec![0; w.groups() * n];
+            pack(&w, &band, n, &mut want).unwrap();
+            for kp in super::super::cpu::KernelPath::all() {
+                let mut got = vec![0xa5a5_a5a5; want.len()];
+                pack_on(kp, &w, &image[at..], n, stride, &mut got).unwrap();
+                assert_eq!(got, want, "{kp:?} k={k} n={n} stride={stride}");
+            }
+            let mut untouched = vec![7u32; want.len()];
+            assert!(pack_rows(&w, &image[at..], n, n - 1, &mut untouched).is_err());
+            assert!(pack_rows(
+                &w,
+                &image[at + 1..at + 1 + (k - 1) * stride + n - 1],
+                n,
+                stride,
+                &mut untouched
+            )
+            .is_err());
+            assert!(untouched.iter().all(|&q| q == 7));
         }
     }
 

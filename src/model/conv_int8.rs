@@ -23,13 +23,16 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cast::Cast;
 use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
 use tract_onnx::tract_core::ops::cnn::Conv;
+use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::{Add, Mul};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use super::conv::NexoConv;
-use super::passes::{binary_with, concrete, plain_quant_params, quantized_input, sole_consumer};
+use super::passes::{
+    binary_with, concrete, plain_quant_params, pos, quantized_input, sole_consumer,
+};
 use crate::kernels::conv_int8::{
-    fused_unfold, pack, product, quantize_plane, unfold_pack, ConvQuantWeights,
+    fused_unfold, pack, pack_rows, product, quantize_plane, unfold_pack, ConvQuantWeights,
 };
 use crate::kernels::linear_int8::Int8Path;
 use crate::kernels::pointwise::PointwiseWeights;
@@ -73,13 +76,29 @@ impl NexoConvInt8 {
         super::conv::band_rows(&self.window)
     }
 
+    /// A 1×1 window without stride or padding: the band is packed from the image in place,
+    /// nothing unfolded.
+    fn pointwise(&self) -> bool {
+        let w = &self.window;
+        w.kernel == [1, 1] && w.stride == [1, 1] && w.pad == [0, 0] && w.output == w.input
+    }
+
     fn scratch(&self) -> Scratch {
         let n = self.band_rows() * self.window.output[1];
-        let fused = fused_unfold(&self.window);
+        let pointwise = self.pointwise();
+        let fused = !pointwise && fused_unfold(&self.window);
         let [h, w] = self.window.input;
+        let unfolded = !pointwise && !fused;
         Scratch {
             plane: vec![0; if fused { self.channels * h * w } else { 0 }],
-            cols: vec![0.0; if fused { 0 } else { self.weights.inputs() * n }],
+            cols: vec![
+                0.0;
+                if unfolded {
+                    self.weights.inputs() * n
+                } else {
+                    0
+                }
+            ],
             quads: vec![0; self.weights.groups() * n],
         }
     }
@@ -107,7 +126,8 @@ impl NexoConvInt8 {
         let (c, p, o) = (self.channels, self.window.pixels(), self.weights.outputs());
         let (band, groups) = (self.band_rows(), self.weights.groups());
         let path = Int8Path::detect();
-        let fused = fused_unfold(&self.window);
+        let pointwise = self.pointwise();
+        let fused = !pointwise && fused_unfold(&self.window);
         let mut output = crate::kernels::output_for_overwrite(&self.output_shape())?;
         {
             let mut plain = output.try_as_plain_ram_mut()?;
@@ -123,9 +143,11 @@ impl NexoConvInt8 {
                     let rows = oy..(oy + band).min(oh);
                     let n = rows.len() * ow;
                     let quads = &mut s.quads[..groups * n];
-                    // From the quantized plane where the kernels have it, else unfold,
-                    // then quantize.
-                    let packed = if fused {
+                    // A 1×1 band in place; else from the quantized plane where the
+                    // kernels have it, else unfold, then quantize.
+                    let packed = if pointwise {
+                        pack_rows(&self.weights, &xs[oy * ow..], n, p, quads).is_ok()
+                    } else if fused {
                         unfold_pack(&self.weights, &s.plane, c, &self.window, rows, quads)
                             .is_ok_and(|ran| ran)
                     } else {
@@ -266,8 +288,20 @@ fn per_channel(model: &TypedModel, outlet: OutletId, o: usize) -> Option<Vec<f32
     })?
 }
 
-pub(super) fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
-    let node = model.node(id);
+/// The integer product at a node: an integer `Conv`, or the `EinSum` tract declutters a
+/// 1×1 one into (`NIHW,OI->NOHW`, no padding, stride 1). Its f32 input before the
+/// quantization and tract's multiplier of it, the input's shape, the window, the padding
+/// after the image and the int8 weights (OIHW).
+struct Source {
+    x: OutletId,
+    x_scale: f32,
+    shape: [usize; 4],
+    window: Window,
+    pad_after: [usize; 2],
+    weights: Arc<Tensor>,
+}
+
+fn conv_source(model: &TypedModel, node: &TypedNode) -> TractResult<Option<Source>> {
     let Some(conv) = node.op_as::<Conv>() else {
         return Ok(None);
     };
@@ -305,13 +339,112 @@ pub(super) fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Opti
         return Ok(None);
     }
     let pads = spec.computed_padding(&[h, wd]);
-    let window = Window {
-        kernel: [kh, kw],
-        stride: [spec.stride(0), spec.stride(1)],
-        pad: [pads[0].pad_before, pads[1].pad_before],
-        input: [h, wd],
-        output: [pads[0].convoluted, pads[1].convoluted],
+    Ok(Some(Source {
+        x,
+        x_scale,
+        shape: [n, c, h, wd],
+        window: Window {
+            kernel: [kh, kw],
+            stride: [spec.stride(0), spec.stride(1)],
+            pad: [pads[0].pad_before, pads[1].pad_before],
+            input: [h, wd],
+            output: [pads[0].convoluted, pads[1].convoluted],
+        },
+        pad_after: [pads[0].pad_after, pads[1].pad_after],
+        weights: w,
+    }))
+}
+
+fn pointwise_source(model: &TypedModel, node: &TypedNode) -> TractResult<Option<Source>> {
+    let Some(einsum) = node.op_as::<EinSum>() else {
+        return Ok(None);
     };
+    if einsum.q_params != Some(i32::datum_type())
+        || node.inputs.len() != 9
+        || einsum.axes.output_count() != 1
+        || !plain_quant_params(model, &node.inputs[2..])
+    {
+        return Ok(None);
+    }
+    let Some((x, x_scale)) = quantized_input(model, model.node(node.inputs[0].node))? else {
+        return Ok(None);
+    };
+    let Some(w) = model.outlet_fact(node.inputs[1])?.konst.clone() else {
+        return Ok(None);
+    };
+    let (Some(xs), Some(&[o, i])) = (concrete(model, x)?, Some(w.shape())) else {
+        return Ok(None);
+    };
+    let [n, c, h, wd] = xs[..] else {
+        return Ok(None);
+    };
+    if w.datum_type() != i8::datum_type() || i != c {
+        return Ok(None);
+    }
+    // Axis roles: W's axis 0 is the output's channel axis 1, W's axis 1 is contracted with
+    // x's channel axis 1, N, H and W go to the same place in the output. (The trailing
+    // inputs are the quantization parameters, constants checked above.)
+    for axis in einsum.axes.iter_all_axes() {
+        let (Ok(px), Ok(pw), Ok(py)) = (
+            pos(axis, InOut::In(0)),
+            pos(axis, InOut::In(1)),
+            pos(axis, InOut::Out(0)),
+        ) else {
+            return Ok(None);
+        };
+        let ok = match (px, pw, py) {
+            (None, Some(0), Some(1)) => true,
+            (Some(1), Some(1), None) => true,
+            (Some(a), None, Some(b)) => a == b && a != 1,
+            (None, None, None) => true,
+            _ => false,
+        };
+        if !ok {
+            return Ok(None);
+        }
+    }
+    let weights = w
+        .clone()
+        .into_tensor()
+        .into_shape(&[o, c, 1, 1])?
+        .into_arc_tensor();
+    Ok(Some(Source {
+        x,
+        x_scale,
+        shape: [n, c, h, wd],
+        window: Window {
+            kernel: [1, 1],
+            stride: [1, 1],
+            pad: [0, 0],
+            input: [h, wd],
+            output: [h, wd],
+        },
+        pad_after: [0, 0],
+        weights,
+    }))
+}
+
+pub(super) fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Option<Found>> {
+    let node = model.node(id);
+    let source = match conv_source(model, node)? {
+        Some(s) => s,
+        None => match pointwise_source(model, node)? {
+            Some(s) => s,
+            None => return Ok(None),
+        },
+    };
+    let Source {
+        x,
+        x_scale,
+        shape: [n, c, _, _],
+        window,
+        pad_after,
+        weights: w,
+    } = source;
+    let [o, _, kh, kw] = w.shape() else {
+        return Ok(None);
+    };
+    let (o, kh, kw) = (*o, *kh, *kw);
     // → Cast(f32) → Mul(per channel) [→ Add(per channel)].
     let Some(cast) = sole_consumer(model, OutletId::new(id, 0)) else {
         return Ok(None);
@@ -365,7 +498,7 @@ pub(super) fn match_int8_conv(model: &TypedModel, id: usize) -> TractResult<Opti
         batch: n,
         channels: c,
         window,
-        pad_after: [pads[0].pad_after, pads[1].pad_after],
+        pad_after,
         weights,
         end,
     }))
