@@ -30,6 +30,9 @@
 
 use super::linear_int8::{quantize, Int8Path};
 
+mod plane;
+pub use plane::{fused_unfold, quantize_plane, quantize_plane_on, unfold_pack, unfold_pack_on};
+
 /// k values per quad (what `vpdpbusd` and `vpmaddubsw` + `vpmaddwd` sum per lane).
 const GROUP: usize = 4;
 /// The largest |w| of 7-bit weights (see the AVX2 path).
@@ -289,89 +292,6 @@ fn byte(x: f32, s: f32) -> u32 {
     (quantize(x, s) as i32 + 128) as u32
 }
 
-/// Quantizes a whole image into bytes `q + 128` (the u8 of the quads), for
-/// [`unfold_pack`]: one pass over the f32 image instead of one per kernel tap. Checks the
-/// lengths before writing.
-pub fn quantize_plane(
-    w: &ConvQuantWeights,
-    x: &[f32],
-    plane: &mut [u8],
-) -> Result<(), ConvInt8Error> {
-    if x.len() != plane.len() {
-        return Err(ConvInt8Error("plane of another length than the image"));
-    }
-    #[allow(unused_mut)]
-    let mut from = 0;
-    #[cfg(target_arch = "x86_64")]
-    if super::cpu::KernelPath::detect() == super::cpu::KernelPath::Avx512
-        && std::is_x86_feature_detected!("avx512bw")
-    {
-        // SAFETY: AVX-512F/BW present (checked); lengths equal (checked).
-        unsafe { avx512_unfold::quantize_plane(x, w.x_scale, plane) };
-        from = x.len() / 16 * 16;
-    }
-    for (d, v) in plane[from..].iter_mut().zip(&x[from..]) {
-        *d = byte(*v, w.x_scale) as u8;
-    }
-    Ok(())
-}
-
-/// Unfolds the output rows `rows` of one image, quantized by [`quantize_plane`] (C × H × W
-/// bytes), straight into quads — what [`super::unfold::unfold_rows`] then [`pack`] give
-/// from the f32 image, bit for bit, without the f32 matrix between them (K × pixels floats
-/// through the L2 cache) and without quantizing each pixel once per tap. AVX-512 (F, BW,
-/// VL) where the window's column stride is 1 or 2: each source row is read with masked
-/// byte loads (the padding as byte 128, i.e. q = 0), the stride-2 columns taken by one
-/// narrowing move. Returns `Ok(false)` where it does not run ([`fused_unfold`]), for the
-/// caller to take the two steps. Checks the lengths before writing.
-pub fn unfold_pack(
-    w: &ConvQuantWeights,
-    plane: &[u8],
-    channels: usize,
-    win: &super::unfold::Window,
-    rows: std::ops::Range<usize>,
-    quads: &mut [u32],
-) -> Result<bool, ConvInt8Error> {
-    let [h, wd] = win.input;
-    let [oh, ow] = win.output;
-    if channels.checked_mul(h * wd) != Some(plane.len())
-        || channels.checked_mul(win.taps()) != Some(w.k)
-        || rows.start > rows.end
-        || rows.end > oh
-        || w.groups().checked_mul(rows.len() * ow) != Some(quads.len())
-        || win.stride.contains(&0)
-    {
-        return Err(ConvInt8Error("image, window, rows or quads do not agree"));
-    }
-    #[cfg(target_arch = "x86_64")]
-    if fused_unfold(win) {
-        // SAFETY: AVX-512F/BW/VL present (`fused_unfold`); shapes checked above.
-        unsafe { avx512_unfold::unfold_pack(w, plane, win, rows, quads) };
-        return Ok(true);
-    }
-    Ok(false)
-}
-
-/// Whether [`unfold_pack`] runs for this window on this CPU (what the op checks before
-/// quantizing a plane it would not use).
-pub fn fused_unfold(win: &super::unfold::Window) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        matches!(win.stride[1], 1 | 2)
-            && super::cpu::KernelPath::detect() == super::cpu::KernelPath::Avx512
-            && std::is_x86_feature_detected!("avx512bw")
-            && std::is_x86_feature_detected!("avx512vl")
-            // The column arithmetic stays in i64 far from overflow.
-            && win.input[1] < (1 << 30)
-            && win.kernel[1] + win.pad[1] < (1 << 20)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = win;
-        false
-    }
-}
-
 /// `out[o · os + p] = y[o, p]` for the band's `n` pixels from its `quads` (see [`pack`]), on
 /// `path` (what [`ConvQuantWeights::path_for`] allows; the portable loop otherwise). Checks
 /// the lengths before writing.
@@ -486,134 +406,6 @@ mod avx512 {
                     }
                     _mm512_storeu_si512(quads.as_mut_ptr().add(gi * n + p) as *mut __m512i, v);
                     p += 16;
-                }
-            }
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-mod avx512_unfold {
-    use super::*;
-    use std::arch::x86_64::*;
-
-    /// `plane[i] = q(x[i]) + 128`, 16 at a time (the last `len % 16` left to the caller),
-    /// rounded as [`super::avx512::pack`] rounds.
-    ///
-    /// # Safety
-    /// AVX-512F/BW present; `plane.len() == x.len()`.
-    #[target_feature(enable = "avx512f,avx512bw")]
-    pub(super) unsafe fn quantize_plane(x: &[f32], s: f32, plane: &mut [u8]) {
-        let full = x.len() / 16 * 16;
-        // SAFETY: loads read x[i..i + 16] and stores write plane[i..i + 16], i + 16 ≤ full.
-        unsafe {
-            let sv = _mm512_set1_ps(s);
-            let (lo, hi) = (_mm512_set1_ps(-128.0), _mm512_set1_ps(127.0));
-            let off = _mm512_set1_epi32(128);
-            let mut i = 0;
-            while i < full {
-                let f = _mm512_mul_ps(_mm512_loadu_ps(x.as_ptr().add(i)), sv);
-                let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(f, f);
-                let f = _mm512_maskz_mov_ps(!nan, _mm512_min_ps(_mm512_max_ps(f, lo), hi));
-                // q + 128 in [0, 255]: the truncating narrowing keeps the byte.
-                let b = _mm512_cvtepi32_epi8(_mm512_add_epi32(_mm512_cvtps_epi32(f), off));
-                _mm_storeu_si128(plane.as_mut_ptr().add(i) as *mut __m128i, b);
-                i += 16;
-            }
-        }
-    }
-
-    /// See [`super::unfold_pack`]. For each quad row g and output row, the four k of the
-    /// quad (channel, kernel row, kernel column) name a source row of the plane (or none:
-    /// padding rows and k past K give byte 128) and a first column `ox·sx + kx − px`; 16
-    /// output pixels at a time load their source bytes under a mask of the columns inside
-    /// the image (masked-off lanes are neither read nor faulted, and take 128).
-    ///
-    /// # Safety
-    /// AVX-512F/BW/VL present; plane is C × H × W, the window's column stride 1 or 2,
-    /// quads G × (rows.len() · OW), K = C · taps.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    pub(super) unsafe fn unfold_pack(
-        w: &ConvQuantWeights,
-        plane: &[u8],
-        win: &super::super::unfold::Window,
-        rows: std::ops::Range<usize>,
-        quads: &mut [u32],
-    ) {
-        let [h, wd] = win.input;
-        let ow = win.output[1];
-        let [kh, kw] = win.kernel;
-        let (sy, sx) = (win.stride[0], win.stride[1]);
-        let (py, px) = (win.pad[0] as i64, win.pad[1] as i64);
-        let (k, g) = (w.k, w.groups());
-        let n = rows.len() * ow;
-        // SAFETY: every load is masked to the columns 0 ≤ col < W of a row that exists
-        // (0 ≤ iy < H, c < C), so only bytes of the plane are read; every store writes
-        // quads[gi·n + (oy − rows.start)·OW + ox0 ..] for the valid pixels of the chunk,
-        // inside G × n.
-        unsafe {
-            let pad8 = _mm256_set1_epi8(-128);
-            let pad32 = _mm512_set1_epi32(128);
-            for gi in 0..g {
-                for (r, oy) in rows.clone().enumerate() {
-                    // The four source rows (null: byte 128 everywhere) and column offsets.
-                    let mut src = [std::ptr::null::<u8>(); GROUP];
-                    let mut dx = [0i64; GROUP];
-                    for j in 0..GROUP {
-                        let kk = gi * GROUP + j;
-                        if kk >= k {
-                            continue;
-                        }
-                        let (c, t) = (kk / (kh * kw), kk % (kh * kw));
-                        let (ky, kx) = (t / kw, t % kw);
-                        let iy = (oy * sy) as i64 + ky as i64 - py;
-                        if (0..h as i64).contains(&iy) {
-                            src[j] = plane.as_ptr().add((c * h + iy as usize) * wd);
-                            dx[j] = kx as i64 - px;
-                        }
-                    }
-                    let dst = quads.as_mut_ptr().add(gi * n + r * ow);
-                    for ox0 in (0..ow).step_by(16) {
-                        let valid = (ow - ox0).min(16);
-                        let mut v = _mm512_setzero_si512();
-                        for j in 0..GROUP {
-                            let b = if src[j].is_null() {
-                                pad32
-                            } else {
-                                // Source columns base + i for lanes i of the chunk.
-                                let base = (ox0 * sx) as i64 + dx[j];
-                                let span = (valid * sx) as i64;
-                                let bits: u32 = if base >= 0 && base + span <= wd as i64 {
-                                    // Inside the image (every chunk but the edges).
-                                    u32::MAX >> (32 - span)
-                                } else {
-                                    let first = (-base).clamp(0, span);
-                                    let last = (wd as i64 - base).clamp(0, span);
-                                    if last > first {
-                                        (u32::MAX >> (32 - (last - first))) << first
-                                    } else {
-                                        0
-                                    }
-                                };
-                                let p = src[j].wrapping_offset(base as isize) as *const i8;
-                                let bytes = if sx == 1 {
-                                    _mm256_castsi256_si128(_mm256_mask_loadu_epi8(pad8, bits, p))
-                                } else {
-                                    // 32 bytes, the even ones: the low bytes of 16 u16.
-                                    _mm256_cvtepi16_epi8(_mm256_mask_loadu_epi8(pad8, bits, p))
-                                };
-                                _mm512_cvtepu8_epi32(bytes)
-                            };
-                            let b = _mm512_sllv_epi32(b, _mm512_set1_epi32(8 * j as i32));
-                            v = _mm512_or_si512(v, b);
-                        }
-                        let m: __mmask16 = if valid == 16 {
-                            0xffff
-                        } else {
-                            (1u16 << valid) - 1
-                        };
-                        _mm512_mask_storeu_epi32(dst.add(ox0) as *mut i32, m, v);
-                    }
                 }
             }
         }
@@ -1046,27 +838,30 @@ mod tests {
                 unfold_rows(&x, c, &win, rows.clone(), &mut cols).unwrap();
                 let mut want = vec![0u32; w.groups() * n];
                 pack(&w, &cols, n, &mut want).unwrap();
-                let mut got = vec![0x5a5a_5a5a; w.groups() * n];
-                let mut plane = vec![0u8; x.len()];
-                quantize_plane(&w, &x, &mut plane).unwrap();
                 let want_plane: Vec<u8> = x.iter().map(|v| byte(*v, w.x_scale) as u8).collect();
-                assert_eq!(plane, want_plane);
-                let ran = unfold_pack(&w, &plane, c, &win, rows.clone(), &mut got).unwrap();
-                if ran {
-                    assert_eq!(
-                        got, want,
-                        "c={c} {h}x{wd} {kernel:?} {stride:?} {pad:?} rows {rows:?}"
-                    );
-                }
-                // The fused loop must not step aside where it claims to run: every stride
-                // ≤ 2 on an AVX-512 F/BW/VL CPU (the kernel path not ruled out).
-                #[cfg(target_arch = "x86_64")]
-                {
-                    let avx512 = super::super::cpu::KernelPath::detect()
-                        == super::super::cpu::KernelPath::Avx512
-                        && std::is_x86_feature_detected!("avx512bw")
-                        && std::is_x86_feature_detected!("avx512vl");
-                    assert_eq!(ran, avx512 && stride[1] <= 2, "{stride:?}");
+                for kp in super::super::cpu::KernelPath::all() {
+                    let mut plane = vec![0u8; x.len()];
+                    quantize_plane_on(kp, &w, &x, &mut plane).unwrap();
+                    assert_eq!(plane, want_plane, "{kp:?}");
+                    let mut got = vec![0x5a5a_5a5a; w.groups() * n];
+                    let ran =
+                        unfold_pack_on(kp, &w, &plane, c, &win, rows.clone(), &mut got).unwrap();
+                    if ran {
+                        assert_eq!(
+                            got, want,
+                            "{kp:?} c={c} {h}x{wd} {kernel:?} {stride:?} {pad:?} rows {rows:?}"
+                        );
+                    }
+                    // The fused loops must not step aside where they claim to run: every
+                    // column stride ≤ 2 on an x86 path this CPU has (AVX-512 or AVX2).
+                    let x86 = cfg!(target_arch = "x86_64")
+                        && kp.supported()
+                        && matches!(
+                            kp,
+                            super::super::cpu::KernelPath::Avx512
+                                | super::super::cpu::KernelPath::Avx2
+                        );
+                    assert_eq!(ran, x86 && stride[1] <= 2, "{kp:?} {stride:?}");
                 }
             }
         }
