@@ -12,9 +12,10 @@
 //! reduction runs over k, four at a time:
 //! * The quads: each pixel's four consecutive k as the four bytes of one u32, shifted to
 //!   u8 (`q + 128`): `quads[g·n + p]` holds k = 4g … 4g + 3 (128, i.e. q = 0, past K).
-//!   On AVX-512 they are gathered from the image quantized once into bytes
-//!   ([`quantize_plane`], then [`unfold_pack`] per band); elsewhere [`pack`] quantizes an
-//!   f32 unfolded band. Both give the same quads.
+//!   On AVX-512 and AVX2 they are gathered from the image quantized once into bytes
+//!   ([`quantize_plane`], then [`unfold_pack`] per band: the `plane` module); elsewhere
+//!   [`pack`] quantizes an f32 unfolded band, and a 1×1 band is packed from the image in
+//!   place ([`pack_rows`]). All give the same quads.
 //! * **AVX-512 VNNI**: one `vpdpbusd` multiplies 16 pixels' quads by an output channel's
 //!   four weights (broadcast) and adds the four products into each pixel's i32 lane. A
 //!   tile is 8 output channels × 32 pixels (16 accumulators); `128 · Σ_k w[o, k]` comes off

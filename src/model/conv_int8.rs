@@ -1,10 +1,11 @@
 //! `NexoConvInt8`: the quantized convolution `python/quantize.py` writes for the encoder's
 //! stems — `QuantizeLinear(x) → ConvInteger(·, W int8) → Cast(f32) → Mul(sx·sw) → Add(b)`,
-//! as tract declutters it — as one tract op. Each image is unfolded one band of output rows
-//! at a time into u8 quads — from the image quantized once into bytes, where the kernels
-//! have the fused unfold (AVX-512), else by [`crate::kernels::unfold::unfold_rows`] (as
-//! [`super::conv::NexoConv`] does) and quantizing the band while it is in the L2 cache —
-//! and the integer kernel
+//! as tract declutters it (a 1×1 one as an integer EinSum) — as one tract op. Each image
+//! is unfolded one band of output rows at a time into u8 quads — a 1×1 band packed from
+//! the image in place; else from the image quantized once into bytes, where the kernels
+//! have the fused unfold (AVX-512, AVX2), else by [`crate::kernels::unfold::unfold_rows`]
+//! (as [`super::conv::NexoConv`] does) and quantizing the band while it is in the L2 cache
+//! — and the integer kernel
 //! ([`crate::kernels::conv_int8`]) multiplies it and writes the rescaled, biased output.
 //! No int8 tensor in memory, no standalone quantization, Cast, Mul or Add node: tract ran
 //! them as four passes over the stems' maps (14 ms of a frame on Zen 5, `QuantizeLinearI8`
