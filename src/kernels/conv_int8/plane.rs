@@ -17,7 +17,7 @@
 //! Column strides other than 1 and 2, and other CPUs, take the two steps (unfold, then
 //! [`super::pack`]): [`unfold_pack`] says so by returning `Ok(false)`.
 
-use super::{byte, ConvInt8Error, ConvQuantWeights, GROUP};
+use super::{byte, ConvInt8Error, ConvQuantWeights};
 use crate::kernels::cpu::KernelPath;
 use crate::kernels::unfold::Window;
 
@@ -158,6 +158,7 @@ pub fn unfold_pack_on(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
+    use super::super::GROUP;
     use super::*;
     use std::arch::x86_64::*;
 
@@ -286,6 +287,7 @@ mod avx512 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
+    use super::super::GROUP;
     use super::*;
     use std::arch::x86_64::*;
 
