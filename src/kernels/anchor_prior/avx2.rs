@@ -48,7 +48,7 @@ fn select_greater(a: __m256, b: __m256) -> __m256 {
 /// `halving_max` of the eight lanes.
 #[inline]
 #[target_feature(enable = "avx2")]
-fn hmax(v: __m256) -> f32 {
+pub(super) fn hmax(v: __m256) -> f32 {
     let lo = _mm256_castps256_ps128(v);
     let hi = _mm256_extractf128_ps::<1>(v);
     let s = _mm_blendv_ps(lo, hi, _mm_cmpgt_ps(hi, lo));

@@ -29,6 +29,10 @@ use super::expf::exp_lanes;
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+
+use super::cpu::KernelPath;
 
 /// Logits further than this below the cell's maximum are not exponentiated (see module).
 pub(crate) const SKIP_BELOW_MAX: f32 = 40.0;
@@ -101,7 +105,8 @@ impl PriorScratch {
             cv: v(0.0),
             cb: v(f32::NEG_INFINITY),
             cd: v(0.0),
-            logits: v(f32::NEG_INFINITY),
+            // Two cells' logits, chunk by chunk (the AVX-512 body's pairs).
+            logits: vec![f32::NEG_INFINITY; 2 * n],
         }
     }
 
@@ -144,6 +149,20 @@ pub fn anchor_prior(
     prior: &mut [f32],
     near: &mut [f32],
 ) -> Result<(), PriorError> {
+    anchor_prior_on(KernelPath::detect(), g, anchors, mask, scratch, prior, near)
+}
+
+/// [`anchor_prior`] on the body of `path` (AVX-512: two cells at once; AVX2; the portable
+/// body elsewhere and where the CPU lacks the path): every body gives the same bits.
+pub fn anchor_prior_on(
+    path: KernelPath,
+    g: &PriorGeometry,
+    anchors: &[f32],
+    mask: &[f32],
+    scratch: &mut PriorScratch,
+    prior: &mut [f32],
+    near: &mut [f32],
+) -> Result<(), PriorError> {
     let a = mask.len();
     if a == 0 {
         return Err(PriorError::Empty);
@@ -154,14 +173,68 @@ pub fn anchor_prior(
     if a > scratch.capacity() {
         return Err(PriorError::Scratch(a, scratch.capacity()));
     }
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above); the body is safe code.
-        unsafe { prior_avx2(g, anchors, mask, scratch, prior, near) };
-        return Ok(());
+    let path = if path.supported() {
+        path
+    } else {
+        KernelPath::Scalar
+    };
+    match path {
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx512 => {
+            // SAFETY: the CPU supports AVX-512F and AVX2 (`supported`); the body is safe code.
+            unsafe { prior_avx512(g, anchors, mask, scratch, prior, near) };
+        }
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx2 => {
+            // SAFETY: the CPU supports AVX2 (`supported`); the body is safe code.
+            unsafe { prior_avx2(g, anchors, mask, scratch, prior, near) };
+        }
+        _ => prior_body(g, anchors, mask, scratch, prior, near, cell_prior, no_pairs),
     }
-    prior_body(g, anchors, mask, scratch, prior, near, cell_prior);
     Ok(())
+}
+
+/// The portable and AVX2 bodies take one cell at a time.
+#[inline(always)]
+fn no_pairs(
+    _: [f32; 2],
+    _: f32,
+    _: &PriorGeometry,
+    _: f32,
+    _: &Candidates<'_>,
+    _: &mut [f32],
+) -> Option<[(f32, f32); 2]> {
+    None
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2")]
+fn prior_avx512(
+    g: &PriorGeometry,
+    anchors: &[f32],
+    mask: &[f32],
+    s: &mut PriorScratch,
+    prior: &mut [f32],
+    near: &mut [f32],
+) {
+    prior_body(
+        g,
+        anchors,
+        mask,
+        s,
+        prior,
+        near,
+        |q, g, gate, c, logits| {
+            // SAFETY: this function runs only where the CPU has AVX2 (checked by the
+            // caller); the candidate slices hold whole chunks (checked in the kernel).
+            unsafe { avx2::cell_prior(q, g, gate, c, logits) }
+        },
+        |qx, qy, g, gate, c, logits| {
+            // SAFETY: AVX-512F and AVX2 present (checked by the caller); lengths checked in
+            // the kernel.
+            Some(unsafe { avx512::cell_pair(qx, qy, g, gate, c, logits) })
+        },
+    )
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -174,11 +247,21 @@ fn prior_avx2(
     prior: &mut [f32],
     near: &mut [f32],
 ) {
-    prior_body(g, anchors, mask, s, prior, near, |q, g, gate, c, logits| {
-        // SAFETY: this function runs only where the CPU has AVX2 (checked by the caller);
-        // the candidate slices hold whole chunks of LANES (checked in the kernel).
-        unsafe { avx2::cell_prior(q, g, gate, c, logits) }
-    })
+    prior_body(
+        g,
+        anchors,
+        mask,
+        s,
+        prior,
+        near,
+        |q, g, gate, c, logits| {
+            // SAFETY: this function runs only where the CPU has AVX2 (checked by the
+            // caller); the candidate slices hold whole chunks of LANES (checked in the
+            // kernel).
+            unsafe { avx2::cell_prior(q, g, gate, c, logits) }
+        },
+        no_pairs,
+    )
 }
 
 /// A tile's candidates, `LANES`-padded: u, v, logit bias, log depth.
@@ -198,6 +281,14 @@ fn prior_body(
     prior: &mut [f32],
     near: &mut [f32],
     cell: impl Fn([f32; 2], &PriorGeometry, f32, &Candidates<'_>, &mut [f32]) -> (f32, f32),
+    pair: impl Fn(
+        [f32; 2],
+        f32,
+        &PriorGeometry,
+        f32,
+        &Candidates<'_>,
+        &mut [f32],
+    ) -> Option<[(f32, f32); 2]>,
 ) {
     let a = mask.len();
     let mut gate = f32::NEG_INFINITY;
@@ -259,11 +350,21 @@ fn prior_body(
             };
             for row in rows.clone() {
                 let qy = centre(row, g.rows);
-                for col in cols.clone() {
-                    let cell_index = row * g.cols + col;
-                    let (p, e) = cell([centre(col, g.cols), qy], g, gate, &c, &mut s.logits[..n]);
-                    prior[cell_index] = p;
-                    near[cell_index] = e;
+                let mut col = cols.start;
+                while col < cols.end {
+                    let at = row * g.cols + col;
+                    if col + 1 < cols.end {
+                        let qx = [centre(col, g.cols), centre(col + 1, g.cols)];
+                        if let Some(two) = pair(qx, qy, g, gate, &c, &mut s.logits[..2 * n]) {
+                            (prior[at], near[at]) = two[0];
+                            (prior[at + 1], near[at + 1]) = two[1];
+                            col += 2;
+                            continue;
+                        }
+                    }
+                    (prior[at], near[at]) =
+                        cell([centre(col, g.cols), qy], g, gate, &c, &mut s.logits[..n]);
+                    col += 1;
                 }
             }
         }
@@ -492,7 +593,9 @@ mod tests {
             let (mut p, mut n) = (vec![9.0; q], vec![9.0; q]);
             anchor_prior(&g, &anchors, &mask, &mut s, &mut p, &mut n).unwrap();
             let (mut p0, mut n0) = (vec![7.0; q], vec![7.0; q]);
-            prior_body(&g, &anchors, &mask, &mut s, &mut p0, &mut n0, cell_prior);
+            prior_body(
+                &g, &anchors, &mask, &mut s, &mut p0, &mut n0, cell_prior, no_pairs,
+            );
             assert_eq!((&p, &n), (&p0, &n0), "case {case}: paths differ");
             let (rp, rn) = reference(&g, &anchors, &mask);
             for c in 0..q {
@@ -529,8 +632,10 @@ mod tests {
         }
     }
 
-    /// The AVX2 build of the body and the baseline one give the same bits (no FMA
-    /// contraction; the max is order-independent), as the module promises.
+    /// Every body this CPU runs (AVX-512 two cells at a time, AVX2, the baseline build)
+    /// gives the portable body's bits (no FMA contraction; the max is order-independent),
+    /// as the module promises: with masked anchors, with none valid (the gate), with a
+    /// tile row of an odd number of cells.
     #[test]
     fn dispatch_paths_agree_bitwise() {
         let g = geometry();
@@ -543,12 +648,21 @@ mod tests {
                 ]
             })
             .collect();
-        let mask: Vec<f32> = (0..50).map(|i| (i % 3 != 0) as u8 as f32).collect();
-        let (mut s, mut p0, mut n0) = (PriorScratch::new(50), vec![0.0; 45], vec![0.0; 45]);
-        prior_body(&g, &anchors, &mask, &mut s, &mut p0, &mut n0, cell_prior);
-        let (mut p1, mut n1) = (vec![0.0; 45], vec![0.0; 45]);
-        anchor_prior(&g, &anchors, &mask, &mut s, &mut p1, &mut n1).unwrap();
-        assert_eq!((p0, n0), (p1, n1));
+        let cells = g.cells();
+        for masked in [|i: usize| i % 3 != 0, |_| false, |i: usize| i == 7] {
+            let mask: Vec<f32> = (0..50).map(|i| masked(i) as u8 as f32).collect();
+            let mut s = PriorScratch::new(50);
+            let (mut p0, mut n0) = (vec![0.0; cells], vec![0.0; cells]);
+            prior_body(
+                &g, &anchors, &mask, &mut s, &mut p0, &mut n0, cell_prior, no_pairs,
+            );
+            for path in KernelPath::all() {
+                let (mut p1, mut n1) = (vec![7.0; cells], vec![7.0; cells]);
+                anchor_prior_on(path, &g, &anchors, &mask, &mut s, &mut p1, &mut n1).unwrap();
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!((bits(&p0), bits(&n0)), (bits(&p1), bits(&n1)), "{path:?}");
+            }
+        }
     }
 
     #[test]
