@@ -649,7 +649,11 @@ mod tests {
             })
             .collect();
         let cells = g.cells();
-        for masked in [|i: usize| i % 3 != 0, |_| false, |i: usize| i == 7] {
+        for masked in [
+            |i: usize| !i.is_multiple_of(3),
+            |_| false,
+            |i: usize| i == 7,
+        ] {
             let mask: Vec<f32> = (0..50).map(|i| masked(i) as u8 as f32).collect();
             let mut s = PriorScratch::new(50);
             let (mut p0, mut n0) = (vec![0.0; cells], vec![0.0; cells]);
