@@ -139,3 +139,112 @@ pub(super) unsafe fn cell_pair(
     let hsum = |v| crate::kernels::attention::avx2::hsum(v);
     [0, 1].map(|h| (hsum(w[h]) / hsum(s[h]) * gate, near[h]))
 }
+
+/// `tile_candidates` (the portable loop in the parent module) 16 anchors at a time: the
+/// same element-wise bounds, the exact maximum, and the candidates written by compressing
+/// stores in anchor order. Rust's `f32::max` ignores a NaN operand; `vmaxps` returns its
+/// second operand when either is NaN, so each maximum below puts the operand that may be
+/// NaN first (a NaN anchor coordinate makes both operands NaN where it could matter).
+///
+/// # Safety
+/// The CPU must support AVX-512F; `a` ≤ the scratch's capacity.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn tile_candidates(
+    s: &mut super::PriorScratch,
+    a: usize,
+    [x0, x1, y0, y1]: [f32; 4],
+    g: &PriorGeometry,
+) -> usize {
+    let k = _mm512_set1_ps(g.neg_inv_two_sigma2);
+    let (cx, cy) = (_mm512_set1_ps(g.token_cols), _mm512_set1_ps(g.token_rows));
+    let (x0v, x1v, y0v, y1v) = (
+        _mm512_set1_ps(x0),
+        _mm512_set1_ps(x1),
+        _mm512_set1_ps(y0),
+        _mm512_set1_ps(y1),
+    );
+    let zero = _mm512_setzero_ps();
+    let lanes = |i: usize| -> __mmask16 {
+        let left = a - i;
+        if left >= 16 {
+            0xffff
+        } else {
+            (1u16 << left) - 1
+        }
+    };
+    let mut lowest = _mm512_set1_ps(f32::NEG_INFINITY);
+    // SAFETY: every load and store is masked to anchors i < a ≤ the capacity of the
+    // scratch's vectors (all of that length).
+    unsafe {
+        for i in (0..a).step_by(16) {
+            let m = lanes(i);
+            let u = _mm512_maskz_loadu_ps(m, s.u.as_ptr().add(i));
+            let v = _mm512_maskz_loadu_ps(m, s.v.as_ptr().add(i));
+            let b = _mm512_maskz_loadu_ps(m, s.bias.as_ptr().add(i));
+            let far_x = _mm512_mul_ps(
+                _mm512_max_ps(
+                    _mm512_abs_ps(_mm512_sub_ps(u, x1v)),
+                    _mm512_abs_ps(_mm512_sub_ps(u, x0v)),
+                ),
+                cx,
+            );
+            let far_y = _mm512_mul_ps(
+                _mm512_max_ps(
+                    _mm512_abs_ps(_mm512_sub_ps(v, y1v)),
+                    _mm512_abs_ps(_mm512_sub_ps(v, y0v)),
+                ),
+                cy,
+            );
+            let low = _mm512_add_ps(
+                _mm512_mul_ps(
+                    _mm512_add_ps(_mm512_mul_ps(far_x, far_x), _mm512_mul_ps(far_y, far_y)),
+                    k,
+                ),
+                b,
+            );
+            // Lanes past a keep the running maximum.
+            lowest = _mm512_mask_max_ps(lowest, m, low, lowest);
+            let near_x = _mm512_mul_ps(
+                _mm512_max_ps(
+                    _mm512_max_ps(_mm512_sub_ps(u, x1v), _mm512_sub_ps(x0v, u)),
+                    zero,
+                ),
+                cx,
+            );
+            let near_y = _mm512_mul_ps(
+                _mm512_max_ps(
+                    _mm512_max_ps(_mm512_sub_ps(v, y1v), _mm512_sub_ps(y0v, v)),
+                    zero,
+                ),
+                cy,
+            );
+            let up = _mm512_add_ps(
+                _mm512_mul_ps(
+                    _mm512_add_ps(_mm512_mul_ps(near_x, near_x), _mm512_mul_ps(near_y, near_y)),
+                    k,
+                ),
+                b,
+            );
+            _mm512_mask_storeu_ps(s.upper.as_mut_ptr().add(i), m, up);
+        }
+        let cut =
+            _mm512_set1_ps(_mm512_reduce_max_ps(lowest) - SKIP_BELOW_MAX - super::BOUND_MARGIN);
+        let mut n = 0usize;
+        for i in (0..a).step_by(16) {
+            let m = lanes(i);
+            let up = _mm512_maskz_loadu_ps(m, s.upper.as_ptr().add(i));
+            let keep = _mm512_mask_cmp_ps_mask::<_CMP_GT_OQ>(m, up, cut);
+            for (src, dst) in [
+                (s.u.as_ptr(), s.cu.as_mut_ptr()),
+                (s.v.as_ptr(), s.cv.as_mut_ptr()),
+                (s.bias.as_ptr(), s.cb.as_mut_ptr()),
+                (s.log_depth.as_ptr(), s.cd.as_mut_ptr()),
+            ] {
+                let x = _mm512_maskz_loadu_ps(m, src.add(i));
+                _mm512_mask_compressstoreu_ps(dst.add(n) as *mut _, keep, x);
+            }
+            n += keep.count_ones() as usize;
+        }
+        n
+    }
+}

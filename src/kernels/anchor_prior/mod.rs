@@ -189,7 +189,17 @@ pub fn anchor_prior_on(
             // SAFETY: the CPU supports AVX2 (`supported`); the body is safe code.
             unsafe { prior_avx2(g, anchors, mask, scratch, prior, near) };
         }
-        _ => prior_body(g, anchors, mask, scratch, prior, near, cell_prior, no_pairs),
+        _ => prior_body(
+            g,
+            anchors,
+            mask,
+            scratch,
+            prior,
+            near,
+            cell_prior,
+            no_pairs,
+            tile_candidates,
+        ),
     }
     Ok(())
 }
@@ -234,6 +244,11 @@ fn prior_avx512(
             // the kernel.
             Some(unsafe { avx512::cell_pair(qx, qy, g, gate, c, logits) })
         },
+        |s, a, bounds, g| {
+            // SAFETY: AVX-512F present (checked by the caller); `a` ≤ the scratch's
+            // capacity (checked by `anchor_prior_on`).
+            unsafe { avx512::tile_candidates(s, a, bounds, g) }
+        },
     )
 }
 
@@ -261,6 +276,7 @@ fn prior_avx2(
             unsafe { avx2::cell_prior(q, g, gate, c, logits) }
         },
         no_pairs,
+        tile_candidates,
     )
 }
 
@@ -289,6 +305,7 @@ fn prior_body(
         &Candidates<'_>,
         &mut [f32],
     ) -> Option<[(f32, f32); 2]>,
+    candidates: impl Fn(&mut PriorScratch, usize, [f32; 4], &PriorGeometry) -> usize,
 ) {
     let a = mask.len();
     let mut gate = f32::NEG_INFINITY;
@@ -302,8 +319,6 @@ fn prior_body(
         s.log_depth[i] = anchors[3 * i + 2].max(g.depth_min).min(f32::MAX).ln() - g.log_d0;
         gate = gate.max(mask[i]);
     }
-    let k = g.neg_inv_two_sigma2;
-    let (cx, cy) = (g.token_cols, g.token_rows);
     let centre = |i: usize, n: usize| (i as f32 + 0.5) / n as f32;
     for ty in (0..g.rows).step_by(TILE) {
         let rows = ty..(ty + TILE).min(g.rows);
@@ -311,29 +326,7 @@ fn prior_body(
         for tx in (0..g.cols).step_by(TILE) {
             let cols = tx..(tx + TILE).min(g.cols);
             let (x0, x1) = (centre(cols.start, g.cols), centre(cols.end - 1, g.cols));
-            // The tile's candidates (see the module): every anchor's logit at the tile's
-            // nearest and farthest cell centre, bounded by the box of the centres.
-            let mut lowest_max = f32::NEG_INFINITY;
-            for i in 0..a {
-                let (u, v) = (s.u[i], s.v[i]);
-                let far_x = (u - x0).abs().max((u - x1).abs()) * cx;
-                let far_y = (v - y0).abs().max((v - y1).abs()) * cy;
-                lowest_max = lowest_max.max((far_x * far_x + far_y * far_y) * k + s.bias[i]);
-                let near_x = (x0 - u).max(u - x1).max(0.0) * cx;
-                let near_y = (y0 - v).max(v - y1).max(0.0) * cy;
-                s.upper[i] = (near_x * near_x + near_y * near_y) * k + s.bias[i];
-            }
-            let cut = lowest_max - SKIP_BELOW_MAX - BOUND_MARGIN;
-            // Gathered in anchor order without a branch: every slot is written, the count
-            // advances for a candidate only.
-            let mut m = 0;
-            for i in 0..a {
-                s.cu[m] = s.u[i];
-                s.cv[m] = s.v[i];
-                s.cb[m] = s.bias[i];
-                s.cd[m] = s.log_depth[i];
-                m += (s.upper[i] > cut) as usize;
-            }
+            let m = candidates(s, a, [x0, x1, y0, y1], g);
             // Padding lanes: logit −inf, never the max, never summed.
             let n = m.next_multiple_of(LANES);
             for i in m..n {
@@ -369,6 +362,43 @@ fn prior_body(
             }
         }
     }
+}
+
+/// The candidates of the tile whose cell centres span `[x0, x1] × [y0, y1]` (see the
+/// module), gathered into `cu`, `cv`, `cb`, `cd` in anchor order; returns their count.
+/// Every anchor's logit at the tile's nearest and farthest cell centre, bounded by the box
+/// of the centres. The portable loop; the AVX-512 one (`avx512::tile_candidates`) finds
+/// the same candidates (the bounds are element-wise and the maximum exact).
+fn tile_candidates(
+    s: &mut PriorScratch,
+    a: usize,
+    [x0, x1, y0, y1]: [f32; 4],
+    g: &PriorGeometry,
+) -> usize {
+    let k = g.neg_inv_two_sigma2;
+    let (cx, cy) = (g.token_cols, g.token_rows);
+    let mut lowest_max = f32::NEG_INFINITY;
+    for i in 0..a {
+        let (u, v) = (s.u[i], s.v[i]);
+        let far_x = (u - x0).abs().max((u - x1).abs()) * cx;
+        let far_y = (v - y0).abs().max((v - y1).abs()) * cy;
+        lowest_max = lowest_max.max((far_x * far_x + far_y * far_y) * k + s.bias[i]);
+        let near_x = (x0 - u).max(u - x1).max(0.0) * cx;
+        let near_y = (y0 - v).max(v - y1).max(0.0) * cy;
+        s.upper[i] = (near_x * near_x + near_y * near_y) * k + s.bias[i];
+    }
+    let cut = lowest_max - SKIP_BELOW_MAX - BOUND_MARGIN;
+    // Gathered in anchor order without a branch: every slot is written, the count
+    // advances for a candidate only.
+    let mut m = 0;
+    for i in 0..a {
+        s.cu[m] = s.u[i];
+        s.cv[m] = s.v[i];
+        s.cb[m] = s.bias[i];
+        s.cd[m] = s.log_depth[i];
+        m += (s.upper[i] > cut) as usize;
+    }
+    m
 }
 
 /// One cell over its tile's candidates: (prior, closeness). The portable body; `avx2.rs`
@@ -594,7 +624,15 @@ mod tests {
             anchor_prior(&g, &anchors, &mask, &mut s, &mut p, &mut n).unwrap();
             let (mut p0, mut n0) = (vec![7.0; q], vec![7.0; q]);
             prior_body(
-                &g, &anchors, &mask, &mut s, &mut p0, &mut n0, cell_prior, no_pairs,
+                &g,
+                &anchors,
+                &mask,
+                &mut s,
+                &mut p0,
+                &mut n0,
+                cell_prior,
+                no_pairs,
+                tile_candidates,
             );
             assert_eq!((&p, &n), (&p0, &n0), "case {case}: paths differ");
             let (rp, rn) = reference(&g, &anchors, &mask);
@@ -634,8 +672,9 @@ mod tests {
 
     /// Every body this CPU runs (AVX-512 two cells at a time, AVX2, the baseline build)
     /// gives the portable body's bits (no FMA contraction; the max is order-independent),
-    /// as the module promises: with masked anchors, with none valid (the gate), with a
-    /// tile row of an odd number of cells.
+    /// as the module promises — the candidate lists (the AVX-512 bounds and compressing
+    /// stores) and the cells alike: with masked anchors, with none valid (the gate), with a
+    /// NaN coordinate, with a tile row of an odd number of cells.
     #[test]
     fn dispatch_paths_agree_bitwise() {
         let g = geometry();
@@ -649,16 +688,33 @@ mod tests {
             })
             .collect();
         let cells = g.cells();
-        for masked in [
-            |i: usize| !i.is_multiple_of(3),
-            |_| false,
-            |i: usize| i == 7,
+        // And a NaN coordinate of a valid anchor: the paths must agree on its candidacy.
+        let mut with_nan = anchors.clone();
+        with_nan[3 * 4] = f32::NAN;
+        with_nan[3 * 20 + 1] = f32::NAN;
+        for (anchors, masked) in [
+            (
+                &anchors,
+                (|i: usize| !i.is_multiple_of(3)) as fn(usize) -> bool,
+            ),
+            (&anchors, |_| false),
+            (&anchors, |i: usize| i == 7),
+            (&with_nan, |i: usize| !i.is_multiple_of(3)),
         ] {
+            let anchors = anchors.as_slice();
             let mask: Vec<f32> = (0..50).map(|i| masked(i) as u8 as f32).collect();
             let mut s = PriorScratch::new(50);
             let (mut p0, mut n0) = (vec![0.0; cells], vec![0.0; cells]);
             prior_body(
-                &g, &anchors, &mask, &mut s, &mut p0, &mut n0, cell_prior, no_pairs,
+                &g,
+                &anchors,
+                &mask,
+                &mut s,
+                &mut p0,
+                &mut n0,
+                cell_prior,
+                no_pairs,
+                tile_candidates,
             );
             for path in KernelPath::all() {
                 let (mut p1, mut n1) = (vec![7.0; cells], vec![7.0; cells]);
