@@ -707,7 +707,7 @@ mod tests {
             let (mut p0, mut n0) = (vec![0.0; cells], vec![0.0; cells]);
             prior_body(
                 &g,
-                &anchors,
+                anchors,
                 &mask,
                 &mut s,
                 &mut p0,
@@ -718,7 +718,7 @@ mod tests {
             );
             for path in KernelPath::all() {
                 let (mut p1, mut n1) = (vec![7.0; cells], vec![7.0; cells]);
-                anchor_prior_on(path, &g, &anchors, &mask, &mut s, &mut p1, &mut n1).unwrap();
+                anchor_prior_on(path, &g, anchors, &mask, &mut s, &mut p1, &mut n1).unwrap();
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!((bits(&p0), bits(&n0)), (bits(&p1), bits(&n1)), "{path:?}");
             }
