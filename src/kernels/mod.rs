@@ -20,6 +20,7 @@ macro_rules! with_rows {
     };
 }
 
+pub mod anchor_bias;
 pub mod anchor_prior;
 pub mod attention;
 pub mod conv_int8;

@@ -103,6 +103,8 @@ pub struct NetworkPlan {
     pub fused_prior_difference: Option<f32>,
     /// SMA's sampling products replaced by [`super::tent_sample::NexoTentSample`].
     pub fused_tent_sample: usize,
+    /// SMA's spatial biases replaced by [`super::anchor_bias::NexoAnchorBias`].
+    pub fused_anchor_bias: usize,
     /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1),
     /// [`super::conv::NexoConv`] (overlapping windows), [`super::patch_embed::NexoPatchEmbed`]
     /// (the patch embedding), [`super::depthwise::NexoDepthwise`] and the
@@ -331,7 +333,7 @@ impl Network {
                 .map_err(tract_err(name, "baking ERPE"))?;
         }
         let (mut fused, mut prior, mut pointwise, mut linear) = (0, (0, None), 0, (0, 0));
-        let (mut tent, mut standalone_norms) = (0, 0);
+        let (mut tent, mut standalone_norms, mut anchor_bias) = (0, 0, 0);
         let mut int8_linears = 0;
         let mut int8_convs = 0;
         let mut int8_narrow_linears = 0;
@@ -361,6 +363,9 @@ impl Network {
             )
             .map_err(tract_err(name, "anchor sampling pass"))?
             .0;
+            anchor_bias = super::anchor_bias::fused_anchor_bias(&mut typed)
+                .map_err(tract_err(name, "anchor bias pass"))?
+                .0;
         }
         if options.fused_conv {
             // Before the f32 passes: its ConvInteger is no f32 Conv, but its f32 fallback is
@@ -433,6 +438,7 @@ impl Network {
             fused_prior: prior.0,
             fused_prior_difference: prior.1,
             fused_tent_sample: tent,
+            fused_anchor_bias: anchor_bias,
             fused_standalone_norms: standalone_norms,
             fused_conv: pointwise,
             fused_linear: linear.0,

@@ -1,6 +1,7 @@
 //! The network as nexo loads it: the shipped ONNX files, the contract they must meet, and
 //! their preparation with tract.
 
+pub mod anchor_bias;
 pub mod anchor_prior;
 pub mod attention;
 mod contract;

@@ -60,6 +60,9 @@ pub struct RuntimeInfo {
     /// SMA's sampling products running as nexo's operator (0 when
     /// `RuntimeConfig::fused_prior` is off or the load-time check refused them).
     pub fused_sample_nodes: usize,
+    /// SMA's spatial biases running as nexo's operator (0 when `RuntimeConfig::fused_prior`
+    /// is off or the load-time check refused them).
+    pub fused_anchor_bias_nodes: usize,
     /// Layer norms running as nexo's standalone op (their output goes elsewhere than into
     /// linear layers; 0 when `RuntimeConfig::fused_linear` is off).
     pub standalone_layer_norm_nodes: usize,
@@ -327,6 +330,7 @@ impl Runtime {
             fused_attention_nodes: 0,
             fused_prior_nodes: 0,
             fused_sample_nodes: 0,
+            fused_anchor_bias_nodes: 0,
             standalone_layer_norm_nodes: 0,
             fused_conv_nodes: 0,
             fused_linear_nodes: 0,
@@ -419,6 +423,7 @@ impl Runtime {
             rt.info.fused_attention_nodes = p.fused_attention;
             rt.info.fused_prior_nodes = p.fused_prior;
             rt.info.fused_sample_nodes = p.fused_tent_sample;
+            rt.info.fused_anchor_bias_nodes = p.fused_anchor_bias;
             rt.info.standalone_layer_norm_nodes = p.fused_standalone_norms;
             rt.info.fused_conv_nodes = p.fused_conv;
             rt.info.fused_linear_nodes = p.fused_linear;
