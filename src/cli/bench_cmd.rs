@@ -570,6 +570,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "fused_prior_nodes": info.fused_prior_nodes,
         "fused_sample_nodes": info.fused_sample_nodes,
         "fused_anchor_bias_nodes": info.fused_anchor_bias_nodes,
+        "fused_depth_to_space_nodes": info.fused_depth_to_space_nodes,
         "standalone_layer_norm_nodes": info.standalone_layer_norm_nodes,
         "fused_conv_nodes": info.fused_conv_nodes,
         "fused_linear_nodes": info.fused_linear_nodes,

@@ -26,6 +26,7 @@ pub mod attention;
 pub mod conv_int8;
 pub mod cpu;
 pub mod deconv;
+pub mod depth_to_space;
 pub mod depthwise;
 pub mod elementwise;
 pub mod expf;

@@ -105,6 +105,8 @@ pub struct NetworkPlan {
     pub fused_tent_sample: usize,
     /// SMA's spatial biases replaced by [`super::anchor_bias::NexoAnchorBias`].
     pub fused_anchor_bias: usize,
+    /// The head's pixel shuffles replaced by [`super::depth_to_space::NexoDepthToSpace`].
+    pub fused_depth_to_space: usize,
     /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1),
     /// [`super::conv::NexoConv`] (overlapping windows), [`super::patch_embed::NexoPatchEmbed`]
     /// (the patch embedding), [`super::depthwise::NexoDepthwise`] and the
@@ -334,6 +336,7 @@ impl Network {
         }
         let (mut fused, mut prior, mut pointwise, mut linear) = (0, (0, None), 0, (0, 0));
         let (mut tent, mut standalone_norms, mut anchor_bias) = (0, 0, 0);
+        let mut depth_to_space = 0;
         let mut int8_linears = 0;
         let mut int8_convs = 0;
         let mut int8_narrow_linears = 0;
@@ -391,6 +394,8 @@ impl Network {
                     .map_err(tract_err(name, "depthwise convolution pass"))?;
             // Not counted: the ReLUs join ops counted above.
             super::pointwise::fused_relu(&mut typed).map_err(tract_err(name, "ReLU pass"))?;
+            depth_to_space = super::depth_to_space::fused_depth_to_space(&mut typed)
+                .map_err(tract_err(name, "depth-to-space pass"))?;
         }
         if options.fused_linear {
             // Products writing their weight's axis mid-output take that axis last first, so
@@ -439,6 +444,7 @@ impl Network {
             fused_prior_difference: prior.1,
             fused_tent_sample: tent,
             fused_anchor_bias: anchor_bias,
+            fused_depth_to_space: depth_to_space,
             fused_standalone_norms: standalone_norms,
             fused_conv: pointwise,
             fused_linear: linear.0,

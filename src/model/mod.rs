@@ -8,6 +8,7 @@ mod contract;
 pub mod conv;
 pub mod conv_int8;
 pub mod deconv;
+pub mod depth_to_space;
 pub mod depthwise;
 mod embedded;
 mod lanes;

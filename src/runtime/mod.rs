@@ -63,6 +63,9 @@ pub struct RuntimeInfo {
     /// SMA's spatial biases running as nexo's operator (0 when `RuntimeConfig::fused_prior`
     /// is off or the load-time check refused them).
     pub fused_anchor_bias_nodes: usize,
+    /// The depth head's pixel shuffles running as nexo's operator (0 when
+    /// `RuntimeConfig::fused_conv` is off).
+    pub fused_depth_to_space_nodes: usize,
     /// Layer norms running as nexo's standalone op (their output goes elsewhere than into
     /// linear layers; 0 when `RuntimeConfig::fused_linear` is off).
     pub standalone_layer_norm_nodes: usize,
@@ -331,6 +334,7 @@ impl Runtime {
             fused_prior_nodes: 0,
             fused_sample_nodes: 0,
             fused_anchor_bias_nodes: 0,
+            fused_depth_to_space_nodes: 0,
             standalone_layer_norm_nodes: 0,
             fused_conv_nodes: 0,
             fused_linear_nodes: 0,
@@ -424,6 +428,7 @@ impl Runtime {
             rt.info.fused_prior_nodes = p.fused_prior;
             rt.info.fused_sample_nodes = p.fused_tent_sample;
             rt.info.fused_anchor_bias_nodes = p.fused_anchor_bias;
+            rt.info.fused_depth_to_space_nodes = p.fused_depth_to_space;
             rt.info.standalone_layer_norm_nodes = p.fused_standalone_norms;
             rt.info.fused_conv_nodes = p.fused_conv;
             rt.info.fused_linear_nodes = p.fused_linear;
