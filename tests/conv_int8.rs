@@ -46,9 +46,15 @@ fn the_integer_stems_give_tracts_bits_at_any_thread_count() {
         return;
     }
     let net = Network::decode("nexo-small-int8.onnx", &EMBEDDED_INT8).unwrap();
-    let inputs = common::network_inputs(&net);
-    // Only the convolution passes differ between the runs; tract's products and attention
-    // elsewhere (the f32 scores tract's graph computes).
+    convolutions_keep_tracts_bits(&net, 3);
+}
+
+/// Only the convolution passes differ between the runs (tract's products and attention
+/// elsewhere, the f32 scores tract's graph computes): with them, `int8_convs` integer
+/// convolutions, the same output at one and at two threads, and tract's bits. Returns the
+/// depth bits with them.
+fn convolutions_keep_tracts_bits(net: &Network, int8_convs: usize) -> Vec<u32> {
+    let inputs = common::network_inputs(net);
     let options = |fused_conv: bool| PlanOptions {
         fused_conv,
         fused_linear: false,
@@ -57,11 +63,11 @@ fn the_integer_stems_give_tracts_bits_at_any_thread_count() {
         int8_scores: false,
         bf16_attention: Some(false),
     };
-    let (p0, d0, c0) = common::run_planned(&net, 2, &options(false), &inputs, 1);
-    let (p1, d1, c1) = common::run_planned(&net, 2, &options(true), &inputs, 1);
-    let (p2, d2, c2) = common::run_planned(&net, 2, &options(true), &inputs, 2);
+    let (p0, d0, c0) = common::run_planned(net, 2, &options(false), &inputs, 1);
+    let (p1, d1, c1) = common::run_planned(net, 2, &options(true), &inputs, 1);
+    let (p2, d2, c2) = common::run_planned(net, 2, &options(true), &inputs, 2);
     assert_eq!(p0.int8_convs, 0);
-    assert_eq!((p1.int8_convs, p2.int8_convs), (3, 3));
+    assert_eq!((p1.int8_convs, p2.int8_convs), (int8_convs, int8_convs));
     assert!(d1 == d2 && c1 == c2, "two threads changed the output");
     let changed = d0.iter().zip(&d1).filter(|(a, b)| a != b).count();
     assert!(
@@ -69,6 +75,7 @@ fn the_integer_stems_give_tracts_bits_at_any_thread_count() {
         "nexo's convolutions changed {changed} of {} depths against tract's graph",
         d0.len()
     );
+    d1
 }
 
 /// The quantized convolutions' parameters: an activation scale that is zero, negative, NaN
@@ -244,34 +251,12 @@ fn quantized_pointwise_convolutions_give_tracts_bits_at_any_thread_count() {
     // skip2 reads stem1's map (16 channels, 80 × 144), conv2 the ReLU after the last
     // deconvolution; a small scale saturates some activations.
     let net = with_quantized_pointwise(&["/head/skip2/Conv", "/head/conv2/Conv"], 0.02);
-    let inputs = common::network_inputs(&net);
-    let options = |fused_conv: bool| PlanOptions {
-        fused_conv,
-        fused_linear: false,
-        fused_attention: false,
-        fused_prior: false,
-        int8_scores: false,
-        bf16_attention: Some(false),
-    };
-    let (p0, d0, c0) = common::run_planned(&net, 2, &options(false), &inputs, 1);
-    let (p1, d1, c1) = common::run_planned(&net, 2, &options(true), &inputs, 1);
-    let (p2, d2, c2) = common::run_planned(&net, 2, &options(true), &inputs, 2);
-    assert_eq!(p0.int8_convs, 0);
-    assert_eq!((p1.int8_convs, p2.int8_convs), (5, 5));
-    assert!(d1 == d2 && c1 == c2, "two threads changed the output");
-    let changed = d0.iter().zip(&d1).filter(|(a, b)| a != b).count();
-    assert!(
-        d0 == d1 && c0 == c1,
-        "nexo's convolutions changed {changed} of {} depths against tract's graph",
-        d0.len()
-    );
+    let quantized = convolutions_keep_tracts_bits(&net, 5);
     // And the 1×1s are not what tract's graph computes without them: the depth moves.
-    let (_, f32_depth, _) = common::run_planned(
-        &Network::decode("nexo-small-int8.onnx", &EMBEDDED_INT8).unwrap(),
-        2,
-        &options(true),
-        &inputs,
-        1,
+    let shipped = Network::decode("nexo-small-int8.onnx", &EMBEDDED_INT8).unwrap();
+    assert_ne!(
+        convolutions_keep_tracts_bits(&shipped, 3),
+        quantized,
+        "the quantized 1×1s changed nothing"
     );
-    assert_ne!(f32_depth, d1, "the quantized 1×1s changed nothing");
 }

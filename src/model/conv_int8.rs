@@ -30,7 +30,7 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use super::conv::NexoConv;
 use super::passes::{
-    binary_with, concrete, plain_quant_params, pos, quantized_input, sole_consumer,
+    binary_with, concrete, plain_quant_params, pointwise_axes, quantized_input, sole_consumer,
 };
 use crate::kernels::conv_int8::{
     fused_unfold, pack, pack_rows, product, quantize_plane, unfold_pack, ConvQuantWeights,
@@ -382,27 +382,10 @@ fn pointwise_source(model: &TypedModel, node: &TypedNode) -> TractResult<Option<
     if w.datum_type() != i8::datum_type() || i != c {
         return Ok(None);
     }
-    // Axis roles: W's axis 0 is the output's channel axis 1, W's axis 1 is contracted with
-    // x's channel axis 1, N, H and W go to the same place in the output. (The trailing
-    // inputs are the quantization parameters, constants checked above.)
-    for axis in einsum.axes.iter_all_axes() {
-        let (Ok(px), Ok(pw), Ok(py)) = (
-            pos(axis, InOut::In(0)),
-            pos(axis, InOut::In(1)),
-            pos(axis, InOut::Out(0)),
-        ) else {
-            return Ok(None);
-        };
-        let ok = match (px, pw, py) {
-            (None, Some(0), Some(1)) => true,
-            (Some(1), Some(1), None) => true,
-            (Some(a), None, Some(b)) => a == b && a != 1,
-            (None, None, None) => true,
-            _ => false,
-        };
-        if !ok {
-            return Ok(None);
-        }
+    // x `[N, I, H, W]` · W `[O, I]` (the trailing inputs are the quantization parameters,
+    // constants checked above).
+    if !pointwise_axes(einsum, 0, 1) {
+        return Ok(None);
     }
     let weights = w
         .clone()

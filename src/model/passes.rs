@@ -201,6 +201,26 @@ pub(super) fn quantized_input(
     Ok(Some((node.inputs[0], q.scale)))
 }
 
+/// Whether `einsum` is a 1×1 convolution's product, `x[N, I, …] · W[O, I] → [N, O, …]`:
+/// W's axis 0 is the output's channel axis 1, W's axis 1 is contracted with x's channel
+/// axis 1, every other axis of x goes to the same place in the output. Axes in none of the
+/// three slots (an integer product's quantization parameters) are ignored.
+pub(super) fn pointwise_axes(einsum: &EinSum, x_slot: usize, w_slot: usize) -> bool {
+    einsum.axes.iter_all_axes().all(|axis| {
+        match (
+            pos(axis, InOut::In(x_slot)),
+            pos(axis, InOut::In(w_slot)),
+            pos(axis, InOut::Out(0)),
+        ) {
+            (Ok(None), Ok(Some(0)), Ok(Some(1))) => true,
+            (Ok(Some(1)), Ok(Some(1)), Ok(None)) => true,
+            (Ok(Some(a)), Ok(None), Ok(Some(b))) => a == b && a != 1,
+            (Ok(None), Ok(None), Ok(None)) => true,
+            _ => false,
+        }
+    })
+}
+
 /// The single consumer of `outlet` (and it is not a model output).
 pub(super) fn sole_consumer(model: &TypedModel, outlet: OutletId) -> Option<InletId> {
     let succ = model.outlet_successors(outlet);

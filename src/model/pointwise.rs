@@ -12,7 +12,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::math::Add;
 
-use super::passes::{concrete, plain_einsum, pos, sole_consumer};
+use super::passes::{concrete, plain_einsum, pointwise_axes, sole_consumer};
 use crate::kernels::pointwise::{pointwise, PointwiseWeights};
 use crate::kernels::workers::par_chunks_mut;
 
@@ -184,25 +184,8 @@ fn match_pointwise(model: &TypedModel, id: usize) -> TractResult<Option<Found>> 
         return Ok(None);
     }
     let (o, i) = (w.shape()[0], w.shape()[1]);
-    // Axis roles: W's axis 0 is the output's channel axis 1, W's axis 1 is contracted with
-    // x's channel axis 1, and every other axis of x goes to the same place in the output.
-    for axis in einsum.axes.iter_all_axes() {
-        let (Ok(px), Ok(pw), Ok(py)) = (
-            pos(axis, InOut::In(x_slot)),
-            pos(axis, InOut::In(w_slot)),
-            pos(axis, InOut::Out(0)),
-        ) else {
-            return Ok(None);
-        };
-        let ok = match (px, pw, py) {
-            (None, Some(0), Some(1)) => true,
-            (Some(1), Some(1), None) => true,
-            (Some(a), None, Some(b)) => a == b && a != 1,
-            _ => false,
-        };
-        if !ok {
-            return Ok(None);
-        }
+    if !pointwise_axes(einsum, x_slot, w_slot) {
+        return Ok(None);
     }
     if x_shape[1] != i || y_shape[1] != o {
         return Ok(None);

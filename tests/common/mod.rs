@@ -105,6 +105,35 @@ pub fn decluttered(bytes: &[u8], v: usize) -> (Network, TypedModel) {
     (net, typed)
 }
 
+/// A pass applied to the decluttered graph of each embedded network (f32, int8) for 2
+/// cameras leaves the network's outputs tract's bits: `pass` returns how many nodes it
+/// took, which must be `want`.
+#[allow(dead_code)]
+pub fn pass_keeps_tracts_bits(pass: impl Fn(&mut TypedModel) -> usize, want: usize) {
+    let bits = |model: TypedModel, inputs: &TVec<TValue>| -> Vec<u32> {
+        let out = model.into_runnable().unwrap().run(inputs.clone()).unwrap();
+        out.iter()
+            .flat_map(|t| f32s(t).into_iter().map(f32::to_bits).collect::<Vec<_>>())
+            .collect()
+    };
+    for bytes in [&*EMBEDDED_F32, &*EMBEDDED_INT8] {
+        if bytes.is_empty() {
+            continue;
+        }
+        let (net, model) = decluttered(bytes, 2);
+        let inputs = network_inputs(&net);
+        let mut fused = model.clone();
+        assert_eq!(pass(&mut fused), want, "nodes taken");
+        let (before, after) = (bits(model, &inputs), bits(fused, &inputs));
+        let changed = before.iter().zip(&after).filter(|(a, b)| a != b).count();
+        assert!(
+            before == after,
+            "the pass changed {changed} of {} outputs",
+            before.len()
+        );
+    }
+}
+
 /// `net` planned for 2 cameras with `fused_linear` on or off (every other option at its
 /// default), run once on `inputs` on a pool of `threads`: the plan (for its counters) and
 /// the bits of depth and confidence.

@@ -17,6 +17,8 @@
 //! Column strides other than 1 and 2, and other CPUs, take the two steps (unfold, then
 //! [`super::pack`]): [`unfold_pack`] says so by returning `Ok(false)`.
 
+#[cfg(target_arch = "x86_64")]
+use super::GROUP;
 use super::{byte, ConvInt8Error, ConvQuantWeights};
 use crate::kernels::cpu::KernelPath;
 use crate::kernels::unfold::Window;
@@ -96,6 +98,39 @@ fn plane_loop(path: KernelPath, win: &Window) -> Option<KernelPath> {
     }
 }
 
+/// The four source rows of quad row `gi` at output row `oy` (null where a row is padding
+/// or k ≥ K: byte 128 everywhere) and their column offsets `kx − px`. Every pointer is the
+/// start of a row of `plane` (C × H × W bytes).
+#[cfg(target_arch = "x86_64")]
+fn quad_rows(
+    plane: &[u8],
+    win: &Window,
+    k: usize,
+    gi: usize,
+    oy: usize,
+) -> ([*const u8; GROUP], [i64; GROUP]) {
+    let [h, wd] = win.input;
+    let [kh, kw] = win.kernel;
+    let (py, px) = (win.pad[0] as i64, win.pad[1] as i64);
+    let mut src = [std::ptr::null::<u8>(); GROUP];
+    let mut dx = [0i64; GROUP];
+    for j in 0..GROUP {
+        let kk = gi * GROUP + j;
+        if kk >= k {
+            continue;
+        }
+        let (c, t) = (kk / (kh * kw), kk % (kh * kw));
+        let (ky, kx) = (t / kw, t % kw);
+        let iy = (oy * win.stride[0]) as i64 + ky as i64 - py;
+        if (0..h as i64).contains(&iy) {
+            // In bounds: c < C and iy < H (K = C · taps, checked by the caller).
+            src[j] = plane[(c * h + iy as usize) * wd..].as_ptr();
+            dx[j] = kx as i64 - px;
+        }
+    }
+    (src, dx)
+}
+
 /// Whether [`unfold_pack`] runs for this window on this CPU (what the op checks before
 /// quantizing a plane it would not use).
 pub fn fused_unfold(win: &Window) -> bool {
@@ -158,7 +193,6 @@ pub fn unfold_pack_on(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::super::GROUP;
     use super::*;
     use std::arch::x86_64::*;
 
@@ -205,11 +239,9 @@ mod avx512 {
         rows: std::ops::Range<usize>,
         quads: &mut [u32],
     ) {
-        let [h, wd] = win.input;
+        let wd = win.input[1];
         let ow = win.output[1];
-        let [kh, kw] = win.kernel;
-        let (sy, sx) = (win.stride[0], win.stride[1]);
-        let (py, px) = (win.pad[0] as i64, win.pad[1] as i64);
+        let sx = win.stride[1];
         let (k, g) = (w.k, w.groups());
         let n = rows.len() * ow;
         // SAFETY: every load is masked to the columns 0 ≤ col < W of a row that exists
@@ -221,22 +253,7 @@ mod avx512 {
             let pad32 = _mm512_set1_epi32(128);
             for gi in 0..g {
                 for (r, oy) in rows.clone().enumerate() {
-                    // The four source rows (null: byte 128 everywhere) and column offsets.
-                    let mut src = [std::ptr::null::<u8>(); GROUP];
-                    let mut dx = [0i64; GROUP];
-                    for j in 0..GROUP {
-                        let kk = gi * GROUP + j;
-                        if kk >= k {
-                            continue;
-                        }
-                        let (c, t) = (kk / (kh * kw), kk % (kh * kw));
-                        let (ky, kx) = (t / kw, t % kw);
-                        let iy = (oy * sy) as i64 + ky as i64 - py;
-                        if (0..h as i64).contains(&iy) {
-                            src[j] = plane.as_ptr().add((c * h + iy as usize) * wd);
-                            dx[j] = kx as i64 - px;
-                        }
-                    }
+                    let (src, dx) = super::quad_rows(plane, win, k, gi, oy);
                     let dst = quads.as_mut_ptr().add(gi * n + r * ow);
                     for ox0 in (0..ow).step_by(16) {
                         let valid = (ow - ox0).min(16);
@@ -287,7 +304,6 @@ mod avx512 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::super::GROUP;
     use super::*;
     use std::arch::x86_64::*;
 
@@ -342,11 +358,9 @@ mod avx2 {
         rows: std::ops::Range<usize>,
         quads: &mut [u32],
     ) {
-        let [h, wd] = win.input;
+        let wd = win.input[1];
         let ow = win.output[1];
-        let [kh, kw] = win.kernel;
-        let (sy, sx) = (win.stride[0], win.stride[1]);
-        let (py, px) = (win.pad[0] as i64, win.pad[1] as i64);
+        let sx = win.stride[1];
         let (k, g) = (w.k, w.groups());
         let n = rows.len() * ow;
         // The chunk's source bytes: 8 (stride 1) or 16 of which the even ones (stride 2).
@@ -361,22 +375,7 @@ mod avx2 {
             let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
             for gi in 0..g {
                 for (r, oy) in rows.clone().enumerate() {
-                    // The four source rows (null: byte 128 everywhere) and column offsets.
-                    let mut src = [std::ptr::null::<u8>(); GROUP];
-                    let mut dx = [0i64; GROUP];
-                    for j in 0..GROUP {
-                        let kk = gi * GROUP + j;
-                        if kk >= k {
-                            continue;
-                        }
-                        let (c, t) = (kk / (kh * kw), kk % (kh * kw));
-                        let (ky, kx) = (t / kw, t % kw);
-                        let iy = (oy * sy) as i64 + ky as i64 - py;
-                        if (0..h as i64).contains(&iy) {
-                            src[j] = plane.as_ptr().add((c * h + iy as usize) * wd);
-                            dx[j] = kx as i64 - px;
-                        }
-                    }
+                    let (src, dx) = super::quad_rows(plane, win, k, gi, oy);
                     let dst = quads.as_mut_ptr().add(gi * n + r * ow);
                     for ox0 in (0..ow).step_by(8) {
                         let valid = (ow - ox0).min(8);
