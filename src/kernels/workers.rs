@@ -380,6 +380,23 @@ pub fn par_chunks_mut<T: Send>(
     })
 }
 
+/// [`par_chunks_mut`] for a fallible `f`: whether every task returned `Ok` (the first
+/// error's value is not kept: the ops report which buffers did not fit). The pattern the
+/// ops had each written with an atomic flag.
+pub fn par_chunks_try_mut<T: Send, E>(
+    out: &mut [T],
+    chunk: usize,
+    f: &(dyn Fn(usize, &mut [T]) -> Result<(), E> + Sync),
+) -> Result<bool, TaskPanicked> {
+    let failed = std::sync::atomic::AtomicBool::new(false);
+    par_chunks_mut(out, chunk, &|i, part| {
+        if f(i, part).is_err() {
+            failed.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    })?;
+    Ok(!failed.load(std::sync::atomic::Ordering::Relaxed))
+}
+
 /// [`par_chunks_mut`] with per-thread scratch: `f(index, chunk, slot)`, `slot` being the
 /// entry of `slots` that belongs to the thread running the task (see [`run_with_slots`]).
 pub fn par_chunks_with_slots<T: Send, S: Send>(
@@ -668,6 +685,25 @@ mod tests {
 
     fn pool(threads: usize) -> Workers {
         Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap()
+    }
+
+    /// Every chunk runs whether or not another failed, and the result says whether all
+    /// succeeded.
+    #[test]
+    fn fallible_chunks_report_a_failure_and_still_run_every_task() {
+        let mut out = vec![0u32; 10];
+        let all = par_chunks_try_mut(&mut out, 3, &|i, part: &mut [u32]| {
+            part.fill(i as u32 + 1);
+            if i == 1 {
+                Err(())
+            } else {
+                Ok(())
+            }
+        });
+        assert_eq!(all, Ok(false));
+        assert_eq!(out, [1, 1, 1, 2, 2, 2, 3, 3, 3, 4]);
+        let ok = par_chunks_try_mut(&mut out, 4, &|_, _: &mut [u32]| Ok::<(), ()>(()));
+        assert_eq!(ok, Ok(true));
     }
 
     #[test]

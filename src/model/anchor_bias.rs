@@ -16,7 +16,7 @@ use tract_onnx::tract_core::ops::math::{Add, Mul, Square, Sub};
 
 use crate::kernels::anchor_bias::anchor_bias;
 use crate::kernels::cpu::KernelPath;
-use crate::kernels::workers::par_chunks_mut;
+use crate::kernels::workers::par_chunks_try_mut;
 
 /// `u`, `v`, `m` (`[V, 1, A]` each) → `[V, N, A]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -73,28 +73,13 @@ impl NexoAnchorBias {
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            let failed = std::sync::atomic::AtomicBool::new(false);
-            par_chunks_mut(out, n * a, &|c, ys| {
+            let all = par_chunks_try_mut(out, n * a, &|c, ys| {
                 let at = c * a..(c + 1) * a;
-                let r = anchor_bias(
-                    &self.cx,
-                    &self.cy,
-                    &u[at.clone()],
-                    &v[at.clone()],
-                    &m[at],
-                    self.scale,
-                    ys,
-                    path,
-                );
-                if r.is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                }
+                let (u, v, m) = (&u[at.clone()], &v[at.clone()], &m[at]);
+                anchor_bias(&self.cx, &self.cy, u, v, m, self.scale, ys, path)
             })
             .map_err(|e| format_err!("NexoAnchorBias: {e}"))?;
-            ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
-                "NexoAnchorBias: a camera's buffers did not fit"
-            );
+            ensure!(all, "NexoAnchorBias: a camera's buffers did not fit");
         }
         Ok(tvec!(output.into_tvalue()))
     }
@@ -149,19 +134,17 @@ impl EvalOp for NexoAnchorBias {
     }
 }
 
-/// A bias chain found at a `Sub` node: the op, its three inputs and the two inlets where
-/// `u` and `v` enter (for the bit-for-bit check).
+/// A bias chain found at a `Sub` node: the op, its three inputs (u, v, m) and the inlets
+/// where each enters the chain (for the bit-for-bit check).
 struct Found {
     op: NexoAnchorBias,
     inputs: [OutletId; 3],
     entries: [InletId; 3],
 }
 
-fn concrete(model: &TypedModel, o: OutletId) -> Option<Vec<usize>> {
-    let f = model.outlet_fact(o).ok()?;
-    (f.datum_type == f32::datum_type())
-        .then(|| f.shape.as_concrete().map(<[usize]>::to_vec))
-        .flatten()
+/// An f32 outlet's concrete shape ([`super::passes::concrete`], errors as no match).
+fn concrete(model: &TypedModel, o: OutletId) -> Option<TVec<usize>> {
+    super::passes::concrete(model, o).ok().flatten()
 }
 
 fn constant(model: &TypedModel, o: OutletId) -> Option<Vec<f32>> {
@@ -199,7 +182,7 @@ fn squared_distance(
     }
     let sub = model.node(sq.inputs[0].node);
     let [c, w] = binary::<Sub>(sub)?;
-    (concrete(model, c)? == [1, n, 1] && concrete(model, w)? == [v, 1, a]).then_some(())?;
+    (concrete(model, c)?[..] == [1, n, 1] && concrete(model, w)?[..] == [v, 1, a]).then_some(())?;
     let c = constant(model, c)?;
     c.iter().all(|x| x.is_finite()).then_some(())?;
     Some((c, w, InletId::new(sub.id, 1)))
@@ -212,7 +195,7 @@ fn match_bias(model: &TypedModel, id: usize) -> Option<Found> {
     let &[v, n, a] = &shape[..] else {
         return None;
     };
-    (concrete(model, m)? == [v, 1, a]).then_some(())?;
+    (concrete(model, m)?[..] == [v, 1, a]).then_some(())?;
     let mul = model.node(x.node);
     let [p, q] = binary::<Mul>(mul)?;
     // d2 · s, the scalar on either side.
@@ -221,13 +204,10 @@ fn match_bias(model: &TypedModel, id: usize) -> Option<Found> {
         (Some(s), None) => (q, s),
         _ => return None,
     };
-    let (&[s], true) = (
-        &s[..],
-        model.outlet_fact(x).ok()?.shape.as_concrete() == Some(&shape),
-    ) else {
+    let &[s] = &s[..] else {
         return None;
     };
-    s.is_finite().then_some(())?;
+    (s.is_finite() && concrete(model, x)? == shape).then_some(())?;
     let [e0, e1] = binary::<Add>(model.node(d2.node))?;
     let (cx, u, u_in) = squared_distance(model, e0, [v, n, a])?;
     let (cy, w, w_in) = squared_distance(model, e1, [v, n, a])?;

@@ -8,7 +8,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
 use crate::kernels::depth_to_space::depth_to_space_2x2;
-use crate::kernels::workers::par_chunks_mut;
+use crate::kernels::workers::par_chunks_try_mut;
 
 /// `[N, C, 2, 2, H, W]` → `[N, C, 2H, 2W]`.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -45,17 +45,11 @@ impl NexoDepthToSpace {
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            let failed = std::sync::atomic::AtomicBool::new(false);
-            par_chunks_mut(out, plane, &|i, ys| {
-                if depth_to_space_2x2(&x[i * plane..(i + 1) * plane], [h, w], ys).is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                }
+            let all = par_chunks_try_mut(out, plane, &|i, ys| {
+                depth_to_space_2x2(&x[i * plane..(i + 1) * plane], [h, w], ys)
             })
             .map_err(|e| format_err!("NexoDepthToSpace: {e}"))?;
-            ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
-                "NexoDepthToSpace: a plane's buffers did not fit"
-            );
+            ensure!(all, "NexoDepthToSpace: a plane's buffers did not fit");
         }
         Ok(tvec!(output.into_tvalue()))
     }
@@ -102,10 +96,9 @@ impl EvalOp for NexoDepthToSpace {
     }
 }
 
-/// The single consumer of `o` when it is not a model output.
+/// The node of `o`'s single consumer ([`super::passes::sole_consumer`]).
 fn next(model: &TypedModel, o: OutletId) -> Option<&TypedNode> {
-    let succ = model.outlet_successors(o);
-    (succ.len() == 1 && !model.outputs.contains(&o)).then(|| model.node(succ[0].node))
+    super::passes::sole_consumer(model, o).map(|i| model.node(i.node))
 }
 
 fn dims(d: &[TDim]) -> Option<Vec<usize>> {
