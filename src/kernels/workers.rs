@@ -386,7 +386,7 @@ pub fn par_chunks_mut<T: Send>(
 pub fn par_chunks_try_mut<T: Send, E>(
     out: &mut [T],
     chunk: usize,
-    f: &(dyn Fn(usize, &mut [T]) -> Result<(), E> + Sync),
+    f: &(impl Fn(usize, &mut [T]) -> Result<(), E> + Sync),
 ) -> Result<bool, TaskPanicked> {
     let failed = std::sync::atomic::AtomicBool::new(false);
     par_chunks_mut(out, chunk, &|i, part| {
