@@ -76,16 +76,31 @@ def view_subset(f, rng, subset_p=0.1):
     return idx
 
 
-def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None, prompt=None):
+def at_phase(f, prompt, phase):
+    """The name of the anchors of `prompt` (None: the full sweep) at anchor selection phase
+    `phase`, as `nexo prompts --phase 1` names them (`<name>@1`); phase 0 or a frame
+    without them: the phase-0 anchors."""
+    if not phase:
+        return prompt
+    name = ("lidar32" if prompt is None else prompt) + "@1"
+    return name if name in f.get("prompts", {}) else prompt
+
+
+def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None, prompt=None, phase=0):
     """One frame's tensors for cameras `idx` (drawn when None). `drop`: a camera slot
     blanked as the runtime blanks a missing camera (image 0 after normalization, no
     anchors) and left out of the losses. `prompt`: the anchors of that prompt (`nexo
-    prompts`) instead of the full sweep's, as they are (no further thinning)."""
+    prompts`) instead of the full sweep's, as they are (no further thinning). `phase`: the
+    anchors at that selection phase where the frame has them (`at_phase`); the full sweep's
+    are thinned at random at either phase."""
     if idx is None:
         idx = view_subset(f, rng, subset_p)
-    if prompt is not None:
-        a, m = f["prompts"][prompt]
+    name = at_phase(f, prompt, phase)
+    if name is not None:
+        a, m = f["prompts"][name]
         anchors, mask = a[idx], m[idx]
+        if prompt is None and rng is not None:
+            anchors, mask = augment_anchors(anchors, mask, rng)
     else:
         anchors, mask = f["anchors"][idx], f["mask"][idx]
         if rng is not None:
@@ -306,27 +321,32 @@ def streaming_inputs(fp, f, idx, drop):
 
 
 @torch.no_grad()
-def quick_eval(model, frames, cap=80.0, streaming=False, drop=False, blank=True, prompt=None):
+def quick_eval(model, frames, cap=80.0, streaming=False, drop=False, blank=True, prompt=None,
+               alternate=False):
     """AbsRel, δ1 over the frames' cameras. With `streaming`, each frame whose predecessor in
     the list is the previous frame of its scene gets that frame's tokens as its past. With
     `drop`, frame k is scored without camera k mod V, which runs missing (`blank`) or seen
-    (the full-rig figure on the same cameras). `prompt`: that prompt's anchors."""
+    (the full-rig figure on the same cameras). `prompt`: that prompt's anchors. With
+    `alternate` (and `streaming`), a frame with a past takes the other anchor selection
+    phase than its past's, as the runtime's `alternate_anchors` does; a reset frame phase 0."""
     model.eval()
     rel, d1, n = 0.0, 0.0, 0
-    prev = None  # (frame, tokens)
+    prev = None  # (frame, tokens, phase)
     for k, f in enumerate(frames):
         idx = np.arange(len(f["images"]))
         gone = k % len(idx) if drop else None
-        b = make_batch(f, idx=idx, drop=gone if blank else None, prompt=prompt)
+        with_past = streaming and prev is not None and prev[0]["scene"] == f["scene"] >= 0 \
+            and prev[0]["images"].shape == f["images"].shape
+        phase = 1 - prev[2] if with_past and alternate else 0
+        b = make_batch(f, idx=idx, drop=gone if blank else None, prompt=prompt, phase=phase)
         past = None
-        if streaming and prev is not None and prev[0]["scene"] == f["scene"] >= 0 \
-                and prev[0]["images"].shape == f["images"].shape:
+        if with_past:
             four, motion, valid, _ = streaming_inputs(prev[0], f, idx, gone if blank else None)
             past = (prev[1], four, motion, valid)
         logd, _, cache = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past,
                                            camera_valid(model, b))
         depth = torch.exp(torch.clamp(logd, math.log(M.DEPTH_MIN), math.log(M.DEPTH_MAX)))
-        prev = (f, cache)
+        prev = (f, cache, phase)
         for v in range(depth.shape[0]):
             if v == gone:
                 continue
@@ -344,18 +364,19 @@ def quick_eval(model, frames, cap=80.0, streaming=False, drop=False, blank=True,
 
 
 def eval_line(ema, val, args, what="eval"):
+    alt = args.alternate_anchors
     rel, d1 = quick_eval(ema, val)
     msg = f"  {what} (EMA, {len(val)} val frames): AbsRel {rel:.4f} d1 {d1:.4f}"
     if args.streaming:
-        srel, sd1 = quick_eval(ema, val, streaming=True)
-        msg += f" | streaming AbsRel {srel:.4f} d1 {sd1:.4f}"
+        srel, sd1 = quick_eval(ema, val, streaming=True, alternate=alt)
+        msg += f" | streaming AbsRel {srel:.4f} d1 {sd1:.4f} (x{srel / rel:.3f})"
     if args.drop_camera_p > 0:
-        same = quick_eval(ema, val, streaming=args.streaming, drop=True, blank=False)[0]
-        gone = quick_eval(ema, val, streaming=args.streaming, drop=True)[0]
+        same = quick_eval(ema, val, streaming=args.streaming, drop=True, blank=False, alternate=alt)[0]
+        gone = quick_eval(ema, val, streaming=args.streaming, drop=True, alternate=alt)[0]
         msg += f" | one camera missing AbsRel {gone:.4f} vs {same:.4f} full rig (x{gone / same:.3f})"
     for p in VAL_PROMPTS:
         if val and p in val[0].get("prompts", {}):
-            prel = quick_eval(ema, val, streaming=args.streaming, prompt=p)[0]
+            prel = quick_eval(ema, val, streaming=args.streaming, prompt=p, alternate=alt)[0]
             msg += f" | {p} AbsRel {prel:.4f}"
     return msg
 
@@ -411,6 +432,10 @@ def main():
     ap.add_argument("--prompt-p", type=float, default=0.0,
                     help="share of the steps whose anchors are one of --prompts' instead of the "
                          "full sweep's (thinned at random as above)")
+    ap.add_argument("--alternate-anchors", action="store_true",
+                    help="streaming: a step whose past is the previous frame takes its anchors at one "
+                         "selection phase and the past's at the other (`nexo prompts --phase 1` files, "
+                         "`<name>@1`), as the runtime alternates them; the validation runs so too")
     ap.add_argument("--state", default=None,
                     help="training state (weights, EMA, optimizer, step, elapsed time), saved every "
                          "--state-every minutes and at the end; resumed from when it exists")
@@ -439,6 +464,13 @@ def main():
             # A prompt with past sweeps (`<prompt>+pastK`) also needs its own anchors: a
             # step without a past takes those, as the runtime's reset frames do.
             names = set(args.prompts) | {p.split("+past")[0] for p in args.prompts}
+        else:
+            names = set()
+        if args.alternate_anchors:
+            # The phase-1 anchors of the full sweep and of the prompts that have them.
+            have = set(prompt_names(d))
+            names |= {n + "@1" for n in set(args.prompts) | {"lidar32"} if n + "@1" in have}
+        if names:
             for f, pa in zip(fs, load_prompt_anchors(d, sorted(names))):
                 f["prompts"] = pa
         for f in fs:  # scenes of different datasets never pair
@@ -447,6 +479,8 @@ def main():
     val = load_dataset(args.val)[: args.val_frames] if args.val else []
     if val:
         have = [p for p in VAL_PROMPTS if p in prompt_names(args.val)]
+        if args.alternate_anchors:
+            have += [p + "@1" for p in ["lidar32"] + list(VAL_PROMPTS) if p + "@1" in prompt_names(args.val)]
         for f, pa in zip(val, load_prompt_anchors(args.val, have, limit=None) or [{}] * len(val)):
             f["prompts"] = pa
     quantities = {bool(f["range"]) for f in frames + val}
@@ -525,11 +559,15 @@ def main():
         # The anchors of past sweeps come only with a past (the runtime uses them on frames
         # that use the past): a reset step takes the prompt's own.
         prompt_now = prompt if with_past or prompt is None else prompt.split("+past")[0]
-        b = make_batch(f, rng, idx=idx, drop=drop, prompt=prompt_now)
+        # With a past that is the previous frame, the runtime's alternating anchor phases:
+        # this frame at phase q, its past at 1 - q.
+        pi = (pasts[fi][-1] if rng.random() < 0.8 else int(rng.choice(pasts[fi]))) if with_past else None
+        q = int(rng.integers(0, 2)) if args.alternate_anchors and pi == fi - 1 else 0
+        b = make_batch(f, rng, idx=idx, drop=drop, prompt=prompt_now, phase=q)
         past, tc = None, None
         if with_past:
-            fp = frames[pasts[fi][-1] if rng.random() < 0.8 else int(rng.choice(pasts[fi]))]
-            bp = make_batch(fp, rng, idx=idx, prompt=prompt)
+            fp = frames[pi]
+            bp = make_batch(fp, rng, idx=idx, prompt=prompt, phase=(1 - q) if pi == fi - 1 and args.alternate_anchors else 0)
             with torch.no_grad():
                 logd_p, _, tokens_p = model.forward_raw(bp["images"], bp["fourier"], bp["anchors"], bp["mask"])
             four, motion, valid, T_past_cur = streaming_inputs(fp, f, idx, drop)
@@ -554,6 +592,7 @@ def main():
         parts["gnorm"] = float(gn)
         parts["past"] = float(past is not None)
         parts["prompt"] = float(prompt is not None)
+        parts["phase1"] = float(q)
         for k, v in parts.items():
             acc[k] = acc.get(k, 0.0) + v
         acc["n"] = acc.get("n", 0) + 1

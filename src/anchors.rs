@@ -14,6 +14,13 @@
 //! taken at evenly spaced ranks of the row-major order. Output anchors are in row-major
 //! cell order; slots past the count are zero with mask 0.
 //!
+//! A selection *phase* of 1 shifts those ranks by half a step (the k-th of A taken is rank
+//! ⌊(k + ½)·occupied / A⌋ instead of ⌊k·occupied / A⌋): when more than 2·A cells are
+//! occupied, the two phases take disjoint cells. A streaming runtime alternates them from
+//! frame to frame, so that the previous frame's tokens carry the cells the current one
+//! skips ([`AnchorProjector::set_phase`]); with at most A occupied cells both phases take
+//! every cell.
+//!
 //! Everything lives in fixed-capacity storage sized at compile time ([`MAX_ANCHORS`],
 //! [`MAX_CAMERAS`]): projecting a cloud of any size makes no heap allocation.
 
@@ -313,8 +320,9 @@ impl CellGrid {
         }
     }
 
-    /// Picks at most `count` occupied cells, evenly over the row-major order.
-    fn select(&self, count: usize, out: &mut HVec<Anchor, MAX_ANCHORS>) {
+    /// Picks at most `count` occupied cells, evenly over the row-major order, at the
+    /// ranks of selection phase `phase` (0 or 1).
+    fn select(&self, count: usize, phase: u8, out: &mut HVec<Anchor, MAX_ANCHORS>) {
         out.clear();
         let cells = self.gx * self.gy;
         let occupied = self.depth[..cells].iter().filter(|d| d.is_finite()).count();
@@ -322,10 +330,13 @@ impl CellGrid {
         if take == 0 {
             return;
         }
-        // The k-th chosen occupied rank is floor(k·occupied/take): all cells when
-        // occupied ≤ count, evenly spaced ranks otherwise.
+        // The k-th chosen occupied rank is floor((2k + phase)·occupied / (2·take)): all
+        // cells when occupied ≤ count (either phase), evenly spaced ranks otherwise, a
+        // strictly increasing sequence below `occupied` since occupied / take ≥ 1.
+        let phase = usize::from(phase.min(1));
+        let rank_of = |k: usize| (2 * k + phase) * occupied / (2 * take);
         let mut next_k = 0usize;
-        let mut next_rank = 0usize;
+        let mut next_rank = rank_of(0);
         let mut rank = 0usize;
         for c in 0..cells {
             if !self.depth[c].is_finite() {
@@ -343,7 +354,7 @@ impl CellGrid {
                 if next_k == take {
                     break;
                 }
-                next_rank = next_k * occupied / take;
+                next_rank = rank_of(next_k);
             }
             rank += 1;
         }
@@ -354,11 +365,17 @@ impl CellGrid {
     /// row-major order of the cells that hold only a past candidate; all in row-major cell
     /// order. Returns the anchors taken from past sweeps. A camera the current sweep
     /// fills gets exactly the anchors it gets without a past.
-    fn select_with_past(&self, count: usize, out: &mut HVec<Anchor, MAX_ANCHORS>) -> usize {
+    /// A camera the current sweep fills takes its cells at the ranks of `phase`.
+    fn select_with_past(
+        &self,
+        count: usize,
+        phase: u8,
+        out: &mut HVec<Anchor, MAX_ANCHORS>,
+    ) -> usize {
         let cells = self.gx * self.gy;
         let current = self.depth[..cells].iter().filter(|d| d.is_finite()).count();
         if !self.past_dirty || current >= count {
-            self.select(count, out);
+            self.select(count, phase, out);
             return 0;
         }
         out.clear();
@@ -466,6 +483,8 @@ pub struct AnchorProjector {
     height: u32,
     grids: Box<[CellGrid]>,
     set: Box<AnchorSet>,
+    /// The selection phase of the next selections (0 or 1; the module docs say what).
+    phase: u8,
 }
 
 impl AnchorProjector {
@@ -541,6 +560,7 @@ impl AnchorProjector {
             height,
             grids,
             set: AnchorSet::with_cameras(rig.len()),
+            phase: 0,
         })
     }
 
@@ -553,6 +573,17 @@ impl AnchorProjector {
     /// not run falls back to the portable body, which gives the same bits).
     pub fn set_kernel_path(&mut self, path: KernelPath) {
         self.path = path;
+    }
+
+    /// Sets the selection phase of the following selections: 0 (the default, the ranks
+    /// of a single frame) or 1 (half a step further); anything above 1 reads as 1.
+    pub fn set_phase(&mut self, phase: u8) {
+        self.phase = phase.min(1);
+    }
+
+    /// The selection phase in use.
+    pub fn phase(&self) -> u8 {
+        self.phase
     }
 
     pub fn config(&self) -> &AnchorConfig {
@@ -689,7 +720,7 @@ impl AnchorProjector {
         let mut selected = 0u32;
         let mut past = 0u32;
         for (grid, out) in self.grids.iter().zip(self.set.cameras.iter_mut()) {
-            past += grid.select_with_past(self.config.count, out) as u32;
+            past += grid.select_with_past(self.config.count, self.phase, out) as u32;
             selected += out.len() as u32;
         }
         self.set.stats.selected = selected;
@@ -726,7 +757,7 @@ impl AnchorProjector {
 
     fn finish(&mut self, mut stats: AnchorStats) -> &AnchorSet {
         for (grid, out) in self.grids.iter().zip(self.set.cameras.iter_mut()) {
-            grid.select(self.config.count, out);
+            grid.select(self.config.count, self.phase, out);
             stats.selected += out.len() as u32;
         }
         self.set.stats = stats;

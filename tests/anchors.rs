@@ -573,3 +573,84 @@ fn a_camera_its_sweep_fills_is_unchanged_by_the_past() {
     assert_eq!(anchor_bits(set), alone);
     assert_eq!(set.stats.past_selected, 0);
 }
+
+#[test]
+fn the_two_selection_phases_take_evenly_spaced_disjoint_cells() {
+    let rig = shipped_rig("nuscenes").unwrap();
+    let count = 64;
+    let cfg = AnchorConfig {
+        count,
+        ..Default::default()
+    };
+    let mut proj = AnchorProjector::new(&rig, W, H, cfg).unwrap();
+    assert_eq!(proj.phase(), 0);
+    let (gx, gy) = proj.cell_grid();
+    let cell = |a: &[u32; 3]| {
+        let (u, v) = (f32::from_bits(a[0]), f32::from_bits(a[1]));
+        (
+            ((v * gy as f32) as usize).min(gy - 1),
+            ((u * gx as f32) as usize).min(gx - 1),
+        )
+    };
+    // Dense: more occupied cells than twice the count.
+    let dense = random_cloud(60_000, 61);
+    let cloud = PointCloud::new(&dense, 5).unwrap();
+    let p0 = anchor_bits(proj.project(cloud, BeamFilter::All));
+    proj.set_phase(1);
+    assert_eq!(proj.phase(), 1);
+    let p1 = anchor_bits(proj.project(cloud, BeamFilter::All));
+    proj.set_phase(7);
+    assert_eq!(proj.phase(), 1, "a phase above 1 reads as 1");
+    for (cam, (a, b)) in p0.iter().zip(&p1).enumerate() {
+        assert_eq!((a.len(), b.len()), (count, count), "camera {cam}");
+        let (ca, cb): (Vec<_>, Vec<_>) =
+            (a.iter().map(cell).collect(), b.iter().map(cell).collect());
+        // Row-major order, one anchor per cell, at either phase.
+        assert!(ca.windows(2).all(|w| w[0] < w[1]), "camera {cam}: phase 0 order");
+        assert!(cb.windows(2).all(|w| w[0] < w[1]), "camera {cam}: phase 1 order");
+        // This cloud fills more than twice the count's cells: the phases share none, and
+        // each phase-1 cell lies between two consecutive phase-0 cells.
+        assert!(ca.iter().all(|c| !cb.contains(c)), "camera {cam}: a shared cell");
+        for k in 0..count {
+            assert!(ca[k] < cb[k], "camera {cam}: rank {k}");
+            if k + 1 < count {
+                assert!(cb[k] < ca[k + 1], "camera {cam}: rank {k}");
+            }
+        }
+    }
+    // The ranks themselves, against every occupied cell in row-major order, counted from
+    // the f64 reference projection.
+    let refs = reference(&dense, &cfg);
+    for (cam, (pts, (a, b))) in refs.iter().zip(p0.iter().zip(&p1)).enumerate() {
+        let mut occupied: Vec<(usize, usize)> = pts
+            .iter()
+            .map(|p| {
+                (
+                    ((p.1 * gy as f64) as usize).min(gy - 1),
+                    ((p.0 * gx as f64) as usize).min(gx - 1),
+                )
+            })
+            .collect();
+        occupied.sort();
+        occupied.dedup();
+        let n = occupied.len();
+        assert!(n > 2 * count, "camera {cam}: {n} cells");
+        for k in 0..count {
+            assert_eq!(cell(&a[k]), occupied[k * n / count], "camera {cam}: phase 0 rank {k}");
+            assert_eq!(
+                cell(&b[k]),
+                occupied[(2 * k + 1) * n / (2 * count)],
+                "camera {cam}: phase 1 rank {k}"
+            );
+        }
+    }
+    // Sparse: fewer occupied cells than the count, so both phases take every one of them.
+    let sparse = random_cloud(150, 62);
+    let cloud = PointCloud::new(&sparse, 5).unwrap();
+    proj.set_phase(0);
+    let s0 = anchor_bits(proj.project(cloud, BeamFilter::All));
+    proj.set_phase(1);
+    let s1 = anchor_bits(proj.project(cloud, BeamFilter::All));
+    assert!(s0.iter().all(|a| a.len() < count));
+    assert_eq!(s0, s1);
+}

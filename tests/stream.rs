@@ -637,3 +637,59 @@ fn a_lidar_slower_than_the_cameras_fills_the_frames_between_its_sweeps() {
     // 100 and 200 ms after the sweep its points still fill in; at 300 ms it is too old.
     assert_eq!(filled, [true, true, false]);
 }
+
+#[test]
+fn frames_with_a_past_alternate_the_anchor_selection() {
+    let rig = rig();
+    let fs = frames(&rig);
+    let mut rt = runtime(&rig, RuntimeConfig::default());
+    assert!(rt.info().alternate_anchors);
+    let mut fixed = runtime(
+        &rig,
+        RuntimeConfig {
+            alternate_anchors: false,
+            ..Default::default()
+        },
+    );
+    assert!(!fixed.info().alternate_anchors);
+    let mut phases = Vec::new();
+    for (i, f) in fs.iter().enumerate() {
+        let (s, d) = run(&mut rt, &rig, f, f.timestamp_us, Some(f.ego_pose));
+        let (sf, df) = run(&mut fixed, &rig, f, f.timestamp_us, Some(f.ego_pose));
+        assert_eq!((s.stream, sf.anchor_phase), (sf.stream, 0), "frame {i}");
+        assert_eq!(s.anchors.selected, sf.anchors.selected, "frame {i}");
+        phases.push(s.anchor_phase);
+        if i == 0 {
+            // A reset frame takes the single-frame selection.
+            assert!(d == df, "frame 0 differs");
+        } else if i == 1 {
+            // The sweep fills more than twice the anchor count's cells: other anchors,
+            // other depth.
+            assert!(d != df, "frame 1: the other phase changed nothing");
+        }
+    }
+    assert_eq!(phases, [0, 1, 0, 1]);
+    // After a reset, phase 0 again, then the other one.
+    rt.reset_stream();
+    let last = fs.last().unwrap();
+    let ts = last.timestamp_us;
+    let (s, _) = run(&mut rt, &rig, last, ts + 100_000, Some(last.ego_pose));
+    assert_eq!((s.stream, s.anchor_phase), (StreamStatus::Requested, 0));
+    let (s, _) = run(&mut rt, &rig, last, ts + 200_000, Some(last.ego_pose));
+    assert_eq!((s.stream, s.anchor_phase), (StreamStatus::Past, 1));
+    // Without a pose the frame is a reset frame: phase 0.
+    let (s, _) = run(&mut rt, &rig, last, ts + 300_000, None);
+    assert_eq!((s.stream, s.anchor_phase), (StreamStatus::NoPose, 0));
+    // A runtime that does not use its past never alternates.
+    let mut off = runtime(
+        &rig,
+        RuntimeConfig {
+            temporal: false,
+            ..Default::default()
+        },
+    );
+    for f in &fs[..3] {
+        let (s, _) = run(&mut off, &rig, f, f.timestamp_us, Some(f.ego_pose));
+        assert_eq!((s.stream, s.anchor_phase), (StreamStatus::Disabled, 0));
+    }
+}

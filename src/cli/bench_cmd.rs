@@ -91,6 +91,10 @@ pub struct BenchArgs {
     /// Past LiDAR sweeps a streaming network keeps to fill in sparse anchors (0 = none).
     #[arg(long, default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
     past_sweeps: usize,
+    /// A streaming network takes every frame's anchors at the single-frame selection
+    /// (`RuntimeConfig::alternate_anchors` off).
+    #[arg(long)]
+    fixed_anchors: bool,
     /// Replace each frame's LiDAR sweep by a synthetic cloud of this many points around the
     /// car (e.g. 300000: the runtime's cap, the worst case of the anchor stage).
     #[arg(long)]
@@ -241,6 +245,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         threads: a.threads,
         temporal: !a.no_temporal,
         past_sweeps: a.past_sweeps,
+        alternate_anchors: !a.fixed_anchors,
         erpe_mode: super::infer_cmd::parse_erpe(&a.erpe)?,
         native_output: a.native,
         pin: a.pin.clone(),
@@ -588,6 +593,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "streaming": info.streaming,
         "past_bytes": info.past_bytes,
         "past_sweeps": info.past_sweeps,
+        "alternate_anchors": info.alternate_anchors,
         "past_sweep_bytes": info.past_sweep_bytes,
         "camera_mask": info.camera_mask,
         "stream_frames_with_past": rt.stream_counters().get(nexo::StreamStatus::Past),

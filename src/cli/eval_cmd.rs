@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use nexo::eval::{evaluate, Caps, EvalOptions, Prompt};
+use nexo::eval::{evaluate, Caps, EvalOptions, Prompt, StreamOptions};
 use nexo::ModelSource;
 
 #[derive(Args, Debug)]
@@ -74,6 +74,13 @@ pub struct EvalArgs {
     /// The same for --compare.
     #[arg(long, requires = "compare", default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
     pub compare_past_sweeps: usize,
+    /// A streaming network takes every frame's anchors at the single-frame selection
+    /// instead of alternating the selection between frames that use the past, for --model.
+    #[arg(long)]
+    pub fixed_anchors: bool,
+    /// The same for --compare.
+    #[arg(long, requires = "compare")]
+    pub compare_fixed_anchors: bool,
 }
 
 pub fn run(a: EvalArgs) -> Result<(), String> {
@@ -98,10 +105,16 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
         threads: a.threads,
         seed: a.seed,
         drop_cameras: a.drop_cameras,
-        temporal: !a.no_temporal,
-        compare_temporal: !a.compare_no_temporal,
-        past_sweeps: a.past_sweeps,
-        compare_past_sweeps: a.compare_past_sweeps,
+        stream: StreamOptions {
+            temporal: !a.no_temporal,
+            past_sweeps: a.past_sweeps,
+            alternate_anchors: !a.fixed_anchors,
+        },
+        compare_stream: StreamOptions {
+            temporal: !a.compare_no_temporal,
+            past_sweeps: a.compare_past_sweeps,
+            alternate_anchors: !a.compare_fixed_anchors,
+        },
         ..Default::default()
     };
     eprintln!(

@@ -26,6 +26,10 @@ pub struct PromptsArgs {
     /// `anchors.<prompt>+past<N>.npy`; 0: the prompt's own anchors.
     #[arg(long, default_value_t = 0)]
     past_sweeps: usize,
+    /// The anchor selection phase (0 or 1): 1 writes the anchors a streaming runtime takes
+    /// on every other frame that uses the past, as `anchors.<name>@1.npy`.
+    #[arg(long, default_value_t = 0)]
+    phase: u8,
 }
 
 pub fn run(a: PromptsArgs) -> Result<(), String> {
@@ -36,7 +40,7 @@ pub fn run(a: PromptsArgs) -> Result<(), String> {
         .collect::<Result<Vec<_>, _>>()?;
     let caps = Caps::new(a.min_depth, a.max_depth)?;
     let t0 = std::time::Instant::now();
-    let s = write_prompt_anchors(&a.data, &prompts, &caps, a.seed, a.past_sweeps)
+    let s = write_prompt_anchors(&a.data, &prompts, &caps, a.seed, a.past_sweeps, a.phase)
         .map_err(|e| e.to_string())?;
     println!(
         "wrote the anchors of {} prompt(s) into {} frames of {} in {:.1} s",
@@ -46,7 +50,7 @@ pub fn run(a: PromptsArgs) -> Result<(), String> {
         t0.elapsed().as_secs_f64()
     );
     for (p, (name, mean)) in prompts.iter().zip(&s.prompts) {
-        let (fa, fm) = prompt_files(p, a.past_sweeps);
+        let (fa, fm) = prompt_files(p, a.past_sweeps, a.phase);
         println!("  {name:<10} {fa} {fm}: {mean:.1} valid anchors per camera");
     }
     Ok(())

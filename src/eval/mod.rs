@@ -33,4 +33,4 @@ pub use error::EvalError;
 pub use metrics::{Caps, DepthMetrics};
 pub use prompt::Prompt;
 pub use report::Report;
-pub use run::{evaluate, EvalOptions};
+pub use run::{evaluate, EvalOptions, StreamOptions};

@@ -11,6 +11,11 @@
 //! last K clouds moved with the poses into the cells the current one leaves empty, from the
 //! second frame of a scene on (consecutive frames, at most 250 ms apart, rigid poses), in
 //! files named `<prompt>+past<K>`.
+//!
+//! With `phase` 1 the anchors are selected at the other selection phase (`anchors`,
+//! "Selection"), the one a streaming runtime gives every other frame that uses the past,
+//! in files named `<name>@1`: a training set with both can pair a frame's anchors with its
+//! past's at the other phase, as the runtime does.
 
 use std::path::Path;
 
@@ -31,17 +36,21 @@ pub struct PromptAnchorsSummary {
 }
 
 /// The name of a prompt's anchors with `past_sweeps` past sweeps (the prompt's own name
-/// with none).
-pub fn prompt_file_name(prompt: &Prompt, past_sweeps: usize) -> String {
-    match past_sweeps {
+/// with none) at anchor selection phase `phase` (`@1` appended for phase 1).
+pub fn prompt_file_name(prompt: &Prompt, past_sweeps: usize, phase: u8) -> String {
+    let base = match past_sweeps {
         0 => prompt.name(),
         k => format!("{}+past{k}", prompt.name()),
+    };
+    match phase {
+        0 => base,
+        p => format!("{base}@{p}"),
     }
 }
 
 /// The file names of a prompt's anchors and mask in a frame folder.
-pub fn prompt_files(prompt: &Prompt, past_sweeps: usize) -> (String, String) {
-    let n = prompt_file_name(prompt, past_sweeps);
+pub fn prompt_files(prompt: &Prompt, past_sweeps: usize, phase: u8) -> (String, String) {
+    let n = prompt_file_name(prompt, past_sweeps, phase);
     (format!("anchors.{n}.npy"), format!("anchor_mask.{n}.npy"))
 }
 
@@ -59,7 +68,13 @@ pub fn write_prompt_anchors(
     caps: &Caps,
     seed: u64,
     past_sweeps: usize,
+    phase: u8,
 ) -> Result<PromptAnchorsSummary, EvalError> {
+    if phase > 1 {
+        return Err(EvalError::Argument(format!(
+            "anchor selection phase {phase} is not 0 or 1"
+        )));
+    }
     if past_sweeps > crate::runtime::MAX_PAST_SWEEPS {
         return Err(EvalError::Argument(format!(
             "past sweeps {past_sweeps} is above {}",
@@ -127,6 +142,7 @@ pub fn write_prompt_anchors(
         };
         let mut proj = AnchorProjector::new(&frame.rig, c0.width, c0.height, cfg)
             .map_err(|e| EvalError::frame(&frame.name, &dir, e))?;
+        proj.set_phase(phase);
         let v = frame.rig.len();
         cameras += v as u64;
         for (k, prompt) in prompts.iter().enumerate() {
@@ -152,7 +168,7 @@ pub fn write_prompt_anchors(
             let mut m = vec![0f32; v * count];
             set.write_tensors(count, &mut a, &mut m);
             valid[k] += m.iter().filter(|&&x| x > 0.5).count() as u64;
-            let (fa, fm) = prompt_files(prompt, past_sweeps);
+            let (fa, fm) = prompt_files(prompt, past_sweeps, phase);
             let p = dir.join(fa);
             npy::save(&p, &[v, count, 3], &a).map_err(|e| EvalError::frame(&frame.name, &p, e))?;
             let p = dir.join(fm);
@@ -166,7 +182,7 @@ pub fn write_prompt_anchors(
             .zip(valid)
             .map(|(p, n)| {
                 (
-                    prompt_file_name(p, past_sweeps),
+                    prompt_file_name(p, past_sweeps, phase),
                     n as f64 / cameras.max(1) as f64,
                 )
             })

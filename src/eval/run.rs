@@ -39,14 +39,53 @@ pub struct EvalOptions {
     /// Also run the first model with this many cameras per frame marked missing (drawn
     /// with `seed`), and score it and the full-rig run on the cameras that remain.
     pub drop_cameras: usize,
-    /// A streaming network uses the previous frame (false: every frame is a reset frame,
-    /// the same network without its past), for the model and for the compared model.
+    /// How a streaming network runs, for the model and for the compared model.
+    pub stream: StreamOptions,
+    pub compare_stream: StreamOptions,
+}
+
+/// The streaming settings of one evaluated runtime (no effect on a single-frame network).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamOptions {
+    /// Use the previous frame (false: every frame is a reset frame, the same network
+    /// without its past; `RuntimeConfig::temporal`).
     pub temporal: bool,
-    pub compare_temporal: bool,
-    /// Past LiDAR sweeps a streaming network's runtime keeps to fill in sparse anchors
-    /// (`RuntimeConfig::past_sweeps`), for the model and for the compared model.
+    /// Past LiDAR sweeps kept to fill in sparse anchors (`RuntimeConfig::past_sweeps`).
     pub past_sweeps: usize,
-    pub compare_past_sweeps: usize,
+    /// Alternate the anchor selection phase (`RuntimeConfig::alternate_anchors`).
+    pub alternate_anchors: bool,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        StreamOptions {
+            temporal: true,
+            past_sweeps: crate::runtime::PAST_SWEEPS_DEFAULT,
+            alternate_anchors: crate::runtime::ALTERNATE_ANCHORS_DEFAULT,
+        }
+    }
+}
+
+impl StreamOptions {
+    /// What a label says of settings other than the defaults.
+    fn describe(&self) -> String {
+        let d = StreamOptions::default();
+        let mut parts = Vec::new();
+        if !self.temporal {
+            parts.push("no temporal".to_string());
+        }
+        if self.temporal && self.past_sweeps != d.past_sweeps {
+            parts.push(format!("{} past sweeps", self.past_sweeps));
+        }
+        if self.temporal && self.alternate_anchors != d.alternate_anchors {
+            parts.push(if self.alternate_anchors {
+                "alternating anchors".to_string()
+            } else {
+                "fixed anchors".to_string()
+            });
+        }
+        parts.join(", ")
+    }
 }
 
 impl Default for EvalOptions {
@@ -63,10 +102,8 @@ impl Default for EvalOptions {
             idw: IdwConfig::default(),
             recon_points: 40_000,
             drop_cameras: 0,
-            temporal: true,
-            compare_temporal: true,
-            past_sweeps: crate::runtime::PAST_SWEEPS_DEFAULT,
-            compare_past_sweeps: crate::runtime::PAST_SWEEPS_DEFAULT,
+            stream: StreamOptions::default(),
+            compare_stream: StreamOptions::default(),
         }
     }
 }
@@ -76,18 +113,18 @@ struct Engine {
     source: ModelSource,
     label: String,
     runtime: Option<Runtime>,
-    temporal: bool,
-    past_sweeps: usize,
+    stream: StreamOptions,
     /// The scene of the last frame (a new scene is a new drive: the stream is reset, as a
     /// user resets at a recording's segment boundary).
     scene: Option<u64>,
 }
 
-fn runtime_config(threads: usize, temporal: bool, past_sweeps: usize) -> RuntimeConfig {
+fn runtime_config(threads: usize, stream: StreamOptions) -> RuntimeConfig {
     RuntimeConfig {
         threads,
-        temporal,
-        past_sweeps,
+        temporal: stream.temporal,
+        past_sweeps: stream.past_sweeps,
+        alternate_anchors: stream.alternate_anchors,
         // Evaluation does not need the prefaulted pool (and two runtimes would each ask
         // for one); the frame loop's zero-allocation property is not what is measured.
         pool_bytes: 0,
@@ -111,7 +148,7 @@ impl Engine {
             self.runtime = Some(Runtime::new(
                 &self.source,
                 rig,
-                runtime_config(threads, self.temporal, self.past_sweeps),
+                runtime_config(threads, self.stream),
             )?);
         }
         let rt = self
@@ -510,25 +547,17 @@ pub fn evaluate(
         ));
     }
     let total = opts.frames.map_or(ds.len(), |n| n.min(ds.len()));
-    let temporal_of = [
-        (opts.temporal, opts.past_sweeps),
-        (opts.compare_temporal, opts.compare_past_sweeps),
-    ];
     let mut engines: Vec<Engine> = std::iter::once(model)
         .chain(compare)
-        .zip(temporal_of)
-        .map(|(s, (temporal, past_sweeps))| Engine {
+        .zip([opts.stream, opts.compare_stream])
+        .map(|(s, stream)| Engine {
             source: s.clone(),
-            label: match (temporal, past_sweeps) {
-                (false, _) => format!("{} (no temporal)", label(s)),
-                (true, n) if n != crate::runtime::PAST_SWEEPS_DEFAULT => {
-                    format!("{} ({n} past sweeps)", label(s))
-                }
-                _ => label(s),
+            label: match stream.describe() {
+                d if d.is_empty() => label(s),
+                d => format!("{} ({d})", label(s)),
             },
             runtime: None,
-            temporal,
-            past_sweeps,
+            stream,
             scene: None,
         })
         .collect();
@@ -538,8 +567,7 @@ pub fn evaluate(
         source: model.clone(),
         label: String::new(),
         runtime: None,
-        temporal: opts.temporal,
-        past_sweeps: opts.past_sweeps,
+        stream: opts.stream,
         scene: None,
     };
     // The previous frame (network-size rig, pose, time, ground truth, every method's

@@ -89,10 +89,19 @@ pub struct RuntimeConfig {
     /// in anchors a sparse sweep leaves out, moved into the current ego frame with the
     /// poses; used only on frames that use the past (`runtime::sweeps` says how).
     pub past_sweeps: usize,
+    /// With a streaming network: frames that use the past alternate the anchor
+    /// selection's phase (`anchors`, "Selection"), so that where a sweep fills more than
+    /// twice the anchor count's cells, the cached tokens of the previous frame carry cells
+    /// the current anchors skip. Reset frames, and every frame with this off, take phase
+    /// 0, the anchors of a single-frame network.
+    pub alternate_anchors: bool,
 }
 
 /// The built-in default of [`RuntimeConfig::past_sweeps`].
 pub const PAST_SWEEPS_DEFAULT: usize = 1;
+
+/// The built-in default of [`RuntimeConfig::alternate_anchors`].
+pub const ALTERNATE_ANCHORS_DEFAULT: bool = true;
 
 /// The built-in default of [`RuntimeConfig::fused_attention`].
 pub(crate) const FUSED_ATTENTION_DEFAULT: bool = true;
@@ -166,6 +175,7 @@ impl Default for RuntimeConfig {
             stream_max_speed: 70.0,
             stream_max_turn_rate: 2.0,
             past_sweeps: PAST_SWEEPS_DEFAULT,
+            alternate_anchors: ALTERNATE_ANCHORS_DEFAULT,
         }
     }
 }

@@ -13,7 +13,7 @@ pub(crate) mod sweeps;
 pub use calibration::{
     depth_factors, ring_order, Calibration, CalibrationPreparer, CalibrationUpdater, ErpeMode,
 };
-pub use config::{RuntimeConfig, PAST_SWEEPS_DEFAULT};
+pub use config::{RuntimeConfig, ALTERNATE_ANCHORS_DEFAULT, PAST_SWEEPS_DEFAULT};
 pub use frame::{rgb_views, CameraImage, CameraState, DepthOut, FrameView, PixelFormat};
 pub use resample::{ImageResampler, MapResampler, Taps};
 pub use stats::{CameraStatus, FrameStats, StageTimes};
@@ -114,6 +114,9 @@ pub struct RuntimeInfo {
     /// network), and the bytes they take, allocated at start-up.
     pub past_sweeps: usize,
     pub past_sweep_bytes: usize,
+    /// Whether frames that use the past alternate the anchor selection phase
+    /// (`RuntimeConfig::alternate_anchors`; false for a network that is not streaming).
+    pub alternate_anchors: bool,
     /// The network takes `camera_valid`: a missing camera's tokens are masked out of
     /// cross-view and global attention (without it, only its image and anchors are blank).
     pub camera_mask: bool,
@@ -372,6 +375,7 @@ impl Runtime {
             } else {
                 0
             },
+            alternate_anchors: contract.streaming && config.alternate_anchors,
         };
         let workers = Workers::start(
             config.threads,
@@ -788,6 +792,7 @@ impl Runtime {
                     max_gap_us: self.config.stream_max_gap_us,
                     max_speed: self.config.stream_max_speed,
                     max_turn_rate: self.config.stream_max_turn_rate,
+                    alternate_anchors: self.config.alternate_anchors,
                 };
                 Some(s.prepare(
                     &limits,
@@ -801,6 +806,9 @@ impl Runtime {
             }
             None => None,
         };
+        self.calib
+            .projector
+            .set_phase(decision.as_ref().map_or(0, |d| d.anchor_phase));
         self.calib
             .projector
             .project_into(cloud, BeamFilter::All, &present);
@@ -825,6 +833,7 @@ impl Runtime {
         }
         let set = self.calib.projector.anchors();
         stats.anchors = set.stats;
+        stats.anchor_phase = self.calib.projector.phase();
         let count = self.contract.anchors;
         let (anchors, mask) = (writable(&mut self.anchors)?, writable(&mut self.mask)?);
         with_slice_mut(anchors, |a| {

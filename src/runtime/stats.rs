@@ -33,6 +33,8 @@ pub struct FrameStats {
     pub cameras_masked: u32,
     /// Whether a streaming network used the previous frame, or why it reset.
     pub stream: super::StreamStatus,
+    /// The anchor selection phase of the frame (0 or 1; `RuntimeConfig::alternate_anchors`).
+    pub anchor_phase: u8,
 }
 
 /// What became of one camera in a frame.

@@ -176,6 +176,8 @@ pub struct StreamLimits {
     pub max_gap_us: u64,
     pub max_speed: f64,
     pub max_turn_rate: f64,
+    /// Whether frames that use the past alternate the anchor selection phase.
+    pub alternate_anchors: bool,
 }
 
 /// What the next frame needs to know of the previous one.
@@ -186,12 +188,18 @@ struct Past {
     generation: u64,
     /// Per ring slot: the camera took part (its tokens hold an image).
     present: [bool; MAX_CAMERAS],
+    /// The anchor selection phase of the frame (`anchors::AnchorProjector::set_phase`).
+    anchor_phase: u8,
 }
 
 /// A decision for one frame, committed only when the frame succeeds.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Decision {
     pub status: StreamStatus,
+    /// The anchor selection phase of this frame: 0 on a reset frame; on a frame that uses
+    /// the past, the other phase than the past frame's when the limits alternate them, so
+    /// that the cached tokens carry cells this frame's anchors skip.
+    pub anchor_phase: u8,
     next: Option<Past>,
 }
 
@@ -278,11 +286,12 @@ impl StreamState {
         let pose_ok = pose.filter(|p| p.is_rigid()).copied();
         let mut slot_present = [false; MAX_CAMERAS];
         slot_present[..v].copy_from_slice(present);
-        let next = pose_ok.map(|pose| Past {
+        let mut next = pose_ok.map(|pose| Past {
             pose,
             timestamp_us,
             generation,
             present: slot_present,
+            anchor_phase: 0,
         });
         let status = match (self.last, pose) {
             _ if !limits.enabled => StreamStatus::Disabled,
@@ -314,8 +323,18 @@ impl StreamState {
         if status != StreamStatus::Past {
             with_slice_mut(writable(&mut self.valid)?, |s| s.fill(0.0))?;
         }
+        let anchor_phase = match self.last {
+            Some(last) if status == StreamStatus::Past && limits.alternate_anchors => {
+                1 - last.anchor_phase.min(1)
+            }
+            _ => 0,
+        };
+        if let Some(n) = &mut next {
+            n.anchor_phase = anchor_phase;
+        }
         Ok(Decision {
             status,
+            anchor_phase,
             next: if limits.enabled { next } else { None },
         })
     }
