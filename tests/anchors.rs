@@ -606,11 +606,20 @@ fn the_two_selection_phases_take_evenly_spaced_disjoint_cells() {
         let (ca, cb): (Vec<_>, Vec<_>) =
             (a.iter().map(cell).collect(), b.iter().map(cell).collect());
         // Row-major order, one anchor per cell, at either phase.
-        assert!(ca.windows(2).all(|w| w[0] < w[1]), "camera {cam}: phase 0 order");
-        assert!(cb.windows(2).all(|w| w[0] < w[1]), "camera {cam}: phase 1 order");
+        assert!(
+            ca.windows(2).all(|w| w[0] < w[1]),
+            "camera {cam}: phase 0 order"
+        );
+        assert!(
+            cb.windows(2).all(|w| w[0] < w[1]),
+            "camera {cam}: phase 1 order"
+        );
         // This cloud fills more than twice the count's cells: the phases share none, and
         // each phase-1 cell lies between two consecutive phase-0 cells.
-        assert!(ca.iter().all(|c| !cb.contains(c)), "camera {cam}: a shared cell");
+        assert!(
+            ca.iter().all(|c| !cb.contains(c)),
+            "camera {cam}: a shared cell"
+        );
         for k in 0..count {
             assert!(ca[k] < cb[k], "camera {cam}: rank {k}");
             if k + 1 < count {
@@ -636,7 +645,11 @@ fn the_two_selection_phases_take_evenly_spaced_disjoint_cells() {
         let n = occupied.len();
         assert!(n > 2 * count, "camera {cam}: {n} cells");
         for k in 0..count {
-            assert_eq!(cell(&a[k]), occupied[k * n / count], "camera {cam}: phase 0 rank {k}");
+            assert_eq!(
+                cell(&a[k]),
+                occupied[k * n / count],
+                "camera {cam}: phase 0 rank {k}"
+            );
             assert_eq!(
                 cell(&b[k]),
                 occupied[(2 * k + 1) * n / (2 * count)],

@@ -289,8 +289,8 @@ pub fn layer_norm(
         return Err(LinearError("layer-norm gamma or beta is not K values"));
     }
     let kernels = tract_kernels()?;
-    let failed = std::sync::atomic::AtomicBool::new(false);
-    super::workers::par_chunks_mut(out, ROW_BLOCK * k, &|block, out_rows| {
+    let all = super::workers::par_chunks_try_mut(out, ROW_BLOCK * k, &|block, out_rows| {
+        let mut ok = true;
         let r0 = block * ROW_BLOCK;
         let rows = out_rows.len() / k;
         let xs = &x[r0 * k..(r0 + rows) * k];
@@ -312,15 +312,18 @@ pub fn layer_norm(
             if !lanes {
                 dst.copy_from_slice(src);
                 for row in dst.chunks_exact_mut(k) {
-                    if normalize(row, norm, kernels).is_err() {
-                        failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                    }
+                    ok &= normalize(row, norm, kernels).is_ok();
                 }
             }
         }
+        if ok {
+            Ok(())
+        } else {
+            Err(())
+        }
     })
     .map_err(|_| LinearError("a row block panicked"))?;
-    if failed.load(std::sync::atomic::Ordering::Relaxed) {
+    if !all {
         return Err(LinearError("tract's row kernels failed"));
     }
     Ok(())

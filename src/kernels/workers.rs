@@ -397,6 +397,22 @@ pub fn par_chunks_try_mut<T: Send, E>(
     Ok(!failed.load(std::sync::atomic::Ordering::Relaxed))
 }
 
+/// [`par_chunks_with_slots`] for a fallible `f`: whether every task returned `Ok`.
+pub fn par_chunks_with_slots_try<T: Send, S: Send, E>(
+    out: &mut [T],
+    chunk: usize,
+    slots: &mut [S],
+    f: &(impl Fn(usize, &mut [T], &mut S) -> Result<(), E> + Sync),
+) -> Result<bool, SlotsError> {
+    let failed = std::sync::atomic::AtomicBool::new(false);
+    par_chunks_with_slots(out, chunk, slots, &|i, part, slot| {
+        if f(i, part, slot).is_err() {
+            failed.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    })?;
+    Ok(!failed.load(std::sync::atomic::Ordering::Relaxed))
+}
+
 /// [`par_chunks_mut`] with per-thread scratch: `f(index, chunk, slot)`, `slot` being the
 /// entry of `slots` that belongs to the thread running the task (see [`run_with_slots`]).
 pub fn par_chunks_with_slots<T: Send, S: Send>(
@@ -456,6 +472,21 @@ pub fn par_pairs_mut<A: Send, B: Send>(
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[error("{0}")]
 pub struct PairsError(pub &'static str);
+
+/// [`run_with_slots`] for a fallible `f`: whether every task returned `Ok`.
+pub fn run_with_slots_try<T: Send, E>(
+    slots: &mut [T],
+    tasks: usize,
+    f: &(impl Fn(usize, &mut T) -> Result<(), E> + Sync),
+) -> Result<bool, SlotsError> {
+    let failed = std::sync::atomic::AtomicBool::new(false);
+    run_with_slots(slots, tasks, &|i, slot| {
+        if f(i, slot).is_err() {
+            failed.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    })?;
+    Ok(!failed.load(std::sync::atomic::Ordering::Relaxed))
+}
 
 /// Runs `f(task, slot)` for tasks `0..tasks` on the current pool, `slot` being the entry of
 /// `slots` that belongs to the thread running the task — per-thread scratch without locks.
@@ -703,6 +734,30 @@ mod tests {
         assert_eq!(all, Ok(false));
         assert_eq!(out, [1, 1, 1, 2, 2, 2, 3, 3, 3, 4]);
         let ok = par_chunks_try_mut(&mut out, 4, &|_, _: &mut [u32]| Ok::<(), ()>(()));
+        assert_eq!(ok, Ok(true));
+        // The same with per-thread slots, by chunks and by task.
+        let mut slots = vec![0u32; current_threads()];
+        let all = par_chunks_with_slots_try(&mut out, 5, &mut slots, &|i, part, _| {
+            part.fill(7 + i as u32);
+            if i == 0 {
+                Err(())
+            } else {
+                Ok(())
+            }
+        });
+        assert_eq!(all, Ok(false));
+        assert_eq!(out, [7, 7, 7, 7, 7, 8, 8, 8, 8, 8]);
+        let ran = std::sync::atomic::AtomicUsize::new(0);
+        let all = run_with_slots_try(&mut slots, 6, &|i, _| {
+            ran.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if i == 5 {
+                Err(())
+            } else {
+                Ok(())
+            }
+        });
+        assert_eq!((all, ran.into_inner()), (Ok(false), 6));
+        let ok = run_with_slots_try(&mut slots, 3, &|_, _| Ok::<(), ()>(()));
         assert_eq!(ok, Ok(true));
     }
 

@@ -8,7 +8,7 @@
 
 use tract_onnx::prelude::*;
 
-use crate::kernels::workers::{current_threads, par_chunks_with_slots};
+use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
 use tract_onnx::tract_core::internal::*;
 
 use crate::kernels::anchor_prior::{anchor_prior, PriorGeometry, PriorScratch};
@@ -101,26 +101,19 @@ impl NexoAnchorPrior {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
             // One task per camera on the worker pool, each with its thread's scratch.
-            let failed = std::sync::atomic::AtomicBool::new(false);
-            par_chunks_with_slots(out, 2 * q, scratch, &|c, per_camera, scratch| {
+            let all = par_chunks_with_slots_try(out, 2 * q, scratch, &|c, per_camera, scratch| {
                 let (prior, near) = per_camera.split_at_mut(q);
-                let r = anchor_prior(
+                anchor_prior(
                     &self.geometry,
                     &anchors[c * a * 3..(c + 1) * a * 3],
                     &mask[c * a..(c + 1) * a],
                     scratch,
                     prior,
                     near,
-                );
-                if r.is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                }
+                )
             })
             .map_err(|e| format_err!("NexoAnchorPrior: {e}"))?;
-            ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
-                "NexoAnchorPrior: a camera's buffers did not fit"
-            );
+            ensure!(all, "NexoAnchorPrior: a camera's buffers did not fit");
         }
         Ok(tvec!(output.into_tvalue()))
     }

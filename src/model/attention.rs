@@ -14,7 +14,7 @@ use tract_onnx::tract_core::internal::*;
 use crate::kernels::attention::{
     attention_with, AttentionScratch, KernelPath, Mat, MatMut, Scores, ROWS,
 };
-use crate::kernels::workers::{current_threads, run_with_slots};
+use crate::kernels::workers::{current_threads, run_with_slots_try};
 
 /// The output buffer's pointer, shared by the tasks of one run (each writes its own rows).
 #[derive(Clone, Copy)]
@@ -188,7 +188,6 @@ impl NexoAttention {
             let (q, k, d, e) = (QUERY, KEY, DIM, VALUE_DIM);
             let chunk = self.query_chunk(crate::kernels::workers::current_threads());
             let chunks = self.lq.div_ceil(chunk).max(1);
-            let failed = std::sync::atomic::AtomicBool::new(false);
             let task = |t: usize, scratch: &mut AttentionScratch| {
                 let (bi, ci) = (t / chunks, t % chunks);
                 let (r0, r1) = (ci * chunk, ((ci + 1) * chunk).min(self.lq));
@@ -229,7 +228,7 @@ impl NexoAttention {
                         so[e],
                     )
                 };
-                let r = attention_with(
+                attention_with(
                     KernelPath::detect(),
                     self.scores,
                     Mat {
@@ -259,15 +258,12 @@ impl NexoAttention {
                     bias,
                     &mut o,
                     scratch,
-                );
-                if r.is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                }
+                )
             };
-            run_with_slots(scratch, nb * chunks, &task)
+            let all = run_with_slots_try(scratch, nb * chunks, &task)
                 .map_err(|e| format_err!("{}: {e}", self.name()))?;
             ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
+                all,
                 "{}: a problem's views did not fit (shapes checked at planning)",
                 self.name()
             );

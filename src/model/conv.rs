@@ -17,7 +17,7 @@
 
 use tract_onnx::prelude::*;
 
-use crate::kernels::workers::{current_threads, par_chunks_with_slots};
+use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
 use tract_onnx::tract_core::ops::cnn::Conv;
@@ -108,27 +108,20 @@ impl NexoConv {
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            let failed = std::sync::atomic::AtomicBool::new(false);
-            par_chunks_with_slots(out, o * p, cols, &|i, ys, cols| {
+            let all = par_chunks_with_slots_try(out, o * p, cols, &|i, ys, cols| {
                 let xs = &x[i * c * h * w..(i + 1) * c * h * w];
                 for oy in (0..oh).step_by(band) {
                     let rows = oy..(oy + band).min(oh);
                     let n = rows.len() * ow;
                     let cols = &mut cols[..c * self.window.taps() * n];
-                    let r = unfold_rows(xs, c, &self.window, rows, cols).and_then(|_| {
+                    unfold_rows(xs, c, &self.window, rows, cols).and_then(|_| {
                         pointwise_strided(&self.weights, cols, n, &mut ys[oy * ow..], p)
-                    });
-                    if r.is_err() {
-                        failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                        return;
-                    }
+                    })?;
                 }
+                Ok::<(), crate::kernels::pointwise::PointwiseError>(())
             })
             .map_err(|e| format_err!("NexoConv: {e}"))?;
-            ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
-                "NexoConv: an image's buffers did not fit"
-            );
+            ensure!(all, "NexoConv: an image's buffers did not fit");
         }
         Ok(tvec!(output.into_tvalue()))
     }

@@ -38,7 +38,7 @@ use crate::kernels::conv_int8::{
 use crate::kernels::linear_int8::Int8Path;
 use crate::kernels::pointwise::PointwiseWeights;
 use crate::kernels::unfold::{unfold_rows, Window};
-use crate::kernels::workers::{current_threads, par_chunks_with_slots};
+use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
 
 /// `[N, C, H, W]` f32 → `[N, O, OH, OW]` f32 through int8.
 #[derive(Debug, Clone, PartialEq)]
@@ -133,12 +133,10 @@ impl NexoConvInt8 {
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            let failed = std::sync::atomic::AtomicBool::new(false);
-            par_chunks_with_slots(out, o * p, scratch, &|i, ys, s| {
+            let all = par_chunks_with_slots_try(out, o * p, scratch, &|i, ys, s| {
                 let xs = &x[i * c * h * w..(i + 1) * c * h * w];
                 if fused && quantize_plane(&self.weights, xs, &mut s.plane).is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                    return;
+                    return Err(());
                 }
                 for oy in (0..oh).step_by(band) {
                     let rows = oy..(oy + band).min(oh);
@@ -159,16 +157,13 @@ impl NexoConvInt8 {
                     let ok = packed
                         && product(&self.weights, path, quads, n, &mut ys[oy * ow..], p).is_ok();
                     if !ok {
-                        failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                        return;
+                        return Err(());
                     }
                 }
+                Ok(())
             })
             .map_err(|e| format_err!("NexoConvInt8: {e}"))?;
-            ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
-                "NexoConvInt8: an image's buffers did not fit"
-            );
+            ensure!(all, "NexoConvInt8: an image's buffers did not fit");
         }
         Ok(tvec!(output.into_tvalue()))
     }

@@ -18,7 +18,7 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 use super::passes::{concrete, sole_consumer};
 use crate::kernels::deconv::{scatter, DeconvStep};
 use crate::kernels::pointwise::{pointwise, PointwiseWeights};
-use crate::kernels::workers::{current_threads, par_chunks_with_slots};
+use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
 
 /// `x[N, C, H, W] → y[N, O, H·kh, W·kw]`, then the steps (each `Add` reads one more input).
 #[derive(Debug, Clone, PartialEq)]
@@ -94,24 +94,18 @@ impl NexoDeconv {
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            let failed = std::sync::atomic::AtomicBool::new(false);
-            par_chunks_with_slots(out, image_out, cols, &|i, ys, cols| {
+            let all = par_chunks_with_slots_try(out, image_out, cols, &|i, ys, cols| {
                 let xs = &x[i * c * h * w..(i + 1) * c * h * w];
-                if pointwise(&self.weights, xs, h * w, cols).is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                    return;
-                }
+                pointwise(&self.weights, xs, h * w, cols)?;
                 let ex: TVec<&[f32]> = extras
                     .iter()
                     .map(|e| &e[i * image_out..(i + 1) * image_out])
                     .collect();
                 scatter(cols, &self.bias, [h, w], self.kernel, &self.steps, &ex, ys);
+                Ok::<(), crate::kernels::pointwise::PointwiseError>(())
             })
             .map_err(|e| format_err!("NexoDeconv: {e}"))?;
-            ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
-                "NexoDeconv: an image's buffers did not fit"
-            );
+            ensure!(all, "NexoDeconv: an image's buffers did not fit");
         }
         Ok(tvec!(output.into_tvalue()))
     }

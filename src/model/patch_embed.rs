@@ -16,7 +16,7 @@ use tract_onnx::prelude::*;
 
 use crate::kernels::linear::{linear, Linear, LinearWeights, Weights};
 use crate::kernels::unfold::{unfold_tokens, Window};
-use crate::kernels::workers::par_chunks_mut;
+use crate::kernels::workers::par_chunks_try_mut;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::change_axes::AxisOp;
 
@@ -68,18 +68,12 @@ impl NexoPatchEmbed {
         let x = input.try_as_plain_ram()?.as_slice::<f32>()?;
         let [h, w] = self.window.input;
         let (c, p, k) = (self.channels, self.window.pixels(), self.weights.k());
-        let failed = std::sync::atomic::AtomicBool::new(false);
-        par_chunks_mut(rows, p * k, &|i, image_rows| {
+        let all = par_chunks_try_mut(rows, p * k, &|i, image_rows| {
             let xs = &x[i * c * h * w..(i + 1) * c * h * w];
-            if unfold_tokens(xs, c, &self.window, image_rows).is_err() {
-                failed.store(true, std::sync::atomic::Ordering::Relaxed);
-            }
+            unfold_tokens(xs, c, &self.window, image_rows)
         })
         .map_err(|e| format_err!("NexoPatchEmbed: {e}"))?;
-        ensure!(
-            !failed.load(std::sync::atomic::Ordering::Relaxed),
-            "NexoPatchEmbed: an image's buffers did not fit"
-        );
+        ensure!(all, "NexoPatchEmbed: an image's buffers did not fit");
         let mut output = crate::kernels::output_for_overwrite(&self.output_shape())?;
         {
             let mut plain = output.try_as_plain_ram_mut()?;

@@ -14,7 +14,7 @@ use tract_onnx::tract_core::ops::math::Add;
 
 use super::passes::{concrete, plain_einsum, pointwise_axes, sole_consumer};
 use crate::kernels::pointwise::{pointwise, PointwiseWeights};
-use crate::kernels::workers::par_chunks_mut;
+use crate::kernels::workers::par_chunks_try_mut;
 
 /// `[N, I, spatial…]` → `[N, O, spatial…]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -55,17 +55,11 @@ impl NexoPointwiseConv {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
             // One task per image on the worker pool.
-            let failed = std::sync::atomic::AtomicBool::new(false);
-            par_chunks_mut(out, o * p, &|n, ys| {
-                if pointwise(&self.weights, &x[n * i * p..(n + 1) * i * p], p, ys).is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                }
+            let all = par_chunks_try_mut(out, o * p, &|n, ys| {
+                pointwise(&self.weights, &x[n * i * p..(n + 1) * i * p], p, ys)
             })
             .map_err(|e| format_err!("NexoPointwiseConv: {e}"))?;
-            ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
-                "NexoPointwiseConv: an image's buffers did not fit"
-            );
+            ensure!(all, "NexoPointwiseConv: an image's buffers did not fit");
         }
         Ok(tvec!(output.into_tvalue()))
     }

@@ -12,7 +12,7 @@
 use tract_onnx::prelude::*;
 
 use crate::kernels::tent_sample::{tent_sample, TentGrid};
-use crate::kernels::workers::par_chunks_mut;
+use crate::kernels::workers::par_chunks_try_mut;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 
@@ -69,24 +69,17 @@ impl NexoTentSample {
         {
             let mut plain = output.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
-            let failed = std::sync::atomic::AtomicBool::new(false);
-            par_chunks_mut(out, a * c, &|v, ys| {
-                let r = tent_sample(
+            let all = par_chunks_try_mut(out, a * c, &|v, ys| {
+                tent_sample(
                     self.grid(),
                     &anchors[v * a * 3..(v + 1) * a * 3],
                     &x[v * n * c..(v + 1) * n * c],
                     c,
                     ys,
-                );
-                if r.is_err() {
-                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                }
+                )
             })
             .map_err(|e| format_err!("NexoTentSample: {e}"))?;
-            ensure!(
-                !failed.load(std::sync::atomic::Ordering::Relaxed),
-                "NexoTentSample: a camera's buffers did not fit"
-            );
+            ensure!(all, "NexoTentSample: a camera's buffers did not fit");
         }
         Ok(tvec!(output.into_tvalue()))
     }
