@@ -117,25 +117,48 @@ fn op_is_bitwise_equal_to_tracts_subgraph() {
         gamma: Some(values(k, seed).iter().map(|v| 1.0 + 0.5 * v).collect()),
         beta: Some(values(k, seed + 1)),
     };
-    type Case = (&'static [usize], usize, bool, bool, &'static [Step]);
-    let cases: [Case; 9] = [
-        (&[6, 180, 64], 64, true, false, &[]), // k/v projection
-        (&[6, 180, 64], 64, true, true, &[Step::Scale(0.17677669)]), // q: norm, bias, scale
-        (&[6, 180, 64], 256, true, true, &[Step::Gelu]), // fc1
-        (&[6, 180, 256], 64, true, false, &[Step::Residual]), // fc2
-        (&[6, 256, 4], 16, false, false, &[Step::Residual]), // SMA encoder piece
-        (&[2, 37, 33], 21, true, true, &[Step::Gelu, Step::Residual]),
-        (&[1, 5, 7], 3, false, true, &[]),
+    type Case = (&'static [usize], usize, bool, bool, Vec<Step>);
+    let late_bias = |n: usize, seed: u64| Step::Bias(values(n, seed).into());
+    let cases: [Case; 11] = [
+        (&[6, 180, 64], 64, true, false, vec![]), // k/v projection
+        (&[6, 180, 64], 64, true, true, vec![Step::Scale(0.17677669)]), // q: norm, bias, scale
+        (&[6, 180, 64], 256, true, true, vec![Step::Gelu]), // fc1
+        (&[6, 180, 256], 64, true, false, vec![Step::Residual]), // fc2
+        (&[6, 256, 4], 16, false, false, vec![Step::Residual]), // SMA encoder piece
+        // SMA's fuse.0, the last of its partial products: the sum, the bias, the GELU.
+        (
+            &[6, 256, 16],
+            64,
+            false,
+            false,
+            vec![Step::Residual, late_bias(64, 60), Step::Gelu],
+        ),
+        (
+            &[2, 37, 33],
+            21,
+            true,
+            true,
+            vec![Step::Gelu, Step::Residual],
+        ),
+        (&[1, 5, 7], 3, false, true, vec![]),
         (
             &[3, 49, 64],
             40,
             true,
             false,
-            &[Step::Scale(-2.5), Step::Gelu],
+            vec![Step::Scale(-2.5), Step::Gelu],
         ),
-        (&[1, 1, 1], 1, true, false, &[]),
+        (
+            &[4, 9, 12],
+            24,
+            true,
+            false,
+            vec![Step::Scale(0.5), late_bias(24, 61)],
+        ),
+        (&[1, 1, 1], 1, true, false, vec![]),
     ];
-    for (c, &(shape, n, bias, norm, steps)) in cases.iter().enumerate() {
+    for (c, (shape, n, bias, norm, steps)) in cases.iter().enumerate() {
+        let (shape, n, bias, norm, steps) = (*shape, *n, *bias, *norm, steps.as_slice());
         let k = shape[2];
         let w = values(k * n, 10 + c as u64);
         let b = bias.then(|| values(n, 20 + c as u64));

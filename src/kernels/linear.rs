@@ -133,8 +133,12 @@ pub struct LayerNorm {
 }
 
 /// One element-wise step after the product (and its bias), in order.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Step {
+    /// `y + b[j]` per output channel j (N values): a bias Add that comes after another
+    /// step, as tract leaves one when it splits a product over a concatenated input into
+    /// partial products summed as residuals.
+    Bias(std::sync::Arc<[f32]>),
     /// `y · s`.
     Scale(f32),
     /// GELU, `0.5·y·(1 + erf(y/√2))` as tract's `GeluExact` computes it.
@@ -235,6 +239,13 @@ pub fn linear(
         return Err(LinearError("output is not M × N"));
     }
     let needs_residual = layer.steps.contains(&Step::Residual);
+    if layer
+        .steps
+        .iter()
+        .any(|s| matches!(s, Step::Bias(b) if b.len() != n))
+    {
+        return Err(LinearError("a bias step is not N values"));
+    }
     match residual {
         Some(r) if r.len() != out.len() => return Err(LinearError("residual is not M × N")),
         None if needs_residual => return Err(LinearError("a residual step without its input")),
@@ -397,8 +408,13 @@ fn block_rows(
     }
     let mut residual = residual;
     for step in layer.steps {
-        match *step {
-            Step::Scale(s) => super::elementwise::scale(out, s, path),
+        match step {
+            Step::Bias(b) => {
+                for row in out.chunks_exact_mut(n) {
+                    super::elementwise::add(row, b, path);
+                }
+            }
+            Step::Scale(s) => super::elementwise::scale(out, *s, path),
             Step::Gelu => gelu(out, kernels, path)?,
             Step::Residual => {
                 let r = residual.take().ok_or(LinearError("residual used twice"))?;

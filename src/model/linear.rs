@@ -478,11 +478,16 @@ pub fn fused_linear(model: &mut TypedModel) -> TractResult<usize> {
             if let Some((bin, other)) = binary_with(model, inlet) {
                 let other_fact = model.outlet_fact(other)?;
                 if bin.0.is::<Add>() {
-                    if let Some(b) = (bias.is_none() && steps.is_empty())
-                        .then(|| per_last_axis(model, other, rank, p.n))
-                        .flatten()
+                    let per_channel = per_last_axis(model, other, rank, p.n);
+                    if let Some(b) = per_channel
+                        .as_ref()
+                        .filter(|_| bias.is_none() && steps.is_empty())
                     {
-                        bias = Some(b);
+                        bias = Some(b.clone());
+                    } else if let Some(b) = per_channel {
+                        // A bias after another step (a residual sum of partial products):
+                        // added where the graph adds it.
+                        steps.push(Step::Bias(b.into()));
                     } else if residual.is_none()
                         && other_fact.konst.is_none()
                         && concrete(model, other)?.as_deref() == Some(&p.output_shape[..])
@@ -750,9 +755,13 @@ pub fn reference_subgraph(
         y = m.wire_node("linear.bias", add(), &[y, b])?[0];
     }
     for (i, step) in steps.iter().enumerate() {
-        y = match *step {
+        y = match step {
+            Step::Bias(b) => {
+                let b = m.add_const(format!("bias{i}"), Tensor::from_shape(&[1, 1, n], b)?)?;
+                m.wire_node(format!("step{i}"), add(), &[y, b])?[0]
+            }
             Step::Scale(s) => {
-                let s = m.add_const(format!("scale{i}"), tensor3(&[[[s]]]))?;
+                let s = m.add_const(format!("scale{i}"), tensor3(&[[[*s]]]))?;
                 m.wire_node(format!("step{i}"), mul(), &[y, s])?[0]
             }
             Step::Gelu => m.wire_node(
