@@ -576,6 +576,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "fused_sample_nodes": info.fused_sample_nodes,
         "fused_anchor_bias_nodes": info.fused_anchor_bias_nodes,
         "fused_depth_to_space_nodes": info.fused_depth_to_space_nodes,
+        "fused_map_chain_nodes": info.fused_map_chain_nodes,
         "standalone_layer_norm_nodes": info.standalone_layer_norm_nodes,
         "fused_conv_nodes": info.fused_conv_nodes,
         "fused_linear_nodes": info.fused_linear_nodes,

@@ -34,6 +34,7 @@ pub mod layer_norm;
 pub mod lens_project;
 pub mod linear;
 pub mod linear_int8;
+pub mod map_chain;
 pub mod plane_deconv;
 pub mod pointwise;
 pub mod resample;

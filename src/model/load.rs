@@ -107,6 +107,7 @@ pub struct NetworkPlan {
     pub fused_anchor_bias: usize,
     /// The head's pixel shuffles replaced by [`super::depth_to_space::NexoDepthToSpace`].
     pub fused_depth_to_space: usize,
+    pub fused_map_chains: usize,
     /// Convolutions replaced by [`super::pointwise::NexoPointwiseConv`] (1×1),
     /// [`super::conv::NexoConv`] (overlapping windows), [`super::patch_embed::NexoPatchEmbed`]
     /// (the patch embedding), [`super::depthwise::NexoDepthwise`] and the
@@ -425,6 +426,14 @@ impl Network {
                 reason: e.to_string(),
             })?;
         }
+        // Last: the element-wise chains the other passes left (the output stage).
+        let map_chains = if options.fused_conv {
+            super::map_chain::fused_map_chains(&mut typed)
+                .map_err(tract_err(name, "element-wise chain pass"))?
+                .0
+        } else {
+            0
+        };
         let mut optimized = typed
             .into_optimized()
             .map_err(tract_err(name, "optimizing"))?;
@@ -445,6 +454,7 @@ impl Network {
             fused_tent_sample: tent,
             fused_anchor_bias: anchor_bias,
             fused_depth_to_space: depth_to_space,
+            fused_map_chains: map_chains,
             fused_standalone_norms: standalone_norms,
             fused_conv: pointwise,
             fused_linear: linear.0,

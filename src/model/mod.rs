@@ -15,6 +15,7 @@ mod lanes;
 pub mod layer_norm;
 pub mod linear;
 mod load;
+pub mod map_chain;
 pub mod passes;
 mod patch;
 pub mod patch_embed;

@@ -66,6 +66,9 @@ pub struct RuntimeInfo {
     /// The depth head's pixel shuffles running as nexo's operator (0 when
     /// `RuntimeConfig::fused_conv` is off).
     pub fused_depth_to_space_nodes: usize,
+    /// Chains of element-wise nodes (the output stage) running as nexo's operator (0 when
+    /// `RuntimeConfig::fused_conv` is off).
+    pub fused_map_chain_nodes: usize,
     /// Layer norms running as nexo's standalone op (their output goes elsewhere than into
     /// linear layers; 0 when `RuntimeConfig::fused_linear` is off).
     pub standalone_layer_norm_nodes: usize,
@@ -338,6 +341,7 @@ impl Runtime {
             fused_sample_nodes: 0,
             fused_anchor_bias_nodes: 0,
             fused_depth_to_space_nodes: 0,
+            fused_map_chain_nodes: 0,
             standalone_layer_norm_nodes: 0,
             fused_conv_nodes: 0,
             fused_linear_nodes: 0,
@@ -433,6 +437,7 @@ impl Runtime {
             rt.info.fused_sample_nodes = p.fused_tent_sample;
             rt.info.fused_anchor_bias_nodes = p.fused_anchor_bias;
             rt.info.fused_depth_to_space_nodes = p.fused_depth_to_space;
+            rt.info.fused_map_chain_nodes = p.fused_map_chains;
             rt.info.standalone_layer_norm_nodes = p.fused_standalone_norms;
             rt.info.fused_conv_nodes = p.fused_conv;
             rt.info.fused_linear_nodes = p.fused_linear;
