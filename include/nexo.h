@@ -675,14 +675,6 @@ typedef struct nexo_runtime_config {
    * frame with the frames' poses; used on frames that use the past only. 0: none.
    */
   uint32_t past_sweeps;
-  /**
-   * With a streaming network: non-zero (the default) alternates the anchor selection
-   * between two sets of cells from one frame that uses the past to the next, so that
-   * the cached tokens carry cells the current anchors skip; 0 selects every frame's
-   * anchors as a single-frame network does. Reset frames always take the single-frame
-   * selection.
-   */
-  uint32_t alternate_anchors;
 } nexo_runtime_config;
 
 /**

@@ -642,15 +642,14 @@ fn a_lidar_slower_than_the_cameras_fills_the_frames_between_its_sweeps() {
 fn frames_with_a_past_alternate_the_anchor_selection() {
     let rig = rig();
     let fs = frames(&rig);
-    let mut rt = runtime(&rig, RuntimeConfig::default());
+    let alternating = RuntimeConfig {
+        alternate_anchors: true,
+        ..Default::default()
+    };
+    let mut rt = runtime(&rig, alternating.clone());
     assert!(rt.info().alternate_anchors);
-    let mut fixed = runtime(
-        &rig,
-        RuntimeConfig {
-            alternate_anchors: false,
-            ..Default::default()
-        },
-    );
+    // Off by default.
+    let mut fixed = runtime(&rig, RuntimeConfig::default());
     assert!(!fixed.info().alternate_anchors);
     let mut phases = Vec::new();
     for (i, f) in fs.iter().enumerate() {
@@ -685,7 +684,7 @@ fn frames_with_a_past_alternate_the_anchor_selection() {
         &rig,
         RuntimeConfig {
             temporal: false,
-            ..Default::default()
+            ..alternating
         },
     );
     for f in &fs[..3] {

@@ -558,8 +558,6 @@ int main(int argc, char **argv) {
       /* Past sweeps: one by default, at most eight; more is refused and writes nothing. */
       sc.temporal = 1;
       CHECK(sc.past_sweeps == 1);
-      /* Alternating anchor selection is on by default. */
-      CHECK(sc.alternate_anchors == 1);
       sc.past_sweeps = 9;
       srt = NULL;
       EXPECT(nexo_runtime_new(&sc, &srt), NEXO_STATUS_INVALID_ARGUMENT);

@@ -91,10 +91,10 @@ pub struct BenchArgs {
     /// Past LiDAR sweeps a streaming network keeps to fill in sparse anchors (0 = none).
     #[arg(long, default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
     past_sweeps: usize,
-    /// A streaming network takes every frame's anchors at the single-frame selection
-    /// (`RuntimeConfig::alternate_anchors` off).
+    /// A streaming network alternates the anchor selection between frames that use the
+    /// past (`RuntimeConfig::alternate_anchors`).
     #[arg(long)]
-    fixed_anchors: bool,
+    alternate_anchors: bool,
     /// Replace each frame's LiDAR sweep by a synthetic cloud of this many points around the
     /// car (e.g. 300000: the runtime's cap, the worst case of the anchor stage).
     #[arg(long)]
@@ -245,7 +245,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         threads: a.threads,
         temporal: !a.no_temporal,
         past_sweeps: a.past_sweeps,
-        alternate_anchors: !a.fixed_anchors,
+        alternate_anchors: a.alternate_anchors,
         erpe_mode: super::infer_cmd::parse_erpe(&a.erpe)?,
         native_output: a.native,
         pin: a.pin.clone(),

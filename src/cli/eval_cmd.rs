@@ -74,13 +74,13 @@ pub struct EvalArgs {
     /// The same for --compare.
     #[arg(long, requires = "compare", default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
     pub compare_past_sweeps: usize,
-    /// A streaming network takes every frame's anchors at the single-frame selection
-    /// instead of alternating the selection between frames that use the past, for --model.
+    /// A streaming network alternates the anchor selection between frames that use the
+    /// past (`RuntimeConfig::alternate_anchors`), for --model.
     #[arg(long)]
-    pub fixed_anchors: bool,
+    pub alternate_anchors: bool,
     /// The same for --compare.
     #[arg(long, requires = "compare")]
-    pub compare_fixed_anchors: bool,
+    pub compare_alternate_anchors: bool,
 }
 
 pub fn run(a: EvalArgs) -> Result<(), String> {
@@ -108,12 +108,12 @@ pub fn run(a: EvalArgs) -> Result<(), String> {
         stream: StreamOptions {
             temporal: !a.no_temporal,
             past_sweeps: a.past_sweeps,
-            alternate_anchors: !a.fixed_anchors,
+            alternate_anchors: a.alternate_anchors,
         },
         compare_stream: StreamOptions {
             temporal: !a.compare_no_temporal,
             past_sweeps: a.compare_past_sweeps,
-            alternate_anchors: !a.compare_fixed_anchors,
+            alternate_anchors: a.compare_alternate_anchors,
         },
         ..Default::default()
     };

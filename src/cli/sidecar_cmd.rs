@@ -45,10 +45,6 @@ pub struct SidecarArgs {
     /// sparse (or absent) sweep leaves short (0 = none).
     #[arg(long, default_value_t = nexo::runtime::PAST_SWEEPS_DEFAULT)]
     past_sweeps: usize,
-    /// With a streaming network: every frame's anchors at the single-frame selection,
-    /// instead of alternating the selection between frames that use the past.
-    #[arg(long)]
-    fixed_anchors: bool,
 }
 
 pub fn run_sidecar(a: SidecarArgs) -> Result<(), String> {
@@ -60,7 +56,6 @@ pub fn run_sidecar(a: SidecarArgs) -> Result<(), String> {
         pool_bytes: a.pool_mib << 20,
         pin: a.pin.clone(),
         past_sweeps: a.past_sweeps,
-        alternate_anchors: !a.fixed_anchors,
         ..Default::default()
     };
     let rt = Runtime::new(&ModelSource::parse(&a.model), &rig, cfg).map_err(|e| e.to_string())?;

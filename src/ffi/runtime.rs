@@ -161,7 +161,6 @@ fn defaults() -> nexo_runtime_config {
         mask_frozen: d.mask_frozen as u32,
         temporal: d.temporal as u32,
         past_sweeps: d.past_sweeps as u32,
-        alternate_anchors: d.alternate_anchors as u32,
     }
 }
 
@@ -386,7 +385,6 @@ pub unsafe extern "C" fn nexo_runtime_new(
             mask_frozen: c.mask_frozen != 0,
             temporal: c.temporal != 0,
             past_sweeps: c.past_sweeps as usize,
-            alternate_anchors: c.alternate_anchors != 0,
             ..d
         };
         let rt = Runtime::new(&source, &rig, cfg)?;

@@ -197,12 +197,6 @@ pub struct nexo_runtime_config {
     /// anchors of cameras that a sparse sweep leaves short, moved into the current ego
     /// frame with the frames' poses; used on frames that use the past only. 0: none.
     pub past_sweeps: u32,
-    /// With a streaming network: non-zero (the default) alternates the anchor selection
-    /// between two sets of cells from one frame that uses the past to the next, so that
-    /// the cached tokens carry cells the current anchors skip; 0 selects every frame's
-    /// anchors as a single-frame network does. Reset frames always take the single-frame
-    /// selection.
-    pub alternate_anchors: u32,
 }
 
 /// Static information about a runtime.

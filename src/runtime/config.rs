@@ -93,7 +93,9 @@ pub struct RuntimeConfig {
     /// selection's phase (`anchors`, "Selection"), so that where a sweep fills more than
     /// twice the anchor count's cells, the cached tokens of the previous frame carry cells
     /// the current anchors skip. Reset frames, and every frame with this off, take phase
-    /// 0, the anchors of a single-frame network.
+    /// 0, the anchors of a single-frame network. Off by default: measured, the shipped
+    /// streaming network gains nothing from it and its depth is less steady from frame
+    /// to frame (README, "Alternating anchors").
     pub alternate_anchors: bool,
 }
 
@@ -101,7 +103,7 @@ pub struct RuntimeConfig {
 pub const PAST_SWEEPS_DEFAULT: usize = 1;
 
 /// The built-in default of [`RuntimeConfig::alternate_anchors`].
-pub const ALTERNATE_ANCHORS_DEFAULT: bool = true;
+pub const ALTERNATE_ANCHORS_DEFAULT: bool = false;
 
 /// The built-in default of [`RuntimeConfig::fused_attention`].
 pub(crate) const FUSED_ATTENTION_DEFAULT: bool = true;
