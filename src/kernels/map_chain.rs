@@ -161,8 +161,8 @@ mod tests {
         let r: Vec<f32> = (0..n).map(|i| (i as f32 * 0.11).cos()).collect();
         let steps = [
             MapStep::AddInput,
-            MapStep::Add(2.302_585),
-            MapStep::Max(-2.302_585),
+            MapStep::Add(2.25),
+            MapStep::Max(-2.25),
             MapStep::Min(5.010_635),
             MapStep::Mul(0.5),
             MapStep::Exp,
@@ -172,8 +172,10 @@ mod tests {
             .zip(&r)
             .map(|(&x, &r)| {
                 let t = x + r;
-                let t = t + 2.302_585;
-                let t = t.max(-2.302_585).min(5.010_635) * 0.5;
+                let t = t + 2.25;
+                // max then min, as the steps (not clamp, whose NaN rule differs).
+                #[allow(clippy::manual_clamp)]
+                let t = t.max(-2.25).min(5.010_635) * 0.5;
                 (t as f64).exp()
             })
             .collect();
