@@ -388,12 +388,20 @@ pub fn par_chunks_try_mut<T: Send, E>(
     chunk: usize,
     f: &(impl Fn(usize, &mut [T]) -> Result<(), E> + Sync),
 ) -> Result<bool, TaskPanicked> {
+    none_failed(|failed| {
+        par_chunks_mut(out, chunk, &|i, part| {
+            if f(i, part).is_err() {
+                failed()
+            }
+        })
+    })
+}
+
+/// Runs `run` with a callback a task calls when it fails: whether none did (or `run`'s
+/// own error). The fallible runs below share it.
+fn none_failed<E>(run: impl FnOnce(&(dyn Fn() + Sync)) -> Result<(), E>) -> Result<bool, E> {
     let failed = std::sync::atomic::AtomicBool::new(false);
-    par_chunks_mut(out, chunk, &|i, part| {
-        if f(i, part).is_err() {
-            failed.store(true, std::sync::atomic::Ordering::Relaxed);
-        }
-    })?;
+    run(&|| failed.store(true, std::sync::atomic::Ordering::Relaxed))?;
     Ok(!failed.load(std::sync::atomic::Ordering::Relaxed))
 }
 
@@ -404,13 +412,13 @@ pub fn par_chunks_with_slots_try<T: Send, S: Send, E>(
     slots: &mut [S],
     f: &(impl Fn(usize, &mut [T], &mut S) -> Result<(), E> + Sync),
 ) -> Result<bool, SlotsError> {
-    let failed = std::sync::atomic::AtomicBool::new(false);
-    par_chunks_with_slots(out, chunk, slots, &|i, part, slot| {
-        if f(i, part, slot).is_err() {
-            failed.store(true, std::sync::atomic::Ordering::Relaxed);
-        }
-    })?;
-    Ok(!failed.load(std::sync::atomic::Ordering::Relaxed))
+    none_failed(|failed| {
+        par_chunks_with_slots(out, chunk, slots, &|i, part, slot| {
+            if f(i, part, slot).is_err() {
+                failed()
+            }
+        })
+    })
 }
 
 /// [`par_chunks_mut`] with per-thread scratch: `f(index, chunk, slot)`, `slot` being the
@@ -479,13 +487,13 @@ pub fn run_with_slots_try<T: Send, E>(
     tasks: usize,
     f: &(impl Fn(usize, &mut T) -> Result<(), E> + Sync),
 ) -> Result<bool, SlotsError> {
-    let failed = std::sync::atomic::AtomicBool::new(false);
-    run_with_slots(slots, tasks, &|i, slot| {
-        if f(i, slot).is_err() {
-            failed.store(true, std::sync::atomic::Ordering::Relaxed);
-        }
-    })?;
-    Ok(!failed.load(std::sync::atomic::Ordering::Relaxed))
+    none_failed(|failed| {
+        run_with_slots(slots, tasks, &|i, slot| {
+            if f(i, slot).is_err() {
+                failed()
+            }
+        })
+    })
 }
 
 /// Runs `f(task, slot)` for tasks `0..tasks` on the current pool, `slot` being the entry of
