@@ -412,18 +412,6 @@ pub(super) fn per_last_axis(
     })?
 }
 
-/// A constant f32 scalar (any shape of one element).
-fn scalar(model: &TypedModel, o: OutletId) -> Option<f32> {
-    let k = model.outlet_fact(o).ok()?.konst.clone()?;
-    (k.datum_type() == f32::datum_type() && k.len() == 1).then(|| {
-        k.try_as_plain_ram()
-            .ok()?
-            .as_slice::<f32>()
-            .ok()
-            .map(|s| s[0])
-    })?
-}
-
 /// Replaces each constant-weight `EinSum` of a **decluttered** model — with the chain of
 /// sole consumers that follows it: a bias Add (first only), Mul by a scalar, GELU, one
 /// residual Add of a same-shape tensor — by [`NexoLinear`]. Returns the number of nodes
@@ -498,7 +486,7 @@ pub fn fused_linear(model: &mut TypedModel) -> TractResult<usize> {
                         break;
                     }
                 } else if bin.0.is::<Mul>() {
-                    match scalar(model, other) {
+                    match super::passes::scalar(model, other) {
                         Some(s) => steps.push(Step::Scale(s)),
                         None => break,
                     }

@@ -58,14 +58,8 @@ impl NexoMapChain {
         }
         let x = inputs[0].try_as_plain_ram()?;
         let x = x.as_slice::<f32>()?;
-        let r = match inputs.get(1) {
-            Some(r) => Some(r.try_as_plain_ram()?),
-            None => None,
-        };
-        let r = match &r {
-            Some(r) => Some(r.as_slice::<f32>()?),
-            None => None,
-        };
+        let r = inputs.get(1).map(|r| r.try_as_plain_ram()).transpose()?;
+        let r = r.as_ref().map(|r| r.as_slice::<f32>()).transpose()?;
         let slice = self.shape[1..].iter().product::<usize>().max(1);
         let mut output = crate::kernels::output_for_overwrite(&self.shape)?;
         {
@@ -126,14 +120,9 @@ impl EvalOp for NexoMapChain {
     }
 }
 
-/// A constant outlet's single finite f32 value (any shape of one element).
+/// A constant outlet's single finite f32 value.
 fn scalar(model: &TypedModel, o: OutletId) -> Option<f32> {
-    let k = model.outlet_fact(o).ok()?.konst.clone()?;
-    if k.datum_type() != f32::datum_type() || k.len() != 1 {
-        return None;
-    }
-    let v = *k.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.first()?;
-    v.is_finite().then_some(v)
+    super::passes::scalar(model, o).filter(|v| v.is_finite())
 }
 
 /// The step node `id` is, over an input `x` of concrete `shape` (the outlet it reads, the

@@ -497,3 +497,18 @@ fn match_attention(model: &TypedModel, sm_id: usize) -> TractResult<Option<Found
         op,
     }))
 }
+
+/// A constant outlet's single f32 value (a constant of one element, any rank): the scalar
+/// operand of an element-wise node.
+pub(super) fn scalar(model: &TypedModel, o: OutletId) -> Option<f32> {
+    let k = model.outlet_fact(o).ok()?.konst.clone()?;
+    if k.datum_type() != f32::datum_type() || k.len() != 1 {
+        return None;
+    }
+    k.try_as_plain_ram()
+        .ok()?
+        .as_slice::<f32>()
+        .ok()?
+        .first()
+        .copied()
+}
