@@ -12,24 +12,40 @@
 //!
 //! What it reproduces, per row (the scalar path of [`super::linear`], which calls tract):
 //! `mean = sum(x) / K` with the sum split where tract's reduction splits it, `c = x − mean`,
-//! `inv = 1 / √(Σ c² / K + eps)` (squares then adds, in order), `((c · inv) · gamma) + beta`
-//! — each a separate IEEE operation, none fused. Where tract's RMS kernel is not the generic
-//! one (AVX-512 hosts), the centred rows go through tract's kernel row by row as before and
-//! only the mean is taken here.
+//! `inv = 1 / √(Σ c² / K + eps)`, `((c · inv) · gamma) + beta` — each a separate IEEE
+//! operation. The sum of squares is taken as tract's RMS kernel on the host takes it: the
+//! generic one squares then adds in order; the x86-64 AVX-512 one (AVX-512 hosts) squares
+//! into four 16-lane accumulators 64 floats at a time with fused multiply-adds, adds them as
+//! a fixed tree and the remainder in order ([`TractRms`]). Any other RMS kernel (aarch64's)
+//! is called row by row on the centred rows, and only the mean is taken here.
 
 use super::linear::LayerNorm;
 
 /// Rows one call takes (the lanes of an AVX2 register; the tiles of `linear` are 6 or 8).
 pub(crate) const LANES: usize = 8;
 
-/// Which of tract's row kernels this host runs, read once: the lanes below reproduce only the
-/// generic ones.
+/// How tract's f32 RMS normalization sums a row's squares on this host.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum TractRms {
+    /// The generic kernel: squares, then adds in order.
+    Generic,
+    /// x86-64's AVX-512 kernel (`x86_64_avx512_rms_norm_f32`): each 64-float chunk squared
+    /// into four 16-lane accumulators by fused multiply-adds, the accumulators added as
+    /// `(a0 + a1) + (a2 + a3)`, their lanes halved 16 → 8 → 4 → 2 → 1, then the remainder's
+    /// squares added in order.
+    Avx512,
+    /// Another kernel, called row by row.
+    Other,
+}
+
+/// Which of tract's row kernels this host runs, read once: the lanes below reproduce the
+/// generic sum and the RMS kernels of [`TractRms`] other than `Other`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct TractRowKernels {
     /// tract's f32 sum is its generic `iter().sum()` kernel (4 lanes, 16-byte alignment).
     pub generic_sum: bool,
-    /// tract's f32 RMS normalization is its generic (in-order) one.
-    pub generic_rms: bool,
+    /// tract's f32 RMS normalization.
+    pub rms: TractRms,
 }
 
 impl TractRowKernels {
@@ -38,13 +54,19 @@ impl TractRowKernels {
         use tract_onnx::prelude::DatumType;
         use tract_onnx::tract_core::tract_linalg::{isa, routines};
         let isa = isa::native();
-        let generic = |func, name: &str| {
-            routines::best_for(func, DatumType::F32, &isa)
-                .is_some_and(|r| r.arch.is_none() && r.name() == name)
+        let name = |func| {
+            routines::best_for(func, DatumType::F32, &isa).map(|r| (r.arch.is_none(), r.name()))
+        };
+        let rms = match name(routines::Func::RmsNorm) {
+            Some((true, "generic")) => TractRms::Generic,
+            Some((false, "x86_64_avx512_rms_norm_f32")) if cfg!(target_arch = "x86_64") => {
+                TractRms::Avx512
+            }
+            _ => TractRms::Other,
         };
         TractRowKernels {
-            generic_sum: generic(routines::Func::ReduceSum, "SSum4"),
-            generic_rms: generic(routines::Func::RmsNorm, "generic"),
+            generic_sum: name(routines::Func::ReduceSum) == Some((true, "SSum4")),
+            rms,
         }
     }
 }
@@ -63,7 +85,7 @@ fn split(addr: usize, len: usize) -> (usize, usize) {
 /// layout) when this path applies: x86-64 with AVX2, tract's generic sum, and K a multiple of
 /// 4 (so every row splits where the first does — `dst` must sit at `src`'s address modulo 16
 /// bytes, as tract's own tensor would). Returns false, having written nothing, otherwise.
-/// `rms` is tract's RMS kernel, used row by row where it is not the generic one.
+/// `rms` is tract's RMS kernel, used row by row where the lanes do not reproduce it.
 pub(crate) fn normalize_rows(
     src: &[f32],
     dst: &mut [std::mem::MaybeUninit<f32>],
@@ -90,18 +112,8 @@ pub(crate) fn normalize_rows(
         let out = dst.as_mut_ptr() as *mut f32;
         // SAFETY: AVX2 and FMA are present (checked above); src and dst hold rows·k floats
         // each, which is all the body reads and writes.
-        unsafe {
-            avx2::normalize(
-                src.as_ptr(),
-                out,
-                rows,
-                k,
-                (head, middle),
-                norm,
-                tract.generic_rms,
-            )
-        };
-        if !tract.generic_rms {
+        unsafe { avx2::normalize(src.as_ptr(), out, rows, k, (head, middle), norm, tract.rms) };
+        if tract.rms == TractRms::Other {
             // SAFETY: every one of the rows·k elements was written by the body.
             let d = unsafe { std::slice::from_raw_parts_mut(out, rows * k) };
             for row in d.chunks_exact_mut(k) {
@@ -216,6 +228,52 @@ mod avx2 {
         _mm256_add_ps(total, part)
     }
 
+    /// Per lane, the sum of squares as tract's AVX-512 RMS kernel takes it ([`TractRms::Avx512`]):
+    /// column c of chunk 0 squared into accumulator c (of 64), each later chunk's column
+    /// fused-multiply-added into the same one, the 64 reduced as that kernel reduces its
+    /// four registers and their lanes, then the remainder's squares added in order.
+    ///
+    /// # Safety
+    /// AVX2 and FMA present; each `rows[r]` has k readable floats.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn lane_squares_chunked(rows: &[*const f32; LANES], k: usize) -> __m256 {
+        const CHUNK: usize = 64;
+        let whole = k / CHUNK * CHUNK;
+        let mut s = _mm256_setzero_ps();
+        if whole > 0 {
+            let mut acc = [_mm256_setzero_ps(); CHUNK];
+            for j in (0..whole).step_by(8) {
+                // SAFETY: j + 8 ≤ whole ≤ k floats of every row.
+                let c = unsafe { columns8(rows, j) };
+                for (i, x) in c.into_iter().enumerate() {
+                    let a = &mut acc[(j + i) % CHUNK];
+                    // The kernel's accumulators start at zero: x·x + 0 rounds as x·x.
+                    *a = if j < CHUNK {
+                        _mm256_mul_ps(x, x)
+                    } else {
+                        _mm256_fmadd_ps(x, x, *a)
+                    };
+                }
+            }
+            let add = |a, b| _mm256_add_ps(a, b);
+            // (zmm0 + zmm1) + (zmm2 + zmm3), lane l of each register being column 16·r + l.
+            let t: [__m256; 16] = std::array::from_fn(|l| {
+                add(add(acc[l], acc[16 + l]), add(acc[32 + l], acc[48 + l]))
+            });
+            // The upper half onto the lower: 16 → 8 → 4, then (0 + 2) + (1 + 3).
+            let h: [__m256; 8] = std::array::from_fn(|l| add(t[l], t[l + 8]));
+            let q: [__m256; 4] = std::array::from_fn(|l| add(h[l], h[l + 4]));
+            s = add(add(q[0], q[2]), add(q[1], q[3]));
+        }
+        for j in whole..k {
+            // SAFETY: j < k.
+            let x = unsafe { column(rows, j) };
+            s = _mm256_add_ps(s, _mm256_mul_ps(x, x));
+        }
+        s
+    }
+
     /// `dst[r] = op(src[r], s[r])` over a row, 8 columns at a time then the tail, with the
     /// per-column operands `col` (gamma or beta) when given.
     ///
@@ -250,8 +308,8 @@ mod avx2 {
         }
     }
 
-    /// The whole normalization of `rows` rows (the RMS step here only when `rms_here`;
-    /// otherwise dst holds the centred rows).
+    /// The whole normalization of `rows` rows (the RMS step here unless `rms` is
+    /// [`TractRms::Other`]; dst then holds the centred rows).
     ///
     /// # Safety
     /// AVX2 present; src and dst hold rows·k floats; 1 ≤ rows ≤ LANES.
@@ -263,7 +321,7 @@ mod avx2 {
         k: usize,
         (head, middle): (usize, usize),
         norm: &LayerNorm,
-        rms_here: bool,
+        rms: TractRms,
     ) {
         // Lanes past `rows` repeat row 0: read, never written back.
         let lane = |base: *const f32| -> [*const f32; LANES] {
@@ -294,43 +352,48 @@ mod avx2 {
                 )
             };
         }
-        if !rms_here {
-            return;
-        }
-        // SAFETY: dst's rows were all written just above.
-        let sq = unsafe { lane_sums(&lane(dst), k, [0, 0], true) };
+        let rows_out = lane(dst);
+        let sq = match rms {
+            // SAFETY: dst's rows were all written just above, k floats each.
+            TractRms::Generic => unsafe { lane_sums(&rows_out, k, [0, 0], true) },
+            // SAFETY: as above.
+            TractRms::Avx512 => unsafe { lane_squares_chunked(&rows_out, k) },
+            TractRms::Other => return,
+        };
         let var = _mm256_add_ps(_mm256_div_ps(sq, n), _mm256_set1_ps(norm.eps));
         let mut inv = [0f32; LANES];
         _mm256_storeu_ps(
             inv.as_mut_ptr(),
             _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_sqrt_ps(var)),
         );
+        let whole = k / 8 * 8;
+        let (gamma, beta) = (norm.gamma.as_deref(), norm.beta.as_deref());
         for (r, s) in inv.iter().enumerate().take(rows) {
+            // `((c · inv) · gamma) + beta` in one pass, each operation rounded as the three
+            // passes of the row-by-row path round it.
+            let vs = _mm256_set1_ps(*s);
             // SAFETY: row r of dst, k floats; gamma and beta hold k (checked by the caller).
             unsafe {
                 let d = dst.add(r * k);
-                row_op(d, d, k, *s, None, |x, s| _mm256_mul_ps(x, s), |x, s| x * s);
-                if let Some(g) = &norm.gamma {
-                    row_op(
-                        d,
-                        d,
-                        k,
-                        0.0,
-                        Some(g),
-                        |x, g| _mm256_mul_ps(x, g),
-                        |x, g| x * g,
-                    );
+                for j in (0..whole).step_by(8) {
+                    let mut v = _mm256_mul_ps(_mm256_loadu_ps(d.add(j)), vs);
+                    if let Some(g) = gamma {
+                        v = _mm256_mul_ps(v, _mm256_loadu_ps(g.as_ptr().add(j)));
+                    }
+                    if let Some(b) = beta {
+                        v = _mm256_add_ps(v, _mm256_loadu_ps(b.as_ptr().add(j)));
+                    }
+                    _mm256_storeu_ps(d.add(j), v);
                 }
-                if let Some(b) = &norm.beta {
-                    row_op(
-                        d,
-                        d,
-                        k,
-                        0.0,
-                        Some(b),
-                        |x, b| _mm256_add_ps(x, b),
-                        |x, b| x + b,
-                    );
+                for j in whole..k {
+                    let mut v = *d.add(j) * *s;
+                    if let Some(g) = gamma {
+                        v *= g[j];
+                    }
+                    if let Some(b) = beta {
+                        v += b[j];
+                    }
+                    *d.add(j) = v;
                 }
             }
         }

@@ -834,7 +834,7 @@ pub fn product_on(w: &LinearWeights, path: KernelPath, x: &[f32], m: usize, out:
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::layer_norm::{normalize_rows, TractRowKernels, LANES};
+    use crate::kernels::layer_norm::{normalize_rows, TractRms, TractRowKernels, LANES};
 
     fn rand(n: usize, seed: &mut u64) -> Vec<f32> {
         (0..n)
@@ -859,18 +859,15 @@ mod tests {
             eprintln!("tract's sum kernel is not the generic one here, or no AVX2: skipped");
             return;
         }
-        // Where tract's RMS kernel is generic, also the path that calls it row by row.
-        let modes = if host.generic_rms {
-            vec![
-                host,
-                TractRowKernels {
-                    generic_rms: false,
-                    ..host
-                },
-            ]
-        } else {
-            vec![host]
-        };
+        // Where the lanes reproduce tract's RMS kernel, also the path that calls it row by
+        // row.
+        let mut modes = vec![host];
+        if host.rms != TractRms::Other {
+            modes.push(TractRowKernels {
+                rms: TractRms::Other,
+                ..host
+            });
+        }
         let mut seed = 7u64;
         let mut checked = 0;
         for k in [4usize, 8, 12, 20, 64, 100, 256] {
@@ -980,12 +977,111 @@ mod tests {
         assert!(refuses(0, 4, host));
         let off = TractRowKernels {
             generic_sum: false,
-            generic_rms: false,
+            rms: TractRms::Other,
         };
         assert!(refuses(2, 4, off));
         // The same shape is taken where the host has what the lanes reproduce.
         if host.generic_sum && crate::kernels::cpu::uses_avx2() {
             assert!(!refuses(2, 4, host));
         }
+    }
+
+    /// tract's x86-64 AVX-512 RMS kernel as scalar code: the order of its operations, so
+    /// that hosts without AVX-512 test the lanes that reproduce it.
+    fn avx512_order_rms(row: &mut [f32], eps: f32) {
+        let whole = row.len() / 64 * 64;
+        let mut sum = 0f32;
+        if whole > 0 {
+            let mut acc = [0f32; 64];
+            for (i, x) in row[..whole].iter().enumerate() {
+                acc[i % 64] = x.mul_add(*x, acc[i % 64]);
+            }
+            let t: [f32; 16] =
+                std::array::from_fn(|l| (acc[l] + acc[16 + l]) + (acc[32 + l] + acc[48 + l]));
+            let h: [f32; 8] = std::array::from_fn(|l| t[l] + t[l + 8]);
+            let q: [f32; 4] = std::array::from_fn(|l| h[l] + h[l + 4]);
+            sum = (q[0] + q[2]) + (q[1] + q[3]);
+        }
+        for x in &row[whole..] {
+            sum += x * x;
+        }
+        let inv = (sum / row.len() as f32 + eps).sqrt().recip();
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+
+    /// The lanes in AVX-512 RMS order give the bits of that order row by row (on any AVX2
+    /// host), and the scalar model of it is tract's kernel where the host runs that kernel:
+    /// rows of one chunk and less, several chunks, chunks and a tail, with and without the
+    /// affine terms, magnitudes whose order shows, and NaN and infinities in a row.
+    #[test]
+    fn lanes_layer_norm_in_avx512_rms_order_is_that_kernels() {
+        let kernels = tract_kernels().unwrap();
+        let host = TractRowKernels::detect();
+        if !(host.generic_sum && crate::kernels::cpu::uses_avx2()) {
+            eprintln!("tract's sum kernel is not the generic one here, or no AVX2: skipped");
+            return;
+        }
+        let mut seed = 11u64;
+        let mut checked = 0;
+        for k in [4usize, 60, 64, 68, 128, 192, 200, 256] {
+            let mut x = rand(LANES * k, &mut seed);
+            for (i, v) in x.iter_mut().enumerate() {
+                if i % 7 == 0 {
+                    *v *= 1e5;
+                }
+            }
+            if host.rms == TractRms::Avx512 {
+                for row in x.chunks_exact(k) {
+                    let (mut a, mut b) = (row.to_vec(), row.to_vec());
+                    avx512_order_rms(&mut a, 1e-5);
+                    (kernels.rms_norm)(&mut b, 1e-5);
+                    let same = a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(
+                        same,
+                        "k {k}: the scalar model is not tract's AVX-512 kernel"
+                    );
+                }
+            }
+            x[k + 5] = f32::NAN;
+            x[3 * k + 2] = f32::NEG_INFINITY;
+            let gamma = rand(k, &mut seed);
+            let beta = rand(k, &mut seed);
+            let norms = [
+                LayerNorm {
+                    eps: 1e-5,
+                    gamma: None,
+                    beta: None,
+                },
+                LayerNorm {
+                    eps: 1e-6,
+                    gamma: Some(gamma),
+                    beta: Some(beta),
+                },
+            ];
+            for rows in [1, 3, LANES] {
+                let src = &x[..rows * k];
+                for norm in &norms {
+                    let run = |rms: TractRms| {
+                        let mut d = vec![std::mem::MaybeUninit::<f32>::uninit(); rows * k];
+                        let mode = TractRowKernels { rms, ..host };
+                        let ok = normalize_rows(src, &mut d, rows, k, norm, mode, avx512_order_rms);
+                        assert!(ok, "k {k} rows {rows}: the lanes refused");
+                        // SAFETY: normalize_rows wrote every element (it returned true).
+                        d.iter()
+                            .map(|v| unsafe { v.assume_init() })
+                            .collect::<Vec<f32>>()
+                    };
+                    let (got, want) = (run(TractRms::Avx512), run(TractRms::Other));
+                    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()),
+                            "k {k} rows {rows} element {i}: {g} vs {w}"
+                        );
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 0);
     }
 }
