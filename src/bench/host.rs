@@ -17,6 +17,27 @@ pub fn cpu_model() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
+/// The CPU's family and model numbers (`cpu family` and `model` of /proc/cpuinfo, e.g.
+/// "family 26 model 2"), which tell apart CPU generations that share a model string (every
+/// AMD EPYC reads "AMD EPYC" in a VM); "unknown" where the kernel does not say.
+pub fn cpu_family() -> String {
+    family_of(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default())
+}
+
+/// [`cpu_family`] of a /proc/cpuinfo text (its first processor's lines).
+fn family_of(cpuinfo: &str) -> String {
+    let field = |name: &str| {
+        cpuinfo.lines().find_map(|l| {
+            let (key, value) = l.split_once(':')?;
+            (key.trim() == name).then(|| value.trim().to_string())
+        })
+    };
+    match (field("cpu family"), field("model")) {
+        (Some(f), Some(m)) => format!("family {f} model {m}"),
+        _ => "unknown".into(),
+    }
+}
+
 /// The SIMD extensions the kernels care about that this CPU has.
 pub fn isa() -> Vec<&'static str> {
     let mut v = Vec::new();
@@ -37,6 +58,7 @@ pub fn isa() -> Vec<&'static str> {
             "avx512bw",
             "avx512vl",
             "avx512vnni",
+            "avx512bf16",
             "avxvnni"
         );
         // AMX detection is not stable in std: read the kernel's flags instead.
@@ -54,12 +76,28 @@ pub fn isa() -> Vec<&'static str> {
     v
 }
 
-/// The host as JSON: CPU model, ISA, the cores this process may run on.
+/// The host as JSON: CPU model and family, ISA, the cores this process may run on.
 pub fn describe() -> Value {
     json!({
         "cpu_model": cpu_model(),
+        "cpu_family": cpu_family(),
         "arch": std::env::consts::ARCH,
         "isa": isa(),
         "cores": crate::kernels::cpu::allowed_cores(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::family_of;
+
+    #[test]
+    fn the_family_and_model_numbers_are_read_not_the_model_name() {
+        let zen5 = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\n\
+                    model\t\t: 2\nmodel name\t: AMD EPYC\nstepping\t: 1\n";
+        assert_eq!(family_of(zen5), "family 26 model 2");
+        // aarch64 kernels print neither field.
+        assert_eq!(family_of("processor\t: 0\nBogoMIPS\t: 50.00\n"), "unknown");
+        assert_eq!(family_of(""), "unknown");
+    }
 }

@@ -802,6 +802,13 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
         j["threads"],
         j["frames"]
     );
+    let host = &j["host"];
+    println!(
+        "host: {} ({}), kernels {}",
+        host["cpu_model"].as_str().unwrap_or("unknown"),
+        host["cpu_family"].as_str().unwrap_or("unknown"),
+        j["kernel_path"].as_str().unwrap_or("unknown")
+    );
     if j["precision"].as_str() == Some("int8") {
         match j["int8_linears"].as_u64() {
             Some(n) if n > 0 => println!(
