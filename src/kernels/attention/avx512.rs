@@ -8,15 +8,14 @@
 use super::*;
 use std::arch::x86_64::*;
 
-/// exp of 16 lanes: the AVX2 `exp8` polynomial, exactly 0 below ln(FLT_MIN) (and for NaN).
+/// exp of 16 lanes of the softmax's arguments (every x ≤ 0, or NaN): the AVX2 `exp8`
+/// polynomial, exactly 0 below ln(FLT_MIN) (and for NaN). Without `exp8`'s clamps to
+/// [ln(FLT_MIN), ln(FLT_MAX)]: for x ≤ 0 the upper one changes nothing, and a lane below the
+/// lower one is zeroed by the mask whatever the polynomial made of it.
 #[inline]
 #[target_feature(enable = "avx512f")]
 fn exp16(x: __m512) -> __m512 {
     let keep = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, _mm512_set1_ps(EXP_LO));
-    let x = _mm512_min_ps(
-        _mm512_max_ps(x, _mm512_set1_ps(EXP_LO)),
-        _mm512_set1_ps(EXP_HI),
-    );
     let fx = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
         _mm512_mul_ps(x, _mm512_set1_ps(LOG2E)),
     );
@@ -379,30 +378,6 @@ pub(super) unsafe fn qk_bf16(
     }
 }
 
-/// The probabilities of one block (keys 0..cols of each row of `s`) rounded into pairs,
-/// `vcvtne2ps2bf16` 32 at a time (zero past cols): what `bfloat16::pack_p` gives.
-///
-/// # Safety
-/// AVX-512F and BF16 present; `s` holds ROWS·BLOCK_K floats, `pp` ROWS·P_PAIRS pairs,
-/// cols ≤ BLOCK_K.
-#[inline(never)]
-#[target_feature(enable = "avx512f,avx512bf16")]
-pub(super) unsafe fn pack_p_bf16(s: *const f32, cols: usize, pp: *mut u32) {
-    for r in 0..ROWS {
-        let mut j = 0;
-        while j < cols {
-            // SAFETY: the masked loads read keys j..min(j + 32, cols) of row r only, and the
-            // store writes pairs j/2..j/2 + 16 ≤ P_PAIRS of row r (j < cols ≤ BLOCK_K, j a
-            // multiple of 32).
-            unsafe {
-                let w = pairs32(s.add(r * BLOCK_K + j), cols - j);
-                _mm512_storeu_si512(pp.add(r * bfloat16::P_PAIRS + j / 2) as *mut _, w);
-            }
-            j += 32;
-        }
-    }
-}
-
 /// O[ROWS × dv] = O·alpha + P[ROWS × cols] · V[cols × dv] from the bf16 pairs (dv a multiple
 /// of 16), `vdpbf16ps` over pairs of keys.
 ///
@@ -459,21 +434,15 @@ pub(super) unsafe fn pv_bf16(
     }
 }
 
-/// Online-softmax update for one score block (see `softmax_block_scalar`), 16 lanes: the
-/// last partial chunk of a row through masked lanes, and the six rows' rescale factors in
-/// one `exp16` (a scalar exp per row, or per tail element, was a dependent chain of scalar
-/// multiply-adds).
+/// The running maxima of one score block (keys 0..cols of each row of `s`) and the six
+/// rows' rescale factors exp(m_old − m_new), in one `exp16` (a scalar exp per row was a
+/// dependent chain of scalar multiply-adds).
 ///
 /// # Safety
 /// AVX-512F present; `s` holds ROWS·BLOCK_K floats; cols ≤ BLOCK_K.
-#[inline(never)]
+#[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn softmax_block(
-    s: *mut f32,
-    cols: usize,
-    m: &mut [f32; ROWS],
-    l: &mut [f32; ROWS],
-) -> [f32; ROWS] {
+unsafe fn block_max(s: *const f32, cols: usize, m: &[f32; ROWS]) -> ([f32; ROWS], [f32; ROWS]) {
     let full = cols / 16 * 16;
     let tail = mask16(cols - full);
     let mut mn = [0f32; ROWS];
@@ -504,6 +473,26 @@ unsafe fn softmax_block(
     unsafe { _mm512_storeu_ps(alpha16.as_mut_ptr(), exp16(_mm512_loadu_ps(shift.as_ptr()))) };
     let mut alpha = [0f32; ROWS];
     alpha.copy_from_slice(&alpha16[..ROWS]);
+    (mn, alpha)
+}
+
+/// Online-softmax update for one score block (see `softmax_block_scalar`), 16 lanes: the
+/// last partial chunk of a row through masked lanes.
+///
+/// # Safety
+/// AVX-512F present; `s` holds ROWS·BLOCK_K floats; cols ≤ BLOCK_K.
+#[inline(never)]
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn softmax_block(
+    s: *mut f32,
+    cols: usize,
+    m: &mut [f32; ROWS],
+    l: &mut [f32; ROWS],
+) -> [f32; ROWS] {
+    let full = cols / 16 * 16;
+    let tail = mask16(cols - full);
+    // SAFETY: the contract.
+    let (mn, alpha) = unsafe { block_max(s, cols, m) };
     for r in 0..ROWS {
         // SAFETY: as above; the masked load and store touch the tail's lanes only.
         unsafe {
@@ -522,6 +511,54 @@ unsafe fn softmax_block(
                 let e = _mm512_maskz_mov_ps(tail, exp16(_mm512_sub_ps(x, vmn)));
                 _mm512_mask_storeu_ps(row.add(full), tail, e);
                 vs = _mm512_add_ps(vs, e);
+            }
+            l[r] = l[r] * alpha[r] + _mm512_reduce_add_ps(vs);
+            m[r] = mn[r];
+        }
+    }
+    alpha
+}
+
+/// [`softmax_block`] for bf16 products: the same probabilities, sums and bits, but each 32
+/// written straight into the pairs `pv_bf16` reads (`vcvtne2ps2bf16`; zero past cols, what
+/// `bfloat16::pack_p` gives) instead of back into `s` to be read and rounded again.
+///
+/// # Safety
+/// AVX-512F and BF16 present; `s` holds ROWS·BLOCK_K floats, `pp` ROWS·P_PAIRS pairs;
+/// cols ≤ BLOCK_K.
+#[inline(never)]
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn softmax_block_bf16(
+    s: *const f32,
+    cols: usize,
+    m: &mut [f32; ROWS],
+    l: &mut [f32; ROWS],
+    pp: *mut u32,
+) -> [f32; ROWS] {
+    // SAFETY: the contract.
+    let (mn, alpha) = unsafe { block_max(s, cols, m) };
+    for r in 0..ROWS {
+        // SAFETY: the masked loads read keys j..min(j + 32, cols) of row r only; the store
+        // writes pairs j/2..j/2 + 16 ≤ P_PAIRS of row r (j < cols ≤ BLOCK_K, j a multiple of
+        // 32).
+        unsafe {
+            let row = s.add(r * BLOCK_K);
+            let vmn = _mm512_set1_ps(mn[r]);
+            let mut vs = _mm512_setzero_ps();
+            let mut j = 0;
+            while j < cols {
+                // Lanes past cols are zero: an all-zero half adds nothing to the sum (its
+                // lanes are ≥ +0), so the sum is `softmax_block`'s to the bit.
+                let (m0, m1) = (mask16(cols - j), mask16((cols - j).saturating_sub(16)));
+                let x0 = _mm512_maskz_loadu_ps(m0, row.add(j));
+                let e0 = _mm512_maskz_mov_ps(m0, exp16(_mm512_sub_ps(x0, vmn)));
+                vs = _mm512_add_ps(vs, e0);
+                let x1 = _mm512_maskz_loadu_ps(m1, row.wrapping_add(j + 16));
+                let e1 = _mm512_maskz_mov_ps(m1, exp16(_mm512_sub_ps(x1, vmn)));
+                vs = _mm512_add_ps(vs, e1);
+                let w = std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(e1, e0));
+                _mm512_storeu_si512(pp.add(r * bfloat16::P_PAIRS + j / 2) as *mut _, w);
+                j += 32;
             }
             l[r] = l[r] * alpha[r] + _mm512_reduce_add_ps(vs);
             m[r] = mn[r];
@@ -661,6 +698,8 @@ mod tests {
             EXP_LO - 1e-3,
             -1e-30,
             -1e30,
+            f32::NAN,
+            -f32::MAX,
         ]);
         xs.resize(xs.len().div_ceil(16) * 16, 0.0);
         for chunk in xs.chunks(16) {

@@ -272,7 +272,9 @@ mod tests {
             assert_eq!(got.kt, want.kt, "K: Lk {lk} d {d}");
             assert_eq!(got.v, want.v, "V: Lk {lk} dv {dv}");
             assert_eq!(got.qq, want.qq, "Q: d {d}");
-            let alpha: [f32; ROWS] = std::array::from_fn(|r| 0.25 * r as f32);
+            // The running softmax state, carried from block to block on both sides.
+            let (mut m0, mut l0) = ([f32::NEG_INFINITY; ROWS], [0f32; ROWS]);
+            let (mut m1, mut l1) = (m0, l0);
             for c0 in (0..lk).step_by(BLOCK_K) {
                 let cols = BLOCK_K.min(lk - c0);
                 let (mut s0, mut s1) = (vec![0f32; ROWS * BLOCK_K], vec![0f32; ROWS * BLOCK_K]);
@@ -292,15 +294,34 @@ mod tests {
                     let bits = |s: &[f32]| s.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                     assert_eq!(bits(&s1[row.clone()]), bits(&s0[row]), "scores, Lk {lk}");
                 }
-                // Probabilities in [0, 1] as the softmax leaves them.
-                let p: Vec<f32> = s0.iter().map(|x| (x.abs() * 0.1).min(1.0)).collect();
-                pack_p(&p, cols, &mut want.pp);
-                // SAFETY: p is ROWS·BLOCK_K, pp ROWS·P_PAIRS.
-                unsafe { avx512::pack_p_bf16(p.as_ptr(), cols, got.pp.as_mut_ptr()) };
+                // The softmax in place on the f32 scores then rounded into pairs, against the
+                // one that writes the pairs itself: the same pairs, maxima, sums and factors.
+                // SAFETY: s0 and s1 are ROWS·BLOCK_K, pp ROWS·P_PAIRS, cols ≤ BLOCK_K.
+                let (a0, a1) = unsafe {
+                    (
+                        avx512::softmax_block(s0.as_mut_ptr(), cols, &mut m0, &mut l0),
+                        avx512::softmax_block_bf16(
+                            s1.as_ptr(),
+                            cols,
+                            &mut m1,
+                            &mut l1,
+                            got.pp.as_mut_ptr(),
+                        ),
+                    )
+                };
+                pack_p(&s0, cols, &mut want.pp);
                 for r in 0..ROWS {
                     let row = r * P_PAIRS..r * P_PAIRS + cols.div_ceil(2);
                     assert_eq!(got.pp[row.clone()], want.pp[row], "P, Lk {lk}");
                 }
+                let bits = |s: &[f32]| s.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&a1), bits(&a0), "rescale factors, Lk {lk}");
+                assert_eq!(
+                    (bits(&m1), bits(&l1)),
+                    (bits(&m0), bits(&l0)),
+                    "max, sum, Lk {lk}"
+                );
+                let alpha = a0;
                 let o0: Vec<f32> = (0..ROWS * dv).map(|_| r()).collect();
                 let mut o1 = o0.clone();
                 let mut o0 = o0;

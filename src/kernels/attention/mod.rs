@@ -817,6 +817,29 @@ macro_rules! score_block {
     };
 }
 
+/// One key block's online-softmax update in [`blocked_loop`]: `softmax_block` in place on
+/// the f32 scores, or (bf16) `softmax_block_bf16`, which writes the probabilities as the
+/// pairs `pv_bf16` reads. Evaluates to the rows' rescale factors.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+macro_rules! softmax_step {
+    (bf16, $bf:ident, $sc:ident, $cols:ident, $m:ident, $l:ident) => {
+        match $bf.as_mut() {
+            // SAFETY: sc is ROWS·BLOCK_K and pp ROWS·P_PAIRS, cols ≤ BLOCK_K; the CPU has
+            // AVX-512 BF16 (the `run_bf16` contract).
+            Some(b) => unsafe {
+                softmax_block_bf16($sc.as_ptr(), $cols, &mut $m, &mut $l, b.pp.as_mut_ptr())
+            },
+            // SAFETY: sc is ROWS·BLOCK_K, cols ≤ BLOCK_K.
+            None => unsafe { softmax_block($sc.as_mut_ptr(), $cols, &mut $m, &mut $l) },
+        }
+    };
+    ($kind:tt, $bf:ident, $sc:ident, $cols:ident, $m:ident, $l:ident) => {{
+        let _ = &$bf;
+        // SAFETY: sc is ROWS·BLOCK_K, cols ≤ BLOCK_K.
+        unsafe { softmax_block($sc.as_mut_ptr(), $cols, &mut $m, &mut $l) }
+    }};
+}
+
 /// One key block's `o = o·alpha + P·V` in [`blocked_loop`]: `pv` on the f32 probabilities,
 /// or (bf16) the probabilities rounded into pairs and `pv_bf16`.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
@@ -828,8 +851,8 @@ macro_rules! pv_block {
             // the pairs of keys c0..c0+cols (c0 is even, V is padded to whole panels); o is
             // ROWS·dv; dv is a multiple of 16; the CPU has AVX-512 BF16 (the `run_bf16`
             // contract).
+            // (`softmax_step` wrote the probabilities into pp.)
             unsafe {
-                pack_p_bf16($sc.as_ptr(), $cols, b.pp.as_mut_ptr());
                 pv_bf16(
                     b.pp.as_ptr(),
                     b.v.as_ptr().add($c0 / 2 * $dv),
@@ -894,8 +917,7 @@ macro_rules! blocked_loop {
                 if let Some(b) = $bias {
                     add_bias(b, r0, c0, rows, cols, sc);
                 }
-                // SAFETY: sc is ROWS·BLOCK_K, cols ≤ BLOCK_K.
-                let alpha = unsafe { softmax_block(sc.as_mut_ptr(), cols, &mut m, &mut l) };
+                let alpha = softmax_step!($kind, bf, sc, cols, m, l);
                 pv_block!($kind, bf, sc, v, c0, cols, dv, o, alpha);
             }
             write_out(o, &l, r0, rows, $out);
