@@ -847,6 +847,29 @@ mod tests {
             .collect()
     }
 
+    /// Layer norms over K to test: no affine terms, gamma and beta, gamma alone.
+    fn norms(k: usize, seed: &mut u64) -> [LayerNorm; 3] {
+        let gamma = rand(k, seed);
+        let beta = rand(k, seed);
+        [
+            LayerNorm {
+                eps: 1e-5,
+                gamma: None,
+                beta: None,
+            },
+            LayerNorm {
+                eps: 1e-6,
+                gamma: Some(gamma.clone()),
+                beta: Some(beta),
+            },
+            LayerNorm {
+                eps: 0.0,
+                gamma: Some(gamma),
+                beta: None,
+            },
+        ]
+    }
+
     /// The lanes give the bits of tract's kernels row by row, on every split of the sum
     /// (row starts at each 4-byte offset of a 64-byte line), with and without the affine
     /// terms, at 1..=8 rows, with tails past the last whole 8 columns, at magnitudes whose
@@ -871,25 +894,7 @@ mod tests {
         let mut seed = 7u64;
         let mut checked = 0;
         for k in [4usize, 8, 12, 20, 64, 100, 256] {
-            let gamma = rand(k, &mut seed);
-            let beta = rand(k, &mut seed);
-            let norms = [
-                LayerNorm {
-                    eps: 1e-5,
-                    gamma: None,
-                    beta: None,
-                },
-                LayerNorm {
-                    eps: 1e-6,
-                    gamma: Some(gamma.clone()),
-                    beta: Some(beta.clone()),
-                },
-                LayerNorm {
-                    eps: 0.0,
-                    gamma: Some(gamma),
-                    beta: None,
-                },
-            ];
+            let norms = norms(k, &mut seed);
             for rows in 1..=LANES {
                 for offset in 0..16 {
                     let mut x = rand(offset + rows * k + 16, &mut seed);
@@ -1044,20 +1049,7 @@ mod tests {
             }
             x[k + 5] = f32::NAN;
             x[3 * k + 2] = f32::NEG_INFINITY;
-            let gamma = rand(k, &mut seed);
-            let beta = rand(k, &mut seed);
-            let norms = [
-                LayerNorm {
-                    eps: 1e-5,
-                    gamma: None,
-                    beta: None,
-                },
-                LayerNorm {
-                    eps: 1e-6,
-                    gamma: Some(gamma),
-                    beta: Some(beta),
-                },
-            ];
+            let norms = norms(k, &mut seed);
             for rows in [1, 3, LANES] {
                 let src = &x[..rows * k];
                 for norm in &norms {

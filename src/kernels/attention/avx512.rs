@@ -476,6 +476,19 @@ unsafe fn block_max(s: *const f32, cols: usize, m: &[f32; ROWS]) -> ([f32; ROWS]
     (mn, alpha)
 }
 
+/// exp(x − max) of the lanes of `mask` of the 16 scores at `p`, zero in the others (which
+/// are not read).
+///
+/// # Safety
+/// AVX-512F present; the masked lanes of `p` readable.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn masked_exp(p: *const f32, mask: __mmask16, max: __m512) -> __m512 {
+    // SAFETY: the masked load reads the lanes of `mask` only (the contract).
+    let x = unsafe { _mm512_maskz_loadu_ps(mask, p) };
+    _mm512_maskz_mov_ps(mask, exp16(_mm512_sub_ps(x, max)))
+}
+
 /// Online-softmax update for one score block (see `softmax_block_scalar`), 16 lanes: the
 /// last partial chunk of a row through masked lanes.
 ///
@@ -507,8 +520,7 @@ pub(super) unsafe fn softmax_block(
                 j += 16;
             }
             if tail != 0 {
-                let x = _mm512_maskz_loadu_ps(tail, row.add(full));
-                let e = _mm512_maskz_mov_ps(tail, exp16(_mm512_sub_ps(x, vmn)));
+                let e = masked_exp(row.add(full), tail, vmn);
                 _mm512_mask_storeu_ps(row.add(full), tail, e);
                 vs = _mm512_add_ps(vs, e);
             }
@@ -550,11 +562,9 @@ pub(super) unsafe fn softmax_block_bf16(
                 // Lanes past cols are zero: an all-zero half adds nothing to the sum (its
                 // lanes are ≥ +0), so the sum is `softmax_block`'s to the bit.
                 let (m0, m1) = (mask16(cols - j), mask16((cols - j).saturating_sub(16)));
-                let x0 = _mm512_maskz_loadu_ps(m0, row.add(j));
-                let e0 = _mm512_maskz_mov_ps(m0, exp16(_mm512_sub_ps(x0, vmn)));
+                let e0 = masked_exp(row.add(j), m0, vmn);
                 vs = _mm512_add_ps(vs, e0);
-                let x1 = _mm512_maskz_loadu_ps(m1, row.wrapping_add(j + 16));
-                let e1 = _mm512_maskz_mov_ps(m1, exp16(_mm512_sub_ps(x1, vmn)));
+                let e1 = masked_exp(row.wrapping_add(j + 16), m1, vmn);
                 vs = _mm512_add_ps(vs, e1);
                 let w = std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(e1, e0));
                 _mm512_storeu_si512(pp.add(r * bfloat16::P_PAIRS + j / 2) as *mut _, w);
