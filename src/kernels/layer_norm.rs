@@ -274,36 +274,22 @@ mod avx2 {
         s
     }
 
-    /// `dst[r] = op(src[r], s[r])` over a row, 8 columns at a time then the tail, with the
-    /// per-column operands `col` (gamma or beta) when given.
+    /// `dst = src − mean` over a row, 8 columns at a time then the tail.
     ///
     /// # Safety
-    /// AVX2 present; src and dst hold k floats (they may be the same row); col holds k.
+    /// AVX2 present; src and dst hold k floats.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn row_op(
-        src: *const f32,
-        dst: *mut f32,
-        k: usize,
-        s: f32,
-        col: Option<&[f32]>,
-        op: impl Fn(__m256, __m256) -> __m256,
-        op1: impl Fn(f32, f32) -> f32,
-    ) {
-        let vs = _mm256_set1_ps(s);
+    unsafe fn centre_row(src: *const f32, dst: *mut f32, k: usize, mean: f32) {
+        let vm = _mm256_set1_ps(mean);
         let whole = k / 8 * 8;
-        // SAFETY: every access is below k floats of src, dst and col.
+        // SAFETY: every access is below k floats of src and dst.
         unsafe {
             for j in (0..whole).step_by(8) {
-                let b = match col {
-                    Some(c) => _mm256_loadu_ps(c.as_ptr().add(j)),
-                    None => vs,
-                };
-                _mm256_storeu_ps(dst.add(j), op(_mm256_loadu_ps(src.add(j)), b));
+                _mm256_storeu_ps(dst.add(j), _mm256_sub_ps(_mm256_loadu_ps(src.add(j)), vm));
             }
             for j in whole..k {
-                let b = col.map_or(s, |c| c[j]);
-                *dst.add(j) = op1(*src.add(j), b);
+                *dst.add(j) = *src.add(j) - mean;
             }
         }
     }
@@ -340,17 +326,7 @@ mod avx2 {
         _mm256_storeu_ps(mean.as_mut_ptr(), _mm256_div_ps(sum, n));
         for (r, m) in mean.iter().enumerate().take(rows) {
             // SAFETY: row r of src and dst, k floats each.
-            unsafe {
-                row_op(
-                    src.add(r * k),
-                    dst.add(r * k),
-                    k,
-                    *m,
-                    None,
-                    |x, m| _mm256_sub_ps(x, m),
-                    |x, m| x - m,
-                )
-            };
+            unsafe { centre_row(src.add(r * k), dst.add(r * k), k, *m) };
         }
         let rows_out = lane(dst);
         let sq = match rms {
