@@ -354,14 +354,23 @@ fn whole_network_is_bitwise_unchanged_and_thread_count_independent() {
     let inputs = common::network_inputs(&net);
     let run = |fused_linear: bool, threads: usize| {
         let (plan, d, c) = common::run_two_cameras(&net, &inputs, fused_linear, threads);
-        ((plan.fused_linear, plan.fused_standalone_norms), d, c)
+        (
+            (
+                plan.fused_linear,
+                plan.fused_standalone_norms,
+                plan.grouped_linear,
+            ),
+            d,
+            c,
+        )
     };
     let (n0, d0, c0) = run(false, 1);
     let (n1, d1, c1) = run(true, 1);
     let (n2, d2, c2) = run(true, 2);
     // 82 linear layers; the six layer norms left outside them (SMA's two `norm_x`, the
-    // head's four tap norms) as nexo's standalone op.
-    assert_eq!((n0, n1, n2), ((0, 0), (82, 6), (82, 6)));
+    // head's four tap norms) as nexo's standalone op; q, k and v of the eight blocks in
+    // groups of three sharing their norm.
+    assert_eq!((n0, n1, n2), ((0, 0, 0), (82, 6, 24), (82, 6, 24)));
     assert!(
         d0 == d1 && c0 == c1,
         "NexoLinear changed the network's output"
@@ -545,4 +554,123 @@ fn op_run_allocates_only_its_output_at_one_and_two_threads() {
         assert_eq!(d.own + d.tract, 20, "{threads} threads: {d:?}");
         assert_eq!(d.system, 0);
     }
+}
+
+/// Layers that read the same rows through one layer norm, run as a group: each layer's
+/// output has the bits of running it alone, f32 and int8, with every step a group takes, on
+/// row counts around the row block, at one, two and three threads.
+#[test]
+fn a_group_gives_each_layer_the_bits_of_running_it_alone() {
+    use nexo::kernels::linear_int8::QuantWeights;
+    let k = 64;
+    let norm = LayerNorm {
+        eps: 1e-5,
+        gamma: Some(values(k, 1)),
+        beta: Some(values(k, 2)),
+    };
+    let f32_layer = |n: usize, seed: u64| {
+        Weights::F32(
+            LinearWeights::from_kn(&values(k * n, seed), k, n, Some(&values(n, seed + 1))).unwrap(),
+        )
+    };
+    let int8_layer = |n: usize, seed: u64| {
+        let w = values(k * n, seed);
+        let q = |r: usize, c: usize| ((w[r * n + c] * 63.0).round() as i8).clamp(-63, 63);
+        let scale = vec![0.01f32; n];
+        Weights::Int8(QuantWeights::new(k, n, q, 40.0, &scale, Some(&values(n, seed + 1))).unwrap())
+    };
+    let steps: [&[Step]; 3] = [&[Step::Scale(0.125)], &[], &[Step::Gelu]];
+    for (kind, make) in [
+        ("f32", &f32_layer as &dyn Fn(usize, u64) -> Weights),
+        ("int8", &int8_layer),
+    ] {
+        let widths = [64usize, 64, 48];
+        let weights: Vec<Weights> = widths
+            .iter()
+            .enumerate()
+            .map(|(i, &n)| make(n, 10 + i as u64 * 7))
+            .collect();
+        let layers: Vec<Linear<'_>> = weights
+            .iter()
+            .zip(steps)
+            .map(|(w, st)| Linear {
+                weights: w,
+                norm: Some(&norm),
+                steps: st,
+            })
+            .collect();
+        for m in [1usize, 23, 24, 25, 97, 1080] {
+            let x = values(m * k, m as u64);
+            let alone: Vec<Vec<f32>> = layers
+                .iter()
+                .zip(widths)
+                .map(|(l, n)| {
+                    let mut o = vec![0f32; m * n];
+                    linear::linear(l, &x, None, m, &mut o).unwrap();
+                    o
+                })
+                .collect();
+            for threads in [1, 2, 3] {
+                let pool =
+                    Workers::start(threads, nexo::kernels::workers::DEFAULT_SPIN, |_| Ok(()))
+                        .unwrap();
+                let mut outs: Vec<Vec<f32>> =
+                    widths.iter().map(|n| vec![f32::NAN; m * n]).collect();
+                let mut views: Vec<&mut [f32]> = outs.iter_mut().map(|o| &mut o[..]).collect();
+                pool.enter(|| linear::linear_group(&layers, &x, m, &mut views))
+                    .unwrap();
+                for (i, (got, want)) in outs.iter().zip(&alone).enumerate() {
+                    assert_eq!(
+                        bits(got),
+                        bits(want),
+                        "{kind} layer {i}, m {m}, {threads} threads"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// What a group refuses: layers that do not read the same normed rows, a residual step,
+/// outputs of the wrong size, more layers than outputs or than MAX_GROUP.
+#[test]
+fn a_group_refuses_what_it_cannot_share() {
+    let k = 16;
+    let norm = LayerNorm {
+        eps: 1e-5,
+        gamma: None,
+        beta: None,
+    };
+    let other_norm = LayerNorm {
+        eps: 1e-6,
+        ..norm.clone()
+    };
+    let w = Weights::F32(LinearWeights::from_kn(&values(k * 8, 3), k, 8, None).unwrap());
+    let wide = Weights::F32(LinearWeights::from_kn(&values(2 * k * 8, 4), 2 * k, 8, None).unwrap());
+    let layer = |weights, norm, steps| Linear {
+        weights,
+        norm,
+        steps,
+    };
+    let m = 5;
+    let x = values(m * k, 5);
+    let run = |layers: &[Linear<'_>], sizes: &[usize]| {
+        let mut outs: Vec<Vec<f32>> = sizes.iter().map(|s| vec![0f32; *s]).collect();
+        let mut views: Vec<&mut [f32]> = outs.iter_mut().map(|o| &mut o[..]).collect();
+        linear::linear_group(layers, &x, m, &mut views).map(|_| ())
+    };
+    let ok = layer(&w, Some(&norm), &[][..]);
+    assert!(run(&[ok, ok], &[40, 40]).is_ok());
+    assert!(run(&[], &[]).is_err());
+    assert!(run(&[ok, layer(&w, Some(&other_norm), &[])], &[40, 40]).is_err());
+    assert!(run(&[ok, layer(&w, None, &[])], &[40, 40]).is_err());
+    assert!(run(&[ok, layer(&wide, Some(&norm), &[])], &[40, 40]).is_err());
+    assert!(run(
+        &[ok, layer(&w, Some(&norm), &[Step::Residual])],
+        &[40, 40]
+    )
+    .is_err());
+    assert!(run(&[ok, ok], &[40, 39]).is_err());
+    assert!(run(&[ok, ok], &[40]).is_err());
+    assert!(run(&[ok; 5], &[40; 5]).is_err());
 }

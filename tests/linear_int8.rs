@@ -261,6 +261,11 @@ fn whole_int8_network_is_bitwise_tracts_and_thread_count_independent() {
     let inputs = common::network_inputs(&net);
     let run = |fused_linear: bool, threads: usize| {
         let (plan, d, c) = common::run_two_cameras(&net, &inputs, fused_linear, threads);
+        assert_eq!(
+            plan.grouped_linear,
+            if fused_linear { 24 } else { 0 },
+            "q, k, v grouped"
+        );
         (plan.fused_linear, plan.int8_linears, d, c)
     };
     let (n0, i0, d0, c0) = run(false, 1);

@@ -581,6 +581,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "fused_conv_nodes": info.fused_conv_nodes,
         "fused_linear_nodes": info.fused_linear_nodes,
         "fused_layer_norm_nodes": info.fused_layer_norm_nodes,
+        "grouped_linear_layers": info.grouped_linear_layers,
         "int8_linears": info.int8_linears,
         "int8_kernel": info.int8_kernel,
         "int8_narrow_linears": info.int8_narrow_linears,

@@ -182,6 +182,7 @@ impl Weights {
 }
 
 /// The operands of one call.
+#[derive(Clone, Copy)]
 pub struct Linear<'a> {
     pub weights: &'a Weights,
     pub norm: Option<&'a LayerNorm>,
@@ -252,14 +253,7 @@ pub fn linear(
         _ => {}
     }
     if let Some(norm) = layer.norm {
-        if k > MAX_NORM_LEN {
-            return Err(LinearError("layer-norm rows longer than MAX_NORM_LEN"));
-        }
-        if norm.gamma.as_ref().is_some_and(|g| g.len() != k)
-            || norm.beta.as_ref().is_some_and(|b| b.len() != k)
-        {
-            return Err(LinearError("layer-norm gamma or beta is not K values"));
-        }
+        check_norm(norm, k)?;
     }
     let kernels = tract_kernels()?;
     let path = KernelPath::detect();
@@ -273,6 +267,107 @@ pub fn linear(
         let _ = block_rows(layer, kernels, (path, int8), xs, res, rows, out_rows);
     })
     .map_err(|_| LinearError("a row block panicked"))
+}
+
+/// Several layers over the same `x` (m × K) with the same layer norm before them and no
+/// residual step — the q, k and v projections of an attention block: each tile of rows is
+/// normalized once, then every layer's product runs over it (its output `outs[i]`,
+/// m × N_i), then each layer's steps over its row block. Per layer, the same bits as
+/// [`linear`]: the rows are normalized as [`linear`] normalizes them, in the same tiles.
+/// At most [`super::workers::MAX_GROUP`] layers, all of one weight kind. Allocates nothing.
+pub fn linear_group(
+    layers: &[Linear<'_>],
+    x: &[f32],
+    m: usize,
+    outs: &mut [&mut [f32]],
+) -> Result<(), LinearError> {
+    let Some(first) = layers.first() else {
+        return Err(LinearError("a group without layers"));
+    };
+    if layers.len() != outs.len() || layers.len() > super::workers::MAX_GROUP {
+        return Err(LinearError(
+            "one output per layer, at most MAX_GROUP layers",
+        ));
+    }
+    let k = first.weights.k();
+    let paths = (KernelPath::detect(), Int8Path::detect());
+    let tile = tile_rows(first.weights, paths);
+    for (layer, out) in layers.iter().zip(outs.iter()) {
+        let n = layer.weights.n();
+        if layer.weights.k() != k || layer.norm != first.norm {
+            return Err(LinearError(
+                "the layers of a group read the same normed rows",
+            ));
+        }
+        if tile_rows(layer.weights, paths) != tile {
+            return Err(LinearError(
+                "the layers of a group take tiles of one height",
+            ));
+        }
+        if layer.steps.contains(&Step::Residual) {
+            return Err(LinearError("a residual step in a group"));
+        }
+        if m.checked_mul(n) != Some(out.len()) {
+            return Err(LinearError("output is not M × N"));
+        }
+        if layer
+            .steps
+            .iter()
+            .any(|s| matches!(s, Step::Bias(b) if b.len() != n))
+        {
+            return Err(LinearError("a bias step is not N values"));
+        }
+    }
+    if m.checked_mul(k) != Some(x.len()) {
+        return Err(LinearError("input is not M × K"));
+    }
+    if let Some(norm) = first.norm {
+        check_norm(norm, k)?;
+    }
+    let kernels = tract_kernels()?;
+    let mut chunks = [0usize; super::workers::MAX_GROUP];
+    for (c, layer) in chunks.iter_mut().zip(layers) {
+        *c = ROW_BLOCK * layer.weights.n();
+    }
+    let chunks = &chunks[..layers.len()];
+    if m == 0 {
+        return Ok(());
+    }
+    super::workers::par_chunks_group_mut(outs, chunks, &|block, parts| {
+        let r0 = block * ROW_BLOCK;
+        let rows = parts[0].len() / first.weights.n();
+        let xs = &x[r0 * k..(r0 + rows) * k];
+        // Shapes were checked above; an error here would be a bug of this function.
+        let _ = each_tile(first.norm, kernels, xs, rows, k, tile, &mut |xt, t0, tr| {
+            for (layer, out) in layers.iter().zip(parts.iter_mut()) {
+                let n = layer.weights.n();
+                product_tile(
+                    layer.weights,
+                    paths,
+                    xt,
+                    tr,
+                    &mut out[t0 * n..(t0 + tr) * n],
+                );
+            }
+        });
+        for (layer, out) in layers.iter().zip(parts.iter_mut()) {
+            let _ = steps(layer.steps, kernels, paths.0, None, out, layer.weights.n());
+        }
+    })
+    .map_err(|e| LinearError(e.0))
+}
+
+/// The layer norm's own checks (row length, γ and β lengths).
+fn check_norm(norm: &LayerNorm, k: usize) -> Result<(), LinearError> {
+    if k > MAX_NORM_LEN {
+        return Err(LinearError("layer-norm rows longer than MAX_NORM_LEN"));
+    }
+    if norm.gamma.as_ref().is_some_and(|g| g.len() != k)
+        || norm.beta.as_ref().is_some_and(|b| b.len() != k)
+    {
+        return Err(LinearError("layer-norm gamma or beta is not K values"));
+    }
+    Ok(())
 }
 
 /// The layer norm alone (tract's `LayerNorm` and its affine Mul and Add, for a norm whose
@@ -340,24 +435,52 @@ pub fn layer_norm(
     Ok(())
 }
 
+/// The tile height of `weights` on these kernel paths.
+fn tile_rows(weights: &Weights, (path, int8): (KernelPath, Int8Path)) -> usize {
+    match (weights, path) {
+        (Weights::Int8(w), _) => w.path_for(int8).tile(),
+        (_, KernelPath::Avx512) => 8,
+        (_, KernelPath::Avx2 | KernelPath::Neon) => 6,
+        _ => MAX_TILE_ROWS,
+    }
+}
+
 /// One row block: the product tile by tile (with the layer norm of each tile's rows first),
 /// then the steps over the block.
 fn block_rows(
     layer: &Linear<'_>,
     kernels: &TractKernels,
-    (path, int8): (KernelPath, Int8Path),
+    paths: (KernelPath, Int8Path),
     x: &[f32],
     residual: Option<&[f32]>,
     rows: usize,
     out: &mut [f32],
 ) -> Result<(), LinearError> {
     let (k, n) = (layer.weights.k(), layer.weights.n());
-    let tile = match (layer.weights, path) {
-        (Weights::Int8(w), _) => w.path_for(int8).tile(),
-        (_, KernelPath::Avx512) => 8,
-        (_, KernelPath::Avx2 | KernelPath::Neon) => 6,
-        _ => MAX_TILE_ROWS,
-    };
+    let tile = tile_rows(layer.weights, paths);
+    each_tile(layer.norm, kernels, x, rows, k, tile, &mut |xt, t0, tr| {
+        product_tile(
+            layer.weights,
+            paths,
+            xt,
+            tr,
+            &mut out[t0 * n..(t0 + tr) * n],
+        )
+    })?;
+    steps(layer.steps, kernels, paths.0, residual, out, n)
+}
+
+/// Calls `f(x_tile, first_row, tile_rows)` for the `rows` rows of `x` (K floats each) in
+/// tiles of `tile` rows, each tile layer-normed first when `norm` is given.
+fn each_tile(
+    norm: Option<&LayerNorm>,
+    kernels: &TractKernels,
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    tile: usize,
+    f: &mut dyn FnMut(&[f32], usize, usize),
+) -> Result<(), LinearError> {
     // Layer-normed rows of one tile, placed at the source rows' address modulo 64 bytes:
     // tract's sum kernel splits a row at alignment boundaries (its summation order depends
     // on the address), so each row must sit where tract's own tensor has it, whatever the
@@ -369,7 +492,7 @@ fn block_rows(
         Scratch([std::mem::MaybeUninit::uninit(); MAX_TILE_ROWS * MAX_NORM_LEN + ALIGN_FLOATS]);
     for t0 in (0..rows).step_by(tile) {
         let tr = tile.min(rows - t0);
-        let xt: &[f32] = match layer.norm {
+        let xt: &[f32] = match norm {
             None => &x[t0 * k..(t0 + tr) * k],
             Some(norm) => {
                 let src = &x[t0 * k..(t0 + tr) * k];
@@ -400,14 +523,36 @@ fn block_rows(
                 s
             }
         };
-        let o = &mut out[t0 * n..(t0 + tr) * n];
-        match layer.weights {
-            Weights::F32(w) => product(w, path, xt, tr, o),
-            Weights::Int8(w) => super::linear_int8::product(w, int8, xt, tr, o),
-        }
+        f(xt, t0, tr);
     }
+    Ok(())
+}
+
+/// One tile's product, `tr` rows of `xt` into `o`.
+fn product_tile(
+    weights: &Weights,
+    (path, int8): (KernelPath, Int8Path),
+    xt: &[f32],
+    tr: usize,
+    o: &mut [f32],
+) {
+    match weights {
+        Weights::F32(w) => product(w, path, xt, tr, o),
+        Weights::Int8(w) => super::linear_int8::product(w, int8, xt, tr, o),
+    }
+}
+
+/// The element-wise steps over a block's output (`n` columns).
+fn steps(
+    steps: &[Step],
+    kernels: &TractKernels,
+    path: KernelPath,
+    residual: Option<&[f32]>,
+    out: &mut [f32],
+    n: usize,
+) -> Result<(), LinearError> {
     let mut residual = residual;
-    for step in layer.steps {
+    for step in steps {
         match step {
             Step::Bias(b) => {
                 for row in out.chunks_exact_mut(n) {

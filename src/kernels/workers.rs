@@ -380,6 +380,60 @@ pub fn par_chunks_mut<T: Send>(
     })
 }
 
+/// Outputs [`par_chunks_group_mut`] cuts at most.
+pub const MAX_GROUP: usize = 4;
+
+/// [`par_chunks_mut`] over several outputs at once: chunk i of `outs[p]` is `chunks[p]`
+/// consecutive elements (the last may be shorter), and `f(i, parts)` gets chunk i of every
+/// output — e.g. one row block of each of the layers that read the same rows. Every output
+/// must give the same number of chunks (checked, as are the counts). Each task owns its
+/// chunks alone, as in [`par_chunks_mut`].
+pub fn par_chunks_group_mut<T: Send>(
+    outs: &mut [&mut [T]],
+    chunks: &[usize],
+    f: &(dyn Fn(usize, &mut [&mut [T]]) + Sync),
+) -> Result<(), GroupError> {
+    let p = outs.len();
+    if p == 0 || p > MAX_GROUP || chunks.len() != p || chunks.contains(&0) {
+        return Err(GroupError(
+            "1 to MAX_GROUP outputs, a non-zero chunk length each",
+        ));
+    }
+    let tasks = outs[0].len().div_ceil(chunks[0]);
+    if outs
+        .iter()
+        .zip(chunks)
+        .any(|(o, c)| o.len().div_ceil(*c) != tasks)
+    {
+        return Err(GroupError(
+            "the outputs cut into different numbers of chunks",
+        ));
+    }
+    let mut bases = [(SendPtr(std::ptr::null_mut::<T>()), 0usize); MAX_GROUP];
+    for (b, o) in bases.iter_mut().zip(outs.iter_mut()) {
+        *b = (SendPtr(o.as_mut_ptr()), o.len());
+    }
+    run_current(tasks, &|i| {
+        let mut parts: [&mut [T]; MAX_GROUP] = Default::default();
+        for ((part, &(base, len)), &chunk) in parts.iter_mut().zip(&bases).zip(chunks) {
+            let from = i * chunk;
+            // SAFETY: as in `par_chunks_mut`, for each output: task i alone owns its
+            // elements from..from + n (i < tasks, so from < len), and the outputs are
+            // distinct exclusive borrows held for the whole call.
+            *part = unsafe {
+                std::slice::from_raw_parts_mut(base.get().add(from), chunk.min(len - from))
+            };
+        }
+        f(i, &mut parts[..p])
+    })
+    .map_err(|_| GroupError("a task panicked"))
+}
+
+/// Why [`par_chunks_group_mut`] refused or did not complete.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct GroupError(pub &'static str);
+
 /// [`par_chunks_mut`] for a fallible `f`: whether every task returned `Ok` (the first
 /// error's value is not kept: the ops report which buffers did not fit). The pattern the
 /// ops had each written with an atomic flag.
@@ -724,6 +778,43 @@ mod tests {
 
     fn pool(threads: usize) -> Workers {
         Workers::start(threads, DEFAULT_SPIN, |_| Ok(())).unwrap()
+    }
+
+    /// Chunk i of every output goes to task i alone (each element written once, by the
+    /// task that owns it), on one thread and on three; counts that do not cut the outputs
+    /// alike are refused before anything runs.
+    #[test]
+    fn grouped_chunks_hand_each_task_its_chunk_of_every_output() {
+        for threads in [1, 3] {
+            let p = pool(threads);
+            let (mut a, mut b, mut c) = (vec![0u32; 10], vec![0u32; 15], vec![0u32; 4]);
+            let mut outs: [&mut [u32]; 3] = [&mut a, &mut b, &mut c];
+            p.enter(|| {
+                par_chunks_group_mut(&mut outs, &[3, 4, 1], &|i, parts| {
+                    assert_eq!(parts.len(), 3);
+                    for (j, part) in parts.iter_mut().enumerate() {
+                        for v in part.iter_mut() {
+                            assert_eq!(*v, 0, "written twice");
+                            *v = (i * 10 + j) as u32 + 1;
+                        }
+                    }
+                })
+            })
+            .unwrap();
+            assert_eq!(a, [1, 1, 1, 11, 11, 11, 21, 21, 21, 31]);
+            assert_eq!(b, [2, 2, 2, 2, 12, 12, 12, 12, 22, 22, 22, 22, 32, 32, 32]);
+            assert_eq!(c, [3, 13, 23, 33]);
+        }
+        let (mut a, mut b) = (vec![0u32; 10], vec![0u32; 10]);
+        let never = |_: usize, _: &mut [&mut [u32]]| panic!("ran");
+        let mut outs: [&mut [u32]; 2] = [&mut a, &mut b];
+        assert!(par_chunks_group_mut(&mut outs, &[3, 5], &never).is_err());
+        assert!(par_chunks_group_mut(&mut outs, &[3, 0], &never).is_err());
+        assert!(par_chunks_group_mut(&mut outs, &[3], &never).is_err());
+        assert!(par_chunks_group_mut(&mut outs[..0], &[], &never).is_err());
+        let mut five: Vec<Vec<u32>> = vec![vec![0; 2]; MAX_GROUP + 1];
+        let mut views: Vec<&mut [u32]> = five.iter_mut().map(|v| &mut v[..]).collect();
+        assert!(par_chunks_group_mut(&mut views, &[1; MAX_GROUP + 1], &never).is_err());
     }
 
     /// Every chunk runs whether or not another failed, and the result says whether all

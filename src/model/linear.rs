@@ -557,26 +557,26 @@ pub fn fused_linear(model: &mut TypedModel) -> TractResult<usize> {
 
 /// The `NexoLinear` nodes of `model` that run on integer kernels.
 pub fn int8_linears(model: &TypedModel) -> usize {
+    linears(model)
+        .filter(|o| matches!(*o.weights, Weights::Int8(_)))
+        .count()
+}
+
+/// Every linear layer of `model`: the `NexoLinear` nodes and the layers of each
+/// [`super::linear_group::NexoLinearGroup`].
+pub fn linears(model: &TypedModel) -> impl Iterator<Item = &NexoLinear> {
     model
         .nodes()
         .iter()
-        .filter(|n| {
-            n.op_as::<NexoLinear>()
-                .is_some_and(|o| matches!(*o.weights, Weights::Int8(_)))
-        })
-        .count()
+        .filter_map(|n| n.op_as::<NexoLinear>())
+        .chain(super::linear_group::group_parts(model))
 }
 
 /// Of [`int8_linears`], those whose weights all fit 7 bits (AVX2 multiplies u8 activations
 /// against them: `python/quantize.py --weight-bits 7`).
 pub fn int8_narrow_linears(model: &TypedModel) -> usize {
-    model
-        .nodes()
-        .iter()
-        .filter(|n| {
-            n.op_as::<NexoLinear>()
-                .is_some_and(|o| matches!(&*o.weights, Weights::Int8(w) if w.is_narrow()))
-        })
+    linears(model)
+        .filter(|o| matches!(&*o.weights, Weights::Int8(w) if w.is_narrow()))
         .count()
 }
 

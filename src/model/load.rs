@@ -117,6 +117,9 @@ pub struct NetworkPlan {
     /// the layer norm before them into their prologue.
     pub fused_linear: usize,
     pub fused_layer_norm: usize,
+    /// Of the products with a layer norm, those that share it with their siblings in a
+    /// [`super::linear_group::NexoLinearGroup`] (the attention blocks' q, k and v).
+    pub grouped_linear: usize,
     /// Layer norms whose output goes elsewhere, replaced by
     /// [`super::layer_norm::NexoLayerNorm`].
     pub fused_standalone_norms: usize,
@@ -339,6 +342,7 @@ impl Network {
         let (mut tent, mut standalone_norms, mut anchor_bias) = (0, 0, 0);
         let mut depth_to_space = 0;
         let mut int8_linears = 0;
+        let mut grouped_linear = 0;
         let mut int8_convs = 0;
         let mut int8_narrow_linears = 0;
         let mut int8_attention = 0;
@@ -408,6 +412,8 @@ impl Network {
                 super::linear::fused_linear(&mut typed).map_err(tract_err(name, "linear pass"))?;
             linear.1 = super::linear::fused_layer_norm(&mut typed)
                 .map_err(tract_err(name, "layer norm pass"))?;
+            grouped_linear = super::linear_group::grouped_linear(&mut typed)
+                .map_err(tract_err(name, "linear group pass"))?;
             // The norms left (their output goes elsewhere than into linear layers).
             standalone_norms = super::layer_norm::fused_standalone_layer_norm(&mut typed)
                 .map_err(tract_err(name, "standalone layer norm pass"))?;
@@ -459,6 +465,7 @@ impl Network {
             fused_conv: pointwise,
             fused_linear: linear.0,
             fused_layer_norm: linear.1,
+            grouped_linear,
             int8_linears,
             int8_convs,
             int8_narrow_linears,

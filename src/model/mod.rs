@@ -14,6 +14,7 @@ mod embedded;
 mod lanes;
 pub mod layer_norm;
 pub mod linear;
+pub mod linear_group;
 mod load;
 pub mod map_chain;
 pub mod passes;

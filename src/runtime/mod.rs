@@ -79,6 +79,9 @@ pub struct RuntimeInfo {
     /// is off), and how many of them also run the layer norm before them.
     pub fused_linear_nodes: usize,
     pub fused_layer_norm_nodes: usize,
+    /// Of those, the layers that share one layer norm with their siblings (the attention
+    /// blocks' q, k and v: each row normalized once for the three).
+    pub grouped_linear_layers: usize,
     /// Of the `NexoLinear` nodes, the quantized products of an int8 model that run on
     /// integer kernels, and which kernel (`avx512-vnni`, `avx2`, `neon-dotprod`; `none` when
     /// there are none: an f32 model, or a CPU without a SIMD integer path, where the
@@ -354,6 +357,7 @@ impl Runtime {
             bf16_attention_nodes: 0,
             bf16_attention_kernel: "none",
             fused_layer_norm_nodes: 0,
+            grouped_linear_layers: 0,
             kernel_path: cpu::KernelPath::detect(),
             pin: config.pin.clone(),
             prepare_ms: 0.0,
@@ -442,6 +446,7 @@ impl Runtime {
             rt.info.fused_conv_nodes = p.fused_conv;
             rt.info.fused_linear_nodes = p.fused_linear;
             rt.info.fused_layer_norm_nodes = p.fused_layer_norm;
+            rt.info.grouped_linear_layers = p.grouped_linear;
             rt.info.int8_linears = p.int8_linears;
             rt.info.int8_narrow_linears = p.int8_narrow_linears;
             rt.info.int8_convs = p.int8_convs;
