@@ -237,6 +237,12 @@ fn direct_convolution_passes_aside_the_network_is_bitwise_tracts() {
     );
     // The ReLUs after stem2 and the head's conv8.pw, conv4.pw and conv2 join those ops.
     assert_eq!(pointwise::fused_relu(&mut fused).unwrap(), 4);
+    // The ×2 stages with skips (up4 with skip4 and prior4; up2 with skip2, then conv2
+    // and out) as banded ops.
+    assert_eq!(
+        nexo::model::up_stage::fused_up_stage(&mut fused).unwrap(),
+        2
+    );
     let run = |m: TypedModel| {
         let plan = m.into_optimized().unwrap().into_runnable().unwrap();
         let out = plan.run(inputs.clone()).unwrap();
@@ -728,4 +734,160 @@ fn depthwise_pass_takes_the_heads_two_and_leaves_grouped_convolutions() {
     let mut m = m.into_decluttered().unwrap();
     assert_eq!(fused_depthwise(&mut m).unwrap(), 0);
     assert_eq!(fused_conv(&mut m).unwrap(), 0);
+}
+
+// ---------------------------------------------------------------------------------------
+// NexoUpStage: a ×2 stage (transposed convolution, its skip 1×1 convolutions and ReLU, the
+// 1×1 convolutions after it) a band of rows at a time.
+
+/// The stage against its ops run one after the other, bit for bit: the head's last stage,
+/// a stage whose rows do not fill the last band with two skips and an uneven kernel, and
+/// one without skips; at one, two and three threads.
+#[test]
+fn up_stage_is_its_ops_run_one_after_the_other() {
+    use nexo::kernels::deconv::DeconvStep;
+    use nexo::kernels::pointwise::PointwiseWeights;
+    use nexo::model::up_stage::NexoUpStage;
+    use std::sync::Arc;
+    // (x, outputs, kernel, skip input channels (each skip's own ReLU), ReLU after the
+    // sum, the 1×1 chain's (outputs, ReLU)).
+    type Case = (
+        [usize; 4],
+        usize,
+        [usize; 2],
+        Vec<(usize, bool)>,
+        bool,
+        Vec<(usize, bool)>,
+    );
+    let cases: Vec<Case> = vec![
+        (
+            [6, 32, 40, 72],
+            16,
+            [2, 2],
+            vec![(16, false)],
+            true,
+            vec![(16, true), (8, false)],
+        ),
+        (
+            [2, 5, 7, 3],
+            3,
+            [3, 2],
+            vec![(4, true), (2, false)],
+            true,
+            vec![(5, false)],
+        ),
+        (
+            [1, 8, 5, 9],
+            6,
+            [2, 2],
+            vec![],
+            false,
+            vec![(4, true), (3, true), (2, false)],
+        ),
+        // The head's middle stage: two skips, no 1×1 after.
+        (
+            [6, 48, 20, 36],
+            32,
+            [2, 2],
+            vec![(32, false), (2, false)],
+            true,
+            vec![],
+        ),
+    ];
+    for (c, (x, o, k, skips, relu, after)) in cases.into_iter().enumerate() {
+        let seed = 500 + 40 * c as u64;
+        let weights = |outs: usize, ins: usize, relu: bool, s: u64| {
+            let w = PointwiseWeights::new(
+                &values(outs * ins, s),
+                outs,
+                ins,
+                Some(&values(outs, s + 1)),
+            )
+            .unwrap();
+            Arc::new(if relu { w.with_relu() } else { w })
+        };
+        let out_shape = [x[0], o, x[2] * k[0], x[3] * k[1]];
+        let mut steps: TVec<DeconvStep> = (0..skips.len()).map(DeconvStep::Add).collect();
+        if relu {
+            steps.push(DeconvStep::Relu);
+        }
+        let deconv = NexoDeconv {
+            input_shape: x,
+            kernel: k,
+            outputs: o,
+            weights: weights(o * k[0] * k[1], x[1], false, seed),
+            bias: Arc::new(values(o, seed + 2)),
+            steps,
+        };
+        let skip_ops: TVec<NexoPointwiseConv> = skips
+            .iter()
+            .enumerate()
+            .map(|(j, &(cj, r))| NexoPointwiseConv {
+                input_shape: tvec![out_shape[0], cj, out_shape[2], out_shape[3]],
+                weights: weights(o, cj, r, seed + 10 + j as u64 * 3),
+            })
+            .collect();
+        let mut ins = o;
+        let chain: TVec<Arc<PointwiseWeights>> = after
+            .iter()
+            .enumerate()
+            .map(|(j, &(n, r))| {
+                let w = weights(n, ins, r, seed + 20 + j as u64 * 3);
+                ins = n;
+                w
+            })
+            .collect();
+        let mut inputs: TVec<TValue> =
+            tvec![
+                Tensor::from_shape(&x, &values(x.iter().product(), seed + 30))
+                    .unwrap()
+                    .into_tvalue()
+            ];
+        for (j, s) in skip_ops.iter().enumerate() {
+            let n: usize = s.input_shape.iter().product();
+            inputs.push(
+                Tensor::from_shape(&s.input_shape, &values(n, seed + 31 + j as u64))
+                    .unwrap()
+                    .into_tvalue(),
+            );
+        }
+        // The ops one after the other.
+        let mut dinputs = tvec![inputs[0].clone()];
+        for (j, s) in skip_ops.iter().enumerate() {
+            dinputs.extend(s.run(&inputs[1 + j]).unwrap());
+        }
+        let mut cols = vec![vec![0f32; deconv.scratch_len()]];
+        let mut y = deconv.run(&dinputs, &mut cols).unwrap().remove(0);
+        let mut shape: TVec<usize> = out_shape.iter().copied().collect();
+        for w in &chain {
+            let p = NexoPointwiseConv {
+                input_shape: shape.clone(),
+                weights: w.clone(),
+            };
+            y = p.run(&y).unwrap().remove(0);
+            shape[1] = w.outputs();
+        }
+        let want = common::f32s(&y);
+        let stage = NexoUpStage {
+            deconv,
+            skips: skip_ops,
+            after: chain,
+        };
+        let run = || {
+            let threads = nexo::kernels::workers::current_threads();
+            let mut slots: Vec<_> = (0..threads).map(|_| stage.scratch()).collect();
+            common::f32s(&stage.run(&inputs, &mut slots).unwrap()[0])
+        };
+        let got = run();
+        assert_eq!(stage.output_shape()[..], shape[..], "case {c}");
+        assert!(
+            got.len() == want.len()
+                && got
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "case {c}: the stage is not its ops' bits"
+        );
+        same_bits_on_2_and_3_threads(&got, run, c);
+    }
 }

@@ -665,11 +665,7 @@ fn a_group_refuses_what_it_cannot_share() {
     assert!(run(&[ok, layer(&w, Some(&other_norm), &[])], &[40, 40]).is_err());
     assert!(run(&[ok, layer(&w, None, &[])], &[40, 40]).is_err());
     assert!(run(&[ok, layer(&wide, Some(&norm), &[])], &[40, 40]).is_err());
-    assert!(run(
-        &[ok, layer(&w, Some(&norm), &[Step::Residual])],
-        &[40, 40]
-    )
-    .is_err());
+    assert!(run(&[ok, layer(&w, Some(&norm), &[Step::Residual])], &[40, 40]).is_err());
     assert!(run(&[ok, ok], &[40, 39]).is_err());
     assert!(run(&[ok, ok], &[40]).is_err());
     assert!(run(&[ok; 5], &[40; 5]).is_err());

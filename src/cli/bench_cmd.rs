@@ -579,6 +579,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "fused_map_chain_nodes": info.fused_map_chain_nodes,
         "standalone_layer_norm_nodes": info.standalone_layer_norm_nodes,
         "fused_conv_nodes": info.fused_conv_nodes,
+        "fused_up_stages": info.fused_up_stages,
         "fused_linear_nodes": info.fused_linear_nodes,
         "fused_layer_norm_nodes": info.fused_layer_norm_nodes,
         "grouped_linear_layers": info.grouped_linear_layers,

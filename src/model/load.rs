@@ -113,6 +113,9 @@ pub struct NetworkPlan {
     /// (the patch embedding), [`super::depthwise::NexoDepthwise`] and the
     /// transposed-convolution ops.
     pub fused_conv: usize,
+    /// Of those, transposed convolutions run with their skip and following 1×1
+    /// convolutions a band of rows at a time ([`super::up_stage::NexoUpStage`]).
+    pub fused_up_stages: usize,
     /// Matrix products replaced by [`super::linear::NexoLinear`], and how many of them took
     /// the layer norm before them into their prologue.
     pub fused_linear: usize,
@@ -343,6 +346,7 @@ impl Network {
         let mut depth_to_space = 0;
         let mut int8_linears = 0;
         let mut grouped_linear = 0;
+        let mut up_stages = 0;
         let mut int8_convs = 0;
         let mut int8_narrow_linears = 0;
         let mut int8_attention = 0;
@@ -399,6 +403,9 @@ impl Network {
                     .map_err(tract_err(name, "depthwise convolution pass"))?;
             // Not counted: the ReLUs join ops counted above.
             super::pointwise::fused_relu(&mut typed).map_err(tract_err(name, "ReLU pass"))?;
+            // After the ReLU pass, whose ReLUs the stage's 1×1 convolutions carry.
+            up_stages = super::up_stage::fused_up_stage(&mut typed)
+                .map_err(tract_err(name, "upsampling stage pass"))?;
             depth_to_space = super::depth_to_space::fused_depth_to_space(&mut typed)
                 .map_err(tract_err(name, "depth-to-space pass"))?;
         }
@@ -463,6 +470,7 @@ impl Network {
             fused_map_chains: map_chains,
             fused_standalone_norms: standalone_norms,
             fused_conv: pointwise,
+            fused_up_stages: up_stages,
             fused_linear: linear.0,
             fused_layer_norm: linear.1,
             grouped_linear,

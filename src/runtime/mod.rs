@@ -75,6 +75,9 @@ pub struct RuntimeInfo {
     /// Convolutions running as nexo's operators (0 when `RuntimeConfig::fused_conv` is
     /// off).
     pub fused_conv_nodes: usize,
+    /// Of the depth head's ×2 upsamplings, those run with their skip and following 1×1
+    /// convolutions a band of rows at a time (`model::up_stage`).
+    pub fused_up_stages: usize,
     /// Matrix products running as nexo's `NexoLinear` (0 when `RuntimeConfig::fused_linear`
     /// is off), and how many of them also run the layer norm before them.
     pub fused_linear_nodes: usize,
@@ -347,6 +350,7 @@ impl Runtime {
             fused_map_chain_nodes: 0,
             standalone_layer_norm_nodes: 0,
             fused_conv_nodes: 0,
+            fused_up_stages: 0,
             fused_linear_nodes: 0,
             int8_linears: 0,
             int8_convs: 0,
@@ -444,6 +448,7 @@ impl Runtime {
             rt.info.fused_map_chain_nodes = p.fused_map_chains;
             rt.info.standalone_layer_norm_nodes = p.fused_standalone_norms;
             rt.info.fused_conv_nodes = p.fused_conv;
+            rt.info.fused_up_stages = p.fused_up_stages;
             rt.info.fused_linear_nodes = p.fused_linear;
             rt.info.fused_layer_norm_nodes = p.fused_layer_norm;
             rt.info.grouped_linear_layers = p.grouped_linear;
