@@ -274,7 +274,7 @@ pub fn linear(
 /// normalized once, then every layer's product runs over it (its output `outs[i]`,
 /// m × N_i), then each layer's steps over its row block. Per layer, the same bits as
 /// [`linear`]: the rows are normalized as [`linear`] normalizes them, in the same tiles.
-/// At most [`super::workers::MAX_GROUP`] layers, all of one weight kind. Allocates nothing.
+/// At most `MAX_GROUP` (4) layers, all of one weight kind. Allocates nothing.
 pub fn linear_group(
     layers: &[Linear<'_>],
     x: &[f32],

@@ -381,7 +381,7 @@ pub fn par_chunks_mut<T: Send>(
 }
 
 /// Outputs [`par_chunks_group_mut`] cuts at most.
-pub const MAX_GROUP: usize = 4;
+pub(crate) const MAX_GROUP: usize = 4;
 
 /// [`par_chunks_mut`] over several outputs at once: chunk i of `outs[p]` is `chunks[p]`
 /// consecutive elements (the last may be shorter), and `f(i, parts)` gets chunk i of every

@@ -129,7 +129,7 @@ fn compatible(a: &NexoLinear, b: &NexoLinear) -> bool {
 }
 
 /// Replaces the [`NexoLinear`] nodes that read the same wire with the same layer norm (and
-/// no residual input) by one [`NexoLinearGroup`] per wire, up to [`MAX_GROUP`] layers each
+/// no residual input) by one [`NexoLinearGroup`] per wire, up to `MAX_GROUP` (4) layers each
 /// (in the order of the wire's consumers). Returns the number of layers grouped.
 pub fn grouped_linear(model: &mut TypedModel) -> TractResult<usize> {
     let mut grouped = 0;
