@@ -8,7 +8,7 @@
 
 use tract_onnx::prelude::*;
 
-use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
+use crate::kernels::workers::par_chunks_with_slots_try;
 use tract_onnx::tract_core::internal::*;
 
 use crate::kernels::anchor_prior::{anchor_prior, PriorGeometry, PriorScratch};
@@ -150,34 +150,19 @@ impl TypedOp for NexoAnchorPrior {
     as_op!();
 }
 
-/// The op's per-state scratch, reserved when tract spawns the state.
-#[derive(Debug, Clone)]
-pub struct NexoAnchorPriorState {
-    /// One per thread of the worker pool (grown on the first run in a larger pool).
-    scratch: Vec<PriorScratch>,
-}
+impl super::thread_scratch::ThreadScratch for NexoAnchorPrior {
+    type Scratch = PriorScratch;
 
-impl OpState for NexoAnchorPriorState {
-    fn eval(
-        &mut self,
-        _ctx: &EvalContext,
-        op: &dyn Op,
-        inputs: TVec<TValue>,
-    ) -> TractResult<TVec<TValue>> {
-        let op = op
-            .downcast_ref::<NexoAnchorPrior>()
-            .context("NexoAnchorPriorState with another op")?;
-        let threads = current_threads();
-        if self.scratch.len() < threads {
-            self.scratch
-                .resize_with(threads, || PriorScratch::new(op.anchors));
-        }
-        op.run(&inputs, &mut self.scratch)
+    fn thread_scratch(&self) -> PriorScratch {
+        PriorScratch::new(self.anchors)
     }
 
-    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
-        // Scratch only: nothing is carried from one turn to the next.
-        Ok(())
+    fn run_with(
+        &self,
+        inputs: &[TValue],
+        scratch: &mut [PriorScratch],
+    ) -> TractResult<TVec<TValue>> {
+        self.run(inputs, scratch)
     }
 }
 
@@ -186,16 +171,11 @@ impl EvalOp for NexoAnchorPrior {
 
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let mut scratch: Vec<PriorScratch> = (0..current_threads())
-            .map(|_| PriorScratch::new(self.anchors))
-            .collect();
-        self.run(&inputs, &mut scratch)
+        super::thread_scratch::eval_once(self, &inputs)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
-        Ok(Some(Box::new(NexoAnchorPriorState {
-            scratch: vec![PriorScratch::new(self.anchors)],
-        })))
+        super::thread_scratch::state(self)
     }
 }
 

@@ -14,7 +14,7 @@ use tract_onnx::tract_core::internal::*;
 use crate::kernels::attention::{
     attention_with, AttentionScratch, KernelPath, Mat, MatMut, Scores, ROWS,
 };
-use crate::kernels::workers::{current_threads, run_with_slots_try};
+use crate::kernels::workers::run_with_slots_try;
 
 /// The output buffer's pointer, shared by the tasks of one run (each writes its own rows).
 #[derive(Clone, Copy)]
@@ -367,34 +367,19 @@ impl TypedOp for NexoAttention {
     as_op!();
 }
 
-/// The op's per-state scratch, reserved when tract spawns the state.
-#[derive(Debug, Clone)]
-pub struct NexoAttentionState {
-    /// One scratch per thread of the worker pool the plan runs in (grown on the first run
-    /// in a larger pool: the warm-up frames).
-    scratch: Vec<AttentionScratch>,
-}
+impl super::thread_scratch::ThreadScratch for NexoAttention {
+    type Scratch = AttentionScratch;
 
-impl OpState for NexoAttentionState {
-    fn eval(
-        &mut self,
-        _ctx: &EvalContext,
-        op: &dyn Op,
-        inputs: TVec<TValue>,
-    ) -> TractResult<TVec<TValue>> {
-        let op = op
-            .downcast_ref::<NexoAttention>()
-            .context("NexoAttentionState with another op")?;
-        let threads = current_threads();
-        if self.scratch.len() < threads {
-            self.scratch.resize_with(threads, || op.scratch());
-        }
-        op.run(&inputs, &mut self.scratch)
+    fn thread_scratch(&self) -> AttentionScratch {
+        NexoAttention::scratch(self)
     }
 
-    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
-        // Scratch only: nothing is carried from one turn to the next.
-        Ok(())
+    fn run_with(
+        &self,
+        inputs: &[TValue],
+        scratch: &mut [AttentionScratch],
+    ) -> TractResult<TVec<TValue>> {
+        self.run(inputs, scratch)
     }
 }
 
@@ -403,15 +388,11 @@ impl EvalOp for NexoAttention {
 
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let mut scratch: Vec<AttentionScratch> =
-            (0..current_threads()).map(|_| self.scratch()).collect();
-        self.run(&inputs, &mut scratch)
+        super::thread_scratch::eval_once(self, &inputs)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
-        Ok(Some(Box::new(NexoAttentionState {
-            scratch: vec![self.scratch()],
-        })))
+        super::thread_scratch::state(self)
     }
 }
 

@@ -17,7 +17,7 @@
 
 use tract_onnx::prelude::*;
 
-use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
+use crate::kernels::workers::par_chunks_with_slots_try;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::KernelFormat;
 use tract_onnx::tract_core::ops::cnn::Conv;
@@ -164,35 +164,16 @@ impl TypedOp for NexoConv {
     as_op!();
 }
 
-/// The op's unfolded-matrix scratch, reserved when tract spawns the state.
-#[derive(Debug, Clone)]
-pub struct NexoConvState {
-    /// One per thread of the worker pool (grown on the first run in a larger pool).
-    cols: Vec<Vec<f32>>,
-}
+impl super::thread_scratch::ThreadScratch for NexoConv {
+    type Scratch = Vec<f32>;
 
-impl OpState for NexoConvState {
-    fn eval(
-        &mut self,
-        _ctx: &EvalContext,
-        op: &dyn Op,
-        inputs: TVec<TValue>,
-    ) -> TractResult<TVec<TValue>> {
-        let op = op
-            .downcast_ref::<NexoConv>()
-            .context("NexoConvState with another op")?;
-        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
-        let threads = current_threads();
-        if self.cols.len() < threads {
-            self.cols
-                .resize_with(threads, || vec![0.0; op.scratch_len()]);
-        }
-        op.run(&inputs[0], &mut self.cols)
+    fn thread_scratch(&self) -> Vec<f32> {
+        vec![0.0; self.scratch_len()]
     }
 
-    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
-        // Scratch only: nothing is carried from one turn to the next.
-        Ok(())
+    fn run_with(&self, inputs: &[TValue], scratch: &mut [Vec<f32>]) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        self.run(&inputs[0], scratch)
     }
 }
 
@@ -201,17 +182,11 @@ impl EvalOp for NexoConv {
 
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
-        let mut cols: Vec<Vec<f32>> = (0..current_threads())
-            .map(|_| vec![0.0; self.scratch_len()])
-            .collect();
-        self.run(&inputs[0], &mut cols)
+        super::thread_scratch::eval_once(self, &inputs)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
-        Ok(Some(Box::new(NexoConvState {
-            cols: vec![vec![0.0; self.scratch_len()]],
-        })))
+        super::thread_scratch::state(self)
     }
 }
 

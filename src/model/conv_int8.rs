@@ -38,7 +38,7 @@ use crate::kernels::conv_int8::{
 use crate::kernels::linear_int8::Int8Path;
 use crate::kernels::pointwise::PointwiseWeights;
 use crate::kernels::unfold::{unfold_rows, Window};
-use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
+use crate::kernels::workers::par_chunks_with_slots_try;
 
 /// `[N, C, H, W]` f32 → `[N, O, OH, OW]` f32 through int8.
 #[derive(Debug, Clone, PartialEq)]
@@ -207,34 +207,16 @@ impl TypedOp for NexoConvInt8 {
     as_op!();
 }
 
-/// The op's scratch, reserved when tract spawns the state.
-#[derive(Debug, Clone)]
-pub struct NexoConvInt8State {
-    /// One per thread of the worker pool (grown on the first run in a larger pool).
-    scratch: Vec<Scratch>,
-}
+impl super::thread_scratch::ThreadScratch for NexoConvInt8 {
+    type Scratch = Scratch;
 
-impl OpState for NexoConvInt8State {
-    fn eval(
-        &mut self,
-        _ctx: &EvalContext,
-        op: &dyn Op,
-        inputs: TVec<TValue>,
-    ) -> TractResult<TVec<TValue>> {
-        let op = op
-            .downcast_ref::<NexoConvInt8>()
-            .context("NexoConvInt8State with another op")?;
-        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
-        let threads = current_threads();
-        if self.scratch.len() < threads {
-            self.scratch.resize_with(threads, || op.scratch());
-        }
-        op.run(&inputs[0], &mut self.scratch)
+    fn thread_scratch(&self) -> Scratch {
+        NexoConvInt8::scratch(self)
     }
 
-    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
-        // Scratch only: nothing is carried from one turn to the next.
-        Ok(())
+    fn run_with(&self, inputs: &[TValue], scratch: &mut [Scratch]) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
+        self.run(&inputs[0], scratch)
     }
 }
 
@@ -243,15 +225,11 @@ impl EvalOp for NexoConvInt8 {
 
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        ensure!(inputs.len() == 1, "{} inputs", inputs.len());
-        let mut scratch: Vec<Scratch> = (0..current_threads()).map(|_| self.scratch()).collect();
-        self.run(&inputs[0], &mut scratch)
+        super::thread_scratch::eval_once(self, &inputs)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
-        Ok(Some(Box::new(NexoConvInt8State {
-            scratch: vec![self.scratch()],
-        })))
+        super::thread_scratch::state(self)
     }
 }
 

@@ -18,7 +18,7 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 use super::passes::{concrete, sole_consumer};
 use crate::kernels::deconv::{scatter, DeconvStep};
 use crate::kernels::pointwise::{pointwise, PointwiseWeights};
-use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
+use crate::kernels::workers::par_chunks_with_slots_try;
 
 /// `x[N, C, H, W] → y[N, O, H·kh, W·kw]`, then the steps (each `Add` reads one more input).
 #[derive(Debug, Clone, PartialEq)]
@@ -157,33 +157,15 @@ impl TypedOp for NexoDeconv {
     as_op!();
 }
 
-/// One column scratch per thread of the worker pool.
-#[derive(Debug, Clone)]
-pub struct NexoDeconvState {
-    cols: Vec<Vec<f32>>,
-}
+impl super::thread_scratch::ThreadScratch for NexoDeconv {
+    type Scratch = Vec<f32>;
 
-impl OpState for NexoDeconvState {
-    fn eval(
-        &mut self,
-        _ctx: &EvalContext,
-        op: &dyn Op,
-        inputs: TVec<TValue>,
-    ) -> TractResult<TVec<TValue>> {
-        let op = op
-            .downcast_ref::<NexoDeconv>()
-            .context("NexoDeconvState with another op")?;
-        let threads = current_threads();
-        if self.cols.len() < threads {
-            self.cols
-                .resize_with(threads, || vec![0.0; op.scratch_len()]);
-        }
-        op.run(&inputs, &mut self.cols)
+    fn thread_scratch(&self) -> Vec<f32> {
+        vec![0.0; self.scratch_len()]
     }
 
-    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
-        // Scratch only: nothing is carried from one turn to the next.
-        Ok(())
+    fn run_with(&self, inputs: &[TValue], scratch: &mut [Vec<f32>]) -> TractResult<TVec<TValue>> {
+        self.run(inputs, scratch)
     }
 }
 
@@ -192,16 +174,11 @@ impl EvalOp for NexoDeconv {
 
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let mut cols: Vec<Vec<f32>> = (0..current_threads())
-            .map(|_| vec![0.0; self.scratch_len()])
-            .collect();
-        self.run(&inputs, &mut cols)
+        super::thread_scratch::eval_once(self, &inputs)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
-        Ok(Some(Box::new(NexoDeconvState {
-            cols: vec![vec![0.0; self.scratch_len()]],
-        })))
+        super::thread_scratch::state(self)
     }
 }
 

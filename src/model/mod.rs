@@ -24,6 +24,7 @@ pub mod plane_deconv;
 pub mod pointwise;
 pub mod product_layout;
 pub mod tent_sample;
+pub mod thread_scratch;
 pub mod up_stage;
 
 pub use contract::{DepthQuantity, ModelContract, Precision};

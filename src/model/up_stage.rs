@@ -23,7 +23,7 @@ use super::passes::sole_consumer;
 use super::pointwise::NexoPointwiseConv;
 use crate::kernels::deconv::{scatter, DeconvStep};
 use crate::kernels::pointwise::{pointwise, pointwise_strided, PointwiseWeights};
-use crate::kernels::workers::{current_threads, par_chunks_with_slots_try};
+use crate::kernels::workers::par_chunks_with_slots_try;
 
 /// Input rows of the transposed convolution per band (its output has `kh` times as many).
 const BAND_ROWS: usize = 4;
@@ -282,32 +282,15 @@ impl TypedOp for NexoUpStage {
     as_op!();
 }
 
-/// One band scratch per thread of the worker pool.
-#[derive(Debug, Clone)]
-pub struct NexoUpStageState {
-    slots: Vec<Scratch>,
-}
+impl super::thread_scratch::ThreadScratch for NexoUpStage {
+    type Scratch = Scratch;
 
-impl OpState for NexoUpStageState {
-    fn eval(
-        &mut self,
-        _ctx: &EvalContext,
-        op: &dyn Op,
-        inputs: TVec<TValue>,
-    ) -> TractResult<TVec<TValue>> {
-        let op = op
-            .downcast_ref::<NexoUpStage>()
-            .context("NexoUpStageState with another op")?;
-        let threads = current_threads();
-        if self.slots.len() < threads {
-            self.slots.resize_with(threads, || op.scratch());
-        }
-        op.run(&inputs, &mut self.slots)
+    fn thread_scratch(&self) -> Scratch {
+        NexoUpStage::scratch(self)
     }
 
-    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
-        // Scratch only: nothing is carried from one turn to the next.
-        Ok(())
+    fn run_with(&self, inputs: &[TValue], scratch: &mut [Scratch]) -> TractResult<TVec<TValue>> {
+        self.run(inputs, scratch)
     }
 }
 
@@ -316,14 +299,11 @@ impl EvalOp for NexoUpStage {
 
     /// Out of a plan (constant folding, tests): scratch for this one call.
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let mut slots: Vec<Scratch> = (0..current_threads()).map(|_| self.scratch()).collect();
-        self.run(&inputs, &mut slots)
+        super::thread_scratch::eval_once(self, &inputs)
     }
 
     fn state(&self, _ctx: &EvalContext) -> TractResult<Option<Box<dyn OpState>>> {
-        Ok(Some(Box::new(NexoUpStageState {
-            slots: vec![self.scratch()],
-        })))
+        super::thread_scratch::state(self)
     }
 }
 
