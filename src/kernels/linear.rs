@@ -274,7 +274,7 @@ pub fn linear(
 /// normalized once, then every layer's product runs over it (its output `outs[i]`,
 /// m × N_i), then each layer's steps over its row block. Per layer, the same bits as
 /// [`linear`]: the rows are normalized as [`linear`] normalizes them, in the same tiles.
-/// At most `MAX_GROUP` (4) layers, all of one weight kind. Allocates nothing.
+/// At most `MAX_GROUP` (4) layers, all of one [`tile_height`]. Allocates nothing.
 pub fn linear_group(
     layers: &[Linear<'_>],
     x: &[f32],
@@ -433,6 +433,12 @@ pub fn layer_norm(
         return Err(LinearError("tract's row kernels failed"));
     }
     Ok(())
+}
+
+/// The tile height `weights` take on this CPU's kernel paths: layers share a prologue
+/// ([`linear_group`]) only when it is the same.
+pub fn tile_height(weights: &Weights) -> usize {
+    tile_rows(weights, (KernelPath::detect(), Int8Path::detect()))
 }
 
 /// The tile height of `weights` on these kernel paths.
@@ -990,6 +996,37 @@ mod tests {
                 ((*seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 6.0
             })
             .collect()
+    }
+
+    /// Why a group compares tile heights rather than weight kinds: on AVX2, 8-bit int8
+    /// weights holding −128 take the portable integer path, whose tile is not their
+    /// siblings', and 7-bit ones yet another.
+    #[test]
+    fn int8_layers_of_one_kind_can_take_different_tiles() {
+        use crate::kernels::linear_int8::QuantWeights;
+        let layer = |top: i8| {
+            Weights::Int8(
+                QuantWeights::new(
+                    4,
+                    4,
+                    |r, c| if r == c { top } else { 1 },
+                    1.0,
+                    &[1.0; 4],
+                    None,
+                )
+                .unwrap(),
+            )
+        };
+        let avx2 = (KernelPath::Avx2, Int8Path::Avx2);
+        let [min, wide, narrow] =
+            [layer(i8::MIN), layer(100), layer(63)].map(|w| tile_rows(&w, avx2));
+        assert_ne!(min, wide);
+        assert_ne!(wide, narrow);
+        let vnni = (KernelPath::Avx512, Int8Path::Avx512Vnni);
+        assert_eq!(
+            tile_rows(&layer(i8::MIN), vnni),
+            tile_rows(&layer(63), vnni)
+        );
     }
 
     /// Layer norms over K to test: no affine terms, gamma and beta, gamma alone.

@@ -13,7 +13,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
 use super::linear::NexoLinear;
-use crate::kernels::linear::{linear_group, Linear, Step, Weights};
+use crate::kernels::linear::{linear_group, tile_height, Linear, Step};
 use crate::kernels::workers::MAX_GROUP;
 
 /// The layers, in the order of the op's outputs; all read input 0 with the same layer norm.
@@ -94,12 +94,11 @@ impl TypedOp for NexoLinearGroup {
         Ok(facts)
     }
 
-    fn cost(&self, inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
         let mut fma = 0usize;
         for p in &self.parts {
             fma += p.rows * p.weights.k() * p.weights.n();
         }
-        let _ = inputs;
         Ok(tvec!((Cost::FMA(f32::datum_type()), fma.into())))
     }
 
@@ -114,22 +113,20 @@ impl EvalOp for NexoLinearGroup {
     }
 }
 
-/// Whether two layers may share a prologue: the same input shape and layer norm, weights of
-/// one kind, no residual input.
+/// Whether two layers may share a prologue: the same input (shape and rows, so the same K)
+/// and layer norm, tiles of one height on this CPU, no residual input. The tile height,
+/// not the weight kind, is what `linear_group` needs: 8-bit int8 weights holding −128 take
+/// another tile on AVX2 than their siblings, and such a group would fail at run time.
 fn compatible(a: &NexoLinear, b: &NexoLinear) -> bool {
-    let kind = |w: &Weights| match w {
-        Weights::F32(_) => (0, false),
-        Weights::Int8(q) => (1, q.is_narrow()),
-    };
     a.input_shape == b.input_shape
         && a.rows == b.rows
         && a.norm == b.norm
-        && kind(&a.weights) == kind(&b.weights)
+        && tile_height(&a.weights) == tile_height(&b.weights)
         && !b.steps.contains(&Step::Residual)
 }
 
 /// Replaces the [`NexoLinear`] nodes that read the same wire with the same layer norm (and
-/// no residual input) by one [`NexoLinearGroup`] per wire, up to `MAX_GROUP` (4) layers each
+/// no residual input, tiles of one height) by one [`NexoLinearGroup`] per wire, up to `MAX_GROUP` (4) layers each
 /// (in the order of the wire's consumers). Returns the number of layers grouped.
 pub fn grouped_linear(model: &mut TypedModel) -> TractResult<usize> {
     let mut grouped = 0;

@@ -1,6 +1,6 @@
 //! The state of nexo's ops that run with one scratch per thread of the worker pool.
 //!
-//! Why one type: seven ops kept the same state by hand — a vector of scratches, grown on
+//! Why one type: six ops kept the same state by hand — a vector of scratches, grown on
 //! the first run in a larger pool (the warm-up frames, so that the frame loop allocates
 //! nothing), a fresh set for a call out of a plan (constant folding, tests), nothing carried
 //! from one turn to the next.

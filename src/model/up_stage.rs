@@ -4,12 +4,12 @@
 //! the whole chain a band of rows at a time.
 //!
 //! Why: at the head's last stage (80 × 144 per camera) each of these ops read and wrote a
-//! whole 16-channel map of six cameras (4.4 MB) that the next op read again, while their
-//! products alone run at the kernel's in-cache speed: the skip convolution, the upsampling
-//! and the two 1×1 convolutions after it took 2.2 ms of the frame (Zen 5) for ~80 M
-//! multiply-adds that the same kernels do in ~0.8 ms on data in cache. Here a band of
-//! output rows goes through every step while it sits in the thread's scratch (a few
-//! hundred kB), and only the stage's inputs and its last output touch memory.
+//! whole 16-channel map of six cameras (4.4 MB) that the next op read again. On Zen 5 the
+//! four ops took 2.0–2.3 ms of the frame for ~80 M multiply-adds (~35 GMAC/s), where the
+//! 1×1 kernel runs `up2`'s product at ~90 GMAC/s on data in cache. Here a band of output
+//! rows goes through every step while it sits in the thread's scratch (a few hundred kB),
+//! and only the stage's inputs and its last output touch memory (docs/performance.md,
+//! lever 32).
 //!
 //! Every element gets the operations of the separate ops in the same order (the 1×1
 //! kernel forms a pixel the same way whatever its position in a call, the scatter is
@@ -43,7 +43,7 @@ pub struct NexoUpStage {
 impl Eq for NexoUpStage {}
 
 /// One thread's band buffers.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct Scratch {
     x: Vec<f32>,
     cols: Vec<f32>,
