@@ -65,14 +65,15 @@ def checkpoint_depth_quantity(ckpt):
     return torch.load(ckpt, map_location="cpu").get("depth_quantity", "z")
 
 
-def load_full(ckpt, streaming=False, camera_mask=False):
+def load_full(ckpt, streaming=False, camera_mask=False, anchor_age=False):
     torch.manual_seed(0)
-    full = M.Full(streaming, camera_mask)
+    full = M.Full(streaming, camera_mask, anchor_age)
     if ckpt:
         sd = torch.load(ckpt, map_location="cpu")
         sd = sd["model"] if "model" in sd else sd
-        if streaming and not any(k.startswith("net.cross_frame.") for k in sd):
-            full.warm_start(sd)  # a single-frame checkpoint: the past starts unused
+        if (streaming and not any(k.startswith("net.cross_frame.") for k in sd)) or (
+                anchor_age and not any(k.endswith(".age_w") for k in sd)):
+            full.warm_start(sd)  # the past, or the anchors' ages, start unused
         elif not streaming and any(k.startswith(STREAM_ONLY) for k in sd):
             # A streaming checkpoint as the single-frame network: its shared weights are
             # exactly what the streaming network runs with the past absent (past_valid 0).
@@ -87,6 +88,11 @@ def load_full(ckpt, streaming=False, camera_mask=False):
             torch.nn.init.trunc_normal_(m.o.weight, std=0.5)
         torch.nn.init.trunc_normal_(full.net.past_enc.motion[2].weight, std=0.5)
         torch.nn.init.trunc_normal_(full.net.head.out.weight, std=0.05)
+        for m in full.net.sma.values():
+            if m.age_w is not None:
+                # Drawn large so that the tests of the runtime see the ages in the depth;
+                # every other weight is the tiny streaming model's.
+                torch.nn.init.trunc_normal_(m.age_w, mean=0.0, std=5.0, a=-10.0, b=10.0)
     return full.eval()
 
 
@@ -99,6 +105,13 @@ def dummy_camera_valid(v):
     if v >= 3:
         valid[-1] = 0.0
     return valid
+
+
+def dummy_anchor_age(v, seed=0):
+    """Ages of the dummy anchors: the last half of each camera's from a past sweep."""
+    age = torch.zeros(v, M.ANCHORS)
+    age[:, M.ANCHORS // 2:] = 0.1 * (1 + seed % 2)
+    return age
 
 
 def dummy_past(v, seed=0):
@@ -141,16 +154,16 @@ def export(full, out_dir, extra_meta=None):
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     images, fourier, anchors, mask = dummy_inputs(2)
-    streaming, masked = full.net.streaming, full.net.camera_mask
+    streaming, masked, aged = full.net.streaming, full.net.camera_mask, full.net.anchor_age
     with torch.no_grad():
         erpe = full.erpe(fourier)
     net_path = out_dir / (f"nexo-{M.SIZE}-stream.onnx" if streaming else f"nexo-{M.SIZE}.onnx")
     mlp_path = out_dir / "erpe_mlp.onnx"
     inputs = (["images", "erpe", "anchors", "anchor_mask"] + (STREAM_INPUTS if streaming else [])
-              + (["camera_valid"] if masked else []))
+              + (["camera_valid"] if masked else []) + (["anchor_age"] if aged else []))
     outputs = ["depth", "confidence"] + (["tokens"] if streaming else [])
     args = ((images, erpe, anchors, mask) + (dummy_past(2) if streaming else ())
-            + ((dummy_camera_valid(2),) if masked else ()))
+            + ((dummy_camera_valid(2),) if masked else ()) + ((dummy_anchor_age(2),) if aged else ()))
     axes = {n: {0: "V"} for n in inputs + outputs if n != "past_motion"}
     with torch.no_grad():
         torch.onnx.export(full.net, args, str(net_path), dynamo=False,
@@ -167,7 +180,7 @@ def export(full, out_dir, extra_meta=None):
     meta = dict(COMMON_META, **(extra_meta or {}))
     out_shapes = {"depth": ("V", 1, M.IMG_H, M.IMG_W), "confidence": ("V", 1, M.IMG_H, M.IMG_W),
                   "erpe": ("V", M.N_TOK, M.WIDTH), "tokens": ("V", M.N_TOK, M.WIDTH)}
-    version = 2 if masked else 1
+    version = 3 if aged else 2 if masked else 1
     net_fmt = f"nexo-small-stream/{version}" if streaming else f"nexo-small/{version}"
     files = ((net_path, net_fmt),) if streaming else ((net_path, net_fmt), (mlp_path, "nexo-erpe-mlp/1"))
     for path, fmt in files:
@@ -189,7 +202,7 @@ def check_ort(full, net_path, mlp_path):
     net = ort.InferenceSession(str(net_path), so, providers=["CPUExecutionProvider"])
     mlp = ort.InferenceSession(str(mlp_path), so, providers=["CPUExecutionProvider"])
     worst = 0.0
-    streaming, masked = full.net.streaming, full.net.camera_mask
+    streaming, masked, aged = full.net.streaming, full.net.camera_mask, full.net.anchor_age
     for v in (1, 2, 6):
         images, fourier, anchors, mask = dummy_inputs(v, seed=v)
         erpe = mlp.run(None, {"fourier": fourier.numpy()})[0]
@@ -199,9 +212,12 @@ def check_ort(full, net_path, mlp_path):
         cam = (dummy_camera_valid(v),) if masked else ()
         if masked:
             feed["camera_valid"] = cam[0].numpy()
+        age = (dummy_anchor_age(v, seed=v),) if aged else ()
+        if aged:
+            feed["anchor_age"] = age[0].numpy()
         d, c = net.run(None, feed)[:2]
         with torch.no_grad():
-            td, tc = full(images, fourier, anchors, mask, *past, *cam)[:2]
+            td, tc = full(images, fourier, anchors, mask, *past, *cam, *age)[:2]
         err = float(np.abs(d - td.numpy()).max())
         worst = max(worst, err)
         print(f"V={v}: depth {d.shape} conf {c.shape} max|Δdepth| torch vs ort = {err:.2e} m, "
@@ -222,9 +238,12 @@ def main():
     ap.add_argument("--camera-mask", action="store_true",
                     help="a camera_valid [V] input that masks missing cameras' tokens out of "
                          "cross-view and global attention (format nexo-small[-stream]/2)")
+    ap.add_argument("--anchor-age", action="store_true",
+                    help="an anchor_age [V, A] input, last: the seconds since each anchor's sweep "
+                         "(format nexo-small-stream/3; needs --streaming and --camera-mask)")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    full = load_full(args.ckpt, args.streaming, args.camera_mask)
+    full = load_full(args.ckpt, args.streaming, args.camera_mask, args.anchor_age)
     quantity = checkpoint_depth_quantity(args.ckpt)
     net_path, mlp_path = export(full, args.out, {"nexo.depth_quantity": quantity})
     print(f"depth quantity: {quantity}")

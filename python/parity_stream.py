@@ -13,7 +13,10 @@ the two frames' ego poses (`nexo_model.data.past_inputs`, the formula the runtim
 implements). Asserts max |Δdepth| <= 1e-3 m between torch and onnxruntime on both frames,
 and that the past changes frame 1's depth. A network with the camera mask (format version
 2) also runs frame 1 with camera 1 masked (camera_valid [1, 0], its past unused): checked
-against torch the same way and written as depth1_masked.
+against torch the same way and written as depth1_masked. A network with anchor ages (format
+version 3) gets ages 0 on frame 0 and, on frame 1, 0.1 s on camera 0's anchors from 150 on
+and 0.2 s on camera 1's from 50 on (as if past sweeps had filled them; `anchor_age1`); the
+check asserts that the ages move frame 1's depth.
 """
 import argparse
 import json
@@ -68,6 +71,7 @@ def main():
     models = pathlib.Path(args.models)
     net = ort.InferenceSession(str(models / "nexo-small-stream.onnx"), so, providers=["CPUExecutionProvider"])
     masked = any(i.name == "camera_valid" for i in net.get_inputs())
+    aged = any(i.name == "anchor_age" for i in net.get_inputs())
     mlp = ort.InferenceSession(str(models / "erpe_mlp.onnx"), so, providers=["CPUExecutionProvider"])
     erpe0 = mlp.run(None, {"fourier": fo0})[0]
     erpe1 = mlp.run(None, {"fourier": fo1})[0]
@@ -75,32 +79,48 @@ def main():
     reset = dict(past_tokens=np.zeros((v, n, c), np.float32), past_fourier=np.zeros((v, n, 24), np.float32),
                  past_motion=np.zeros((1, 4), np.float32), past_valid=np.zeros(v, np.float32))
     seen = dict(camera_valid=np.ones(v, np.float32)) if masked else {}
+    age0 = np.zeros(m0.shape, np.float32)
+    age1 = np.zeros(m1.shape, np.float32)
+    age1[0, 150:], age1[1, 50:] = 0.1, 0.2
+    age1 *= m1
+    ages0 = dict(anchor_age=age0) if aged else {}
+    ages1 = dict(anchor_age=age1) if aged else {}
     x0, x1 = normalize_u8(im0), normalize_u8(im1)
-    d0, c0, tok0 = net.run(None, dict(images=x0, erpe=erpe0, anchors=a0, anchor_mask=m0, **reset, **seen))
+    d0, c0, tok0 = net.run(None, dict(images=x0, erpe=erpe0, anchors=a0, anchor_mask=m0, **reset, **seen, **ages0))
     past = dict(past_tokens=tok0, past_fourier=past_fourier, past_motion=past_motion,
                 past_valid=np.ones(v, np.float32))
-    d1, c1, tok1 = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **past, **seen))
-    d1_reset = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **reset, **seen))[0]
+    d1, c1, tok1 = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **past, **seen, **ages1))
+    d1_reset = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **reset, **seen, **ages1))[0]
+    if aged:
+        d1_fresh = net.run(None, dict(images=x1, erpe=erpe1, anchors=a1, anchor_mask=m1, **past, **seen,
+                                      anchor_age=np.zeros_like(age1)))[0]
+        by_age = float(np.abs(d1 - d1_fresh).max())
+        print(f"the anchors' ages move frame 1's depth by up to {by_age:.3f} m")
+        assert by_age > 1e-3, by_age
     if masked:
         # Camera 1 missing, as the runtime feeds it: blank image, no anchors, no past.
         x1m, a1m, m1m = x1.copy(), a1.copy(), m1.copy()
         x1m[1], a1m[1], m1m[1] = 0.0, 0.0, 0.0
+        age1m = age1.copy()
+        age1m[1] = 0.0
+        ages1m = dict(anchor_age=age1m) if aged else {}
         past_m = dict(past, past_valid=np.array([1.0, 0.0], np.float32))
         cv = np.array([1.0, 0.0], np.float32)
         d1m = net.run(None, dict(images=x1m, erpe=erpe1, anchors=a1m, anchor_mask=m1m, **past_m,
-                                 camera_valid=cv))[0]
+                                 camera_valid=cv, **ages1m))[0]
 
-    full = M.Full(streaming=True, camera_mask=masked).eval()
+    full = M.Full(streaming=True, camera_mask=masked, anchor_age=aged).eval()
     full.load_state_dict(torch.load(args.ckpt, map_location="cpu")["model"])
     T = torch.from_numpy
     cam = (torch.ones(v),) if masked else ()
+    g0, g1 = ((T(age0),), (T(age1),)) if aged else ((), ())
     with torch.no_grad():
-        td0, _, ttok0 = full(T(x0), T(fo0), T(a0), T(m0), *(T(reset[k]) for k in reset), *cam)
+        td0, _, ttok0 = full(T(x0), T(fo0), T(a0), T(m0), *(T(reset[k]) for k in reset), *cam, *g0)
         td1, _, _ = full(T(x1), T(fo1), T(a1), T(m1), ttok0, T(past_fourier), T(past_motion), torch.ones(v),
-                         *cam)
+                         *cam, *g1)
         if masked:
             td1m = full(T(x1m), T(fo1), T(a1m), T(m1m), ttok0, T(past_fourier), T(past_motion),
-                        T(past_m["past_valid"]), T(cv))[0]
+                        T(past_m["past_valid"]), T(cv), *((T(age1m),) if aged else ()))[0]
     e0 = float(np.abs(td0.numpy() - d0).max())
     e1 = float(np.abs(td1.numpy() - d1).max())
     if masked:
@@ -123,6 +143,8 @@ def main():
                       timestamps_us=np.array([recs[0]["timestamp_us"], recs[1]["timestamp_us"]], np.float64))
         if masked:
             arrays["depth1_masked"] = d1m
+        if aged:
+            arrays["anchor_age1"] = age1
         for k, a in arrays.items():
             np.save(OUT / f"{k}.npy", a)
         total = sum(p.stat().st_size for p in OUT.glob("*.npy"))

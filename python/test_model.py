@@ -104,6 +104,42 @@ def test_camera_mask():
         assert torch.equal(d, e)
 
 
+def test_anchor_age():
+    """With anchor_age, zero ages are exactly the network without ages (and the warm start
+    from it); a nonzero age changes the depth once its direction is trained; the format
+    needs the streaming network with the camera mask."""
+    torch.manual_seed(3)
+    aged = M.Full(True, camera_mask=True, anchor_age=True).eval()
+    plain = M.Full(True, camera_mask=True).eval()
+    for p in plain.parameters():
+        p.data += 0.02 * torch.randn_like(p)
+    aged.warm_start(plain.state_dict())
+    v = 3
+    imgs = torch.randn(v, 3, M.IMG_H, M.IMG_W)
+    fourier, anchors = torch.rand(v, M.N_TOK, 24), torch.rand(v, M.ANCHORS, 3) * 10
+    mask = torch.ones(v, M.ANCHORS)
+    past = (torch.randn(v, M.N_TOK, M.WIDTH), torch.rand(v, M.N_TOK, 24), torch.zeros(1, 4), torch.ones(v))
+    valid = torch.ones(v)
+    age = torch.zeros(v, M.ANCHORS)
+    age[:, 100:] = 0.1
+    with torch.no_grad():
+        a = plain(imgs, fourier, anchors, mask, *past, valid)[0]
+        b = aged(imgs, fourier, anchors, mask, *past, valid, torch.zeros(v, M.ANCHORS))[0]
+        c = aged(imgs, fourier, anchors, mask, *past, valid, age)[0]
+        assert torch.equal(a, b) and torch.equal(a, c), "untrained ages change nothing"
+        for m in aged.net.sma.values():
+            m.age_w.normal_(0.0, 0.5)
+        d = aged(imgs, fourier, anchors, mask, *past, valid, age)[0]
+        e = aged(imgs, fourier, anchors, mask, *past, valid, torch.zeros(v, M.ANCHORS))[0]
+    assert not torch.equal(a, d)
+    assert torch.equal(a, e)
+    try:
+        M.Full(True, camera_mask=False, anchor_age=True)
+        raise AssertionError("anchor_age without the camera mask must be refused")
+    except ValueError:
+        pass
+
+
 if __name__ == "__main__":
     torch.set_num_threads(2)
     for name, fn in list(globals().items()):

@@ -97,12 +97,14 @@ def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None, prompt=None, phas
         idx = view_subset(f, rng, subset_p)
     name = at_phase(f, prompt, phase)
     if name is not None:
-        a, m = f["prompts"][name]
-        anchors, mask = a[idx], m[idx]
+        a, m, g = f["prompts"][name]
+        anchors, mask, age = a[idx], m[idx], g[idx]
         if prompt is None and rng is not None:
+            # The full sweep's own anchors: all of the current sweep, age 0.
             anchors, mask = augment_anchors(anchors, mask, rng)
     else:
         anchors, mask = f["anchors"][idx], f["mask"][idx]
+        age = np.zeros_like(mask)
         if rng is not None:
             anchors, mask = augment_anchors(anchors, mask, rng)
     images = normalize(f["images"][idx])
@@ -120,6 +122,7 @@ def make_batch(f, rng=None, subset_p=0.1, idx=None, drop=None, prompt=None, phas
         fourier=torch.from_numpy(f["fourier"][idx]),
         anchors=torch.from_numpy(anchors),
         mask=torch.from_numpy(mask),
+        age=torch.from_numpy(age * mask),
         gt=gt,
         K=torch.from_numpy(f["K"][idx]), R=torch.from_numpy(f["R"][idx]), t=torch.from_numpy(f["t"][idx]),
         pinhole=f["pinhole"][idx] if "pinhole" in f else np.ones(len(idx), bool),
@@ -273,9 +276,14 @@ def camera_valid(model, b):
     return b["valid"] if model.net.camera_mask else None
 
 
+def anchor_age(model, b):
+    """The batch's anchor ages for a network that takes them, else None."""
+    return b["age"] if model.net.anchor_age else None
+
+
 def compute_losses(model, b, w_cv, past=None, w_tc=0.0, tc=None, w_rel=0.0):
     logd, cl, _ = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past,
-                                    camera_valid(model, b))
+                                    camera_valid(model, b), anchor_age(model, b))
     gt = b["gt"]
     valid = (gt > GT_MIN) & (gt < GT_MAX)
     loggt = torch.log(gt.clamp(min=GT_MIN))
@@ -344,7 +352,7 @@ def quick_eval(model, frames, cap=80.0, streaming=False, drop=False, blank=True,
             four, motion, valid, _ = streaming_inputs(prev[0], f, idx, gone if blank else None)
             past = (prev[1], four, motion, valid)
         logd, _, cache = model.forward_raw(b["images"], b["fourier"], b["anchors"], b["mask"], past,
-                                           camera_valid(model, b))
+                                           camera_valid(model, b), anchor_age(model, b))
         depth = torch.exp(torch.clamp(logd, math.log(M.DEPTH_MIN), math.log(M.DEPTH_MAX)))
         prev = (f, cache, phase)
         for v in range(depth.shape[0]):
@@ -374,7 +382,7 @@ def eval_line(ema, val, args, what="eval"):
         same = quick_eval(ema, val, streaming=args.streaming, drop=True, blank=False, alternate=alt)[0]
         gone = quick_eval(ema, val, streaming=args.streaming, drop=True, alternate=alt)[0]
         msg += f" | one camera missing AbsRel {gone:.4f} vs {same:.4f} full rig (x{gone / same:.3f})"
-    for p in VAL_PROMPTS:
+    for p in args.val_prompts:
         if val and p in val[0].get("prompts", {}):
             prel = quick_eval(ema, val, streaming=args.streaming, prompt=p, alternate=alt)[0]
             msg += f" | {p} AbsRel {prel:.4f}"
@@ -436,6 +444,11 @@ def main():
                     help="streaming: a step whose past is the previous frame takes its anchors at one "
                          "selection phase and the past's at the other (`nexo prompts --phase 1` files, "
                          "`<name>@1`), as the runtime alternates them; the validation runs so too")
+    ap.add_argument("--anchor-age", action="store_true",
+                    help="streaming: the network takes each anchor's age (format nexo-small-stream/3; "
+                         "needs --camera-mask): the ages of the +pastK prompts' anchors")
+    ap.add_argument("--val-prompts", nargs="*", default=list(VAL_PROMPTS),
+                    help="prompts the validation line scores (those the validation set has)")
     ap.add_argument("--state", default=None,
                     help="training state (weights, EMA, optimizer, step, elapsed time), saved every "
                          "--state-every minutes and at the end; resumed from when it exists")
@@ -478,9 +491,9 @@ def main():
         frames += fs
     val = load_dataset(args.val)[: args.val_frames] if args.val else []
     if val:
-        have = [p for p in VAL_PROMPTS if p in prompt_names(args.val)]
+        have = [p for p in args.val_prompts if p in prompt_names(args.val)]
         if args.alternate_anchors:
-            have += [p + "@1" for p in ["lidar32"] + list(VAL_PROMPTS) if p + "@1" in prompt_names(args.val)]
+            have += [p + "@1" for p in ["lidar32"] + list(args.val_prompts) if p + "@1" in prompt_names(args.val)]
         for f, pa in zip(val, load_prompt_anchors(args.val, have, limit=None) or [{}] * len(val)):
             f["prompts"] = pa
     quantities = {bool(f["range"]) for f in frames + val}
@@ -493,7 +506,7 @@ def main():
     log(f"train frames {len(frames)} ({ncams} images, {sum(1 for p in pasts if p)} with a past) from "
         f"{args.train}; val frames {len(val)}; depth quantity {depth_quantity}; loaded in {time.time() - t0:.0f} s")
 
-    model = M.Full(streaming=args.streaming, camera_mask=args.camera_mask)
+    model = M.Full(streaming=args.streaming, camera_mask=args.camera_mask, anchor_age=args.anchor_age)
     if args.init:
         sd = torch.load(args.init, map_location="cpu")
         model.warm_start(sd["model"] if "model" in sd else sd)
@@ -569,13 +582,15 @@ def main():
             fp = frames[pi]
             bp = make_batch(fp, rng, idx=idx, prompt=prompt, phase=(1 - q) if pi == fi - 1 and args.alternate_anchors else 0)
             with torch.no_grad():
-                logd_p, _, tokens_p = model.forward_raw(bp["images"], bp["fourier"], bp["anchors"], bp["mask"])
+                logd_p, _, tokens_p = model.forward_raw(bp["images"], bp["fourier"], bp["anchors"], bp["mask"],
+                                                        anchor_age=anchor_age(model, bp))
             four, motion, valid, T_past_cur = streaming_inputs(fp, f, idx, drop)
             past = (tokens_p, four, motion, valid)
             tc = (logd_p, bp["gt"], bp, T_past_cur)
             if rng.random() < args.past_no_anchors_p:
                 b["mask"] = torch.zeros_like(b["mask"])
                 b["anchors"] = torch.zeros_like(b["anchors"])
+                b["age"] = torch.zeros_like(b["age"])
         loss, parts = compute_losses(model, b, w_cv, past, args.tc_weight, tc, args.absrel_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -615,7 +630,8 @@ def main():
         log(eval_line(ema, val, args, "final eval"))
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     torch.save({"model": ema.state_dict(), "steps": steps_done, "args": vars(args),
-                "streaming": args.streaming, "depth_quantity": depth_quantity}, args.out)
+                "streaming": args.streaming, "anchor_age": args.anchor_age,
+                "depth_quantity": depth_quantity}, args.out)
     log(f"saved EMA weights to {args.out}; wall time {(time.time() - t0) / 60:.1f} min "
         f"(training {(time.time() - t_train) / 60:.1f} min)")
 

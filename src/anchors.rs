@@ -35,12 +35,14 @@ pub const MAX_ANCHORS: usize = 512;
 const CELLS_PER_ANCHOR: usize = 4;
 const MAX_CELLS: usize = CELLS_PER_ANCHOR * MAX_ANCHORS;
 
-/// One anchor: normalized image coordinates and metric depth.
+/// One anchor: normalized image coordinates, metric depth, and the age of the sweep it
+/// came from (seconds; 0 for the current sweep, more for a past sweep's point).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Anchor {
     pub u: f32,
     pub v: f32,
     pub depth: f32,
+    pub age: f32,
 }
 
 /// Counters of one projection pass.
@@ -237,6 +239,9 @@ pub enum AnchorError {
     Range(f32, f32),
 }
 
+/// The age in seconds of each past sweep offered since the last projection, by rank.
+type PastSeconds = [f32; 256];
+
 /// The cell grid of one camera: nearest candidate per cell, of the current sweep and,
 /// apart, of past sweeps.
 struct CellGrid {
@@ -349,6 +354,7 @@ impl CellGrid {
                     u,
                     v,
                     depth: self.depth[c],
+                    age: 0.0,
                 });
                 next_k += 1;
                 if next_k == take {
@@ -370,6 +376,7 @@ impl CellGrid {
         &self,
         count: usize,
         phase: u8,
+        seconds: &PastSeconds,
         out: &mut HVec<Anchor, MAX_ANCHORS>,
     ) -> usize {
         let cells = self.gx * self.gy;
@@ -391,6 +398,7 @@ impl CellGrid {
                     u,
                     v,
                     depth: self.depth[c],
+                    age: 0.0,
                 }
             } else if self.past_age[c] != 0 {
                 let chosen = next_k < take && rank == next_rank;
@@ -405,6 +413,7 @@ impl CellGrid {
                     u,
                     v,
                     depth: self.past_depth[c],
+                    age: seconds[usize::from(self.past_age[c])],
                 }
             } else {
                 continue;
@@ -472,6 +481,25 @@ impl AnchorSet {
     }
 }
 
+impl AnchorSet {
+    /// Writes the streaming network's `anchor_age` [V, A]: each anchor's
+    /// [`Anchor::age`], 0 where there is none.
+    pub fn write_ages(&self, count: usize, ages: &mut [f32]) {
+        let v = self.cameras.len();
+        assert_eq!(
+            ages.len(),
+            v * count,
+            "anchor age tensor has the wrong size"
+        );
+        ages.fill(0.0);
+        for (c, list) in self.cameras.iter().enumerate() {
+            for (i, a) in list.iter().take(count).enumerate() {
+                ages[c * count + i] = a.age;
+            }
+        }
+    }
+}
+
 /// Projects clouds into the cameras of one rig at the network size. Build once per
 /// calibration; [`AnchorProjector::project`] allocates nothing.
 pub struct AnchorProjector {
@@ -485,6 +513,9 @@ pub struct AnchorProjector {
     set: Box<AnchorSet>,
     /// The selection phase of the next selections (0 or 1; the module docs say what).
     phase: u8,
+    /// The age in seconds of the past sweep of each rank offered
+    /// ([`AnchorProjector::offer_past`]).
+    past_seconds: Box<PastSeconds>,
 }
 
 impl AnchorProjector {
@@ -561,6 +592,7 @@ impl AnchorProjector {
             grids,
             set: AnchorSet::with_cameras(rig.len()),
             phase: 0,
+            past_seconds: Box::new([0.0; 256]),
         })
     }
 
@@ -702,13 +734,15 @@ impl AnchorProjector {
     }
 
     /// After [`AnchorProjector::project_into`]: offers a past sweep's points, already
-    /// moved into the current ego frame, `age` frames old (1 = the previous frame's; offer
-    /// the newest first), to the cameras with `cameras[c]`. Past candidates only fill
+    /// moved into the current ego frame, of rank `age` (1 = the newest past sweep; offer
+    /// the newest first) and `seconds` older than the current frame, to the cameras with
+    /// `cameras[c]`. Past candidates only fill
     /// cells the current sweep left empty, and only up to A anchors in all
     /// ([`AnchorProjector::finish_with_past`] selects them): where the current sweep gives
     /// a camera its A anchors, the past changes nothing. Allocates nothing.
-    pub fn offer_past(&mut self, cloud: PointCloud<'_>, age: u8, cameras: &[bool]) {
+    pub fn offer_past(&mut self, cloud: PointCloud<'_>, age: u8, seconds: f32, cameras: &[bool]) {
         let age = age.max(1);
+        self.past_seconds[usize::from(age)] = seconds;
         let mut stats = AnchorStats::default();
         self.offer_cloud(cloud, BeamFilter::All, cameras, age, &mut stats);
         self.set.stats.past_points += cloud.len() as u32 - stats.nonfinite;
@@ -720,7 +754,8 @@ impl AnchorProjector {
         let mut selected = 0u32;
         let mut past = 0u32;
         for (grid, out) in self.grids.iter().zip(self.set.cameras.iter_mut()) {
-            past += grid.select_with_past(self.config.count, self.phase, out) as u32;
+            past += grid.select_with_past(self.config.count, self.phase, &self.past_seconds, out)
+                as u32;
             selected += out.len() as u32;
         }
         self.set.stats.selected = selected;

@@ -520,12 +520,48 @@ fn past_sweeps_only_fill_cells_a_sparse_sweep_leaves_empty() {
     let alone = anchor_bits(proj.project(PointCloud::new(&sparse, 5).unwrap(), BeamFilter::All));
     let mut short = [false; nexo::calib::MAX_CAMERAS];
     assert!(proj.short_cameras(&all[..rig.len()], &mut short));
-    proj.offer_past(PointCloud::new(&past_a, 5).unwrap(), 1, &short[..rig.len()]);
-    proj.offer_past(PointCloud::new(&past_b, 5).unwrap(), 2, &short[..rig.len()]);
+    proj.offer_past(
+        PointCloud::new(&past_a, 5).unwrap(),
+        1,
+        0.1,
+        &short[..rig.len()],
+    );
+    proj.offer_past(
+        PointCloud::new(&past_b, 5).unwrap(),
+        2,
+        0.2,
+        &short[..rig.len()],
+    );
     let set = proj.finish_with_past();
     let with = anchor_bits(set);
     let stats = set.stats;
     assert!(stats.past_selected > 0, "{stats:?}");
+    // Each anchor carries the age of its sweep: 0 for the current one's, the seconds
+    // offered with a past one's; `anchor_age` holds them per slot, 0 where no anchor is.
+    let mut by_age = [0usize; 3];
+    for (a, list) in alone.iter().zip(&set.cameras) {
+        for x in list.iter() {
+            let from_current = a.contains(&[x.u.to_bits(), x.v.to_bits(), x.depth.to_bits()]);
+            let k = match x.age {
+                0.0 => 0,
+                0.1 => 1,
+                0.2 => 2,
+                other => panic!("age {other}"),
+            };
+            assert_eq!(from_current, k == 0, "{x:?}");
+            by_age[k] += 1;
+        }
+    }
+    assert!(by_age[1] > 0 && by_age[2] > 0, "{by_age:?}");
+    assert_eq!(by_age[1] + by_age[2], stats.past_selected as usize);
+    let mut ages = vec![f32::NAN; rig.len() * count];
+    set.write_ages(count, &mut ages);
+    for (c, list) in set.cameras.iter().enumerate() {
+        for i in 0..count {
+            let want = list.get(i).map_or(0.0, |a| a.age);
+            assert_eq!(ages[c * count + i].to_bits(), want.to_bits());
+        }
+    }
     assert_eq!(stats.past_points, 40_000);
     let mut added = 0;
     for (cam, (a, w)) in alone.iter().zip(&with).enumerate() {
@@ -548,9 +584,20 @@ fn past_sweeps_only_fill_cells_a_sparse_sweep_leaves_empty() {
     // The past anchors are the past sweeps' points, the newer sweep's first: offering only
     // the older one gives other anchors in the cells the newer one holds.
     proj.project(PointCloud::new(&sparse, 5).unwrap(), BeamFilter::All);
-    proj.offer_past(PointCloud::new(&past_b, 5).unwrap(), 2, &short[..rig.len()]);
+    proj.offer_past(
+        PointCloud::new(&past_b, 5).unwrap(),
+        2,
+        0.2,
+        &short[..rig.len()],
+    );
     let older_only = anchor_bits(proj.finish_with_past());
     assert!(older_only != with);
+    assert!(proj
+        .anchors()
+        .cameras
+        .iter()
+        .flat_map(|l| l.iter())
+        .all(|a| a.age == 0.0 || a.age == 0.2));
     // A fresh projection forgets the past candidates.
     let again = anchor_bits(proj.project(PointCloud::new(&sparse, 5).unwrap(), BeamFilter::All));
     assert_eq!(again, alone);
@@ -568,7 +615,12 @@ fn a_camera_its_sweep_fills_is_unchanged_by_the_past() {
     let mut short = [false; nexo::calib::MAX_CAMERAS];
     assert!(!proj.short_cameras(&all[..rig.len()], &mut short));
     // Offered to every camera anyway: a full camera keeps exactly its own anchors.
-    proj.offer_past(PointCloud::new(&past, 5).unwrap(), 1, &all[..rig.len()]);
+    proj.offer_past(
+        PointCloud::new(&past, 5).unwrap(),
+        1,
+        0.1,
+        &all[..rig.len()],
+    );
     let set = proj.finish_with_past();
     assert_eq!(anchor_bits(set), alone);
     assert_eq!(set.stats.past_selected, 0);

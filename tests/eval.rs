@@ -269,6 +269,7 @@ fn anchor_at(x: f32, y: f32, w: u32, h: u32, depth: f32) -> Anchor {
         u: (x + 0.5) / w as f32,
         v: (y + 0.5) / h as f32,
         depth,
+        age: 0.0,
     }
 }
 

@@ -331,8 +331,6 @@ fn frames_with_a_past_make_no_allocation_of_nexos_own() {
     }
 }
 
-/// The tiny streaming network's inputs for `v` cameras, drawn from `seed`: images, erpe,
-/// anchors, anchor_mask, the four past inputs (a used past) and `camera_valid`.
 /// (H, W, N, C, A, F) of a network's contract.
 fn dims(net: &nexo::model::Network) -> (usize, usize, usize, usize, usize, usize) {
     let c = &net.contract;
@@ -346,6 +344,8 @@ fn dims(net: &nexo::model::Network) -> (usize, usize, usize, usize, usize, usize
     )
 }
 
+/// The tiny streaming network's inputs for `v` cameras, drawn from `seed`: images, erpe,
+/// anchors, anchor_mask, the four past inputs (a used past) and `camera_valid`.
 fn tiny_inputs(net: &nexo::model::Network, v: usize, seed: u64) -> Vec<Vec<f32>> {
     let (h, w, n, ch, a, f) = dims(net);
     let mut rng = nexo::rng::Rng::new(seed);
@@ -379,7 +379,7 @@ fn run_tiny(
     use tract_onnx::prelude::*;
     let v = x[8].len();
     let (h, w, n, ch, a, f) = dims(net);
-    let shapes: [Vec<usize>; 9] = [
+    let mut shapes: Vec<Vec<usize>> = vec![
         vec![v, 3, h, w],
         vec![v, n, ch],
         vec![v, a, 3],
@@ -390,6 +390,9 @@ fn run_tiny(
         vec![v],
         vec![v],
     ];
+    if x.len() == 10 {
+        shapes.push(vec![v, a]); // anchor_age
+    }
     let inputs: TVec<TValue> = x
         .iter()
         .zip(&shapes)
@@ -513,6 +516,25 @@ fn a_format_version_that_disagrees_with_the_inputs_is_refused() {
     assert!(e.to_string().contains("camera_valid"), "{e}");
     let e = relabel(shipped, "nexo-small/3").err().unwrap();
     assert!(e.to_string().contains("nexo.format"), "{e}");
+    // Version 3 of the streaming network has anchor_age, last; version 2 has not.
+    let aged = format!("{TINY}/nexo-tiny-stream-age.onnx");
+    assert!(
+        relabel(&aged, "nexo-small-stream/3")
+            .unwrap()
+            .contract
+            .anchor_age
+    );
+    for (file, label) in [
+        (&aged, "nexo-small-stream/2"),
+        (&tiny, "nexo-small-stream/3"),
+    ] {
+        let e = relabel(file, label).err().unwrap();
+        assert!(matches!(e, nexo::Error::Contract { .. }), "{e}");
+        assert!(
+            e.to_string().contains("anchor_age"),
+            "{file} as {label}: {e}"
+        );
+    }
 }
 
 /// `f` with its sweep thinned to every `k`-th point (a sparse prompt).
@@ -585,6 +607,98 @@ fn past_sweeps_fill_in_a_sparse_sweep_on_frames_with_a_past_only() {
     let (st, _) = run(&mut rt, &rig, f, ts + 100_000, Some(moved(f, 2.0)));
     assert_eq!(st.stream, StreamStatus::Past);
     assert_eq!(st.anchors.past_points as usize, f.lidar.len() / 5);
+}
+
+#[test]
+fn zero_anchor_ages_are_the_network_without_them() {
+    let load = |file: &str| {
+        let bytes = std::fs::read(format!("{TINY}/{file}")).unwrap();
+        nexo::model::Network::decode(file, &bytes).unwrap()
+    };
+    // The aged tiny model is the tiny streaming model plus its age directions.
+    let (plain, aged) = (
+        load("nexo-tiny-stream.onnx"),
+        load("nexo-tiny-stream-age.onnx"),
+    );
+    assert!(!plain.contract.anchor_age && aged.contract.anchor_age);
+    let v = 3;
+    let a = aged.contract.anchors;
+    let mut x = tiny_inputs(&plain, v, 21);
+    let without = run_tiny(&mut plain.plan(v, None).unwrap(), &plain, &x);
+    let mut plan = aged.plan(v, None).unwrap();
+    x.push(vec![0.0; v * a]);
+    assert_eq!(without, run_tiny(&mut plan, &aged, &x));
+    x[9][a / 2..].fill(0.1);
+    assert_ne!(without, run_tiny(&mut plan, &aged, &x));
+}
+
+#[test]
+fn a_network_that_takes_anchor_ages_gets_each_past_anchors_age() {
+    let rig = rig();
+    let fs: Vec<NativeFrame> = frames(&rig).iter().map(|f| thinned(f, 400)).collect();
+    let aged = format!("{TINY}/nexo-tiny-stream-age.onnx");
+    let mut rt = Runtime::new(
+        &ModelSource::Files {
+            network: aged.clone().into(),
+            erpe_mlp: format!("{TINY}/erpe_mlp.onnx").into(),
+        },
+        &rig,
+        RuntimeConfig {
+            pool_bytes: 64 << 20,
+            warmup_frames: 1,
+            past_sweeps: 2,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(rt.info().anchor_age);
+    assert!(!runtime(&rig, RuntimeConfig::default()).info().anchor_age);
+    let net = nexo::model::Network::decode("aged", &std::fs::read(&aged).unwrap()).unwrap();
+    assert!(net.contract.anchor_age);
+    let mut plan = net.plan(rig.len(), None).unwrap();
+    let mut oldest = 0;
+    for (i, f) in fs.iter().enumerate() {
+        let (st, _) = run(&mut rt, &rig, f, f.timestamp_us, Some(f.ego_pose));
+        let inputs = rt.network_inputs();
+        let names: Vec<&str> = inputs.iter().map(|(n, _)| *n).collect();
+        assert_eq!(names.last(), Some(&"anchor_age"));
+        let floats = |name: &str| -> Vec<f32> {
+            let (_, t) = inputs.iter().find(|(n, _)| *n == name).unwrap();
+            t.try_as_plain_ram()
+                .unwrap()
+                .as_slice::<f32>()
+                .unwrap()
+                .to_vec()
+        };
+        let (ages, mask) = (floats("anchor_age"), floats("anchor_mask"));
+        // The seconds since the sweep of each anchor, as the runtime takes them from the
+        // timestamps: 0 for the current sweep's and for empty slots.
+        let gap = |k: usize| (f.timestamp_us - fs[i - k].timestamp_us) as f32 * 1e-6;
+        let mut from_past = 0u32;
+        for (g, m) in ages.iter().zip(&mask) {
+            if *g == 0.0 {
+                continue;
+            }
+            assert_eq!(*m, 1.0, "frame {i}: an age on an empty slot");
+            let k = (1..=i.min(2)).find(|&k| *g == gap(k));
+            let k = k.unwrap_or_else(|| panic!("frame {i}: age {g} is no sweep's"));
+            oldest = oldest.max(k);
+            from_past += 1;
+        }
+        assert_eq!(from_past, st.anchors.past_selected, "frame {i}");
+        if i == 0 {
+            assert_eq!(from_past, 0);
+            continue;
+        }
+        assert!(from_past > 0, "frame {i}: {:?}", st.anchors);
+        assert_eq!(st.allocations.own, 0, "frame {i}: {:?}", st.allocations);
+        // The network reads them: the same inputs with every age 0 give other depth.
+        let mut x: Vec<Vec<f32>> = names.iter().map(|n| floats(n)).collect();
+        let with = run_tiny(&mut plan, &net, &x);
+        x[9].fill(0.0);
+        assert_ne!(with, run_tiny(&mut plan, &net, &x), "frame {i}");
+    }
+    assert_eq!(oldest, 2, "the second past sweep filled no anchor");
 }
 
 #[test]

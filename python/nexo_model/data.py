@@ -148,15 +148,17 @@ def prompt_names(root):
 
 
 def load_prompt_anchors(root, names, limit=None, cache_dir=None):
-    """Per frame, {prompt: (anchors [V,A,3], mask [V,A])} in ring order, for the prompts
-    `names` (files written by `nexo prompts`); cached beside the dataset cache."""
+    """Per frame, {prompt: (anchors [V,A,3], mask [V,A], age [V,A])} in ring order, for the
+    prompts `names` (files written by `nexo prompts`; the ages, in seconds, are those of
+    past sweeps' anchors, `anchor_age.<name>.npy`, zeros for a prompt without past sweeps);
+    cached beside the dataset cache."""
     root = pathlib.Path(root)
     if not names:
         return None
     if cache_dir is None:
         cache_dir = root.resolve().parent / "cache"
     tag = "-".join(names)
-    cache = pathlib.Path(cache_dir) / (root.name + (f"_{limit}" if limit else "") + f"_prompts_{tag}.npz")
+    cache = pathlib.Path(cache_dir) / (root.name + (f"_{limit}" if limit else "") + f"_prompts2_{tag}.npz")
     dirs = frame_dirs(root)
     if limit:
         dirs = dirs[:limit]
@@ -164,7 +166,7 @@ def load_prompt_anchors(root, names, limit=None, cache_dir=None):
         z = np.load(cache, allow_pickle=False)
         off = z["offsets"]
         arrs = {k: z[k] for k in z.files if k != "offsets"}
-        return [{n: (arrs[f"a_{n}"][off[i]:off[i + 1]], arrs[f"m_{n}"][off[i]:off[i + 1]]) for n in names}
+        return [{n: tuple(arrs[f"{k}_{n}"][off[i]:off[i + 1]] for k in "amg") for n in names}
                 for i in range(len(off) - 1)]
     out = []
     for d in dirs:
@@ -174,7 +176,13 @@ def load_prompt_anchors(root, names, limit=None, cache_dir=None):
             a, m = d / f"anchors.{n}.npy", d / f"anchor_mask.{n}.npy"
             if not (a.exists() and m.exists()):
                 raise SystemExit(f"{d}: no anchors of prompt {n} (run `nexo prompts --data {root} --prompt {n}`)")
-            fr[n] = (np.load(a)[order].astype(np.float32), np.load(m)[order].astype(np.float32))
+            g = d / f"anchor_age.{n}.npy"
+            if "+past" in n and not g.exists():
+                raise SystemExit(f"{d}: no anchor ages of prompt {n} (written by `nexo prompts --past-sweeps K` "
+                                 "since the anchors carry ages: run it again)")
+            mm = np.load(m)[order].astype(np.float32)
+            age = np.load(g)[order].astype(np.float32) if g.exists() else np.zeros_like(mm)
+            fr[n] = (np.load(a)[order].astype(np.float32), mm, age)
         out.append(fr)
     cache.parent.mkdir(parents=True, exist_ok=True)
     off = np.cumsum([0] + [len(fr[names[0]][1]) for fr in out])
@@ -182,6 +190,7 @@ def load_prompt_anchors(root, names, limit=None, cache_dir=None):
     for n in names:
         arrays[f"a_{n}"] = np.concatenate([fr[n][0] for fr in out])
         arrays[f"m_{n}"] = np.concatenate([fr[n][1] for fr in out])
+        arrays[f"g_{n}"] = np.concatenate([fr[n][2] for fr in out])
     np.savez(cache, offsets=off, **arrays)
     return out
 

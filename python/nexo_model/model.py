@@ -28,6 +28,13 @@ nexo-small-stream/2) has one more input, last:
                              get a key bias of -1e4 on its tokens, so no other camera reads
                              them. All ones is exactly the network without the mask.
 
+A streaming network with anchor ages (`anchor_age=True`; format nexo-small-stream/3, which
+has the camera mask too) has one more input, last:
+  anchor_age   [V, 256]      seconds since the sweep each anchor came from: 0 for the
+                             current sweep's, the gap to an older sweep's for the anchors
+                             past sweeps fill in (the runtime's `past_sweeps`). All zeros
+                             is exactly the network without ages.
+
 Export-friendly by construction: reshapes use -1 for the camera axis (V stays symbolic),
 attention is MatMul -> Softmax -> MatMul, bilinear sampling of the token map at the anchors
 is a MatMul with tent weights (no GridSample), the head upsamples with ConvTranspose and
@@ -71,6 +78,7 @@ MOTION_SCALE = (0.2, 0.2, 0.2, 10.0)  # metres / 5 m, seconds / 0.1 s
 
 POS_OCTAVES = 4   # φ_pos: sin/cos(2^k π u), sin/cos(2^k π v), k < 4 -> 16 features
 DEP_FREQS = (0.5, 1.0, 2.0, 4.0)  # φ_dep: [log d, sin/cos(f log d)] -> 9 features
+AGE_SCALE = 10.0  # an anchor's age in seconds -> in frames of a 10 Hz rig
 
 
 class ErpeMLP(nn.Module):
@@ -165,11 +173,16 @@ def camera_key_bias(camera_valid):
 class SMA(nn.Module):
     """Sparse Metric Anchoring (paper eq. 7-10): dense tokens query the camera's anchors."""
 
-    def __init__(self, c=WIDTH, heads=HEADS, sigma0=0.15):
+    def __init__(self, c=WIDTH, heads=HEADS, sigma0=0.15, anchor_age=False):
         super().__init__()
         self.c, self.h, self.d = c, heads, c // heads
         self.pos = nn.Linear(4 * POS_OCTAVES, c // 4)
         self.dep = nn.Linear(1 + 2 * len(DEP_FREQS), c // 2)
+        # The age of the sweep an anchor came from (seconds; 0 for the current one) moves
+        # its depth code along one learned direction, so that the anchor's key and value
+        # can tell an older point, which may have moved since, from a fresh one. Zero at
+        # the start: a network warm-started from one without it is unchanged.
+        self.age_w = nn.Parameter(torch.zeros(c // 2)) if anchor_age else None
         self.vis = nn.Linear(c, c // 4)
         self.fuse = nn.Sequential(nn.Linear(c, c), nn.GELU(), nn.Linear(c, c))
         self.norm_x = nn.LayerNorm(c)
@@ -193,7 +206,7 @@ class SMA(nn.Module):
         ls = self.log_sigma.clamp(math.log(0.03), math.log(2.0))
         return torch.exp(-2.0 * ls)
 
-    def forward(self, x, anchors, mask):
+    def forward(self, x, anchors, mask, age=None):
         c, h, d = self.c, self.h, self.d
         u = anchors[..., 0:1]  # [V, A, 1]
         v = anchors[..., 1:2]
@@ -213,7 +226,10 @@ class SMA(nn.Module):
         ld = torch.log(torch.clamp(dep, min=DEPTH_MIN))
         lf = ld * self.dep_freq
         dep_f = torch.cat([ld, torch.sin(lf), torch.cos(lf)], dim=-1)
-        a = torch.cat([self.pos(pos_f), self.dep(dep_f), self.vis(sampled)], dim=-1)
+        dep_code = self.dep(dep_f)
+        if self.age_w is not None and age is not None:
+            dep_code = dep_code + (age * AGE_SCALE).unsqueeze(-1) * self.age_w  # [V, A, c/2]
+        a = torch.cat([self.pos(pos_f), dep_code, self.vis(sampled)], dim=-1)
         a = self.fuse(a)  # [V, A, C]
         kv = self.kv(a)
         k = kv[..., :c].reshape(-1, ANCHORS, h, d).permute(0, 2, 3, 1)  # [V, h, d, A]
@@ -379,15 +395,18 @@ class DepthHead(nn.Module):
 
 
 class SurroundNexoSmall(nn.Module):
-    def __init__(self, streaming=False, camera_mask=False):
+    def __init__(self, streaming=False, camera_mask=False, anchor_age=False):
         super().__init__()
+        if anchor_age and not (streaming and camera_mask):
+            raise ValueError("anchor_age is format nexo-small-stream/3: streaming with the camera mask")
         self.streaming = streaming
         self.camera_mask = camera_mask
+        self.anchor_age = anchor_age
         self.stem1 = conv(3, 16, 3, 2, 1)
         self.stem2 = conv(16, 32, 3, 2, 1)
         self.patch = conv(32, WIDTH, 4, 4)
         self.blocks = nn.ModuleList([Block(m) for m in SCHEDULE])
-        self.sma = nn.ModuleDict({str(i): SMA() for i in SMA_BLOCKS})
+        self.sma = nn.ModuleDict({str(i): SMA(anchor_age=anchor_age) for i in SMA_BLOCKS})
         self.head = DepthHead()
         self.log_d0 = math.log(10.0)
         self.prior = AnchorPrior(self.log_d0)
@@ -407,11 +426,13 @@ class SurroundNexoSmall(nn.Module):
             nn.init.trunc_normal_(m.weight, std=0.02)
             nn.init.zeros_(m.bias)
 
-    def forward_raw(self, images, erpe, anchors, anchor_mask, past=None, camera_valid=None):
+    def forward_raw(self, images, erpe, anchors, anchor_mask, past=None, camera_valid=None,
+                    anchor_age=None):
         """-> log-depth [V,1,H,W] (before clamping), confidence logit [V,1,H,W] and the
         tokens to cache. `past` = (past_tokens, past_fourier, past_motion, past_valid) or
         None (a reset: no cross-frame update at all). `camera_valid` [V] or None (every
-        camera's tokens visible to the others)."""
+        camera's tokens visible to the others). `anchor_age` [V, A] seconds, or None (every
+        anchor from the current sweep)."""
         key_bias = None if camera_valid is None else camera_key_bias(camera_valid)
         s2 = F.relu(self.stem1(images))   # [V, 16, 80, 144]
         s4 = F.relu(self.stem2(s2))       # [V, 32, 40, 72]
@@ -426,7 +447,7 @@ class SurroundNexoSmall(nn.Module):
             gate = p_valid.reshape(-1, 1, 1)
         for i, blk in enumerate(self.blocks):
             if i in SMA_BLOCKS:
-                x = x + self.sma[str(i)](x, anchors, anchor_mask)
+                x = x + self.sma[str(i)](x, anchors, anchor_mask, anchor_age)
             x = blk(x, key_bias)
             if i == CACHE_AFTER:
                 cache = x
@@ -441,12 +462,14 @@ class SurroundNexoSmall(nn.Module):
 
     def forward(self, images, erpe, anchors, anchor_mask, *rest):
         """The exported signature: the past inputs follow for a streaming network, then
-        camera_valid for a network with the camera mask."""
+        camera_valid for a network with the camera mask, then anchor_age for one with it."""
         rest = list(rest)
+        anchor_age = rest.pop() if self.anchor_age else None
         with_mask = self.camera_mask and len(rest) == (5 if self.streaming else 1)
         camera_valid = rest.pop() if with_mask else None
         past = tuple(rest) if rest and rest[0] is not None else None
-        logd, c, cache = self.forward_raw(images, erpe, anchors, anchor_mask, past, camera_valid)
+        logd, c, cache = self.forward_raw(images, erpe, anchors, anchor_mask, past, camera_valid,
+                                          anchor_age)
         depth = torch.exp(torch.clamp(logd, math.log(DEPTH_MIN), math.log(DEPTH_MAX)))
         conf = 1.0 + torch.exp(torch.clamp(c, -10.0, 10.0))
         if self.streaming:
@@ -457,22 +480,24 @@ class SurroundNexoSmall(nn.Module):
 class Full(nn.Module):
     """ERPE MLP + network, for training (fourier features in, depth out)."""
 
-    def __init__(self, streaming=False, camera_mask=False):
+    def __init__(self, streaming=False, camera_mask=False, anchor_age=False):
         super().__init__()
         self.erpe = ErpeMLP()
-        self.net = SurroundNexoSmall(streaming, camera_mask)
+        self.net = SurroundNexoSmall(streaming, camera_mask, anchor_age)
 
     def warm_start(self, state):
         """Loads a single-frame checkpoint into a streaming model: every shared weight, the
         past's ray MLP as a copy of MLP_ray; the cross-frame updates stay at zero."""
         missing, unexpected = self.load_state_dict(state, strict=False)
-        if unexpected or any(not k.startswith(("net.past_enc.", "net.cross_frame.")) for k in missing):
+        new = ("net.past_enc.", "net.cross_frame.")
+        if unexpected or any(not (k.startswith(new) or k.endswith(".age_w")) for k in missing):
             raise ValueError(f"checkpoint does not fit: missing {missing}, unexpected {unexpected}")
         if self.net.streaming and any(k.startswith("net.past_enc.ray.") for k in missing):
             self.net.past_enc.ray.load_state_dict(self.erpe.state_dict())
 
-    def forward_raw(self, images, fourier, anchors, mask, past=None, camera_valid=None):
-        return self.net.forward_raw(images, self.erpe(fourier), anchors, mask, past, camera_valid)
+    def forward_raw(self, images, fourier, anchors, mask, past=None, camera_valid=None, anchor_age=None):
+        return self.net.forward_raw(images, self.erpe(fourier), anchors, mask, past, camera_valid,
+                                    anchor_age)
 
     def forward(self, images, fourier, anchors, mask, *rest):
         return self.net(images, self.erpe(fourier), anchors, mask, *rest)

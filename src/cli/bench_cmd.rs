@@ -599,6 +599,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         "alternate_anchors": info.alternate_anchors,
         "past_sweep_bytes": info.past_sweep_bytes,
         "camera_mask": info.camera_mask,
+        "anchor_age": info.anchor_age,
         "stream_frames_with_past": rt.stream_counters().get(nexo::StreamStatus::Past),
         "tract_x86_kind": std::env::var("TRACT_X86_KIND").unwrap_or_else(|_| "auto".into()),
         "pool_reserved_mib": info.pool_reserved >> 20,

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use nexo::eval::prompt_anchors::{prompt_files, write_prompt_anchors};
+use nexo::eval::prompt_anchors::{prompt_age_file, prompt_files, write_prompt_anchors};
 use nexo::eval::{Caps, Prompt};
 
 #[derive(Args, Debug)]
@@ -51,7 +51,12 @@ pub fn run(a: PromptsArgs) -> Result<(), String> {
     );
     for (p, (name, mean)) in prompts.iter().zip(&s.prompts) {
         let (fa, fm) = prompt_files(p, a.past_sweeps, a.phase);
-        println!("  {name:<10} {fa} {fm}: {mean:.1} valid anchors per camera");
+        let ages = if a.past_sweeps > 0 {
+            format!(" {}", prompt_age_file(p, a.past_sweeps, a.phase))
+        } else {
+            String::new()
+        };
+        println!("  {name:<10} {fa} {fm}{ages}: {mean:.1} valid anchors per camera");
     }
     Ok(())
 }

@@ -10,7 +10,9 @@
 //! extracts (`RuntimeConfig::past_sweeps`): the frames of a scene in order, each prompt's
 //! last K clouds moved with the poses into the cells the current one leaves empty, from the
 //! second frame of a scene on (consecutive frames, at most 250 ms apart, rigid poses), in
-//! files named `<prompt>+past<K>`.
+//! files named `<prompt>+past<K>`, with `anchor_age.<prompt>+past<K>.npy` [V, A] beside
+//! them: each anchor's age in seconds (0 for the current sweep's), the streaming network's
+//! `anchor_age` input.
 //!
 //! With `phase` 1 the anchors are selected at the other selection phase (`anchors`,
 //! "Selection"), the one a streaming runtime gives every other frame that uses the past,
@@ -52,6 +54,14 @@ pub fn prompt_file_name(prompt: &Prompt, past_sweeps: usize, phase: u8) -> Strin
 pub fn prompt_files(prompt: &Prompt, past_sweeps: usize, phase: u8) -> (String, String) {
     let n = prompt_file_name(prompt, past_sweeps, phase);
     (format!("anchors.{n}.npy"), format!("anchor_mask.{n}.npy"))
+}
+
+/// The file name of a prompt's anchor ages (written with past sweeps only).
+pub fn prompt_age_file(prompt: &Prompt, past_sweeps: usize, phase: u8) -> String {
+    format!(
+        "anchor_age.{}.npy",
+        prompt_file_name(prompt, past_sweeps, phase)
+    )
 }
 
 /// The longest gap between frames across which past sweeps are used (the runtime's
@@ -156,8 +166,8 @@ pub fn write_prompt_anchors(
                     && sw.len() > 0
                     && proj.short_cameras(&[true; crate::calib::MAX_CAMERAS][..v], &mut short)
                 {
-                    sw.for_each_moved(now, frame.timestamp_us, MAX_GAP_US, |past, age| {
-                        proj.offer_past(past, age, &short[..v])
+                    sw.for_each_moved(now, frame.timestamp_us, MAX_GAP_US, |past, age, seconds| {
+                        proj.offer_past(past, age, seconds, &short[..v])
                     });
                     proj.finish_with_past();
                 }
@@ -173,6 +183,11 @@ pub fn write_prompt_anchors(
             npy::save(&p, &[v, count, 3], &a).map_err(|e| EvalError::frame(&frame.name, &p, e))?;
             let p = dir.join(fm);
             npy::save(&p, &[v, count], &m).map_err(|e| EvalError::frame(&frame.name, &p, e))?;
+            if past_sweeps > 0 {
+                set.write_ages(count, &mut m);
+                let p = dir.join(prompt_age_file(prompt, past_sweeps, phase));
+                npy::save(&p, &[v, count], &m).map_err(|e| EvalError::frame(&frame.name, &p, e))?;
+            }
         }
     }
     Ok(PromptAnchorsSummary {

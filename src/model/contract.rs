@@ -20,6 +20,11 @@
 //! one more input, last, `camera_valid` [V] — 1 for a camera seen in the frame, 0 for one
 //! missing (or frozen and masked), whose tokens cross-view and global attention then
 //! ignore.
+//!
+//! Format version 3 of the streaming network (`nexo-small-stream/3`) has the camera mask
+//! and one more input after it, last: `anchor_age` [V,A] — the seconds since the sweep each
+//! anchor came from, 0 for the current sweep's and for empty slots, the gap to an older
+//! sweep for the anchors past sweeps fill in (`RuntimeConfig::past_sweeps`).
 
 use std::collections::HashMap;
 
@@ -92,6 +97,8 @@ pub struct ModelContract {
     pub streaming: bool,
     /// Format version 2: a `camera_valid` [V] input masks missing cameras' tokens.
     pub camera_mask: bool,
+    /// Format version 3 of the streaming network: an `anchor_age` [V, A] input, last.
+    pub anchor_age: bool,
 }
 
 impl ModelContract {
@@ -255,15 +262,17 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
         Ok(xs)
     };
     let format = get("nexo.format")?;
-    let (streaming, camera_mask) = match format.as_str() {
-        "nexo-small/1" => (false, false),
-        "nexo-small/2" => (false, true),
-        "nexo-small-stream/1" => (true, false),
-        "nexo-small-stream/2" => (true, true),
+    let (streaming, camera_mask, anchor_age) = match format.as_str() {
+        "nexo-small/1" => (false, false, false),
+        "nexo-small/2" => (false, true, false),
+        "nexo-small-stream/1" => (true, false, false),
+        "nexo-small-stream/2" => (true, true, false),
+        "nexo-small-stream/3" => (true, true, true),
         _ => {
             return Err(bad(format!(
                 "metadata `nexo.format` is {format:?}, expected \"nexo-small/1\", \
-                 \"nexo-small/2\", \"nexo-small-stream/1\" or \"nexo-small-stream/2\""
+                 \"nexo-small/2\", \"nexo-small-stream/1\", \"nexo-small-stream/2\" or \
+                 \"nexo-small-stream/3\""
             )))
         }
     };
@@ -312,6 +321,7 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
         },
         streaming,
         camera_mask,
+        anchor_age,
     };
     if c.fourier_dim != crate::erpe::FOURIER_DIM {
         return Err(bad(format!(
@@ -358,6 +368,9 @@ pub fn network_contract(path: &str, proto: &pb::ModelProto) -> Result<ModelContr
     }
     if camera_mask {
         inputs.push(("camera_valid", vec![None]));
+    }
+    if anchor_age {
+        inputs.push(("anchor_age", vec![None, Some(a)]));
     }
     expect_ios(path, "inputs", &ios(&g.input, &init), &inputs)?;
     expect_ios(path, "outputs", &ios(&g.output, &[]), &outputs)?;

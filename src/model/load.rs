@@ -260,6 +260,9 @@ impl Network {
         if c.camera_mask {
             facts.push(vec![v]);
         }
+        if c.anchor_age {
+            facts.push(vec![v, a]);
+        }
         for (i, shape) in facts.iter().enumerate() {
             model
                 .set_input_fact(i, f32::fact(shape.to_vec()).into())

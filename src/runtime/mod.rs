@@ -129,6 +129,9 @@ pub struct RuntimeInfo {
     /// The network takes `camera_valid`: a missing camera's tokens are masked out of
     /// cross-view and global attention (without it, only its image and anchors are blank).
     pub camera_mask: bool,
+    /// The network takes `anchor_age`: the seconds since the sweep of each anchor, so that
+    /// it can weigh a past sweep's point below a fresh one.
+    pub anchor_age: bool,
 }
 
 /// SurroundNEXO on tract for one rig layout.
@@ -147,6 +150,8 @@ pub struct Runtime {
     mask: Arc<Tensor>,
     /// `camera_valid` [V] (slot order) of a network with the camera mask.
     camera_valid: Option<Arc<Tensor>>,
+    /// `anchor_age` [V, A] of a network that takes it.
+    anchor_age: Option<Arc<Tensor>>,
     /// Per rig camera (sizes are fixed by the layout).
     resamplers: Vec<ImageResampler>,
     upsamplers: Vec<MapResampler>,
@@ -367,6 +372,7 @@ impl Runtime {
             prepare_ms: 0.0,
             streaming: contract.streaming,
             camera_mask: contract.camera_mask,
+            anchor_age: contract.anchor_age,
             // Cached tokens (the previous output, held) + the zero tokens of a reset +
             // past_fourier + past_motion + past_valid, f32.
             past_bytes: if contract.streaming {
@@ -415,6 +421,11 @@ impl Runtime {
         } else {
             None
         };
+        let anchor_age = if contract.anchor_age {
+            Some(zeros(&[v, a])?)
+        } else {
+            None
+        };
         let sweeps = (info.past_sweeps > 0).then(|| sweeps::PastSweeps::new(info.past_sweeps));
         let mut rt = Runtime {
             stream,
@@ -428,6 +439,7 @@ impl Runtime {
             anchors: zeros(&[v, a, 3])?,
             mask: zeros(&[v, a])?,
             camera_valid,
+            anchor_age,
             resamplers,
             upsamplers,
             sequence: 0,
@@ -573,7 +585,8 @@ impl Runtime {
 
     /// The network inputs of the last frame, as fed to tract (ring slot order): images
     /// [V,3,H,W], erpe [V,N,C], anchors [V,A,3], anchor_mask [V,A] and, for a streaming
-    /// network, the four past inputs as the last frame had them. For peers and tools that
+    /// network, the four past inputs as the last frame had them, then `camera_valid` and
+    /// `anchor_age` where the network takes them. For peers and tools that
     /// run the same ONNX file on the same inputs (it allocates the list).
     pub fn network_inputs(&self) -> Vec<(&'static str, Arc<Tensor>)> {
         let mut v = vec![
@@ -588,6 +601,9 @@ impl Runtime {
         }
         if let Some(c) = &self.camera_valid {
             v.push(("camera_valid", c.clone()));
+        }
+        if let Some(g) = &self.anchor_age {
+            v.push(("anchor_age", g.clone()));
         }
         v
     }
@@ -840,8 +856,8 @@ impl Runtime {
                 let proj = &mut self.calib.projector;
                 // A sweep older than the longest gap the past may span is not used.
                 let max_age = self.config.stream_max_gap_us;
-                sw.for_each_moved(now, frame.timestamp_us, max_age, |past, age| {
-                    proj.offer_past(past, age, &short[..v])
+                sw.for_each_moved(now, frame.timestamp_us, max_age, |past, age, seconds| {
+                    proj.offer_past(past, age, seconds, &short[..v])
                 });
                 proj.finish_with_past();
             }
@@ -854,6 +870,9 @@ impl Runtime {
         with_slice_mut(anchors, |a| {
             with_slice_mut(mask, |m| set.write_tensors(count, a, m))
         })??;
+        if let Some(g) = &mut self.anchor_age {
+            with_slice_mut(writable(g)?, |g| set.write_ages(count, g))?;
+        }
         let t2 = Instant::now();
         let cpu2 = self.workers.cpu_ns();
 
@@ -869,6 +888,7 @@ impl Runtime {
             TValue::from_const(self.mask.clone()),
         );
         let cam_valid = self.camera_valid.clone().map(TValue::from_const);
+        let ages = self.anchor_age.clone().map(TValue::from_const);
         let workers = &self.workers;
         let erpe = match self.calib.baked {
             Some(_) => None,
@@ -887,6 +907,7 @@ impl Runtime {
                         inputs.extend(p);
                     }
                     inputs.extend(cam_valid);
+                    inputs.extend(ages);
                     plan.state.run(inputs)
                 })
             }),

@@ -139,18 +139,20 @@ impl PastSweeps {
     }
 
     /// Each sweep held that is at most `max_age_us` older than `now_us`, newest first,
-    /// moved into the ego frame of `now`, with its rank (1 = the newest).
+    /// moved into the ego frame of `now`, with its rank (1 = the newest) and its age in
+    /// seconds.
     pub fn for_each_moved(
         &mut self,
         now: &EgoPose,
         now_us: u64,
         max_age_us: u64,
-        mut f: impl FnMut(PointCloud<'_>, u8),
+        mut f: impl FnMut(PointCloud<'_>, u8, f32),
     ) {
         let n = self.slots.len();
         for rank in 1..=self.count {
             let s = &self.slots[(self.newest + n + 1 - rank) % n];
-            if now_us.saturating_sub(s.timestamp_us) > max_age_us {
+            let age_us = now_us.saturating_sub(s.timestamp_us);
+            if age_us > max_age_us {
                 // Older ones are older still.
                 break;
             }
@@ -162,6 +164,7 @@ impl PastSweeps {
                     stride: 3,
                 },
                 rank as u8,
+                age_us as f32 * 1e-6,
             );
         }
     }
@@ -215,7 +218,7 @@ mod tests {
         assert_eq!(sweeps.len(), 2);
         let want: Vec<f32> = world.iter().flat_map(|w| world_to_ego(&p2, *w)).collect();
         let mut ages = Vec::new();
-        sweeps.for_each_moved(&p2, 2, 10, |cloud, age| {
+        sweeps.for_each_moved(&p2, 2, 10, |cloud, age, _| {
             ages.push(age);
             for (g, w) in cloud.data.iter().zip(&want) {
                 assert!((g - w).abs() < 1e-4, "age {age}: {g} vs {w}");
@@ -233,8 +236,13 @@ mod tests {
             sweeps.commit(true, Some(&p), k, PointCloud::new(&pts, 3).unwrap());
         }
         let mut seen = Vec::new();
-        sweeps.for_each_moved(&p, 3, 10, |c, age| seen.push((c.data[0], age)));
+        let mut seconds = Vec::new();
+        sweeps.for_each_moved(&p, 3, 10, |c, age, s| {
+            seen.push((c.data[0], age));
+            seconds.push(s);
+        });
         assert_eq!(seen, [(2.0, 1), (1.0, 2)]);
+        assert_eq!(seconds, [1e-6, 2e-6]);
         // A frame without points keeps the sweeps; one past the age limit is not used.
         sweeps.commit(
             true,
@@ -243,7 +251,7 @@ mod tests {
             PointCloud::new(&[f32::NAN; 3], 3).unwrap(),
         );
         seen.clear();
-        sweeps.for_each_moved(&p, 4, 2, |c, age| seen.push((c.data[0], age)));
+        sweeps.for_each_moved(&p, 4, 2, |c, age, _| seen.push((c.data[0], age)));
         assert_eq!(seen, [(2.0, 1)]);
         // A reset frame: only its own sweep is kept.
         sweeps.commit(
@@ -253,7 +261,7 @@ mod tests {
             PointCloud::new(&[9.0, 0.0, 0.0], 3).unwrap(),
         );
         seen.clear();
-        sweeps.for_each_moved(&p, 6, 10, |c, age| seen.push((c.data[0], age)));
+        sweeps.for_each_moved(&p, 6, 10, |c, age, _| seen.push((c.data[0], age)));
         assert_eq!(seen, [(9.0, 1)]);
         // No pose: nothing.
         sweeps.commit(true, None, 7, PointCloud::new(&[1.0, 0.0, 0.0], 3).unwrap());
@@ -273,7 +281,7 @@ mod tests {
             PointCloud::new(&pts, 4).unwrap(),
         );
         let mut got = Vec::new();
-        sweeps.for_each_moved(&pose_at(0.0, 0.0), 0, 0, |c, _| {
+        sweeps.for_each_moved(&pose_at(0.0, 0.0), 0, 0, |c, _, _| {
             got = c.data.chunks(3).map(|p| p[0]).collect()
         });
         // Stride 3: points 0, 3, 6, … with the NaN one left out.
