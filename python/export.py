@@ -93,6 +93,7 @@ def load_full(ckpt, streaming=False, camera_mask=False, anchor_age=False):
                 # Drawn large so that the tests of the runtime see the ages in the depth;
                 # every other weight is the tiny streaming model's.
                 torch.nn.init.trunc_normal_(m.age_w, mean=0.0, std=5.0, a=-10.0, b=10.0)
+                torch.nn.init.constant_(m.age_bias, 1.0)
     return full.eval()
 
 

@@ -129,6 +129,7 @@ def test_anchor_age():
         assert torch.equal(a, b) and torch.equal(a, c), "untrained ages change nothing"
         for m in aged.net.sma.values():
             m.age_w.normal_(0.0, 0.5)
+            m.age_bias.fill_(2.0)
         d = aged(imgs, fourier, anchors, mask, *past, valid, age)[0]
         e = aged(imgs, fourier, anchors, mask, *past, valid, torch.zeros(v, M.ANCHORS))[0]
     assert not torch.equal(a, d)

@@ -447,6 +447,8 @@ def main():
     ap.add_argument("--anchor-age", action="store_true",
                     help="streaming: the network takes each anchor's age (format nexo-small-stream/3; "
                          "needs --camera-mask): the ages of the +pastK prompts' anchors")
+    ap.add_argument("--age-lr-mult", type=float, default=100.0,
+                    help="--anchor-age: the rate of the age parameters, as a multiple of --lr")
     ap.add_argument("--val-prompts", nargs="*", default=list(VAL_PROMPTS),
                     help="prompts the validation line scores (those the validation set has)")
     ap.add_argument("--state", default=None,
@@ -519,10 +521,17 @@ def main():
     for p in ema.parameters():
         p.requires_grad_(False)
     log(f"parameters: {sum(p.numel() for p in model.parameters()):,}")
-    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and p.requires_grad]
-    no_decay = [p for n, p in model.named_parameters() if p.ndim < 2 and p.requires_grad]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.wd},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.999))
+    # The anchor-age parameters start at zero in a fine-tune whose rate suits the rest:
+    # they take `--age-lr-mult` times the rate, without weight decay.
+    aged = [p for n, p in model.named_parameters() if n.endswith((".age_w", ".age_bias"))]
+    decay = [p for n, p in model.named_parameters()
+             if p.ndim >= 2 and p.requires_grad and not n.endswith((".age_w", ".age_bias"))]
+    no_decay = [p for n, p in model.named_parameters()
+                if p.ndim < 2 and p.requires_grad and not n.endswith((".age_w", ".age_bias"))]
+    groups = [{"params": decay, "weight_decay": args.wd}, {"params": no_decay, "weight_decay": 0.0}]
+    if aged:
+        groups.append({"params": aged, "weight_decay": 0.0, "lr_mult": args.age_lr_mult})
+    opt = torch.optim.AdamW(groups, lr=args.lr, betas=(0.9, 0.999))
     start, elapsed0 = 0, 0.0
     if resume:
         st = torch.load(args.state, map_location="cpu", weights_only=False)
@@ -559,7 +568,7 @@ def main():
             log(f"stopping at step {step}: schedule complete (budget {args.budget_minutes} min)")
             break
         for g in opt.param_groups:
-            g["lr"] = lr_at(frac, args.lr, args.warmup)
+            g["lr"] = lr_at(frac, args.lr, args.warmup) * g.get("lr_mult", 1.0)
         w_cv = args.cv_weight * min(1.0, max(0.0, (frac - args.cv_start) / (args.cv_full - args.cv_start)))
         idx = view_subset(f, rng)
         drop = None

@@ -178,11 +178,15 @@ class SMA(nn.Module):
         self.c, self.h, self.d = c, heads, c // heads
         self.pos = nn.Linear(4 * POS_OCTAVES, c // 4)
         self.dep = nn.Linear(1 + 2 * len(DEP_FREQS), c // 2)
-        # The age of the sweep an anchor came from (seconds; 0 for the current one) moves
-        # its depth code along one learned direction, so that the anchor's key and value
-        # can tell an older point, which may have moved since, from a fresh one. Zero at
-        # the start: a network warm-started from one without it is unchanged.
+        # The age of the sweep an anchor came from (seconds; 0 for the current one), so that
+        # the block can weigh an older point, which may have moved since, below a fresh
+        # one: it moves the anchor's depth code along one learned direction (`age_w`), and
+        # lowers its attention logit by `age_bias` per frame of age (shift-invariant: it
+        # only ranks anchors of different ages, so a camera whose anchors all come from one
+        # past sweep is attended to as before). Zero at the start: a network warm-started
+        # from one without them is unchanged.
         self.age_w = nn.Parameter(torch.zeros(c // 2)) if anchor_age else None
+        self.age_bias = nn.Parameter(torch.zeros(())) if anchor_age else None
         self.vis = nn.Linear(c, c // 4)
         self.fuse = nn.Sequential(nn.Linear(c, c), nn.GELU(), nn.Linear(c, c))
         self.norm_x = nn.LayerNorm(c)
@@ -241,8 +245,10 @@ class SMA(nn.Module):
         dx = self.pc_x - ua
         dy = self.pc_y - va
         dist2 = dx * dx + dy * dy  # [V, N, A]
-        m = ((mask - 1.0) * 1e4).unsqueeze(1)  # [V, 1, A]: 0 valid, -1e4 invalid
-        bias = (m - dist2 * self.inv_sigma2()).unsqueeze(1)  # [V, 1, N, A]
+        m = (mask - 1.0) * 1e4  # [V, A]: 0 valid, -1e4 invalid
+        if self.age_bias is not None and age is not None:
+            m = m - (age * AGE_SCALE) * self.age_bias
+        bias = (m.unsqueeze(1) - dist2 * self.inv_sigma2()).unsqueeze(1)  # [V, 1, N, A]
         att = torch.softmax(torch.matmul(q, k) + bias, dim=-1)
         o = torch.matmul(att, val).transpose(1, 2).reshape(-1, N_TOK, c)
         gate = torch.amax(mask, dim=1, keepdim=True).unsqueeze(-1)  # [V, 1, 1]: any valid anchor
@@ -490,7 +496,7 @@ class Full(nn.Module):
         past's ray MLP as a copy of MLP_ray; the cross-frame updates stay at zero."""
         missing, unexpected = self.load_state_dict(state, strict=False)
         new = ("net.past_enc.", "net.cross_frame.")
-        if unexpected or any(not (k.startswith(new) or k.endswith(".age_w")) for k in missing):
+        if unexpected or any(not (k.startswith(new) or k.endswith((".age_w", ".age_bias"))) for k in missing):
             raise ValueError(f"checkpoint does not fit: missing {missing}, unexpected {unexpected}")
         if self.net.streaming and any(k.startswith("net.past_enc.ray.") for k in missing):
             self.net.past_enc.ray.load_state_dict(self.erpe.state_dict())
