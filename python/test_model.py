@@ -72,6 +72,17 @@ def test_camera_count_independent():
         assert d.shape == (v, 1, M.IMG_H, M.IMG_W) and torch.isfinite(d).all()
 
 
+def random_inputs(v, streaming):
+    """Images, Fourier features, anchors (depth up to 10 m), an all-valid mask and, for a
+    streaming network, a used past, for `v` cameras."""
+    imgs = torch.randn(v, 3, M.IMG_H, M.IMG_W)
+    fourier, anchors = torch.rand(v, M.N_TOK, 24), torch.rand(v, M.ANCHORS, 3) * 10
+    mask = torch.ones(v, M.ANCHORS)
+    past = ((torch.randn(v, M.N_TOK, M.WIDTH), torch.rand(v, M.N_TOK, 24), torch.zeros(1, 4),
+             torch.ones(v)) if streaming else ())
+    return imgs, fourier, anchors, mask, past
+
+
 def test_camera_mask():
     """With camera_valid, a masked camera's tokens never reach another camera (exactly: the
     -1e4 key bias underflows exp to 0), for single-frame and streaming networks; all ones
@@ -84,11 +95,7 @@ def test_camera_mask():
             p.data += 0.02 * torch.randn_like(p)
         plain.load_state_dict(net.state_dict())
         v = 4
-        imgs = torch.randn(v, 3, M.IMG_H, M.IMG_W)
-        fourier, anchors = torch.rand(v, M.N_TOK, 24), torch.rand(v, M.ANCHORS, 3) * 10
-        mask = torch.ones(v, M.ANCHORS)
-        past = ((torch.randn(v, M.N_TOK, M.WIDTH), torch.rand(v, M.N_TOK, 24), torch.zeros(1, 4),
-                 torch.ones(v)) if streaming else ())
+        imgs, fourier, anchors, mask, past = random_inputs(v, streaming)
         other = imgs.clone()
         other[2] = torch.randn(3, M.IMG_H, M.IMG_W) * 3
         valid = torch.tensor([1.0, 1.0, 0.0, 1.0])
@@ -115,10 +122,7 @@ def test_anchor_age():
         p.data += 0.02 * torch.randn_like(p)
     aged.warm_start(plain.state_dict())
     v = 3
-    imgs = torch.randn(v, 3, M.IMG_H, M.IMG_W)
-    fourier, anchors = torch.rand(v, M.N_TOK, 24), torch.rand(v, M.ANCHORS, 3) * 10
-    mask = torch.ones(v, M.ANCHORS)
-    past = (torch.randn(v, M.N_TOK, M.WIDTH), torch.rand(v, M.N_TOK, 24), torch.zeros(1, 4), torch.ones(v))
+    imgs, fourier, anchors, mask, past = random_inputs(v, True)
     valid = torch.ones(v)
     age = torch.zeros(v, M.ANCHORS)
     age[:, 100:] = 0.1
