@@ -479,9 +479,7 @@ impl AnchorSet {
             }
         }
     }
-}
 
-impl AnchorSet {
     /// Writes the streaming network's `anchor_age` [V, A]: each anchor's
     /// [`Anchor::age`], 0 where there is none.
     pub fn write_ages(&self, count: usize, ages: &mut [f32]) {
@@ -736,8 +734,8 @@ impl AnchorProjector {
     /// After [`AnchorProjector::project_into`]: offers a past sweep's points, already
     /// moved into the current ego frame, of rank `age` (1 = the newest past sweep; offer
     /// the newest first) and `seconds` older than the current frame, to the cameras with
-    /// `cameras[c]`. Past candidates only fill
-    /// cells the current sweep left empty, and only up to A anchors in all
+    /// `cameras[c]`. Past candidates only fill cells the current sweep left empty, and
+    /// only up to A anchors in all
     /// ([`AnchorProjector::finish_with_past`] selects them): where the current sweep gives
     /// a camera its A anchors, the past changes nothing. Allocates nothing.
     pub fn offer_past(&mut self, cloud: PointCloud<'_>, age: u8, seconds: f32, cameras: &[bool]) {
