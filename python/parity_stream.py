@@ -16,7 +16,9 @@ and that the past changes frame 1's depth. A network with the camera mask (forma
 against torch the same way and written as depth1_masked. A network with anchor ages (format
 version 3) gets ages 0 on frame 0 and, on frame 1, 0.1 s on camera 0's anchors from 150 on
 and 0.2 s on camera 1's from 50 on (as if past sweeps had filled them; `anchor_age1`); the
-check asserts that the ages move frame 1's depth.
+check asserts that the ages move frame 1's depth. The shipped network is version 2, and
+tests/stream_parity.rs feeds version 2's inputs: a version-3 network shipped later needs
+its ages added there.
 """
 import argparse
 import json

@@ -513,7 +513,7 @@ pub struct AnchorProjector {
     phase: u8,
     /// The age in seconds of the past sweep of each rank offered
     /// ([`AnchorProjector::offer_past`]).
-    past_seconds: Box<PastSeconds>,
+    past_seconds: PastSeconds,
 }
 
 impl AnchorProjector {
@@ -590,7 +590,7 @@ impl AnchorProjector {
             grids,
             set: AnchorSet::with_cameras(rig.len()),
             phase: 0,
-            past_seconds: Box::new([0.0; 256]),
+            past_seconds: [0.0; 256],
         })
     }
 

@@ -63,17 +63,6 @@ fn plain(t: &TValue) -> Vec<f32> {
         .unwrap()
 }
 
-/// `t` with the second half of its values 0 (camera 1 of two).
-fn second_half_zeroed(mut t: Tensor) -> Tensor {
-    {
-        let mut view = t.try_as_plain_ram_mut().unwrap();
-        let s = view.as_slice_mut::<f32>().unwrap();
-        let half = s.len() / 2;
-        s[half..].fill(0.0);
-    }
-    t
-}
-
 #[test]
 fn tract_runs_two_consecutive_frames_like_onnxruntime() {
     let bytes = std::fs::read(NET).unwrap();
@@ -84,81 +73,67 @@ fn tract_runs_two_consecutive_frames_like_onnxruntime() {
         net.contract.channels,
         net.contract.fourier_dim,
     );
-    // The shipped streaming network has the camera mask (format version 2 or 3).
+    // The shipped streaming network has the camera mask (format version 2).
     assert!(net.contract.camera_mask);
-    let aged = net.contract.anchor_age;
-    let a = net.contract.anchors;
     let mut plan = net.plan(2, None).unwrap();
     let zeros = |shape: &[usize]| Tensor::zero::<f32>(shape).unwrap();
     let pair = |a: f32, b: f32| -> TValue { Tensor::from_shape(&[2], &[a, b]).unwrap().into() };
-    // A network with anchor ages (format version 3) takes them last: none on frame 0, the
-    // committed ones on frame 1 (camera 1's zeroed where it runs masked).
-    let with_ages = |mut inputs: TVec<TValue>, ages: Option<Tensor>| -> TVec<TValue> {
-        if aged {
-            inputs.push(
-                ages.unwrap_or_else(|| Tensor::zero::<f32>(&[2, a]).unwrap())
-                    .into(),
-            );
-        }
-        inputs
-    };
-    let ages1 = || aged.then(|| tensor("anchor_age1"));
     let out0 = plan
         .state
-        .run(with_ages(
-            tvec![
-                images(&net, "images0_u8").into(),
-                tensor("erpe0").into(),
-                tensor("anchors0").into(),
-                tensor("anchor_mask0").into(),
-                zeros(&[2, n, c]).into(),
-                zeros(&[2, n, f]).into(),
-                zeros(&[1, 4]).into(),
-                zeros(&[2]).into(),
-                pair(1.0, 1.0),
-            ],
-            None,
-        ))
+        .run(tvec![
+            images(&net, "images0_u8").into(),
+            tensor("erpe0").into(),
+            tensor("anchors0").into(),
+            tensor("anchor_mask0").into(),
+            zeros(&[2, n, c]).into(),
+            zeros(&[2, n, f]).into(),
+            zeros(&[1, 4]).into(),
+            zeros(&[2]).into(),
+            pair(1.0, 1.0),
+        ])
         .unwrap();
     let d0 = max_abs_diff(&plain(&out0[0]), &f32s("depth0").1);
     let t0 = max_abs_diff(&plain(&out0[2]), &f32s("tokens0").1);
     let out1 = plan
         .state
-        .run(with_ages(
-            tvec![
-                images(&net, "images1_u8").into(),
-                tensor("erpe1").into(),
-                tensor("anchors1").into(),
-                tensor("anchor_mask1").into(),
-                out0[2].clone(),
-                tensor("past_fourier").into(),
-                tensor("past_motion").into(),
-                pair(1.0, 1.0),
-                pair(1.0, 1.0),
-            ],
-            ages1(),
-        ))
+        .run(tvec![
+            images(&net, "images1_u8").into(),
+            tensor("erpe1").into(),
+            tensor("anchors1").into(),
+            tensor("anchor_mask1").into(),
+            out0[2].clone(),
+            tensor("past_fourier").into(),
+            tensor("past_motion").into(),
+            pair(1.0, 1.0),
+            pair(1.0, 1.0),
+        ])
         .unwrap();
     let d1 = max_abs_diff(&plain(&out1[0]), &f32s("depth1").1);
     // Frame 1 with camera 1 masked as the runtime feeds a missing camera: blank image, no
     // anchors, no past, camera_valid 0.
-    let blank = |t: Tensor| -> TValue { second_half_zeroed(t).into() };
+    let blank = |t: Tensor| -> TValue {
+        let mut t = t;
+        {
+            let mut view = t.try_as_plain_ram_mut().unwrap();
+            let s = view.as_slice_mut::<f32>().unwrap();
+            let half = s.len() / 2;
+            s[half..].fill(0.0);
+        }
+        t.into()
+    };
     let out1m = plan
         .state
-        .run(with_ages(
-            tvec![
-                blank(images(&net, "images1_u8")),
-                tensor("erpe1").into(),
-                blank(tensor("anchors1")),
-                blank(tensor("anchor_mask1")),
-                out0[2].clone(),
-                tensor("past_fourier").into(),
-                tensor("past_motion").into(),
-                pair(1.0, 0.0),
-                pair(1.0, 0.0),
-            ],
-            ages1().map(second_half_zeroed),
-        ))
+        .run(tvec![
+            blank(images(&net, "images1_u8")),
+            tensor("erpe1").into(),
+            blank(tensor("anchors1")),
+            blank(tensor("anchor_mask1")),
+            out0[2].clone(),
+            tensor("past_fourier").into(),
+            tensor("past_motion").into(),
+            pair(1.0, 0.0),
+            pair(1.0, 0.0),
+        ])
         .unwrap();
     let dm = max_abs_diff(&plain(&out1m[0]), &f32s("depth1_masked").1);
     println!(
