@@ -239,6 +239,10 @@ fn s_json(s: &Summary) -> Value {
     json!({"p50_ms": s.p50_ms, "p99_ms": s.p99_ms, "p999_ms": s.p999_ms, "max_ms": s.max_ms, "mean_ms": s.mean_ms})
 }
 
+fn spread_json(s: roofline::Spread) -> Value {
+    json!({"first": s.first, "min": s.min, "median": s.median, "max": s.max, "samples": s.samples})
+}
+
 pub fn run(a: BenchArgs) -> Result<(), String> {
     let rig = resolve_rig(&a.rig).map_err(|e| e.to_string())?;
     let config = RuntimeConfig {
@@ -351,19 +355,18 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     }
 
     say("probing the matmul peak ...");
-    let peak_f32 = roofline::f32_peak_gflops(a.threads);
     // nexo's integer kernel, probed only where an int8 network runs on it, with the weight
-    // width of the network's layers (AVX2 runs 7- and 8-bit weights differently).
-    let peak_i8 = (info.int8_linears > 0)
-        .then(|| {
-            let bits = if info.int8_narrow_linears == info.int8_linears {
-                7
-            } else {
-                8
-            };
-            roofline::int8_peak_gops(a.threads, bits)
-        })
-        .flatten();
+    // width of the network's layers (AVX2 runs 7- and 8-bit weights differently). Sampled
+    // once here and again after every block of frames (`bench::roofline`).
+    let int8_bits =
+        (info.int8_linears > 0).then_some(if info.int8_narrow_linears == info.int8_linears {
+            7
+        } else {
+            8
+        });
+    let mut probe = roofline::PeakProbe::new(a.threads, int8_bits)
+        .and_then(|mut p| p.sample(roofline::REPS).map(|()| p))
+        .ok();
     let (f32_ops, int_ops) = rt
         .network()
         .operations(rig.len())
@@ -493,9 +496,18 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
                 ort_ms.push(ns as f64 / 1e6);
             }
         }
+        if let Some(p) = probe.as_mut() {
+            if p.sample(roofline::REPS).is_err() {
+                probe = None;
+            }
+        }
         done += k;
     }
     let wall = t0.elapsed().as_secs_f64();
+    let peak_f32_spread = probe.as_ref().and_then(|p| p.f32_peak());
+    let peak_i8_spread = probe.as_ref().and_then(|p| p.int8_peak());
+    let peak_f32 = peak_f32_spread.map(|s| s.median);
+    let peak_i8 = peak_i8_spread.map(|s| s.median);
     if let Some(path) = &a.trace {
         write_trace(path, &trace)?;
     }
@@ -558,8 +570,15 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         },
         "model_gflop": gflop,
         "achieved_gflops": achieved,
+        // The medians of the peaks sampled before the frames and after each block of them,
+        // and their spread over the run.
         "peak_f32_gflops": peak_f32,
         "peak_int8_gops": peak_i8,
+        "peak_samples": {
+            "reps_per_sample": roofline::REPS,
+            "f32_gflops": peak_f32_spread.map(spread_json),
+            "int8_gops": peak_i8_spread.map(spread_json),
+        },
         "roofline_fraction": roofline_fraction,
         "model_int_gop": int_ops / 1e9,
         // The resampling passes of the preprocessing and the native-size depth
@@ -918,6 +937,15 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
         j["peak_int8_gops"].as_f64().map_or("n/a".into(), |v| format!("{v:.1}")),
         j["roofline_fraction"].as_f64().map_or("n/a".into(), |v| format!("{v:.3}"))
     );
+    if let Some(f) = j["peak_samples"]["f32_gflops"].as_object() {
+        println!(
+            "  f32 peak: median of {} samples through the run, {:.1}–{:.1} GFLOP/s (before the frames {:.1})",
+            f["samples"],
+            f["min"].as_f64().unwrap_or(0.0),
+            f["max"].as_f64().unwrap_or(0.0),
+            f["first"].as_f64().unwrap_or(0.0)
+        );
+    }
     if let Some(sp) = j["instructions_spread"].as_f64() {
         println!(
             "instructions per frame across LiDAR densities: {} (spread {:.4} %)",
