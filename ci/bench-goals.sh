@@ -98,5 +98,10 @@ for variant in sorted({v for v, _ in runs}, key=lambda v: v != "native"):
     print()
     print(f"Inference p50 in those runs (ms): f32 1 thread {p50('f32_1t')}; f32 2 threads "
           f"{p50('f32_2t')}; int8 1 thread {p50('int8_1t')}.")
+    steal = lambda name: ", ".join("n/a" if j.get("host_steal_fraction") is None
+                                   else f"{100 * j['host_steal_fraction']:.1f} %"
+                                   for j in runs[(variant, name)])
+    print(f"Host steal time over those runs: f32 1 thread {steal('f32_1t')}; f32 2 threads "
+          f"{steal('f32_2t')}; int8 over f32 {steal('int8_vs_f32')}.")
     print()
 EOF

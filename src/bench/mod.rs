@@ -1,10 +1,11 @@
 //! Measurement helpers behind `nexo bench`: latency summaries, the onnxruntime peer, the
-//! matmul roofline probe and the latency plot.
+//! matmul roofline probe, the host's steal time and the latency plot.
 
 pub mod host;
 pub mod peer;
 pub mod plot;
 pub mod roofline;
+pub mod steal;
 
 use hdrhistogram::Histogram;
 

@@ -430,6 +430,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         Vec::with_capacity(if a.trace.is_some() { a.frames } else { 0 });
     let mut cpu_ns: Vec<u64> = Vec::with_capacity(a.frames);
     let block = 10;
+    let ticks0 = nexo::bench::steal::read();
     let t0 = std::time::Instant::now();
     let mut nexo_time = 0f64;
     let mut done = 0;
@@ -504,6 +505,9 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
         done += k;
     }
     let wall = t0.elapsed().as_secs_f64();
+    let steal = ticks0
+        .zip(nexo::bench::steal::read())
+        .and_then(|(a, b)| nexo::bench::steal::fraction(a, b));
     let peak_f32_spread = probe.as_ref().and_then(|p| p.f32_peak());
     let peak_i8_spread = probe.as_ref().and_then(|p| p.int8_peak());
     let peak_f32 = peak_f32_spread.map(|s| s.median);
@@ -558,6 +562,10 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             // Of them, from past sweeps (a streaming network, cameras the sweep leaves short).
             "from_past_sweeps": {"min": past_selected.0, "max": past_selected.1}},
         "cpu_time": s_json(&total_cpu),
+        // The share of the machine's CPU ticks the hypervisor took over the timed frames
+        // (`/proc/stat`; null where the kernel does not say): a 2-thread figure read with
+        // steal time is the host's state as much as nexo's.
+        "host_steal_fraction": steal,
         "cpu_tail_ratio_p999_p50": total_cpu.p999_ms / total_cpu.p50_ms,
         "cpu_time_vs_neighbours": {
             "window_frames": 2 * NEIGHBOURS + 1,
@@ -937,6 +945,12 @@ fn print_table(j: &Value, stages: &[Summary], total: &Summary) {
         j["peak_int8_gops"].as_f64().map_or("n/a".into(), |v| format!("{v:.1}")),
         j["roofline_fraction"].as_f64().map_or("n/a".into(), |v| format!("{v:.3}"))
     );
+    if let Some(st) = j["host_steal_fraction"].as_f64() {
+        println!(
+            "host steal time over the frames: {:.1} % of the CPUs' ticks",
+            100.0 * st
+        );
+    }
     if let Some(f) = j["peak_samples"]["f32_gflops"].as_object() {
         println!(
             "  f32 peak: median of {} samples through the run, {:.1}–{:.1} GFLOP/s (before the frames {:.1})",
