@@ -34,6 +34,10 @@ pub(crate) use super::expf::*;
 pub const ROWS: usize = 6;
 /// Keys per online-softmax block.
 pub const BLOCK_K: usize = 128;
+// The AVX-512 bf16 softmax writes its probabilities 32 keys (16 pairs) at a time into rows of
+// `BLOCK_K / 2` pairs: a block that is not a whole number of those would run past the last
+// row of the scratch (measured: 112 and 144 corrupt the heap).
+const _: () = assert!(BLOCK_K.is_multiple_of(32));
 /// Keys per packed Kᵀ panel (two AVX registers).
 pub const PANEL: usize = 16;
 
