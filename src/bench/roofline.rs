@@ -22,9 +22,6 @@ use crate::kernels::linear_int8::{product, Int8Path, QuantWeights};
 /// enough (~1.5 ms at 180 GFLOP/s) to sample between blocks of frames.
 const N: usize = 512;
 
-/// Repetitions in one sample; the sample is the best of them.
-pub const REPS: usize = 6;
-
 fn plan() -> TractResult<(Arc<TypedSimplePlan>, TValue)> {
     let mut m = TypedModel::default();
     let a = m.add_source("a", f32::fact([N, N]))?;
@@ -86,6 +83,9 @@ fn spread(v: &[f64]) -> Option<Spread> {
         samples: s.len(),
     })
 }
+
+/// Repetitions in one sample; the sample is the best of them.
+pub const REPS: usize = 6;
 
 /// The peaks of this host, sampled as often as the bench asks. Everything it runs is planned
 /// and allocated in [`PeakProbe::new`]; tract's run allocates its output, so sample it
