@@ -367,6 +367,7 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
     let mut probe = roofline::PeakProbe::new(a.threads, int8_bits)
         .and_then(|mut p| p.sample(roofline::REPS).map(|()| p))
         .ok();
+    let mut sampling = probe.is_some();
     let (f32_ops, int_ops) = rt
         .network()
         .operations(rig.len())
@@ -497,10 +498,9 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
                 ort_ms.push(ns as f64 / 1e6);
             }
         }
-        if let Some(p) = probe.as_mut() {
-            if p.sample(roofline::REPS).is_err() {
-                probe = None;
-            }
+        // A sample that fails ends the sampling; the samples taken so far still count.
+        if let Some(p) = probe.as_mut().filter(|_| sampling) {
+            sampling = p.sample(roofline::REPS).is_ok();
         }
         done += k;
     }
