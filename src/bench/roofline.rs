@@ -8,7 +8,7 @@
 //! The peak is sampled again after every block of timed frames, not once before them: on a
 //! shared host the speed of a core moves within a run, and a peak probed in one quiet moment
 //! over frames timed in a slow one (or the reverse) made the roofline fraction read anywhere
-//! from 0.4 to 1.1 for the same build. The median of the samples spans the same minutes as
+//! from 0.5 to 1.1 for the same build. The median of the samples spans the same minutes as
 //! the frames' p50.
 
 use std::time::Instant;
@@ -16,6 +16,7 @@ use std::time::Instant;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 
+use super::quantile;
 use crate::kernels::linear_int8::{product, Int8Path, QuantWeights};
 
 /// Side of the probe's square products: large enough to run at the kernels' peak, small
@@ -64,23 +65,49 @@ pub struct Spread {
 }
 
 fn spread(v: &[f64]) -> Option<Spread> {
-    if v.is_empty() {
-        return None;
-    }
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
-    let m = s.len() / 2;
-    let median = if s.len() % 2 == 1 {
-        s[m]
-    } else {
-        0.5 * (s[m - 1] + s[m])
-    };
     Some(Spread {
-        first: v[0],
+        first: *v.first()?,
         min: s[0],
-        median,
+        // The frames' p50 is a nearest-rank quantile too.
+        median: quantile(&s, 0.5),
         max: s[s.len() - 1],
         samples: s.len(),
+    })
+}
+
+/// GFLOP/s (or GOP/s) of one N³ product on each item's own thread at once, each thread's
+/// best of `reps` runs, summed over the threads.
+fn sample_threads<T: Send>(
+    items: &mut [T],
+    reps: usize,
+    run: impl Fn(&mut T) -> TractResult<()> + Sync,
+) -> TractResult<f64> {
+    let ops = 2.0 * (N * N * N) as f64;
+    let run = &run;
+    std::thread::scope(|s| {
+        let handles: Vec<_> = items
+            .iter_mut()
+            .map(|item| {
+                s.spawn(move || -> TractResult<f64> {
+                    let mut best = f64::INFINITY;
+                    for _ in 0..reps.max(1) {
+                        let t = Instant::now();
+                        run(item)?;
+                        best = best.min(t.elapsed().as_secs_f64());
+                    }
+                    Ok(ops / best / 1e9)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("probe thread panicked")))
+            })
+            .sum()
     })
 }
 
@@ -140,57 +167,17 @@ impl PeakProbe {
     /// Takes one sample of each peak: every thread runs its product `reps` times at once,
     /// and each thread's best time counts.
     pub fn sample(&mut self, reps: usize) -> TractResult<()> {
-        let ops = 2.0 * (N * N * N) as f64;
-        let reps = reps.max(1);
-        let seconds: Vec<f64> = std::thread::scope(|s| {
-            let handles: Vec<_> = self
-                .f32_plans
-                .iter()
-                .map(|(p, x)| {
-                    s.spawn(move || -> TractResult<f64> {
-                        let mut best = f64::INFINITY;
-                        for _ in 0..reps {
-                            let t = Instant::now();
-                            p.run(tvec![x.clone()])?;
-                            best = best.min(t.elapsed().as_secs_f64());
-                        }
-                        Ok(best)
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join()
-                        .unwrap_or_else(|_| Err(anyhow::anyhow!("probe thread panicked")))
-                })
-                .collect::<TractResult<Vec<f64>>>()
+        let f32_peak = sample_threads(&mut self.f32_plans, reps, |(p, x)| {
+            p.run(tvec![x.clone()]).map(|_| ())
         })?;
-        self.f32_samples
-            .push(seconds.iter().map(|s| ops / s / 1e9).sum());
+        self.f32_samples.push(f32_peak);
         if let Some(p) = self.int8.as_mut() {
             let (w, path) = (&p.weights, p.path);
-            let seconds: Option<Vec<f64>> = std::thread::scope(|s| {
-                let handles: Vec<_> = p
-                    .lanes
-                    .iter_mut()
-                    .map(|lane| {
-                        s.spawn(move || {
-                            let mut best = f64::INFINITY;
-                            for _ in 0..reps {
-                                let t = Instant::now();
-                                product(w, path, &lane.x, N, &mut lane.out);
-                                best = best.min(t.elapsed().as_secs_f64());
-                            }
-                            best
-                        })
-                    })
-                    .collect();
-                handles.into_iter().map(|h| h.join().ok()).collect()
-            });
-            let seconds = seconds.ok_or_else(|| anyhow::anyhow!("probe thread panicked"))?;
-            self.int8_samples
-                .push(seconds.iter().map(|s| ops / s / 1e9).sum());
+            let int8_peak = sample_threads(&mut p.lanes, reps, |lane| {
+                product(w, path, &lane.x, N, &mut lane.out);
+                Ok(())
+            })?;
+            self.int8_samples.push(int8_peak);
         }
         Ok(())
     }
@@ -216,8 +203,9 @@ mod tests {
         let s = spread(&[3.0, 1.0, 2.0]).unwrap();
         assert_eq!((s.min, s.median, s.max, s.samples), (1.0, 2.0, 3.0, 3));
         assert_eq!(s.first, 3.0);
+        // Nearest rank, as the frames' p50: the lower middle of an even count.
         let s = spread(&[4.0, 1.0, 2.0, 3.0]).unwrap();
-        assert_eq!((s.min, s.median, s.max, s.samples), (1.0, 2.5, 4.0, 4));
+        assert_eq!((s.min, s.median, s.max, s.samples), (1.0, 2.0, 4.0, 4));
     }
 
     #[test]

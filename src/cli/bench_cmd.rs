@@ -562,8 +562,9 @@ pub fn run(a: BenchArgs) -> Result<(), String> {
             // Of them, from past sweeps (a streaming network, cameras the sweep leaves short).
             "from_past_sweeps": {"min": past_selected.0, "max": past_selected.1}},
         "cpu_time": s_json(&total_cpu),
-        // The share of the machine's CPU ticks the hypervisor took over the timed frames
-        // (`/proc/stat`; null where the kernel does not say): a 2-thread figure read with
+        // The share of the machine's CPU ticks the hypervisor took from the first timed
+        // frame to the last (the peer's and the probe's turns between blocks included;
+        // `/proc/stat`; null where the kernel does not say): a 2-thread figure read with
         // steal time is the host's state as much as nexo's.
         "host_steal_fraction": steal,
         "cpu_tail_ratio_p999_p50": total_cpu.p999_ms / total_cpu.p50_ms,
